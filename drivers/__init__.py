@@ -1,0 +1,1 @@
+"""Hardware and its emulators, one sub-package a device family; `scene` is the emulated world."""

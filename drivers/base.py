@@ -1,0 +1,190 @@
+"""What every device driver shares: the error tree, counters, the Device base class and URL dispatch.
+
+A driver translates its library's exceptions (serial, usb, cv2) into this small tree at its boundary, so
+the service can tell "retry" (DeviceTimeout, DeviceDisconnected, ProtocolError) from "fix the config"
+(DeviceConfigError, DevicePermissionError). Reconnection is the caller's policy, not the driver's.
+
+URL schemes pick the backend (design §5.0); an emulator is selected exactly like hardware.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+import threading
+import time
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Literal, Self
+from urllib.parse import parse_qs, urlsplit
+
+from seedloc.estimator.samples import DistanceSample, PoseSample
+
+Sample = PoseSample | DistanceSample
+
+
+class DeviceError(Exception):
+    """Base of every device fault."""
+
+
+class DeviceConfigError(DeviceError, ValueError):
+    """The URL or a device option is wrong; retrying will not help."""
+
+
+class DevicePermissionError(DeviceError, PermissionError):
+    """The OS refused access (udev rule or group missing); the message says how to fix it."""
+
+
+class DeviceTimeout(DeviceError, TimeoutError):
+    """The device did not answer in time."""
+
+
+class DeviceDisconnected(DeviceError, ConnectionError):
+    """The link went away (unplugged, socket closed)."""
+
+
+class ProtocolError(DeviceError):
+    """The device sent something that does not parse (bad CRC, corrupt or truncated frame)."""
+
+
+class DeviceReplyError(DeviceError):
+    """The device answered with an error code for a command."""
+
+    def __init__(self, message: str, code: int | None = None) -> None:
+        super().__init__(message if code is None else f"{message} [code {code:#04x}]")
+        self.code = code
+
+
+@dataclass
+class DeviceStats:
+    """Counters a driver keeps; read by `monitor` and published on health/<device>."""
+
+    samples: int = 0
+    no_reading: int = 0  # distance: out of range; pose: tool missing / out of volume
+    corrupt: int = 0
+    errors: int = 0
+    reconnects: int = 0
+    last_sample_ns: int | None = None
+    extra: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "samples": self.samples,
+            "no_reading": self.no_reading,
+            "corrupt": self.corrupt,
+            "errors": self.errors,
+            "reconnects": self.reconnects,
+        }
+        out.update(self.extra)
+        return out
+
+
+class Device(abc.ABC):
+    """One device. Blocking I/O with short timeouts; not thread-safe (one reader thread owns it).
+
+    Lifecycle: `open()` (idempotent), `read(timeout_s)` any number of times, `close()` (idempotent).
+    `read` returns the samples that arrived (possibly none) and raises a DeviceError on a fault; after a
+    fault the owner closes and re-opens the device.
+    """
+
+    kind: Literal["pose", "distance"]
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.stats = DeviceStats()
+        self._lock = threading.Lock()
+        self._is_open = False
+
+    @property
+    def is_open(self) -> bool:
+        return self._is_open
+
+    def open(self) -> None:
+        with self._lock:
+            if not self._is_open:
+                self._open()
+                self._is_open = True
+
+    def close(self) -> None:
+        with self._lock:
+            if self._is_open:
+                self._is_open = False
+                self._close()
+
+    def read(self, timeout_s: float) -> list[Sample]:
+        if not self._is_open:
+            raise DeviceDisconnected(f"{self.url}: read on a closed device")
+        samples = self._read(timeout_s)
+        for s in samples:
+            self.stats.samples += 1
+            self.stats.last_sample_ns = time.monotonic_ns()
+            if isinstance(s, DistanceSample):
+                if s.d_mm is None:
+                    self.stats.no_reading += 1
+            elif not s.valid:
+                self.stats.no_reading += 1
+        return samples
+
+    @abc.abstractmethod
+    def _open(self) -> None: ...
+
+    @abc.abstractmethod
+    def _close(self) -> None: ...
+
+    @abc.abstractmethod
+    def _read(self, timeout_s: float) -> list[Sample]: ...
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+# scheme -> "module:function"; the function takes the URL and returns an unopened Device.
+_BACKENDS = {
+    "ndi": "seedloc.drivers.ndi.tracker:from_url",
+    "ndi+socket": "seedloc.drivers.ndi.tracker:from_url",
+    "probe+usb": "seedloc.drivers.probe.usb:from_url",
+    "probe+serial": "seedloc.drivers.probe.usb:from_url",
+    "probe+emu": "seedloc.drivers.probe.usb:from_url",
+    "camera+v4l2": "seedloc.drivers.camera.source:from_url",
+    "camera+file": "seedloc.drivers.camera.source:from_url",
+    "camera+synthetic": "seedloc.drivers.camera.source:from_url",
+}
+
+
+def open_url(url: str) -> Device:
+    """The device a URL names (not yet opened). Raises DeviceConfigError for an unknown scheme."""
+    scheme = urlsplit(url).scheme
+    target = _BACKENDS.get(scheme)
+    if target is None:
+        raise DeviceConfigError(
+            f"unknown device URL scheme {scheme!r} in {url!r}; known: {', '.join(sorted(_BACKENDS))}"
+        )
+    module, func = target.split(":")
+    try:
+        factory = getattr(importlib.import_module(module), func)
+    except (ImportError, AttributeError) as exc:
+        raise DeviceConfigError(f"backend for {scheme!r} is not available: {exc}") from exc
+    device: Device = factory(url)
+    return device
+
+
+def query_params(url: str, allowed: set[str]) -> dict[str, str]:
+    """The query of a device URL as single values; an unknown or repeated option is a DeviceConfigError."""
+    q = parse_qs(urlsplit(url).query, keep_blank_values=True)
+    unknown = set(q) - allowed
+    if unknown:
+        raise DeviceConfigError(
+            f"unknown option(s) {', '.join(sorted(unknown))} in {url!r}; allowed: {', '.join(sorted(allowed)) or 'none'}"
+        )
+    out = {}
+    for k, v in q.items():
+        if len(v) != 1:
+            raise DeviceConfigError(f"option {k!r} given {len(v)} times in {url!r}")
+        out[k] = v[0]
+    return out

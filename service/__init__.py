@@ -1,0 +1,1 @@
+"""The process: config, wiring, state machine, zenoh, recording, CLI, systemd glue."""
