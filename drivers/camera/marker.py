@@ -1,0 +1,375 @@
+"""Square-marker pose from a grey image: detection, corner refinement, IPPE + LM, ambiguity, quality, covariance.
+
+Pipeline per frame (reference/camera-aruco.md §0):
+1. Fast detection: ArUco with SUBPIX corners, inside the previous frame's box when the marker was seen
+   (1–2 ms instead of 7–12 ms on a full 1280×720 frame), else on the whole frame.
+   `minDistanceToBorder = 0`, because the detector otherwise drops a marker whose white plate touches the
+   image border (§2.6); the border gate below does that job per corner instead.
+2. Refinement: the AprilTag quad fit, run only on a box around the fast corners, minus its 0.5 px
+   pixel-centre offset. SUBPIX corners of an L-corner are pulled inwards as blur grows, which reads the
+   range 1–6 mm long at 60 cm; the refined corners carry no such bias (§2.4). Large markers are refined
+   on a 2× downscaled box to bound the cost. If refinement fails or disagrees, the SUBPIX corners are
+   used and the pose is flagged.
+3. Pose: IPPE_SQUARE's two candidates, each LM-refined (IPPE alone is poor near frontal views). When the
+   two fit about equally well and differ in rotation, the one closer to the previous pose is taken; with
+   no recent previous pose the frame is refused rather than risk starting on a flipped pose.
+4. Quality gates: reprojection RMS, apparent size, side ratio and convexity, viewing angle, distance of
+   the corners to the image border.
+5. Covariance: Σ = σ_c² (JᵀJ)⁻¹ with J the corner Jacobian with respect to the pose, σ_c the corner noise.
+
+Marker face frame (what the pose is of): origin at the centre of the black square, x right and y up in
+the marker image, z out of the printed face. Poses are face -> camera, lengths in mm.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from seedloc.drivers.camera.model import CameraModel
+from seedloc.estimator.geometry import rotation_angle, skew
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+U8Array = NDArray[np.uint8]
+
+APRILTAG_OFFSET_PX = 0.5  # AprilTag puts pixel centres at (0.5, 0.5); OpenCV at (0, 0)
+
+
+class Refine(enum.Enum):
+    APRILTAG = "apriltag"  # SUBPIX detection, then AprilTag quad fit on a box, offset corrected
+    SUBPIX = "subpix"  # SUBPIX only (faster, range biased long with blur)
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """One printed square marker: dictionary, id and the side of the black square in mm."""
+
+    dictionary: int = cv2.aruco.DICT_4X4_50
+    marker_id: int = 0
+    side_mm: float = 60.0
+
+    def object_points(self) -> FloatArray:
+        """Corners in the face frame in detector order TL, TR, BR, BL (as IPPE_SQUARE wants them)."""
+        h = self.side_mm / 2.0
+        return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+@dataclass(frozen=True)
+class QualityGates:
+    """Per-frame gates; a pose failing one is REJECTED with the gate's name as the reason."""
+
+    max_rms_px: float = 0.5  # one corner off by about 2 px (RMS ≈ 0.25 × the corner error)
+    min_side_px: float = 40.0  # below ~35 px pose flips become common
+    max_side_ratio: float = 3.0
+    max_view_deg: float = 65.0  # angle between the face normal and the line of sight
+    min_border_px: float = 5.0
+    ambiguity_ratio: float = 0.3  # best/second RMS above this with distinct rotations = ambiguous
+    ambiguity_deg: float = 5.0
+    max_prior_age_s: float = 0.5  # previous pose older than this does not resolve an ambiguity
+    corner_sigma_px: float = 0.1  # corner noise floor for the covariance
+    frontal_deg: float = 10.0  # below this viewing angle the rotation is flagged (weak, noisy)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Corners (4, 2) of one marker in image pixels, TL TR BR BL, and how they were refined."""
+
+    marker_id: int
+    corners: FloatArray
+    refined: bool
+
+
+@dataclass(frozen=True)
+class MarkerPose:
+    """The outcome for one marker in one frame. R, t: face -> camera (mm); None when not seen."""
+
+    marker_id: int
+    seen: bool
+    accepted: bool = False
+    R: FloatArray | None = None
+    t_mm: FloatArray | None = None
+    corners: FloatArray | None = None
+    rms_px: float = math.nan
+    side_px: float = math.nan
+    view_deg: float = math.nan
+    border_px: float = math.nan
+    reasons: tuple[str, ...] = ()  # why rejected
+    flags: tuple[str, ...] = ()  # accepted but worth knowing
+    # 6x6 covariance of (δθ, δt): rotation error applied on the left in the camera frame (rad), then the
+    # translation (mm), camera frame.
+    cov6: FloatArray | None = None
+
+
+class MarkerDetector:
+    """Finds given marker ids in grey frames; remembers where each was for the next frame's box."""
+
+    def __init__(self, dictionary: int, ids: list[int], refine: Refine = Refine.APRILTAG) -> None:
+        self.ids = list(ids)
+        self.refine = refine
+        d = cv2.aruco.getPredefinedDictionary(dictionary)
+        fast = cv2.aruco.DetectorParameters()
+        fast.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        fast.minDistanceToBorder = 0
+        self._fast = cv2.aruco.ArucoDetector(d, fast)
+        fine = cv2.aruco.DetectorParameters()
+        fine.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
+        fine.minDistanceToBorder = 0
+        self._fine = cv2.aruco.ArucoDetector(d, fine)
+        self._last: dict[int, FloatArray] = {}
+
+    def reset(self) -> None:
+        self._last.clear()
+
+    def detect(self, gray: U8Array) -> dict[int, Detection]:
+        found: dict[int, FloatArray] = {}
+        if self._last and all(i in self._last for i in self.ids):
+            for mid in self.ids:
+                box = _box(self._last[mid], gray.shape, 0.6, 24)
+                got = self._detect_fast(gray, box)
+                if mid in got:
+                    found[mid] = got[mid]
+        if len(found) < len(self.ids):
+            found = self._detect_fast(gray, (0, 0, gray.shape[1], gray.shape[0]))
+        self._last = dict(found)
+        out = {}
+        for mid, c in found.items():
+            refined = None
+            if self.refine is Refine.APRILTAG:
+                refined = self._refine(gray, mid, c)
+            out[mid] = Detection(mid, refined if refined is not None else c, refined is not None)
+        return out
+
+    def _detect_fast(self, gray: U8Array, box: tuple[int, int, int, int]) -> dict[int, FloatArray]:
+        x0, y0, x1, y1 = box
+        corners, ids, _ = self._fast.detectMarkers(gray[y0:y1, x0:x1])
+        out: dict[int, FloatArray] = {}
+        if ids is None or len(ids) == 0:
+            return out
+        for c, raw_id in zip(corners, np.asarray(ids).reshape(-1), strict=True):
+            mid = int(raw_id)
+            if mid in self.ids and mid not in out:  # a duplicate id (a second print) is ignored
+                out[mid] = c.reshape(4, 2).astype(np.float64) + (x0, y0)
+        return out
+
+    def _refine(self, gray: U8Array, mid: int, coarse: FloatArray) -> FloatArray | None:
+        x0, y0, x1, y1 = _box(coarse, gray.shape, 0.4, 12)
+        side = _mean_side(coarse)
+        # Big markers: a 2× smaller box costs a quarter (the quad fit grows faster than the area) and
+        # still leaves > 80 px a side. The box is cropped to even sizes so the halving is exact.
+        scale = 2 if side > 160 else 1
+        x1, y1 = x0 + (x1 - x0) // scale * scale, y0 + (y1 - y0) // scale * scale
+        roi: U8Array = gray[y0:y1, x0:x1]
+        if scale == 2:
+            half = cv2.resize(roi, ((x1 - x0) // 2, (y1 - y0) // 2), interpolation=cv2.INTER_AREA)
+            roi = np.asarray(half, dtype=np.uint8)
+        corners, ids, _ = self._fine.detectMarkers(roi)
+        if ids is None or len(ids) == 0:
+            return None
+        for c, i in zip(corners, np.asarray(ids).reshape(-1), strict=True):
+            if int(i) != mid:
+                continue
+            pts = c.reshape(4, 2).astype(np.float64) - APRILTAG_OFFSET_PX
+            # A pixel centre of the 2× box at i sits at 2i + 0.5 in the full image.
+            pts = pts * scale + (scale - 1) * 0.5 + (x0, y0)
+            if np.max(np.linalg.norm(pts - coarse, axis=1)) > max(2.0, 0.03 * side):
+                log.debug(
+                    "marker %d: refined corners disagree with the fast ones; keeping the fast ones", mid
+                )
+                return None
+            return pts
+        return None
+
+
+class PoseTracker:
+    """Pose of one marker across frames: keeps the previous accepted pose to resolve ambiguity."""
+
+    def __init__(self, spec: MarkerSpec, camera: CameraModel, gates: QualityGates = QualityGates()) -> None:
+        self.spec = spec
+        self.camera = camera
+        self.gates = gates
+        self._obj = spec.object_points()
+        self._prior: tuple[FloatArray, int] | None = None  # (R, t_ns)
+
+    def reset(self) -> None:
+        self._prior = None
+
+    def update(self, detection: Detection | None, t_ns: int) -> MarkerPose:
+        mid = self.spec.marker_id
+        if detection is None:
+            return MarkerPose(mid, seen=False)
+        g = self.gates
+        c = detection.corners
+        w, h = self.camera.size
+        flags: list[str] = [] if detection.refined else ["unrefined"]
+        reasons: list[str] = []
+        sides = np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)
+        side_px = float(sides.mean())
+        border_px = float(min(c[:, 0].min(), c[:, 1].min(), (w - 1) - c[:, 0].max(), (h - 1) - c[:, 1].max()))
+        if side_px < g.min_side_px:
+            reasons.append("small")
+        if sides.max() > g.max_side_ratio * max(sides.min(), 1e-9) or not cv2.isContourConvex(
+            c.astype(np.float32).reshape(-1, 1, 2)
+        ):
+            reasons.append("shape")
+        if border_px < g.min_border_px:
+            reasons.append("border")
+
+        cands = self._candidates(c)
+        if not cands:
+            return MarkerPose(
+                mid, seen=True, corners=c, side_px=side_px, border_px=border_px, reasons=("pnp",)
+            )
+        r_best, t_best, e_best = cands[0]
+        if len(cands) > 1:
+            r2, _, e2 = cands[1]
+            ambiguous = (
+                e_best / max(e2, 1e-12) > g.ambiguity_ratio
+                and math.degrees(float(rotation_angle(r_best, r2))) > g.ambiguity_deg
+            )
+            if ambiguous:
+                prior = self._prior
+                if prior is not None and (t_ns - prior[1]) * 1e-9 <= g.max_prior_age_s:
+                    r_best, t_best, e_best = min(cands, key=lambda k: float(rotation_angle(k[0], prior[0])))
+                    flags.append("ambiguity-resolved")
+                else:
+                    reasons.append("ambiguous")
+        view_deg = _view_angle_deg(r_best, t_best)
+        if view_deg > g.max_view_deg:
+            reasons.append("edge-on")
+        if e_best > g.max_rms_px:
+            reasons.append("reprojection")
+        if view_deg < g.frontal_deg:
+            flags.append("frontal")
+        sigma_c = max(g.corner_sigma_px, 2.0 * e_best)  # 8 residuals, 6 unknowns: E[rms²] = σ²·2/8
+        cov6 = self._covariance(r_best, t_best, sigma_c)
+        accepted = not reasons
+        if accepted:
+            self._prior = (r_best, t_ns)
+        return MarkerPose(
+            mid,
+            seen=True,
+            accepted=accepted,
+            R=r_best,
+            t_mm=t_best,
+            corners=c,
+            rms_px=e_best,
+            side_px=side_px,
+            view_deg=view_deg,
+            border_px=border_px,
+            reasons=tuple(reasons),
+            flags=tuple(flags),
+            cov6=cov6,
+        )
+
+    def _candidates(self, corners: FloatArray) -> list[tuple[FloatArray, FloatArray, float]]:
+        img = corners.reshape(4, 1, 2).astype(np.float64)
+        k, d = self.camera.K, self.camera.dist
+        try:
+            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(self._obj, img, k, d, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        except cv2.error as exc:
+            log.debug("IPPE failed: %s", exc)
+            return []
+        out = []
+        for i in range(int(n)):
+            rvec, tvec = cv2.solvePnPRefineLM(self._obj, img, k, d, rvecs[i].copy(), tvecs[i].copy())
+            proj, _ = cv2.projectPoints(self._obj, rvec, tvec, k, d)
+            rms = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - corners) ** 2, axis=1))))
+            r, _ = cv2.Rodrigues(rvec)
+            if tvec.reshape(3)[2] > 0:
+                out.append((np.asarray(r, float), tvec.reshape(3).astype(float), rms))
+        out.sort(key=lambda k: k[2])
+        return out
+
+    def _covariance(self, r: FloatArray, t: FloatArray, sigma_c: float) -> FloatArray:
+        rvec, _ = cv2.Rodrigues(r)
+        _, jac = cv2.projectPoints(self._obj, rvec, t.reshape(3, 1), self.camera.K, self.camera.dist)
+        j = np.asarray(jac[:, :6], float)  # d(corners) / d(rvec, tvec)
+        info = j.T @ j
+        try:
+            cov_rt = sigma_c**2 * np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            return np.diag([1.0, 1.0, 1.0, 1e6, 1e6, 1e6])
+        # rvec perturbation -> left rotation perturbation: δθ = J_l(rvec) δrvec.
+        a = np.zeros((6, 6))
+        a[:3, :3] = _left_jacobian(np.asarray(rvec, dtype=float).reshape(3))
+        a[3:, 3:] = np.eye(3)
+        return np.asarray(a @ cov_rt @ a.T)
+
+
+def _left_jacobian(v: FloatArray) -> FloatArray:
+    th = float(np.linalg.norm(v))
+    k = skew(v)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * k
+    return np.asarray(np.eye(3) + (1 - math.cos(th)) / th**2 * k + (th - math.sin(th)) / th**3 * (k @ k))
+
+
+def _view_angle_deg(r: FloatArray, t: FloatArray) -> float:
+    """Angle between the face normal and the direction from the marker to the camera."""
+    n = r[:, 2]
+    to_cam = -t / max(float(np.linalg.norm(t)), 1e-12)
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(n @ to_cam)))))
+
+
+def _mean_side(c: FloatArray) -> float:
+    return float(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1).mean())
+
+
+def _box(c: FloatArray, shape: tuple[int, ...], grow: float, min_pad: int) -> tuple[int, int, int, int]:
+    h, w = shape[:2]
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    pad = np.maximum((hi - lo) * grow / 2, min_pad)
+    x0, y0 = np.floor(lo - pad).astype(int)
+    x1, y1 = np.ceil(hi + pad).astype(int) + 1
+    return max(int(x0), 0), max(int(y0), 0), min(int(x1), w), min(int(y1), h)
+
+
+@dataclass(frozen=True)
+class Transform:
+    """A rigid transform x_out = R x_in + t (mm) with a 6x6 covariance of (left δθ, δt) in the out frame."""
+
+    R: FloatArray
+    t: FloatArray
+    cov6: FloatArray = field(default_factory=lambda: np.zeros((6, 6)))
+
+    def compose(self, other: Transform) -> Transform:
+        """self ∘ other (apply other first). Covariances are combined to first order, assumed independent."""
+        r = self.R @ other.R
+        t = self.R @ other.t + self.t
+        # Perturb self: δθ_a, δt_a in the out frame; perturb other: δθ_b, δt_b in the middle frame.
+        # δθ = δθ_a + R_a δθ_b; δt = δt_a + [-(R_a t_b)]× δθ_a + R_a δt_b.
+        ja = np.zeros((6, 6))
+        ja[:3, :3] = np.eye(3)
+        ja[3:, :3] = -skew(self.R @ other.t)
+        ja[3:, 3:] = np.eye(3)
+        jb = np.zeros((6, 6))
+        jb[:3, :3] = self.R
+        jb[3:, 3:] = self.R
+        cov = ja @ self.cov6 @ ja.T + jb @ other.cov6 @ jb.T
+        return Transform(r, t, cov)
+
+    def inverse(self) -> Transform:
+        """x_in = Rᵀ x_out - Rᵀ t. δθ_inv = -Rᵀ δθ; δt_inv = -Rᵀ([t]× δθ + δt) to first order."""
+        rt = self.R.T
+        j = np.zeros((6, 6))
+        j[:3, :3] = -rt
+        j[3:, :3] = -rt @ skew(self.t)
+        j[3:, 3:] = -rt
+        return Transform(rt, -rt @ self.t, j @ self.cov6 @ j.T)
+
+
+# The probe-marker frame of the scene and the estimator has z along the probe axis, towards the tip and
+# the seed, i.e. away from the camera; the printed face's z points towards the camera. The probe frame is
+# the face frame turned 180° about its x axis (same origin): x_probe = x_face, y_probe = -y_face,
+# z_probe = -z_face. So a tip 150 mm "ahead" of the marker (+z probe) lies 150 mm behind the printed face.
+PROBE_IN_FACE = Transform(np.diag([1.0, -1.0, -1.0]), np.zeros(3))
+# A patient-fixed reference marker lies flat, face up towards the camera: its frame is the face frame.
+REFERENCE_IN_FACE = Transform(np.eye(3), np.zeros(3))
