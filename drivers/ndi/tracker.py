@@ -1,0 +1,581 @@
+"""NDI Polaris driver: the Combined API over a pyserial URL (serial port or TCP socket).
+
+URLs (design §5.0):
+
+    ndi:///dev/ttyUSB0?baud=115200        Spectra/Vicra on a serial port (or the emulator's pty)
+    ndi+socket://10.0.0.7:8765            Vega on TCP (pyserial `socket://`)
+
+Options: `tools` (comma list of `name` or `name=path.rom`; a bare name uses the built-in stand-in
+definition that the emulator knows, see roms.py; default `probe`), `frame` (`tracker` or the name of a
+tool, e.g. `reference`: probe poses are then expressed in that tool's frame), `baud` (serial, default
+115200), `timeout` (s, per tracking reply, default 0.5), `setup_timeout` (s, per setup command, default
+6), `reset_wait` (s to wait for the reply to a serial break, default 3), `bx2` (`auto`/`0`/`1`), `rate`
+(Hz; 20/30/60 asks the device for that rate, otherwise the device's own rate is used).
+
+Connect: serial — break, wait for `RESET` (else send the `RESET` command, first at 9600, then at the
+configured rate for a device left fast by an earlier session), INIT, COMM to `baud` with the host port
+switched after the OKAY; TCP — INIT, no COMM. Then VER, APIREV, the tracking rate (GET), free stale
+handles, load each tool (PHRQ + PVWR chunks), PINIT, PENA, TSTART. Tracking polls BX (BX2 when APIREV
+offers it) just after each expected frame; the device frame number (uint32, wraps) is the sample
+counter and the clock: host_ns follows frame_number × period, anchored on the earliest poll that saw it, so
+transport jitter does not reach the timestamps. A frame is reported at most once per tool.
+A missing or out-of-volume tool yields a sample with that status and NaN pose.
+Faults surface as DeviceTimeout / DeviceDisconnected / ProtocolError / DeviceReplyError; the caller
+closes and re-opens (reconnection is its policy).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+from urllib.parse import unquote, urlsplit
+
+import serial
+
+from seedloc.drivers.base import (
+    Device,
+    DeviceConfigError,
+    DeviceDisconnected,
+    DeviceError,
+    DevicePermissionError,
+    DeviceReplyError,
+    DeviceTimeout,
+    ProtocolError,
+    Sample,
+    query_params,
+)
+from seedloc.drivers.ndi import protocol as p
+from seedloc.drivers.ndi.roms import ROM_MAGIC, make_rom
+from seedloc.estimator.samples import PoseSample, PoseStatus
+
+log = logging.getLogger(__name__)
+wire_log = logging.getLogger(__name__ + ".wire")
+
+_OPTIONS = {"tools", "frame", "baud", "timeout", "setup_timeout", "reset_wait", "bx2", "rate"}
+_RATE_PARAMS = ("Param.Tracking.Track Frequency", "Param.Tracking.Illuminator Rate")
+_RATE_ENUM = {"0": 20.0, "1": 30.0, "2": 60.0}
+_POLL_S = 0.02  # pyserial read granularity; deadlines are kept by this module
+_NAN3 = (math.nan, math.nan, math.nan)
+_NAN4 = (math.nan, math.nan, math.nan, math.nan)
+
+
+@dataclass(frozen=True)
+class ToolSpec:
+    """A tool to load: its name (PoseSample.tool) and its definition bytes (.rom)."""
+
+    name: str
+    rom: bytes
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    link_url: str  # what pyserial opens
+    serial: bool
+    tools: tuple[ToolSpec, ...]
+    frame: str = "tracker"
+    baud: int = 115200
+    timeout_s: float = 0.5
+    setup_timeout_s: float = 6.0
+    reset_wait_s: float = 3.0
+    bx2: Literal["auto", "0", "1"] = "auto"
+    rate_hz: float | None = None
+
+
+def parse_url(url: str) -> TrackerOptions:
+    """Validate a device URL into options; raises DeviceConfigError naming the bad part."""
+    parts = urlsplit(url)
+    q = query_params(url, _OPTIONS)
+    if parts.scheme == "ndi":
+        if parts.netloc or not parts.path:
+            raise DeviceConfigError(f"{url!r}: expected ndi:///dev/ttyUSB0 (a device path)")
+        link, is_serial = unquote(parts.path), True
+    elif parts.scheme == "ndi+socket":
+        if not parts.hostname or parts.port is None:
+            raise DeviceConfigError(
+                f"{url!r}: expected ndi+socket://HOST:PORT, e.g. ndi+socket://10.0.0.7:8765"
+            )
+        link, is_serial = f"socket://{parts.hostname}:{parts.port}", False
+    else:
+        raise DeviceConfigError(f"{url!r}: not an ndi:// or ndi+socket:// URL")
+
+    def number(name: str, default: float, lo: float, hi: float) -> float:
+        try:
+            v = float(q.get(name, default))
+        except ValueError:
+            raise DeviceConfigError(f"{url!r}: {name} must be a number, got {q[name]!r}") from None
+        if not lo <= v <= hi:
+            raise DeviceConfigError(f"{url!r}: {name}={v:g} outside {lo:g}..{hi:g}")
+        return v
+
+    tools = _parse_tools(url, q.get("tools", "probe"))
+    frame = q.get("frame", "tracker")
+    if frame != "tracker" and frame not in {t.name for t in tools}:
+        raise DeviceConfigError(f"{url!r}: frame={frame!r} names no tool in tools=")
+    baud = int(number("baud", 115200, 9600, 1228739))
+    if baud not in p.BAUD_COMM:
+        raise DeviceConfigError(
+            f"{url!r}: baud={baud} is not a Polaris rate; use one of {sorted(p.BAUD_COMM)}"
+        )
+    bx2 = q.get("bx2", "auto")
+    if bx2 not in ("auto", "0", "1"):
+        raise DeviceConfigError(f"{url!r}: bx2 must be auto, 0 or 1")
+    rate = q.get("rate")
+    if rate is not None and rate not in ("20", "30", "60"):
+        raise DeviceConfigError(f"{url!r}: rate must be 20, 30 or 60 (Hz)")
+    return TrackerOptions(
+        link_url=link,
+        serial=is_serial,
+        tools=tools,
+        frame=frame,
+        baud=baud,
+        timeout_s=number("timeout", 0.5, 0.01, 60),
+        setup_timeout_s=number("setup_timeout", 6.0, 0.05, 60),
+        reset_wait_s=number("reset_wait", 3.0, 0.0, 30),
+        bx2=bx2,  # type: ignore[arg-type]
+        rate_hz=float(rate) if rate is not None else None,
+    )
+
+
+def _parse_tools(url: str, text: str) -> tuple[ToolSpec, ...]:
+    specs = []
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        name, sep, path = item.partition("=")
+        if not name.isidentifier():
+            raise DeviceConfigError(f"{url!r}: tool name {name!r} must be a plain word")
+        if sep:
+            try:
+                rom = Path(path).read_bytes()
+            except OSError as exc:
+                raise DeviceConfigError(f"{url!r}: cannot read tool definition {path!r}: {exc}") from exc
+            if rom[:4] != ROM_MAGIC or not 64 <= len(rom) <= 0x800:
+                raise DeviceConfigError(f"{url!r}: {path!r} is not an NDI tool definition (.rom)")
+        else:
+            rom = make_rom(name)
+        specs.append(ToolSpec(name, rom))
+    names = [s.name for s in specs]
+    if not specs or len(set(names)) != len(names):
+        raise DeviceConfigError(f"{url!r}: tools= needs one or more distinct names")
+    return tuple(specs)
+
+
+class _FrameClock:
+    """host_ns of frame f = min over recent frames of (poll send time − f·period): a one-sided fit.
+
+    A poll that returns a new frame f was sent no earlier than (about) the instant frame f became
+    available, so send − f·period bounds the clock offset from above; the minimum over a sliding
+    window is the best estimate and lets it follow slow drift between the device and host clocks.
+    Polling slightly before the predicted frame (see NdiTracker._read) keeps pushing the bound down
+    until it meets the real frame boundary, so the stamps are as regular as the device's frames.
+    """
+
+    def __init__(self, period_ns: float, window: int = 256) -> None:
+        self.period_ns = period_ns
+        self._window = window
+        self._q: collections.deque[tuple[int, float]] = collections.deque()
+        self._n = 0
+
+    def update(self, frame_rel: int, sent_ns: int) -> int:
+        offset = sent_ns - frame_rel * self.period_ns
+        q = self._q
+        while q and q[-1][1] >= offset:
+            q.pop()
+        q.append((self._n, offset))
+        while q[0][0] <= self._n - self._window:
+            q.popleft()
+        self._n += 1
+        return round(q[0][1] + frame_rel * self.period_ns)
+
+
+class NdiTracker(Device):
+    """A Polaris tracking the configured passive tools; read() returns PoseSamples (one per tool per
+    new frame). Not thread-safe: one reader thread owns it."""
+
+    kind = "pose"
+
+    def __init__(self, url: str) -> None:
+        super().__init__(url)
+        self.options = parse_url(url)
+        self._ser: serial.SerialBase | None = None
+        self._buf = bytearray()
+        self._handles: dict[int, str] = {}  # handle -> tool name
+        self._last_frame: dict[str, int] = {}
+        self._unwrapped: dict[str, int] = {}
+        self._clock: _FrameClock | None = None
+        self._frame_origin: int | None = None
+        self._use_bx2 = False
+        self._period_s = 1 / 60
+        self._next_poll_ns = 0
+        self._last_arrival_ns = 0
+        self._last_send_ns = 0
+        self.version: p.Version | None = None
+        self.apirev: p.ApiRevision | None = None
+        self.rate_hz = 60.0
+
+    # ----- link --------------------------------------------------------------------------------------
+    def _open(self) -> None:
+        o = self.options
+        try:
+            self._ser = serial.serial_for_url(o.link_url, baudrate=9600, timeout=_POLL_S, write_timeout=2.0)
+        except serial.SerialException as exc:
+            self._ser = None
+            msg = str(exc)
+            if "Permission denied" in msg or "Errno 13" in msg:
+                raise DevicePermissionError(
+                    f"{self.url}: {msg} (add the user to the dialout group or install the udev rule)"
+                ) from exc
+            raise DeviceDisconnected(f"{self.url}: cannot open {o.link_url}: {msg}") from exc
+        try:
+            self._connect()
+        except BaseException:
+            self._release()
+            raise
+
+    def _release(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except (OSError, serial.SerialException) as exc:
+                log.debug("%s: close: %s", self.url, exc)
+
+    def _close(self) -> None:
+        if self._ser is None:
+            return
+        try:
+            self.command("TSTOP", timeout_s=min(1.0, self.options.setup_timeout_s))
+            if self.options.serial and self._ser.baudrate != 9600:
+                # Leave the device at 9600 so the next open (ours or another client's) finds it.
+                self.command("COMM", p.comm_params(9600), timeout_s=1.0)
+        except DeviceError as exc:
+            log.info("%s: clean stop failed (%s); closing anyway", self.url, exc)
+        finally:
+            self._release()
+
+    def _write(self, data: bytes) -> None:
+        assert self._ser is not None
+        wire_log.debug("> %r", data)
+        try:
+            self._ser.write(data)
+        except serial.SerialTimeoutException as exc:
+            raise DeviceTimeout(f"{self.url}: write timed out") from exc
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnected(f"{self.url}: write failed: {exc}") from exc
+
+    def _read_reply(self, timeout_s: float, binary_ok: bool) -> tuple[bytes, int]:
+        """One whole reply frame and the monotonic time its last byte arrived."""
+        assert self._ser is not None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                size = p.reply_size(bytes(self._buf), binary_ok)
+            except ProtocolError:
+                self._buf.clear()
+                self.stats.corrupt += 1
+                raise
+            if size is not None:
+                raw = bytes(self._buf[:size])
+                del self._buf[:size]
+                wire_log.debug("< %r", raw)
+                return raw, time.monotonic_ns()
+            if time.monotonic() >= deadline:
+                self._buf.clear()
+                raise DeviceTimeout(f"{self.url}: no complete reply within {timeout_s:g} s")
+            try:
+                n = self._ser.in_waiting
+                chunk = self._ser.read(n if n > 0 else 1)
+            except (serial.SerialException, OSError) as exc:
+                raise DeviceDisconnected(f"{self.url}: read failed: {exc}") from exc
+            self._buf += chunk
+
+    def command(self, word: str, params: str = "", *, timeout_s: float | None = None) -> str:
+        """Send a text command and return its payload; an ERRORxx reply raises DeviceReplyError."""
+        raw = self._exchange(word, params, timeout_s, binary_ok=False)
+        return p.check_error(word, self._unframe(raw))
+
+    def _exchange(self, word: str, params: str, timeout_s: float | None, binary_ok: bool) -> bytes:
+        self._buf.clear()
+        if self.options.serial:
+            # Like ndicapi: drop anything stale (a late reply from before a fault) before a command.
+            assert self._ser is not None
+            try:
+                self._ser.reset_input_buffer()
+            except (serial.SerialException, OSError) as exc:
+                raise DeviceDisconnected(f"{self.url}: {exc}") from exc
+        self._last_send_ns = time.monotonic_ns()
+        self._write(p.encode_command(word, params))
+        raw, self._last_arrival_ns = self._read_reply(
+            self.options.setup_timeout_s if timeout_s is None else timeout_s, binary_ok
+        )
+        return raw
+
+    def _unframe(self, raw: bytes) -> str:
+        try:
+            return p.unframe_text(raw)
+        except ProtocolError:
+            self.stats.corrupt += 1
+            raise
+
+    def _okay(self, word: str, params: str = "", timeout_s: float | None = None) -> None:
+        p.expect_okay(word, self.command(word, params, timeout_s=timeout_s))
+
+    # ----- connect -----------------------------------------------------------------------------------
+    def _connect(self) -> None:
+        o = self.options
+        if o.serial:
+            self._reset_serial()
+        self._okay("INIT")
+        if o.serial and o.baud != 9600:
+            self._switch_baud(o.baud)
+        self.version = p.parse_ver(self.command("VER", "0"))
+        try:
+            self.apirev = p.parse_apirev(self.command("APIREV"))
+        except DeviceReplyError:
+            self.apirev = None
+        self._use_bx2 = o.bx2 == "1" or (
+            o.bx2 == "auto" and self.apirev is not None and self.apirev.supports_bx2
+        )
+        self.rate_hz = self._tracking_rate()
+        self._period_s = 1.0 / self.rate_hz
+        log.info(
+            "%s: %s (freeze tag %r, API %s), %g Hz, %s",
+            self.url,
+            self.version.firmware,
+            self.version.freeze_tag,
+            self.apirev,
+            self.rate_hz,
+            "BX2" if self._use_bx2 else "BX",
+        )
+        for h, _status in p.parse_phsr(self.command("PHSR", f"{p.PHSR_TO_FREE:02X}")):
+            self._okay("PHF", f"{h:02X}")
+        self._handles = {}
+        for tool in o.tools:
+            h = p.parse_phrq(self.command("PHRQ", p.PHRQ_PASSIVE))
+            rom = tool.rom + bytes(-len(tool.rom) % 64)
+            for addr in range(0, len(rom), 64):
+                self._okay("PVWR", f"{h:02X}{addr:04X}{rom[addr : addr + 64].hex().upper()}")
+            self._handles[h] = tool.name
+        for h, _status in p.parse_phsr(self.command("PHSR", f"{p.PHSR_NOT_INIT:02X}")):
+            self._okay("PINIT", f"{h:02X}")
+        for h, _status in p.parse_phsr(self.command("PHSR", f"{p.PHSR_NOT_ENABLED:02X}")):
+            self._okay("PENA", f"{h:02X}D")
+        enabled = {h for h, _ in p.parse_phsr(self.command("PHSR", f"{p.PHSR_ENABLED:02X}"))}
+        if not set(self._handles) <= enabled:
+            missing = [self._handles[h] for h in set(self._handles) - enabled]
+            raise DeviceReplyError(f"{self.url}: tools not enabled after PENA: {', '.join(missing)}")
+        self._okay("TSTART")
+        self._last_frame = {}
+        self._unwrapped = {}
+        self._clock = _FrameClock(self._period_s * 1e9)
+        self._frame_origin = None
+        self._next_poll_ns = 0
+
+    def _reset_serial(self) -> None:
+        """Break, then the RESET reply; without one (pty, adapters without break), the RESET command."""
+        assert self._ser is not None
+        o = self.options
+        self._ser.reset_input_buffer()
+        try:
+            self._ser.send_break(0.25)
+        except (serial.SerialException, OSError) as exc:
+            log.debug("%s: break not sent: %s", self.url, exc)
+        if o.reset_wait_s > 0 and self._await_reset(o.reset_wait_s):
+            return
+        for baud in dict.fromkeys((9600, p.HOST_ALIAS.get(o.baud, o.baud))):
+            self._ser.baudrate = baud
+            self._ser.reset_input_buffer()
+            self._write(p.encode_command("RESET", "0"))
+            if self._await_reset(min(o.setup_timeout_s, 2.0)):
+                self._ser.baudrate = 9600
+                return
+            log.info("%s: no RESET reply at %d baud", self.url, baud)
+        raise DeviceTimeout(f"{self.url}: the tracker does not answer a break or RESET (power, cable, port?)")
+
+    def _await_reset(self, wait_s: float) -> bool:
+        """Read replies until RESET (stale ones from a previous session are skipped) or wait_s passes."""
+        deadline = time.monotonic() + wait_s
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                raw, _ = self._read_reply(left, binary_ok=True)
+                if raw[:2] != p.BINARY_START and p.unframe_text(raw) == "RESET":
+                    return True
+            except DeviceTimeout:
+                return False
+            except ProtocolError:
+                continue
+        return False
+
+    def _switch_baud(self, baud: int) -> None:
+        assert self._ser is not None
+        self._okay("COMM", p.comm_params(baud))
+        # The device answers at the old rate, then switches; give the OKAY time to leave the wire.
+        time.sleep(0.1)
+        self._ser.baudrate = p.HOST_ALIAS.get(baud, baud)
+        self._buf.clear()
+        self._ser.reset_input_buffer()
+
+    def _tracking_rate(self) -> float:
+        wanted = self.options.rate_hz
+        for name in _RATE_PARAMS:
+            try:
+                if wanted is not None:
+                    enum = {v: k for k, v in _RATE_ENUM.items()}[wanted]
+                    p.expect_okay("SET", self.command("SET", f"{name}={enum}"))
+                value = p.parse_get(self.command("GET", name)).get(name)
+            except DeviceReplyError:
+                continue
+            if value in _RATE_ENUM:
+                return _RATE_ENUM[value]
+        rate = wanted or 60.0
+        log.info("%s: tracking rate not readable; assuming %g Hz", self.url, rate)
+        return rate
+
+    # ----- tracking ----------------------------------------------------------------------------------
+    def _poll(self, timeout_s: float) -> tuple[p.TrackingReply, int]:
+        if self._use_bx2:
+            raw = self._exchange("BX2", p.BX2_OPTIONS, timeout_s, binary_ok=True)
+            return self._decode(p.parse_bx2, raw), self._last_send_ns
+        raw = self._exchange("BX", "0801", timeout_s, binary_ok=True)
+        return self._decode(p.parse_bx, raw), self._last_send_ns
+
+    def _decode(self, parse: Callable[[bytes], p.TrackingReply], raw: bytes) -> p.TrackingReply:
+        try:
+            return parse(raw)
+        except ProtocolError:
+            self.stats.corrupt += 1
+            raise
+
+    def _read(self, timeout_s: float) -> list[Sample]:
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        period_ns = int(self._period_s * 1e9)
+        while True:
+            now = time.monotonic_ns()
+            wait_ns = self._next_poll_ns - now
+            if wait_ns > 0:
+                if now + wait_ns > deadline:
+                    time.sleep(max(0, deadline - now) * 1e-9)
+                    return []
+                time.sleep(wait_ns * 1e-9)
+            reply, sent_ns = self._poll(self.options.timeout_s)
+            samples = self._samples(reply, sent_ns)
+            if samples:
+                # Next poll a little before the next frame is predicted: a repeat then tells that the
+                # frame boundary is later, a new frame moves the predicted boundary earlier.
+                last_ns = max(s.host_ns for s in samples)
+                self._next_poll_ns = last_ns + period_ns - period_ns // 16
+                return samples
+            self.stats.extra["repeat_polls"] = self.stats.extra.get("repeat_polls", 0) + 1
+            self._next_poll_ns = time.monotonic_ns() + max(period_ns // 16, 500_000)
+            if time.monotonic_ns() >= deadline:
+                return []
+
+    def _samples(self, reply: p.TrackingReply, sent_ns: int) -> list[Sample]:
+        assert self._clock is not None
+        by_name: dict[str, p.ToolTransform] = {}
+        for tool in reply.tools:
+            tool_name = self._handles.get(tool.handle)
+            if tool_name is not None:
+                by_name[tool_name] = tool
+        out: list[PoseSample] = []
+        for name in self._handles.values():
+            t = by_name.get(name)
+            if t is None:
+                continue
+            last = self._last_frame.get(name)
+            if last is not None:
+                step = (t.frame - last) % p.UINT32
+                if step == 0:
+                    continue  # the same camera frame again: never reported twice
+                if step >= 1 << 31:
+                    # The counter went back (device reset or TSTART 80): restart the timing model.
+                    log.warning("%s: %s frame went back from %d to %d", self.url, name, last, t.frame)
+                    self._clock = _FrameClock(self._period_s * 1e9)
+                    self._frame_origin, self._unwrapped, self._last_frame = t.frame, {}, {}
+                    last = None
+            if last is not None:
+                if step > 1:
+                    lost = self.stats.extra.get("lost_frames", 0) + step - 1
+                    self.stats.extra["lost_frames"] = lost
+                self._unwrapped[name] = self._unwrapped[name] + step
+            else:
+                if self._frame_origin is None:
+                    self._frame_origin = t.frame
+                self._unwrapped[name] = (t.frame - self._frame_origin) % p.UINT32
+            self._last_frame[name] = t.frame
+            host_ns = self._clock.update(self._unwrapped[name], sent_ns)
+            out.append(_pose_sample(name, t, host_ns))
+        result: list[Sample] = [*self._to_frame(out)]
+        return result
+
+    def _to_frame(self, samples: list[PoseSample]) -> list[PoseSample]:
+        ref_name = self.options.frame
+        if ref_name == "tracker":
+            return samples
+        ref = next((s for s in samples if s.tool == ref_name), None)
+        out = []
+        for s in samples:
+            if s.tool == ref_name:
+                out.append(s)
+            elif ref is None or not ref.valid:
+                out.append(_invalid(s, PoseStatus.MISSING))
+            elif s.valid:
+                q, t = _relative(ref.q_wxyz, ref.p_mm, s.q_wxyz, s.p_mm)
+                out.append(
+                    PoseSample(
+                        s.host_ns, s.counter, q, t, s.status, s.tool, math.hypot(s.quality, ref.quality)
+                    )
+                )
+            else:
+                out.append(s)
+        return out
+
+
+def _pose_sample(name: str, t: p.ToolTransform, host_ns: int) -> PoseSample:
+    if t.state is p.ToolState.VALID and not t.port_status & p.PortStatus.OUT_OF_VOLUME:
+        q = t.q_wxyz
+        n = math.sqrt(sum(v * v for v in q))
+        if n > 0 and math.isfinite(n):
+            qn = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+            if qn[0] < 0:
+                qn = (-qn[0], -qn[1], -qn[2], -qn[3])
+            return PoseSample(host_ns, t.frame, qn, t.t_mm, PoseStatus.OK, name, float(t.error_mm))
+    status = PoseStatus.OUT_OF_VOLUME if t.port_status & p.PortStatus.OUT_OF_VOLUME else PoseStatus.MISSING
+    return PoseSample(host_ns, t.frame, _NAN4, _NAN3, status, name)
+
+
+def _invalid(s: PoseSample, status: PoseStatus) -> PoseSample:
+    return PoseSample(s.host_ns, s.counter, _NAN4, _NAN3, status, s.tool)
+
+
+def _qmul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def _relative(
+    q_ref: tuple[float, ...], p_ref: tuple[float, ...], q: tuple[float, ...], t: tuple[float, ...]
+) -> tuple[tuple[float, float, float, float], tuple[float, float, float]]:
+    """Pose marker -> reference from marker -> tracker and reference -> tracker."""
+    conj = (q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3])
+    q_rel = _qmul(conj, q)
+    if q_rel[0] < 0:
+        q_rel = (-q_rel[0], -q_rel[1], -q_rel[2], -q_rel[3])
+    d = (0.0, t[0] - p_ref[0], t[1] - p_ref[1], t[2] - p_ref[2])
+    v = _qmul(_qmul(conj, d), q_ref)
+    return q_rel, (v[1], v[2], v[3])
+
+
+def from_url(url: str) -> Device:
+    """The tracker a URL names (not yet opened); raises DeviceConfigError for a bad URL."""
+    return NdiTracker(url)
