@@ -1,0 +1,333 @@
+"""ProbeDevice over pyusb against the emulated backend: streaming, range, faults and their recovery."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from seedloc.drivers.base import (
+    DeviceConfigError,
+    DeviceDisconnected,
+    DeviceError,
+    DevicePermissionError,
+    DeviceTimeout,
+    ProtocolError,
+    open_url,
+)
+from seedloc.drivers.probe.emulator import EmulatedUsbBackend, ProbeFirmware, VirtualProbe
+from seedloc.drivers.probe.protocol import STATUS_NO_READING, STATUS_OVERRUN, AsciiCodec, SP16Codec
+from seedloc.drivers.probe.usb import UDEV_RULE_FILE, USB_GROUP, ProbeDevice, UsbLink, from_url
+from seedloc.drivers.scene import DistanceModel, Scene, SceneClock, scenario
+from seedloc.estimator.samples import DistanceSample
+
+
+def _collect(dev: ProbeDevice, n: int, limit_s: float = 5.0) -> list[DistanceSample]:
+    out: list[DistanceSample] = []
+    deadline = time.monotonic() + limit_s
+    while len(out) < n:
+        assert time.monotonic() < deadline, f"only {len(out)} samples in {limit_s} s"
+        out += dev.read(0.1)  # type: ignore[arg-type]
+    return out
+
+
+def _backend_of(dev: ProbeDevice) -> EmulatedUsbBackend:
+    assert isinstance(dev.link, UsbLink)
+    backend = dev.link.backend
+    assert isinstance(backend, EmulatedUsbBackend)
+    return backend
+
+
+def _reopen(dev: ProbeDevice, limit_s: float = 3.0) -> int:
+    """Re-open as an owner would after a fault, polling while the device is absent; returns attempts."""
+    dev.close()
+    deadline = time.monotonic() + limit_s
+    attempts = 0
+    while True:
+        attempts += 1
+        try:
+            dev.open()
+            return attempts
+        except DeviceDisconnected:
+            assert time.monotonic() < deadline, "device not found again"
+            time.sleep(0.05)
+
+
+@pytest.fixture
+def emu() -> Iterator[ProbeDevice]:
+    dev = from_url("probe+emu://?scene=S1&seed=3")
+    dev.open()
+    yield dev
+    dev.close()
+
+
+def test_open_url_dispatches_to_the_probe_driver() -> None:
+    dev = open_url("probe+emu://?scene=S1")
+    assert isinstance(dev, ProbeDevice)
+    assert dev.kind == "distance"
+    assert not dev.is_open
+
+
+def test_streams_the_scene_at_45_hz(emu: ProbeDevice) -> None:
+    t0 = time.monotonic_ns()
+    samples = _collect(emu, 68)
+    elapsed_s = (time.monotonic_ns() - t0) * 1e-9
+    counters = [s.counter for s in samples]
+    assert counters == list(range(counters[0], counters[0] + len(counters)))
+    rate = (len(samples) - 1) / ((samples[-1].host_ns - samples[0].host_ns) * 1e-9)
+    assert 40.0 < rate < 50.0
+    assert elapsed_s > 1.0  # paced by the device, not produced as fast as possible
+    # The readings are the scene's (same noise draw), quantised to 0.01 mm.
+    _, d = scenario("S1", 3).distances(np.array(counters))
+    got = np.array([np.nan if s.d_mm is None else s.d_mm for s in samples])
+    np.testing.assert_allclose(got, d, atol=0.006)
+    assert all(b.host_ns > a.host_ns for a, b in itertools.pairwise(samples))
+    assert emu.stats.samples == len(samples)
+    assert emu.stats.corrupt == 0
+
+
+def test_samples_arrive_at_their_scene_time() -> None:
+    epoch = time.monotonic_ns() - 1_000_000_000  # one second into the scene: sample k is the counter
+    dev = from_url(f"probe+emu://?scene=S5&epoch_ns={epoch}")  # S5: 60 ms distance latency
+    with dev:
+        samples = _collect(dev, 10)
+    scene = scenario("S5", 0)
+    for s in samples:
+        due_ns = epoch + round(float(scene.distance_time(s.counter)) * 1e9) + 60_000_000
+        # Stamped at or after the due time (never early), within scheduler slack.
+        assert -1e6 <= s.host_ns - due_ns < 80e6
+
+
+def test_no_reading_beyond_range() -> None:
+    # A probe with a 30 mm range on S1 (ranges 10..50 mm): both readings and no-readings occur.
+    scene = Scene(rng_seed=1, distance=DistanceModel(range_mm=30.0))
+    now = time.monotonic_ns()
+    # Start 20 s into the scene, where the path crosses 30 mm often.
+    fw = ProbeFirmware(
+        scene, SceneClock(now - 20_000_000_000, scene.motion.duration_s), SP16Codec(), boot_ns=now
+    )
+    backend = EmulatedUsbBackend([VirtualProbe(fw)])
+    truth = scene.true_range(scene.distance_time(np.arange(20 * 45, 30 * 45)))
+    assert (truth > 30).any(), "scene does not cross the range in this window"
+    assert (truth < 30).any()
+    dev = from_url("probe+usb://1209:0001", backend=backend)
+    with dev:
+        samples = _collect(dev, 135)
+    r = scene.true_range(scene.distance_time(np.array([s.counter for s in samples])))
+    none = np.array([s.d_mm is None for s in samples])
+    np.testing.assert_array_equal(none, r > 30.0)
+    assert all(bool(s.status_bits & STATUS_NO_READING) == (s.d_mm is None) for s in samples)
+    assert dev.stats.no_reading == int(none.sum())
+
+
+def test_interrupt_endpoint_and_unconfigured_device() -> None:
+    dev = from_url("probe+emu://?ep=0x82&configured=0")
+    with dev:
+        assert len(_collect(dev, 5)) >= 5
+        assert _backend_of(dev).probe.configuration == 1  # the driver set it
+
+
+def test_serial_number_picks_the_right_probe() -> None:
+    scene = scenario("S1", 0)
+    now = time.monotonic_ns()
+
+    def fw() -> ProbeFirmware:
+        return ProbeFirmware(scene, SceneClock(now, 120.0), SP16Codec(), boot_ns=now)
+
+    a = VirtualProbe(fw(), serial="A1", address=5)
+    b = VirtualProbe(fw(), serial="B2", address=9)
+    backend = EmulatedUsbBackend([a, b])
+    dev = from_url("probe+usb://1209:0001?serial=B2", backend=backend)
+    with dev:
+        _collect(dev, 2)
+        assert isinstance(dev.link, UsbLink)
+        assert dev.link.bus_address == (1, 9)
+        assert b.claimed
+        assert not a.claimed
+    missing = from_url("probe+usb://1209:0001?serial=C3", backend=backend)
+    with pytest.raises(DeviceDisconnected, match="2 with other serial numbers"):
+        missing.open()
+
+
+def test_unplug_raises_disconnected_and_reopen_finds_the_new_address(emu: ProbeDevice) -> None:
+    before = _collect(emu, 5)
+    backend = _backend_of(emu)
+    backend.unplug()
+    with pytest.raises(DeviceDisconnected, match="gone while reading"):
+        emu.read(0.1)
+    emu.close()
+    with pytest.raises(DeviceDisconnected, match="not found"):
+        emu.open()
+    backend.replug()
+    assert _reopen(emu) == 1
+    after = _collect(emu, 5)
+    assert isinstance(emu.link, UsbLink)
+    assert emu.link.bus_address == (1, 6)
+    assert emu.stats.extra["reenumerations"] == 1
+    assert after[0].counter > before[-1].counter  # the counter never goes back
+    assert emu.stats.errors >= 1
+
+
+def test_unplug_from_the_url_recovers() -> None:
+    dev = from_url("probe+emu://?fault=unplug@0.3%2B0.3")
+    with dev:
+        with pytest.raises(DeviceDisconnected):
+            _collect(dev, 1000)
+        attempts = _reopen(dev)
+        assert attempts > 1  # it was absent for a while
+        _collect(dev, 3)
+        assert isinstance(dev.link, UsbLink)
+        assert dev.link.bus_address == (1, 6)
+
+
+def test_pause_raises_timeout_after_stale_s_and_recovers() -> None:
+    dev = from_url("probe+emu://?fault=timeout@0.2%2B0.8&stale_s=0.5")
+    with dev:
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeout, match="no valid frame"):
+            _collect(dev, 1000)
+        assert time.monotonic() - t0 >= 0.65  # 0.2 s of data, then 0.5 s of silence
+        assert dev.stats.extra["read_timeouts"] >= 1
+        _reopen(dev)
+        # Readings resume after the pause (same device, same address); the gap shows as lost readings.
+        samples = _collect(dev, 5, limit_s=3.0)
+        assert samples
+        assert dev.stats.extra["lost"] >= 20
+        assert isinstance(dev.link, UsbLink)
+        assert dev.link.bus_address == (1, 5)
+
+
+def test_stall_is_cleared_in_place(emu: ProbeDevice) -> None:
+    _collect(emu, 3)
+    _backend_of(emu).stall()
+    time.sleep(0.2)  # let frames queue behind the halted endpoint
+    samples = _collect(emu, 12)
+    assert emu.stats.extra["stalls"] == 1
+    counters = [s.counter for s in samples]
+    assert counters == list(range(counters[0], counters[0] + len(counters)))
+    # Frames that waited in the device FIFO keep their device-clock spacing, not one shared stamp.
+    gaps = np.diff([s.host_ns for s in samples[:4]]) * 1e-9
+    assert np.all((gaps > 0.015) & (gaps < 0.030))
+
+
+def test_a_corrupt_frame_is_dropped_and_counted(emu: ProbeDevice) -> None:
+    first = _collect(emu, 3)
+    _backend_of(emu).corrupt(1)
+    rest = _collect(emu, 5)
+    assert emu.stats.corrupt == 1
+    counters = [s.counter for s in first + rest]
+    assert len(set(np.diff(counters))) == 2  # one step of 2 where the damaged frame was
+    assert emu.stats.extra["lost"] == 1
+
+
+def test_sustained_corruption_is_a_protocol_error() -> None:
+    dev = from_url("probe+emu://?fault=corrupt@0.1%2B2&max_corrupt=5")
+    with dev:
+        with pytest.raises(ProtocolError, match=r"5 corrupt frames in a row.*codec=sp16"):
+            _collect(dev, 1000)
+        assert dev.stats.corrupt >= 5
+
+
+def test_wrong_codec_is_a_protocol_error_naming_the_codec() -> None:
+    # The device speaks ascii; the driver is told sp16.
+    scene = scenario("S1", 0)
+    now = time.monotonic_ns()
+    fw = ProbeFirmware(scene, SceneClock(now, 120.0), AsciiCodec(), boot_ns=now)
+    dev = from_url(
+        "probe+usb://1209:0001?max_corrupt=3&stale_s=5", backend=EmulatedUsbBackend([VirtualProbe(fw)])
+    )
+    with dev, pytest.raises(ProtocolError, match="codec=sp16"):
+        _collect(dev, 1000)
+
+
+def test_overrun_when_the_host_does_not_read(emu: ProbeDevice) -> None:
+    _collect(emu, 1)
+    time.sleep(1.0)  # 45 readings; the FIFO holds 32
+    samples = _collect(emu, 5)
+    assert emu.stats.extra["overruns"] == 1
+    assert samples[0].status_bits & STATUS_OVERRUN
+    assert emu.stats.extra["lost"] >= 10
+
+
+def test_sequence_wrap_keeps_the_counter_increasing() -> None:
+    # Start the scene clock so the device's 16-bit sequence number wraps within a second.
+    period_ns = 1e9 / 45
+    epoch = time.monotonic_ns() - round((65536 - 20 + 0.37) * period_ns)
+    with from_url(f"probe+emu://?epoch_ns={epoch}") as dev:
+        samples = _collect(dev, 40)
+    counters = [s.counter for s in samples]
+    assert counters == list(range(counters[0], counters[0] + len(counters)))
+    assert counters[0] < 65536 < counters[-1]
+
+
+def test_permission_error_names_the_udev_rule_and_group() -> None:
+    dev = from_url("probe+emu://?fault=eacces")
+    with pytest.raises(DevicePermissionError) as info:
+        dev.open()
+    message = str(info.value)
+    assert UDEV_RULE_FILE in message
+    assert f"/etc/udev/rules.d/{UDEV_RULE_FILE}" in message
+    assert USB_GROUP in message
+    assert isinstance(info.value, PermissionError)
+    assert not dev.is_open
+    # Once the rule is installed, the same device object opens.
+    _backend_of(dev).probe.deny_access = False
+    with dev:
+        _collect(dev, 1)
+
+
+def test_permission_error_while_matching_serial() -> None:
+    dev = from_url("probe+emu://?fault=eacces&serial=EMU0001")
+    with pytest.raises(DevicePermissionError, match=UDEV_RULE_FILE):
+        dev.open()
+
+
+def test_busy_interface_is_reported() -> None:
+    dev = from_url("probe+emu://?fault=busy%400%2B0.3")
+    with pytest.raises(DeviceError, match="busy"):
+        dev.open()
+    time.sleep(0.35)
+    with dev:
+        _collect(dev, 1)
+
+
+@pytest.mark.parametrize(
+    ("url", "message"),
+    [
+        ("probe+usb://zz:01", "VID:PID"),
+        ("probe+usb://1209:0001?colour=red", "unknown option"),
+        ("probe+emu://?codec=morse", "unknown probe codec"),
+        ("probe+emu://?fault=melt@1", "bad fault"),
+        ("probe+emu://?scene=S99", "unknown scenario"),
+        ("probe+emu://?stale_s=0", "stale_s"),
+        ("probe+serial://", "no port"),
+        ("probe+emu://?ep=0x83", "no IN endpoint 0x83"),
+        ("probe+emu://?read_size=100", "multiple"),
+    ],
+)
+def test_config_errors(url: str, message: str) -> None:
+    with pytest.raises(DeviceConfigError, match=message):
+        _open_and_close(url)
+
+
+def _open_and_close(url: str) -> None:
+    dev = from_url(url)
+    dev.open()
+    dev.close()
+
+
+def test_real_usb_without_a_device() -> None:
+    # On a box without libusb this is a config error naming it; with libusb, simply not found.
+    dev = from_url("probe+usb://1209:0001?serial=nothing-here")
+    with pytest.raises((DeviceConfigError, DeviceDisconnected)) as info:
+        dev.open()
+    assert "libusb" in str(info.value) or "not found" in str(info.value)
+
+
+def test_read_on_a_closed_device() -> None:
+    dev = from_url("probe+emu://")
+    with pytest.raises(DeviceDisconnected):
+        dev.read(0.1)
