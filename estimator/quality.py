@@ -1,0 +1,224 @@
+"""Quality of an acquisition and of an estimate: noise model, CRLB, r95, GDOP, coverage, stop rule.
+
+The range noise of pair i is σ_i² = σ_d² + m_i · u_iᵀ Σ_i u_i: the distance noise plus the tip-position
+noise seen along the line of sight u_i (errors in variables, linearised), where Σ_i = Σ_p + [R_i t]× Σ_r
+[R_i t]×ᵀ and m_i is the number of readings paired with the same pose. The factor m_i accounts, to first
+order, for readings that share one pose's error (distances faster than poses): m readings of one pose carry
+the information of m/(σ_d² + m σ_p²), not m/(σ_d² + σ_p²).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from seedloc.estimator.geometry import skew
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
+N_CELLS = 20
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """The sensors' noise as configured: distance σ and the tracker's pose covariance (tracker frame)."""
+
+    sigma_d_mm: float = 0.5
+    sigma_p_mm: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    sigma_r_deg: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not self.sigma_d_mm > 0:
+            raise ValueError("sigma_d_mm must be > 0")
+        if any(not s >= 0 for s in self.sigma_p_mm) or not self.sigma_r_deg >= 0:
+            raise ValueError("pose sigmas must be >= 0")
+
+    @property
+    def cov_p_mm2(self) -> FloatArray:
+        return np.diag(np.square(np.asarray(self.sigma_p_mm, dtype=float)))
+
+    @property
+    def cov_r_rad2(self) -> FloatArray:
+        return np.eye(3) * np.deg2rad(self.sigma_r_deg) ** 2
+
+
+OPTICAL_SPEC = NoiseSpec()
+CAMERA_SPEC = NoiseSpec(sigma_d_mm=0.5, sigma_p_mm=(0.8, 0.8, 2.5), sigma_r_deg=1.0)
+
+
+def tip_covariance(
+    R: FloatArray,
+    tip_in_marker_mm: FloatArray,
+    spec: NoiseSpec,
+    cov_p: FloatArray | None,
+    cov_r: FloatArray | None,
+) -> FloatArray:
+    """Σ_i (N, 3, 3) of the measured tip position in the tracker frame."""
+    lever = R @ np.asarray(tip_in_marker_mm, dtype=float)  # (N, 3)
+    k = skew(lever)
+    cp = spec.cov_p_mm2 if cov_p is None else cov_p
+    cr = spec.cov_r_rad2 if cov_r is None else cov_r
+    return np.asarray(cp + k @ cr @ np.swapaxes(k, -1, -2))
+
+
+def shared_pose_counts(nearest: IntArray) -> FloatArray:
+    """m_i: how many pairs share pair i's nearest pose."""
+    _, inv, counts = np.unique(nearest, return_inverse=True, return_counts=True)
+    return np.asarray(counts[inv], dtype=float)
+
+
+def range_variance(
+    u: FloatArray, sigma_tip: FloatArray, sigma_d_mm: float, m: FloatArray | None = None
+) -> FloatArray:
+    """σ_i² (N,) from unit lines of sight u (N, 3) and tip covariances (N, 3, 3)."""
+    along = np.einsum("ni,nij,nj->n", u, sigma_tip, u)
+    mm = 1.0 if m is None else m
+    return np.asarray(sigma_d_mm**2 + mm * along)
+
+
+def eiv_bias(u: FloatArray, ranges_mm: FloatArray, sigma_tip: FloatArray) -> FloatArray:
+    """Second-order inflation of the predicted range by tip noise across the line of sight (§2.2).
+
+    E||s − q̃|| ≈ sqrt(r² + tr(P⊥ Σ)), P⊥ = I − u uᵀ: r + tr(P⊥Σ)/(2r) for r ≫ σ, and bounded where the
+    second-order series blows up (ranges of a few mm with camera-grade noise).
+    """
+    tr = np.trace(sigma_tip, axis1=-2, axis2=-1) - np.einsum("ni,nij,nj->n", u, sigma_tip, u)
+    r = np.asarray(ranges_mm, dtype=float)
+    return np.asarray(np.sqrt(r * r + np.maximum(tr, 0.0)) - r)
+
+
+def fisher_seed(u: FloatArray, var: FloatArray) -> FloatArray:
+    """J_s = Σ u uᵀ/σ²."""
+    return np.asarray(np.einsum("ni,nj,n->ij", u, u, 1.0 / var))
+
+
+def fisher_seed_tip(u: FloatArray, R: FloatArray, var: FloatArray) -> FloatArray:
+    """J₆ for (s, t): g_i = [u_i ; −R_iᵀ u_i]."""
+    g = np.concatenate([u, -np.einsum("nji,nj->ni", R, u)], axis=1)
+    return np.asarray(np.einsum("ni,nj,n->ij", g, g, 1.0 / var))
+
+
+def lines_of_sight(seed_mm: FloatArray, tips_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Unit vectors tip -> seed (N, 3) and ranges (N,)."""
+    v = np.asarray(seed_mm) - tips_mm
+    r = np.linalg.norm(v, axis=1)
+    return v / np.maximum(r, 1e-9)[:, None], r
+
+
+def crlb_seed(
+    seed_mm: FloatArray,
+    tips_mm: FloatArray,
+    R: FloatArray,
+    tip_in_marker_mm: FloatArray,
+    spec: NoiseSpec,
+    nearest: IntArray | None = None,
+    cov_p: FloatArray | None = None,
+    cov_r: FloatArray | None = None,
+    noise_gain: FloatArray | None = None,
+) -> FloatArray:
+    """Cramér–Rao bound (3×3 covariance) on the seed for this acquisition, tip known."""
+    u, _ = lines_of_sight(seed_mm, tips_mm)
+    m = None if nearest is None else shared_pose_counts(nearest)
+    sig = tip_covariance(R, tip_in_marker_mm, spec, cov_p, cov_r)
+    if noise_gain is not None:
+        sig = sig * noise_gain[:, None, None]
+    var = range_variance(u, sig, spec.sigma_d_mm, m)
+    return np.asarray(np.linalg.inv(fisher_seed(u, var)))
+
+
+def crlb_seed_tip(
+    seed_mm: FloatArray,
+    tips_mm: FloatArray,
+    R: FloatArray,
+    tip_in_marker_mm: FloatArray,
+    spec: NoiseSpec,
+    nearest: IntArray | None = None,
+) -> FloatArray:
+    """Cramér–Rao bound (6×6) on (seed, tip) for this acquisition."""
+    u, _ = lines_of_sight(seed_mm, tips_mm)
+    m = None if nearest is None else shared_pose_counts(nearest)
+    var = range_variance(u, tip_covariance(R, tip_in_marker_mm, spec, None, None), spec.sigma_d_mm, m)
+    return np.asarray(np.linalg.pinv(fisher_seed_tip(u, R, var)))
+
+
+def rms_of(cov: FloatArray) -> float:
+    """RMS 3-D error implied by a covariance: sqrt(tr P)."""
+    return float(np.sqrt(np.trace(cov)))
+
+
+def r95(cov: FloatArray) -> float:
+    """Largest semi-axis of the 95 % ellipsoid (mm)."""
+    return float(np.sqrt(CHI2_3_95 * max(np.linalg.eigvalsh(cov)[-1], 0.0)))
+
+
+def weak_axis(cov: FloatArray) -> FloatArray:
+    """Unit eigenvector of the largest eigenvalue, sign fixed so its largest component is positive."""
+    _, v = np.linalg.eigh(cov)
+    a = v[:, -1]
+    return np.asarray(a if a[np.argmax(np.abs(a))] > 0 else -a)
+
+
+def gdop(u: FloatArray) -> float:
+    """GDOP₁ = sqrt(N · tr((Σ u uᵀ)⁻¹)); 3.0 for a sphere of directions, 3.1 for a hemisphere."""
+    a = u.T @ u
+    try:
+        return float(np.sqrt(len(u) * np.trace(np.linalg.inv(a))))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
+def condition(u: FloatArray) -> float:
+    w = np.linalg.eigvalsh(u.T @ u)
+    return float(w[-1] / w[0]) if w[0] > 0 else float("inf")
+
+
+def coverage_cells(u: FloatArray, up: FloatArray | None = None) -> IntArray:
+    """Count of readings in each of 20 equal-area cells of the hemisphere of approach directions.
+
+    Directions are seed -> tip (−u), folded onto the hemisphere around `up` (default: their mean), so a
+    flipped acquisition (Protocol 2) counts on the same map. Four rings of equal area (cos θ steps of 0.25)
+    times five sectors.
+    """
+    d = -np.asarray(u, dtype=float)
+    if len(d) == 0:
+        return np.zeros(N_CELLS, dtype=np.int64)
+    if up is None:
+        m = np.abs(d).mean(axis=0) * np.sign(d.sum(axis=0) + 1e-12)
+        up = m / max(np.linalg.norm(m), 1e-12)
+    up = np.asarray(up, dtype=float)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, ref)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    c = np.abs(d @ up)
+    ring = np.minimum((4 * (1.0 - c)).astype(np.int64), 3)
+    az = np.arctan2(d @ e2, d @ e1) % (2 * np.pi)
+    sector = np.minimum((az / (2 * np.pi) * 5).astype(np.int64), 4)
+    return np.bincount(ring * 5 + sector, minlength=N_CELLS).astype(np.int64)
+
+
+def covered(cells: IntArray, min_count: int = 5) -> int:
+    """Cells with at least `min_count` readings."""
+    return int(np.count_nonzero(cells >= min_count))
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """design §4: stop when r95, geometry, coverage and model consistency all say so."""
+
+    r95_mm: float = 1.0
+    max_gdop: float = 5.0
+    min_cells: int = 5
+    max_residual_ratio: float = 1.5
+
+    def ready(self, r95_mm: float, gdop_value: float, cells_covered: int, residual_ratio: float) -> bool:
+        return (
+            r95_mm < self.r95_mm
+            and gdop_value < self.max_gdop
+            and cells_covered >= self.min_cells
+            and residual_ratio < self.max_residual_ratio
+        )

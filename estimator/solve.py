@@ -1,0 +1,637 @@
+"""Batch solvers: seed localisation, tip calibration, joint time offset, and the paper's baseline.
+
+Model (design §1): ||s − (R_i t + p_i)|| = d_i + noise, with s the seed (tracker frame), t the tip (marker
+frame) and the pose taken at the reading's time minus τ. seedloc fits the *range* residual (not the squared
+form), normalised by each pair's noise σ_i (quality.range_variance), with a Cauchy loss whose scale follows
+the residuals' MAD, and an errors-in-variables correction of the predicted range for noisy poses.
+
+The optimiser is a damped IRLS Gauss–Newton (an MM scheme for the Cauchy cost): σ_i, the EIV term and the
+robust weights are refreshed at each iteration from the current estimate. The covariance is k²(JᵀWJ)⁻¹ with
+k = max(1, robust residual scale), so an optimistic noise spec is caught by the data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.ndimage import uniform_filter1d
+from scipy.optimize import least_squares
+
+from seedloc.estimator import quality
+from seedloc.estimator.quality import NoiseSpec
+from seedloc.estimator.sync import (
+    DEFAULT_MAX_GAP_S,
+    DistanceTrack,
+    PairingStats,
+    Pairs,
+    PoseTrack,
+    pair_at_poses,
+    pair_streams,
+    pose_rate_is_slower,
+)
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian
+MAD_TO_SIGMA = 1.4826
+SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise level is averaged
+
+
+class SolveError(ValueError):
+    """The data cannot determine what was asked (too few pairs, degenerate geometry); the message says why."""
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    spec: NoiseSpec = field(default_factory=NoiseSpec)
+    robust: bool = True
+    eiv: bool = True
+    time_offset_s: float | None = 0.0  # None: solve τ jointly (profile, then refine)
+    tau_range_s: float = 0.2
+    tau_step_s: float = 0.01
+    max_gap_s: float = DEFAULT_MAX_GAP_S
+    outlier_k: float = 3.0
+    min_pairs: int = 20
+    max_iter: int = 60
+    max_tip_sd_mm: float = 0.5  # tip calibration refuses above this (largest tip std)
+    min_tilt_spread_deg: float = 5.0
+
+
+@dataclass(frozen=True)
+class Fit:
+    """Outcome of one IRLS solve: parameters, covariance, residuals and their robust statistics."""
+
+    x: FloatArray
+    cov: FloatArray
+    z: FloatArray  # residuals normalised by σ_i
+    resid_mm: FloatArray  # residuals in mm (predicted − measured)
+    weights: FloatArray
+    scale: float  # robust scale k (>= 1: residuals are at least as large as the spec says)
+    cost: float
+    iterations: int
+    converged: bool
+    u: FloatArray
+    ranges_mm: FloatArray
+
+
+@dataclass(frozen=True)
+class SeedSolution:
+    seed_mm: FloatArray
+    covariance_mm2: FloatArray
+    r95_mm: float
+    weak_axis: FloatArray
+    time_offset_s: float
+    time_offset_sd_s: float | None
+    residual_rms_mm: float
+    robust_scale: float
+    n_used: int
+    n_rejected: int
+    pairing: PairingStats
+    gdop: float
+    condition: float
+    cells: NDArray[np.int64]
+    inliers: BoolArray
+    iterations: int
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "seed_mm": self.seed_mm.tolist(),
+            "covariance_mm2": self.covariance_mm2.tolist(),
+            "r95_mm": self.r95_mm,
+            "weak_axis": self.weak_axis.tolist(),
+            "time_offset_s": self.time_offset_s,
+            "time_offset_sd_s": self.time_offset_sd_s,
+            "residual_rms_mm": self.residual_rms_mm,
+            "robust_scale": self.robust_scale,
+            "n_used": self.n_used,
+            "n_rejected": self.n_rejected,
+            "n_distances": self.pairing.n_distances,
+            "n_no_reading": self.pairing.n_no_reading,
+            "n_no_pose": self.pairing.n_no_pose,
+            "gdop": self.gdop,
+            "cond": self.condition,
+            "coverage_cells": int(quality.covered(self.cells)),
+        }
+
+
+@dataclass(frozen=True)
+class TipSolution:
+    tip_mm: FloatArray
+    tip_covariance_mm2: FloatArray
+    seed_mm: FloatArray
+    seed_covariance_mm2: FloatArray
+    time_offset_s: float
+    time_offset_sd_s: float | None
+    residual_rms_mm: float
+    robust_scale: float
+    n_used: int
+    n_rejected: int
+    pairing: PairingStats
+    tilt_spread_deg: float
+    iterations: int
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "tip_mm": self.tip_mm.tolist(),
+            "tip_covariance_mm2": self.tip_covariance_mm2.tolist(),
+            "seed_mm": self.seed_mm.tolist(),
+            "seed_covariance_mm2": self.seed_covariance_mm2.tolist(),
+            "time_offset_s": self.time_offset_s,
+            "time_offset_sd_s": self.time_offset_sd_s,
+            "residual_rms_mm": self.residual_rms_mm,
+            "robust_scale": self.robust_scale,
+            "n_used": self.n_used,
+            "n_rejected": self.n_rejected,
+            "n_distances": self.pairing.n_distances,
+            "n_no_reading": self.pairing.n_no_reading,
+            "n_no_pose": self.pairing.n_no_pose,
+            "tilt_spread_deg": self.tilt_spread_deg,
+        }
+
+
+# ----- the residual model ----------------------------------------------------------------------------------
+class _Model:
+    """Normalised range residuals and their Jacobian for parameters [s] + [t] (fit_tip) + [τ] (fit_tau).
+
+    With fit_tau, the pairs are re-interpolated at each τ from a fixed set of readings, so the residual
+    vector keeps its length while τ moves.
+    """
+
+    def __init__(
+        self,
+        poses: PoseTrack,
+        dist: DistanceTrack,
+        tau0: float,
+        opts: SolveOptions,
+        fit_tip: bool,
+        fit_tau: bool,
+        tip_mm: FloatArray | None,
+    ) -> None:
+        self.poses, self.dist, self.opts = poses, dist, opts
+        self.fit_tip, self.fit_tau = fit_tip, fit_tau
+        self.tip_fixed = None if tip_mm is None else np.asarray(tip_mm, dtype=float)
+        self.at_poses = pose_rate_is_slower(poses, dist)
+        if self.at_poses:
+            self.pairs, self.stats = pair_at_poses(poses, dist, tau0, opts.max_gap_s)
+        else:
+            self.pairs, self.stats = pair_streams(poses, dist, tau0, opts.max_gap_s)
+        self.tau0 = tau0
+        if fit_tau and not self.at_poses:
+            # Keep the readings usable over a small window of τ, so the set does not change under us.
+            keep = np.ones(len(self.pairs), dtype=bool)
+            for dtau in (-0.03, 0.03):
+                _, _, ok = poses.brackets(self.pairs.t_s - dtau, opts.max_gap_s)
+                keep &= ok
+            self.pairs = self.pairs.subset(keep)
+            self.t_dist = dist.t_s[self.pairs.index]
+        self.m = quality.shared_pose_counts(self.pairs.nearest)
+        self.n_params = 3 + (3 if fit_tip else 0) + (1 if fit_tau else 0)
+
+    def split(self, x: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+        s = x[:3]
+        t = x[3:6] if self.fit_tip else self.tip_fixed
+        assert t is not None
+        tau = float(x[-1]) if self.fit_tau else self.tau0
+        return s, t, tau
+
+    def _pairs_at(self, tau: float) -> tuple[Pairs, FloatArray]:
+        """Pairs at τ and the tip velocity factor needed for ∂/∂τ (poses' p and R at brackets)."""
+        if not self.fit_tau:
+            return self.pairs, np.zeros(0)
+        if self.at_poses:
+            pr, _ = pair_at_poses(
+                self.poses, self.dist, tau, self.opts.max_gap_s, pose_subset=self.pairs.index
+            )
+            if len(pr) != len(self.pairs):  # a pose lost its readings at this τ: keep the last fit there
+                keep = np.isin(self.pairs.index, pr.index)
+                d = self.pairs.d_mm.copy()
+                d[keep] = pr.d_mm
+                pr = replace(self.pairs, d_mm=d)
+            return pr, np.zeros(0)
+        tq = self.t_dist - tau
+        i0, w, _ = self.poses.brackets(tq, np.inf)
+        R, p = self.poses.blend(i0, w)
+        pr = replace(self.pairs, t_s=tq, R=R, p_mm=p, bracket=i0, noise_gain=(1.0 - w) ** 2 + w**2)
+        return pr, i0.astype(float)
+
+    def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """z (N,), J (N, P), resid_mm (N,), u (N, 3), ranges (N,)."""
+        s, t, tau = self.split(x)
+        pr, i0f = self._pairs_at(tau)
+        q = pr.R @ t + pr.p_mm
+        v = s - q
+        r = np.linalg.norm(v, axis=1)
+        u = v / np.maximum(r, 1e-9)[:, None]
+        sig_tip = quality.tip_covariance(pr.R, t, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2)
+        sig_tip = sig_tip * pr.noise_gain[:, None, None]
+        # The tip noise seen along the line of sight, uᵀΣu, depends on the probe's tilt against the line
+        # of sight, and the measured tilt carries the same pose error as the residual: weighting by it
+        # biases the fit (by ~0.2 mm at 1° rotation noise). Its time average over neighbouring readings is
+        # nearly free of that error and keeps the geometry's slow variation.
+        along = uniform_filter1d(
+            np.einsum("ni,nij,nj->n", u, sig_tip, u), size=min(SMOOTH_N, len(u)), mode="nearest"
+        )
+        var = self.opts.spec.sigma_d_mm**2 * pr.d_gain + self.m * along
+        if self.opts.eiv:
+            perp = np.trace(sig_tip, axis1=-2, axis2=-1) - along
+            # E||s − q̃||² ≈ r² + tr(P⊥Σ): undo the inflation, bounded where noise rivals the range.
+            pred = np.sqrt(np.maximum(r * r - np.maximum(perp, 0.0), 0.25 * r * r))
+        else:
+            pred = r
+        if self.opts.eiv:
+            # Second EIV term: the noisy line of sight ũ is correlated with the range error (−u·e), which
+            # biases the normal equations by P⊥Σu/r per reading. Kept for the final Gauss–Newton steps.
+            pu = np.einsum("nij,nj->ni", sig_tip, u)
+            pu -= np.einsum("ni,n->ni", u, np.einsum("ni,ni->n", u, pu))
+            self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
+        resid = pred - pr.d_mm
+        inv_sd = 1.0 / np.sqrt(var)
+        z = resid * inv_sd
+        cols = [u]
+        if self.fit_tip:
+            cols.append(-np.einsum("nji,nj->ni", pr.R, u))  # ∂r/∂t = −uᵀR
+        if self.fit_tau and self.at_poses:
+            cols.append(-pr.d_slope[:, None])  # d fitted at t + τ: ∂(r − d)/∂τ = −ḋ
+        elif self.fit_tau:
+            i0 = i0f.astype(np.int64)
+            t0, t1 = self.poses.t_s[i0], self.poses.t_s[i0 + 1]
+            tips0 = self.poses.R[i0] @ t + self.poses.p_mm[i0]
+            tips1 = self.poses.R[i0 + 1] @ t + self.poses.p_mm[i0 + 1]
+            vel = (tips1 - tips0) / np.maximum(t1 - t0, 1e-6)[:, None]
+            cols.append(np.einsum("ni,ni->n", u, vel)[:, None])  # q(t − τ): ∂r/∂τ = u·q̇
+        jac = np.concatenate(cols, axis=1) * inv_sd[:, None]
+        return z, jac, resid, u, r
+
+
+def _cauchy_cost(z: FloatArray, c: float) -> float:
+    return float(0.5 * c * c * np.sum(np.log1p((z / c) ** 2)))
+
+
+def _robust_scale(z: FloatArray) -> float:
+    mad = float(np.median(np.abs(z - np.median(z))))
+    return max(1.0, MAD_TO_SIGMA * mad)
+
+
+def _irls(model: _Model, x0: FloatArray, robust: bool, max_iter: int, scale: float | None = None) -> Fit:
+    """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes."""
+    x = np.asarray(x0, dtype=float).copy()
+    z, jac, resid, u, r = model.evaluate(x)
+    k = _robust_scale(z) if (robust and scale is None) else (scale or 1.0)
+    lam = 1e-3
+    converged = False
+    it = 0
+
+    def cost_of(zz: FloatArray, kk: float) -> float:
+        return _cauchy_cost(zz, CAUCHY_C * kk) if robust else 0.5 * float(zz @ zz)
+
+    cost = cost_of(z, k)
+    for it in range(1, max_iter + 1):  # noqa: B007 (iterations are reported)
+        w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+        h = jac.T @ (w[:, None] * jac)
+        g = jac.T @ (w * z)
+        improved = False
+        for _ in range(10):
+            try:
+                step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            xn = x + step
+            zn, jn, rn, un, rrn = model.evaluate(xn)
+            cn = cost_of(zn, k)
+            if cn <= cost:
+                x, z, jac, resid, u, r, cost = xn, zn, jn, rn, un, rrn, cn
+                lam = max(lam / 3, 1e-9)
+                improved = True
+                break
+            lam *= 4
+        small = improved and np.linalg.norm(step[:6]) < 1e-7 and (not model.fit_tau or abs(step[-1]) < 1e-8)
+        if robust and scale is None:
+            k_new = _robust_scale(z)
+            if abs(k_new - k) > 1e-3 * k:
+                k = k_new
+                cost = cost_of(z, k)
+                continue
+        if small or not improved:
+            # No descent possible at any damping means a stationary point: converged either way.
+            converged = True
+            break
+    if model.opts.eiv:
+        # Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
+        # optimum (the correction is small, so no line search is needed).
+        for _ in range(3):
+            w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+            h = jac.T @ (w[:, None] * jac)
+            g = jac.T @ (w * z)
+            corr = np.zeros_like(g)
+            corr[:3] = (w[:, None] * model.last_score_bias).sum(axis=0)
+            step = -np.linalg.solve(h + 1e-9 * np.eye(len(h)), g - corr)
+            x = x + step
+            z, jac, resid, u, r = model.evaluate(x)
+    w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+    h = jac.T @ (w[:, None] * jac)
+    cov = np.asarray((k * k) * np.linalg.pinv(h), dtype=float)
+    return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)
+
+
+def _summarise_seed(
+    model: _Model, fit: Fit, opts: SolveOptions, tau: float, tau_sd: float | None
+) -> SeedSolution:
+    cov = fit.cov[:3, :3]
+    inl = np.abs(fit.z) <= opts.outlier_k * fit.scale
+    u_in = fit.u[inl] if inl.any() else fit.u
+    return SeedSolution(
+        seed_mm=fit.x[:3].copy(),
+        covariance_mm2=0.5 * (cov + cov.T),
+        r95_mm=quality.r95(cov),
+        weak_axis=quality.weak_axis(cov),
+        time_offset_s=tau,
+        time_offset_sd_s=tau_sd,
+        residual_rms_mm=float(np.sqrt(np.mean(fit.resid_mm[inl] ** 2))) if inl.any() else float("nan"),
+        robust_scale=fit.scale,
+        n_used=int(inl.sum()),
+        n_rejected=int((~inl).sum()),
+        pairing=model.stats,
+        gdop=quality.gdop(u_in),
+        condition=quality.condition(u_in),
+        cells=quality.coverage_cells(u_in),
+        inliers=inl,
+        iterations=fit.iterations,
+    )
+
+
+# ----- initialisation --------------------------------------------------------------------------------------
+def init_seed_closest(pairs: Pairs, tip_mm: FloatArray) -> FloatArray:
+    """The reading with the smallest distance, pushed along the probe axis (tip direction) by d."""
+    k = int(np.argmin(pairs.d_mm))
+    axis = pairs.R[k] @ (tip_mm / max(float(np.linalg.norm(tip_mm)), 1e-9))
+    return np.asarray(pairs.R[k] @ tip_mm + pairs.p_mm[k] + pairs.d_mm[k] * axis)
+
+
+def init_seed_linear(tips: FloatArray, d: FloatArray) -> FloatArray:
+    """Closed form from ||s − q||² = d²: linear in (s, |s|²) after subtracting the mean equation."""
+    qm, b = tips.mean(axis=0), (tips * tips).sum(axis=1) - d * d
+    a = 2.0 * (tips - qm)
+    rhs = b - b.mean()
+    s, *_ = np.linalg.lstsq(a, rhs, rcond=None)
+    return np.asarray(s)
+
+
+# ----- seed localisation -----------------------------------------------------------------------------------
+def localize(
+    poses: PoseTrack,
+    distances: DistanceTrack,
+    tip_mm: FloatArray,
+    opts: SolveOptions | None = None,
+    x0: FloatArray | None = None,
+) -> SeedSolution:
+    """Seed position with the tip known; τ fixed (opts.time_offset_s) or solved jointly (None)."""
+    opts = opts or SolveOptions()
+    tip = np.asarray(tip_mm, dtype=float)
+    tau_fixed = opts.time_offset_s
+    tau_start = 0.0 if tau_fixed is None else tau_fixed
+    base = _Model(poses, distances, tau_start, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
+    _require_pairs(base, opts)
+    if x0 is None:
+        tips = base.pairs.tips(tip)
+        cands = [init_seed_closest(base.pairs, tip), init_seed_linear(tips, base.pairs.d_mm)]
+        fits = [_irls(base, c, opts.robust, 15) for c in cands]
+        x0 = min(fits, key=lambda f: f.cost / max(f.scale, 1.0) ** 2 + 1e6 * (not np.all(np.isfinite(f.x)))).x
+    if tau_fixed is not None:
+        fit = _irls(base, x0, opts.robust, opts.max_iter)
+        gated = _gate_poses(poses, base, fit, opts)
+        if gated is not None:
+            base = _Model(gated, distances, tau_fixed, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
+            _require_pairs(base, opts)
+            fit = _irls(base, fit.x, opts.robust, opts.max_iter)
+        return _summarise_seed(base, fit, opts, tau_fixed, None)
+    # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
+    best_tau, best_s, best_score = 0.0, x0, np.inf
+    s_prev = x0
+    for tau in _tau_grid(opts):
+        m = _Model(poses, distances, float(tau), opts, False, False, tip)
+        if len(m.pairs) < opts.min_pairs:
+            continue
+        f = _irls(m, s_prev, opts.robust, 20, scale=None)
+        score = _profile_score(f)
+        s_prev = f.x
+        if score < best_score:
+            best_tau, best_s, best_score = float(tau), f.x, score
+    m = _Model(poses, distances, best_tau, opts, False, False, tip)
+    gated = _gate_poses(poses, m, _irls(m, best_s, opts.robust, 20), opts) or poses
+    model = _Model(gated, distances, best_tau, opts, False, True, tip)
+    _require_pairs(model, opts)
+    fit = _irls(model, np.r_[best_s, best_tau], opts.robust, opts.max_iter)
+    tau = float(fit.x[-1])
+    sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))))
+    return sol
+
+
+def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -> PoseTrack | None:
+    """Poses whose own readings are outliers (median |z| > k·scale) are marked invalid.
+
+    A camera pose that is off by centimetres also spoils the readings interpolated between it and its
+    good neighbour, with errors small enough to pass as inliers and a range bias that does not average
+    out (the perpendicular part of a tip error always lengthens the range). Dropping the pose drops both.
+    Returns None when no pose is flagged.
+    """
+    if not opts.robust or len(fit.z) == 0:
+        return None
+    nearest = model.pairs.nearest
+    absz = np.abs(fit.z)
+    order = np.argsort(nearest, kind="stable")
+    keys, starts = np.unique(nearest[order], return_index=True)
+    med = np.array([np.median(g) for g in np.split(absz[order], starts[1:])])
+    bad = keys[med > opts.outlier_k * fit.scale]
+    if len(bad) == 0:
+        return None
+    valid = poses.valid.copy()
+    valid[bad] = False
+    return replace(poses, valid=valid)
+
+
+def _tau_grid(opts: SolveOptions) -> FloatArray:
+    n = round(opts.tau_range_s / opts.tau_step_s)
+    return np.asarray(np.arange(-n, n + 1) * opts.tau_step_s, dtype=float)
+
+
+def _profile_score(f: Fit) -> float:
+    """Scale-free robust cost per reading, comparable across τ although the pairs differ slightly."""
+    return float(np.mean(np.log1p((f.resid_mm / 1.0) ** 2)))
+
+
+def _require_pairs(model: _Model, opts: SolveOptions) -> None:
+    n = len(model.pairs)
+    if n < opts.min_pairs:
+        st = model.stats
+        raise SolveError(
+            f"only {n} usable distance–pose pairs (need {opts.min_pairs}): {st.n_distances} readings, "
+            f"{st.n_no_reading} without a distance, {st.n_no_pose} without a pose within {opts.max_gap_s} s; "
+            "check that both files cover the same time span on one clock"
+        )
+
+
+# ----- tip calibration -------------------------------------------------------------------------------------
+def init_seed_tip_linear(pairs: Pairs) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Seed, tip and probe-axis guesses assuming the probe points at the seed.
+
+    s − R_i b − d_i R_i a = p_i is linear in (s, b, a): b the tip and a the axis, both marker frame.
+    """
+    n = len(pairs)
+    a_mat = np.zeros((3 * n, 9))
+    a_mat[:, 0:3] = np.tile(np.eye(3), (n, 1))
+    a_mat[:, 3:6] = -pairs.R.reshape(3 * n, 3)
+    a_mat[:, 6:9] = -(pairs.d_mm[:, None, None] * pairs.R).reshape(3 * n, 3)
+    sol, *_ = np.linalg.lstsq(a_mat, pairs.p_mm.reshape(-1), rcond=None)
+    axis = np.asarray(sol[6:9] / max(float(np.linalg.norm(sol[6:9])), 1e-9), dtype=float)
+    return np.asarray(sol[0:3], dtype=float), np.asarray(sol[3:6], dtype=float), axis
+
+
+def calibrate_tip(
+    poses: PoseTrack, distances: DistanceTrack, opts: SolveOptions | None = None
+) -> TipSolution:
+    """Seed and tip (and τ when opts.time_offset_s is None) from a Protocol 2 acquisition.
+
+    Raises SolveError when the acquisition cannot determine the tip (too little tilt around the line of
+    sight), naming the measured tilt spread and the tip's uncertainty.
+    """
+    opts = opts or SolveOptions()
+    tau_fixed = opts.time_offset_s
+    tau_start = 0.0 if tau_fixed is None else tau_fixed
+    base = _Model(poses, distances, tau_start, opts, fit_tip=True, fit_tau=False, tip_mm=None)
+    _require_pairs(base, opts)
+    s_lin, b_lin, axis = init_seed_tip_linear(base.pairs)
+    # Multi-start over the tip length along the fitted axis: tracker coordinates ~1.5 m from the origin
+    # make a bad start land in a wrong basin.
+    starts = [np.r_[s_lin, b_lin]]
+    for length in (60.0, 100.0, 140.0, 180.0, 220.0, 260.0):
+        tip0 = length * axis
+        s0 = _seed_given_tip(base.pairs, tip0)
+        starts.append(np.r_[s0, tip0])
+    fits = [_irls(base, x, opts.robust, 12) for x in starts]
+    x0 = min(fits, key=lambda f: f.cost if np.all(np.isfinite(f.x)) else np.inf).x
+    if tau_fixed is None:
+        best_tau, best_x, best_score = 0.0, x0, np.inf
+        x_prev = x0
+        for tau in _tau_grid(opts):
+            m = _Model(poses, distances, float(tau), opts, True, False, None)
+            if len(m.pairs) < opts.min_pairs:
+                continue
+            f = _irls(m, x_prev, opts.robust, 12)
+            x_prev = f.x
+            score = _profile_score(f)
+            if score < best_score:
+                best_tau, best_x, best_score = float(tau), f.x, score
+        model = _Model(poses, distances, best_tau, opts, True, True, None)
+        fit = _irls(model, np.r_[best_x, best_tau], opts.robust, opts.max_iter)
+        tau, tau_sd = float(fit.x[-1]), float(np.sqrt(max(fit.cov[-1, -1], 0.0)))
+    else:
+        model = base
+        fit = _irls(model, x0, opts.robust, opts.max_iter)
+        tau, tau_sd = tau_fixed, None
+    inl = np.abs(fit.z) <= opts.outlier_k * fit.scale
+    pr, _ = model._pairs_at(tau)
+    spread = tilt_spread_deg(pr.R[inl], fit.u[inl])
+    tip_cov = fit.cov[3:6, 3:6]
+    tip_sd = float(np.sqrt(max(np.linalg.eigvalsh(tip_cov)[-1], 0.0)))
+    if spread < opts.min_tilt_spread_deg or not tip_sd <= opts.max_tip_sd_mm:
+        raise SolveError(
+            f"this acquisition cannot determine the tip: the line of sight varies by only {spread:.1f}° in the "
+            f"probe's frame (need ≥ {opts.min_tilt_spread_deg:.0f}°) and the tip's largest standard deviation is "
+            f"{tip_sd:.2f} mm (limit {opts.max_tip_sd_mm} mm); tilt the probe by 15–20° around the line of sight "
+            "while circling the seed, above and below"
+        )
+    return TipSolution(
+        tip_mm=fit.x[3:6].copy(),
+        tip_covariance_mm2=0.5 * (tip_cov + tip_cov.T),
+        seed_mm=fit.x[:3].copy(),
+        seed_covariance_mm2=fit.cov[:3, :3].copy(),
+        time_offset_s=tau,
+        time_offset_sd_s=tau_sd,
+        residual_rms_mm=float(np.sqrt(np.mean(fit.resid_mm[inl] ** 2))),
+        robust_scale=fit.scale,
+        n_used=int(inl.sum()),
+        n_rejected=int((~inl).sum()),
+        pairing=model.stats,
+        tilt_spread_deg=spread,
+        iterations=fit.iterations,
+    )
+
+
+def _seed_given_tip(pairs: Pairs, tip: FloatArray) -> FloatArray:
+    return init_seed_linear(pairs.tips(tip), pairs.d_mm)
+
+
+def tilt_spread_deg(R: FloatArray, u: FloatArray) -> float:
+    """RMS angle of the line of sight, seen in the marker frame, about its mean direction."""
+    if len(u) == 0:
+        return 0.0
+    um = np.einsum("nji,nj->ni", R, u)
+    mean = um.mean(axis=0)
+    mean /= max(np.linalg.norm(mean), 1e-12)
+    ang = np.arccos(np.clip(um @ mean, -1.0, 1.0))
+    return float(np.degrees(np.sqrt(np.mean(ang**2))))
+
+
+# ----- the paper's baseline --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BaselineSolution:
+    seed_mm: FloatArray
+    tip_mm: FloatArray | None
+    n_used: int
+
+
+def baseline_pairs(
+    poses: PoseTrack, distances: DistanceTrack, window_s: float = 0.025
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """As published: each valid pose with the distance interpolated at its time from readings ≤ 25 ms away."""
+    has = np.isfinite(distances.d_mm)
+    td, dd = distances.t_s[has], distances.d_mm[has]
+    tp = poses.t_s
+    j = np.searchsorted(td, tp)
+    ok = (j > 0) & (j < len(td)) & poses.valid
+    j = np.clip(j, 1, max(len(td) - 1, 1))
+    t0, t1 = td[j - 1], td[j]
+    ok &= (tp - t0 <= window_s) & (t1 - tp <= window_s)
+    w = np.where(t1 > t0, (tp - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)
+    d = (1 - w) * dd[j - 1] + w * dd[j]
+    from seedloc.estimator.geometry import quat_to_matrix
+
+    R = quat_to_matrix(poses.q_wxyz[ok])
+    return R, poses.p_mm[ok], d[ok]
+
+
+def baseline_localize(poses: PoseTrack, distances: DistanceTrack, tip_mm: FloatArray) -> BaselineSolution:
+    """The reference code: squared-distance residual, plain least squares (LM), start at the closest tip."""
+    R, p, d = baseline_pairs(poses, distances)
+    if len(d) < 4:
+        raise SolveError("baseline: fewer than 4 poses with a distance within 25 ms")
+    tips = R @ np.asarray(tip_mm) + p
+    s0 = tips[int(np.argmin(d))]
+
+    def f(s: FloatArray) -> FloatArray:
+        return np.asarray(np.sum((s - tips) ** 2, axis=1) - d * d)
+
+    res = least_squares(f, s0, method="lm")
+    return BaselineSolution(np.asarray(res.x), None, len(d))
+
+
+def baseline_calibrate_tip(
+    poses: PoseTrack, distances: DistanceTrack, tip0_mm: FloatArray
+) -> BaselineSolution:
+    """The same published residual with the tip as 3 more unknowns, from a nominal tip `tip0_mm`."""
+    R, p, d = baseline_pairs(poses, distances)
+    if len(d) < 7:
+        raise SolveError("baseline: fewer than 7 poses with a distance within 25 ms")
+    tip0 = np.asarray(tip0_mm, dtype=float)
+    s0 = (R @ tip0 + p)[int(np.argmin(d))]
+
+    def f(x: FloatArray) -> FloatArray:
+        tips = R @ x[3:] + p
+        return np.asarray(np.sum((x[:3] - tips) ** 2, axis=1) - d * d)
+
+    res = least_squares(f, np.r_[s0, tip0], method="lm")
+    return BaselineSolution(np.asarray(res.x[:3]), np.asarray(res.x[3:]), len(d))

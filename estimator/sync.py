@@ -1,0 +1,289 @@
+"""Pairing the distance stream with the pose stream.
+
+A distance stamped t goes with the pose at t − τ (τ > 0: distances are stamped late). The pose there is
+interpolated between its two bracketing poses (slerp for rotation, linear for translation); a pair is not
+formed when the brackets are more than `max_gap_s` apart, when either bracketing pose is invalid (tool
+missing), or when the distance is "no reading" (NaN). Nothing is invented: a dropped pair is counted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from seedloc.estimator.geometry import normalize_quat, quat_to_matrix, slerp
+from seedloc.estimator.samples import DistanceSample, PoseSample
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+
+DEFAULT_MAX_GAP_S = 0.1
+
+
+@dataclass(frozen=True)
+class PoseTrack:
+    """Marker -> tracker poses in time order. cov_p_mm2 / cov_r_rad2: per-pose (N, 3, 3) or None (spec)."""
+
+    t_s: FloatArray
+    q_wxyz: FloatArray
+    p_mm: FloatArray
+    valid: BoolArray
+    cov_p_mm2: FloatArray | None = None
+    cov_r_rad2: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.t_s)
+        if self.q_wxyz.shape != (n, 4) or self.p_mm.shape != (n, 3) or self.valid.shape != (n,):
+            raise ValueError("PoseTrack arrays disagree in length")
+        if n > 1 and np.any(np.diff(self.t_s) < 0):
+            raise ValueError("pose times are not in order")
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    @classmethod
+    def from_arrays(
+        cls,
+        t_s: Sequence[float] | FloatArray,
+        q_wxyz: FloatArray,
+        p_mm: FloatArray,
+        valid: BoolArray | None = None,
+        cov_p_mm2: FloatArray | None = None,
+        cov_r_rad2: FloatArray | None = None,
+    ) -> PoseTrack:
+        t = np.asarray(t_s, dtype=float)
+        v = np.ones(len(t), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        q = np.asarray(q_wxyz, dtype=float)
+        qn = np.linalg.norm(q, axis=1)
+        v = v & (qn > 1e-9)
+        q = np.where(v[:, None], q, np.array([1.0, 0.0, 0.0, 0.0]))
+        return cls(t, normalize_quat(q), np.asarray(p_mm, dtype=float), v, cov_p_mm2, cov_r_rad2)
+
+    @classmethod
+    def from_samples(cls, samples: Sequence[PoseSample], latency_s: float = 0.0) -> PoseTrack:
+        """Samples of one tool in arrival order; `latency_s` is subtracted from every host time."""
+        n = len(samples)
+        t = np.array([s.host_ns for s in samples], dtype=float) * 1e-9 - latency_s
+        q = np.array([s.q_wxyz for s in samples], dtype=float).reshape(n, 4)
+        p = np.array([s.p_mm for s in samples], dtype=float).reshape(n, 3)
+        v = np.array([s.valid for s in samples], dtype=bool)
+        cp = cr = None
+        if n and all(s.cov_p_mm2 is not None for s in samples):
+            cp = np.array([s.cov_p_mm2 for s in samples], dtype=float)
+        if n and all(s.cov_r_rad2 is not None for s in samples):
+            cr = np.array([s.cov_r_rad2 for s in samples], dtype=float)
+        return cls.from_arrays(t, q, p, v, cp, cr)
+
+    def brackets(self, t_query: FloatArray, max_gap_s: float) -> tuple[IntArray, FloatArray, BoolArray]:
+        """For each query time: index of the earlier bracketing pose, weight of the later one, usable?"""
+        t = self.t_s
+        tq = np.asarray(t_query, dtype=float)
+        n = len(t)
+        if n < 2:
+            z = np.zeros(len(tq), dtype=np.int64)
+            return z, np.zeros(len(tq)), np.zeros(len(tq), dtype=bool)
+        i0 = np.searchsorted(t, tq, side="right") - 1
+        i0 = np.clip(i0, 0, n - 2)
+        dt = t[i0 + 1] - t[i0]
+        w = np.where(dt > 0, (tq - t[i0]) / np.where(dt > 0, dt, 1.0), 0.0)
+        ok = (w >= 0.0) & (w <= 1.0) & (dt <= max_gap_s) & self.valid[i0] & self.valid[i0 + 1]
+        return i0.astype(np.int64), np.clip(w, 0.0, 1.0), ok
+
+    def interpolate(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Pose (R (M, 3, 3), p (M, 3)) at the given brackets: slerp + linear, for display and publishing."""
+        q = slerp(self.q_wxyz[i0], self.q_wxyz[i0 + 1], w)
+        p = (1.0 - w)[:, None] * self.p_mm[i0] + w[:, None] * self.p_mm[i0 + 1]
+        return quat_to_matrix(q), p
+
+    @property
+    def R(self) -> FloatArray:
+        if not hasattr(self, "_R_cache"):
+            object.__setattr__(self, "_R_cache", quat_to_matrix(self.q_wxyz))
+        return np.asarray(self.__dict__["_R_cache"])
+
+    def blend(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(A, b) such that A t + b is the tip t (marker frame) interpolated linearly between the brackets.
+
+        The estimator interpolates the *tip*, not the marker origin: near the seed the probe swings fast
+        (angular rate ≈ speed / range), and slerp + linear on the marker origin then puts the tip off its
+        path by L·θ²/8 — about 1 mm along the probe axis at 15 Hz, 0.06 mm at 60 Hz. The tip itself moves
+        slowly and smoothly, so its linear interpolation is accurate. A is a blend of two rotations, not
+        a rotation.
+        """
+        wa = w[:, None, None]
+        a = (1.0 - wa) * self.R[i0] + wa * self.R[i0 + 1]
+        b = (1.0 - w)[:, None] * self.p_mm[i0] + w[:, None] * self.p_mm[i0 + 1]
+        return np.asarray(a), np.asarray(b)
+
+    def cov_at(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray | None, FloatArray | None]:
+        """Per-pair pose covariances: the nearer bracket's (interpolation does not reduce correlated noise)."""
+        near = np.where(w < 0.5, i0, i0 + 1)
+        cp = None if self.cov_p_mm2 is None else self.cov_p_mm2[near]
+        cr = None if self.cov_r_rad2 is None else self.cov_r_rad2[near]
+        return cp, cr
+
+
+@dataclass(frozen=True)
+class DistanceTrack:
+    """Distances in time order; d_mm NaN means "no reading" (kept, counted, never paired)."""
+
+    t_s: FloatArray
+    d_mm: FloatArray
+
+    def __post_init__(self) -> None:
+        if self.t_s.shape != self.d_mm.shape:
+            raise ValueError("DistanceTrack arrays disagree in length")
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    @classmethod
+    def from_samples(cls, samples: Sequence[DistanceSample], latency_s: float = 0.0) -> DistanceTrack:
+        t = np.array([s.host_ns for s in samples], dtype=float) * 1e-9 - latency_s
+        d = np.array([np.nan if s.d_mm is None else s.d_mm for s in samples], dtype=float)
+        return cls(t, d)
+
+    @property
+    def n_no_reading(self) -> int:
+        return int(np.count_nonzero(~np.isfinite(self.d_mm)))
+
+
+@dataclass(frozen=True)
+class Pairs:
+    """Struct of arrays: distance d_mm at corrected time t_s, with the interpolated pose (R, p).
+
+    R is the blend of the bracketing rotations (PoseTrack.blend), so R t + p is the interpolated tip.
+
+    index: position of each pair's distance in the DistanceTrack; bracket: earlier bracketing pose;
+    nearest: the nearer bracketing pose (pairs that share it share its noise).
+    """
+
+    t_s: FloatArray
+    d_mm: FloatArray
+    R: FloatArray
+    p_mm: FloatArray
+    index: IntArray
+    bracket: IntArray
+    nearest: IntArray
+    cov_p_mm2: FloatArray | None
+    cov_r_rad2: FloatArray | None
+    noise_gain: FloatArray  # (1−w)² + w²: an interpolated pose averages two poses' independent noise
+    d_gain: FloatArray  # variance of d_mm in units of σ_d² (1 for a raw reading, < 1 for a local fit)
+    d_slope: FloatArray  # ∂d/∂t at the pair (mm/s), for pose-time pairs; 0 otherwise
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def tips(self, tip_in_marker_mm: FloatArray) -> FloatArray:
+        return np.asarray(self.R @ np.asarray(tip_in_marker_mm) + self.p_mm)
+
+    def subset(self, mask: BoolArray | IntArray) -> Pairs:
+        return Pairs(
+            self.t_s[mask],
+            self.d_mm[mask],
+            self.R[mask],
+            self.p_mm[mask],
+            self.index[mask],
+            self.bracket[mask],
+            self.nearest[mask],
+            None if self.cov_p_mm2 is None else self.cov_p_mm2[mask],
+            None if self.cov_r_rad2 is None else self.cov_r_rad2[mask],
+            self.noise_gain[mask],
+            self.d_gain[mask],
+            self.d_slope[mask],
+        )
+
+
+@dataclass(frozen=True)
+class PairingStats:
+    n_distances: int
+    n_no_reading: int
+    n_no_pose: int  # a reading with no usable pose at its time (gap, tool missing, outside the track)
+    n_pairs: int
+
+
+def pair_streams(
+    poses: PoseTrack,
+    distances: DistanceTrack,
+    time_offset_s: float = 0.0,
+    max_gap_s: float = DEFAULT_MAX_GAP_S,
+) -> tuple[Pairs, PairingStats]:
+    """Pair every reading with the pose interpolated at t − τ."""
+    has = np.isfinite(distances.d_mm)
+    tq = distances.t_s - time_offset_s
+    i0, w, ok = poses.brackets(tq, max_gap_s)
+    use = has & ok
+    idx = np.nonzero(use)[0].astype(np.int64)
+    R, p = poses.blend(i0[use], w[use])
+    cp, cr = poses.cov_at(i0[use], w[use])
+    wu = w[use]
+    nearest = np.where(wu < 0.5, i0[use], i0[use] + 1)
+    gain = (1.0 - wu) ** 2 + wu**2
+    ones = np.ones(len(idx))
+    pairs = Pairs(tq[use], distances.d_mm[use], R, p, idx, i0[use], nearest, cp, cr, gain, ones, 0.0 * ones)
+    stats = PairingStats(len(distances), int((~has).sum()), int((has & ~ok).sum()), len(idx))
+    return pairs, stats
+
+
+def pose_rate_is_slower(poses: PoseTrack, distances: DistanceTrack) -> bool:
+    """True when poses come markedly slower than readings (a camera at 15 Hz against a 45 Hz probe)."""
+    if len(poses) < 3 or len(distances) < 3:
+        return False
+    return bool(np.median(np.diff(poses.t_s)) > 1.5 * np.median(np.diff(distances.t_s)))
+
+
+def pair_at_poses(
+    poses: PoseTrack,
+    distances: DistanceTrack,
+    time_offset_s: float = 0.0,
+    max_gap_s: float = DEFAULT_MAX_GAP_S,
+    pose_subset: IntArray | None = None,
+) -> tuple[Pairs, PairingStats]:
+    """Pair every valid pose with the distance fitted (local line) to the readings around t + τ.
+
+    Used when poses are slower than readings: a pose then meets exactly one pair, so pairs carry
+    independent pose noise (interpolating a slow, noisy pose stream at every reading would give several
+    readings one shared pose error, and weights and covariance would be wrong). The readings within half
+    a pose period either side are all used, so no distance information is thrown away.
+    """
+    has = np.isfinite(distances.d_mm)
+    td, dd = distances.t_s[has], distances.d_mm[has]
+    period = float(np.median(np.diff(poses.t_s))) if len(poses) > 1 else max_gap_s
+    half = 0.5 * period
+    ks = np.nonzero(poses.valid)[0] if pose_subset is None else pose_subset
+    tc = poses.t_s[ks] + time_offset_s  # the pose's instant on the distance clock
+    lo = np.searchsorted(td, tc - half, side="left")
+    hi = np.searchsorted(td, tc + half, side="right")
+    n = hi - lo
+    ok = n >= 2
+    # Local linear regression d(t) ≈ a + b (t − tc), vectorised through cumulative sums.
+    c1 = np.r_[0.0, np.cumsum(td)]
+    c2 = np.r_[0.0, np.cumsum(td * td)]
+    cd = np.r_[0.0, np.cumsum(dd)]
+    ctd = np.r_[0.0, np.cumsum(td * dd)]
+    nn = np.maximum(n, 1).astype(float)
+    st = (c1[hi] - c1[lo]) - nn * tc
+    stt = (c2[hi] - c2[lo]) - 2 * tc * (c1[hi] - c1[lo]) + nn * tc * tc
+    sd = cd[hi] - cd[lo]
+    std = (ctd[hi] - ctd[lo]) - tc * sd
+    den = nn * stt - st * st
+    good = ok & (den > 1e-12 * np.maximum(nn * stt, 1e-30))
+    safe = np.where(good, den, 1.0)
+    b = np.where(good, (nn * std - st * sd) / safe, 0.0)
+    a = np.where(good, (sd - b * st) / nn, np.where(n >= 1, sd / nn, np.nan))
+    gain = np.where(good, stt / safe, 1.0 / nn)  # var(a)/σ² of a least-squares intercept
+    use = (n >= 1) & np.isfinite(a)
+    use &= (n >= 2) | (np.abs(tc - np.where(n >= 1, td[np.minimum(lo, len(td) - 1)], np.inf)) <= half)
+    k = ks[use].astype(np.int64)
+    R = poses.R[k]
+    ones = np.ones(len(k))
+    cp = None if poses.cov_p_mm2 is None else poses.cov_p_mm2[k]
+    cr = None if poses.cov_r_rad2 is None else poses.cov_r_rad2[k]
+    pairs = Pairs(poses.t_s[k], a[use], R, poses.p_mm[k], k, k, k, cp, cr, ones, gain[use], b[use])
+    n_no_pose = int(np.count_nonzero(has)) - int(n[use].sum())
+    stats = PairingStats(len(distances), int((~has).sum()), max(n_no_pose, 0), len(k))
+    return pairs, stats
