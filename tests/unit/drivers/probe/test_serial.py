@@ -1,0 +1,115 @@
+"""probe+serial:// over a pty pair, with the emulated probe writing frames on the master side."""
+
+from __future__ import annotations
+
+import errno
+import os
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import serial
+
+from seedloc.drivers.base import DeviceDisconnected, DeviceError, DevicePermissionError
+from seedloc.drivers.probe.emulator import SerialProbeEmulator
+from seedloc.drivers.probe.protocol import AsciiCodec, FrameCodec, SP16Codec
+from seedloc.drivers.probe.usb import SERIAL_GROUP, UDEV_RULE_FILE, ProbeDevice, from_url, serial_error
+from seedloc.drivers.scene import scenario
+from seedloc.estimator.samples import DistanceSample
+
+
+class PtyProbe:
+    def __init__(self, codec: FrameCodec) -> None:
+        master, self.slave = os.openpty()
+        self.path = os.ttyname(self.slave)
+        self.emu = SerialProbeEmulator.from_scene(master, scenario("S1", 2), codec)
+
+    def close(self) -> None:
+        self.emu.stop()
+        os.close(self.slave)
+
+
+@pytest.fixture
+def pty_probe() -> Iterator[PtyProbe]:
+    p = PtyProbe(SP16Codec())
+    yield p
+    p.close()
+
+
+def _collect(dev: ProbeDevice, n: int, limit_s: float = 5.0) -> list[DistanceSample]:
+    out: list[DistanceSample] = []
+    deadline = time.monotonic() + limit_s
+    while len(out) < n:
+        assert time.monotonic() < deadline, f"only {len(out)} samples in {limit_s} s"
+        out += dev.read(0.1)  # type: ignore[arg-type]
+    return out
+
+
+def test_streams_over_a_pty(pty_probe: PtyProbe) -> None:
+    dev = from_url(f"probe+serial://{pty_probe.path}")
+    with dev:
+        # Start writing only once the port is open (raw mode), so no line discipline touches the bytes.
+        pty_probe.emu.start()
+        samples = _collect(dev, 45)
+    counters = [s.counter for s in samples]
+    assert counters == list(range(counters[0], counters[0] + len(counters)))
+    rate = (len(samples) - 1) / ((samples[-1].host_ns - samples[0].host_ns) * 1e-9)
+    assert 40.0 < rate < 50.0
+    _, d = scenario("S1", 2).distances(np.array(counters))
+    got = np.array([np.nan if s.d_mm is None else s.d_mm for s in samples])
+    np.testing.assert_allclose(got, d, atol=0.006)
+    assert dev.stats.corrupt == 0
+
+
+def test_ascii_codec_over_a_pty() -> None:
+    p = PtyProbe(AsciiCodec())
+    try:
+        with from_url(f"probe+serial://{p.path}?codec=ascii") as dev:
+            p.emu.start()
+            samples = _collect(dev, 10)
+            p.emu.firmware.corrupt_next(1)
+            samples += _collect(dev, 10)
+        counters = [s.counter for s in samples]
+        assert counters[-1] - counters[0] == len(counters)  # exactly one reading missing
+        assert dev.stats.corrupt == 1
+    finally:
+        p.close()
+
+
+def test_unplug_is_a_disconnect_and_the_port_is_gone(pty_probe: PtyProbe) -> None:
+    dev = from_url(f"probe+serial://{pty_probe.path}")
+    dev.open()
+    try:
+        pty_probe.emu.start()
+        _collect(dev, 3)
+        pty_probe.emu.unplug()
+        with pytest.raises(DeviceDisconnected, match="gone while reading"):
+            _collect(dev, 1000)
+    finally:
+        dev.close()
+    with pytest.raises(DeviceDisconnected):
+        dev.open()
+
+
+def test_second_open_is_refused(pty_probe: PtyProbe) -> None:
+    with from_url(f"probe+serial://{pty_probe.path}"):
+        other = from_url(f"probe+serial://{pty_probe.path}")
+        with pytest.raises(DeviceError, match="in use"):
+            other.open()
+
+
+def test_missing_port() -> None:
+    with pytest.raises(DeviceDisconnected, match="not present"):
+        from_url("probe+serial:///dev/seedloc-no-such-port").open()
+
+
+def test_permission_error_names_the_rule_and_dialout() -> None:
+    # The tests run as root, where no tty refuses access; translate the exception pyserial raises.
+    exc = serial.SerialException(
+        errno.EACCES, "could not open port /dev/ttyACM0: [Errno 13] Permission denied"
+    )
+    err = serial_error(exc, "serial /dev/ttyACM0")
+    assert isinstance(err, DevicePermissionError)
+    assert UDEV_RULE_FILE in str(err)
+    assert SERIAL_GROUP in str(err)
