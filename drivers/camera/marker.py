@@ -44,8 +44,9 @@ APRILTAG_OFFSET_PX = 0.5  # AprilTag puts pixel centres at (0.5, 0.5); OpenCV at
 
 
 class Refine(enum.Enum):
+    EDGES = "edges"  # SUBPIX detection, then straight-line fits to the four edges (default)
     APRILTAG = "apriltag"  # SUBPIX detection, then AprilTag quad fit on a box, offset corrected
-    SUBPIX = "subpix"  # SUBPIX only (faster, range biased long with blur)
+    SUBPIX = "subpix"  # SUBPIX only (range biased long as blur grows)
 
 
 @dataclass(frozen=True)
@@ -66,7 +67,7 @@ class MarkerSpec:
 class QualityGates:
     """Per-frame gates; a pose failing one is REJECTED with the gate's name as the reason."""
 
-    max_rms_px: float = 0.5  # one corner off by about 2 px (RMS ≈ 0.25 × the corner error)
+    max_rms_px: float = 0.3  # one corner off by about 1.2 px (RMS ≈ 0.25 × the corner error)
     min_side_px: float = 40.0  # below ~35 px pose flips become common
     max_side_ratio: float = 3.0
     max_view_deg: float = 65.0  # angle between the face normal and the line of sight
@@ -111,9 +112,16 @@ class MarkerPose:
 class MarkerDetector:
     """Finds given marker ids in grey frames; remembers where each was for the next frame's box."""
 
-    def __init__(self, dictionary: int, ids: list[int], refine: Refine = Refine.APRILTAG) -> None:
+    def __init__(
+        self,
+        dictionary: int,
+        ids: list[int],
+        refine: Refine = Refine.EDGES,
+        camera: CameraModel | None = None,
+    ) -> None:
         self.ids = list(ids)
         self.refine = refine
+        self.camera = camera
         d = cv2.aruco.getPredefinedDictionary(dictionary)
         fast = cv2.aruco.DetectorParameters()
         fast.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -144,6 +152,8 @@ class MarkerDetector:
             refined = None
             if self.refine is Refine.APRILTAG:
                 refined = self._refine(gray, mid, c)
+            elif self.refine is Refine.EDGES:
+                refined = refine_edges(gray, c, self.camera)
             out[mid] = Detection(mid, refined if refined is not None else c, refined is not None)
         return out
 
@@ -188,6 +198,110 @@ class MarkerDetector:
         return None
 
 
+def refine_edges(gray: U8Array, coarse: FloatArray, camera: CameraModel | None) -> FloatArray | None:
+    """Corners as intersections of lines fitted to the four outer edges of the black square.
+
+    Each edge is sampled along its middle 60 % (clear of the rounded corner that biases SUBPIX), and at
+    every sample the 50 % crossing between the ink and paper levels is found on a profile across the edge.
+    A straight edge blurred by a symmetric PSF crosses 50 % exactly at the edge, whatever the blur. Lines
+    are fitted to the undistorted points (edges are straight only without lens distortion) and their
+    intersections distorted back to pixels. None if an edge cannot be measured.
+    """
+    side = _mean_side(coarse)
+    module = side / 6.0  # 4x4 bits + border; for other sizes still well inside the black border
+    half = float(np.clip(0.35 * module, 1.5, 4.0))
+    offsets = np.arange(-half, half + 1e-9, 0.25)
+    h, w = gray.shape
+    lines = []
+    for i in range(4):
+        a, b = coarse[i], coarse[(i + 1) % 4]
+        d = b - a
+        length = float(np.linalg.norm(d))
+        if length < 8:
+            return None
+        d /= length
+        normal = np.array([d[1], -d[0]])  # outward for TL, TR, BR, BL order with y down
+        n_samples = int(np.clip(0.8 * length, 8, 160))
+        s = np.linspace(0.2, 0.8, n_samples) * length
+        base = a + s[:, None] * d
+        # Two passes: the 50 % level is only unbiased when the profile is centred on the edge, and the
+        # coarse corners sit inside it by up to half a pixel as blur grows, so re-centre and measure again.
+        good = np.ones(len(base), bool)
+        for _ in range(4):
+            pts = base[:, None, :] + offsets[None, :, None] * normal
+            if (
+                pts[..., 0].min() < 0
+                or pts[..., 1].min() < 0
+                or pts[..., 0].max() > w - 1
+                or pts[..., 1].max() > h - 1
+            ):
+                return None
+            o, ok = _crossings(gray, pts, offsets)
+            good &= ok
+            base = base + o[:, None] * normal
+        edge = base
+        edge = edge[good]
+        if len(edge) < 6:
+            return None
+        if camera is not None:
+            edge = camera.undistort_to_normalized(edge)
+        line = _fit_line(edge)
+        if line is None:
+            return None
+        lines.append(line)
+    corners = []
+    for i in range(4):
+        # Corner i is where edge i-1 (into it) meets edge i (out of it).
+        x = np.cross(lines[i - 1], lines[i])
+        if abs(x[2]) < 1e-12:
+            return None
+        corners.append(x[:2] / x[2])
+    out = np.asarray(corners)
+    if camera is not None:
+        pts3 = np.c_[out, np.ones(4)]
+        px, _ = cv2.projectPoints(pts3.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), camera.K, camera.dist)
+        out = px.reshape(4, 2).astype(np.float64)
+    if np.max(np.linalg.norm(out - coarse, axis=1)) > max(2.0, 0.03 * side):
+        return None
+    return out
+
+
+def _crossings(gray: U8Array, pts: FloatArray, offsets: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Offset of the 50 % crossing on each profile (rows of pts), dark side first; and which are usable."""
+    prof = cv2.remap(gray, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+    prof = prof.astype(np.float64)
+    k = max(2, len(offsets) // 5)
+    lo, hi = prof[:, :k].mean(axis=1), prof[:, -k:].mean(axis=1)
+    thr = 0.5 * (lo + hi)
+    # First sample above the threshold, from the inside; the crossing lies between it and the previous.
+    j = np.argmax(prof >= thr[:, None], axis=1)
+    ok = (hi - lo > 20.0) & (j > 0)
+    j = np.clip(j, 1, len(offsets) - 1)
+    rows = np.arange(len(prof))
+    p0, p1 = prof[rows, j - 1], prof[rows, j]
+    frac = np.clip((thr - p0) / np.maximum(p1 - p0, 1e-9), 0.0, 1.0)
+    o = offsets[j - 1] + frac * (offsets[1] - offsets[0])
+    return np.where(ok, o, 0.0), ok
+
+
+def _fit_line(pts: FloatArray) -> FloatArray | None:
+    """Homogeneous line (a, b, c), a x + b y + c = 0, by total least squares with one outlier pass."""
+    keep = np.ones(len(pts), bool)
+    line = None
+    for _ in range(2):
+        p = pts[keep]
+        if len(p) < 6:
+            return None
+        mean = p.mean(axis=0)
+        _, _, vt = np.linalg.svd(p - mean, full_matrices=False)
+        normal = vt[1]
+        line = np.array([normal[0], normal[1], -float(normal @ mean)])
+        r = pts @ normal + line[2]
+        mad = float(np.median(np.abs(r[keep] - np.median(r[keep])))) + 1e-12
+        keep = np.abs(r) < 4.0 * 1.4826 * mad + 1e-9
+    return line
+
+
 class PoseTracker:
     """Pose of one marker across frames: keeps the previous accepted pose to resolve ambiguity."""
 
@@ -230,17 +344,24 @@ class PoseTracker:
         r_best, t_best, e_best = cands[0]
         if len(cands) > 1:
             r2, _, e2 = cands[1]
-            ambiguous = (
-                e_best / max(e2, 1e-12) > g.ambiguity_ratio
-                and math.degrees(float(rotation_angle(r_best, r2))) > g.ambiguity_deg
-            )
-            if ambiguous:
-                prior = self._prior
-                if prior is not None and (t_ns - prior[1]) * 1e-9 <= g.max_prior_age_s:
-                    r_best, t_best, e_best = min(cands, key=lambda k: float(rotation_angle(k[0], prior[0])))
+            distinct = math.degrees(float(rotation_angle(r_best, r2))) > g.ambiguity_deg
+            ambiguous = distinct and e_best / max(e2, 1e-12) > g.ambiguity_ratio
+            prior = self._prior
+            if prior is not None and (t_ns - prior[1]) * 1e-9 > g.max_prior_age_s:
+                prior = None
+            if distinct and prior is not None:
+                # A hand-held probe cannot turn by the angle between the two solutions in one frame, so
+                # any candidate that still fits within the gate is judged by the previous pose first;
+                # under noise the wrong one often fits better even by a factor of three.
+                plausible = [k for k in cands if k[2] <= g.max_rms_px] or cands[:1]
+                pick = min(plausible, key=lambda k: float(rotation_angle(k[0], prior[0])))
+                if pick is not cands[0]:
                     flags.append("ambiguity-resolved")
-                else:
-                    reasons.append("ambiguous")
+                elif ambiguous:
+                    flags.append("ambiguity-resolved")
+                r_best, t_best, e_best = pick
+            elif ambiguous:
+                reasons.append("ambiguous")
         view_deg = _view_angle_deg(r_best, t_best)
         if view_deg > g.max_view_deg:
             reasons.append("edge-on")

@@ -88,6 +88,7 @@ class CameraModel:
             h = fs.getNode("image_height")
             if w.empty() or h.empty():
                 raise CalibrationFileError(f"{str(p)!r}: image_width / image_height missing")
+            width, height = int(w.real()), int(h.real())
             name_node = fs.getNode("camera_name")
             name = name_node.string() if not name_node.empty() and name_node.isString() else p.stem
         finally:
@@ -97,7 +98,7 @@ class CameraModel:
         d = d.reshape(-1)
         if d.size not in (4, 5, 8, 12, 14):
             raise CalibrationFileError(f"{str(p)!r}: distortion_coefficients must have 4/5/8/12/14 values")
-        return cls(int(w.real()), int(h.real()), k.astype(float), d.astype(float), name=name)
+        return cls(width, height, k.astype(float), d.astype(float), name=name)
 
     def save_opencv(self, path: str | os.PathLike[str], extra: dict[str, float | str] | None = None) -> None:
         """OpenCV FileStorage; YAML 1.0 header for .yaml/.yml (older readers choke on 1.2), JSON for .json."""
@@ -145,7 +146,7 @@ def _read_matrix(fs: cv2.FileStorage, key: str, path: Path) -> FloatArray:
     node = fs.getNode(key)
     if node.empty():
         raise CalibrationFileError(f"{str(path)!r}: {key} missing")
-    if node.isMap() and node.getNode("type_id").empty() and not node.getNode("data").empty():
+    if node.isMap() and "data" in node.keys() and node.getNode("dt").empty():
         # ROS camera_info: {rows, cols, data: [...]}
         data = node.getNode("data")
         values = np.array([data.at(i).real() for i in range(data.size())], dtype=float)

@@ -149,7 +149,10 @@ class Renderer:
         norm = camera.undistort_to_normalized(grid.reshape(-1, 2))
         # Rays of every distorted pixel (x/z, y/z), float32 two-channel: what resize interpolates.
         self._rays = norm.reshape(h, w, 2).astype(np.float32)
-        self._noise = np.empty((h, w), np.int16)
+        # Noise: one bank twice the frame size, read at a random offset each frame (cv2.randn of a full
+        # frame alone costs several ms).
+        self._noise_bank = np.empty((2 * h, 2 * w), np.int16)
+        self._noise_sigma = -1.0
 
     def render(
         self,
@@ -178,8 +181,13 @@ class Renderer:
                 cv2.convertScaleAbs(img, alpha=imaging.gain, beta=imaging.offset_dn), dtype=np.uint8
             )
         if imaging.noise_dn > 0:
-            cv2.randn(self._noise, np.zeros(1), np.array([imaging.noise_dn]))
-            img = np.asarray(cv2.add(img, self._noise, dtype=cv2.CV_8U), dtype=np.uint8)
+            h, w = img.shape
+            dy, dx = self._rng.integers(0, h), self._rng.integers(0, w)
+            if imaging.noise_dn != self._noise_sigma:
+                cv2.randn(self._noise_bank, np.zeros(1), np.array([imaging.noise_dn]))
+                self._noise_sigma = imaging.noise_dn
+            noise = self._noise_bank[dy : dy + h, dx : dx + w]
+            img = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
         if imaging.jpeg_quality > 0:
             ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, imaging.jpeg_quality])
             if ok:
@@ -202,17 +210,18 @@ class Renderer:
         if x1 <= x0 or y1 <= y0:
             return None
         level = self._pick_level(target, r, t, ss)
-        # Rays on the supersampled grid: resize of the padded ray map, then drop the padding.
+        # Texture coordinates of every pixel of the padded box (ray -> plane by the inverse of [r1 r2 t],
+        # then plane -> texture), then resized onto the supersampled grid: the map is smooth, so
+        # interpolating it is far cheaper than transforming ss² times as many points, and as exact.
         xa, ya, xb, yb = max(x0 - 1, 0), max(y0 - 1, 0), min(x1 + 1, w), min(y1 + 1, h)
-        rays = cv2.resize(
-            self._rays[ya:yb, xa:xb], ((xb - xa) * ss, (yb - ya) * ss), interpolation=cv2.INTER_LINEAR
-        )
-        rays = rays[(y0 - ya) * ss : (y1 - ya) * ss, (x0 - xa) * ss : (x1 - xa) * ss]
-        # Ray (x, y, 1) -> plane (X, Y, 1): inverse of [r1 r2 t]; then plane -> texture.
         plane_to_ray = np.column_stack([r[:, 0], r[:, 1], t])
         h_tex = target.texture_from_plane(level) @ np.linalg.inv(plane_to_ray)
-        maps = cv2.perspectiveTransform(rays.reshape(-1, 1, 2), h_tex.astype(np.float64))
-        maps = maps.reshape(rays.shape).astype(np.float32)
+        rays = self._rays[ya:yb, xa:xb]
+        coarse = cv2.perspectiveTransform(rays.reshape(-1, 1, 2), h_tex.astype(np.float64)).reshape(
+            rays.shape
+        )
+        maps = cv2.resize(coarse, ((xb - xa) * ss, (yb - ya) * ss), interpolation=cv2.INTER_LINEAR)
+        maps = maps[(y0 - ya) * ss : (y1 - ya) * ss, (x0 - xa) * ss : (x1 - xa) * ss]
         hi = cv2.resize(img[y0:y1, x0:x1], ((x1 - x0) * ss, (y1 - y0) * ss), interpolation=cv2.INTER_NEAREST)
         cv2.remap(
             target.levels[level],

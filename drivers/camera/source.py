@@ -8,7 +8,7 @@ marker-pose pipeline, exposed as one pose `Device` per URL (design §5.0).
 Options common to all: dict (DICT_4X4_50), id (0), marker_mm (60), calib (OpenCV YAML/JSON or ROS
 camera_info), ref_id / ref_mm (a patient-fixed reference marker), frame (tracker | reference: express the
 probe pose in the reference marker's frame), extrinsic (FileStorage `camera_to_world`, 4x4, mm: poses in
-that world frame instead of the camera frame), refine (apriltag | subpix), max_rms_px, min_side_px,
+that world frame instead of the camera frame), refine (edges | apriltag | subpix), max_rms_px, min_side_px,
 max_view_deg, min_border_px, corner_px (corner noise for the covariance).
 
 Samples: one PoseSample per frame and tool ("probe", and "reference" when ref_id is set), stamped with the
@@ -481,7 +481,7 @@ class CameraDevice(Device):
         reference: MarkerSpec | None = None,
         calib: CameraModel | None = None,
         gates: QualityGates | None = None,
-        refine: Refine = Refine.APRILTAG,
+        refine: Refine = Refine.EDGES,
         in_reference: bool = False,
         extrinsic: Transform | None = None,
     ) -> None:
@@ -523,7 +523,7 @@ class CameraDevice(Device):
             )
         self.camera = cam
         ids = [self.probe.marker_id] + ([self.reference.marker_id] if self.reference else [])
-        self._detector = MarkerDetector(self.probe.dictionary, ids, self.refine)
+        self._detector = MarkerDetector(self.probe.dictionary, ids, self.refine, cam)
         self._trackers = {"probe": PoseTracker(self.probe, cam, self.gates)}
         if self.reference is not None:
             self._trackers["reference"] = PoseTracker(self.reference, cam, self.gates)
@@ -683,7 +683,7 @@ def from_url(url: str) -> CameraDevice:
             min_border_px=float(q.get("min_border_px", d.min_border_px)),
             corner_sigma_px=float(q.get("corner_px", d.corner_sigma_px)),
         )
-        refine = Refine(q.get("refine", "apriltag"))
+        refine = Refine(q.get("refine", "edges"))
         frame = q.get("frame", "tracker")
         if frame not in ("tracker", "reference"):
             raise DeviceConfigError(f"frame must be 'tracker' or 'reference', got {frame!r}")
