@@ -629,6 +629,7 @@ class _Link:
         """(bytes to send or None, the reply, disconnect?) for one command line."""
         with self.device.lock:
             reply = self.device.handle(line)
+        log.debug("emulator: %r -> %r", line, reply.data[:40])
         if not reply.tracking:
             return reply.data, reply, False
         kind, stall = self.device.faults.take()
@@ -689,6 +690,7 @@ class TcpServer(_Link):
                 return
             if not chunk:
                 return
+            log.debug("emulator: tcp got %r", chunk[:80])
             buf += chunk
             while b"\r" in buf:
                 line, _, buf = buf.partition(b"\r")

@@ -324,7 +324,7 @@ def parse_phsr(payload: str) -> list[tuple[int, int]]:
     """PHSR reply -> [(handle, status bits)]."""
     check_error("PHSR", payload)
     n = _hex(payload, 0, 2, "handle count")
-    if len(payload) != 2 + 5 * n:
+    if len(payload) < 2 + 5 * n:
         raise ProtocolError(f"PHSR reply of {len(payload)} chars for {n} handles")
     return [(_hex(payload, 2 + 5 * i, 2, "handle"), _hex(payload, 4 + 5 * i, 3, "status")) for i in range(n)]
 
