@@ -47,7 +47,7 @@ def test_extrinsic_must_be_a_rotation(tmp_path: Path) -> None:
     m = np.eye(4)
     m[:3, 3] = (10.0, 20.0, 30.0)
     _write_matrix(good, m)
-    r, t = load_extrinsic(good)
+    _, t = load_extrinsic(good)
     np.testing.assert_allclose(t, (10, 20, 30))
     bad = tmp_path / "bad.json"
     m[0, 0] = 2.0

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from seedloc.drivers.camera.marker import (
     Detection,
     MarkerDetector,
+    MarkerPose,
     MarkerSpec,
     PoseTracker,
     QualityGates,
@@ -56,11 +57,9 @@ def _pose(tilt_deg: float, roll_deg: float, t: tuple[float, float, float]) -> tu
     return r.as_matrix(), tv
 
 
-def _estimate(
-    img: np.ndarray, camera: CameraModel, refine: Refine = Refine.EDGES, gates: QualityGates = QualityGates()
-):
+def _estimate(img: np.ndarray, camera: CameraModel, refine: Refine = Refine.EDGES) -> MarkerPose:
     det = MarkerDetector(SPEC.dictionary, [SPEC.marker_id], refine, camera)
-    return PoseTracker(SPEC, camera, gates).update(det.detect(img).get(SPEC.marker_id), 0)
+    return PoseTracker(SPEC, camera).update(det.detect(img).get(SPEC.marker_id), 0)
 
 
 def test_renderer_square_centroid_and_area() -> None:
@@ -203,7 +202,9 @@ def test_covariance_matches_the_scatter_of_poses(camera) -> None:
     for _ in range(200):
         tracker = PoseTracker(SPEC, camera, gates)
         mp = tracker.update(Detection(0, _noisy_corners(camera, r_true, t_true, rng, sigma), True), 0)
-        assert mp.cov6 is not None and mp.R is not None and mp.t_mm is not None
+        assert mp.cov6 is not None
+        assert mp.R is not None
+        assert mp.t_mm is not None
         dtheta = Rotation.from_matrix(mp.R @ r_true.T).as_rotvec()
         e = np.r_[dtheta, mp.t_mm - t_true]
         nees.append(float(e @ np.linalg.solve(mp.cov6, e)))

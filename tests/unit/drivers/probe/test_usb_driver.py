@@ -102,22 +102,20 @@ def test_samples_arrive_at_their_scene_time() -> None:
 
 
 def test_no_reading_beyond_range() -> None:
-    # A probe with a 30 mm range on S1 (ranges 10..50 mm): both readings and no-readings occur.
+    # A probe with a 30 mm range on S1 (ranges 10..50 mm), started just before the path crosses 30 mm.
     scene = Scene(rng_seed=1, distance=DistanceModel(range_mm=30.0))
+    r_all = scene.true_range(scene.distance_time(np.arange(scene.n_distances())))
+    k_cross = int(np.flatnonzero((r_all[:-1] < 30.0) & (r_all[1:] > 30.0))[0])
     now = time.monotonic_ns()
-    # Start 20 s into the scene, where the path crosses 30 mm often.
-    fw = ProbeFirmware(
-        scene, SceneClock(now - 20_000_000_000, scene.motion.duration_s), SP16Codec(), boot_ns=now
-    )
-    backend = EmulatedUsbBackend([VirtualProbe(fw)])
-    truth = scene.true_range(scene.distance_time(np.arange(20 * 45, 30 * 45)))
-    assert (truth > 30).any(), "scene does not cross the range in this window"
-    assert (truth < 30).any()
-    dev = from_url("probe+usb://1209:0001", backend=backend)
+    epoch = now - round(float(scene.distance_time(max(k_cross - 20, 0))) * 1e9)
+    fw = ProbeFirmware(scene, SceneClock(epoch, scene.motion.duration_s), SP16Codec(), boot_ns=now)
+    dev = from_url("probe+usb://1209:0001", backend=EmulatedUsbBackend([VirtualProbe(fw)]))
     with dev:
-        samples = _collect(dev, 135)
+        samples = _collect(dev, 45)
     r = scene.true_range(scene.distance_time(np.array([s.counter for s in samples])))
     none = np.array([s.d_mm is None for s in samples])
+    assert none.any()
+    assert not none.all()
     np.testing.assert_array_equal(none, r > 30.0)
     assert all(bool(s.status_bits & STATUS_NO_READING) == (s.d_mm is None) for s in samples)
     assert dev.stats.no_reading == int(none.sum())

@@ -1,0 +1,114 @@
+"""The offline verbs end to end through main(), including every kind of bad input."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from seedloc.service.cli import main
+
+
+@pytest.fixture(scope="module")
+def s1(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("s1")
+    assert main(["simulate", "S1", str(out), "--seed", "4"]) == 0
+    return out
+
+
+def _solve(folder: Path, *extra: str) -> list[str]:
+    return [
+        "solve",
+        "--poses",
+        str(folder / "poses.csv"),
+        "--distances",
+        str(folder / "distances.csv"),
+        *extra,
+    ]
+
+
+def test_simulate_then_solve_finds_the_truth(s1, capsys):
+    capsys.readouterr()
+    assert main(_solve(s1, "--tip-mm", "5,-8,150", "--time-offset", "0", "--baseline")) == 0
+    out = json.loads(capsys.readouterr().out)
+    truth = json.loads((s1 / "truth.json").read_text())
+    assert np.linalg.norm(np.subtract(out["seed_mm"], truth["seed_mm"])) < 0.2
+    for key in ("covariance_mm2", "r95_mm", "time_offset_s", "residual_rms_mm", "n_used", "n_rejected"):
+        assert key in out
+    assert "seed_mm" in out["baseline"]
+
+
+def test_calibrate_tip_output_is_accepted_as_tip(tmp_path, capsys):
+    assert main(["simulate", "S3", str(tmp_path), "--seed", "1"]) == 0
+    tip_file = tmp_path / "tip.json"
+    assert (
+        main(
+            [
+                "calibrate-tip",
+                "--poses",
+                str(tmp_path / "poses.csv"),
+                "--distances",
+                str(tmp_path / "distances.csv"),
+                "--time-offset",
+                "0",
+                "--out",
+                str(tip_file),
+            ]
+        )
+        == 0
+    )
+    cal = json.loads(tip_file.read_text())
+    assert np.linalg.norm(np.subtract(cal["tip_mm"], [5, -8, 150])) < 0.5
+    capsys.readouterr()
+    assert main(_solve(tmp_path, "--tip", str(tip_file), "--time-offset", "0")) == 0
+    assert "seed_mm" in json.loads(capsys.readouterr().out)
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+GOOD_POSES = "t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm\n0.0,1,0,0,0,0,0,0\n0.1,1,0,0,0,1,0,0\n"
+GOOD_DIST = "t_s,d_mm\n0.05,10\n"
+
+
+@pytest.mark.parametrize(
+    ("poses", "dists", "message"),
+    [
+        ("t_s,qw,qx,qy,qz,x_mm,y_mm\n0,1,0,0,0,0,0\n", GOOD_DIST, "poses.csv:1: missing column(s) z_mm"),
+        (
+            "t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm\n0,1,0,0,0,abc,0,0\n",
+            GOOD_DIST,
+            "poses.csv:2: x_mm is not a number: 'abc'",
+        ),
+        ("t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm\n0,1,0,0,0,nan,0,0\n", GOOD_DIST, "poses.csv:2: x_mm is nan"),
+        (GOOD_POSES, "t_s,d_mm\n0.05,-1\n", "distances.csv:2: d_mm is negative"),
+        ("t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm\n0,0,0,0,0,0,0,0\n", GOOD_DIST, "poses.csv:2: zero quaternion"),
+        ("", GOOD_DIST, "poses.csv: empty file"),
+        ("t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm\n", GOOD_DIST, "poses.csv: no data rows"),
+        (GOOD_POSES, "t_s,d_mm\n0.05,10\n0.01,11\n", "distances.csv:3: t_s 0.01 is earlier"),
+        (GOOD_POSES, "t_s,d_mm\n0.05,10,3\n", "distances.csv:2: 3 fields, the header has 2"),
+        (GOOD_POSES, GOOD_DIST, "only 1 usable distance–pose pairs"),
+    ],
+)
+def test_bad_input_is_one_line_naming_file_and_line(tmp_path, capsys, poses, dists, message):
+    _write(tmp_path / "poses.csv", poses)
+    _write(tmp_path / "distances.csv", dists)
+    code = main(_solve(tmp_path, "--tip-mm", "0,0,150", "--time-offset", "0"))
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert "Traceback" not in err
+
+
+def test_missing_file_and_bad_tip_option(tmp_path, capsys):
+    assert (
+        main(["solve", "--poses", str(tmp_path / "nope.csv"), "--distances", "x", "--tip-mm", "0,0,1"]) == 2
+    )
+    assert "no such file" in capsys.readouterr().err
+    _write(tmp_path / "poses.csv", GOOD_POSES)
+    _write(tmp_path / "distances.csv", GOOD_DIST)
+    assert main(_solve(tmp_path, "--tip-mm", "1,2")) == 2
+    assert "--tip-mm must be three" in capsys.readouterr().err
