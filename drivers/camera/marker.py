@@ -210,7 +210,7 @@ def refine_edges(gray: U8Array, coarse: FloatArray, camera: CameraModel | None) 
     side = _mean_side(coarse)
     module = side / 6.0  # 4x4 bits + border; for other sizes still well inside the black border
     half = float(np.clip(0.35 * module, 1.5, 4.0))
-    offsets = np.arange(-half, half + 1e-9, 0.25)
+    offsets = np.linspace(-half, half, int(round(half / 0.25)) * 2 + 1)
     h, w = gray.shape
     lines = []
     for i in range(4):
@@ -267,21 +267,24 @@ def refine_edges(gray: U8Array, coarse: FloatArray, camera: CameraModel | None) 
 
 
 def _crossings(gray: U8Array, pts: FloatArray, offsets: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Offset of the 50 % crossing on each profile (rows of pts), dark side first; and which are usable."""
+    """Edge offset on each profile (rows of pts, dark side first), and which profiles are usable.
+
+    The offset comes from the area under the profile: a step from lo to hi at e on [-L, L] has area
+    lo (e + L) + hi (L - e). Unlike a threshold crossing between interpolated samples, the area of a
+    pixel-sampled edge does not depend on where the edge falls within a pixel (which otherwise biases
+    axis-aligned edges by up to 0.15 px), and it averages the noise of the whole profile.
+    """
     prof = cv2.remap(gray, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR)
     prof = prof.astype(np.float64)
     k = max(2, len(offsets) // 5)
     lo, hi = prof[:, :k].mean(axis=1), prof[:, -k:].mean(axis=1)
-    thr = 0.5 * (lo + hi)
-    # First sample above the threshold, from the inside; the crossing lies between it and the previous.
-    j = np.argmax(prof >= thr[:, None], axis=1)
-    ok = (hi - lo > 20.0) & (j > 0)
-    j = np.clip(j, 1, len(offsets) - 1)
-    rows = np.arange(len(prof))
-    p0, p1 = prof[rows, j - 1], prof[rows, j]
-    frac = np.clip((thr - p0) / np.maximum(p1 - p0, 1e-9), 0.0, 1.0)
-    o = offsets[j - 1] + frac * (offsets[1] - offsets[0])
-    return np.where(ok, o, 0.0), ok
+    half = float(offsets[-1])
+    area = np.trapezoid(prof, offsets, axis=1)
+    contrast = hi - lo
+    ok = contrast > 20.0
+    e = (half * (lo + hi) - area) / np.where(ok, contrast, 1.0)
+    ok &= np.abs(e) < half
+    return np.where(ok, e, 0.0), ok
 
 
 def _fit_line(pts: FloatArray) -> FloatArray | None:
@@ -355,9 +358,7 @@ class PoseTracker:
                 # under noise the wrong one often fits better even by a factor of three.
                 plausible = [k for k in cands if k[2] <= g.max_rms_px] or cands[:1]
                 pick = min(plausible, key=lambda k: float(rotation_angle(k[0], prior[0])))
-                if pick is not cands[0]:
-                    flags.append("ambiguity-resolved")
-                elif ambiguous:
+                if pick is not cands[0] or ambiguous:
                     flags.append("ambiguity-resolved")
                 r_best, t_best, e_best = pick
             elif ambiguous:

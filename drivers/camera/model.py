@@ -146,7 +146,7 @@ def _read_matrix(fs: cv2.FileStorage, key: str, path: Path) -> FloatArray:
     node = fs.getNode(key)
     if node.empty():
         raise CalibrationFileError(f"{str(path)!r}: {key} missing")
-    if node.isMap() and "data" in node.keys() and node.getNode("dt").empty():
+    if node.isMap() and not node.getNode("data").empty() and node.getNode("dt").empty():
         # ROS camera_info: {rows, cols, data: [...]}
         data = node.getNode("data")
         values = np.array([data.at(i).real() for i in range(data.size())], dtype=float)
