@@ -210,7 +210,7 @@ def refine_edges(gray: U8Array, coarse: FloatArray, camera: CameraModel | None) 
     side = _mean_side(coarse)
     module = side / 6.0  # 4x4 bits + border; for other sizes still well inside the black border
     half = float(np.clip(0.35 * module, 1.5, 4.0))
-    offsets = np.linspace(-half, half, int(round(half / 0.25)) * 2 + 1)
+    offsets = np.linspace(-half, half, round(half / 0.25) * 2 + 1)
     h, w = gray.shape
     lines = []
     for i in range(4):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from seedloc.drivers.base import DeviceConfigError, DeviceDisconnected, open_url
-from seedloc.drivers.camera.marker import PROBE_IN_FACE, Transform
+from seedloc.drivers.camera.marker import Transform
 from seedloc.drivers.camera.model import CameraModel
 from seedloc.drivers.camera.source import CameraDevice, SyntheticSource
 from seedloc.drivers.scene import scenario
@@ -56,15 +56,13 @@ def test_synthetic_poses_match_the_scene_and_give_the_scene_tip() -> None:
         assert np.degrees(float(rotation_angle(r, r_true))) < 0.3
         # The pose is of the probe-marker frame: with the scene's tip offset it lands on the true tip.
         assert np.linalg.norm(r @ tip + np.asarray(s.p_mm) - scene.tip_at(t)) < 1.5
-        assert s.host_ns == pytest.approx(s.counter / FPS * 1e9, abs=2) or s.host_ns > 0
         cov_p = np.asarray(s.cov_p_mm2)
         cov_r = np.asarray(s.cov_r_rad2)
         assert np.all(np.linalg.eigvalsh(cov_p) > 0)
         assert np.all(np.linalg.eigvalsh(cov_r) > 0)
         assert 0.0 < s.quality < 0.3
     # Frame stamps follow the frame times exactly (fast pacing keeps the recording's time line).
-    dt = np.diff([s.host_ns for s in probe])
-    assert np.all(dt == dt[0]) or np.allclose(dt, 1e9 / FPS, atol=1)
+    np.testing.assert_allclose(np.diff([s.host_ns for s in probe]), 1e9 / FPS, atol=1)
 
 
 def test_edge_on_and_missing_frames_carry_a_status() -> None:
