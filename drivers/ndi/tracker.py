@@ -27,8 +27,10 @@ closes and re-opens (reconnection is its policy).
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -213,6 +215,7 @@ class NdiTracker(Device):
         self._next_poll_ns = 0
         self._last_arrival_ns = 0
         self._last_send_ns = 0
+        self._lead_ns = 0
         self.version: p.Version | None = None
         self.apirev: p.ApiRevision | None = None
         self.rate_hz = 60.0
@@ -238,11 +241,22 @@ class NdiTracker(Device):
 
     def _release(self) -> None:
         ser, self._ser = self._ser, None
-        if ser is not None:
-            try:
-                ser.close()
-            except (OSError, serial.SerialException) as exc:
-                log.debug("%s: close: %s", self.url, exc)
+        if ser is None:
+            return
+        sock = getattr(ser, "_socket", None)
+        if isinstance(sock, socket.socket):
+            # pyserial's socket:// close() skips close() when shutdown() fails (a peer that already
+            # hung up), leaking the socket, and then sleeps 0.3 s; close the socket here instead.
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            sock.close()
+            ser._socket = None
+            ser.is_open = False
+            return
+        try:
+            ser.close()
+        except (OSError, serial.SerialException) as exc:
+            log.debug("%s: close: %s", self.url, exc)
 
     def _close(self) -> None:
         if self._ser is None:
@@ -374,6 +388,7 @@ class NdiTracker(Device):
         self._clock = _FrameClock(self._period_s * 1e9)
         self._frame_origin = None
         self._next_poll_ns = 0
+        self._lead_ns = int(self._period_s * 1e9) // 16
 
     def _reset_serial(self) -> None:
         """Break, then the RESET reply; without one (pty, adapters without break), the RESET command."""
@@ -453,6 +468,7 @@ class NdiTracker(Device):
     def _read(self, timeout_s: float) -> list[Sample]:
         deadline = time.monotonic_ns() + int(timeout_s * 1e9)
         period_ns = int(self._period_s * 1e9)
+        repeats = 0
         while True:
             now = time.monotonic_ns()
             wait_ns = self._next_poll_ns - now
@@ -464,11 +480,17 @@ class NdiTracker(Device):
             reply, sent_ns = self._poll(self.options.timeout_s)
             samples = self._samples(reply, sent_ns)
             if samples:
-                # Next poll a little before the next frame is predicted: a repeat then tells that the
-                # frame boundary is later, a new frame moves the predicted boundary earlier.
+                # Poll a little before the next frame is predicted: a repeat then says the boundary is
+                # later; a new frame at once moves the predicted boundary earlier, so look earlier
+                # still next time (the lead doubles until a repeat is seen: a fast phase lock).
+                if repeats:
+                    self._lead_ns = period_ns // 16
+                else:
+                    self._lead_ns = min(2 * self._lead_ns, period_ns // 2)
                 last_ns = max(s.host_ns for s in samples)
-                self._next_poll_ns = last_ns + period_ns - period_ns // 16
+                self._next_poll_ns = last_ns + period_ns - self._lead_ns
                 return samples
+            repeats += 1
             self.stats.extra["repeat_polls"] = self.stats.extra.get("repeat_polls", 0) + 1
             self._next_poll_ns = time.monotonic_ns() + max(period_ns // 16, 500_000)
             if time.monotonic_ns() >= deadline:
