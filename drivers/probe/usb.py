@@ -366,7 +366,13 @@ class ProbeDevice(Device):
         self._last_frame_ns = 0
 
     def _open(self) -> None:
-        self.link.open()
+        try:
+            self.link.open()
+        except DeviceError:
+            self.stats.errors += 1
+            raise
+        finally:
+            self._sync_stats()
         self._reader.reset()
         self._last_frame_ns = time.monotonic_ns()
         self._sync_stats()
