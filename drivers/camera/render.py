@@ -94,13 +94,23 @@ def marker_target(
 def charuco_target(
     board: cv2.aruco.CharucoBoard, square_px: int = 64, margin_squares: float = 0.5
 ) -> PlanarTarget:
-    """A ChArUco board texture, in the board's length unit (seedloc makes boards in mm)."""
+    """A ChArUco board texture on white paper, in the board's length unit (seedloc makes boards in mm)."""
     nx, ny = board.getChessboardSize()
     sq_mm = float(board.getSquareLength())
+    # generateImage trips over its own rounding for some exact sizes (e.g. 48 px squares): try the next sizes.
+    img = None
+    for px in (square_px, square_px + 1, square_px + 2, square_px + 4):
+        try:
+            img = board.generateImage((nx * px, ny * px), marginSize=0, borderBits=1)
+        except cv2.error:
+            continue
+        square_px = px
+        break
+    if img is None:
+        raise ValueError(f"cannot draw a ChArUco board at {square_px} px a square")
     margin_px = round(margin_squares * square_px)
-    size = (nx * square_px + 2 * margin_px, ny * square_px + 2 * margin_px)
-    img = board.generateImage(size, marginSize=margin_px, borderBits=1)
-    return PlanarTarget(_print_levels(np.asarray(img, dtype=np.uint8)), sq_mm * size[0] / square_px)
+    img = cv2.copyMakeBorder(img, margin_px, margin_px, margin_px, margin_px, cv2.BORDER_CONSTANT, value=255)
+    return PlanarTarget(_print_levels(np.asarray(img, dtype=np.uint8)), sq_mm * img.shape[1] / square_px)
 
 
 def _print_levels(img: U8Array) -> U8Array:
