@@ -63,6 +63,7 @@ _OPTIONS = {"tools", "frame", "baud", "timeout", "setup_timeout", "reset_wait", 
 _RATE_PARAMS = ("Param.Tracking.Track Frequency", "Param.Tracking.Illuminator Rate")
 _RATE_ENUM = {"0": 20.0, "1": 30.0, "2": 60.0}
 _POLL_S = 0.02  # pyserial read granularity; deadlines are kept by this module
+_PROBE_EVERY = 8  # frames between polls that probe for an earlier frame boundary
 _NAN3 = (math.nan, math.nan, math.nan)
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
@@ -216,6 +217,7 @@ class NdiTracker(Device):
         self._last_arrival_ns = 0
         self._last_send_ns = 0
         self._lead_ns = 0
+        self._frames_seen = -1
         self.version: p.Version | None = None
         self.apirev: p.ApiRevision | None = None
         self.rate_hz = 60.0
@@ -300,9 +302,17 @@ class NdiTracker(Device):
             if time.monotonic() >= deadline:
                 self._buf.clear()
                 raise DeviceTimeout(f"{self.url}: no complete reply within {timeout_s:g} s")
+            # Ask for what is surely still missing: every reply is at least 6 bytes, and a binary
+            # header gives the whole length. (pyserial's socket in_waiting says only 0 or 1.)
+            buf = self._buf
+            if len(buf) < p.BINARY_HEADER_LEN:
+                want = p.BINARY_HEADER_LEN - len(buf)
+            elif binary_ok and buf[:2] == p.BINARY_START:
+                want = p.BINARY_HEADER_LEN + int.from_bytes(buf[2:4], "little") + 2 - len(buf)
+            else:
+                want = 1
             try:
-                n = self._ser.in_waiting
-                chunk = self._ser.read(n if n > 0 else 1)
+                chunk = self._ser.read(max(want, self._ser.in_waiting))
             except (serial.SerialException, OSError) as exc:
                 raise DeviceDisconnected(f"{self.url}: read failed: {exc}") from exc
             self._buf += chunk
@@ -389,6 +399,7 @@ class NdiTracker(Device):
         self._frame_origin = None
         self._next_poll_ns = 0
         self._lead_ns = int(self._period_s * 1e9) // 16
+        self._frames_seen = -1
 
     def _reset_serial(self) -> None:
         """Break, then the RESET reply; without one (pty, adapters without break), the RESET command."""
@@ -480,15 +491,19 @@ class NdiTracker(Device):
             reply, sent_ns = self._poll(self.options.timeout_s)
             samples = self._samples(reply, sent_ns)
             if samples:
-                # Poll a little before the next frame is predicted: a repeat then says the boundary is
-                # later; a new frame at once moves the predicted boundary earlier, so look earlier
-                # still next time (the lead doubles until a repeat is seen: a fast phase lock).
-                if repeats:
-                    self._lead_ns = period_ns // 16
-                else:
-                    self._lead_ns = min(2 * self._lead_ns, period_ns // 2)
                 last_ns = max(s.host_ns for s in samples)
-                self._next_poll_ns = last_ns + period_ns - self._lead_ns
+                self._frames_seen += 1
+                if repeats or self._frames_seen % _PROBE_EVERY:
+                    # Just after the predicted frame: one poll per frame once the fit has settled.
+                    self._lead_ns = period_ns // 16
+                    self._next_poll_ns = last_ns + period_ns + period_ns // 32
+                else:
+                    # A new frame at the first try: the boundary may be earlier than predicted. Probe
+                    # ahead of it, earlier each time (the lead doubles) until a repeat is seen; the
+                    # first new frame after a repeat tightens the fit (a fast phase lock).
+                    self._lead_ns = min(2 * self._lead_ns, period_ns // 2)
+                    self._next_poll_ns = last_ns + period_ns - self._lead_ns
+                    self._frames_seen -= 1  # keep probing until a repeat
                 return samples
             repeats += 1
             self.stats.extra["repeat_polls"] = self.stats.extra.get("repeat_polls", 0) + 1
