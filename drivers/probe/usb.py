@@ -16,9 +16,9 @@ DevicePermissionError naming the udev rule and the group; EPIPE (endpoint stall)
 counted; a transfer timeout is "nothing yet" until `stale_s` passes. Corrupt frames are dropped and
 counted (`stats.corrupt`), never turned into distances.
 
-`DistanceSample.counter` is the probe's sequence number extended past its 16-bit wrap; `host_ns` is
-`time.monotonic_ns()` at the read that returned the frame, minus the device-clock age of the frame within
-that read (several queued frames in one transfer keep their real spacing).
+`DistanceSample.counter` is the probe's sequence number extended past its 16-bit wrap; `host_ns` is the
+frame's arrival on `time.monotonic_ns()`: the read's time, except that a frame that waited in the device
+FIFO is dated by the device clock (timing.ArrivalStamper), so queued frames keep their real spacing.
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ from seedloc.drivers.base import (
     query_params,
 )
 from seedloc.drivers.probe.protocol import (
-    DEVICE_US_MOD,
     STATUS_OVERRUN,
     Frame,
     FrameCodec,
@@ -52,6 +51,7 @@ from seedloc.drivers.probe.protocol import (
     SeqUnwrapper,
     codec_by_name,
 )
+from seedloc.drivers.probe.timing import ArrivalStamper
 from seedloc.estimator.samples import DistanceSample
 
 log = logging.getLogger(__name__)
@@ -67,8 +67,6 @@ DEFAULT_PID = 0x0001
 _COMMON_OPTIONS = {"codec", "stale_s", "max_corrupt"}
 _USB_OPTIONS = {"serial", "interface", "ep", "read_size"}
 _SERIAL_OPTIONS = {"baud"}
-# The longest a device clock may back-date a frame within one read (larger: clock glitch, ignore).
-_MAX_BACKDATE_US = 1_000_000
 
 
 def permission_message(what: str, group: str) -> str:
@@ -364,6 +362,7 @@ class ProbeDevice(Device):
         self._unwrap = SeqUnwrapper()
         self._overruns = 0
         self._last_frame_ns = 0
+        self._stamper = ArrivalStamper()
 
     def _open(self) -> None:
         try:
@@ -374,6 +373,7 @@ class ProbeDevice(Device):
         finally:
             self._sync_stats()
         self._reader.reset()
+        self._stamper.reset()
         self._last_frame_ns = time.monotonic_ns()
         self._sync_stats()
 
@@ -407,25 +407,20 @@ class ProbeDevice(Device):
             self._sync_stats()
 
     def _samples(self, frames: list[Frame], read_ns: int) -> list[DistanceSample]:
-        if not frames:
-            return []
-        self._last_frame_ns = read_ns
-        newest_us = frames[-1].device_us
+        if frames:
+            self._last_frame_ns = read_ns
         out = []
         for f in frames:
-            age_us = (newest_us - f.device_us) % DEVICE_US_MOD
-            if age_us > _MAX_BACKDATE_US:
-                age_us = 0
-            if f.status & STATUS_OVERRUN:
-                self._overruns += 1
             out.append(
                 DistanceSample(
-                    host_ns=read_ns - age_us * 1000,
+                    host_ns=self._stamper.stamp(f.device_us, read_ns),
                     counter=self._unwrap(f.seq),
                     d_mm=f.d_mm,
                     status_bits=f.status,
                 )
             )
+            if f.status & STATUS_OVERRUN:
+                self._overruns += 1
         return out
 
     def _check_corrupt(self) -> None:

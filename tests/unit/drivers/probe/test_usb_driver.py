@@ -201,14 +201,16 @@ def test_pause_raises_timeout_after_stale_s_and_recovers() -> None:
 def test_stall_is_cleared_in_place(emu: ProbeDevice) -> None:
     _collect(emu, 3)
     _backend_of(emu).stall()
-    time.sleep(0.2)  # let frames queue behind the halted endpoint
+    time.sleep(0.3)  # ~13 frames queue behind the halted endpoint: 4 transfers of up to 4 frames
     samples = _collect(emu, 12)
     assert emu.stats.extra["stalls"] == 1
     counters = [s.counter for s in samples]
     assert counters == list(range(counters[0], counters[0] + len(counters)))
-    # Frames that waited in the device FIFO keep their device-clock spacing, not one shared stamp.
-    gaps = np.diff([s.host_ns for s in samples[:4]]) * 1e-9
-    assert np.all((gaps > 0.015) & (gaps < 0.030))
+    # Frames that waited in the device FIFO keep their device-clock spacing, across transfers too,
+    # instead of sharing the stamp of the read that drained them.
+    gaps = np.diff([s.host_ns for s in samples]) * 1e-9
+    assert np.all(gaps > 0)
+    assert np.all((gaps[:8] > 0.015) & (gaps[:8] < 0.030))
 
 
 def test_a_corrupt_frame_is_dropped_and_counted(emu: ProbeDevice) -> None:

@@ -1,0 +1,61 @@
+"""When a probe frame arrived: the device clock mapped onto the host's monotonic clock. Pure, no clock.
+
+A frame that waited in the device's FIFO (a stall, a slow host) is read late, and several come in one
+transfer; stamping them all with the read's time would put them at one instant. The device stamps every
+reading with its own µs clock, so `host = device + offset`, where the offset is the smallest
+`read_ns - device_ns` seen over a sliding window: the promptest delivery, i.e. the transport's fixed
+delay with no queueing. The window (2 s) is short enough that crystal drift (±50 ppm → 0.1 ms) does not
+matter and long enough to always contain a promptly read frame. The result is never later than the read
+itself, never more than `max_backdate_s` before it, and never before the previous stamp.
+"""
+
+from __future__ import annotations
+
+import collections
+
+from seedloc.drivers.probe.protocol import DEVICE_US_MOD
+
+
+class ArrivalStamper:
+    """Stamps frames with host monotonic time from their 32-bit µs device time (see module docstring)."""
+
+    def __init__(self, window_s: float = 2.0, max_backdate_s: float = 1.0) -> None:
+        self._window_ns = round(window_s * 1e9)
+        self._max_backdate_ns = round(max_backdate_s * 1e9)
+        self._mins: collections.deque[tuple[int, int]] = collections.deque()  # (read_ns, offset_ns)
+        self._last_us: int | None = None
+        self._device_us = 0  # unwrapped device time
+        self._prev_ns: int | None = None
+        self.restarts = 0
+
+    def reset(self) -> None:
+        """Forget the clock mapping (a new connection: the device may have restarted its clock)."""
+        self._mins.clear()
+        self._last_us = None
+        self._prev_ns = None
+
+    def stamp(self, device_us: int, read_ns: int) -> int:
+        if self._last_us is None:
+            self._device_us = device_us
+        else:
+            step = (device_us - self._last_us) % DEVICE_US_MOD
+            if step >= DEVICE_US_MOD // 2:  # backwards: the device clock restarted
+                self.restarts += 1
+                self._mins.clear()
+                step = 0
+            self._device_us += step
+        self._last_us = device_us
+        device_ns = self._device_us * 1000
+        offset = read_ns - device_ns
+        # Sliding-window minimum: a deque of increasing offsets, oldest first.
+        mins = self._mins
+        while mins and mins[-1][1] >= offset:
+            mins.pop()
+        mins.append((read_ns, offset))
+        while mins[0][0] < read_ns - self._window_ns:
+            mins.popleft()
+        host_ns = max(device_ns + mins[0][1], read_ns - self._max_backdate_ns)
+        if self._prev_ns is not None and host_ns <= self._prev_ns:
+            host_ns = min(self._prev_ns + 1, read_ns)
+        self._prev_ns = host_ns
+        return host_ns
