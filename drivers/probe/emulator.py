@@ -761,6 +761,7 @@ def run_emulator(args: argparse.Namespace) -> int:
     except (KeyError, ValueError) as exc:
         raise DeviceConfigError(str(exc)) from None
     master, slave = os.openpty()
+    tty.setraw(slave)  # clean bytes even for a client that opens the port after the first frames
     emu = SerialProbeEmulator.from_scene(master, scene, codec_by_name(args.codec), args.epoch_ns)
     print(f"probe+serial://{os.ttyname(slave)}?codec={args.codec}", file=sys.stdout, flush=True)
     emu.start()

@@ -23,6 +23,7 @@ FIFO is dated by the device clock (timing.ArrivalStamper), so queued frames keep
 
 from __future__ import annotations
 
+import collections
 import errno
 import logging
 import time
@@ -55,6 +56,9 @@ from seedloc.drivers.probe.timing import ArrivalStamper
 from seedloc.estimator.samples import DistanceSample
 
 log = logging.getLogger(__name__)
+# Raw traffic, below DEBUG: enable seedloc.drivers.probe.wire at level WIRE to see every transfer.
+wire_log = logging.getLogger(f"{__name__.rsplit('.', 1)[0]}.wire")
+WIRE = 5
 
 UDEV_RULE_FILE = "60-seedloc-probe.rules"
 UDEV_RULE_PATH = f"/etc/udev/rules.d/{UDEV_RULE_FILE}"
@@ -363,6 +367,7 @@ class ProbeDevice(Device):
         self._overruns = 0
         self._last_frame_ns = 0
         self._stamper = ArrivalStamper()
+        self._wire: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=16)
 
     def _open(self) -> None:
         try:
@@ -388,8 +393,12 @@ class ProbeDevice(Device):
                 chunk = self.link.read_chunk(max(remaining_s, 0.001))
                 read_ns = time.monotonic_ns()
                 if chunk:
+                    self._wire.append((read_ns, chunk))
+                    if wire_log.isEnabledFor(WIRE):
+                        wire_log.log(WIRE, "%s in %s", self.link.description, chunk.hex(" "))
+                    corrupt_before = self._reader.corrupt
                     samples = self._samples(self._reader.feed(chunk), read_ns)
-                    self._check_corrupt()
+                    self._check_corrupt(corrupt_before)
                     if samples:
                         return samples
                 now = time.monotonic_ns()
@@ -423,14 +432,21 @@ class ProbeDevice(Device):
                 self._overruns += 1
         return out
 
-    def _check_corrupt(self) -> None:
+    def _check_corrupt(self, corrupt_before: int) -> None:
         r = self._reader
-        if r.consecutive_corrupt and r.last_error is not None:
+        if r.corrupt > corrupt_before and r.last_error is not None:
             log.debug(
                 "%s: corrupt frame: %s %s", self.link.description, r.last_error, r.last_error.raw.hex(" ")
             )
         if r.consecutive_corrupt >= self.max_corrupt:
             r.consecutive_corrupt = 0
+            # The evidence without running DEBUG in production: the last transfers, once, at ERROR.
+            wire_log.error(
+                "%s: last %d reads before the protocol error:\n%s",
+                self.link.description,
+                len(self._wire),
+                "\n".join(f"{t_ns} {chunk.hex(' ')}" for t_ns, chunk in self._wire),
+            )
             raise ProtocolError(
                 f"{self.link.description}: {self.max_corrupt} corrupt frames in a row (last: {r.last_error}); "
                 f"is codec={self.codec.name} right for this probe?"

@@ -113,3 +113,30 @@ def test_permission_error_names_the_rule_and_dialout() -> None:
     assert isinstance(err, DevicePermissionError)
     assert UDEV_RULE_FILE in str(err)
     assert SERIAL_GROUP in str(err)
+
+
+def test_emulator_in_another_process() -> None:
+    # What `seedloc emulate probe` runs: a pty served by a child process, the URL on its first line.
+    import signal
+    import subprocess
+    import sys
+
+    code = (
+        "import argparse; from seedloc.drivers.probe.emulator import run_emulator; "
+        "run_emulator(argparse.Namespace(scene='S1', seed=0, epoch_ns=None, codec='ascii', seconds=20))"
+    )
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None
+        url = child.stdout.readline().strip()
+        assert url.startswith("probe+serial:///dev/pts/")
+        assert url.endswith("?codec=ascii")
+        with from_url(url) as dev:
+            samples = _collect(dev, 10)
+        assert dev.stats.corrupt == 0
+        assert samples[-1].counter - samples[0].counter == len(samples) - 1
+    finally:
+        child.send_signal(signal.SIGINT)
+        assert child.wait(10) == 0
+        if child.stdout is not None:
+            child.stdout.close()

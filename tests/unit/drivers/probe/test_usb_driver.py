@@ -223,11 +223,20 @@ def test_a_corrupt_frame_is_dropped_and_counted(emu: ProbeDevice) -> None:
     assert emu.stats.extra["lost"] == 1
 
 
-def test_sustained_corruption_is_a_protocol_error() -> None:
-    dev = from_url("probe+emu://?fault=corrupt@0.1%2B2&max_corrupt=5")
+def test_sustained_corruption_is_a_protocol_error_and_recovers(caplog: pytest.LogCaptureFixture) -> None:
+    # 0.15 s of damage: 6-7 frames, enough for max_corrupt=5 but not for a second error after re-open.
+    dev = from_url("probe+emu://?fault=corrupt@0.1%2B0.15&max_corrupt=5")
     with dev:
         with pytest.raises(ProtocolError, match=r"5 corrupt frames in a row.*codec=sp16"):
             _collect(dev, 1000)
+        assert dev.stats.corrupt >= 5
+        # The raw evidence is logged once, at ERROR, on the wire logger.
+        wire = [r for r in caplog.records if r.name == "seedloc.drivers.probe.wire"]
+        assert len(wire) == 1
+        assert "53 50 01" in wire[0].getMessage()
+        _reopen(dev)
+        samples = _collect(dev, 5)  # good frames again once the damage stops
+        assert all(s.d_mm is not None for s in samples)
         assert dev.stats.corrupt >= 5
 
 
