@@ -62,7 +62,13 @@ def main(argv: list[str]) -> int:
     ):
         for _ in range(3):
             time.sleep(0.02)
-            ndi.ndiCommand(dev, command)
+            decode_error = False
+            try:
+                ndi.ndiCommand(dev, command)
+            except UnicodeDecodeError:
+                # ndicapy turns the raw BX reply into a str; a body length byte >= 0x80 (3+ tools)
+                # is not UTF-8. The C library has parsed the reply by then (SKS issues #17, #53).
+                decode_error = True
             for handle in handles:
                 port = struct.pack(">B", handle)
                 transform = get_transform(dev, port)
@@ -70,6 +76,7 @@ def main(argv: list[str]) -> int:
                     step=command[:2],
                     handle=handle,
                     frame=int(get_frame(dev, port)),
+                    decode_error=decode_error,
                     transform=transform if isinstance(transform, str) else list(transform),
                 )
     emit(step="TSTOP", reply=ndi.ndiCommand(dev, "TSTOP:"))

@@ -42,8 +42,12 @@ def _expected(tool: str, frame: int) -> tuple[np.ndarray, np.ndarray, bool]:
 
 @pytest.fixture
 def roms(tmp_path: Path) -> list[Path]:
+    return _roms(tmp_path, ("probe", "reference"))
+
+
+def _roms(tmp_path: Path, tools: tuple[str, ...]) -> list[Path]:
     paths = []
-    for tool in ("probe", "reference"):
+    for tool in tools:
         path = tmp_path / f"{tool}.rom"
         path.write_bytes(make_rom(tool))
         paths.append(path)
@@ -89,3 +93,26 @@ def test_ndicapy_tracks_scene_poses(mode: str, roms: list[Path]) -> None:
         assert np.allclose(transform[0:4], q, atol=q_tol), (o, q)
         assert np.allclose(transform[4:7], p, atol=p_tol), (o, p)
         assert transform[7] == pytest.approx(config.error_mm, abs=1e-4)
+
+
+def test_three_tools_hit_ndicapys_bx_length_trap(tmp_path: Path) -> None:
+    # Real BX lengths: 3 visible tools make a 129-byte body (length byte 0x81), which ndicapy cannot
+    # return as a str; TX still works. The emulator reproduces it, so the driver is tested against it.
+    config = EmulatorConfig(tools=3, rate_hz=60.0, frame0=FRAME0)
+    with Emulator(config) as emu:
+        assert emu.tcp is not None
+        out = _run_client(
+            "tcp", "{}:{}".format(*emu.tcp.address), _roms(tmp_path, ("probe", "reference", "tool3"))
+        )
+    bx = [o for o in out if o["step"] == "BX"]
+    tx = [o for o in out if o["step"] == "TX"]
+    assert any(o["decode_error"] for o in bx)
+    assert not any(o["decode_error"] for o in tx)
+    tool_of = {1: "probe", 2: "reference"}  # handles in loading order; tool3 is a static extra
+    for o in bx:
+        tool = tool_of.get(int(str(o["handle"])))
+        if tool is None:
+            continue
+        _q, p, valid = _expected(tool, int(str(o["frame"])))
+        if valid:  # ndicapi's C side decoded the reply even though ndicapy could not return it
+            assert np.allclose(o["transform"][4:7], p, atol=1e-3)  # type: ignore[index]
