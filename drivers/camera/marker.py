@@ -75,7 +75,8 @@ class QualityGates:
     ambiguity_ratio: float = 0.3  # best/second RMS above this with distinct rotations = ambiguous
     ambiguity_deg: float = 5.0
     max_prior_age_s: float = 0.5  # previous pose older than this does not resolve an ambiguity
-    corner_sigma_px: float = 0.1  # corner noise floor for the covariance
+    corner_sigma_px: float = 0.02  # floor of the corner noise used for the covariance
+    rms_smoothing: float = 0.05  # weight of a new frame in the running mean of RMS² (about 20 frames)
     frontal_deg: float = 10.0  # below this viewing angle the rotation is flagged (weak, noisy)
 
 
@@ -314,9 +315,11 @@ class PoseTracker:
         self.gates = gates
         self._obj = spec.object_points()
         self._prior: tuple[FloatArray, int] | None = None  # (R, t_ns)
+        self._rms2: float | None = None  # running mean of accepted frames' RMS², px²
 
     def reset(self) -> None:
         self._prior = None
+        self._rms2 = None
 
     def update(self, detection: Detection | None, t_ns: int) -> MarkerPose:
         mid = self.spec.marker_id
@@ -370,11 +373,16 @@ class PoseTracker:
             reasons.append("reprojection")
         if view_deg < g.frontal_deg:
             flags.append("frontal")
-        sigma_c = max(g.corner_sigma_px, 2.0 * e_best)  # 8 residuals, 6 unknowns: E[rms²] = σ²·2/8
+        # Corner noise from the residuals: 8 residuals, 6 unknowns, so E[rms²] = σ²·2/8. One frame's RMS
+        # has only 2 degrees of freedom, so it is averaged over recent accepted frames.
+        a = g.rms_smoothing
+        rms2 = e_best**2 if self._rms2 is None else (1 - a) * self._rms2 + a * e_best**2
+        sigma_c = max(g.corner_sigma_px, 2.0 * math.sqrt(rms2))
         cov6 = self._covariance(r_best, t_best, sigma_c)
         accepted = not reasons
         if accepted:
             self._prior = (r_best, t_ns)
+            self._rms2 = rms2
         return MarkerPose(
             mid,
             seen=True,

@@ -340,7 +340,7 @@ class SyntheticOptions:
     jpeg_quality: int = 0
     lighting: float = 0.15  # amplitude of the slow gain change (0.15 = ±15 %)
     occlusion: float = 0.0  # fraction of frames in which a finger covers part of the probe marker
-    ss: int = 3
+    ss: int = 2  # supersampling; 2 keeps a 1280×720 stream at 30 fps, accuracy as with 3
     pace: str = "realtime"
 
 
@@ -585,8 +585,17 @@ class CameraDevice(Device):
 
     @staticmethod
     def _missing(frame: Frame, tool: str) -> PoseSample:
+        # A missing pose carries no information; its covariance says so, rather than None ("use the
+        # spec"), so a track of camera samples keeps per-pose covariances throughout.
         return PoseSample(
-            frame.capture_ns, frame.index, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), PoseStatus.MISSING, tool
+            frame.capture_ns,
+            frame.index,
+            (1.0, 0.0, 0.0, 0.0),
+            (0.0, 0.0, 0.0),
+            PoseStatus.MISSING,
+            tool,
+            cov_p_mm2=_NO_INFO_P,
+            cov_r_rad2=_NO_INFO_R,
         )
 
     def _sample(self, frame: Frame, tool: str, mp: MarkerPose, tf: Transform | None) -> PoseSample:
@@ -605,6 +614,10 @@ class CameraDevice(Device):
             cov_p_mm2=_mat3(cov_p),
             cov_r_rad2=_mat3(cov_r),
         )
+
+
+_NO_INFO_P = ((1e6, 0.0, 0.0), (0.0, 1e6, 0.0), (0.0, 0.0, 1e6))  # (1 m)²
+_NO_INFO_R = ((10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 10.0))  # (3 rad)²
 
 
 def _mat3(
