@@ -51,6 +51,8 @@ import usb.core
 
 from seedloc.drivers.base import DeviceConfigError
 from seedloc.drivers.probe.protocol import (
+    DEFAULT_PID,
+    DEFAULT_VID,
     DEVICE_US_MOD,
     SEQ_MOD,
     STATUS_OVERRUN,
@@ -63,9 +65,6 @@ from seedloc.drivers.scene import Scene, SceneClock, scene_from_query
 
 log = logging.getLogger(__name__)
 
-# Placeholder IDs: pid.codes test VID:PID, until the manufacturer's are known (docs/probe-protocol.md).
-DEFAULT_VID = 0x1209
-DEFAULT_PID = 0x0001
 EP_BULK_IN = 0x81
 EP_INTR_IN = 0x82
 PACKET_BYTES = 64

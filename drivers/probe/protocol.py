@@ -41,6 +41,11 @@ STATUS_OVERRUN = 0x04  # the device dropped readings before this one (its FIFO o
 STATUS_SENSOR_FAULT = 0x08  # the probe reports a sensor problem; distance may be None
 STATUS_LOW_BATTERY = 0x10
 
+# The assumed USB identity: placeholders (the pid.codes test VID:PID) until the manufacturer publishes
+# the research interface's IDs; the driver, the emulator and systemd/60-seedloc-probe.rules use them.
+DEFAULT_VID = 0x1209
+DEFAULT_PID = 0x0001
+
 SEQ_MOD = 1 << 16
 DEVICE_US_MOD = 1 << 32
 

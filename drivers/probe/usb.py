@@ -45,6 +45,8 @@ from seedloc.drivers.base import (
     query_params,
 )
 from seedloc.drivers.probe.protocol import (
+    DEFAULT_PID,
+    DEFAULT_VID,
     STATUS_OVERRUN,
     Frame,
     FrameCodec,
@@ -64,9 +66,6 @@ UDEV_RULE_FILE = "60-seedloc-probe.rules"
 UDEV_RULE_PATH = f"/etc/udev/rules.d/{UDEV_RULE_FILE}"
 USB_GROUP = "plugdev"
 SERIAL_GROUP = "dialout"
-# Placeholders (pid.codes test IDs) until the manufacturer publishes the research interface's IDs.
-DEFAULT_VID = 0x1209
-DEFAULT_PID = 0x0001
 
 _COMMON_OPTIONS = {"codec", "stale_s", "max_corrupt"}
 _USB_OPTIONS = {"serial", "interface", "ep", "read_size"}
@@ -397,10 +396,13 @@ class ProbeDevice(Device):
                     if wire_log.isEnabledFor(WIRE):
                         wire_log.log(WIRE, "%s in %s", self.link.description, chunk.hex(" "))
                     corrupt_before = self._reader.corrupt
-                    samples = self._samples(self._reader.feed(chunk), read_ns)
-                    self._check_corrupt(corrupt_before)
-                    if samples:
-                        return samples
+                    frames = self._reader.feed(chunk)
+                    self._log_corrupt(corrupt_before)
+                    if frames:
+                        # Good frames are delivered even if damaged ones followed them; a damaged run
+                        # that goes on raises on a later read.
+                        return self._samples(frames, read_ns)
+                    self._raise_on_corrupt_run()
                 now = time.monotonic_ns()
                 if now - self._last_frame_ns > self.stale_s * 1e9:
                     raise DeviceTimeout(
@@ -416,8 +418,7 @@ class ProbeDevice(Device):
             self._sync_stats()
 
     def _samples(self, frames: list[Frame], read_ns: int) -> list[DistanceSample]:
-        if frames:
-            self._last_frame_ns = read_ns
+        self._last_frame_ns = read_ns
         out = []
         for f in frames:
             out.append(
@@ -432,12 +433,15 @@ class ProbeDevice(Device):
                 self._overruns += 1
         return out
 
-    def _check_corrupt(self, corrupt_before: int) -> None:
+    def _log_corrupt(self, corrupt_before: int) -> None:
         r = self._reader
         if r.corrupt > corrupt_before and r.last_error is not None:
             log.debug(
                 "%s: corrupt frame: %s %s", self.link.description, r.last_error, r.last_error.raw.hex(" ")
             )
+
+    def _raise_on_corrupt_run(self) -> None:
+        r = self._reader
         if r.consecutive_corrupt >= self.max_corrupt:
             r.consecutive_corrupt = 0
             # The evidence without running DEBUG in production: the last transfers, once, at ERROR.
