@@ -31,6 +31,7 @@ import contextlib
 import logging
 import math
 import socket
+import termios
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -63,6 +64,8 @@ _OPTIONS = {"tools", "frame", "baud", "timeout", "setup_timeout", "reset_wait", 
 _RATE_PARAMS = ("Param.Tracking.Track Frequency", "Param.Tracking.Illuminator Rate")
 _RATE_ENUM = {"0": 20.0, "1": 30.0, "2": 60.0}
 _POLL_S = 0.02  # pyserial read granularity; deadlines are kept by this module
+# What a dead port raises through pyserial (termios.error is not an OSError).
+_LINK_ERRORS = (serial.SerialException, OSError, termios.error)
 _PROBE_EVERY = 8  # frames between polls that probe for an earlier frame boundary
 _NAN3 = (math.nan, math.nan, math.nan)
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
@@ -237,6 +240,12 @@ class NdiTracker(Device):
             raise DeviceDisconnected(f"{self.url}: cannot open {o.link_url}: {msg}") from exc
         try:
             self._connect()
+        except DeviceError:  # already ours (DeviceTimeout and DeviceDisconnected are OSErrors too)
+            self._release()
+            raise
+        except _LINK_ERRORS as exc:
+            self._release()
+            raise DeviceDisconnected(f"{self.url}: link failed while connecting: {exc}") from exc
         except BaseException:
             self._release()
             raise
@@ -280,7 +289,7 @@ class NdiTracker(Device):
             self._ser.write(data)
         except serial.SerialTimeoutException as exc:
             raise DeviceTimeout(f"{self.url}: write timed out") from exc
-        except (serial.SerialException, OSError) as exc:
+        except _LINK_ERRORS as exc:
             raise DeviceDisconnected(f"{self.url}: write failed: {exc}") from exc
 
     def _read_reply(self, timeout_s: float, binary_ok: bool) -> tuple[bytes, int]:
@@ -313,7 +322,7 @@ class NdiTracker(Device):
                 want = 1
             try:
                 chunk = self._ser.read(max(want, self._ser.in_waiting))
-            except (serial.SerialException, OSError) as exc:
+            except _LINK_ERRORS as exc:
                 raise DeviceDisconnected(f"{self.url}: read failed: {exc}") from exc
             self._buf += chunk
 
@@ -329,7 +338,7 @@ class NdiTracker(Device):
             assert self._ser is not None
             try:
                 self._ser.reset_input_buffer()
-            except (serial.SerialException, OSError) as exc:
+            except _LINK_ERRORS as exc:
                 raise DeviceDisconnected(f"{self.url}: {exc}") from exc
         self._last_send_ns = time.monotonic_ns()
         self._write(p.encode_command(word, params))
@@ -408,7 +417,7 @@ class NdiTracker(Device):
         self._ser.reset_input_buffer()
         try:
             self._ser.send_break(0.25)
-        except (serial.SerialException, OSError) as exc:
+        except _LINK_ERRORS as exc:
             log.debug("%s: break not sent: %s", self.url, exc)
         if o.reset_wait_s > 0 and self._await_reset(o.reset_wait_s):
             return
@@ -488,7 +497,11 @@ class NdiTracker(Device):
                     time.sleep(max(0, deadline - now) * 1e-9)
                     return []
                 time.sleep(wait_ns * 1e-9)
-            reply, sent_ns = self._poll(self.options.timeout_s)
+            try:
+                reply, sent_ns = self._poll(self.options.timeout_s)
+            except DeviceError:
+                self.stats.errors += 1
+                raise
             samples = self._samples(reply, sent_ns)
             if samples:
                 last_ns = max(s.host_ns for s in samples)

@@ -225,6 +225,23 @@ def test_disconnect_over_tcp_is_a_disconnect() -> None:
             collect(dev, 1.0)
 
 
+def test_dead_link_is_a_disconnect(transport: str) -> None:
+    emu = Emulator(EmulatorConfig(), pty=transport == "pty")
+    try:
+        dev = open_url(_url(emu, transport, "timeout=0.3"))
+        dev.open()
+        assert collect(dev, 0.05)
+    finally:
+        emu.close()  # the tracker goes away under an open driver
+    try:
+        with pytest.raises((DeviceDisconnected, DeviceTimeout)):
+            collect(dev, 1.0)
+        assert dev.stats.errors == 1
+    finally:
+        dev.close()  # must not raise or hang on a dead link
+    assert not dev.is_open
+
+
 def test_device_error_becomes_reply_error() -> None:
     tools = ",".join(f"t{i}" for i in range(13))  # the emulator has 12 port handles
     with Emulator(EmulatorConfig()) as emu:
