@@ -132,6 +132,7 @@ class ProbeFirmware:
         self._rate = scene.distance.rate_hz
         self._latency_ns = round(scene.distance.latency_s * 1e9)
         self._queue: collections.deque[int] = collections.deque()
+        self._head: tuple[int, bytes] | None = None  # the encoded head of the queue
         self._overrun = False
         self._produced = self.first_due_at_or_after(boot_ns)  # next K to produce
         self.dropped = 0
@@ -191,12 +192,18 @@ class ProbeFirmware:
         self._produce(now_ns)
         out = bytearray()
         while self._queue:
-            frame = self._frame(self._queue[0])
+            big_k = self._queue[0]
+            # Encode each reading once: a frame that did not fit waits, with its flags and damage, for
+            # the next transfer.
+            if self._head is None or self._head[0] != big_k:
+                self._head = (big_k, self._frame(big_k))
+            frame = self._head[1]
             if len(out) + len(frame) > max_bytes:
                 if not out:
                     raise OverflowError(f"frame of {len(frame)} bytes does not fit {max_bytes}")
                 break
             self._queue.popleft()
+            self._head = None
             out += frame
         return bytes(out)
 

@@ -20,7 +20,7 @@ from seedloc.drivers.probe.emulator import (
     VirtualProbe,
     parse_faults,
 )
-from seedloc.drivers.probe.protocol import FrameReader, SP16Codec
+from seedloc.drivers.probe.protocol import STATUS_OVERRUN, FrameReader, SP16Codec
 from seedloc.drivers.scene import SceneClock, scenario
 
 
@@ -212,3 +212,44 @@ def test_scheduled_unplug_fires_on_time() -> None:
         time.sleep(0.02)
     assert time.monotonic_ns() - now >= 0.4e9
     assert _find(backend).address == 6
+
+
+def _firmware(fifo_frames: int = 32) -> ProbeFirmware:
+    scene = scenario("S1", 0)
+    fw = ProbeFirmware(scene, SceneClock(0, scene.motion.duration_s), SP16Codec(), 0, fifo_frames)
+    fw.start(0)
+    return fw
+
+
+def test_firmware_delivers_each_reading_at_its_due_time() -> None:
+    fw = _firmware()
+    reader = FrameReader(SP16Codec())
+    assert fw.take(fw.due_ns(0) - 1, 64) == b""
+    assert [f.seq for f in reader.feed(fw.take(fw.due_ns(0), 64))] == [0]
+    # Three due at once: whole frames only, as many as fit.
+    now = fw.due_ns(3)
+    assert [f.seq for f in reader.feed(fw.take(now, 40))] == [1, 2]
+    assert [f.seq for f in reader.feed(fw.take(now, 40))] == [3]
+    with pytest.raises(OverflowError):
+        fw.take(fw.due_ns(4), 8)
+    # A frame that did not fit keeps its damage: exactly one frame is corrupted, once.
+    fw.corrupt_next(1)
+    with pytest.raises(OverflowError):
+        fw.take(fw.due_ns(4), 8)
+    reader.feed(fw.take(fw.due_ns(5), 64))
+    assert reader.corrupt == 1
+    assert fw.pending(fw.due_ns(5)) == 0
+
+
+def test_firmware_fifo_overrun_and_pause() -> None:
+    fw = _firmware(fifo_frames=4)
+    reader = FrameReader(SP16Codec())
+    frames = reader.feed(fw.take(fw.due_ns(9), 64))
+    assert [f.seq for f in frames] == [6, 7, 8, 9]  # the oldest six were dropped
+    assert frames[0].status & STATUS_OVERRUN
+    assert not frames[1].status & STATUS_OVERRUN
+    fw.pause(fw.due_ns(10), fw.due_ns(13))
+    frames = reader.feed(fw.take(fw.due_ns(14), 64))
+    assert [f.seq for f in frames] == [13, 14]
+    # Device time follows the scene's sampling instants, in µs since the device booted.
+    assert frames[1].device_us - frames[0].device_us == pytest.approx(1e6 / 45, abs=1)
