@@ -141,6 +141,17 @@ def test_reference_frame(emu: Emulator, transport: str) -> None:
         assert s.quality == pytest.approx(math.hypot(0.12, 0.12), abs=1e-6)
 
 
+def test_three_tools_past_the_bx_length_trap() -> None:
+    # A 129-byte BX body (length byte 0x81) is what breaks ndicapy; the driver never decodes as text.
+    with (
+        Emulator(EmulatorConfig(tools=3, frame0=FRAME0)) as emu,
+        open_url(emu.tcp_url + "?tools=probe,reference,tool3") as dev,
+    ):
+        samples = collect(dev, 0.2)
+    assert {s.tool for s in samples if s.valid} == {"probe", "reference", "tool3"}
+    check_against_scene([s for s in samples if s.tool != "tool3"])
+
+
 def test_bx2_when_the_device_offers_it() -> None:
     with Emulator(EmulatorConfig(apirev="G.003.001", frame0=FRAME0)) as emu:
         with open_url(emu.tcp_url + "?tools=probe,reference") as dev:
