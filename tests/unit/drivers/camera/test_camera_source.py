@@ -231,3 +231,15 @@ def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
     dev = open_url(f"camera+file://{tmp_path}/none.avi")
     with pytest.raises(DeviceConfigError, match="no such file"):
         dev.open()
+
+
+def test_late_reader_loses_frames_like_a_one_buffer_camera() -> None:
+    with open_url("camera+synthetic://?scene=S2&width=320&height=180&fps=30") as dev:
+        dev.read(0.5)
+        time.sleep(0.3)  # about nine frame periods without reading
+        samples = dev.read(0.5)
+        assert samples
+        assert dev.stats.extra["dropped_frames"] >= 5
+        # The frame delivered is the newest one, stamped at its own frame time.
+        assert samples[0].counter >= 6
+        assert samples[0].host_ns <= time.monotonic_ns()

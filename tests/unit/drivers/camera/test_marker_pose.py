@@ -247,3 +247,23 @@ def _perturbed(x: Transform, e: np.ndarray) -> Transform:
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
+
+
+@pytest.mark.parametrize("refine", [Refine.APRILTAG, Refine.SUBPIX])
+def test_other_refinements_give_a_pose(camera, renderer, target, refine: Refine) -> None:
+    r_true, t_true = _pose(30.0, 23.0, (15.0, -10.0, 300.0))
+    img = renderer.render([(target, r_true, t_true)], Imaging(blur_px=0.8, noise_dn=2.0))
+    mp = _estimate(img, camera, refine)
+    assert mp.accepted, mp.reasons
+    assert np.linalg.norm(mp.t_mm - t_true) < 2.0
+
+
+def test_tracking_box_falls_back_to_the_whole_frame(camera, renderer, target) -> None:
+    """The marker jumps far from last frame's box: it is still found (full-frame search)."""
+    det = MarkerDetector(SPEC.dictionary, [SPEC.marker_id], Refine.EDGES, camera)
+    for x in (-120.0, 120.0, -120.0):
+        r_true, t_true = _pose(20.0, 10.0, (x, 0.0, 400.0))
+        got = det.detect(renderer.render([(target, r_true, t_true)], Imaging()))
+        assert SPEC.marker_id in got
+        centre = camera.project(np.zeros((1, 3)), r_true, t_true)[0]
+        assert np.linalg.norm(got[SPEC.marker_id].corners.mean(axis=0) - centre) < 1.0
