@@ -5,23 +5,23 @@ URLs (design §5.0):
     ndi:///dev/ttyUSB0?baud=115200        Spectra/Vicra on a serial port (or the emulator's pty)
     ndi+socket://10.0.0.7:8765            Vega on TCP (pyserial `socket://`)
 
-Options: `tools` (comma list of `name` or `name=path.rom`; a bare name uses the built-in stand-in
-definition that the emulator knows, see roms.py; default `probe`), `frame` (`tracker` or the name of a
-tool, e.g. `reference`: probe poses are then expressed in that tool's frame), `baud` (serial, default
-115200), `timeout` (s, per tracking reply, default 0.5), `setup_timeout` (s, per setup command, default
-6), `reset_wait` (s to wait for the reply to a serial break, default 3), `bx2` (`auto`/`0`/`1`), `rate`
-(Hz; 20/30/60 asks the device for that rate, otherwise the device's own rate is used).
+Options (docs/ndi.md has the table): `tools` (comma list of `name` or `name=path.rom`; a bare name uses
+the built-in stand-in definition the emulator knows, see roms.py; default `probe`), `frame` (`tracker`
+or a tool name, e.g. `reference`: the other tools' poses are then marker -> that tool), `baud` (serial,
+default 115200), `timeout` (s per tracking reply, 0.5), `setup_timeout` (s per setup command, 6),
+`reset_wait` (s to wait for the reply to a serial break, 7 as ndicapi), `bx2` (`auto`/`0`/`1`), `rate`
+(20/30/60 Hz asks the device for that rate; by default the device's own rate is read and used).
 
 Connect: serial — break, wait for `RESET` (else send the `RESET` command, first at 9600, then at the
 configured rate for a device left fast by an earlier session), INIT, COMM to `baud` with the host port
 switched after the OKAY; TCP — INIT, no COMM. Then VER, APIREV, the tracking rate (GET), free stale
 handles, load each tool (PHRQ + PVWR chunks), PINIT, PENA, TSTART. Tracking polls BX (BX2 when APIREV
-offers it) just after each expected frame; the device frame number (uint32, wraps) is the sample
-counter and the clock: host_ns follows frame_number × period, anchored on the earliest poll that saw it, so
-transport jitter does not reach the timestamps. A frame is reported at most once per tool.
-A missing or out-of-volume tool yields a sample with that status and NaN pose.
-Faults surface as DeviceTimeout / DeviceDisconnected / ProtocolError / DeviceReplyError; the caller
-closes and re-opens (reconnection is its policy).
+offers it) just after each expected frame. The device frame number (uint32, wraps) is the sample counter
+and the clock: host_ns = frame number × period + an offset fitted from below on the poll send times, so
+transport jitter does not reach the timestamps. A frame is reported at most once per tool; a missing or
+out-of-volume tool yields a sample with that status and a NaN pose. Faults surface as DeviceTimeout /
+DeviceDisconnected / ProtocolError / DeviceReplyError; the caller closes and re-opens (reconnection is
+its policy).
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class TrackerOptions:
     baud: int = 115200
     timeout_s: float = 0.5
     setup_timeout_s: float = 6.0
-    reset_wait_s: float = 3.0
+    reset_wait_s: float = 7.0
     bx2: Literal["auto", "0", "1"] = "auto"
     rate_hz: float | None = None
 
@@ -142,7 +142,7 @@ def parse_url(url: str) -> TrackerOptions:
         baud=baud,
         timeout_s=number("timeout", 0.5, 0.01, 60),
         setup_timeout_s=number("setup_timeout", 6.0, 0.05, 60),
-        reset_wait_s=number("reset_wait", 3.0, 0.0, 30),
+        reset_wait_s=number("reset_wait", 7.0, 0.0, 30),
         bx2=bx2,  # type: ignore[arg-type]
         rate_hz=float(rate) if rate is not None else None,
     )
@@ -362,7 +362,11 @@ class NdiTracker(Device):
         o = self.options
         if o.serial:
             self._reset_serial()
-        self._okay("INIT")
+        try:
+            self._okay("INIT")
+        except DeviceTimeout as exc:
+            what = "a break, RESET or INIT (power, cable, port, baud?)" if o.serial else "INIT"
+            raise DeviceTimeout(f"{self.url}: the tracker does not answer {what}") from exc
         if o.serial and o.baud != 9600:
             self._switch_baud(o.baud)
         self.version = p.parse_ver(self.command("VER", "0"))
@@ -411,7 +415,12 @@ class NdiTracker(Device):
         self._frames_seen = -1
 
     def _reset_serial(self) -> None:
-        """Break, then the RESET reply; without one (pty, adapters without break), the RESET command."""
+        """Break, then the RESET reply; without one (pty, adapters without break), the RESET command.
+
+        The command goes first at 9600, then at the configured rate (a device left fast by a session
+        that died). A reset device talks at 9600, so the host listens there for the reply; if none
+        comes, INIT (next) tells whether the device is there at all.
+        """
         assert self._ser is not None
         o = self.options
         self._ser.reset_input_buffer()
@@ -425,11 +434,13 @@ class NdiTracker(Device):
             self._ser.baudrate = baud
             self._ser.reset_input_buffer()
             self._write(p.encode_command("RESET", "0"))
-            if self._await_reset(min(o.setup_timeout_s, 2.0)):
+            if baud != 9600:
+                self._ser.flush()
+                time.sleep(0.05)  # let the command leave at the old rate before listening at 9600
                 self._ser.baudrate = 9600
+            if self._await_reset(min(o.setup_timeout_s, 2.0)):
                 return
-            log.info("%s: no RESET reply at %d baud", self.url, baud)
-        raise DeviceTimeout(f"{self.url}: the tracker does not answer a break or RESET (power, cable, port?)")
+            log.info("%s: no RESET reply to the RESET command sent at %d baud", self.url, baud)
 
     def _await_reset(self, wait_s: float) -> bool:
         """Read replies until RESET (stale ones from a previous session are skipped) or wait_s passes."""

@@ -274,6 +274,16 @@ def test_nothing_listening_is_a_disconnect() -> None:
         open_url("ndi:///dev/nonexistent-ndi-port").open()
 
 
+def test_device_left_fast_by_a_dead_session_is_reset() -> None:
+    with Emulator(EmulatorConfig(), tcp=None, pty=True) as emu:
+        assert emu.pty is not None
+        emu.device.baud = 115200  # a previous client switched it, then died without COMM 00000
+        with open_url(emu.serial_url + "?reset_wait=0.05&setup_timeout=0.3") as dev:
+            assert collect(dev, 0.1)
+        assert emu.pty.garbled > 0  # the RESET sent at 9600 was lost
+        assert emu.device.commands[:3] == ["RESET", "INIT", "COMM"]
+
+
 def test_silent_serial_port_times_out() -> None:
     with Emulator(EmulatorConfig(), tcp=None, pty=True) as emu:
         emu.device.baud = 57600  # neither 9600 nor the configured rate: nothing gets through
