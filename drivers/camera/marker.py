@@ -373,11 +373,12 @@ class PoseTracker:
             reasons.append("reprojection")
         if view_deg < g.frontal_deg:
             flags.append("frontal")
-        # Corner noise from the residuals: 8 residuals, 6 unknowns, so E[rms²] = σ²·2/8. One frame's RMS
-        # has only 2 degrees of freedom, so it is averaged over recent accepted frames.
+        # Corner noise from the residuals. rms is per corner (2-D), so with 8 residuals and 6 unknowns
+        # E[rms²] = (8 - 6) σ² / 4 = σ²/2. One frame's RMS has only 2 degrees of freedom, so it is
+        # averaged over recent accepted frames.
         a = g.rms_smoothing
         rms2 = e_best**2 if self._rms2 is None else (1 - a) * self._rms2 + a * e_best**2
-        sigma_c = max(g.corner_sigma_px, 2.0 * math.sqrt(rms2))
+        sigma_c = max(g.corner_sigma_px, math.sqrt(2.0 * rms2))
         cov6 = self._covariance(r_best, t_best, sigma_c)
         accepted = not reasons
         if accepted:

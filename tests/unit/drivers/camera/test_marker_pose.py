@@ -193,23 +193,21 @@ def test_no_marker_is_not_seen(camera, renderer) -> None:
 
 
 def test_covariance_matches_the_scatter_of_poses(camera) -> None:
-    """Σ = σ² (JᵀJ)⁻¹ predicts the spread of poses from corners with noise σ (NEES near 6)."""
+    """Σ = σ² (JᵀJ)⁻¹, σ from the running RMS, predicts the spread of poses from noisy corners: NEES ≈ 6."""
     rng = np.random.default_rng(11)
     r_true, t_true = _pose(30.0, 40.0, (30.0, -20.0, 450.0))
-    sigma = 0.3
-    gates = QualityGates(corner_sigma_px=sigma, max_rms_px=5.0)
+    tracker = PoseTracker(SPEC, camera, QualityGates(corner_sigma_px=0.02, max_rms_px=5.0))
     nees = []
-    for _ in range(200):
-        tracker = PoseTracker(SPEC, camera, gates)
-        mp = tracker.update(Detection(0, _noisy_corners(camera, r_true, t_true, rng, sigma), True), 0)
+    for k in range(300):
+        mp = tracker.update(Detection(0, _noisy_corners(camera, r_true, t_true, rng, 0.3), True), k)
         assert mp.cov6 is not None
         assert mp.R is not None
         assert mp.t_mm is not None
         dtheta = Rotation.from_matrix(mp.R @ r_true.T).as_rotvec()
         e = np.r_[dtheta, mp.t_mm - t_true]
         nees.append(float(e @ np.linalg.solve(mp.cov6, e)))
-    # Σ uses max(σ, 2·rms) per frame, a slightly conservative choice: NEES at or a little below 6.
-    assert 3.0 < float(np.mean(nees)) < 7.5
+    # After the running RMS has settled; a factor-2 slip in the σ estimate gives 3 or 12.
+    assert 5.0 < float(np.mean(nees[30:])) < 7.0
 
 
 def test_transform_compose_and_inverse_propagate_covariance() -> None:
