@@ -163,6 +163,42 @@ class EmulatorConfig:
         p.parse_apirev(self.apirev)
 
 
+_QUERY_FIELDS = {
+    "tools": int,
+    "rate": float,
+    "scene": str,
+    "seed": int,
+    "epoch_ns": int,
+    "apirev": str,
+    "freeze_tag": str,
+    "frame0": int,
+}
+
+
+def config_from_query(params: dict[str, str]) -> EmulatorConfig:
+    """An EmulatorConfig from URL-style options (`tools`, `rate`, `scene`, `seed`, `epoch_ns`, `apirev`,
+    `freeze_tag`, `frame0`), e.g. for a demo that starts the emulator in-process. Raises ValueError
+    naming the bad option."""
+    unknown = set(params) - set(_QUERY_FIELDS)
+    if unknown:
+        raise ValueError(
+            f"unknown emulator option(s) {', '.join(sorted(unknown))}; allowed: {', '.join(_QUERY_FIELDS)}"
+        )
+    values: dict[str, object] = {}
+    for key, text in params.items():
+        try:
+            values["rate_hz" if key == "rate" else key] = _QUERY_FIELDS[key](text)
+        except ValueError:
+            raise ValueError(
+                f"emulator option {key}={text!r} is not a valid {_QUERY_FIELDS[key].__name__}"
+            ) from None
+    try:
+        scenario(str(values.get("scene", "S1")), int(str(values.get("seed", 0))))
+    except KeyError as exc:
+        raise ValueError(exc.args[0]) from None
+    return EmulatorConfig(**values)  # type: ignore[arg-type]
+
+
 @dataclass
 class _Port:
     rom: bytearray = field(default_factory=lambda: bytearray(_ROM_BYTES))

@@ -209,6 +209,8 @@ class NdiTracker(Device):
         self.options = parse_url(url)
         self._ser: serial.SerialBase | None = None
         self._buf = bytearray()
+        # The last exchanges, dumped at ERROR when tracking fails: the evidence without DEBUG logs.
+        self._wire: collections.deque[tuple[int, str, bytes]] = collections.deque(maxlen=32)
         self._handles: dict[int, str] = {}  # handle -> tool name
         self._last_frame: dict[str, int] = {}
         self._unwrapped: dict[str, int] = {}
@@ -284,6 +286,7 @@ class NdiTracker(Device):
 
     def _write(self, data: bytes) -> None:
         assert self._ser is not None
+        self._wire.append((time.monotonic_ns(), ">", data))
         wire_log.debug("> %r", data)
         try:
             self._ser.write(data)
@@ -300,15 +303,19 @@ class NdiTracker(Device):
             try:
                 size = p.reply_size(bytes(self._buf), binary_ok)
             except ProtocolError:
+                self._wire.append((time.monotonic_ns(), "<?", bytes(self._buf)))
                 self._buf.clear()
                 self.stats.corrupt += 1
                 raise
             if size is not None:
                 raw = bytes(self._buf[:size])
                 del self._buf[:size]
+                self._wire.append((time.monotonic_ns(), "<", raw))
                 wire_log.debug("< %r", raw)
                 return raw, time.monotonic_ns()
             if time.monotonic() >= deadline:
+                if self._buf:
+                    self._wire.append((time.monotonic_ns(), "<?", bytes(self._buf)))
                 self._buf.clear()
                 raise DeviceTimeout(f"{self.url}: no complete reply within {timeout_s:g} s")
             # Ask for what is surely still missing: every reply is at least 6 bytes, and a binary
@@ -510,8 +517,9 @@ class NdiTracker(Device):
                 time.sleep(wait_ns * 1e-9)
             try:
                 reply, sent_ns = self._poll(self.options.timeout_s)
-            except DeviceError:
+            except DeviceError as exc:
                 self.stats.errors += 1
+                self._dump_wire(exc)
                 raise
             samples = self._samples(reply, sent_ns)
             if samples:
@@ -534,6 +542,11 @@ class NdiTracker(Device):
             self._next_poll_ns = time.monotonic_ns() + max(period_ns // 16, 500_000)
             if time.monotonic_ns() >= deadline:
                 return []
+
+    def _dump_wire(self, exc: DeviceError) -> None:
+        t_end = time.monotonic_ns()
+        lines = [f"{(t - t_end) * 1e-6:9.3f} ms {d:2} {b[:48].hex(' ')}" for t, d, b in self._wire]
+        log.error("%s: %s; last %d exchanges:\n%s", self.url, exc, len(lines), "\n".join(lines))
 
     def _samples(self, reply: p.TrackingReply, sent_ns: int) -> list[Sample]:
         assert self._clock is not None

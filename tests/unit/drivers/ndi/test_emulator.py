@@ -14,7 +14,13 @@ import pytest
 import serial
 
 from seedloc.drivers.ndi import protocol as p
-from seedloc.drivers.ndi.emulator import Emulator, EmulatorConfig, PolarisDevice, parse_faults
+from seedloc.drivers.ndi.emulator import (
+    Emulator,
+    EmulatorConfig,
+    PolarisDevice,
+    config_from_query,
+    parse_faults,
+)
 from seedloc.drivers.ndi.roms import make_rom, rom_tool_name
 from seedloc.drivers.scene import scenario
 
@@ -194,6 +200,23 @@ def test_roms_and_fault_parsing() -> None:
         parse_faults("explode=1")
     with pytest.raises(ValueError, match="rate must be"):
         EmulatorConfig(rate_hz=50.0)
+
+
+def test_config_from_url_style_options(clock: FakeClock) -> None:
+    config = config_from_query(
+        {"scene": "S3", "seed": "4", "epoch_ns": str(clock.t_ns), "rate": "30", "tools": "3"}
+    )
+    assert (config.scene, config.seed, config.rate_hz, config.tools) == ("S3", 4, 30.0, 3)
+    dev = PolarisDevice(config, clock)
+    clock.advance(1.0)
+    assert dev.frame_index() == 30  # epoch_ns puts scene time 0 where other emulators have it
+    for bad, match in (
+        ({"nope": "1"}, "unknown emulator option"),
+        ({"seed": "x"}, "seed"),
+        ({"scene": "S9"}, "S9"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            config_from_query(bad)
 
 
 def test_pty_drops_bytes_at_the_wrong_line_rate() -> None:

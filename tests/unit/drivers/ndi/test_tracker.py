@@ -236,6 +236,18 @@ def test_disconnect_over_tcp_is_a_disconnect() -> None:
             collect(dev, 1.0)
 
 
+def test_a_tracking_fault_dumps_the_last_exchanges(caplog: pytest.LogCaptureFixture) -> None:
+    with Emulator(EmulatorConfig()) as emu, open_url(emu.tcp_url) as dev:
+        assert collect(dev, 0.05)
+        emu.faults.set(bad_crc=1)
+        with caplog.at_level("ERROR", logger="seedloc.drivers.ndi.tracker"), pytest.raises(ProtocolError):
+            collect(dev, 1.0)
+    (record,) = [r for r in caplog.records if "exchanges" in r.getMessage()]
+    text = record.getMessage()
+    assert b"BX:0801".hex(" ") in text  # the command
+    assert "c4 a5" in text  # and the reply that failed
+
+
 def test_dead_link_is_a_disconnect(transport: str) -> None:
     emu = Emulator(EmulatorConfig(), pty=transport == "pty")
     try:
