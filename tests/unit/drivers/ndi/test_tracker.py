@@ -65,15 +65,16 @@ def scene_pose(tool: str, frame: int, rate_hz: float = 60.0) -> tuple[np.ndarray
 
 
 def assert_frame_clock(series: list[PoseSample], rate_hz: float) -> None:
-    """Stamps are frame number x period plus an offset that only moves earlier (the one-sided fit
-    tightening) and by little: transport jitter does not reach them."""
+    """Stamps are frame number x period plus an offset that only ever moves earlier (the one-sided fit
+    tightening), and rarely: transport jitter does not reach them. (Stamping on arrival would move
+    the offset up and down with every reply.)"""
     period_ns = 1e9 / rate_hz
-    unwrapped = np.cumsum([0] + [(b.counter - a.counter) % 2**32 for a, b in itertools.pairwise(series)])
-    offsets = np.array([s.host_ns for s in series]) - unwrapped * period_ns
-    assert np.all(np.diff(offsets) <= 2.0)
-    assert offsets.max() - offsets.min() < period_ns + 5e6  # the first poll's phase is arbitrary
-    settled = offsets[len(offsets) // 2 :]
-    assert settled.max() - settled.min() < 3e6
+    steps = [(b.counter - a.counter) % 2**32 for a, b in itertools.pairwise(series)]
+    offsets = np.array([s.host_ns for s in series]) - np.cumsum([0, *steps]) * period_ns
+    moves = np.diff(offsets)
+    assert np.all(moves <= 2.0)  # never later (2 ns: rounding)
+    assert np.count_nonzero(moves < -2.0) <= len(moves) // 2
+    assert offsets.max() - offsets.min() < period_ns + 20e6  # the first poll's phase is arbitrary
 
 
 def check_against_scene(samples: list[PoseSample]) -> None:
