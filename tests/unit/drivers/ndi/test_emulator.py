@@ -12,6 +12,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.emulator import (
@@ -275,3 +277,30 @@ def test_cli_serves_until_sigterm() -> None:
         for stream in (proc.stdout, proc.stderr):
             if stream is not None:
                 stream.close()
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.binary(max_size=60), max_size=8))
+def test_any_bytes_get_exactly_one_framed_reply(lines: list[bytes]) -> None:
+    dev = PolarisDevice(EmulatorConfig(), FakeClock())
+    for words in (b"INIT:E3A5\r", *(line.replace(b"\r", b"") + b"\r" for line in lines)):
+        data = dev.handle(words).data
+        if data[:2] == p.BINARY_START:
+            p.unframe_binary(data)
+        else:
+            p.unframe_text(data)  # payload + CRC + CR, never an exception, never silence
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.sampled_from(
+        ["PHSR", "PHRQ", "PHF", "PVWR", "PINIT", "PENA", "PDIS", "PHINF", "TX", "BX", "BX2", "SET", "GET"]
+    ),
+    st.text(alphabet="0123456789ABCDEFabcdef*=. SDX", max_size=140),
+)
+def test_misformed_parameters_get_errors_not_crashes(word: str, params: str) -> None:
+    dev = PolarisDevice(EmulatorConfig(), FakeClock())
+    send(dev, "INIT")
+    load(dev, "probe")
+    reply = dev.handle(p.encode_command(word, params))
+    assert reply.data.endswith(b"\r") or reply.data[:2] == p.BINARY_START

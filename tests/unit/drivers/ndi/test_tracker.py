@@ -142,6 +142,16 @@ def test_reference_frame(emu: Emulator, transport: str) -> None:
         assert s.quality == pytest.approx(math.hypot(0.12, 0.12), abs=1e-6)
 
 
+def test_untagged_rom_files_are_tracked_in_loading_order(tmp_path: Path) -> None:
+    # A real .rom carries no emulator tag: the emulator gives handles its tools in loading order.
+    rom = tmp_path / "8700339.rom"
+    rom.write_bytes(b"NDI\x00" + bytes(range(256)) * 2 + bytes(236))
+    with Emulator(EmulatorConfig(frame0=FRAME0)) as emu, open_url(f"{emu.tcp_url}?tools=probe={rom}") as dev:
+        samples = collect(dev, 0.1)
+    assert samples
+    check_against_scene(samples)
+
+
 def test_three_tools_past_the_bx_length_trap() -> None:
     # A 129-byte BX body (length byte 0x81) is what breaks ndicapy; the driver never decodes as text.
     with (
