@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import termios
@@ -304,3 +305,53 @@ def test_misformed_parameters_get_errors_not_crashes(word: str, params: str) -> 
     load(dev, "probe")
     reply = dev.handle(p.encode_command(word, params))
     assert reply.data.endswith(b"\r") or reply.data[:2] == p.BINARY_START
+
+
+def _exchange(sock: socket.socket, line: bytes) -> bytes:
+    sock.sendall(line)
+    buf = b""
+    while True:
+        size = p.reply_size(buf, True)
+        if size is not None:
+            assert size == len(buf)  # one reply per command, nothing unsolicited
+            return buf
+        chunk = sock.recv(4096)
+        assert chunk, "emulator hung up"
+        buf += chunk
+
+
+def test_capisample_sequence_over_tcp() -> None:
+    """NDI's own sample code talks without CRCs (`WORD params`) and expects ERROR0C for TX before
+    TSTART; Plus sends a bare `INIT`; SKS formats handles in lower case (reference §3.1)."""
+    with Emulator(EmulatorConfig(apirev="G.003.001")) as emu:
+        assert emu.tcp is not None
+        with socket.create_connection(emu.tcp.address, timeout=2.0) as sock:
+
+            def text(line: bytes) -> str:
+                return p.unframe_text(_exchange(sock, line))
+
+            assert text(b"GET Features.Firmware.Version\r") == "Features.Firmware.Version=007.000.012\n"
+            assert p.parse_apirev(text(b"APIREV \r")).supports_bx2
+            assert text(b"INIT\r") == "OKAY"
+            assert text(b"TX 0001\r") == "ERROR0C"
+            assert text(b"SET Param.User.String0=seedloc\r") == "OKAY"
+            assert text(b"GET Param.User.String0\r") == "Param.User.String0=seedloc\n"
+            h = p.parse_phrq(text(b"PHRQ ********" + b"*1" + b"00**\r"))
+            rom = make_rom("probe") + bytes(-752 % 64)
+            for addr in range(0, len(rom), 64):
+                assert text(f"PVWR {h:02x}{addr:04X}{rom[addr : addr + 64].hex()}\r".encode()) == "OKAY"
+            assert p.parse_phsr(text(b"PHSR 02\r")) == [(h, 0x01)]
+            assert text(f"PINIT {h:02x}\r".encode()) == "OKAY"
+            assert text(p.encode_command("PENA", f"{h:02x}D")) == "OKAY"  # lower case + CRC (SKS)
+            assert p.parse_phsr(text(b"PHSR 04\r")) == [(h, 0x31)]
+            info = p.parse_phinf(text(f"PHINF {h:02X}0025\r".encode()))
+            assert info is not None
+            assert info.port_status & 0x31 == 0x31  # Plus requires bit 0x20 (enabled)
+            assert text(b"TSTART \r") == "OKAY"
+            bx2 = p.parse_bx2(_exchange(sock, b"BX2 --6d=tools --3d=all --sensor=all --1d=buttons\r"))
+            assert [t.handle for t in bx2.tools] == [h]
+            bx = p.parse_bx(_exchange(sock, b"BX 0801\r"))
+            assert bx2.frame is not None
+            assert (bx.tools[0].frame - bx2.frame) % 2**32 < 30  # same clock, a little later
+            assert p.parse_tx(text(b"tx 0801\r")).tools[0].handle == h  # ROSILO's lower case
+            assert text(b"TSTOP \r") == "OKAY"
