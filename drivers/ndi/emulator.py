@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 RATE_ENUM = {0: 20.0, 1: 30.0, 2: 60.0}
 _MAX_HANDLES = 12
 _POSE_BLOCK = 64
+_COMMAND_LOG = 20_000
 _ROM_BYTES = 0x800
 _TOOL_NAMES = ("probe", "reference")
 _TRACKING_WORDS = {"TX", "BX", "BX2"}
@@ -242,7 +243,7 @@ class PolarisDevice:
         self._names = [
             _TOOL_NAMES[i] if i < len(_TOOL_NAMES) else f"tool{i + 1}" for i in range(config.tools)
         ]
-        self.commands: list[str] = []  # words received, for tests and logs
+        self.commands: list[str] = []  # recent command words received, for tests and logs
         self.power_on()
 
     # ----- state -------------------------------------------------------------------------------------
@@ -283,6 +284,8 @@ class PolarisDevice:
         except p.CommandError as exc:
             return self._error(exc.code)
         self.commands.append(cmd.word)
+        if len(self.commands) > _COMMAND_LOG:
+            del self.commands[: _COMMAND_LOG // 2]  # a long-running emulator must not grow without bound
         word = cmd.word
         if word in _NEEDS_INIT and not self.initialised:
             return self._error(p.Err.SYSTEM_NOT_INITIALISED)
@@ -665,7 +668,8 @@ class _Link:
         """(bytes to send or None, the reply, disconnect?) for one command line."""
         with self.device.lock:
             reply = self.device.handle(line)
-        log.debug("emulator: %r -> %r", line, reply.data[:40])
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("emulator: %r -> %r", line, reply.data[:40])
         if not reply.tracking:
             return reply.data, reply, False
         kind, stall = self.device.faults.take()
@@ -726,7 +730,6 @@ class TcpServer(_Link):
                 return
             if not chunk:
                 return
-            log.debug("emulator: tcp got %r", chunk[:80])
             buf += chunk
             while b"\r" in buf:
                 line, _, buf = buf.partition(b"\r")
