@@ -35,6 +35,31 @@ class ArrivalStamper:
         self._prev_ns = None
 
     def stamp(self, device_us: int, read_ns: int) -> int:
+        return self.stamp_batch([device_us], read_ns)[0]
+
+    def stamp_batch(self, device_us: list[int], read_ns: int) -> list[int]:
+        """Stamps for the frames of one read, oldest first (the newest had the least queueing)."""
+        device_ns = [self._unwrap(us) * 1000 for us in device_us]
+        if not device_ns:
+            return []
+        offset = read_ns - device_ns[-1]
+        # Sliding-window minimum: a deque of increasing offsets, oldest first.
+        mins = self._mins
+        while mins and mins[-1][1] >= offset:
+            mins.pop()
+        mins.append((read_ns, offset))
+        while mins[0][0] < read_ns - self._window_ns:
+            mins.popleft()
+        out = []
+        for d_ns in device_ns:
+            host_ns = max(d_ns + mins[0][1], read_ns - self._max_backdate_ns)
+            if self._prev_ns is not None and host_ns <= self._prev_ns:
+                host_ns = min(self._prev_ns + 1, read_ns)
+            self._prev_ns = host_ns
+            out.append(host_ns)
+        return out
+
+    def _unwrap(self, device_us: int) -> int:
         if self._last_us is None:
             self._device_us = device_us
         else:
@@ -45,17 +70,4 @@ class ArrivalStamper:
                 step = 0
             self._device_us += step
         self._last_us = device_us
-        device_ns = self._device_us * 1000
-        offset = read_ns - device_ns
-        # Sliding-window minimum: a deque of increasing offsets, oldest first.
-        mins = self._mins
-        while mins and mins[-1][1] >= offset:
-            mins.pop()
-        mins.append((read_ns, offset))
-        while mins[0][0] < read_ns - self._window_ns:
-            mins.popleft()
-        host_ns = max(device_ns + mins[0][1], read_ns - self._max_backdate_ns)
-        if self._prev_ns is not None and host_ns <= self._prev_ns:
-            host_ns = min(self._prev_ns + 1, read_ns)
-        self._prev_ns = host_ns
-        return host_ns
+        return self._device_us

@@ -419,16 +419,10 @@ class ProbeDevice(Device):
 
     def _samples(self, frames: list[Frame], read_ns: int) -> list[DistanceSample]:
         self._last_frame_ns = read_ns
+        stamps = self._stamper.stamp_batch([f.device_us for f in frames], read_ns)
         out = []
-        for f in frames:
-            out.append(
-                DistanceSample(
-                    host_ns=self._stamper.stamp(f.device_us, read_ns),
-                    counter=self._unwrap(f.seq),
-                    d_mm=f.d_mm,
-                    status_bits=f.status,
-                )
-            )
+        for f, host_ns in zip(frames, stamps, strict=True):
+            out.append(DistanceSample(host_ns, self._unwrap(f.seq), f.d_mm, f.status))
             if f.status & STATUS_OVERRUN:
                 self._overruns += 1
         return out

@@ -32,6 +32,15 @@ def test_frames_drained_late_keep_device_spacing() -> None:
     np.testing.assert_array_equal(stamps, expected)
 
 
+def test_the_first_read_of_a_batch_is_back_dated() -> None:
+    # Right after open, the first read brings three queued frames: none of them is stamped in the future
+    # or on top of another.
+    st_ = ArrivalStamper()
+    read_ns = 10**12
+    stamps = st_.stamp_batch([0, PERIOD_US, 2 * PERIOD_US], read_ns)
+    assert stamps == [read_ns - 2 * PERIOD_US * 1000, read_ns - PERIOD_US * 1000, read_ns]
+
+
 def test_device_clock_wrap_and_restart() -> None:
     st_ = ArrivalStamper()
     t0 = 10**12
