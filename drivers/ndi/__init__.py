@@ -1,0 +1,1 @@
+"""NDI Polaris (Combined API): codecs, the tracker driver over pyserial URLs, and an emulator."""
