@@ -330,15 +330,13 @@ class PolarisDevice:
         return Reply(p.frame_text("RESET"), new_baud=9600)
 
     def _cmd_comm(self, params: str) -> Reply:
-        if (
-            len(params) != 5
-            or params[0].upper() not in p.COMM_BAUD
-            or any(c not in "012" for c in params[1:])
-        ):
+        fields = ("0123456789A", "01", "012", "01", "01")  # rate, data bits, parity, stop bits, handshake
+        if len(params) != 5 or any(c.upper() not in ok for c, ok in zip(params, fields, strict=True)):
             raise p.CommandError(p.Err.BAD_COMM)
-        if params[1:] != "0000":
-            # Only 8N1 without handshake is modelled (a pty has no RTS/CTS).
+        if params[0].upper() not in p.COMM_BAUD:
             raise p.CommandError(p.Err.BAD_COMM)
+        # Only the rate is modelled; the framing and handshake flags are accepted (a pty has no
+        # RTS/CTS, and NDI's sample code asks for handshake with `COMM 60001`).
         return Reply(p.frame_text("OKAY"), new_baud=p.COMM_BAUD[params[0].upper()])
 
     def _cmd_ver(self, params: str) -> Reply:

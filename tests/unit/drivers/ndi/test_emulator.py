@@ -188,6 +188,8 @@ def test_reset_and_comm(dev: PolarisDevice) -> None:
     assert p.unframe_text(reply.data) == "OKAY"
     assert reply.new_baud == 115200
     assert p.unframe_text(dev.handle(p.encode_command("COMM", "90000")).data) == "ERROR06"
+    assert dev.handle(p.encode_command("COMM", "60001")).new_baud == 921600  # CAPIsample: handshake on
+    assert p.unframe_text(dev.handle(p.encode_command("COMM", "50300")).data) == "ERROR06"
     reset = dev.handle(p.encode_command("RESET", "0"))
     assert reset.data == b"RESETBE6F\r"
     assert reset.new_baud == 9600
