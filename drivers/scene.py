@@ -96,9 +96,12 @@ class Motion:
 
 @dataclass(frozen=True)
 class SeedMotion:
-    """Seed displacement in the local frame: a constant drift, then optionally a step (tissue pushed)."""
+    """Seed displacement in the local frame: a drift over [drift_from_s, drift_to_s], then optionally a step
+    (tissue pushed)."""
 
     drift_mm_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    drift_from_s: float = 0.0
+    drift_to_s: float = float("inf")
     step_at_s: float | None = None
     step_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -128,7 +131,8 @@ class Scene:
         """Seed position (tracker frame) at scene time(s); shape (3,) or (N, 3)."""
         t = np.asarray(t_s, dtype=float)
         sm = self.seed_motion
-        local = t[..., None] * np.asarray(sm.drift_mm_s)
+        moving = np.clip(t, sm.drift_from_s, sm.drift_to_s) - sm.drift_from_s
+        local = moving[..., None] * np.asarray(sm.drift_mm_s)
         if sm.step_at_s is not None:
             local = local + (t[..., None] >= sm.step_at_s) * np.asarray(sm.step_mm)
         return np.asarray(local @ self._R_lt.T + self.seed_mm)
@@ -140,7 +144,8 @@ class Scene:
     def pose_at(self, t_s: float | FloatArray) -> tuple[FloatArray, FloatArray]:
         """True marker -> tracker pose: R (..., 3, 3), p_mm (..., 3)."""
         t = np.asarray(t_s, dtype=float)
-        r_local, q_local = self._path.pose_local(t, np.asarray(self.tip_in_marker_mm))
+        aim = (self.seed_at(t) - self.seed_mm) @ self._R_lt  # the probe is aimed at where the seed is now
+        r_local, q_local = self._path.pose_local(t, aim)
         r = self._R_lt @ r_local
         tip = q_local @ self._R_lt.T + self.seed_mm
         p = tip - r @ np.asarray(self.tip_in_marker_mm)
@@ -316,9 +321,9 @@ class _Path:
         s = np.clip(self.m.speed_mm_s * t, 0.0, self._arc[-1])
         return np.stack([np.interp(s, self._arc, self._poly[:, i]) for i in range(3)], axis=-1)
 
-    def pose_local(self, t: FloatArray, tip_in_marker: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def pose_local(self, t: FloatArray, seed_local: FloatArray) -> tuple[FloatArray, FloatArray]:
         q = self.tip_local(t)
-        los = _unit(-q)  # tip -> seed
+        los = _unit(seed_local - q)  # tip -> seed
         ph = self._phases
         amp = np.deg2rad(self.m.tilt_deg)
         tx = amp * (0.8 * np.sin(0.31 * t + ph[0]) + 0.4 * np.sin(0.83 * t + ph[1]))
@@ -436,7 +441,7 @@ SCENARIO_HELP = {
     "S5": "S1 with the distance stream stamped 60 ms late (unknown time offset)",
     "S6": "phantom-like: tip on a skin plane 30 mm above the seed, ranges <= 35 mm",
     "updown": "temporal-calibration motion: up and down along the line of sight, 20 s, 60 ms offset",
-    "moving": "S1 with a seed drifting 0.5 mm/s, then pushed 5 mm at 60 s",
+    "moving": "S1 with a seed drifting 0.5 mm/s from 10 to 30 s, then pushed 5 mm sideways at 60 s",
 }
 
 

@@ -266,6 +266,120 @@ class _Model:
         return z, jac, resid, u, r
 
 
+class PairModel:
+    """Residuals over a fixed set of pairs with the tip known: what the live filter re-solves.
+
+    Per-pair constants (tips, tip covariances) are computed once. Optional extras:
+    - a Gaussian prior on the seed (the first reading's guess), as three pseudo-measurement rows;
+    - a constant seed velocity (tracking mode): s(t_i) = s + v (t_i − t_ref), parameters [s, v].
+    """
+
+    fit_tau = False
+
+    def __init__(
+        self,
+        pairs: Pairs,
+        tip_mm: FloatArray,
+        opts: SolveOptions,
+        prior: tuple[FloatArray, FloatArray | float] | None = None,
+        velocity_t_ref: float | None = None,
+        velocity_sd_mm_s: float = 1.0,
+        tips_mm: FloatArray | None = None,
+        sig_tip: FloatArray | None = None,
+    ) -> None:
+        self.pairs, self.opts = pairs, opts
+        self.tip = np.asarray(tip_mm, dtype=float)
+        self.q = pairs.tips(self.tip) if tips_mm is None else tips_mm
+        if sig_tip is None:
+            sig = quality.tip_covariance(pairs.R, self.tip, opts.spec, pairs.cov_p_mm2, pairs.cov_r_rad2)
+            sig_tip = sig * pairs.noise_gain[:, None, None]
+        self.sig_tip = sig_tip
+        self.tr_sig = np.trace(self.sig_tip, axis1=-2, axis2=-1)
+        self.m = quality.shared_pose_counts(pairs.nearest)
+        self.prior = prior
+        if prior is not None:
+            # A scalar is a standard deviation (mm); a matrix is a covariance (mm²).
+            c = (
+                np.eye(3) * float(prior[1]) ** 2
+                if np.ndim(prior[1]) == 0
+                else np.asarray(prior[1], dtype=float)
+            )
+            self._prior_sqrt_info = np.linalg.cholesky(np.linalg.inv(c)).T
+        self.t_ref = velocity_t_ref
+        self.velocity_sd = velocity_sd_mm_s
+        self.n_data = len(pairs)
+        self.n_params = 3 if velocity_t_ref is None else 6
+
+    def seed_at_pairs(self, x: FloatArray) -> FloatArray:
+        if self.t_ref is None:
+            return np.broadcast_to(x[:3], self.q.shape)
+        return np.asarray(x[:3] + (self.pairs.t_s - self.t_ref)[:, None] * x[3:6])
+
+    def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        v = self.seed_at_pairs(x) - self.q
+        r = np.linalg.norm(v, axis=1)
+        u = v / np.maximum(r, 1e-9)[:, None]
+        along = np.einsum("ni,nij,nj->n", u, self.sig_tip, u)
+        along = uniform_filter1d(along, size=min(SMOOTH_N, max(len(u), 1)), mode="nearest")
+        var = self.opts.spec.sigma_d_mm**2 * self.pairs.d_gain + self.m * along
+        if self.opts.eiv:
+            perp = np.maximum(self.tr_sig - along, 0.0)
+            pred = np.sqrt(np.maximum(r * r - perp, 0.25 * r * r))
+            pu = np.einsum("nij,nj->ni", self.sig_tip, u)
+            pu -= u * np.einsum("ni,ni->n", u, pu)[:, None]
+            self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
+        else:
+            pred = r
+        resid = pred - self.pairs.d_mm
+        inv_sd = 1.0 / np.sqrt(var)
+        self.last_inv_sd = inv_sd
+        z = resid * inv_sd
+        cols = [u] if self.t_ref is None else [u, u * (self.pairs.t_s - self.t_ref)[:, None]]
+        jac = np.concatenate(cols, axis=1) * inv_sd[:, None]
+        if self.prior is not None:
+            jp = np.zeros((3, self.n_params))
+            jp[:, :3] = self._prior_sqrt_info
+            z = np.r_[z, self._prior_sqrt_info @ (x[:3] - self.prior[0])]
+            jac = np.vstack([jac, jp])
+        if self.t_ref is not None:  # tissue drifts slowly: a prior keeps a short window well posed
+            jv = np.zeros((3, self.n_params))
+            jv[:, 3:6] = np.eye(3) / self.velocity_sd
+            z = np.r_[z, x[3:6] / self.velocity_sd]
+            jac = np.vstack([jac, jv])
+        return z, jac, resid, u, r
+
+
+def solve_pairs(
+    model: PairModel, x0: FloatArray, max_iter: int = 8, scale: float | None = None, eiv_steps: int = 3
+) -> Fit:
+    """Warm-started robust solve over a PairModel (the live filter's re-anchor).
+
+    With `scale` given, the robust scale is held (the caller re-estimates it from the returned residuals).
+    """
+    return _irls(model, x0, model.opts.robust, max_iter, scale, eiv_steps)
+
+
+def _covariance(z: FloatArray, jac: FloatArray, k: float, nd: int, robust: bool) -> FloatArray:
+    """Covariance of the estimate: k² (JᵀJ)⁻¹ for least squares; for the Cauchy M-estimator
+    (E[ψ²]/E[ψ']) (Jᵀ diag(ψ') J)⁻¹, Huber's asymptotic form with the information of each reading
+    weighted by ψ' (an outlier, ψ' ≈ 0, informs nothing). At the Gaussian this is 1.05 (JᵀJ)⁻¹, where the
+    IRLS-weighted (JᵀWJ)⁻¹ would overstate the variance by ~15 % and k²·that by more. Prior rows (beyond
+    nd) add their information as it is.
+    """
+    if not robust:
+        return np.asarray(k * k * np.linalg.pinv(jac.T @ jac), dtype=float)
+    c = CAUCHY_C * k
+    zd = z[:nd]
+    a = 1.0 + (zd / c) ** 2
+    psi = zd / a
+    dpsi = np.clip((1.0 - (zd / c) ** 2) / (a * a), 0.0, None)
+    factor = float(np.mean(psi**2) / max(float(np.mean(dpsi)), 1e-12))
+    h = jac[:nd].T @ (dpsi[:, None] * jac[:nd])
+    if len(z) > nd:
+        h = h + factor * (jac[nd:].T @ jac[nd:])
+    return np.asarray(factor * np.linalg.pinv(h), dtype=float)
+
+
 def _cauchy_cost(z: FloatArray, c: float) -> float:
     return float(0.5 * c * c * np.sum(np.log1p((z / c) ** 2)))
 
@@ -275,11 +389,19 @@ def _robust_scale(z: FloatArray) -> float:
     return max(1.0, MAD_TO_SIGMA * mad)
 
 
-def _irls(model: _Model, x0: FloatArray, robust: bool, max_iter: int, scale: float | None = None) -> Fit:
+def _irls(
+    model: _Model | PairModel,
+    x0: FloatArray,
+    robust: bool,
+    max_iter: int,
+    scale: float | None = None,
+    eiv_steps: int = 3,
+) -> Fit:
     """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes."""
     x = np.asarray(x0, dtype=float).copy()
     z, jac, resid, u, r = model.evaluate(x)
-    k = _robust_scale(z) if (robust and scale is None) else (scale or 1.0)
+    nd = getattr(model, "n_data", len(z))
+    k = _robust_scale(z[:nd]) if (robust and scale is None) else (scale or 1.0)
     lam = 1e-3
     converged = False
     it = 0
@@ -308,9 +430,9 @@ def _irls(model: _Model, x0: FloatArray, robust: bool, max_iter: int, scale: flo
                 improved = True
                 break
             lam *= 4
-        small = improved and np.linalg.norm(step[:6]) < 1e-7 and (not model.fit_tau or abs(step[-1]) < 1e-8)
+        small = improved and np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[-1]) < 1e-8)
         if robust and scale is None:
-            k_new = _robust_scale(z)
+            k_new = _robust_scale(z[:nd])
             if abs(k_new - k) > 1e-3 * k:
                 k = k_new
                 cost = cost_of(z, k)
@@ -322,18 +444,18 @@ def _irls(model: _Model, x0: FloatArray, robust: bool, max_iter: int, scale: flo
     if model.opts.eiv:
         # Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
         # optimum (the correction is small, so no line search is needed).
-        for _ in range(3):
+        for _ in range(eiv_steps):
             w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
             h = jac.T @ (w[:, None] * jac)
             g = jac.T @ (w * z)
             corr = np.zeros_like(g)
-            corr[:3] = (w[:, None] * model.last_score_bias).sum(axis=0)
+            corr[:3] = (w[:nd, None] * model.last_score_bias).sum(axis=0)
             step = -np.linalg.solve(h + 1e-9 * np.eye(len(h)), g - corr)
             x = x + step
             z, jac, resid, u, r = model.evaluate(x)
     w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
-    h = jac.T @ (w[:, None] * jac)
-    cov = np.asarray((k * k) * np.linalg.pinv(h), dtype=float)
+    cov = _covariance(z, jac, k, nd, robust)
+    z, w = z[:nd], w[:nd]
     return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)
 
 
@@ -401,7 +523,7 @@ def localize(
         fits = [_irls(base, c, opts.robust, 15) for c in cands]
         x0 = min(fits, key=lambda f: f.cost / max(f.scale, 1.0) ** 2 + 1e6 * (not np.all(np.isfinite(f.x)))).x
     if tau_fixed is not None:
-        fit = _irls(base, x0, opts.robust, opts.max_iter)
+        fit = _prefer_in_front(base, _irls(base, x0, opts.robust, opts.max_iter), tip, opts)
         gated = _gate_poses(poses, base, fit, opts)
         if gated is not None:
             base = _Model(gated, distances, tau_fixed, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
@@ -421,13 +543,38 @@ def localize(
         if score < best_score:
             best_tau, best_s, best_score = float(tau), f.x, score
     m = _Model(poses, distances, best_tau, opts, False, False, tip)
-    gated = _gate_poses(poses, m, _irls(m, best_s, opts.robust, 20), opts) or poses
+    f = _prefer_in_front(m, _irls(m, best_s, opts.robust, 20), tip, opts)
+    best_s = f.x
+    gated = _gate_poses(poses, m, f, opts) or poses
     model = _Model(gated, distances, best_tau, opts, False, True, tip)
     _require_pairs(model, opts)
     fit = _irls(model, np.r_[best_s, best_tau], opts.robust, opts.max_iter)
     tau = float(fit.x[-1])
     sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))))
     return sol
+
+
+def seed_in_front(seed_mm: FloatArray, pairs: Pairs, tip_mm: FloatArray) -> float:
+    """Fraction of readings whose seed lies ahead of the probe (the probe is pointed at the seed)."""
+    axis = pairs.R @ (tip_mm / max(float(np.linalg.norm(tip_mm)), 1e-9))
+    return float(np.mean(np.einsum("ni,ni->n", axis, seed_mm - pairs.tips(tip_mm)) > 0))
+
+
+def _prefer_in_front(model: _Model, fit: Fit, tip: FloatArray, opts: SolveOptions) -> Fit:
+    """Ranges alone cannot tell the seed from its mirror image through the surface the tip moved on (a
+    skin plane: the published baseline lands there in half the S6 runs). When the solution lies behind
+    the probe, solve from its reflection and keep that if it fits about as well and lies in front."""
+    pairs = model.pairs
+    if seed_in_front(fit.x[:3], pairs, tip) >= 0.5:
+        return fit
+    tips = pairs.tips(tip)
+    centre = tips.mean(axis=0)
+    normal = np.linalg.svd(tips - centre, full_matrices=False)[2][-1]
+    mirror = fit.x[:3] - 2.0 * float((fit.x[:3] - centre) @ normal) * normal
+    alt = _irls(model, mirror, opts.robust, opts.max_iter)
+    if seed_in_front(alt.x[:3], pairs, tip) >= 0.5 and alt.cost <= 1.05 * fit.cost + 5.0:
+        return alt
+    return fit
 
 
 def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -> PoseTrack | None:

@@ -1,18 +1,54 @@
-"""`seedloc solve --live`: the live filter over a recorded acquisition (filled in with the live filter)."""
+"""`seedloc solve --live`: the live filter over a recorded acquisition, in arrival order."""
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from seedloc.estimator.live import LiveConfig, LiveEstimate, LiveFilter
 from seedloc.estimator.solve import SolveOptions
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
-from seedloc.service.errors import UserError
+
+
+def replay_live(poses: PoseTrack, dists: DistanceTrack, cfg: LiveConfig) -> list[LiveEstimate]:
+    """Feed both streams to a LiveFilter merged by time (poses first on ties); return every estimate."""
+    live = LiveFilter(cfg)
+    out: list[LiveEstimate] = []
+    i = j = 0
+    n, m = len(poses), len(dists)
+    while i < n or j < m:
+        if j >= m or (i < n and poses.t_s[i] <= dists.t_s[j]):
+            out += live.add_pose(float(poses.t_s[i]), poses.q_wxyz[i], poses.p_mm[i], bool(poses.valid[i]))
+            i += 1
+        else:
+            d = float(dists.d_mm[j])
+            out += live.add_distance(float(dists.t_s[j]), None if not np.isfinite(d) else d)
+            j += 1
+    return out
 
 
 def run_live(
     poses: PoseTrack, dists: DistanceTrack, tip: np.ndarray, opts: SolveOptions, trace: Path | None
 ) -> dict[str, Any]:
-    raise UserError("--live is not available yet")
+    cfg = LiveConfig(tip_mm=(float(tip[0]), float(tip[1]), float(tip[2])), spec=opts.spec,
+                     time_offset_s=opts.time_offset_s or 0.0)  # fmt: skip
+    estimates = replay_live(poses, dists, cfg)
+    if trace is not None:
+        with open(trace, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(["t_s", "x_mm", "y_mm", "z_mm", "r95_mm", "state"])
+            for e in estimates:
+                w.writerow(
+                    [f"{e.t_s:.6f}", *(f"{v:.5f}" for v in e.position_mm), f"{e.r95_mm:.5f}", e.state.value]
+                )
+    if not estimates:
+        return {"error": "the live filter produced no estimate (no usable pairs)"}
+    last = estimates[-1]
+    first_ready = next((e for e in estimates if e.stop_ready), None)
+    out = last.as_dict()
+    out["n_updates"] = len(estimates)
+    out["stop_ready_at_s"] = None if first_ready is None else first_ready.t_s - estimates[0].t_s
+    return out

@@ -35,7 +35,7 @@ def test_pair_at_poses_fits_a_line_through_the_readings():
     poses = _track(np.arange(0, 1, 1 / 15))
     td = np.arange(0, 1, 1 / 45) + 0.003
     d = DistanceTrack(td, 20.0 + 3.0 * td)  # a straight line: the local fit is exact
-    pairs, stats = pair_at_poses(poses, d, time_offset_s=0.0)
+    pairs, _ = pair_at_poses(poses, d, time_offset_s=0.0)
     assert len(pairs) >= 13
     assert np.allclose(pairs.d_mm, 20.0 + 3.0 * pairs.t_s, atol=1e-9)
     assert np.allclose(pairs.d_slope, 3.0)

@@ -1,0 +1,646 @@
+"""The live filter: an EKF over the seed, re-anchored by a robust batch solve over everything so far.
+
+A range-only EKF on its own is biased and overconfident, and a χ² gate on its own covariance locks out
+good data (reference/estimation.md §2). So the EKF (filterpy, 3 states, tip fixed) only carries the
+estimate between re-anchors: every `reanchor_every` pairs or `reanchor_period_s`, a warm-started robust
+MAP batch over all pairs (prior: the first reading's guess) resets its state and covariance. Gating uses
+that batch covariance and the batch's robust scale, and a long run of rejections forces a re-anchor, so
+good data is never locked out. What is published (position from the filter, covariance from the last
+anchor) is what the batch can defend.
+
+Tracking mode follows a seed that moves with tissue: random-walk process noise in the EKF, and the batch
+runs over a sliding window with a constant-velocity seed; a step (tissue pushed) is detected from the
+recent residuals and restarts the window.
+
+The filter is pure: no clock, no threads. It consumes samples in arrival order (`add_pose`,
+`add_distance`) and returns the estimates those samples produced, so a replay of the same samples gives
+the same estimates.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from numpy.typing import NDArray
+
+from seedloc.estimator import quality, solve
+from seedloc.estimator.geometry import quat_to_matrix
+from seedloc.estimator.quality import NoiseSpec, StopRule
+from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_at_poses, pair_streams
+
+FloatArray = NDArray[np.float64]
+
+
+class LiveState(enum.Enum):
+    INITIALISING = "initialising"
+    CONVERGING = "converging"
+    CONVERGED = "converged"
+    DIVERGED = "diverged"
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    tip_mm: tuple[float, float, float]
+    spec: NoiseSpec = field(default_factory=NoiseSpec)
+    time_offset_s: float = 0.0
+    tracking: bool = False
+    reanchor_every: int = 10
+    reanchor_period_s: float = 0.25
+    init_sd_mm: float = 15.0
+    gate_k: float = 3.0
+    max_consecutive_rejects: int = 30
+    max_gap_s: float = 0.1
+    stop_rule: StopRule = field(default_factory=StopRule)
+    process_noise_mm_per_sqrt_s: float = 0.5  # tracking: random walk of the seed
+    tracking_window_s: float = 15.0
+    step_window_s: float = 0.5  # tracking: residuals over this span reveal a step...
+    step_sd_mm: float = 8.0  # prior widening across a detected step
+    step_rms: float = 2.0  # ...when their normalised RMS exceeds this twice running (χ²₂₂ > 88: not noise)
+    tau_check_period_s: float = 2.0
+    min_pairs: int = 10
+    young_pairs: int = 300  # below this many pairs every anchor also tries fresh starts
+    velocity_sd_mm_s: float = 1.0  # tracking: prior on the seed's drift speed
+
+    def __post_init__(self) -> None:
+        if len(self.tip_mm) != 3 or not all(np.isfinite(self.tip_mm)):
+            raise ValueError("tip_mm must be three finite numbers")
+        if self.reanchor_every < 1 or self.reanchor_period_s <= 0:
+            raise ValueError("reanchor_every must be >= 1 and reanchor_period_s > 0")
+        if abs(self.time_offset_s) > 1.0:
+            raise ValueError("time_offset_s must be within ±1 s")
+
+
+@dataclass(frozen=True)
+class Guidance:
+    """Where to move the probe next: seed -> probe direction to visit, the weak axis, uncovered cells."""
+
+    move_toward: tuple[float, float, float]
+    weak_axis: tuple[float, float, float]
+    uncovered_cells: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class LiveEstimate:
+    t_s: float
+    position_mm: tuple[float, float, float]
+    covariance_mm2: tuple[tuple[float, float, float], ...]
+    r95_mm: float
+    weak_axis: tuple[float, float, float]
+    state: LiveState
+    stop_ready: bool
+    n_pairs: int
+    n_used: int
+    n_rejected: int
+    n_gated: int
+    residual_rms_mm: float
+    residual_ratio: float
+    gdop: float
+    cond: float
+    coverage: int
+    cells: tuple[int, ...]
+    time_offset_s: float
+    anchored: bool
+    guidance: Guidance | None
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "t_s": self.t_s,
+            "position_mm": list(self.position_mm),
+            "covariance_mm2": [list(r) for r in self.covariance_mm2],
+            "r95_mm": self.r95_mm,
+            "weak_axis": list(self.weak_axis),
+            "state": self.state.value,
+            "stop_ready": self.stop_ready,
+            "n_pairs": self.n_pairs,
+            "n_used": self.n_used,
+            "n_rejected": self.n_rejected,
+            "n_gated": self.n_gated,
+            "residual_rms_mm": self.residual_rms_mm,
+            "residual_ratio": self.residual_ratio,
+            "gdop": self.gdop,
+            "cond": self.cond,
+            "coverage": self.coverage,
+            "time_offset_s": self.time_offset_s,
+        }
+
+
+class _Grow:
+    """A growable float array (amortised O(1) append, views without copies)."""
+
+    def __init__(self, width: tuple[int, ...]) -> None:
+        self._a = np.empty((64, *width))
+        self.n = 0
+
+    def append(self, row: FloatArray | float) -> None:
+        if self.n == len(self._a):
+            self._a = np.concatenate([self._a, np.empty_like(self._a)])
+        self._a[self.n] = row
+        self.n += 1
+
+    @property
+    def view(self) -> FloatArray:
+        return self._a[: self.n]
+
+
+def _vec(a: FloatArray) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def guidance_for(cov: FloatArray, cells: NDArray[np.int64], u: FloatArray) -> Guidance:
+    """Suggest visiting the uncovered cell whose direction best crosses the weak axis."""
+    weak = quality.weak_axis(cov)
+    d = -u
+    m = np.abs(d).mean(axis=0) * np.sign(d.sum(axis=0) + 1e-12)
+    up = m / max(float(np.linalg.norm(m)), 1e-12)
+    uncovered = [i for i in range(quality.N_CELLS) if cells[i] < 5]
+    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, ref)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    best, best_score = up, -1.0
+    for i in uncovered or range(quality.N_CELLS):
+        ring, sector = divmod(i, 5)
+        c = 1.0 - (ring + 0.5) / 4.0
+        az = (sector + 0.5) / 5.0 * 2 * np.pi
+        s = np.sqrt(max(1.0 - c * c, 0.0))
+        direction = c * up + s * (np.cos(az) * e1 + np.sin(az) * e2)
+        score = abs(float(direction @ weak))
+        if score > best_score:
+            best, best_score = direction, score
+    return Guidance(_vec(best), _vec(weak), tuple(uncovered))
+
+
+class LiveFilter:
+    """See the module docstring. Not thread-safe: one pipeline thread owns it."""
+
+    def __init__(self, config: LiveConfig) -> None:
+        self.cfg = config
+        self.tip = np.asarray(config.tip_mm, dtype=float)
+        self.opts = solve.SolveOptions(
+            spec=config.spec, time_offset_s=config.time_offset_s, max_gap_s=config.max_gap_s
+        )
+        self.reset()
+
+    # ----- public ------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget everything (new acquisition), keep the configuration."""
+        self.tau = self.cfg.time_offset_s
+        self._pt, self._pq, self._pp, self._pR = _Grow(()), _Grow((4,)), _Grow((3,)), _Grow((3, 3))
+        self._pv = _Grow(())
+        self._dt, self._dd = _Grow(()), _Grow(())
+        self._next_dist = 0  # first distance not yet paired (distance-time pairing)
+        self._next_pose = 0  # first pose not yet paired (pose-time pairing)
+        self._at_poses: bool | None = None
+        self._pairs: list[Pairs] = []
+        self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
+        self._n_pairs = 0
+        self._n_no_pose = 0
+        self._ekf: ExtendedKalmanFilter | None = None
+        self._prior: tuple[FloatArray, FloatArray | float] | None = None
+        self._batch_cov: FloatArray | None = None
+        self._batch_scale = 1.0
+        self._since_anchor = 0
+        self._last_anchor_t = -np.inf
+        self._last_tau_check_t: float | None = None
+        self._window_start_t = -np.inf
+        self._step_suspect = False
+        self._anchor_x: tuple[FloatArray, FloatArray, float] | None = None
+        self._history: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        self._step_at: float | None = None
+        self._velocity = np.zeros(3)
+        self._consecutive_rejects = 0
+        self._n_gated = 0
+        self._last_t = -np.inf
+        self._last: LiveEstimate | None = None
+        self._quality: dict[str, object] = {}
+
+    @property
+    def estimate(self) -> LiveEstimate | None:
+        return self._last
+
+    def add_pose(
+        self,
+        t_s: float,
+        q_wxyz: FloatArray | tuple[float, ...],
+        p_mm: FloatArray | tuple[float, ...],
+        valid: bool = True,
+    ) -> list[LiveEstimate]:
+        """A pose of the probe marker at its (latency-corrected) time; returns the estimates it completed."""
+        if self._pt.n and t_s < self._pt.view[-1]:
+            raise ValueError(f"pose time {t_s} is earlier than the previous pose {self._pt.view[-1]}")
+        q = np.asarray(q_wxyz, dtype=float)
+        ok = bool(valid) and float(np.linalg.norm(q)) > 1e-9
+        self._pt.append(t_s)
+        qn = q / np.linalg.norm(q) if ok else np.array([1.0, 0.0, 0.0, 0.0])
+        self._pq.append(qn)
+        self._pR.append(quat_to_matrix(qn))
+        self._pp.append(np.asarray(p_mm, dtype=float))
+        self._pv.append(1.0 if ok else 0.0)
+        return self._advance()
+
+    def add_distance(self, t_s: float, d_mm: float | None) -> list[LiveEstimate]:
+        """A probe reading at its host time (None: no reading); returns the estimates it completed."""
+        if self._dt.n and t_s < self._dt.view[-1]:
+            raise ValueError(f"distance time {t_s} is earlier than the previous reading {self._dt.view[-1]}")
+        if d_mm is not None and not (np.isfinite(d_mm) and d_mm >= 0):
+            raise ValueError(f"distance must be finite and >= 0, got {d_mm}")
+        self._dt.append(t_s)
+        self._dd.append(np.nan if d_mm is None else float(d_mm))
+        return self._advance()
+
+    # ----- pairing -----------------------------------------------------------------------------------
+    def _tracks(self) -> tuple[PoseTrack, DistanceTrack]:
+        # Times were checked on arrival, so the tracks are built without re-validating them.
+        poses = object.__new__(PoseTrack)
+        for name, value in (
+            ("t_s", self._pt.view), ("q_wxyz", self._pq.view), ("p_mm", self._pp.view),
+            ("valid", self._pv.view > 0.5), ("cov_p_mm2", None), ("cov_r_rad2", None),
+            ("_R_cache", self._pR.view),  # rotations are kept as they arrive
+        ):  # fmt: skip
+            object.__setattr__(poses, name, value)
+        return poses, DistanceTrack(self._dt.view, self._dd.view)
+
+    def _advance(self) -> list[LiveEstimate]:
+        if self._pt.n < 2 or self._dt.n < 2:
+            return []
+        if self._at_poses is False and (
+            self._next_dist >= self._dt.n or self._dt.view[self._next_dist] > self._pt.view[-1] + self.tau
+        ):
+            return []  # nothing new can be paired yet: skip building the tracks
+        poses, dists = self._tracks()
+        if self._at_poses is None:
+            if poses.__len__() < 10 or len(dists) < 10:
+                return []
+            from seedloc.estimator.sync import pose_rate_is_slower
+
+            self._at_poses = pose_rate_is_slower(poses, dists)
+        new = self._pairs_ready(poses, dists)
+        if len(new) == 0:
+            return []
+        tips = new.tips(self.tip)
+        sigs = quality.tip_covariance(new.R, self.tip, self.cfg.spec, new.cov_p_mm2, new.cov_r_rad2)
+        sigs = sigs * new.noise_gain[:, None, None]
+        out = []
+        for i in range(len(new)):
+            self._tips.append(tips[i])
+            self._sigs.append(sigs[i])
+            est = self._update(new.subset(np.array([i])), tips[i], sigs[i])
+            if est is not None:
+                out.append(est)
+        return out
+
+    def _pairs_ready(self, poses: PoseTrack, dists: DistanceTrack) -> Pairs:
+        if self._at_poses:
+            period = float(np.median(np.diff(poses.t_s[-20:])))
+            horizon = dists.t_s[-1] - self.tau - 0.5 * period
+            last = int(np.searchsorted(poses.t_s, horizon, side="right"))
+            ks = np.arange(self._next_pose, last, dtype=np.int64)
+            ks = ks[poses.valid[ks]]
+            self._next_pose = max(self._next_pose, last)
+            if len(ks) == 0:
+                return _empty_pairs()
+            pairs, _ = pair_at_poses(poses, dists, self.tau, self.cfg.max_gap_s, pose_subset=ks)
+            return pairs
+        # Distance-time pairing: a reading is final once a pose at or after its corrected time exists.
+        horizon = poses.t_s[-1] + self.tau
+        last = int(np.searchsorted(dists.t_s, horizon, side="right"))
+        if last <= self._next_dist:
+            return _empty_pairs()
+        sub = DistanceTrack(dists.t_s[self._next_dist : last], dists.d_mm[self._next_dist : last])
+        pairs, stats = pair_streams(poses, sub, self.tau, self.cfg.max_gap_s)
+        pairs = Pairs(
+            pairs.t_s, pairs.d_mm, pairs.R, pairs.p_mm, pairs.index + self._next_dist, pairs.bracket,
+            pairs.nearest, pairs.cov_p_mm2, pairs.cov_r_rad2, pairs.noise_gain, pairs.d_gain, pairs.d_slope,
+        )  # fmt: skip
+        self._n_no_pose += stats.n_no_pose
+        self._next_dist = last
+        return pairs
+
+    # ----- filtering ---------------------------------------------------------------------------------
+    def _range_model(
+        self, x: FloatArray, pair: Pairs, q: FloatArray, sig: FloatArray
+    ) -> tuple[float, FloatArray, float]:
+        v = x - q
+        r = max(float(np.sqrt(v @ v)), 1e-6)
+        u = v / r
+        along = float(u @ sig @ u)
+        var = self.cfg.spec.sigma_d_mm**2 * float(pair.d_gain[0]) + along
+        perp = max(float(np.trace(sig)) - along, 0.0)
+        h = float(np.sqrt(max(r * r - perp, 0.25 * r * r)))
+        return h, u, var
+
+    def _update(self, pair: Pairs, q: FloatArray, sig: FloatArray) -> LiveEstimate | None:
+        t = float(pair.t_s[0])
+        self._pairs.append(pair)
+        self._n_pairs += 1
+        d = float(pair.d_mm[0])
+        if self._ekf is None:
+            axis = pair.R[0] @ (self.tip / np.linalg.norm(self.tip))
+            s0 = q + d * axis
+            self._prior = (s0, self.cfg.init_sd_mm)
+            ekf = ExtendedKalmanFilter(dim_x=3, dim_z=1)
+            ekf.x = s0.reshape(3, 1)
+            ekf.P = np.eye(3) * self.cfg.init_sd_mm**2
+            ekf.F = np.eye(3)
+            ekf.Q = np.zeros((3, 3))
+            self._ekf = ekf
+            self._last_t = t
+            self._last_tau_check_t = t
+            return self._publish(t, anchored=False)
+        ekf = self._ekf
+        if self.cfg.tracking:
+            dt = max(t - self._last_t, 0.0)
+            ekf.x = ekf.x + (self._velocity * dt).reshape(3, 1)
+            ekf.Q = np.eye(3) * self.cfg.process_noise_mm_per_sqrt_s**2 * dt
+            ekf.predict()
+        self._last_t = t
+        x = ekf.x[:, 0]
+        h, u, var = self._range_model(x, pair, q, sig)
+        y = d - h
+        gated = False
+        if self._batch_cov is not None:
+            s_batch = float(u @ self._batch_cov @ u) + var * self._batch_scale**2
+            gated = y * y > (self.cfg.gate_k**2) * s_batch
+        if gated:
+            self._n_gated += 1
+            self._consecutive_rejects += 1
+        else:
+            self._consecutive_rejects = 0
+            hj = u.reshape(1, 3)
+            ekf.update(np.array([[d]]), lambda _x: hj, lambda _x: np.array([[h]]), R=var)
+        self._since_anchor += 1
+        due = (
+            self._since_anchor >= self.cfg.reanchor_every
+            or t - self._last_anchor_t >= self.cfg.reanchor_period_s
+            or self._consecutive_rejects >= self.cfg.max_consecutive_rejects
+        )
+        if due and self._n_pairs >= self.cfg.min_pairs:
+            self._reanchor(t)
+            return self._publish(t, anchored=True)
+        return self._publish(t, anchored=False)
+
+    def _all_pairs(self) -> Pairs:
+        if len(self._pairs) > 1:
+            merged = _concat(self._pairs)
+            self._pairs = [merged]
+        return self._pairs[0]
+
+    def _reanchor(self, t: float) -> None:
+        assert self._ekf is not None
+        assert self._prior is not None
+        pairs = self._all_pairs()
+        tips, sigs = self._tips.view, self._sigs.view
+        prior: tuple[FloatArray, FloatArray | float] | None = self._prior
+        t_ref = None
+        if self.cfg.tracking:
+            self._detect_step(pairs, t)
+            start = max(self._window_start_t, t - self.cfg.tracking_window_s)
+            keep = pairs.t_s >= start
+            pairs, tips, sigs = pairs.subset(keep), tips[keep], sigs[keep]
+            t_ref = t
+            prior = self._window_prior(start, t)
+        model = solve.PairModel(
+            pairs, self.tip, self.opts, prior=prior, velocity_t_ref=t_ref,
+            velocity_sd_mm_s=self.cfg.velocity_sd_mm_s, tips_mm=tips, sig_tip=sigs,
+        )  # fmt: skip
+        x0 = self._ekf.x[:, 0]
+        if t_ref is not None:
+            x0 = np.r_[x0, self._velocity]
+        if len(pairs) < self.cfg.min_pairs:
+            return
+        # Warm start: the robust scale of the last anchor is held for the solve and re-estimated after.
+        warm = self._batch_cov is not None and self._n_pairs >= self.cfg.young_pairs
+        fit = solve.solve_pairs(model, x0, max_iter=2 if warm else 12, scale=self._batch_scale if warm else None,
+                                eiv_steps=1 if warm else 3)  # fmt: skip
+        if not warm or not self._in_front(fit.x[:3], pairs, tips):
+            fit = self._best_start(model, pairs, tips, fit, t_ref)
+        if not np.all(np.isfinite(fit.x)):
+            return
+        self._ekf.x = fit.x[:3].reshape(3, 1).copy()
+        cov = 0.5 * (fit.cov[:3, :3] + fit.cov[:3, :3].T)
+        self._ekf.P = cov.copy()
+        self._batch_cov = cov
+        self._batch_r95 = quality.r95(cov)
+        self._batch_weak = _vec(quality.weak_axis(cov))
+        self._batch_scale = solve._robust_scale(fit.z) if warm else fit.scale
+        if t_ref is not None:
+            self._velocity = fit.x[3:6].copy()
+            self._anchor_x = (fit.x[:3].copy(), self._velocity.copy(), t)
+            self._history.append((t, fit.x[:3].copy(), self._velocity.copy(), cov.copy()))
+        self._since_anchor = 0
+        self._last_anchor_t = t
+        self._consecutive_rejects = 0
+        inl = np.abs(fit.z) <= self.cfg.gate_k * fit.scale
+        u_in = fit.u[inl] if inl.any() else fit.u
+        cells = quality.coverage_cells(u_in)
+        resid = fit.resid_mm[inl] if inl.any() else fit.resid_mm
+        z_in = fit.z[inl] if inl.any() else fit.z
+        self._quality = {
+            "n_used": int(inl.sum()),
+            "n_rejected": int((~inl).sum()),
+            "residual_rms_mm": float(np.sqrt(np.mean(resid**2))),
+            "residual_ratio": float(np.sqrt(np.mean(z_in**2))),
+            "gdop": quality.gdop(u_in),
+            "cond": quality.condition(u_in),
+            "cells": cells,
+            "guidance": guidance_for(cov, cells, u_in),
+        }
+        self._check_time_offset(t)
+
+    def _window_prior(self, start: float, t: float) -> tuple[FloatArray, FloatArray | float] | None:
+        """Tracking: what the readings before the window said, as a prior on the seed now.
+
+        The newest anchor solved before the window opened used none of the window's readings, so its
+        estimate, moved by its velocity and widened by the random walk, summarises the past without
+        counting any reading twice. Across a detected step, the prior is widened by the step's size (a false
+        alarm then costs little, a real step is not held back).
+        """
+        hist = self._history
+        while len(hist) > 1 and hist[1][0] <= start:
+            hist.pop(0)
+        if not hist or hist[0][0] > start:
+            return self._prior
+        t_a, s_a, v_a, cov_a = hist[0]
+        dt = t - t_a
+        cov = cov_a + np.eye(3) * self.cfg.process_noise_mm_per_sqrt_s**2 * dt
+        if self._step_at is not None and t_a < self._step_at:
+            cov = cov + np.eye(3) * self.cfg.step_sd_mm**2
+        return s_a + v_a * dt, cov
+
+    def _in_front(self, x: FloatArray, pairs: Pairs, tips: FloatArray) -> bool:
+        """The probe points at the seed: most lines of sight must lie ahead of the probe axis."""
+        axis = pairs.R @ (self.tip / np.linalg.norm(self.tip))
+        ahead = np.einsum("ni,ni->n", axis, x - tips) > 0
+        return bool(np.mean(ahead) > 0.5)
+
+    def _best_start(
+        self, model: solve.PairModel, pairs: Pairs, tips: FloatArray, fit: solve.Fit, t_ref: float | None
+    ) -> solve.Fit:
+        """Young or implausible solutions: also try the closest reading pushed along the probe axis and the
+        closed-form start, and keep the lowest-cost solution that has the seed in front of the probe (a
+        narrow early patch of readings also fits the seed's mirror image behind the tips)."""
+        extra = np.zeros(3) if t_ref is not None else np.zeros(0)
+        fits = [fit]
+        for s0 in (solve.init_seed_closest(pairs, self.tip), solve.init_seed_linear(tips, pairs.d_mm)):
+            if np.all(np.isfinite(s0)):
+                f = solve.solve_pairs(model, np.r_[s0, extra], max_iter=12)
+                if np.all(np.isfinite(f.x)):
+                    fits.append(f)
+        fits.sort(key=lambda f: f.cost)
+        best = fits[0]
+        # The mirror image fits about as well: among near-equal costs, prefer the seed in front of the probe.
+        for f in fits:
+            if f.cost <= 1.05 * best.cost + 5.0 and self._in_front(f.x[:3], pairs, tips):
+                return f
+        return best
+
+    def _detect_step(self, pairs: Pairs, t: float) -> None:
+        """Tracking: if the recent readings disagree with the estimate, the seed has jumped."""
+        if self._batch_cov is None or len(pairs) < 2 * self.cfg.min_pairs:
+            return
+        recent = pairs.t_s >= t - self.cfg.step_window_s
+        if recent.sum() < self.cfg.min_pairs:
+            return
+        if self._anchor_x is None:
+            return
+        # Judge against the last anchor (the EKF already leans towards the new readings).
+        s_then, v_then, t_then = self._anchor_x
+        model = solve.PairModel(pairs.subset(recent), self.tip, self.opts, velocity_t_ref=t_then)
+        z, *_ = model.evaluate(np.r_[s_then, v_then])
+        z = z[: model.n_data]
+        bad = float(np.sqrt(np.mean(np.clip(z, -20, 20) ** 2))) > self.cfg.step_rms * max(
+            self._batch_scale, 1.0
+        )
+        if bad and self._step_suspect:
+            self._window_start_t = t - 2 * self.cfg.step_window_s
+            self._velocity = np.zeros(3)
+            self._step_at = t
+            self._step_suspect = False
+        else:
+            self._step_suspect = bad
+
+    def _check_time_offset(self, t: float) -> None:
+        """Every few seconds, test τ against the data; move it (and re-pair) when it is > 3σ off."""
+        if self._last_tau_check_t is None or t - self._last_tau_check_t < self.cfg.tau_check_period_s:
+            return
+        self._last_tau_check_t = t
+        if self._at_poses or self._n_pairs < 200 or self.cfg.tracking or self._batch_cov is None:
+            return
+        if quality.r95(self._batch_cov) > 2.0:
+            return  # the seed is not known well enough yet to judge the timing
+        poses, dists = self._tracks()
+        x = self._ekf.x[:, 0] if self._ekf is not None else None
+        if x is None:
+            return
+        tau = self.tau
+        moved = False
+        for _ in range(5):
+            pairs, _ = pair_streams(poses, dists, tau, self.cfg.max_gap_s)
+            if len(pairs) < 200:
+                return
+            i0 = pairs.bracket
+            dtp = np.maximum(poses.t_s[i0 + 1] - poses.t_s[i0], 1e-6)
+            vel = ((poses.R[i0 + 1] - poses.R[i0]) @ self.tip + poses.p_mm[i0 + 1] - poses.p_mm[i0]) / dtp[
+                :, None
+            ]
+            model = solve.PairModel(pairs, self.tip, self.opts)
+            z, _, _, u, _ = model.evaluate(x)
+            g = np.einsum("ni,ni->n", u, vel) * model.last_inv_sd  # ∂z/∂τ
+            w = 1.0 / (1.0 + (z / (solve.CAUCHY_C * self._batch_scale)) ** 2)
+            info = float(np.sum(w * g * g))
+            if info <= 0:
+                return
+            step = -float(np.sum(w * g * z)) / info
+            sigma = self._batch_scale / np.sqrt(info)
+            if not moved and (abs(step) < 3 * sigma or abs(step) < 0.002):
+                return
+            moved = True
+            tau = float(np.clip(tau + np.clip(step, -0.03, 0.03), -1.0, 1.0))
+            if abs(step) < 0.1 * sigma:
+                break
+        self.tau = tau
+        pairs, st = pair_streams(poses, dists, tau, self.cfg.max_gap_s)
+        self._pairs = [pairs]
+        self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
+        sigs = quality.tip_covariance(pairs.R, self.tip, self.cfg.spec, pairs.cov_p_mm2, pairs.cov_r_rad2)
+        for q, sg in zip(pairs.tips(self.tip), sigs * pairs.noise_gain[:, None, None], strict=True):
+            self._tips.append(q)
+            self._sigs.append(sg)
+        self._n_pairs = len(pairs)
+        self._n_no_pose = st.n_no_pose
+        self._next_dist = len(dists)
+
+    # ----- output ------------------------------------------------------------------------------------
+    def _publish(self, t: float, anchored: bool) -> LiveEstimate:
+        assert self._ekf is not None
+        x = self._ekf.x[:, 0]
+        if self._batch_cov is not None:
+            cov, r95, weak = self._batch_cov, self._batch_r95, self._batch_weak
+        else:
+            cov = np.asarray(self._ekf.P)
+            r95, weak = quality.r95(cov), _vec(quality.weak_axis(cov))
+        qd = self._quality
+        if qd:
+            ratio = float(qd["residual_ratio"])  # type: ignore[arg-type]
+            gdop = float(qd["gdop"])  # type: ignore[arg-type]
+            cells = np.asarray(qd["cells"])
+            covered = quality.covered(cells)
+            ready = self.cfg.stop_rule.ready(r95, gdop, covered, ratio)
+            if not np.all(np.isfinite(x)) or ratio > 3.0:
+                state = LiveState.DIVERGED
+                ready = False
+            else:
+                state = LiveState.CONVERGED if ready else LiveState.CONVERGING
+            est = LiveEstimate(
+                t_s=t, position_mm=_vec(x), covariance_mm2=tuple(_vec(r) for r in cov), r95_mm=r95,
+                weak_axis=weak, state=state, stop_ready=ready, n_pairs=self._n_pairs,
+                n_used=int(qd["n_used"]),  # type: ignore[call-overload]
+                n_rejected=int(qd["n_rejected"]),  # type: ignore[call-overload]
+                n_gated=self._n_gated, residual_rms_mm=float(qd["residual_rms_mm"]),  # type: ignore[arg-type]
+                residual_ratio=ratio, gdop=gdop, cond=float(qd["cond"]),  # type: ignore[arg-type]
+                coverage=covered, cells=tuple(int(c) for c in cells), time_offset_s=self.tau, anchored=anchored,
+                guidance=qd["guidance"],  # type: ignore[arg-type]
+            )  # fmt: skip
+        else:
+            est = LiveEstimate(
+                t_s=t, position_mm=_vec(x), covariance_mm2=tuple(_vec(r) for r in cov), r95_mm=r95,
+                weak_axis=weak, state=LiveState.INITIALISING, stop_ready=False,
+                n_pairs=self._n_pairs, n_used=self._n_pairs, n_rejected=0, n_gated=self._n_gated,
+                residual_rms_mm=float("nan"), residual_ratio=float("nan"), gdop=float("inf"), cond=float("inf"),
+                coverage=0, cells=(0,) * quality.N_CELLS, time_offset_s=self.tau, anchored=anchored, guidance=None,
+            )  # fmt: skip
+        self._last = est
+        return est
+
+
+def _empty_pairs() -> Pairs:
+    z3 = np.zeros((0, 3))
+    z0 = np.zeros(0)
+    zi = np.zeros(0, dtype=np.int64)
+    return Pairs(z0, z0, np.zeros((0, 3, 3)), z3, zi, zi, zi, None, None, z0, z0, z0)
+
+
+def _concat(parts: list[Pairs]) -> Pairs:
+    def cat(name: str) -> FloatArray | None:
+        vals = [getattr(p, name) for p in parts]
+        if any(v is None for v in vals):
+            return None
+        return np.concatenate(vals)
+
+    return Pairs(
+        np.concatenate([p.t_s for p in parts]),
+        np.concatenate([p.d_mm for p in parts]),
+        np.concatenate([p.R for p in parts]),
+        np.concatenate([p.p_mm for p in parts]),
+        np.concatenate([p.index for p in parts]),
+        np.concatenate([p.bracket for p in parts]),
+        np.concatenate([p.nearest for p in parts]),
+        cat("cov_p_mm2"),
+        cat("cov_r_rad2"),
+        np.concatenate([p.noise_gain for p in parts]),
+        np.concatenate([p.d_gain for p in parts]),
+        np.concatenate([p.d_slope for p in parts]),
+    )
