@@ -36,7 +36,7 @@ from seedloc.drivers.camera.render import Imaging, Renderer, marker_target
 from seedloc.drivers.camera.source import CameraDevice, Frame, SyntheticOptions, SyntheticSource
 from seedloc.drivers.scene import scenario
 from seedloc.estimator import quality
-from seedloc.estimator.geometry import rotation_angle
+from seedloc.estimator.geometry import matrix_to_quat, rotation_angle
 from seedloc.estimator.samples import PoseSample
 from seedloc.estimator.solve import SolveOptions, localize
 from seedloc.estimator.sync import DistanceTrack, PoseTrack, pair_at_poses
@@ -219,6 +219,19 @@ def acquisition(seed: int, quick: bool) -> tuple[float, float]:
     tip = np.asarray(scene.tip_in_marker_mm)
     sol = localize(poses, distances, tip, SolveOptions(spec=quality.CAMERA_SPEC))
     err = float(np.linalg.norm(sol.seed_mm - scene.seed_mm))
+    # The same acquisition with the true poses at the same accepted frames: what the camera costs.
+    r_t, p_t = scene.pose_at(poses.t_s)
+
+    exact = PoseTrack.from_arrays(
+        poses.t_s,
+        matrix_to_quat(r_t),
+        p_t,
+        poses.valid,
+        np.broadcast_to(np.eye(3) * 1e-6, (len(poses), 3, 3)).copy(),
+        np.broadcast_to(np.eye(3) * 1e-10, (len(poses), 3, 3)).copy(),
+    )
+    sol_exact = localize(exact, distances, tip, SolveOptions(spec=quality.CAMERA_SPEC))
+    err_exact = float(np.linalg.norm(sol_exact.seed_mm - scene.seed_mm))
     # CRLB of this acquisition: the valid poses' true tips, each pose's reported covariance, the
     # per-pose distance fit's variance.
     pairs, _ = pair_at_poses(poses, distances)
@@ -252,7 +265,8 @@ def acquisition(seed: int, quick: bool) -> tuple[float, float]:
         f"- tip error from the marker pose: median {np.median(tip_err):.3f} mm, p95 {np.percentile(tip_err, 95):.3f} mm"
     )
     print(
-        f"- seed error {err:.3f} mm; solver r95 {sol.r95_mm:.3f} mm; n_used {sol.n_used}, n_rejected {sol.n_rejected}"
+        f"- seed error {err:.3f} mm; solver r95 {sol.r95_mm:.3f} mm; n_used {sol.n_used}, n_rejected {sol.n_rejected}; "
+        f"with the true poses at the same frames {err_exact:.3f} mm"
     )
     print(
         f"- CRLB (RMS) with the reported pose covariances {crlb:.3f} mm; with perfect poses {crlb_d:.3f} mm; "
