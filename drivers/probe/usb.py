@@ -6,7 +6,8 @@
 
 Options shared by all: `codec=` (protocol.CODECS, default sp16), `stale_s=` (no valid frame for this long
 is a DeviceTimeout, default 1.0), `max_corrupt=` (this many damaged frames in a row is a ProtocolError,
-default 10: a wrong codec or a broken link, not noise). `probe+emu://` also takes the emulator's options
+default 10: a wrong codec or a broken link, not noise), `dump=PATH` (append every byte read to PATH, to
+capture a real probe's stream whatever the codec). `probe+emu://` also takes the emulator's options
 (emulator.EMU_OPTIONS) and builds an `EmulatedUsbBackend`, which the *same* `UsbLink` hands to
 `usb.core.find(backend=…)`: the backend is the seam, the reading code has no emulator branch.
 
@@ -27,7 +28,7 @@ import collections
 import errno
 import logging
 import time
-from typing import Any, Protocol
+from typing import Any, BinaryIO, Protocol
 from urllib.parse import unquote, urlsplit
 
 import serial
@@ -67,7 +68,7 @@ UDEV_RULE_PATH = f"/etc/udev/rules.d/{UDEV_RULE_FILE}"
 USB_GROUP = "plugdev"
 SERIAL_GROUP = "dialout"
 
-_COMMON_OPTIONS = {"codec", "stale_s", "max_corrupt"}
+_COMMON_OPTIONS = {"codec", "stale_s", "max_corrupt", "dump"}
 _USB_OPTIONS = {"serial", "interface", "ep", "read_size"}
 _SERIAL_OPTIONS = {"baud"}
 
@@ -354,13 +355,23 @@ class ProbeDevice(Device):
     kind = "distance"
 
     def __init__(
-        self, url: str, link: Link, codec: FrameCodec, *, stale_s: float = 1.0, max_corrupt: int = 10
+        self,
+        url: str,
+        link: Link,
+        codec: FrameCodec,
+        *,
+        stale_s: float = 1.0,
+        max_corrupt: int = 10,
+        dump_path: str | None = None,
     ) -> None:
         super().__init__(url)
         self.link = link
         self.codec = codec
         self.stale_s = stale_s
         self.max_corrupt = max_corrupt
+        # Every byte read, appended to a file: how a real probe's unknown format gets captured.
+        self.dump_path = dump_path
+        self._dump: BinaryIO | None = None
         self._reader = FrameReader(codec)
         self._unwrap = SeqUnwrapper()
         self._overruns = 0
@@ -376,12 +387,21 @@ class ProbeDevice(Device):
             raise
         finally:
             self._sync_stats()
+        if self.dump_path is not None:
+            try:
+                self._dump = open(self.dump_path, "ab")  # noqa: SIM115 - held open between reads
+            except OSError as exc:
+                self.link.close()
+                raise DeviceConfigError(f"dump={self.dump_path}: {exc}") from exc
         self._reader.reset()
         self._stamper.reset()
         self._last_frame_ns = time.monotonic_ns()
         self._sync_stats()
 
     def _close(self) -> None:
+        dump, self._dump = self._dump, None
+        if dump is not None:
+            dump.close()
         self.link.close()
 
     def _read(self, timeout_s: float) -> list[DistanceSample]:  # type: ignore[override]
@@ -393,6 +413,8 @@ class ProbeDevice(Device):
                 read_ns = time.monotonic_ns()
                 if chunk:
                     self._wire.append((read_ns, chunk))
+                    if self._dump is not None:
+                        self._dump.write(chunk)
                     if wire_log.isEnabledFor(WIRE):
                         wire_log.log(WIRE, "%s in %s", self.link.description, chunk.hex(" "))
                     corrupt_before = self._reader.corrupt
@@ -529,4 +551,6 @@ def from_url(url: str, *, backend: Any = None) -> ProbeDevice:
             read_size=int(_number(params, "read_size", 256, 8, 65536)),
             backend=backend,
         )
-    return ProbeDevice(url, link, codec, stale_s=stale_s, max_corrupt=max_corrupt)
+    return ProbeDevice(
+        url, link, codec, stale_s=stale_s, max_corrupt=max_corrupt, dump_path=params.get("dump") or None
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +20,13 @@ from seedloc.drivers.base import (
     open_url,
 )
 from seedloc.drivers.probe.emulator import EmulatedUsbBackend, ProbeFirmware, VirtualProbe
-from seedloc.drivers.probe.protocol import STATUS_NO_READING, STATUS_OVERRUN, AsciiCodec, SP16Codec
+from seedloc.drivers.probe.protocol import (
+    STATUS_NO_READING,
+    STATUS_OVERRUN,
+    AsciiCodec,
+    FrameReader,
+    SP16Codec,
+)
 from seedloc.drivers.probe.usb import UDEV_RULE_FILE, USB_GROUP, ProbeDevice, UsbLink, from_url
 from seedloc.drivers.scene import DistanceModel, Scene, SceneClock, scenario
 from seedloc.estimator.samples import DistanceSample
@@ -340,3 +347,29 @@ def test_read_on_a_closed_device() -> None:
     dev = from_url("probe+emu://")
     with pytest.raises(DeviceDisconnected):
         dev.read(0.1)
+
+
+def test_dump_captures_every_byte_whatever_the_codec(tmp_path: Path) -> None:
+    good = tmp_path / "good.bin"
+    with from_url(f"probe+emu://?dump={good}") as dev:
+        samples = _collect(dev, 5)
+    frames = FrameReader(SP16Codec()).feed(good.read_bytes())
+    assert [f.seq for f in frames] == [s.counter % 65536 for s in samples]
+    # Told the wrong codec, the driver decodes nothing, but the capture has the real stream.
+    wrong = tmp_path / "wrong.bin"
+    scene = scenario("S1", 0)
+    now = time.monotonic_ns()
+    fw = ProbeFirmware(scene, SceneClock(now, 120.0), SP16Codec(), boot_ns=now)  # the device: sp16
+    backend = EmulatedUsbBackend([VirtualProbe(fw)])
+    with from_url(f"probe+usb://1209:0001?codec=ascii&max_corrupt=1000&dump={wrong}", backend=backend) as dev:
+        assert dev.read(0.3) == []
+        assert dev.stats.corrupt >= 3
+    assert len(FrameReader(SP16Codec()).feed(wrong.read_bytes())) >= 5
+
+
+def test_dump_to_a_bad_path_is_a_config_error(tmp_path: Path) -> None:
+    dev = from_url(f"probe+emu://?dump={tmp_path}/no/such/dir/x.bin")
+    with pytest.raises(DeviceConfigError, match="dump="):
+        dev.open()
+    assert not dev.is_open
+    assert not _backend_of(dev).probe.claimed  # the link was released again
