@@ -78,6 +78,7 @@ class QualityGates:
     corner_sigma_px: float = 0.02  # floor of the corner noise used for the covariance
     rms_smoothing: float = 0.05  # weight of a new frame in the running mean of RMS² (about 20 frames)
     frontal_deg: float = 10.0  # below this viewing angle the rotation is flagged (weak, noisy)
+    frontal_side_px: float = 120.0  # frontal poses of smaller markers get their covariance inflated
 
 
 @dataclass(frozen=True)
@@ -380,6 +381,12 @@ class PoseTracker:
         rms2 = e_best**2 if self._rms2 is None else (1 - a) * self._rms2 + a * e_best**2
         sigma_c = max(g.corner_sigma_px, math.sqrt(2.0 * rms2))
         cov6 = self._covariance(r_best, t_best, sigma_c)
+        if view_deg < g.frontal_deg:
+            # Near frontal views the two IPPE minima merge and the error is far from the linear model for
+            # small markers: measured rotation NEES 9 (of 3) at 69 px a side, 3 at 137 px; the translation
+            # stays near 3. Inflate the rotation rows and columns accordingly.
+            s = np.r_[np.full(3, max(1.0, g.frontal_side_px / side_px)), np.ones(3)]
+            cov6 = cov6 * np.outer(s, s)
         accepted = not reasons
         if accepted:
             self._prior = (r_best, t_ns)
