@@ -106,6 +106,10 @@ class LiveEstimate:
     guidance: Guidance | None
 
     def as_dict(self) -> dict[str, object]:
+        """JSON-ready; a figure that is not defined yet (NaN, infinite) is None."""
+        return {k: _finite_or_none(v) for k, v in self._raw_dict().items()}
+
+    def _raw_dict(self) -> dict[str, object]:
         return {
             "t_s": self.t_s,
             "position_mm": list(self.position_mm),
@@ -125,6 +129,12 @@ class LiveEstimate:
             "coverage": self.coverage,
             "time_offset_s": self.time_offset_s,
         }
+
+
+def _finite_or_none(v: object) -> object:
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v
 
 
 class _Grow:
@@ -413,7 +423,7 @@ class LiveFilter:
             return
         # Warm start: the robust scale of the last anchor is held for the solve and re-estimated after.
         warm = self._batch_cov is not None and self._n_pairs >= self.cfg.young_pairs
-        fit = solve.solve_pairs(model, x0, max_iter=2 if warm else 12, scale=self._batch_scale if warm else None,
+        fit = solve.solve_pairs(model, x0, max_iter=1 if warm else 12, scale=self._batch_scale if warm else None,
                                 eiv_steps=1 if warm else 3)  # fmt: skip
         if not warm or not self._in_front(fit.x[:3], pairs, tips):
             fit = self._best_start(model, pairs, tips, fit, t_ref)

@@ -319,14 +319,14 @@ class PairModel:
         v = self.seed_at_pairs(x) - self.q
         r = np.linalg.norm(v, axis=1)
         u = v / np.maximum(r, 1e-9)[:, None]
-        along = np.einsum("ni,nij,nj->n", u, self.sig_tip, u)
-        along = uniform_filter1d(along, size=min(SMOOTH_N, max(len(u), 1)), mode="nearest")
+        su = (self.sig_tip @ u[:, :, None])[:, :, 0]  # Σu, one batched matmul (einsum is 5× slower here)
+        along_raw = (u * su).sum(axis=1)
+        along = uniform_filter1d(along_raw, size=min(SMOOTH_N, max(len(u), 1)), mode="nearest")
         var = self.opts.spec.sigma_d_mm**2 * self.pairs.d_gain + self.m * along
         if self.opts.eiv:
             perp = np.maximum(self.tr_sig - along, 0.0)
             pred = np.sqrt(np.maximum(r * r - perp, 0.25 * r * r))
-            pu = np.einsum("nij,nj->ni", self.sig_tip, u)
-            pu -= u * np.einsum("ni,ni->n", u, pu)[:, None]
+            pu = su - u * along_raw[:, None]
             self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
         else:
             pred = r

@@ -30,8 +30,9 @@ def sample_json(sample: PoseSample | DistanceSample, t0_ns: int) -> dict[str, ob
     }
 
 
-def run_monitor(url: str, seconds: float, out: TextIO = sys.stdout, max_samples: int | None = None) -> int:
+def run_monitor(url: str, seconds: float, out: TextIO | None = None, max_samples: int | None = None) -> int:
     """Print samples for `seconds`; device faults are printed and counted, and the device re-opened."""
+    out = sys.stdout if out is None else out  # looked up at call time, so redirected stdout is honoured
     device: Device = open_url(url)
     t0_ns = time.monotonic_ns()
     deadline = t0_ns + int(seconds * 1e9)
