@@ -33,7 +33,9 @@ def test_live_estimate_is_consistent_over_seeded_runs():
 
 def test_covariance_symmetric_positive_definite_after_every_update():
     scene = _short("S2", 3, 20.0)
-    for e in replay_live(*acquisition(scene), LiveConfig(tip_mm=scene.tip_in_marker_mm, spec=quality.CAMERA_SPEC)):
+    for e in replay_live(
+        *acquisition(scene), LiveConfig(tip_mm=scene.tip_in_marker_mm, spec=quality.CAMERA_SPEC)
+    ):
         c = np.asarray(e.covariance_mm2)
         assert np.allclose(c, c.T)
         assert np.linalg.eigvalsh(c)[0] > 0
@@ -79,7 +81,9 @@ def test_stop_rule_does_not_fire_when_the_probe_moves_along_one_line():
 
 def test_guidance_points_across_the_weak_axis():
     scene = _short("S1", 0, 6.0)
-    est = [e for e in replay_live(*acquisition(scene), LiveConfig(tip_mm=scene.tip_in_marker_mm)) if e.guidance]
+    est = [
+        e for e in replay_live(*acquisition(scene), LiveConfig(tip_mm=scene.tip_in_marker_mm)) if e.guidance
+    ]
     g = est[-1].guidance
     assert g is not None
     assert np.isclose(np.linalg.norm(g.move_toward), 1.0)
@@ -101,7 +105,7 @@ def test_tracking_follows_a_step():
     scene = scenario("moving", 1)
     scene = dataclasses.replace(scene, motion=dataclasses.replace(scene.motion, duration_s=75.0))
     est = replay_live(*acquisition(scene), LiveConfig(tip_mm=scene.tip_in_marker_mm, tracking=True))
-    after = [e for e in est if 60.0 < e.t_s]
+    after = [e for e in est if e.t_s > 60.0]
     errs = np.array([np.linalg.norm(np.asarray(e.position_mm) - scene.seed_at(e.t_s)) for e in after])
     t = np.array([e.t_s for e in after])
     assert errs[t < 61.0].max() > 2.0  # the step is real...
