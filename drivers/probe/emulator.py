@@ -20,6 +20,7 @@ or by method on the backend (see `EmulatedUsbBackend`):
     unplug@2+0.5    gone for 0.5 s (ENODEV on every handle), then back at the next address
     timeout@2+1.5   no readings for 1.5 s (the sequence number jumps over them)
     stall@2         the IN endpoints halt (EPIPE) until the host clears the halt
+    stall@2+1       a wedged endpoint: it halts again after every clear for 1 s
     corrupt@2       the first frame due at or after 2 s is damaged; with +D every frame for D s
     eacces[@T+D]    opening the device fails with EACCES (no udev rule), for D s or for ever
     busy[@T+D]      claiming the interface fails with EBUSY (another process holds it)
@@ -276,6 +277,7 @@ class VirtualProbe:
         self.halted: set[int] = set()
         self.deny_access = False
         self.busy = False
+        self.stalling = False  # re-halts after every clear_halt (a wedged endpoint)
         self.strings = {1: "seedloc emulator", 2: "Seed probe (emulated)", 3: serial}
 
     def device_descriptor(self) -> SimpleNamespace:
@@ -449,6 +451,7 @@ class EmulatedUsbBackend(usb.backend.IBackend):
                 self._unplug(p) if what == "start" else self._replug(p, None)
             elif f.kind == "stall":
                 p.halted.update(ep.bEndpointAddress for ep in _ENDPOINTS)
+                p.stalling = what == "start" and f.duration_s is not None
             elif f.kind == "eacces":
                 p.deny_access = what == "start"
             elif f.kind == "busy":
@@ -579,7 +582,7 @@ class EmulatedUsbBackend(usb.backend.IBackend):
                 p = self._alive(dev_handle)
                 if intf not in dev_handle.claimed:
                     raise _usb_error("Entity not found", -5, errno.ENOENT)
-                if ep in p.halted:
+                if ep in p.halted or p.stalling:
                     raise _usb_error("Pipe error", -9, errno.EPIPE)
                 now = self._clock()
                 try:

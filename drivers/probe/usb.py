@@ -124,6 +124,7 @@ class UsbLink:
         self.bus_address: tuple[int | None, int | None] | None = None
         self._dev: Any = None
         self._ep_address = 0
+        self._stall_run = 0
 
     def open(self) -> None:
         backend = self._resolve_backend()
@@ -252,14 +253,24 @@ class UsbLink:
         except usb.core.USBError as exc:
             if exc.errno != errno.EPIPE:
                 raise self._translate(exc, "reading") from exc
-            self.counters["stalls"] += 1
-            log.warning("%s: endpoint %#04x stalled; clearing the halt", self.description, self._ep_address)
-            try:
-                dev.clear_halt(self._ep_address)
-            except usb.core.USBError as exc2:
-                raise self._translate(exc2, "clearing a stall") from exc2
+            self._clear_stall(timeout_s)
             return b""
+        self._stall_run = 0
         return bytes(data)
+
+    def _clear_stall(self, timeout_s: float) -> None:
+        self.counters["stalls"] += 1
+        self._stall_run += 1
+        if self._stall_run == 1:
+            log.warning("%s: endpoint %#04x stalled; clearing the halt", self.description, self._ep_address)
+        else:
+            # A wedged endpoint: do not hammer it; the owner's stale_s timeout ends this.
+            log.debug("%s: stalled again (%d in a row)", self.description, self._stall_run)
+            time.sleep(min(timeout_s, 0.01))
+        try:
+            self._dev.clear_halt(self._ep_address)
+        except usb.core.USBError as exc:
+            raise self._translate(exc, "clearing a stall") from exc
 
     def close(self) -> None:
         dev, self._dev = self._dev, None

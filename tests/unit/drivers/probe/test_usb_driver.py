@@ -220,6 +220,17 @@ def test_stall_is_cleared_in_place(emu: ProbeDevice) -> None:
     assert np.all((gaps[:8] > 0.015) & (gaps[:8] < 0.030))
 
 
+def test_a_wedged_endpoint_times_out_and_recovers_after_reopen() -> None:
+    dev = from_url("probe+emu://?fault=stall@0.1%2B0.6&stale_s=0.3")
+    with dev:
+        with pytest.raises(DeviceTimeout):
+            _collect(dev, 1000)
+        assert dev.stats.extra["stalls"] > 3  # cleared again and again, in vain
+        time.sleep(0.4)  # the wedge lasts 0.6 s
+        _reopen(dev)
+        assert len(_collect(dev, 3)) >= 3
+
+
 def test_a_corrupt_frame_is_dropped_and_counted(emu: ProbeDevice) -> None:
     first = _collect(emu, 3)
     _backend_of(emu).corrupt(1)
