@@ -43,6 +43,7 @@ from seedloc.drivers.base import (
     DevicePermissionError,
     DeviceTimeout,
     ProtocolError,
+    Sample,
     query_params,
 )
 from seedloc.drivers.probe.protocol import (
@@ -415,7 +416,7 @@ class ProbeDevice(Device):
             dump.close()
         self.link.close()
 
-    def _read(self, timeout_s: float) -> list[DistanceSample]:  # type: ignore[override]
+    def _read(self, timeout_s: float) -> list[Sample]:
         deadline = time.monotonic_ns() + round(timeout_s * 1e9)
         try:
             while True:
@@ -450,10 +451,10 @@ class ProbeDevice(Device):
         finally:
             self._sync_stats()
 
-    def _samples(self, frames: list[Frame], read_ns: int) -> list[DistanceSample]:
+    def _samples(self, frames: list[Frame], read_ns: int) -> list[Sample]:
         self._last_frame_ns = read_ns
         stamps = self._stamper.stamp_batch([f.device_us for f in frames], read_ns)
-        out = []
+        out: list[Sample] = []
         for f, host_ns in zip(frames, stamps, strict=True):
             out.append(DistanceSample(host_ns, self._unwrap(f.seq), f.d_mm, f.status))
             if f.status & STATUS_OVERRUN:

@@ -14,7 +14,14 @@ import serial
 from seedloc.drivers.base import DeviceDisconnected, DeviceError, DevicePermissionError
 from seedloc.drivers.probe.emulator import SerialProbeEmulator
 from seedloc.drivers.probe.protocol import AsciiCodec, FrameCodec, SP16Codec
-from seedloc.drivers.probe.usb import SERIAL_GROUP, UDEV_RULE_FILE, ProbeDevice, from_url, serial_error
+from seedloc.drivers.probe.usb import (
+    SERIAL_GROUP,
+    UDEV_RULE_FILE,
+    ProbeDevice,
+    SerialLink,
+    from_url,
+    serial_error,
+)
 from seedloc.drivers.scene import scenario
 from seedloc.estimator.samples import DistanceSample
 
@@ -140,3 +147,11 @@ def test_emulator_in_another_process() -> None:
         assert child.wait(10) == 0
         if child.stdout is not None:
             child.stdout.close()
+
+
+def test_baud_option_is_applied(pty_probe: PtyProbe) -> None:
+    with from_url(f"probe+serial://{pty_probe.path}?baud=9600") as dev:
+        assert isinstance(dev.link, SerialLink)
+        assert dev.link.baud == 9600
+        pty_probe.emu.start()
+        assert len(_collect(dev, 3)) >= 3

@@ -384,3 +384,20 @@ def test_dump_to_a_bad_path_is_a_config_error(tmp_path: Path) -> None:
         dev.open()
     assert not dev.is_open
     assert not _backend_of(dev).probe.claimed  # the link was released again
+
+
+def test_emulator_identity_options() -> None:
+    with from_url("probe+emu://1209:0002?address=42&emu_serial=SN-7&serial=SN-7") as dev:
+        _collect(dev, 1)
+        assert isinstance(dev.link, UsbLink)
+        assert dev.link.bus_address == (1, 42)
+        assert (dev.link.vid, dev.link.pid) == (0x1209, 0x0002)
+    with pytest.raises(DeviceConfigError, match="address"):
+        from_url("probe+emu://?address=200")
+
+
+def test_missing_interface_is_a_config_error() -> None:
+    dev = from_url("probe+emu://?interface=1")
+    with pytest.raises(DeviceConfigError, match="no interface 1"):
+        dev.open()
+    assert not _backend_of(dev).probe.claimed
