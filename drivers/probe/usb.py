@@ -77,8 +77,8 @@ _SERIAL_OPTIONS = {"baud"}
 def permission_message(what: str, group: str) -> str:
     """How to fix an EACCES on the probe: the udev rule file and the group."""
     return (
-        f"{what}: permission denied. Install the udev rule: sudo cp systemd/{UDEV_RULE_FILE} "
-        f"{UDEV_RULE_PATH} (set the probe's VID:PID in it), add the daemon's user to group '{group}' "
+        f"{what}: permission denied. Install the udev rule from the seedloc source tree: "
+        f"sudo cp systemd/{UDEV_RULE_FILE} {UDEV_RULE_PATH} (set the probe's VID:PID in it), add the daemon's user to group '{group}' "
         f"(systemd: SupplementaryGroups={group}), then run "
         "'sudo udevadm control --reload-rules && sudo udevadm trigger' and re-plug the probe"
     )
@@ -142,9 +142,11 @@ class UsbLink:
             usb.util.claim_interface(dev, self.interface)
             self._ep_address = self._pick_endpoint(intf)
         except usb.core.USBError as exc:
+            where = None
             if dev is not None:
+                where = (dev.bus, dev.address)
                 usb.util.dispose_resources(dev)
-            raise self._translate(exc, "opening") from exc
+            raise self._translate(exc, "opening", where) from exc
         except DeviceError:
             if dev is not None:
                 usb.util.dispose_resources(dev)
@@ -279,15 +281,21 @@ class UsbLink:
             # Drop every reference: a stale handle can keep the interface claimed after a replug.
             usb.util.dispose_resources(dev)
 
-    def _translate(self, exc: usb.core.USBError, doing: str) -> DeviceError:
+    def _translate(
+        self, exc: usb.core.USBError, doing: str, where: tuple[int | None, int | None] | None = None
+    ) -> DeviceError:
         what = self.description
-        if self.bus_address is not None:
-            what += f" (bus {self.bus_address[0]} address {self.bus_address[1]})"
+        where = where or self.bus_address
+        if where is not None:
+            what += f" (bus {where[0]} address {where[1]})"
         err = exc.errno
         if err in (errno.ENODEV, errno.EIO, errno.ENOENT):
             return DeviceDisconnected(f"{what}: gone while {doing} ({exc}); re-open finds it again")
         if err == errno.EACCES:
-            return DevicePermissionError(permission_message(what, USB_GROUP))
+            node = ""
+            if where is not None and None not in where:
+                node = f" (device node /dev/bus/usb/{where[0]:03d}/{where[1]:03d})"
+            return DevicePermissionError(permission_message(what + node, USB_GROUP))
         if err == errno.EBUSY:
             return DeviceError(
                 f"{what}: interface {self.interface} is busy while {doing}: another process (a second "

@@ -298,6 +298,7 @@ def test_permission_error_names_the_udev_rule_and_group() -> None:
     assert UDEV_RULE_FILE in message
     assert f"/etc/udev/rules.d/{UDEV_RULE_FILE}" in message
     assert USB_GROUP in message
+    assert "/dev/bus/usb/001/005" in message  # where to look with ls -l
     assert isinstance(info.value, PermissionError)
     assert not dev.is_open
     # Once the rule is installed, the same device object opens.
