@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from seedloc.drivers.camera.marker import MarkerDetector, MarkerSpec, PoseTracker, Refine
+from seedloc.drivers.camera.marker import MarkerDetector, MarkerSpec, PoseTracker, QualityGates, Refine
 from seedloc.drivers.camera.model import CameraModel
 from seedloc.drivers.camera.render import Imaging, Renderer, marker_target
 from seedloc.drivers.camera.source import CameraDevice, Frame, SyntheticOptions, SyntheticSource
@@ -45,10 +45,10 @@ FACING = np.diag([1.0, -1.0, -1.0])
 SPEC = MarkerSpec()
 
 
-def _face_pose(view_deg: float, roll_deg: float, t: np.ndarray) -> np.ndarray:
+def _face_pose(view_deg: float, roll_deg: float, t: np.ndarray, axis_angle: float) -> np.ndarray:
+    """Face pose at t, tilted view_deg from the line of sight about an in-plane axis at axis_angle (rad)."""
     los = t / np.linalg.norm(t)
     align = Rotation.align_vectors([los], [[0.0, 0.0, 1.0]])[0]
-    axis_angle = np.random.default_rng(int(1e3 * (roll_deg + view_deg))).uniform(0, 2 * np.pi)
     tilt = Rotation.from_rotvec(
         np.deg2rad(view_deg) * np.array([math.cos(axis_angle), math.sin(axis_angle), 0.0])
     )
@@ -88,7 +88,7 @@ def accuracy(frames: int, jpeg: int, refine: Refine, quick: bool) -> None:
             pos, rot, acc = [], [], 0
             for _ in range(frames):
                 t = _random_position(rng, cam, float(z))
-                r = _face_pose(float(v), float(rng.uniform(0, 360)), t)
+                r = _face_pose(float(v), float(rng.uniform(0, 360)), t, float(rng.uniform(0, 2 * np.pi)))
                 imaging = Imaging(blur_px=0.8 * float(rng.uniform(0.7, 1.3)), noise_dn=2.0, jpeg_quality=jpeg)
                 img = renderer.render([(target, r, t)], imaging)
                 det = MarkerDetector(SPEC.dictionary, [SPEC.marker_id], refine, cam)
@@ -111,7 +111,7 @@ def _moving_frames(n: int, z0: float, jpeg: int) -> tuple[list[np.ndarray | byte
     for k in range(n):
         s = k / 30.0
         t = np.array([120 * math.sin(0.7 * s), 60 * math.sin(0.9 * s + 1), z0 + 80 * math.sin(0.5 * s)])
-        r = _face_pose(25 + 15 * math.sin(0.6 * s), 30 * s, t)
+        r = _face_pose(25 + 15 * math.sin(0.6 * s), 30 * s, t, 0.4 * s)
         img = renderer.render([(target, r, t)], Imaging(blur_px=0.8, noise_dn=2.0))
         if jpeg:
             _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
@@ -161,23 +161,28 @@ def cost(jpeg: int, refine: Refine, quick: bool) -> None:
     cv2.setNumThreads(-1)
 
 
-def flips(quick: bool) -> None:
+def flips(quick: bool, far: bool = False) -> None:
     cam = CameraModel.default()
     renderer = Renderer(cam, rng_seed=5)
     target = marker_target(SPEC.dictionary, SPEC.marker_id, SPEC.side_mm)
     print("\n### Pose flips with the previous pose (rotation error > 10°), 1280×720, 60 frames a cell\n")
     print("| range | tilt 20° | tilt 30° | tilt 40° |")
     print("|---|---|---|---|")
-    for z in (400, 600, 800, 1000) if not quick else (600, 1000):
+    ranges = [400, 600, 800, 1000] if not quick else [600, 1000]
+    if far:
+        ranges += [1500, 2000]
+    for z in ranges:
         cells = []
         for tilt in (20, 30, 40):
-            tracker = PoseTracker(SPEC, cam)
+            # Beyond 1 m the size gate (40 px) refuses everything; lift it there to see the ambiguity logic.
+            gates = QualityGates(min_side_px=15.0) if z > 1000 else QualityGates()
+            tracker = PoseTracker(SPEC, cam, gates)
             det = MarkerDetector(SPEC.dictionary, [SPEC.marker_id], Refine.EDGES, cam)
             n_flip = n_ok = n_rej = 0
             for k in range(60):
                 s = k / 30.0
                 t = np.array([40 * math.sin(0.8 * s), 30 * math.cos(0.6 * s), z + 20 * math.sin(s)])
-                r = _face_pose(tilt + 3 * math.sin(1.3 * s), 20 + 10 * s, t)
+                r = _face_pose(tilt + 3 * math.sin(1.3 * s), 20 + 10 * s, t, 1.0 + 0.3 * s)
                 img = renderer.render([(target, r, t)], Imaging(blur_px=1.0, noise_dn=5.0, jpeg_quality=85))
                 mp = tracker.update(det.detect(img).get(SPEC.marker_id), round(k * 33.3e6))
                 if not mp.accepted or mp.R is None:
@@ -187,7 +192,7 @@ def flips(quick: bool) -> None:
                 if math.degrees(float(rotation_angle(mp.R, r))) > 10.0:
                     n_flip += 1
             cells.append(f"{n_flip} flips / {n_ok} accepted ({n_rej} refused)")
-        print(f"| {z / 10:.0f} cm | " + " | ".join(cells) + " |")
+        print(f"| {z / 10:.0f} cm{' (size gate 15 px)' if z > 1000 else ''} | " + " | ".join(cells) + " |")
 
 
 def acquisition(seed: int, quick: bool) -> tuple[float, float]:
@@ -282,6 +287,7 @@ def main() -> None:
     ap.add_argument("--refine", default="edges", choices=[r.value for r in Refine])
     ap.add_argument("--quick", action="store_true", help="fewer cells and a 40 s acquisition")
     ap.add_argument("--runs", type=int, default=3, help="acquisitions (scene seeds 0..runs-1, default 3)")
+    ap.add_argument("--far", action="store_true", help="flips also at 1.5 and 2 m (beyond the target range)")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: accuracy,cost,flips,acquisition")
     args = ap.parse_args()
     skip = set(filter(None, args.skip.split(",")))
@@ -292,7 +298,7 @@ def main() -> None:
     if "cost" not in skip:
         cost(args.jpeg, refine, args.quick)
     if "flips" not in skip:
-        flips(args.quick)
+        flips(args.quick, args.far)
     if "acquisition" not in skip:
         got = [acquisition(seed, args.quick) for seed in range(args.runs)]
         err = np.array([g[0] for g in got])

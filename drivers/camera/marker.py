@@ -358,9 +358,14 @@ class PoseTracker:
                 prior = None
             if distinct and prior is not None:
                 # A hand-held probe cannot turn by the angle between the two solutions in one frame, so
-                # any candidate that still fits within the gate is judged by the previous pose first;
-                # under noise the wrong one often fits better even by a factor of three.
-                plausible = [k for k in cands if k[2] <= g.max_rms_px] or cands[:1]
+                # any candidate that fits as well as this track's corner noise allows is judged by the
+                # previous pose first: under noise the wrong one often fits better even by a factor of
+                # three. A candidate fitting far worse than the track's usual RMS is not plausible, so a
+                # track that started flipped is put right as soon as the image says so clearly.
+                limit = g.max_rms_px
+                if self._rms2 is not None:
+                    limit = min(limit, max(3.0 * math.sqrt(self._rms2), 3.0 * g.corner_sigma_px))
+                plausible = [k for k in cands if k[2] <= limit] or cands[:1]
                 pick = min(plausible, key=lambda k: float(rotation_angle(k[0], prior[0])))
                 if pick is not cands[0] or ambiguous:
                     flags.append("ambiguity-resolved")

@@ -549,6 +549,17 @@ class CameraDevice(Device):
             for tool, tr in self._trackers.items()
         }
         for mp in poses.values():
+            if mp.reasons:
+                log.debug(
+                    "frame %d marker %d refused (%s): rms %.3f px, side %.0f px, view %.0f°, border %.0f px",
+                    frame.index,
+                    mp.marker_id,
+                    ", ".join(mp.reasons),
+                    mp.rms_px,
+                    mp.side_px,
+                    mp.view_deg,
+                    mp.border_px,
+                )
             for reason in mp.reasons:
                 self.counts[f"rejected_{reason}"] += 1
             for flag in mp.flags:

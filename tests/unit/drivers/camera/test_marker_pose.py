@@ -269,3 +269,23 @@ def test_tracking_box_falls_back_to_the_whole_frame(camera, renderer, target) ->
         assert SPEC.marker_id in got
         centre = camera.project(np.zeros((1, 3)), r_true, t_true)[0]
         assert np.linalg.norm(got[SPEC.marker_id].corners.mean(axis=0) - centre) < 1.0
+
+
+def test_a_track_started_flipped_is_put_right_by_a_clear_image(camera) -> None:
+    """The prior only judges candidates that fit as well as the track's noise allows."""
+    rng = np.random.default_rng(9)
+    # 1.1 m: the flipped pose fits at 0.27 px, inside the 0.3 px gate, the right one at 0.01 px.
+    r_true, t_true = _pose(25.0, 10.0, (40.0, 20.0, 1100.0))
+    gates = QualityGates(min_side_px=10.0)
+    tracker = PoseTracker(SPEC, camera, gates)
+    c = _noisy_corners(camera, r_true, t_true, rng, 0.02)
+    cands = tracker._candidates(c)
+    flipped = max(cands, key=lambda k: float(rotation_angle(k[0], r_true)))
+    assert math.degrees(float(rotation_angle(flipped[0], r_true))) > 20.0
+    assert flipped[2] > 5 * cands[0][2]  # the image clearly prefers the right pose
+    assert flipped[2] < gates.max_rms_px  # yet the flipped one passes the plain gate
+    tracker._prior = (flipped[0], 0)  # a track that (somehow) started on the flipped pose
+    tracker._rms2 = cands[0][2] ** 2
+    mp = tracker.update(Detection(0, c, True), 1)
+    assert mp.accepted
+    assert math.degrees(float(rotation_angle(mp.R, r_true))) < 5.0
