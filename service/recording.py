@@ -1,0 +1,633 @@
+"""Session recording: one MCAP file per session, JSON channels with JSON Schemas, so it opens in Foxglove.
+
+Crash safety comes from small chunks, not from fsync: the mcap writer keeps the chunk in progress in
+memory, so `Recorder` ends that chunk and flushes the file whenever `flush_period_s` of monotonic time has
+passed (checked on every `write`, and by `flush_if_due` for idle ticks). A process killed with SIGKILL
+leaves a file of whole chunks followed by at most one partial record; `read_recording` reads it with the
+mcap stream reader up to the damage and says what was lost, and `recover` rewrites it as a finalised file
+with its summary and index.
+
+Topics are "/seedloc/<channel>"; message encoding "json", schema encoding "jsonschema", schema name the
+schema's `$id` (e.g. "seedloc.pose/1"). Every message carries a sequence number that is global across
+channels (the order the pipeline wrote them), stored in the MCAP message's own `sequence` field.
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import functools
+import json
+import logging
+import math
+import os
+import struct
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib import resources
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Self
+
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC, CompressionType, Writer
+
+from seedloc.service.errors import UserError
+
+log = logging.getLogger(__name__)
+
+STATE_ENV = "STATE_DIRECTORY"
+CHANNELS = ("pose", "distance", "pair", "command", "estimate", "event", "config", "calibration")
+TOPIC_PREFIX = "/seedloc/"
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+
+# channel -> schema file shipped in seedloc.service/schemas
+SCHEMA_FILES = {
+    "pose": "record.pose.json",
+    "distance": "record.distance.json",
+    "pair": "record.pair.json",
+    "command": "record.command.json",
+    "estimate": "seed.json",
+    "event": "record.event.json",
+    "config": "record.config.json",
+    "calibration": "record.calibration.json",
+}
+
+_SEQUENCE_LIMIT = 2**32  # MCAP's message sequence is a uint32: ~250 days at 200 messages/s
+
+
+def _compression() -> CompressionType:
+    # zstd is what Foxglove and the mcap CLI expect; fall back to none rather than fail to record.
+    try:
+        import zstandard  # noqa: F401
+    except ImportError:
+        return CompressionType.NONE
+    return CompressionType.ZSTD
+
+
+# --------------------------------------------------------------------------------------------- paths
+
+
+def default_state_dir() -> Path:
+    """The daemon's state directory, created if missing.
+
+    `$STATE_DIRECTORY` when systemd set it (its first entry if it lists several, colon-separated), else
+    `$XDG_STATE_HOME/seedloc` (only if that is an absolute path, as the XDG spec says), else
+    `~/.local/state/seedloc`.
+    """
+    state = os.environ.get(STATE_ENV, "").split(":")[0]
+    if state:
+        path = Path(state)
+    else:
+        xdg = os.environ.get("XDG_STATE_HOME", "")
+        base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".local" / "state"
+        path = base / "seedloc"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _safe_node(node: str) -> str:
+    # A host name is the default node; keep file names portable and free of path separators.
+    cleaned = "".join(c if c.isalnum() or c in "._-" else "_" for c in node).strip(".")
+    return cleaned or "seedloc"
+
+
+def session_path(state_dir: Path, node: str, now_unix_s: float) -> Path:
+    """The file for a new session: `<state_dir>/recordings/<node>-YYYYmmddTHHMMSSZ.mcap` (UTC).
+
+    Creates `recordings/` if missing. Never returns an existing file: a second session in the same
+    second gets `-1`, `-2`, ... appended. (`Recorder` also opens exclusively, so a race cannot overwrite.)
+    """
+    folder = Path(state_dir) / "recordings"
+    folder.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.fromtimestamp(now_unix_s, tz=UTC).strftime("%Y%m%dT%H%M%SZ")
+    stem = f"{_safe_node(node)}-{stamp}"
+    candidate = folder / f"{stem}.mcap"
+    n = 0
+    while candidate.exists():
+        n += 1
+        candidate = folder / f"{stem}-{n}.mcap"
+    return candidate
+
+
+# ------------------------------------------------------------------------------------------- schemas
+
+
+@functools.cache
+def schema_bytes(channel: str) -> bytes:
+    """The JSON Schema of a channel, as shipped in the package."""
+    return (resources.files("seedloc.service") / "schemas" / SCHEMA_FILES[channel]).read_bytes()
+
+
+@functools.cache
+def schema_for(channel: str) -> dict[str, Any]:
+    """The parsed JSON Schema of a channel."""
+    parsed: dict[str, Any] = json.loads(schema_bytes(channel))
+    return parsed
+
+
+# ------------------------------------------------------------------------------------------ payloads
+
+
+def _json_default(obj: object) -> object:
+    # numpy scalars and arrays (no numpy import needed), enums as their values
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    tolist = getattr(obj, "tolist", None)
+    if callable(tolist):
+        return tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _find_bad_value(value: object, path: str) -> tuple[str, str] | None:
+    """The first field that JSON cannot carry, as (path, what is wrong)."""
+    if isinstance(value, bool | int | str) or value is None:
+        return None
+    if isinstance(value, float):
+        return None if math.isfinite(value) else (path, f"is {value!r}")
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                return (path or "payload", f"has a non-string key {key!r}")
+            found = _find_bad_value(item, f"{path}.{key}" if path else key)
+            if found:
+                return found
+        return None
+    if isinstance(value, list | tuple):
+        for i, item in enumerate(value):
+            found = _find_bad_value(item, f"{path}[{i}]")
+            if found:
+                return found
+        return None
+    try:
+        converted = _json_default(value)
+    except TypeError as exc:
+        return (path, str(exc))
+    return _find_bad_value(converted, path)
+
+
+def encode_payload(channel: str, payload: Mapping[str, Any]) -> bytes:
+    """Compact JSON of a payload; ValueError naming the field that holds NaN, infinity or a non-JSON value."""
+    try:
+        text = json.dumps(payload, allow_nan=False, separators=(",", ":"), default=_json_default)
+    except (ValueError, TypeError) as exc:
+        found = _find_bad_value(payload, "")
+        if found is None:  # pragma: no cover - json refused something the walker accepts
+            raise ValueError(f"{channel} payload is not JSON: {exc}") from exc
+        where, what = found
+        raise ValueError(
+            f"{channel} payload field {where} {what}: NaN, infinity and non-JSON values cannot be recorded "
+            "(send null for 'no value')"
+        ) from exc
+    return text.encode()
+
+
+# ------------------------------------------------------------------------------------------ recorder
+
+
+def _end_chunk(writer: Writer, stream: IO[bytes]) -> None:
+    """Write the chunk in progress (if it holds messages) and push every buffered byte to the OS."""
+    public_flush = getattr(writer, "flush", None)
+    if callable(public_flush):  # mcap >= 1.6
+        public_flush()
+    else:
+        _end_chunk_private(writer, stream)
+
+
+def _end_chunk_private(writer: Writer, stream: IO[bytes]) -> None:
+    # Older mcap releases have no public way to end a chunk early. These are the two name-mangled
+    # private methods that the public Writer.flush() of mcap 1.6 calls; this is the only place this
+    # module touches mcap internals (tested against the installed version in test_recording.py).
+    writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
+    writer._Writer__flush()  # type: ignore[attr-defined]
+    stream.flush()
+
+
+class Recorder:
+    """Writes one session to an MCAP file: one JSON channel per entry of `CHANNELS`.
+
+    The file is created exclusively (an existing file is never overwritten: FileExistsError). The
+    chunk in progress is written out and the file flushed whenever `flush_period_s` of monotonic time
+    has passed since the last flush (checked on each `write` and by `flush_if_due`), or when a chunk
+    exceeds `chunk_size` bytes, so a killed process loses at most about `flush_period_s` of messages.
+    Safe to call from several threads (one lock), though the pipeline thread is meant to own it.
+    """
+
+    def __init__(self, path: Path, *, flush_period_s: float = 1.0, chunk_size: int = 64 * 1024) -> None:
+        if not flush_period_s > 0:
+            raise ValueError(f"flush_period_s must be > 0, got {flush_period_s!r}")
+        if chunk_size <= 0:
+            raise ValueError(f"chunk_size must be > 0, got {chunk_size!r}")
+        self._path = Path(path)
+        self._flush_period_s = float(flush_period_s)
+        self._lock = threading.Lock()
+        self._closed = False
+        self._sequence = 0
+        self._required = {c: tuple(schema_for(c).get("required", ())) for c in CHANNELS}
+        self._file: IO[bytes] = open(self._path, "xb")  # noqa: SIM115 - owned until close()
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
+            self._writer.start(profile="", library=f"seedloc; {LIBRARY_IDENTIFIER}")
+            self._channel_ids: dict[str, int] = {}
+            for channel in CHANNELS:
+                schema = schema_for(channel)
+                schema_id = self._writer.register_schema(
+                    name=str(schema.get("$id", channel)), encoding=SCHEMA_ENCODING, data=schema_bytes(channel)
+                )
+                self._channel_ids[channel] = self._writer.register_channel(
+                    topic=TOPIC_PREFIX + channel, message_encoding=MESSAGE_ENCODING, schema_id=schema_id
+                )
+            # The magic and header reach the disk now, so even an empty session is a readable MCAP.
+            _end_chunk(self._writer, self._file)
+        except BaseException:
+            self._file.close()
+            raise
+        self._last_flush = time.monotonic()
+        log.info("recording to %s", self._path)
+
+    @property
+    def path(self) -> Path:
+        """The file being written."""
+        return self._path
+
+    @property
+    def messages_written(self) -> int:
+        """How many messages `write` accepted (durable only up to the last flush)."""
+        return self._sequence
+
+    @property
+    def closed(self) -> bool:
+        """True once `close` has finalised the file."""
+        return self._closed
+
+    def write(self, channel: str, payload: Mapping[str, Any], log_time_ns: int) -> int:
+        """Record one message; returns its sequence number (global across channels, from 0).
+
+        `log_time_ns` is the MCAP log time (also used as publish time); Foxglove shows it as a date, so
+        Unix-epoch nanoseconds are the friendliest choice. Raises ValueError for an unknown channel, a
+        payload missing a field its schema requires, or a value JSON cannot carry (NaN, infinity), naming
+        the field; nothing is recorded then and the sequence number is not used.
+        """
+        channel_id = self._channel_ids.get(channel)
+        if channel_id is None:
+            raise ValueError(f"unknown recording channel {channel!r}; expected one of {', '.join(CHANNELS)}")
+        if not isinstance(payload, Mapping):
+            raise TypeError(f"{channel} payload must be a JSON object (dict), got {type(payload).__name__}")
+        if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or log_time_ns < 0:
+            raise ValueError(f"log_time_ns must be a non-negative integer, got {log_time_ns!r}")
+        missing = [name for name in self._required[channel] if name not in payload]
+        if missing:
+            raise ValueError(
+                f"{channel} payload lacks required field(s) {', '.join(missing)} "
+                f"(schema {schema_for(channel).get('$id')})"
+            )
+        data = encode_payload(channel, payload)
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"recording {self._path} is closed")
+            sequence = self._sequence
+            if sequence >= _SEQUENCE_LIMIT:
+                raise ValueError(
+                    f"recording {self._path} is full: {sequence} messages (MCAP sequence is 32-bit)"
+                )
+            self._writer.add_message(
+                channel_id=channel_id,
+                log_time=log_time_ns,
+                data=data,
+                publish_time=log_time_ns,
+                sequence=sequence,
+            )
+            self._sequence += 1
+            if time.monotonic() - self._last_flush >= self._flush_period_s:
+                self._flush_locked()
+        return sequence
+
+    def flush(self) -> None:
+        """Write the chunk in progress and flush the file: everything written so far is then on disk in
+        whole chunks, readable by `read_recording` even if the process dies next. No-op once closed."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def flush_if_due(self) -> bool:
+        """Flush if `flush_period_s` has passed since the last flush; True if it did.
+
+        Call this from the owner's idle ticks so a sparse stream is still flushed on time (`write`
+        checks the same clock, but only when a message arrives)."""
+        with self._lock:
+            if self._closed or time.monotonic() - self._last_flush < self._flush_period_s:
+                return False
+            self._flush_locked()
+            return True
+
+    def _flush_locked(self) -> None:
+        _end_chunk(self._writer, self._file)
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Finalise the file (last chunk, summary, index, footer) and close it. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+        log.info("recording closed: %s (%d messages)", self._path, self._sequence)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True)
+class RecordedMessage:
+    """One message read back from a recording."""
+
+    channel: str  # "pose", "distance", ... (the topic without "/seedloc/")
+    sequence: int
+    log_time_ns: int
+    payload: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class ReadReport:
+    """What reading a recording found."""
+
+    messages: int
+    complete: bool  # False if the file ends without its footer/summary (killed process) or is truncated
+    bytes_read: int  # end of the last whole record read
+    bytes_total: int
+    last_log_time_ns: int | None
+    detail: str  # human sentence: what was cut, where
+
+
+@dataclass
+class _Scan:
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: list[Message] = field(default_factory=list)
+    decoded: list[RecordedMessage] = field(default_factory=list)
+    is_mcap: bool = True  # False: the file does not even start like one
+
+
+def _opcode_name(opcode: int) -> str:
+    try:
+        return Opcode(opcode).name
+    except ValueError:
+        return f"unknown (opcode 0x{opcode:02x})"
+
+
+def _scan(path: Path) -> tuple[_Scan, ReadReport]:
+    """Read every whole record in file order; stop at the first damaged one and describe it."""
+    path = Path(path)
+    total = path.stat().st_size
+    scan = _Scan()
+    good_end = 0  # byte offset just past the last record read whole
+    chunks_ok = 0
+    bad_chunks: list[int] = []
+    skipped = 0  # messages in whole chunks that could not be decoded (no channel, not JSON)
+    saw_data_end = saw_footer = finished = False
+    error: str | None = None
+
+    def take(message: Message) -> None:
+        nonlocal skipped
+        channel = scan.channels.get(message.channel_id)
+        try:
+            payload = json.loads(message.data) if channel is not None else None
+        except ValueError:
+            payload = None
+        if channel is None or not isinstance(payload, dict):
+            skipped += 1
+            return
+        scan.messages.append(message)
+        scan.decoded.append(
+            RecordedMessage(
+                channel=channel.topic.removeprefix(TOPIC_PREFIX),
+                sequence=message.sequence,
+                log_time_ns=message.log_time,
+                payload=payload,
+            )
+        )
+
+    def keep(record: object) -> None:
+        if isinstance(record, Schema):
+            scan.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            scan.channels[record.id] = record
+        elif isinstance(record, Message):
+            take(record)
+
+    with open(path, "rb") as f:
+        if total == 0:
+            error = "empty"
+        else:
+            reader = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=total)
+            records = iter(reader.records)
+            while True:
+                start = f.tell()
+                try:
+                    record = next(records)
+                except StopIteration:
+                    finished = True
+                    good_end = f.tell()
+                    break
+                except Exception as exc:  # noqa: BLE001 - whatever the parser raises on cut or damaged bytes
+                    error = f"{type(exc).__name__}: {exc}"
+                    break
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except Exception:  # noqa: BLE001 - a whole chunk with damaged bytes: skip it, read on
+                        bad_chunks.append(start)
+                        inner = []
+                    else:
+                        chunks_ok += 1
+                    for r in inner:
+                        keep(r)
+                else:
+                    keep(record)
+                    saw_data_end = saw_data_end or isinstance(record, DataEnd)
+                    saw_footer = saw_footer or isinstance(record, Footer)
+                good_end = f.tell()
+        f.seek(0)
+        starts_like_mcap = MCAP0_MAGIC.startswith(f.read(len(MCAP0_MAGIC))) and total > 0
+        scan.is_mcap = starts_like_mcap or total == 0
+        next_opcode: int | None = None
+        next_length: int | None = None
+        if not finished and good_end < total:
+            f.seek(good_end)
+            head = f.read(9)
+            if head:
+                next_opcode = head[0]
+            if len(head) == 9:
+                next_length = struct.unpack("<Q", head[1:])[0]
+
+    order = sorted(range(len(scan.decoded)), key=lambda i: scan.decoded[i].sequence)
+    scan.decoded = [scan.decoded[i] for i in order]
+    scan.messages = [scan.messages[i] for i in order]
+    n = len(scan.decoded)
+    last_log = max((m.log_time_ns for m in scan.decoded), default=None)
+    chunk_words = f"{chunks_ok} whole chunk{'s' if chunks_ok != 1 else ''}"
+
+    if error == "empty":
+        detail = f"{path.name} is empty: nothing was written (the writer died before its first flush)."
+    elif good_end == 0 and not starts_like_mcap:
+        detail = (
+            f"{path.name} is not an MCAP file (it does not start with the MCAP magic); nothing recovered."
+        )
+    elif good_end == 0:
+        detail = f"{path.name} is cut inside its magic and header (only {total} bytes): nothing was recorded in it."
+    elif finished:
+        detail = f"{path.name} is complete: {n} messages in {chunk_words}, summary and footer present."
+        if good_end < total:
+            detail += f" {total - good_end} bytes after the footer were ignored."
+    elif saw_footer:
+        detail = (
+            f"{path.name}: all {n} messages read, but the closing magic after the footer is cut "
+            f"(file ends at byte {total})."
+        )
+    elif saw_data_end:
+        detail = (
+            f"{path.name}: all {n} messages read (data section complete), but the summary is cut at byte "
+            f"{good_end} of {total}; `seedloc recover` rewrites it."
+        )
+    elif good_end == total:
+        detail = (
+            f"{path.name} was not finalised (writer killed, or still recording): {n} messages in "
+            f"{chunk_words}, all {total} bytes read; whatever the writer still held in memory (at most "
+            "one flush period) is not in the file."
+        )
+    else:
+        what = "record" if next_opcode is None else f"{_opcode_name(next_opcode)} record"
+        declared = "" if next_length is None else f" (declared {next_length} bytes)"
+        detail = (
+            f"{path.name} is cut inside a {what}{declared} starting at byte {good_end} of {total}: "
+            f"{n} messages read from {chunk_words} before it; the last {total - good_end} bytes are lost."
+        )
+    if bad_chunks:
+        where = ", ".join(str(b) for b in bad_chunks[:5]) + (", ..." if len(bad_chunks) > 5 else "")
+        detail += (
+            f" {len(bad_chunks)} damaged chunk(s) failed their CRC or decompression and were skipped "
+            f"(at byte {where})."
+        )
+    if skipped:
+        detail += f" {skipped} message(s) without a known channel or with invalid JSON were skipped."
+    report = ReadReport(
+        messages=n,
+        complete=finished and not bad_chunks and not skipped,
+        bytes_read=good_end,
+        bytes_total=total,
+        last_log_time_ns=last_log,
+        detail=detail,
+    )
+    return scan, report
+
+
+def read_recording(path: Path) -> tuple[list[RecordedMessage], ReadReport]:
+    """Every readable message of a recording, sorted by sequence (the order the pipeline wrote them).
+
+    Works on a finalised file, on the file of a killed process (no summary), and on a file cut at any
+    byte: everything in the whole chunks before the damage is returned, and the report says what was
+    lost and where. Reads in file order with the mcap stream reader; never needs the summary.
+    """
+    scan, report = _scan(path)
+    return scan.decoded, report
+
+
+def recover(path: Path, out_path: Path) -> ReadReport:
+    """Write a new, finalised MCAP (summary, chunk and message indexes) with everything readable from a
+    damaged one: the same schemas, channels, sequence numbers and times. Returns the report of reading
+    the damaged file. Refuses to overwrite: `out_path` must not exist (FileExistsError). ValueError if
+    the input is not an MCAP file at all."""
+    path, out_path = Path(path), Path(out_path)
+    if out_path.resolve() == path.resolve():
+        raise ValueError(f"recover would overwrite its input {path}; choose another output file")
+    scan, report = _scan(path)
+    if not scan.is_mcap:
+        raise ValueError(report.detail)
+    with open(out_path, "xb") as out:
+        try:
+            writer = Writer(out, chunk_size=1024 * 1024, compression=_compression())
+            writer.start(profile="", library=f"seedloc recover; {LIBRARY_IDENTIFIER}")
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            for message in scan.messages:
+                if message.channel_id not in channel_ids:
+                    channel = scan.channels[message.channel_id]
+                    schema = scan.schemas.get(channel.schema_id)
+                    new_schema = 0
+                    if schema is not None:
+                        if schema.id not in schema_ids:
+                            schema_ids[schema.id] = writer.register_schema(
+                                schema.name, schema.encoding, schema.data
+                            )
+                        new_schema = schema_ids[schema.id]
+                    channel_ids[message.channel_id] = writer.register_channel(
+                        channel.topic, channel.message_encoding, new_schema, dict(channel.metadata)
+                    )
+                writer.add_message(
+                    channel_id=channel_ids[message.channel_id],
+                    log_time=message.log_time,
+                    data=message.data,
+                    publish_time=message.publish_time,
+                    sequence=message.sequence,
+                )
+            writer.finish()
+        except BaseException:
+            out.close()
+            out_path.unlink(missing_ok=True)
+            raise
+    log.info("recovered %d messages from %s into %s", report.messages, path, out_path)
+    return report
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+
+
+def add_recover_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `seedloc recover FILE [--out OUT]`."""
+    parser.description = (
+        "Read a session recording that a killed or crashed daemon left without its summary (or that was cut "
+        "short), report what is readable and what was lost, and write a finalised copy."
+    )
+    parser.add_argument("file", type=Path, help="the damaged .mcap recording")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="where to write the finalised copy (default FILE.recovered.mcap)",
+    )
+
+
+def run_recover(args: argparse.Namespace) -> int:
+    """`seedloc recover`: print the read report as a sentence and write the finalised copy.
+
+    Exit code 0 when messages were recovered, 1 when the file held none (OUT is still written)."""
+    src: Path = args.file
+    out: Path = args.out if args.out is not None else src.with_suffix(".recovered.mcap")
+    if not src.is_file():
+        raise UserError(f"{src}: no such recording")
+    if out.exists():
+        raise UserError(f"{out} already exists; remove it or choose another file with --out")
+    try:
+        report = recover(src, out)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    print(report.detail)
+    print(f"Wrote {report.messages} messages to {out} (finalised, with summary and index).")
+    return 0 if report.messages > 0 else 1
