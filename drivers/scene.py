@@ -414,6 +414,10 @@ def _updown(seed: int) -> Scene:
     )
 
 
+def _demo(seed: int) -> Scene:
+    return Scene(rng_seed=seed, motion=Motion(protocol="p2", duration_s=40.0))
+
+
 def _moving(seed: int) -> Scene:
     return Scene(
         rng_seed=seed,
@@ -431,6 +435,7 @@ SCENARIOS: dict[str, Callable[[int], Scene]] = {
     "S6": _s6,
     "updown": _updown,
     "moving": _moving,
+    "demo": _demo,
 }
 SCENARIO_HELP = {
     "S1": "optical tracker, Protocol 1 (hemisphere above the seed), 120 s",
@@ -441,16 +446,31 @@ SCENARIO_HELP = {
     "S5": "S1 with the distance stream stamped 60 ms late (unknown time offset)",
     "S6": "phantom-like: tip on a skin plane 30 mm above the seed, ranges <= 35 mm",
     "updown": "temporal-calibration motion: up and down along the line of sight, 20 s, 60 ms offset",
+    "demo": "the demo's world: Protocol 2 (above, then below) over 40 s, repeating, optical",
     "moving": "S1 with a seed drifting 0.5 mm/s from 10 to 30 s, then pushed 5 mm sideways at 60 s",
 }
 
 
 def scenario(name: str, rng_seed: int = 0) -> Scene:
-    """Build a named scenario; raises KeyError naming the known ones."""
+    """Build a named scenario; raises KeyError naming the known ones.
+
+    `NAME:x,y,z` places the seed at (x, y, z) mm in the tracker frame (the demo's --seed-at); every
+    emulator that takes a scenario name takes this form, so they all agree on where the seed is.
+    """
+    base, _, at = name.partition(":")
     try:
-        return SCENARIOS[name](rng_seed)
+        scene = SCENARIOS[base](rng_seed)
     except KeyError:
-        raise KeyError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
+        raise KeyError(f"unknown scenario {base!r}; known: {', '.join(SCENARIOS)}") from None
+    if at:
+        try:
+            xyz = tuple(float(v) for v in at.split(","))
+        except ValueError:
+            xyz = ()
+        if len(xyz) != 3 or not all(np.isfinite(xyz)):
+            raise KeyError(f"scenario {name!r}: the seed position after ':' must be x,y,z in mm")
+        scene = replace(scene, p_local_to_tracker_mm=(xyz[0], xyz[1], xyz[2]))
+    return scene
 
 
 def scene_from_query(params: dict[str, str]) -> Scene:

@@ -16,7 +16,24 @@ from seedloc.service.errors import UserError
 # family -> module offering add_emulate_arguments(parser) and run_emulator(args) -> int
 EMULATORS = {
     "ndi": "seedloc.drivers.ndi.emulator",
+    "probe": "seedloc.drivers.probe.emulator",
 }
+
+# verb -> (module, add-arguments function, run function, help)
+VERBS = {
+    "run": ("seedloc.service.daemon", "add_run_arguments", "run",
+            "the daemon: devices -> live estimate -> zenoh, with recording"),
+    "demo": ("seedloc.service.demo", "add_demo_arguments", "run_demo",
+             "emulators + daemon + live view: tip calibration, then localisation, against the emulated truth"),
+    "watch": ("seedloc.service.watch", "add_watch_arguments", "run_watch",
+              "a zenoh client showing the live estimate, r95, coverage, guidance and device health"),
+    "replay": ("seedloc.service.replay", "add_replay_arguments", "run_replay",
+               "re-run a session recording and check that it reproduces the recorded estimates"),
+    "recover": ("seedloc.service.recording", "add_recover_arguments", "run_recover",
+                "rewrite a damaged or unfinished recording as a complete MCAP file, reporting what was cut"),
+    "camera-calibrate": ("seedloc.drivers.camera.calibrate", "add_calibrate_arguments", "run_calibrate",
+                         "calibrate a camera with a ChArUco board (folder of images or live camera)"),
+}  # fmt: skip
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -41,6 +58,16 @@ def _build_parser() -> argparse.ArgumentParser:
     m.add_argument("--seconds", type=float, default=5.0, help="how long to listen (default 5)")
     m.add_argument("--max-samples", type=int, default=None, help="stop after this many samples")
     m.set_defaults(func=_cmd_monitor)
+
+    for verb, (module, add_name, run_name, text) in VERBS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as exc:  # a broken optional part must not take the other verbs down
+            sub.add_parser(verb, help=f"(unavailable: {exc})")
+            continue
+        vp = sub.add_parser(verb, help=text, description=text[0].upper() + text[1:] + ".")
+        getattr(mod, add_name)(vp)
+        vp.set_defaults(func=getattr(mod, run_name))
 
     e = sub.add_parser("emulate", help="serve device emulators for a daemon or any other client")
     esub = e.add_subparsers(dest="family", metavar="FAMILY", required=True)

@@ -1,0 +1,126 @@
+"""The zenoh side of the daemon (design §5.1): publishers, command queryables, liveliness, late joiners.
+
+Key space under `seedloc/<node>/`: seed, probe/tip, probe/distance, guidance, status, health/<device>,
+event, calibration (publish); cmd/<verb>, status, seed (queryable: a late joiner asks `seed` for the
+latest estimate); alive and device/<name>/alive (liveliness tokens). Payloads are JSON with
+Encoding.APPLICATION_JSON and a `schema` field.
+
+Queryables use zenoh's FIFO handler and are polled by the pipeline thread, so commands run on the one
+thread that owns the state and no zenoh callback thread is ever started.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from seedloc.service.config import ZenohSettings
+
+log = logging.getLogger(__name__)
+
+
+def zenoh_config(settings: ZenohSettings, config_file: str | None = None) -> zenoh.Config:
+    """A session config: a full zenoh file when given (LAN, router, TLS, ACL), else the config's endpoints
+    with multicast scouting off — the default runs anywhere and talks to nobody it was not told about."""
+    path = config_file or settings.config_file
+    if path:
+        return zenoh.Config.from_file(path)
+    d = {
+        "mode": settings.mode,
+        "listen": {"endpoints": list(settings.listen)},
+        "connect": {"endpoints": list(settings.connect)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    return zenoh.Config.from_json5(json.dumps(d))
+
+
+def dumps(payload: dict[str, Any]) -> str:
+    """JSON without NaN/Infinity (not JSON; browsers and headsets reject them)."""
+    return json.dumps(payload, allow_nan=False, separators=(",", ":"))
+
+
+@dataclass(frozen=True)
+class Request:
+    """One query taken from a queryable: which endpoint, the verb, its payload and parameters."""
+
+    endpoint: str  # "cmd", "status" or "seed"
+    verb: str
+    payload: bytes
+    parameters: dict[str, str]
+    query: Any
+
+    def reply(self, payload: dict[str, Any]) -> None:
+        with self.query:
+            self.query.reply(
+                str(self.query.key_expr), dumps(payload), encoding=zenoh.Encoding.APPLICATION_JSON
+            )
+
+    def reply_error(self, message: str) -> None:
+        with self.query:
+            self.query.reply_err(dumps({"error": message}), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+class Bus:
+    def __init__(self, node: str, config: zenoh.Config) -> None:
+        self.node = node
+        self.prefix = f"seedloc/{node}"
+        self.session = zenoh.open(config)
+        self._pubs: dict[str, Any] = {}
+        self._queryables = {
+            "cmd": self.session.declare_queryable(f"{self.prefix}/cmd/*"),
+            "status": self.session.declare_queryable(f"{self.prefix}/status"),
+            "seed": self.session.declare_queryable(f"{self.prefix}/seed"),
+        }
+        self._alive = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+        self._device_tokens: dict[str, Any] = {}
+        self.publish_errors = 0
+
+    def publish(self, key: str, payload: dict[str, Any]) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            # Latest value wins for streams (DROP); events and calibrations must arrive (BLOCK).
+            block = key in ("event", "calibration")
+            pub = self.session.declare_publisher(
+                f"{self.prefix}/{key}",
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            )
+            self._pubs[key] = pub
+        try:
+            pub.put(dumps(payload))
+        except (ValueError, zenoh.ZError) as exc:
+            self.publish_errors += 1
+            log.error("cannot publish %s: %s", key, exc)
+
+    def poll(self) -> list[Request]:
+        out = []
+        for endpoint, q in self._queryables.items():
+            while True:
+                query = q.try_recv()
+                if query is None:
+                    break
+                key = str(query.key_expr)
+                verb = key.rsplit("/", 1)[-1] if endpoint == "cmd" else endpoint
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                params = {str(k): str(v) for k, v in dict(query.parameters).items()}  # type: ignore[call-overload]
+                out.append(Request(endpoint, verb, payload, params, query))
+        return out
+
+    def device_alive(self, name: str, alive: bool) -> None:
+        tok = self._device_tokens.get(name)
+        if alive and tok is None:
+            self._device_tokens[name] = self.session.liveliness().declare_token(
+                f"{self.prefix}/device/{name}/alive"
+            )
+        elif not alive and tok is not None:
+            tok.undeclare()
+            del self._device_tokens[name]
+
+    def close(self) -> None:
+        if self.session.is_closed():
+            return
+        self.session.close()

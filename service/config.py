@@ -1,0 +1,251 @@
+"""The daemon's configuration: one TOML file, loaded once into frozen, validated values.
+
+Every error names the file, the field and how to fix it (ConfigError); `seedloc run` exits with 78
+(EX_CONFIG) on one, which the systemd unit treats as "do not restart". Unknown keys are errors too: a
+misspelt option must not be silently ignored on an operating-room appliance.
+"""
+
+from __future__ import annotations
+
+import socket
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+EX_CONFIG = 78
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message is the whole report."""
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    config_file: str = ""
+
+
+@dataclass(frozen=True)
+class DeviceSettings:
+    tracker: str = ""
+    probe: str = ""
+    camera: str = ""
+
+    def named(self) -> dict[str, str]:
+        """Configured devices by their health name."""
+        return {
+            k: v for k, v in (("tracker", self.tracker), ("probe", self.probe), ("camera", self.camera)) if v
+        }
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    tracker_noise: str = "optical"
+    sigma_d_mm: float = 0.5
+    tip_file: str = ""
+    tip_mm: tuple[float, float, float] | None = None
+    time_offset_s: float = 0.0
+    mode: str = "localize"
+    stop_r95_mm: float = 1.0
+    frame: str = "tracker"
+
+
+@dataclass(frozen=True)
+class LatencySettings:
+    tracker_s: float = 0.0
+    probe_s: float = 0.0
+    camera_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class RecordingSettings:
+    enabled: bool = True
+    dir: str = ""
+
+
+@dataclass(frozen=True)
+class Config:
+    node: str = field(default_factory=socket.gethostname)
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    devices: DeviceSettings = field(default_factory=DeviceSettings)
+    estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
+    latency: LatencySettings = field(default_factory=LatencySettings)
+    recording: RecordingSettings = field(default_factory=RecordingSettings)
+    source: str = "<defaults>"
+
+    def as_dict(self) -> dict[str, Any]:
+        """For the recording's config channel and `status`."""
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording"}
+_MODES = {"localize", "tracking"}
+_NOISES = {"optical", "camera"}
+_DEVICE_SCHEMES = {
+    "tracker": {"ndi", "ndi+socket", "replay"},
+    "probe": {"probe+usb", "probe+serial", "probe+emu", "replay"},
+    "camera": {"camera+v4l2", "camera+file", "camera+synthetic", "replay"},
+}
+
+
+class _Section:
+    """Typed access to one TOML table that remembers which keys were read, so leftovers are errors."""
+
+    def __init__(self, where: str, name: str, table: Any) -> None:
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where}: [{name}] must be a table")
+        self.where, self.name, self.table = where, name, table
+        self.used: set[str] = set()
+
+    def _field(self, key: str) -> str:
+        return f"{self.where}: {self.name}.{key}"
+
+    def get(self, key: str, kind: type | tuple[type, ...], default: Any) -> Any:
+        self.used.add(key)
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if not isinstance(v, kind) or (kind is not bool and isinstance(v, bool)):
+            name = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+            raise ConfigError(f"{self._field(key)} must be a {name}, got {v!r}")
+        return v
+
+    def number(self, key: str, default: float, lo: float, hi: float) -> float:
+        v = float(self.get(key, float, default))
+        if not lo <= v <= hi:
+            raise ConfigError(f"{self._field(key)} = {v} is out of range; use a value in [{lo}, {hi}]")
+        return v
+
+    def choice(self, key: str, default: str, options: set[str]) -> str:
+        v = str(self.get(key, str, default))
+        if v not in options:
+            raise ConfigError(f"{self._field(key)} = {v!r}; use one of {', '.join(sorted(options))}")
+        return v
+
+    def strings(self, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
+        v = self.get(key, list, list(default))
+        if not all(isinstance(x, str) for x in v):
+            raise ConfigError(f"{self._field(key)} must be a list of strings")
+        return tuple(v)
+
+    def finish(self) -> None:
+        extra = sorted(set(self.table) - self.used)
+        if extra:
+            raise ConfigError(
+                f"{self.where}: unknown key(s) {', '.join(self.name + '.' + k for k in extra)}; "
+                f"known: {', '.join(sorted(self.used))}"
+            )
+
+
+def _endpoint(where: str, key: str, ep: str) -> str:
+    proto, sep, rest = ep.partition("/")
+    if not sep or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"} or not rest:
+        raise ConfigError(
+            f"{where}: zenoh.{key} entry {ep!r} is not a zenoh endpoint like tcp/127.0.0.1:7447"
+        )
+    return ep
+
+
+def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
+    unknown = sorted(set(data) - _SECTIONS)
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown section(s) {', '.join(unknown)}; known: {', '.join(sorted(_SECTIONS))}"
+        )
+
+    node = _Section(where, "node", data.get("node", {}))
+    name = node.get("name", str, socket.gethostname())
+    if not name or any(c in name for c in "/*?#$ "):
+        raise ConfigError(
+            f"{where}: node.name {name!r} must be non-empty without / * ? # $ or spaces (it is a zenoh key chunk)"
+        )
+    node.finish()
+
+    z = _Section(where, "zenoh", data.get("zenoh", {}))
+    zen = ZenohSettings(
+        mode=z.choice("mode", "peer", {"peer", "client", "router"}),
+        listen=tuple(_endpoint(where, "listen", e) for e in z.strings("listen", ZenohSettings.listen)),
+        connect=tuple(_endpoint(where, "connect", e) for e in z.strings("connect", ())),
+        config_file=z.get("config_file", str, ""),
+    )
+    z.finish()
+    if zen.config_file and not Path(zen.config_file).is_file():
+        raise ConfigError(f"{where}: zenoh.config_file {zen.config_file!r} does not exist")
+    if zen.mode == "client" and not zen.connect and not zen.config_file:
+        raise ConfigError(
+            f"{where}: zenoh.mode = 'client' needs zenoh.connect endpoints (a router to connect to)"
+        )
+
+    d = _Section(where, "devices", data.get("devices", {}))
+    dev = DeviceSettings(
+        tracker=d.get("tracker", str, ""), probe=d.get("probe", str, ""), camera=d.get("camera", str, "")
+    )
+    d.finish()
+    for role, url in dev.named().items():
+        scheme = urlsplit(url).scheme
+        if scheme not in _DEVICE_SCHEMES[role]:
+            raise ConfigError(
+                f"{where}: devices.{role} = {url!r} has scheme {scheme!r}; use one of {', '.join(sorted(_DEVICE_SCHEMES[role]))}"
+            )
+    if dev.tracker and dev.camera:
+        raise ConfigError(f"{where}: set devices.tracker or devices.camera, not both (one pose source)")
+
+    e = _Section(where, "estimator", data.get("estimator", {}))
+    tip_list = e.get("tip_mm", list, None)
+    tip: tuple[float, float, float] | None = None
+    if tip_list is not None:
+        if len(tip_list) != 3 or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in tip_list
+        ):
+            raise ConfigError(f"{where}: estimator.tip_mm must be [x, y, z] in mm (marker frame)")
+        tip = (float(tip_list[0]), float(tip_list[1]), float(tip_list[2]))
+    est = EstimatorSettings(
+        tracker_noise=e.choice("tracker_noise", "optical", _NOISES),
+        sigma_d_mm=e.number("sigma_d_mm", 0.5, 0.01, 20.0),
+        tip_file=e.get("tip_file", str, ""),
+        tip_mm=tip,
+        time_offset_s=e.number("time_offset_s", 0.0, -1.0, 1.0),
+        mode=e.choice("mode", "localize", _MODES),
+        stop_r95_mm=e.number("stop_r95_mm", 1.0, 0.01, 50.0),
+        frame=e.get("frame", str, "tracker"),
+    )
+    e.finish()
+
+    lat = _Section(where, "latency", data.get("latency", {}))
+    latency = LatencySettings(
+        tracker_s=lat.number("tracker_s", 0.0, -1.0, 1.0),
+        probe_s=lat.number("probe_s", 0.0, -1.0, 1.0),
+        camera_s=lat.number("camera_s", 0.0, -1.0, 1.0),
+    )
+    lat.finish()
+
+    r = _Section(where, "recording", data.get("recording", {}))
+    rec = RecordingSettings(enabled=r.get("enabled", bool, True), dir=r.get("dir", str, ""))
+    r.finish()
+
+    return Config(
+        node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, source=where
+    )
+
+
+def load_config(path: str | Path) -> Config:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file; pass --config with the path of a seedloc.toml") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return parse_config(data, str(p))

@@ -1,0 +1,301 @@
+"""`seedloc run`: wire devices → pipeline → zenoh and the recording, and keep it running.
+
+Threads: one reader per device (service.devices), one pipeline thread that owns the Pipeline, the
+recorder and every zenoh publish and reply, and the main thread, which waits for a signal and pings the
+systemd watchdog only while all of them are alive. Shutdown is in reverse order with bounded joins.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from seedloc.drivers.base import Sample
+from seedloc.estimator.samples import DistanceSample, PoseSample
+from seedloc.service.bus import Bus, Request, zenoh_config
+from seedloc.service.config import EX_CONFIG, Config, ConfigError, load_config
+from seedloc.service.devices import DeviceRunner
+from seedloc.service.pipeline import (
+    Calibration,
+    CommandError,
+    Output,
+    Pipeline,
+    distance_json,
+    load_calibration,
+    parse_command,
+    pose_json,
+    save_calibration,
+    wall_offset_now,
+)
+
+log = logging.getLogger(__name__)
+
+QUEUE_MAX = 100_000
+PERIODIC_S = 1.0
+
+
+def config_record(cfg: Config, calibration: Calibration | None, wall_offset_s: float) -> dict[str, Any]:
+    """What replay needs to rebuild the same Pipeline: the config, the calibration, the wall offset."""
+    return {
+        "schema": "seedloc.config/1",
+        "config": cfg.as_dict(),
+        "calibration": None if calibration is None else calibration.as_dict(),
+        "wall_offset_s": wall_offset_s,
+    }
+
+
+class Daemon:
+    def __init__(
+        self, cfg: Config, zenoh_config_file: str | None = None, state_dir: Path | None = None
+    ) -> None:
+        from seedloc.service import recording
+
+        self.cfg = cfg
+        self.state_dir = state_dir or (
+            Path(cfg.recording.dir) if cfg.recording.dir else recording.default_state_dir()
+        )
+        self.tip_path = (
+            Path(cfg.estimator.tip_file) if cfg.estimator.tip_file else self.state_dir / "tip.json"
+        )
+        if not cfg.estimator.tip_file and cfg.estimator.tip_mm is None and self.tip_path.exists():
+            from dataclasses import replace
+
+            cfg = replace(cfg, estimator=replace(cfg.estimator, tip_file=str(self.tip_path)))
+            self.cfg = cfg
+        self.wall_offset_s = wall_offset_now()
+        self.calibration = load_calibration(cfg)
+        self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
+        self.queue: queue.Queue[tuple[str, Sample]] = queue.Queue(QUEUE_MAX)
+        self.dropped = 0
+        self.stop_event = threading.Event()
+        self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
+        self.recorder: recording.Recorder | None = None
+        if cfg.recording.enabled:
+            path = recording.session_path(self.state_dir, cfg.node, time.time())
+            self.recorder = recording.Recorder(path)
+            self.recorder.write(
+                "config", config_record(cfg, self.calibration, self.wall_offset_s), time.monotonic_ns()
+            )
+        self.runners = [
+            DeviceRunner(name, url, self._sink, self.bus.device_alive)
+            for name, url in cfg.devices.named().items()
+        ]
+        self._pipeline_thread = threading.Thread(target=self._pipeline_loop, name="seedloc-pipeline")
+        self._pipeline_beat = time.monotonic()
+        self._pipeline_error: BaseException | None = None
+
+    # ----- lifecycle ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._pipeline_thread.start()
+        for r in self.runners:
+            r.start()
+        log.info("seedloc %s up: prefix %s, devices %s, state %s", self.cfg.node, self.bus.prefix,
+                 ", ".join(f"{r.name}={r.url}" for r in self.runners) or "none", self.pipeline.state)  # fmt: skip
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        for r in reversed(self.runners):
+            if not r.stop():
+                log.error("device %s did not stop in time", r.name)
+        self._pipeline_thread.join(5.0)
+        if self._pipeline_thread.is_alive():
+            log.error("pipeline thread did not stop in time")
+        if self.recorder is not None:
+            self.recorder.close()
+            log.info("recording closed: %s (%d messages)", self.recorder.path, self.recorder.messages_written)
+        self.bus.close()
+
+    def checks(self) -> dict[str, bool]:
+        """Liveness of every thread, for the systemd watchdog."""
+        out = {f"device-{r.name}": r.alive for r in self.runners}
+        out["pipeline"] = self._pipeline_thread.is_alive() and time.monotonic() - self._pipeline_beat < 5.0
+        return out
+
+    # ----- threads -----------------------------------------------------------------------------------
+    def _sink(self, device: str, sample: Sample) -> None:
+        try:
+            self.queue.put_nowait((device, sample))
+        except queue.Full:
+            self.dropped += 1  # counted and published in status; the pipeline is far behind
+
+    def _pipeline_loop(self) -> None:
+        next_periodic = 0.0
+        try:
+            while not self.stop_event.is_set():
+                self._pipeline_beat = time.monotonic()
+                try:
+                    item = self.queue.get(timeout=0.01)
+                except queue.Empty:
+                    item = None
+                n = 0
+                while item is not None:
+                    self._handle_sample(*item)
+                    n += 1
+                    if n >= 500:
+                        break
+                    try:
+                        item = self.queue.get_nowait()
+                    except queue.Empty:
+                        item = None
+                for req in self.bus.poll():
+                    self._handle_request(req)
+                now = time.monotonic()
+                if now >= next_periodic:
+                    next_periodic = now + PERIODIC_S
+                    self._periodic()
+        except BaseException as exc:  # a bug here must show on the watchdog, not vanish
+            self._pipeline_error = exc
+            log.exception("pipeline thread failed")
+            raise
+
+    def _record(self, channel: str, payload: dict[str, Any], t_ns: int) -> None:
+        if self.recorder is not None:
+            try:
+                self.recorder.write(channel, payload, t_ns)
+            except (OSError, ValueError) as exc:
+                log.error("recording %s failed: %s", channel, exc)
+
+    def _handle_sample(self, device: str, s: Sample) -> None:
+        if isinstance(s, DistanceSample):
+            self._record("distance", distance_json(device, s), s.host_ns)
+            outs = self.pipeline.on_distance(device, s)
+        else:
+            assert isinstance(s, PoseSample)
+            self._record("pose", pose_json(device, s), s.host_ns)
+            outs = self.pipeline.on_pose(device, s)
+        self._emit(outs, s.host_ns)
+
+    def _emit(self, outs: list[Output], t_ns: int) -> None:
+        for o in outs:
+            self.bus.publish(o.key, o.payload)
+            if o.record is not None:
+                self._record(o.record, o.payload, t_ns)
+            if o.key == "calibration" and self.pipeline.calibration is not None:
+                save_calibration(self.pipeline.calibration, self.tip_path)
+                log.info("calibration saved to %s", self.tip_path)
+
+    def _handle_request(self, req: Request) -> None:
+        now = time.monotonic_ns()
+        if req.endpoint == "seed":
+            if self.pipeline.latest is not None:
+                req.reply(self.pipeline.latest)
+            else:
+                req.reply_error("no estimate yet")
+            return
+        try:
+            cmd = parse_command(req.verb, req.payload, req.parameters, now)
+        except CommandError as exc:
+            self._record(
+                "event",
+                {"schema": "seedloc.event/1", "kind": "bad-command", "verb": req.verb, "error": str(exc)},
+                now,
+            )
+            req.reply_error(str(exc))
+            return
+        self._record("command", cmd.as_dict(), now)
+        try:
+            reply, outs = self.pipeline.on_command(cmd)
+        except CommandError as exc:
+            self._record(
+                "event",
+                {"schema": "seedloc.event/1", "kind": "command-refused", "verb": cmd.verb, "error": str(exc)},
+                now,
+            )
+            req.reply_error(str(exc))
+            return
+        self._emit(outs, now)
+        if cmd.verb == "status":
+            reply = self.status()
+        req.reply(reply)
+        if cmd.verb not in ("status", "estimate"):
+            self.bus.publish("status", self.status())
+
+    def status(self) -> dict[str, Any]:
+        st = self.pipeline.status()
+        st["devices"] = {
+            r.name: {"connected": r.connected, "errors": r.errors, "reconnects": r.reconnects}
+            for r in self.runners
+        }
+        st["recording"] = None if self.recorder is None else str(self.recorder.path)
+        st["dropped_samples"] = self.dropped
+        st["queue"] = self.queue.qsize()
+        return st
+
+    def _periodic(self) -> None:
+        self.bus.publish("status", self.status())
+        for r in self.runners:
+            self.bus.publish(f"health/{r.name}", r.health(self.cfg.node))
+
+
+# ----- the command ---------------------------------------------------------------------------------------
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, type=Path, help="seedloc.toml (see systemd/seedloc.toml)")
+    p.add_argument(
+        "--zenoh-config", default=None, help="a full zenoh JSON5 config (router endpoints, TLS, ACL)"
+    )
+    p.add_argument(
+        "--state-dir",
+        type=Path,
+        default=None,
+        help="recordings and calibrations (default: $STATE_DIRECTORY or XDG)",
+    )
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def configure_logging(level: str) -> None:
+    """The only place that configures handlers (library modules only log). journald adds timestamps."""
+    under_systemd = "INVOCATION_ID" in os.environ
+    fmt = (
+        "%(levelname)s %(name)s: %(message)s"
+        if under_systemd
+        else "%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    logging.basicConfig(level=getattr(logging, level), format=fmt, stream=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    configure_logging(args.log_level)
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"seedloc run: config error: {exc}", file=sys.stderr)
+        return EX_CONFIG
+    from seedloc.service.sdnotify import Notifier, Watchdog
+
+    notifier = Notifier()
+    try:
+        daemon = Daemon(cfg, args.zenoh_config, args.state_dir)
+    except Exception as exc:  # noqa: BLE001 (zenoh endpoint in use, state dir not writable, ...: one line, exit 1)
+        log.error("cannot start: %s", exc)
+        print(f"seedloc run: cannot start: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    daemon.start()
+    watchdog = Watchdog(notifier, daemon.checks)
+    notifier.ready(f"{daemon.pipeline.state}; devices: {', '.join(r.name for r in daemon.runners) or 'none'}")
+    print(json.dumps({"event": "ready", "node": cfg.node, "prefix": daemon.bus.prefix,
+                      "recording": None if daemon.recorder is None else str(daemon.recorder.path)}), flush=True)  # fmt: skip
+    while not stop.wait(0.2):
+        watchdog.tick(time.monotonic())
+        if daemon._pipeline_error is not None:
+            log.error("pipeline failed; exiting so that systemd restarts the service")
+            break
+    notifier.stopping("stopping")
+    daemon.stop()
+    return 0 if daemon._pipeline_error is None else 1

@@ -1,0 +1,235 @@
+"""`seedloc demo`: the whole system on emulated devices, as a user would run it.
+
+It starts the NDI emulator (a separate process on TCP, as a Vega on the network would be), writes a
+config whose probe is the emulated USB device, starts `seedloc run` on it, and then acts as an operator
+over zenoh: tip calibration (Protocol 2: around the seed above, then flipped below), then localisation,
+showing the live estimate against the emulated truth. Every process it starts, it stops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from seedloc.drivers.scene import scenario
+from seedloc.service.errors import UserError
+from seedloc.service.watch import View, client_config, render, watch_loop
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def command(
+    session: zenoh.Session,
+    node: str,
+    verb: str,
+    payload: dict[str, Any] | None = None,
+    timeout_s: float = 60.0,
+) -> dict[str, Any]:
+    """Send cmd/<verb>; return the JSON reply or raise UserError with the daemon's error text."""
+    replies = list(
+        session.get(f"seedloc/{node}/cmd/{verb}", payload=json.dumps(payload or {}), timeout=timeout_s)
+    )
+    if not replies:
+        raise UserError(f"no reply to cmd/{verb}: is the daemon running?")
+    r = replies[0]
+    if r.ok is None:
+        text = r.err.payload.to_string() if r.err is not None else "{}"
+        raise UserError(f"cmd/{verb} refused: {json.loads(text).get('error')}")
+    reply: dict[str, Any] = json.loads(r.ok.payload.to_string())
+    return reply
+
+
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--headless", action="store_true", help="no live view: progress lines and a JSON summary")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=70.0,
+        help="seconds in all: ~55 %% tip calibration, then localisation",
+    )
+    p.add_argument("--seed-at", default=None, help="place the emulated seed at X,Y,Z mm in the tracker frame")
+    p.add_argument(
+        "--keep", action="store_true", help="keep the demo's folder (config, recording, calibration)"
+    )
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    if args.duration < 20:
+        raise UserError(
+            "--duration must be at least 20 s (tip calibration needs the probe to go round the seed)"
+        )
+    scene_name = "demo" if args.seed_at is None else f"demo:{args.seed_at}"
+    try:
+        scene = scenario(scene_name, 0)
+    except KeyError as exc:
+        raise UserError(f"--seed-at: {exc.args[0]}") from None
+    truth = scene.seed_mm
+    work = Path(tempfile.mkdtemp(prefix="seedloc-demo-"))
+    ndi_port, zenoh_port = free_port(), free_port()
+    epoch_ns = time.monotonic_ns() + 3_000_000_000  # scene time 0 once everything is up
+    cfg_path = work / "seedloc.toml"
+    cfg_path.write_text(
+        f"""# written by seedloc demo
+[node]
+name = "demo"
+[zenoh]
+listen = ["tcp/127.0.0.1:{zenoh_port}"]
+[devices]
+tracker = "ndi+socket://127.0.0.1:{ndi_port}"
+probe = "probe+emu://?scene={scene_name}&seed=0&epoch_ns={epoch_ns}"
+[estimator]
+tip_file = "{work / "tip.json"}"
+[recording]
+dir = "{work}"
+"""
+    )
+    py = [sys.executable, "-m", "seedloc.service.cli"]
+    env = dict(os.environ, NO_COLOR="1")
+    procs: list[subprocess.Popen[bytes]] = []
+    say = (
+        (lambda m: print(m, flush=True))
+        if args.headless
+        else (lambda m: print(m, file=sys.stderr, flush=True))
+    )
+    summary: dict[str, Any] = {
+        "truth_seed_mm": truth.tolist(),
+        "truth_tip_mm": list(scene.tip_in_marker_mm),
+        "work_dir": str(work),
+    }
+    try:
+        with open(work / "ndi.log", "wb") as ndi_log, open(work / "daemon.log", "wb") as daemon_log:
+            # The children hold their own copies of the log descriptors.
+            emu = subprocess.Popen([*py, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", scene_name,
+                                    "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=ndi_log, env=env)  # fmt: skip
+            procs.append(emu)
+            daemon = subprocess.Popen([*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
+                                      stdout=subprocess.PIPE, stderr=daemon_log, env=env)  # fmt: skip
+            procs.append(daemon)
+        assert daemon.stdout is not None
+        ready = daemon.stdout.readline()
+        if not ready:
+            raise UserError(f"the daemon did not start; see {work / 'daemon.log'}")
+        summary["recording"] = json.loads(ready).get("recording")
+        say(
+            f"daemon up (zenoh tcp/127.0.0.1:{zenoh_port}, NDI emulator on 127.0.0.1:{ndi_port}); folder {work}"
+        )
+        with zenoh.open(client_config([f"tcp/127.0.0.1:{zenoh_port}"])) as session:
+            view = View(session, "demo")
+            _wait_until_streaming(session, epoch_ns)
+            t1 = 0.55 * args.duration
+            t2 = args.duration - t1
+            say(
+                f"phase 1: tip calibration for {t1:.0f} s — the emulated surgeon circles the seed above, then below"
+            )
+            command(session, "demo", "start", {"mode": "tip-calibration"})
+            _show(view, t1, truth, "tip calibration: collecting", args.headless)
+            say("solving the tip (seed, tip and time offset together)...")
+            cal = command(session, "demo", "calibrate-tip", timeout_s=120.0)["calibration"]
+            tip_err = float(np.linalg.norm(np.asarray(cal["tip_mm"]) - np.asarray(scene.tip_in_marker_mm)))
+            summary.update(tip_mm=cal["tip_mm"], tip_error_mm=tip_err, time_offset_s=cal["time_offset_s"])
+            say(
+                f"tip {np.round(cal['tip_mm'], 3).tolist()} mm (error {tip_err:.3f} mm), τ {1e3 * cal['time_offset_s']:.1f} ms"
+            )
+            say(f"phase 2: localisation for {t2:.0f} s")
+            t_start = time.monotonic()
+            command(session, "demo", "start", {"mode": "localize"})
+            first_ready = _show(view, t2, truth, "localising", args.headless, t_start)
+            est = command(session, "demo", "estimate")
+            err = float(np.linalg.norm(np.asarray(est["position_mm"]) - truth))
+            summary.update(seed_mm=est["position_mm"], error_mm=err, r95_mm=est["r95_mm"], state=est["state"],
+                           stop_ready=est["stop_ready"], stop_ready_after_s=first_ready, n_used=est["n_used"])  # fmt: skip
+            command(session, "demo", "stop")
+        ready_text = "" if first_ready is None else f", stop-ready after {first_ready:.1f} s"
+        say(f"final: error {err:.3f} mm, r95 {est['r95_mm']:.3f} mm, {est['state']}{ready_text}")
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in reversed(procs):
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        for p in procs:
+            if p.stdout is not None:
+                p.stdout.close()
+        summary["daemon_exit"] = procs[1].returncode if len(procs) > 1 else None
+    if args.headless:
+        print(json.dumps(summary, indent=2))
+    if not args.keep:
+        summary["work_dir"] = None
+    return 0 if summary.get("error_mm", np.inf) < 1.0 and summary.get("daemon_exit") == 0 else 1
+
+
+def _wait_until_streaming(session: zenoh.Session, epoch_ns: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = [r.ok for r in session.get("seedloc/demo/status", timeout=2.0) if r.ok is not None]
+        if st and time.monotonic_ns() > epoch_ns:
+            status = json.loads(st[0].payload.to_string())
+            if status["samples"]["poses"] > 30 and status["samples"]["distances"] > 20:
+                return
+        time.sleep(0.2)
+    raise UserError("the devices did not start streaming within 30 s; see the daemon.log in the demo folder")
+
+
+def _show(
+    view: View, seconds: float, truth: np.ndarray, title: str, headless: bool, t_start: float | None = None
+) -> float | None:
+    """Run the live view for `seconds`; return seconds from t_start to the first stop-ready estimate."""
+    first: list[float] = []
+    stop = threading.Event()
+
+    def watch_ready() -> None:
+        while not stop.wait(0.1):
+            seed = view.latest.get("seed")
+            if t_start is not None and not first and seed is not None and seed.get("stop_ready"):
+                first.append(time.monotonic() - t_start)
+
+    th = threading.Thread(target=watch_ready, name="seedloc-demo-ready")
+    th.start()
+    try:
+        if headless:
+            watch_loop(view, seconds, _NoTTY(sys.stdout), truth, title)  # type: ignore[arg-type]
+        else:
+            watch_loop(view, seconds, sys.stdout, truth, title)
+    finally:
+        stop.set()
+        th.join()
+    if not headless:
+        print(render(view, truth, title))
+    return first[0] if first else None
+
+
+class _NoTTY:
+    """stdout as a non-terminal, so the headless view prints lines instead of redrawing."""
+
+    def __init__(self, out: Any) -> None:
+        self._out = out
+
+    def isatty(self) -> bool:
+        return False
+
+    def write(self, s: str) -> int:
+        return int(self._out.write(s))
+
+    def flush(self) -> None:
+        self._out.flush()

@@ -1,0 +1,140 @@
+"""One reader thread per device: open, read with short timeouts, hand samples on, reconnect on faults.
+
+The reader owns its Device; faults (DeviceError) are counted, reported in health and retried with capped
+exponential backoff, so a device that comes and goes never takes the daemon down. A stop event ends the
+thread within one read timeout plus the close.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+from seedloc.drivers.base import (
+    Device,
+    DeviceConfigError,
+    DeviceError,
+    DevicePermissionError,
+    Sample,
+    open_url,
+)
+
+log = logging.getLogger(__name__)
+
+READ_TIMEOUT_S = 0.1
+BACKOFF_START_S = 0.2
+BACKOFF_MAX_S = 5.0
+
+
+class DeviceRunner:
+    def __init__(
+        self,
+        name: str,
+        url: str,
+        sink: Callable[[str, Sample], None],
+        on_connected: Callable[[str, bool], None] | None = None,
+        factory: Callable[[str], Device] = open_url,
+    ) -> None:
+        self.name, self.url = name, url
+        self._sink = sink
+        self._on_connected = on_connected or (lambda _n, _c: None)
+        self._factory = factory
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"seedloc-device-{name}")
+        self._lock = threading.Lock()
+        self.connected = False
+        self.errors = 0
+        self.reconnects = 0
+        self.last_error = ""
+        self.heartbeat = time.monotonic()
+        self._stamps: deque[float] = deque(maxlen=2000)
+        self._device: Device | None = None
+        self._last_sample = 0.0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 3.0) -> bool:
+        self._stop.set()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        """The thread runs and its loop turned recently (a wedged read would stop the watchdog)."""
+        return self._thread.is_alive() and time.monotonic() - self.heartbeat < 10 * BACKOFF_MAX_S
+
+    def _run(self) -> None:
+        backoff = BACKOFF_START_S
+        first = True
+        while not self._stop.is_set():
+            self.heartbeat = time.monotonic()
+            try:
+                dev = self._factory(self.url)
+                self._device = dev
+                dev.open()
+            except DeviceError as exc:
+                self._fault(exc, opening=True)
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, BACKOFF_MAX_S)
+                continue
+            if not first:
+                self.reconnects += 1
+            first = False
+            self._set_connected(True)
+            log.info("%s connected (%s)", self.name, self.url)
+            try:
+                while not self._stop.is_set():
+                    self.heartbeat = time.monotonic()
+                    for s in dev.read(READ_TIMEOUT_S):
+                        now = time.monotonic()
+                        with self._lock:
+                            self._stamps.append(now)
+                            self._last_sample = now
+                        self._sink(self.name, s)
+                    backoff = BACKOFF_START_S
+            except DeviceError as exc:
+                self._fault(exc, opening=False)
+            finally:
+                self._set_connected(False)
+                try:
+                    dev.close()
+                except DeviceError as exc:
+                    log.warning("%s: error while closing: %s", self.name, exc)
+            self._stop.wait(backoff)
+            backoff = min(backoff * 2, BACKOFF_MAX_S)
+
+    def _fault(self, exc: DeviceError, opening: bool) -> None:
+        self.errors += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        hint = (
+            " (fix the configuration or permissions; retrying)"
+            if isinstance(exc, DeviceConfigError | DevicePermissionError)
+            else ""
+        )
+        level = logging.ERROR if hint or self.errors <= 3 or self.errors % 50 == 0 else logging.DEBUG
+        log.log(level, "%s %s: %s%s", self.name, "cannot open" if opening else "fault", exc, hint)
+
+    def _set_connected(self, c: bool) -> None:
+        if c != self.connected:
+            self.connected = c
+            try:
+                self._on_connected(self.name, c)
+            except Exception:  # the presence token is best effort; the device keeps running
+                log.exception("%s: presence update failed", self.name)
+
+    def health(self, node: str) -> dict[str, object]:
+        now = time.monotonic()
+        with self._lock:
+            recent = sum(1 for t in self._stamps if now - t <= 1.0)
+            age = (now - self._last_sample) if self._last_sample else None
+        stats = self._device.stats.as_dict() if self._device is not None else {}
+        return {
+            "schema": "seedloc.health/1", "node": node, "device": self.name, "url": self.url,
+            "connected": self.connected, "rate_hz": float(recent), "errors": self.errors, "reconnects": self.reconnects,
+            "last_error": self.last_error or None, "last_sample_age_s": None if age is None else round(age, 3),
+            "driver": stats,
+        }  # fmt: skip

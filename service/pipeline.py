@@ -1,0 +1,390 @@
+"""The daemon's core, without threads or I/O: samples and commands in, messages out.
+
+The state machine of design §5: idle → [time-calibration] → tip-calibration | localizing → idle, plus
+tracking (live localisation that follows a moving seed). The daemon feeds it from its reader threads
+and command queryables and sends what it returns to zenoh and the recording; `seedloc replay` feeds it
+the recorded inputs in their recorded order and gets the same outputs, because nothing here reads a
+clock: wall time is the monotonic sample time plus an offset fixed at start (and recorded).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from seedloc.estimator import quality, solve
+from seedloc.estimator.geometry import quat_to_matrix
+from seedloc.estimator.live import LiveConfig, LiveEstimate, LiveFilter
+from seedloc.estimator.samples import DistanceSample, PoseSample
+from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.service.config import Config
+
+log = logging.getLogger(__name__)
+
+SEED_SCHEMA = "seedloc.seed/1"
+STATES = ("idle", "localizing", "tracking", "tip-calibration", "time-calibration")
+START_MODES = {"localize": "localizing", "tracking": "tracking", "tip-calibration": "tip-calibration",
+               "time-calibration": "time-calibration"}  # fmt: skip
+VERBS = ("start", "stop", "reset", "calibrate-time", "calibrate-tip", "estimate", "status")
+MAX_COMMAND_BYTES = 4096
+
+
+class CommandError(ValueError):
+    """A command that cannot be carried out; the state is unchanged. The message says why."""
+
+
+@dataclass(frozen=True)
+class Command:
+    verb: str
+    args: dict[str, Any]
+    host_ns: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"verb": self.verb, "args": self.args, "host_ns": self.host_ns}
+
+
+@dataclass(frozen=True)
+class Output:
+    """A message for zenoh (`key` under seedloc/<node>/) and, if `record` is set, for the recording."""
+
+    key: str
+    payload: dict[str, Any]
+    record: str | None = None
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The tip calibration in use (marker frame) and the time offset τ."""
+
+    tip_mm: tuple[float, float, float]
+    time_offset_s: float
+    source: str
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "tip_mm": list(self.tip_mm),
+            "time_offset_s": self.time_offset_s,
+            "source": self.source,
+            **self.detail,
+        }
+
+
+def parse_command(
+    verb: str, payload: bytes | str | None, parameters: dict[str, str] | None, host_ns: int
+) -> Command:
+    """Validate a command from the wire: known verb, a JSON object payload of bounded size, known options."""
+    if verb not in VERBS:
+        raise CommandError(f"unknown command {verb!r}; commands: {', '.join(VERBS)}")
+    raw = payload.encode() if isinstance(payload, str) else (payload or b"")
+    if len(raw) > MAX_COMMAND_BYTES:
+        raise CommandError(f"command payload is {len(raw)} bytes; the limit is {MAX_COMMAND_BYTES}")
+    args: dict[str, Any] = {}
+    if raw.strip():
+        try:
+            obj = json.loads(raw)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CommandError(f"command payload is not JSON: {exc}") from None
+        if not isinstance(obj, dict):
+            raise CommandError('command payload must be a JSON object, e.g. {"mode": "localize"}')
+        args.update(obj)
+    for k, v in (parameters or {}).items():
+        args.setdefault(k, v)
+    allowed = {"start": {"mode"}}.get(verb, set())
+    unknown = sorted(set(args) - allowed)
+    if unknown:
+        raise CommandError(
+            f"{verb}: unknown option(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed)) or 'none'}"
+        )
+    if verb == "start":
+        mode = args.get("mode")
+        if mode not in START_MODES:
+            raise CommandError(f"start: mode must be one of {', '.join(START_MODES)}, got {mode!r}")
+    return Command(verb, args, host_ns)
+
+
+def pose_json(device: str, s: PoseSample) -> dict[str, Any]:
+    finite = s.valid and all(np.isfinite(s.q_wxyz)) and all(np.isfinite(s.p_mm))
+    return {
+        "host_ns": s.host_ns, "device": device, "tool": s.tool, "counter": s.counter, "status": s.status.value,
+        "q_wxyz": list(s.q_wxyz) if finite else None, "p_mm": list(s.p_mm) if finite else None,
+        "quality": None if not np.isfinite(s.quality) else s.quality,
+    }  # fmt: skip
+
+
+def distance_json(device: str, s: DistanceSample) -> dict[str, Any]:
+    return {
+        "host_ns": s.host_ns,
+        "device": device,
+        "counter": s.counter,
+        "d_mm": s.d_mm,
+        "status_bits": s.status_bits,
+    }
+
+
+class Pipeline:
+    """One acquisition at a time; owned by one thread."""
+
+    def __init__(
+        self, cfg: Config, calibration: Calibration | None, wall_offset_s: float, state_dir: Path | None
+    ) -> None:
+        self.cfg = cfg
+        self.calibration = calibration
+        self.wall_offset_s = wall_offset_s
+        self.state_dir = state_dir
+        self.spec = quality.NoiseSpec(
+            sigma_d_mm=cfg.estimator.sigma_d_mm,
+            sigma_p_mm=(
+                quality.CAMERA_SPEC if cfg.estimator.tracker_noise == "camera" else quality.OPTICAL_SPEC
+            ).sigma_p_mm,
+            sigma_r_deg=(
+                quality.CAMERA_SPEC if cfg.estimator.tracker_noise == "camera" else quality.OPTICAL_SPEC
+            ).sigma_r_deg,
+        )
+        self.pose_latency_s = cfg.latency.camera_s if cfg.devices.camera else cfg.latency.tracker_s
+        self.probe_latency_s = cfg.latency.probe_s
+        self.state = "idle"
+        self.seq = 0
+        self.live: LiveFilter | None = None
+        self.latest: dict[str, Any] | None = None
+        self.last_result: dict[str, Any] | None = None
+        self.message = ""
+        self._poses: list[PoseSample] = []
+        self._dists: list[DistanceSample] = []
+        self.n_poses = 0
+        self.n_distances = 0
+        start_mode = cfg.estimator.mode
+        if calibration is not None:
+            self._start(START_MODES[start_mode])
+        else:
+            self.message = "no tip calibration loaded: send cmd/start with mode=tip-calibration"
+
+    # ----- samples -----------------------------------------------------------------------------------
+    def on_pose(self, device: str, s: PoseSample) -> list[Output]:
+        self.n_poses += 1
+        out: list[Output] = []
+        if s.tool != "probe":
+            return out
+        t = s.host_ns * 1e-9 - self.pose_latency_s
+        if self.calibration is not None and s.valid:
+            r = quat_to_matrix(np.asarray(s.q_wxyz))
+            tip = np.asarray(self.calibration.tip_mm)
+            pos = r @ tip + np.asarray(s.p_mm)
+            axis = r @ (tip / np.linalg.norm(tip))
+            out.append(Output("probe/tip", {
+                "schema": "seedloc.tip/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
+                "frame": self.cfg.estimator.frame, "tip_mm": pos.tolist(), "axis": axis.tolist(), "frame_counter": s.counter,
+            }))  # fmt: skip
+        if self.state in ("tip-calibration", "time-calibration"):
+            self._poses.append(s)
+        elif self.live is not None:
+            for e in self.live.add_pose(t, s.q_wxyz, s.p_mm, s.valid):
+                out += self._estimate_outputs(e)
+        return out
+
+    def on_distance(self, device: str, s: DistanceSample) -> list[Output]:
+        self.n_distances += 1
+        t = s.host_ns * 1e-9 - self.probe_latency_s
+        out = [Output("probe/distance", {
+            "schema": "seedloc.distance/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
+            "d_mm": s.d_mm, "in_range": s.d_mm is not None, "seq": s.counter,
+        })]  # fmt: skip
+        if self.state in ("tip-calibration", "time-calibration"):
+            self._dists.append(s)
+        elif self.live is not None:
+            for e in self.live.add_distance(t, s.d_mm):
+                out += self._estimate_outputs(e)
+        return out
+
+    def _estimate_outputs(self, e: LiveEstimate) -> list[Output]:
+        msg = self.seed_message(e)
+        self.latest = msg
+        out = [Output("seed", msg, record="estimate")]
+        if e.anchored and e.guidance is not None:
+            g = e.guidance
+            out.append(Output("guidance", {
+                "schema": "seedloc.guidance/1", "node": self.cfg.node, "t_unix_s": msg["t_unix_s"],
+                "frame": self.cfg.estimator.frame, "move_toward": list(g.move_toward), "weak_axis": list(g.weak_axis),
+                "uncovered_cells": list(g.uncovered_cells), "cells": list(e.cells), "stop_ready": e.stop_ready,
+            }))  # fmt: skip
+        return out
+
+    def seed_message(self, e: LiveEstimate) -> dict[str, Any]:
+        d = e.as_dict()
+        self.seq += 1
+        return {
+            "schema": SEED_SCHEMA, "node": self.cfg.node, "seq": self.seq, "t_unix_s": e.t_s + self.wall_offset_s,
+            "t_mono_s": e.t_s, "frame": self.cfg.estimator.frame, "mode": "tracking" if self.state == "tracking" else "localize",
+            "position_mm": d["position_mm"], "covariance_mm2": d["covariance_mm2"], "r95_mm": d["r95_mm"],
+            "weak_axis": d["weak_axis"], "state": d["state"], "stop_ready": d["stop_ready"], "n_pairs": d["n_pairs"],
+            "n_used": d["n_used"], "n_rejected": d["n_rejected"], "residual_rms_mm": d["residual_rms_mm"],
+            "residual_ratio": d["residual_ratio"], "gdop": d["gdop"], "coverage": d["coverage"],
+            "time_offset_s": d["time_offset_s"],
+        }  # fmt: skip
+
+    # ----- commands ----------------------------------------------------------------------------------
+    def on_command(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        """Carry out a command; CommandError leaves the state as it was."""
+        v = cmd.verb
+        if v == "status":
+            return self.status(), []
+        if v == "estimate":
+            if self.latest is None:
+                raise CommandError(f"no estimate yet (state {self.state}); start localize and move the probe")
+            return self.latest, []
+        if v == "start":
+            target = START_MODES[cmd.args["mode"]]
+            if target in ("localizing", "tracking", "time-calibration") and self.calibration is None:
+                raise CommandError(
+                    f"cannot start {cmd.args['mode']}: no tip calibration; start mode=tip-calibration first"
+                )
+            self._start(target)
+            return {"ok": True, "state": self.state}, [
+                self._event("start", {"mode": cmd.args["mode"]}, cmd.host_ns)
+            ]
+        if v == "reset":
+            self._start(self.state)
+            return {"ok": True, "state": self.state}, [self._event("reset", {}, cmd.host_ns)]
+        if v == "stop":
+            result: dict[str, Any] = {"ok": True, "previous": self.state}
+            outs: list[Output] = []
+            if self.state == "tip-calibration":
+                result["calibration"], outs = self._calibrate_tip(cmd.host_ns)
+            elif self.state == "time-calibration":
+                result["calibration"], outs = self._calibrate_time(cmd.host_ns)
+            elif self.latest is not None:
+                result["estimate"] = self.latest
+            self._start("idle")
+            result["state"] = self.state
+            return result, [*outs, self._event("stop", {"previous": result["previous"]}, cmd.host_ns)]
+        if v == "calibrate-tip":
+            if self.state != "tip-calibration":
+                raise CommandError(
+                    f"calibrate-tip needs state tip-calibration (now {self.state}); send start mode=tip-calibration and move the probe first"
+                )
+            res, outs = self._calibrate_tip(cmd.host_ns)
+            self._start("idle")
+            return {"ok": True, "calibration": res, "state": self.state}, outs
+        if v == "calibrate-time":
+            if self.state != "time-calibration":
+                raise CommandError(
+                    f"calibrate-time needs state time-calibration (now {self.state}); send start mode=time-calibration first"
+                )
+            res, outs = self._calibrate_time(cmd.host_ns)
+            self._start("idle")
+            return {"ok": True, "calibration": res, "state": self.state}, outs
+        raise CommandError(f"unknown command {v!r}")
+
+    def _start(self, state: str) -> None:
+        self.state = state
+        self._poses, self._dists = [], []
+        self.live = None
+        self.latest = None if state != "idle" else self.latest
+        if state in ("localizing", "tracking") and self.calibration is not None:
+            self.live = LiveFilter(LiveConfig(
+                tip_mm=self.calibration.tip_mm, spec=self.spec, time_offset_s=self.calibration.time_offset_s,
+                tracking=state == "tracking", stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
+            ))  # fmt: skip
+        self.message = {
+            "idle": "idle", "localizing": "localizing: move the probe around the seed, from above",
+            "tracking": "tracking: live localisation following the seed",
+            "tip-calibration": "tip calibration: circle the seed above, then flipped below, tilting the probe 15–20°",
+            "time-calibration": "time calibration: move the probe towards and away from the seed",
+        }[state]  # fmt: skip
+
+    def _tracks(self) -> tuple[PoseTrack, DistanceTrack]:
+        probe = [p for p in self._poses if p.tool == "probe"]
+        return PoseTrack.from_samples(probe, self.pose_latency_s), DistanceTrack.from_samples(
+            self._dists, self.probe_latency_s
+        )
+
+    def _calibrate_tip(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
+        poses, dists = self._tracks()
+        try:
+            sol = solve.calibrate_tip(poses, dists, solve.SolveOptions(spec=self.spec, time_offset_s=None))
+        except (solve.SolveError, ValueError) as exc:
+            raise CommandError(f"tip calibration failed: {exc}") from None
+        detail = sol.as_dict()
+        detail["date_unix_s"] = host_ns * 1e-9 + self.wall_offset_s
+        tip = (float(sol.tip_mm[0]), float(sol.tip_mm[1]), float(sol.tip_mm[2]))
+        self.calibration = Calibration(tip, sol.time_offset_s, "tip-calibration", detail)
+        self.last_result = self.calibration.as_dict()
+        return self.last_result, [Output("calibration", self.last_result, record="calibration"),
+                                  self._event("tip-calibrated", {"residual_rms_mm": sol.residual_rms_mm}, host_ns)]  # fmt: skip
+
+    def _calibrate_time(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
+        assert self.calibration is not None
+        poses, dists = self._tracks()
+        try:
+            sol = solve.localize(
+                poses,
+                dists,
+                np.asarray(self.calibration.tip_mm),
+                solve.SolveOptions(spec=self.spec, time_offset_s=None),
+            )
+        except (solve.SolveError, ValueError) as exc:
+            raise CommandError(f"time calibration failed: {exc}") from None
+        detail = dict(self.calibration.detail)
+        detail.update(
+            {
+                "time_offset_sd_s": sol.time_offset_sd_s,
+                "time_calibrated_unix_s": host_ns * 1e-9 + self.wall_offset_s,
+            }
+        )
+        self.calibration = Calibration(
+            self.calibration.tip_mm, sol.time_offset_s, self.calibration.source, detail
+        )
+        self.last_result = self.calibration.as_dict()
+        return self.last_result, [Output("calibration", self.last_result, record="calibration"),
+                                  self._event("time-calibrated", {"time_offset_s": sol.time_offset_s}, host_ns)]  # fmt: skip
+
+    def _event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:
+        return Output("event", {"schema": "seedloc.event/1", "node": self.cfg.node, "kind": kind,
+                                "t_unix_s": host_ns * 1e-9 + self.wall_offset_s, **detail}, record="event")  # fmt: skip
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "schema": "seedloc.status/1", "node": self.cfg.node, "state": self.state, "message": self.message,
+            "calibration": None if self.calibration is None else self.calibration.as_dict(),
+            "buffered": {"poses": len(self._poses), "distances": len(self._dists)},
+            "samples": {"poses": self.n_poses, "distances": self.n_distances},
+            "latest": None if self.latest is None else {k: self.latest[k] for k in ("position_mm", "r95_mm", "state", "stop_ready")},
+        }  # fmt: skip
+
+
+def load_calibration(cfg: Config) -> Calibration | None:
+    """The tip in use: estimator.tip_mm, else the tip file (calibrate-tip output), else none."""
+    e = cfg.estimator
+    if e.tip_mm is not None:
+        return Calibration(e.tip_mm, e.time_offset_s, "config")
+    if e.tip_file:
+        p = Path(e.tip_file)
+        if not p.exists():
+            log.warning("tip file %s does not exist yet; calibrate the tip first", p)
+            return None
+        from seedloc.service.interchange import read_tip
+
+        tip, tau = read_tip(p)
+        return Calibration(
+            (float(tip[0]), float(tip[1]), float(tip[2])), e.time_offset_s if tau is None else tau, str(p)
+        )
+    return None
+
+
+def save_calibration(cal: Calibration, path: Path) -> None:
+    """Write the calibration so that `seedloc solve --tip` and the next start accept it (atomic rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(cal.as_dict(), indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def wall_offset_now() -> float:
+    """time.time() − time.monotonic(): fixed once per session (and recorded), so replays reproduce it."""
+    return time.time() - time.monotonic()

@@ -1,0 +1,118 @@
+"""`seedloc replay FILE`: re-run a recording through the same Pipeline and check the estimates match.
+
+The recording holds the pipeline's inputs (poses, distances, commands) with one sequence number across
+channels, and the config, calibration and wall-clock offset it started with. Feeding the inputs in
+sequence order to a fresh Pipeline must reproduce every recorded estimate exactly; a difference means the
+estimator changed (or the file is damaged), and is reported with the first one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from seedloc.estimator.samples import DistanceSample, PoseSample, PoseStatus
+from seedloc.service.config import parse_config
+from seedloc.service.errors import UserError
+from seedloc.service.pipeline import Calibration, Command, CommandError, Pipeline
+
+
+def _config_from_record(rec: dict[str, Any]) -> tuple[Pipeline, dict[str, Any]]:
+    c = rec["config"]
+    data: dict[str, Any] = {
+        "node": {"name": c["node"]},
+        "zenoh": {
+            k: list(v) if isinstance(v, list | tuple) else v
+            for k, v in c["zenoh"].items()
+            if k != "config_file"
+        },
+        "devices": c["devices"],
+        "estimator": {k: v for k, v in c["estimator"].items() if v is not None and k != "tip_file"},
+        "latency": c["latency"],
+        "recording": {"enabled": False, "dir": ""},
+    }
+    cfg = parse_config(data, "<recording>")
+    cal = rec.get("calibration")
+    calibration = None
+    if cal is not None:
+        extra = {k: v for k, v in cal.items() if k not in ("tip_mm", "time_offset_s", "source")}
+        t = [float(v) for v in cal["tip_mm"]]
+        calibration = Calibration((t[0], t[1], t[2]), float(cal["time_offset_s"]), str(cal["source"]), extra)
+    return Pipeline(cfg, calibration, float(rec["wall_offset_s"]), None), data
+
+
+def _pose(p: dict[str, Any]) -> PoseSample:
+    q = p["q_wxyz"] or [1.0, 0.0, 0.0, 0.0]
+    x = p["p_mm"] or [0.0, 0.0, 0.0]
+    return PoseSample(
+        host_ns=int(p["host_ns"]), counter=int(p["counter"]), q_wxyz=(q[0], q[1], q[2], q[3]), p_mm=(x[0], x[1], x[2]),
+        status=PoseStatus(p["status"]), tool=p["tool"], quality=float("nan") if p["quality"] is None else p["quality"],
+    )  # fmt: skip
+
+
+def replay_file(path: Path) -> dict[str, Any]:
+    from seedloc.service.recording import read_recording
+
+    messages, report = read_recording(path)
+    configs = [m for m in messages if m.channel == "config"]
+    if not configs:
+        raise UserError(
+            f"{path}: no config message; this is not a seedloc session recording ({report.detail})"
+        )
+    pipeline, _ = _config_from_record(configs[0].payload)
+    recorded = [m.payload for m in messages if m.channel == "estimate"]
+    replayed: list[dict[str, Any]] = []
+    refused = 0
+    for m in messages:
+        if m.channel == "pose":
+            outs = pipeline.on_pose(m.payload["device"], _pose(m.payload))
+        elif m.channel == "distance":
+            p = m.payload
+            outs = pipeline.on_distance(
+                p["device"],
+                DistanceSample(int(p["host_ns"]), int(p["counter"]), p["d_mm"], int(p["status_bits"])),
+            )
+        elif m.channel == "command":
+            try:
+                _, outs = pipeline.on_command(
+                    Command(m.payload["verb"], m.payload["args"], int(m.payload["host_ns"]))
+                )
+            except CommandError:
+                refused += 1
+                outs = []
+        else:
+            continue
+        replayed += [json.loads(json.dumps(o.payload)) for o in outs if o.record == "estimate"]
+    n = min(len(recorded), len(replayed))
+    same = sum(1 for a, b in zip(recorded[:n], replayed[:n], strict=True) if a == b)
+    first_diff = next((i for i in range(n) if recorded[i] != replayed[i]), None)
+    return {
+        "file": str(path),
+        "complete_file": report.complete,
+        "read_report": report.detail,
+        "messages": report.messages,
+        "estimates_recorded": len(recorded),
+        "estimates_replayed": len(replayed),
+        "identical": same,
+        "reproduced": same == len(recorded) == len(replayed) if report.complete else same == n,
+        "first_difference": first_diff,
+        "commands_refused": refused,
+        "final": replayed[-1] if replayed else None,
+    }
+
+
+def add_replay_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, help="a session recording (.mcap) written by `seedloc run`")
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    res = replay_file(args.file)
+    print(json.dumps(res, indent=2))
+    if not res["reproduced"]:
+        print(f"seedloc replay: {res['estimates_recorded'] - res['identical']} estimates differ from the recording "
+              f"(first at index {res['first_difference']})", file=sys.stderr)  # fmt: skip
+        return 1
+    return 0

@@ -1,0 +1,163 @@
+"""`seedloc watch`: a zenoh client that shows the live estimate in a terminal.
+
+It subscribes to seedloc/<node>/{seed, guidance, status, health/*} and redraws a small view: state,
+position and r95, a bar for r95 against the stop threshold, the coverage map of the hemisphere (20 cells:
+4 rings from the top × 5 sectors), the suggested direction, and each device's health. Given the truth
+(the demo knows it), it also shows the error. Without a terminal (piped), it prints one line a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import threading
+import time
+from typing import Any, TextIO
+
+import numpy as np
+import zenoh
+
+CELL = {0: "·", 1: "░", 2: "▒", 3: "▓"}
+
+
+def client_config(connect: list[str]) -> zenoh.Config:
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "connect": {"endpoints": connect}, "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }))  # fmt: skip
+
+
+class View:
+    """Latest messages by kind, filled from zenoh subscriptions (channel handlers, read by the caller)."""
+
+    def __init__(self, session: zenoh.Session, node: str) -> None:
+        self.prefix = f"seedloc/{node}"
+        self.subs = {
+            k: session.declare_subscriber(f"{self.prefix}/{k}", zenoh.handlers.RingChannel(64))
+            for k in ("seed", "guidance", "status", "health/*", "event", "calibration")
+        }
+        self.latest: dict[str, Any] = {}
+        self.health: dict[str, Any] = {}
+        self.events: list[str] = []
+        self.n_seed = 0
+
+    def pump(self) -> None:
+        for k, sub in self.subs.items():
+            while True:
+                s = sub.try_recv()
+                if s is None:
+                    break
+                try:
+                    msg = json.loads(s.payload.to_string())
+                except ValueError:
+                    continue
+                if k == "health/*":
+                    self.health[str(s.key_expr).rsplit("/", 1)[-1]] = msg
+                elif k == "event":
+                    self.events = ([*self.events, f"{msg.get('kind')}"])[-4:]
+                else:
+                    self.latest[k] = msg
+                    if k == "seed":
+                        self.n_seed += 1
+
+
+def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: float = 1.0) -> str:
+    lines = [f"seedloc · {title}", ""]
+    st = view.latest.get("status", {})
+    lines.append(f"state   {st.get('state', '?'):18s} {st.get('message', '')}")
+    seed = view.latest.get("seed")
+    if seed is None:
+        lines.append("seed    (no estimate yet)")
+    else:
+        p = seed["position_mm"]
+        r95 = seed["r95_mm"] if seed["r95_mm"] is not None else float("inf")
+        bar_n = int(max(0, min(30, 30 * (1 - np.log10(max(r95, 1e-3) / stop_r95_mm) / 2))))
+        lines.append(f"seed    [{p[0]:9.2f} {p[1]:9.2f} {p[2]:9.2f}] mm ({seed['frame']})   {seed['state']}"
+                     f"{'  STOP-READY' if seed['stop_ready'] else ''}")  # fmt: skip
+        lines.append(f"r95     {r95:8.3f} mm  [{'#' * bar_n}{'.' * (30 - bar_n)}]  target < {stop_r95_mm} mm")
+        if truth_mm is not None:
+            err = float(np.linalg.norm(np.asarray(p) - truth_mm))
+            lines.append(f"error   {err:8.3f} mm against the emulated truth")
+        ratio = seed.get("residual_ratio")
+        lines.append(f"fit     {seed['n_used']} readings used, {seed['n_rejected']} rejected, residual "
+                     f"{seed['residual_rms_mm'] if seed['residual_rms_mm'] is not None else float('nan'):.2f} mm "
+                     f"({ratio if ratio is not None else float('nan'):.2f}× spec), GDOP "
+                     f"{seed['gdop'] if seed['gdop'] is not None else float('inf'):.1f}, τ {1e3 * seed['time_offset_s']:.1f} ms")  # fmt: skip
+    g = view.latest.get("guidance")
+    if g is not None:
+        cells = g["cells"]
+        lines.append("coverage (4 rings from the top × 5 sectors; darker = more readings)")
+        for ring in range(4):
+            row = "".join(CELL[min(3, (c + 4) // 5)] * 2 + " " for c in cells[ring * 5 : ring * 5 + 5])
+            lines.append(f"        {row}")
+        mt = g["move_toward"]
+        lines.append(f"next    move the probe towards [{mt[0]:+.2f} {mt[1]:+.2f} {mt[2]:+.2f}] (from the seed); "
+                     f"{len(g['uncovered_cells'])} cells still empty")  # fmt: skip
+    cal = view.latest.get("calibration") or (st.get("calibration") if st else None)
+    if cal:
+        t = cal["tip_mm"]
+        lines.append(
+            f"tip     [{t[0]:.2f} {t[1]:.2f} {t[2]:.2f}] mm (marker frame), τ {1e3 * cal['time_offset_s']:.1f} ms"
+        )
+    for name, h in sorted(view.health.items()):
+        lines.append(f"device  {name:8s} {'up  ' if h['connected'] else 'DOWN'} {h['rate_hz']:5.0f} Hz  "
+                     f"errors {h['errors']}  reconnects {h['reconnects']}"
+                     f"{'  last: ' + h['last_error'] if h.get('last_error') else ''}")  # fmt: skip
+    if view.events:
+        lines.append(f"events  {' · '.join(view.events)}")
+    return "\n".join(lines)
+
+
+def watch_loop(
+    view: View,
+    seconds: float | None,
+    out: TextIO,
+    truth: np.ndarray | None,
+    title: str,
+    stop: threading.Event | None = None,
+) -> None:
+    tty = out.isatty()
+    t_end = None if seconds is None else time.monotonic() + seconds
+    last_line = 0.0
+    while (t_end is None or time.monotonic() < t_end) and not (stop is not None and stop.is_set()):
+        view.pump()
+        if tty:
+            out.write("\x1b[H\x1b[2J" + render(view, truth, title) + "\n")
+            out.flush()
+        elif time.monotonic() - last_line >= 1.0:
+            last_line = time.monotonic()
+            seed = view.latest.get("seed")
+            st = view.latest.get("status", {})
+            if seed is not None:
+                err = (
+                    ""
+                    if truth is None
+                    else f" err {np.linalg.norm(np.asarray(seed['position_mm']) - truth):.3f} mm"
+                )
+                out.write(f"{title}: {st.get('state', '?')} r95 {seed['r95_mm']:.3f} mm{err} used {seed['n_used']} "
+                          f"{seed['state']}{' stop-ready' if seed['stop_ready'] else ''}\n")  # fmt: skip
+            else:
+                out.write(f"{title}: {st.get('state', '?')} (no estimate yet)\n")
+            out.flush()
+        time.sleep(0.2)
+
+
+def add_watch_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--node", required=True, help="the daemon's node name (seedloc/<node>/...)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        help="zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+
+
+def run_watch(args: argparse.Namespace) -> int:
+    with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as session:
+        view = View(session, args.node)
+        with contextlib.suppress(KeyboardInterrupt):
+            watch_loop(view, args.seconds, sys.stdout, None, f"node {args.node}")
+    return 0
