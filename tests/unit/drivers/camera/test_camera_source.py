@@ -243,3 +243,30 @@ def test_late_reader_loses_frames_like_a_one_buffer_camera() -> None:
         # The frame delivered is the newest one, stamped at its own frame time.
         assert samples[0].counter >= 6
         assert samples[0].host_ns <= time.monotonic_ns()
+
+
+def test_synthetic_imaging_options_still_give_poses() -> None:
+    """Heavier blur and noise, JPEG, strong lighting changes, supersampling 3: still accurate poses."""
+    scene = scenario("S2", 0)
+    url = f"camera+synthetic://?scene=S2&{SMALL}&blur=1.3&noise=4&jpeg=80&lighting=0.3&ss=3"
+    with open_url(url) as dev:
+        dev.source._k = round(T_VISIBLE * FPS)  # type: ignore[attr-defined]
+        samples = [s for s in _read_frames(dev, 6) if s.valid]
+    assert len(samples) >= 4
+    for s in samples:
+        _, p_true = scene.pose_at(s.counter / FPS)
+        assert np.linalg.norm(np.asarray(s.p_mm) - p_true) < 1.0
+
+
+def test_v4l2_index_urls_parse() -> None:
+    dev = open_url("camera+v4l2://2?width=640&height=480&fps=60&fourcc=YUYV&buffers=2")
+    assert isinstance(dev, CameraDevice)
+    src = dev.source
+    assert (src.device, src.width, src.height, src.fps, src.fourcc, src.buffers) == (
+        2,
+        640,
+        480,
+        60.0,
+        "YUYV",
+        2,
+    )  # type: ignore[attr-defined]
