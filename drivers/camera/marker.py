@@ -79,6 +79,7 @@ class QualityGates:
     rms_smoothing: float = 0.05  # weight of a new frame in the running mean of RMS² (about 20 frames)
     frontal_deg: float = 10.0  # below this viewing angle the rotation is flagged (weak, noisy)
     frontal_side_px: float = 120.0  # frontal poses of smaller markers get their covariance inflated
+    unrefined_sigma_px: float = 0.3  # corner noise assumed when edge refinement failed (SUBPIX corners)
 
 
 @dataclass(frozen=True)
@@ -385,6 +386,9 @@ class PoseTracker:
         a = g.rms_smoothing
         rms2 = e_best**2 if self._rms2 is None else (1 - a) * self._rms2 + a * e_best**2
         sigma_c = max(g.corner_sigma_px, math.sqrt(2.0 * rms2))
+        if not detection.refined:
+            # SUBPIX corners carry a blur-dependent inward bias (0.1-0.6 px) the residuals cannot show.
+            sigma_c = max(sigma_c, g.unrefined_sigma_px)
         cov6 = self._covariance(r_best, t_best, sigma_c)
         if view_deg < g.frontal_deg:
             # Near frontal views the two IPPE minima merge and the error is far from the linear model for

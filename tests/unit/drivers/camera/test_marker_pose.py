@@ -289,3 +289,15 @@ def test_a_track_started_flipped_is_put_right_by_a_clear_image(camera) -> None:
     mp = tracker.update(Detection(0, c, True), 1)
     assert mp.accepted
     assert math.degrees(float(rotation_angle(mp.R, r_true))) < 5.0
+
+
+def test_unrefined_corners_get_a_wider_covariance(camera) -> None:
+    r_true, t_true = _pose(30.0, 40.0, (30.0, -20.0, 450.0))
+    c = _noisy_corners(camera, r_true, t_true, np.random.default_rng(1), 0.02)
+    refined = PoseTracker(SPEC, camera).update(Detection(0, c, True), 0)
+    unrefined = PoseTracker(SPEC, camera).update(Detection(0, c, False), 0)
+    assert "unrefined" in unrefined.flags
+    assert unrefined.cov6 is not None
+    assert refined.cov6 is not None
+    # σ 0.3 px instead of the ~0.02 px the residuals show: variances (0.3 / 0.02)² ≈ 200× larger.
+    assert np.trace(unrefined.cov6[3:, 3:]) > 50 * np.trace(refined.cov6[3:, 3:])
