@@ -22,9 +22,10 @@ import zenoh
 CELL = {0: "·", 1: "░", 2: "▒", 3: "▓"}
 
 
-def client_config(connect: list[str]) -> zenoh.Config:
+def client_config(connect: list[str], mode: str = "peer") -> zenoh.Config:
+    """A session that talks only to the given endpoints: the daemon itself (peer) or a router (client)."""
     return zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "connect": {"endpoints": connect}, "listen": {"endpoints": []},
+        "mode": mode, "connect": {"endpoints": connect}, "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }))  # fmt: skip
 
@@ -153,10 +154,12 @@ def add_watch_arguments(p: argparse.ArgumentParser) -> None:
         help="zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)",
     )
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--router", action="store_true", help="the endpoint is a zenoh router: connect in client mode")
 
 
 def run_watch(args: argparse.Namespace) -> int:
-    with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as session:
+    endpoints = args.connect or ["tcp/127.0.0.1:7447"]
+    with zenoh.open(client_config(endpoints, "client" if args.router else "peer")) as session:
         view = View(session, args.node)
         with contextlib.suppress(KeyboardInterrupt):
             watch_loop(view, args.seconds, sys.stdout, None, f"node {args.node}")

@@ -1,0 +1,294 @@
+"""The whole daemon as a subprocess against emulators over real transports, observed over zenoh.
+
+NDI over TCP (the emulator in its own process, as a Vega on the network), the probe as an emulated USB
+device (pyusb backend inside the daemon), zenoh on loopback with scouting off.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from seedloc.drivers.scene import scenario
+from seedloc.service.demo import free_port
+from seedloc.service.recording import read_recording
+from seedloc.service.replay import replay_file
+from seedloc.service.watch import client_config
+
+PY = [sys.executable, "-m", "seedloc.service.cli"]
+SCENE = "S1"
+
+
+class Emulator:
+    def __init__(self, port: int, epoch_ns: int, log: Path) -> None:
+        self.port, self.epoch_ns, self.log = port, epoch_ns, log
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        with open(self.log, "ab") as f:
+            self.proc = subprocess.Popen(
+                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{self.port}", "--scene", SCENE, "--epoch-ns", str(self.epoch_ns)],
+                stdout=subprocess.DEVNULL, stderr=f,
+            )  # fmt: skip
+        _wait_port(self.port)
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+def _wait_port(port: int, timeout_s: float = 15.0) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
+
+
+def write_config(folder: Path, node: str, zenoh_lines: str, ndi_port: int, epoch_ns: int) -> Path:
+    cfg = folder / f"{node}.toml"
+    cfg.write_text(f"""
+[node]
+name = "{node}"
+[zenoh]
+{zenoh_lines}
+[devices]
+tracker = "ndi+socket://127.0.0.1:{ndi_port}"
+probe = "probe+emu://?scene={SCENE}&seed=0&epoch_ns={epoch_ns}"
+[estimator]
+tip_mm = [5.0, -8.0, 150.0]
+[recording]
+dir = "{folder}"
+""")
+    return cfg
+
+
+def start_daemon(cfg: Path, folder: Path, name: str) -> subprocess.Popen[bytes]:
+    with open(folder / f"{name}.log", "wb") as log:
+        proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)], stdout=subprocess.PIPE, stderr=log)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line, f"daemon did not start: {(folder / f'{name}.log').read_text()}"
+    proc.ready = json.loads(line)  # type: ignore[attr-defined]
+    return proc
+
+
+def stop(proc: subprocess.Popen[bytes]) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        code = proc.wait(15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        code = proc.wait(5)
+    if proc.stdout is not None:
+        proc.stdout.close()
+    return code
+
+
+def get(session: zenoh.Session, key: str, payload: Any = None, timeout: float = 10.0) -> tuple[dict[str, Any] | None, str | None]:
+    body = payload if isinstance(payload, bytes | str) else json.dumps(payload or {})
+    replies = list(session.get(key, payload=body, timeout=timeout))
+    assert replies, f"no reply on {key}"
+    r = replies[0]
+    if r.ok is not None:
+        return json.loads(r.ok.payload.to_string()), None
+    assert r.err is not None
+    return None, json.loads(r.err.payload.to_string())["error"]
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    folder = tmp_path_factory.mktemp("daemon")
+    ndi_port, zport = free_port(), free_port()
+    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    emu = Emulator(ndi_port, epoch_ns, folder / "ndi.log")
+    emu.start()
+    cfg = write_config(folder, "hil", f'listen = ["tcp/127.0.0.1:{zport}"]', ndi_port, epoch_ns)
+    daemon = start_daemon(cfg, folder, "daemon")
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
+    try:
+        yield {"session": session, "daemon": daemon, "emu": emu, "folder": folder, "prefix": "seedloc/hil"}
+    finally:
+        session.close()
+        stop(daemon)
+        emu.kill()
+
+
+def wait_for(pred: Any, timeout_s: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_estimate_converges_to_the_truth(system: dict[str, Any]) -> None:
+    s, prefix = system["session"], system["prefix"]
+    sub = s.declare_subscriber(f"{prefix}/seed", zenoh.handlers.RingChannel(4))
+    truth = scenario(SCENE, 0).seed_mm
+
+    def converged() -> dict[str, Any] | None:
+        msg = None
+        while (x := sub.try_recv()) is not None:
+            msg = json.loads(x.payload.to_string())
+        if msg is not None and msg["n_used"] > 600 and msg["stop_ready"]:
+            return msg
+        return None
+
+    msg = wait_for(converged, 60.0, "a stop-ready estimate")
+    sub.undeclare()
+    assert msg["schema"] == "seedloc.seed/1"
+    for key in ("node", "seq", "t_unix_s", "frame", "position_mm", "covariance_mm2", "r95_mm", "weak_axis", "state",
+                "stop_ready", "n_used", "n_rejected", "residual_rms_mm", "gdop", "coverage", "time_offset_s"):  # fmt: skip
+        assert key in msg
+    err = float(np.linalg.norm(np.asarray(msg["position_mm"]) - truth))
+    assert err < 0.5, f"error {err:.3f} mm"
+    assert msg["r95_mm"] < 1.0
+    assert abs(msg["t_unix_s"] - time.time()) < 5.0
+    # A late joiner gets the latest estimate from the queryable on the same key, and cmd/estimate agrees.
+    late, _ = get(s, f"{prefix}/seed")
+    assert late is not None and late["schema"] == "seedloc.seed/1"
+    est, _ = get(s, f"{prefix}/cmd/estimate")
+    assert est is not None and est["seq"] >= late["seq"]
+
+
+def test_commands_and_bad_commands(system: dict[str, Any]) -> None:
+    s, prefix = system["session"], system["prefix"]
+    st, _ = get(s, f"{prefix}/cmd/status")
+    assert st is not None and st["state"] == "localizing"
+    assert set(st["devices"]) == {"tracker", "probe"}
+    for verb, payload, needle in [
+        ("frobnicate", {}, "unknown command"),
+        ("start", {"mode": "dance"}, "mode must be one of"),
+        ("start", "{not json", "not JSON"),
+        ("start", "[1, 2]", "JSON object"),
+        ("start", {"mode": "localize", "speed": 3}, "unknown option"),
+        ("stop", {"now": True}, "unknown option"),
+        ("start", {"mode": "localize", "pad": "x" * 5000}, "limit"),
+        ("calibrate-tip", {}, "needs state tip-calibration"),
+    ]:
+        reply, err = get(s, f"{prefix}/cmd/{verb}", payload)
+        assert reply is None and err is not None and needle in err, (verb, payload, err)
+    after, _ = get(s, f"{prefix}/status")
+    assert after is not None and after["state"] == "localizing"  # nothing changed
+    r, _ = get(s, f"{prefix}/cmd/start", {"mode": "tracking"})
+    assert r == {"ok": True, "state": "tracking"}
+    r, _ = get(s, f"{prefix}/cmd/reset")
+    assert r is not None and r["state"] == "tracking"
+    r, _ = get(s, f"{prefix}/cmd/start", "", timeout=5)  # no mode
+    r, err = get(s, f"{prefix}/cmd/start?mode=localize")
+    assert err is None and r is not None and r["state"] == "localizing"
+    assert wait_for(lambda: get(s, f"{prefix}/cmd/estimate")[0], 20.0, "a new estimate after start")
+
+
+def test_a_killed_device_shows_on_health_and_comes_back(system: dict[str, Any]) -> None:
+    s, prefix, emu = system["session"], system["prefix"], system["emu"]
+    sub = s.declare_subscriber(f"{prefix}/health/tracker", zenoh.handlers.RingChannel(8))
+
+    def latest() -> dict[str, Any] | None:
+        msg = None
+        while (x := sub.try_recv()) is not None:
+            msg = json.loads(x.payload.to_string())
+        return msg
+
+    wait_for(lambda: (h := latest()) is not None and h["connected"], 10.0, "tracker connected")
+    emu.kill()
+    down = wait_for(lambda: (h := latest()) is not None and not h["connected"] and h, 15.0, "tracker reported down")
+    assert down["errors"] >= 1 and down["last_error"]
+    st, _ = get(s, f"{prefix}/status")
+    assert st is not None and st["devices"]["tracker"]["connected"] is False
+    emu.start()
+    up = wait_for(lambda: (h := latest()) is not None and h["connected"] and h["rate_hz"] > 30 and h, 20.0, "tracker back")
+    assert up["reconnects"] >= 1
+    sub.undeclare()
+    assert system["daemon"].poll() is None  # the daemon never died
+
+
+def test_sigterm_finalises_the_recording_and_replay_reproduces_it(system: dict[str, Any]) -> None:
+    daemon = system["daemon"]
+    recording = Path(daemon.ready["recording"])
+    assert stop(daemon) == 0
+    messages, report = read_recording(recording)
+    assert report.complete, report.detail
+    kinds = {m.channel for m in messages}
+    assert {"config", "pose", "distance", "estimate", "command", "event"} <= kinds
+    res = replay_file(recording)
+    assert res["estimates_recorded"] > 100
+    assert res["reproduced"], res
+
+
+def test_bad_config_exits_78_naming_the_field(tmp_path: Path) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[estimator]\nsigma_d_mm = "half a mm"\n')
+    p = subprocess.run([*PY, "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 78
+    assert "estimator.sigma_d_mm must be a float" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
+    """Two daemons (nodes a, b) in client mode on a router (a Python session in router mode stands in for
+    zenohd); a client on the router's endpoint sees both estimates on their own keys."""
+    rport = free_port()
+    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{rport}"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    })))  # fmt: skip
+    emus = {node: Emulator(free_port(), epoch_ns, tmp_path / f"ndi-{node}.log") for node in ("a", "b")}
+    procs = []
+    try:
+        for node, emu in emus.items():  # one tracker per cart
+            emu.start()
+            cfg = write_config(tmp_path, node, f'mode = "client"\nlisten = []\nconnect = ["tcp/127.0.0.1:{rport}"]', emu.port, epoch_ns)
+            procs.append(start_daemon(cfg, tmp_path, node))
+        with zenoh.open(client_config([f"tcp/127.0.0.1:{rport}"], "client")) as client:
+            sub = client.declare_subscriber("seedloc/*/seed", zenoh.handlers.FifoChannel(4096))
+            seen: dict[str, dict[str, Any]] = {}
+
+            def both() -> bool:
+                while (x := sub.try_recv()) is not None:
+                    msg = json.loads(x.payload.to_string())
+                    assert str(x.key_expr) == f"seedloc/{msg['node']}/seed"
+                    seen[msg["node"]] = msg
+                return set(seen) == {"a", "b"}
+
+            wait_for(both, 40.0, "estimates from both nodes through the router")
+            alive = [str(r.ok.key_expr) for r in client.liveliness().get("seedloc/*/alive", timeout=3) if r.ok is not None]
+            assert sorted(alive) == ["seedloc/a/alive", "seedloc/b/alive"]
+            sub.undeclare()
+    finally:
+        codes = [stop(p) for p in procs]
+        for emu in emus.values():
+            emu.kill()
+        router.close()
+    assert codes == [0, 0], [(tmp_path / f"{n}.log").read_text()[-1500:] for n in ("a", "b")]
+
+
+@pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
+def test_demo_headless_calibrates_the_tip_then_localises() -> None:
+    p = subprocess.run([*PY, "demo", "--headless", "--duration", "36"], capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    summary = json.loads(p.stdout[p.stdout.index("{\n") :])
+    assert summary["tip_error_mm"] < 0.5
+    assert summary["error_mm"] < 0.5
+    assert summary["daemon_exit"] == 0
