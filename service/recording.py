@@ -491,7 +491,12 @@ def _scan(path: Path) -> tuple[_Scan, ReadReport]:
             f"{path.name} is not an MCAP file (it does not start with the MCAP magic); nothing recovered."
         )
     elif good_end == 0:
-        detail = f"{path.name} is cut inside its magic and header (only {total} bytes): nothing was recorded in it."
+        detail = f"{path.name} is cut inside its magic and header (only {total} bytes): nothing was recorded."
+    elif finished and (bad_chunks or skipped):
+        detail = (
+            f"{path.name} was finalised (summary and footer present), but is damaged: "
+            f"{n} messages in {chunk_words}."
+        )
     elif finished:
         detail = f"{path.name} is complete: {n} messages in {chunk_words}, summary and footer present."
         if good_end < total:

@@ -512,6 +512,8 @@ def test_a_damaged_chunk_in_the_middle_is_skipped_and_reported(tmp_path: Path) -
     messages, report = rec.read_recording(path)
     assert [m.payload["counter"] for m in messages] == [*range(10), *range(20, 40)]
     assert not report.complete
+    assert "is damaged: 30 messages in 3 whole chunks" in report.detail
+    assert "complete" not in report.detail
     assert "1 damaged chunk" in report.detail
     assert str(spans[1][0]) in report.detail
 
