@@ -24,8 +24,8 @@ import os
 import struct
 import threading
 import time
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import resources
 from pathlib import Path
@@ -354,7 +354,7 @@ class Recorder:
 # ------------------------------------------------------------------------------------------- reading
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RecordedMessage:
     """One message read back from a recording."""
 
@@ -376,13 +376,13 @@ class ReadReport:
     detail: str  # human sentence: what was cut, where
 
 
-@dataclass
-class _Scan:
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    messages: list[Message] = field(default_factory=list)
-    decoded: list[RecordedMessage] = field(default_factory=list)
-    is_mcap: bool = True  # False: the file does not even start like one
+@dataclass(frozen=True, slots=True)
+class _Raw:
+    """A message as stored, with the channel and schema it was recorded under (for `recover`)."""
+
+    message: Message
+    channel: Channel
+    schema: Schema | None
 
 
 def _opcode_name(opcode: int) -> str:
@@ -392,53 +392,66 @@ def _opcode_name(opcode: int) -> str:
         return f"unknown (opcode 0x{opcode:02x})"
 
 
-def _scan(path: Path) -> tuple[_Scan, ReadReport]:
-    """Read every whole record in file order; stop at the first damaged one and describe it."""
-    path = Path(path)
-    total = path.stat().st_size
-    scan = _Scan()
-    good_end = 0  # byte offset just past the last record read whole
-    chunks_ok = 0
-    bad_chunks: list[int] = []
-    skipped = 0  # messages in whole chunks that could not be decoded (no channel, not JSON)
-    saw_data_end = saw_footer = finished = False
-    error: str | None = None
+class RecordingReader:
+    """Streams the messages of a recording in file order, in constant memory; then `report`.
 
-    def take(message: Message) -> None:
-        nonlocal skipped
-        channel = scan.channels.get(message.channel_id)
-        try:
-            payload = json.loads(message.data) if channel is not None else None
-        except ValueError:
-            payload = None
-        if channel is None or not isinstance(payload, dict):
-            skipped += 1
-            return
-        scan.messages.append(message)
-        scan.decoded.append(
-            RecordedMessage(
-                channel=channel.topic.removeprefix(TOPIC_PREFIX),
-                sequence=message.sequence,
-                log_time_ns=message.log_time,
+    File order is sequence order for a file `Recorder` wrote (sequence numbers are taken under the same
+    lock that writes), so a long session can be replayed without holding it all::
+
+        reader = RecordingReader(path)
+        for m in reader:
+            ...
+        print(reader.report.detail)
+
+    Reads records with the mcap stream reader (never needs the summary) and stops at the first record
+    that is cut or unreadable; a whole chunk whose CRC or decompression fails is skipped and reported.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._path = Path(path)
+        self._report: ReadReport | None = None
+        self._is_mcap = True
+
+    @property
+    def path(self) -> Path:
+        """The file being read."""
+        return self._path
+
+    @property
+    def report(self) -> ReadReport:
+        """What was read and what was lost; RuntimeError until the iteration has run to its end."""
+        if self._report is None:
+            raise RuntimeError(f"read {self._path} to the end before asking for its report")
+        return self._report
+
+    def __iter__(self) -> Iterator[RecordedMessage]:
+        for raw, payload in self._scan():
+            yield RecordedMessage(
+                channel=raw.channel.topic.removeprefix(TOPIC_PREFIX),
+                sequence=raw.message.sequence,
+                log_time_ns=raw.message.log_time,
                 payload=payload,
             )
-        )
 
-    def keep(record: object) -> None:
-        if isinstance(record, Schema):
-            scan.schemas[record.id] = record
-        elif isinstance(record, Channel):
-            scan.channels[record.id] = record
-        elif isinstance(record, Message):
-            take(record)
-
-    with open(path, "rb") as f:
-        if total == 0:
-            error = "empty"
-        else:
-            reader = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=total)
-            records = iter(reader.records)
-            while True:
+    def _scan(self) -> Iterator[tuple[_Raw, dict[str, Any]]]:
+        """Every readable message in file order; sets `report` when the file is exhausted."""
+        path = self._path
+        self._report = None
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        total = path.stat().st_size
+        good_end = 0  # byte offset just past the last record read whole
+        chunks_ok = 0
+        n = 0
+        last_log: int | None = None
+        bad_chunks: list[int] = []
+        skipped = 0  # messages in whole chunks that could not be decoded (no channel, not JSON)
+        saw_data_end = saw_footer = finished = False
+        with open(path, "rb") as f:
+            records = iter(
+                StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=total).records
+            )
+            while total > 0:
                 start = f.tell()
                 try:
                     record = next(records)
@@ -446,101 +459,109 @@ def _scan(path: Path) -> tuple[_Scan, ReadReport]:
                     finished = True
                     good_end = f.tell()
                     break
-                except Exception as exc:  # noqa: BLE001 - whatever the parser raises on cut or damaged bytes
-                    error = f"{type(exc).__name__}: {exc}"
+                except Exception:  # noqa: BLE001 - whatever the parser raises on cut or damaged bytes
                     break
+                inner: list[object] = [record]
                 if isinstance(record, Chunk):
                     try:
-                        inner = breakup_chunk(record, validate_crc=True)
+                        inner = list(breakup_chunk(record, validate_crc=True))
                     except Exception:  # noqa: BLE001 - a whole chunk with damaged bytes: skip it, read on
                         bad_chunks.append(start)
                         inner = []
                     else:
                         chunks_ok += 1
-                    for r in inner:
-                        keep(r)
-                else:
-                    keep(record)
-                    saw_data_end = saw_data_end or isinstance(record, DataEnd)
-                    saw_footer = saw_footer or isinstance(record, Footer)
                 good_end = f.tell()
-        f.seek(0)
-        starts_like_mcap = MCAP0_MAGIC.startswith(f.read(len(MCAP0_MAGIC))) and total > 0
-        scan.is_mcap = starts_like_mcap or total == 0
-        next_opcode: int | None = None
-        next_length: int | None = None
-        if not finished and good_end < total:
-            f.seek(good_end)
-            head = f.read(9)
-            if head:
-                next_opcode = head[0]
-            if len(head) == 9:
-                next_length = struct.unpack("<Q", head[1:])[0]
+                saw_data_end = saw_data_end or isinstance(record, DataEnd)
+                saw_footer = saw_footer or isinstance(record, Footer)
+                for r in inner:
+                    if isinstance(r, Schema):
+                        schemas[r.id] = r
+                    elif isinstance(r, Channel):
+                        channels[r.id] = r
+                    elif isinstance(r, Message):
+                        channel = channels.get(r.channel_id)
+                        try:
+                            payload = json.loads(r.data) if channel is not None else None
+                        except ValueError:
+                            payload = None
+                        if channel is None or not isinstance(payload, dict):
+                            skipped += 1
+                            continue
+                        n += 1
+                        last_log = r.log_time if last_log is None else max(last_log, r.log_time)
+                        yield _Raw(r, channel, schemas.get(channel.schema_id)), payload
+            f.seek(0)
+            starts_like_mcap = total > 0 and MCAP0_MAGIC.startswith(f.read(len(MCAP0_MAGIC)))
+            self._is_mcap = starts_like_mcap or total == 0
+            next_opcode: int | None = None
+            next_length: int | None = None
+            if not finished and good_end < total:
+                f.seek(good_end)
+                head = f.read(9)
+                if head:
+                    next_opcode = head[0]
+                if len(head) == 9:
+                    next_length = struct.unpack("<Q", head[1:])[0]
 
-    order = sorted(range(len(scan.decoded)), key=lambda i: scan.decoded[i].sequence)
-    scan.decoded = [scan.decoded[i] for i in order]
-    scan.messages = [scan.messages[i] for i in order]
-    n = len(scan.decoded)
-    last_log = max((m.log_time_ns for m in scan.decoded), default=None)
-    chunk_words = f"{chunks_ok} whole chunk{'s' if chunks_ok != 1 else ''}"
-
-    if error == "empty":
-        detail = f"{path.name} is empty: nothing was written (the writer died before its first flush)."
-    elif good_end == 0 and not starts_like_mcap:
-        detail = (
-            f"{path.name} is not an MCAP file (it does not start with the MCAP magic); nothing recovered."
+        chunk_words = f"{chunks_ok} whole chunk{'s' if chunks_ok != 1 else ''}"
+        if total == 0:
+            detail = f"{path.name} is empty: nothing was written (the writer died before its first flush)."
+        elif good_end == 0 and not starts_like_mcap:
+            detail = (
+                f"{path.name} is not an MCAP file (it does not start with the MCAP magic); nothing recovered."
+            )
+        elif good_end == 0:
+            detail = (
+                f"{path.name} is cut inside its magic and header (only {total} bytes): nothing was recorded."
+            )
+        elif finished and (bad_chunks or skipped):
+            detail = (
+                f"{path.name} was finalised (summary and footer present), but is damaged: "
+                f"{n} messages in {chunk_words}."
+            )
+        elif finished:
+            detail = f"{path.name} is complete: {n} messages in {chunk_words}, summary and footer present."
+            if good_end < total:
+                detail += f" {total - good_end} bytes after the footer were ignored."
+        elif saw_footer:
+            detail = (
+                f"{path.name}: all {n} messages read, but the closing magic after the footer is cut "
+                f"(file ends at byte {total})."
+            )
+        elif saw_data_end:
+            detail = (
+                f"{path.name}: all {n} messages read (data section complete), but the summary is cut at byte "
+                f"{good_end} of {total}; `seedloc recover` rewrites it."
+            )
+        elif good_end == total:
+            detail = (
+                f"{path.name} was not finalised (writer killed, or still recording): {n} messages in "
+                f"{chunk_words}, all {total} bytes read; whatever the writer still held in memory (at most "
+                "one flush period) is not in the file."
+            )
+        else:
+            what = "record" if next_opcode is None else f"{_opcode_name(next_opcode)} record"
+            declared = "" if next_length is None else f" (declared {next_length} bytes)"
+            detail = (
+                f"{path.name} is cut inside a {what}{declared} starting at byte {good_end} of {total}: "
+                f"{n} messages read from {chunk_words} before it; the last {total - good_end} bytes are lost."
+            )
+        if bad_chunks:
+            where = ", ".join(str(b) for b in bad_chunks[:5]) + (", ..." if len(bad_chunks) > 5 else "")
+            detail += (
+                f" {len(bad_chunks)} damaged chunk(s) failed their CRC or decompression and were skipped "
+                f"(at byte {where})."
+            )
+        if skipped:
+            detail += f" {skipped} message(s) without a known channel or with invalid JSON were skipped."
+        self._report = ReadReport(
+            messages=n,
+            complete=finished and not bad_chunks and not skipped,
+            bytes_read=good_end,
+            bytes_total=total,
+            last_log_time_ns=last_log,
+            detail=detail,
         )
-    elif good_end == 0:
-        detail = f"{path.name} is cut inside its magic and header (only {total} bytes): nothing was recorded."
-    elif finished and (bad_chunks or skipped):
-        detail = (
-            f"{path.name} was finalised (summary and footer present), but is damaged: "
-            f"{n} messages in {chunk_words}."
-        )
-    elif finished:
-        detail = f"{path.name} is complete: {n} messages in {chunk_words}, summary and footer present."
-        if good_end < total:
-            detail += f" {total - good_end} bytes after the footer were ignored."
-    elif saw_footer:
-        detail = (
-            f"{path.name}: all {n} messages read, but the closing magic after the footer is cut "
-            f"(file ends at byte {total})."
-        )
-    elif saw_data_end:
-        detail = (
-            f"{path.name}: all {n} messages read (data section complete), but the summary is cut at byte "
-            f"{good_end} of {total}; `seedloc recover` rewrites it."
-        )
-    elif good_end == total:
-        detail = (
-            f"{path.name} was not finalised (writer killed, or still recording): {n} messages in "
-            f"{chunk_words}, all {total} bytes read; whatever the writer still held in memory (at most "
-            "one flush period) is not in the file."
-        )
-    else:
-        what = "record" if next_opcode is None else f"{_opcode_name(next_opcode)} record"
-        declared = "" if next_length is None else f" (declared {next_length} bytes)"
-        detail = (
-            f"{path.name} is cut inside a {what}{declared} starting at byte {good_end} of {total}: "
-            f"{n} messages read from {chunk_words} before it; the last {total - good_end} bytes are lost."
-        )
-    if bad_chunks:
-        where = ", ".join(str(b) for b in bad_chunks[:5]) + (", ..." if len(bad_chunks) > 5 else "")
-        detail += (
-            f" {len(bad_chunks)} damaged chunk(s) failed their CRC or decompression and were skipped "
-            f"(at byte {where})."
-        )
-    if skipped:
-        detail += f" {skipped} message(s) without a known channel or with invalid JSON were skipped."
-    report = ReadReport(
-        messages=n,
-        complete=finished and not bad_chunks and not skipped,
-        bytes_read=good_end,
-        bytes_total=total,
-        last_log_time_ns=last_log,
-        detail=detail,
-    )
-    return scan, report
 
 
 def read_recording(path: Path) -> tuple[list[RecordedMessage], ReadReport]:
@@ -548,33 +569,31 @@ def read_recording(path: Path) -> tuple[list[RecordedMessage], ReadReport]:
 
     Works on a finalised file, on the file of a killed process (no summary), and on a file cut at any
     byte: everything in the whole chunks before the damage is returned, and the report says what was
-    lost and where. Reads in file order with the mcap stream reader; never needs the summary.
+    lost and where. Holds every message in memory (about 2 kB each); `RecordingReader` streams.
     """
-    scan, report = _scan(path)
-    return scan.decoded, report
+    reader = RecordingReader(path)
+    messages = sorted(reader, key=lambda m: m.sequence)
+    return messages, reader.report
 
 
 def recover(path: Path, out_path: Path) -> ReadReport:
     """Write a new, finalised MCAP (summary, chunk and message indexes) with everything readable from a
-    damaged one: the same schemas, channels, sequence numbers and times. Returns the report of reading
-    the damaged file. Refuses to overwrite: `out_path` must not exist (FileExistsError). ValueError if
-    the input is not an MCAP file at all."""
+    damaged one: the same schemas, channels, sequence numbers and times, in file order, streamed. Returns
+    the report of reading the damaged file. Refuses to overwrite: `out_path` must not exist
+    (FileExistsError). ValueError if the input is not an MCAP file at all (nothing is written then)."""
     path, out_path = Path(path), Path(out_path)
     if out_path.resolve() == path.resolve():
         raise ValueError(f"recover would overwrite its input {path}; choose another output file")
-    scan, report = _scan(path)
-    if not scan.is_mcap:
-        raise ValueError(report.detail)
+    reader = RecordingReader(path)
     with open(out_path, "xb") as out:
         try:
             writer = Writer(out, chunk_size=1024 * 1024, compression=_compression())
             writer.start(profile="", library=f"seedloc recover; {LIBRARY_IDENTIFIER}")
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
-            for message in scan.messages:
-                if message.channel_id not in channel_ids:
-                    channel = scan.channels[message.channel_id]
-                    schema = scan.schemas.get(channel.schema_id)
+            for raw, _ in reader._scan():
+                message, channel, schema = raw.message, raw.channel, raw.schema
+                if channel.id not in channel_ids:
                     new_schema = 0
                     if schema is not None:
                         if schema.id not in schema_ids:
@@ -582,21 +601,24 @@ def recover(path: Path, out_path: Path) -> ReadReport:
                                 schema.name, schema.encoding, schema.data
                             )
                         new_schema = schema_ids[schema.id]
-                    channel_ids[message.channel_id] = writer.register_channel(
+                    channel_ids[channel.id] = writer.register_channel(
                         channel.topic, channel.message_encoding, new_schema, dict(channel.metadata)
                     )
                 writer.add_message(
-                    channel_id=channel_ids[message.channel_id],
+                    channel_id=channel_ids[channel.id],
                     log_time=message.log_time,
                     data=message.data,
                     publish_time=message.publish_time,
                     sequence=message.sequence,
                 )
+            if not reader._is_mcap:
+                raise ValueError(reader.report.detail)
             writer.finish()
         except BaseException:
             out.close()
             out_path.unlink(missing_ok=True)
             raise
+    report = reader.report
     log.info("recovered %d messages from %s into %s", report.messages, path, out_path)
     return report
 

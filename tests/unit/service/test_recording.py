@@ -221,6 +221,29 @@ def test_numpy_values_are_written_as_plain_json(tmp_path: Path) -> None:
     assert m.payload == {"kind": "k", "x": 2.5, "m": [[1.0, 0.0], [0.0, 1.0]], "n": 7}
 
 
+def test_recording_reader_streams_in_file_order_then_reports(tmp_path: Path) -> None:
+    path = tmp_path / "s.mcap"
+    writer, sent = _write_file(path, n=25, per_chunk=10, close=False)
+    reader = rec.RecordingReader(path)
+    with pytest.raises(RuntimeError, match="to the end"):
+        _ = reader.report
+    it = iter(reader)
+    first = next(it)
+    assert first.sequence == 0
+    assert first.payload == sent[0]
+    with pytest.raises(RuntimeError):
+        _ = reader.report  # half-way: no report yet
+    rest = list(it)
+    assert [m.sequence for m in rest] == list(range(1, 20))  # the last 5 were never flushed
+    assert reader.report.messages == 20
+    assert not reader.report.complete
+    assert reader.path == path
+    messages, report = rec.read_recording(path)
+    assert messages == [first, *rest]
+    assert report == reader.report
+    writer.close()
+
+
 # ----- refusals ---------------------------------------------------------------------------------------
 
 
