@@ -239,7 +239,7 @@ def test_sigterm_finalises_the_recording_and_replay_reproduces_it(system: dict[s
 def test_bad_config_exits_78_naming_the_field(tmp_path: Path) -> None:
     cfg = tmp_path / "bad.toml"
     cfg.write_text('[estimator]\nsigma_d_mm = "half a mm"\n')
-    p = subprocess.run([*PY, "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    p = subprocess.run([*PY, "run", "--config", str(cfg)], check=False, capture_output=True, text=True, timeout=60)
     assert p.returncode == 78
     assert "estimator.sigma_d_mm must be a float" in p.stderr
     assert "Traceback" not in p.stderr
@@ -286,7 +286,7 @@ def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
 def test_demo_headless_calibrates_the_tip_then_localises() -> None:
-    p = subprocess.run([*PY, "demo", "--headless", "--duration", "36"], capture_output=True, text=True, timeout=180)
+    p = subprocess.run([*PY, "demo", "--headless", "--duration", "36"], check=False, capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     summary = json.loads(p.stdout[p.stdout.index("{\n") :])
     assert summary["tip_error_mm"] < 0.5
