@@ -13,6 +13,7 @@ import logging
 import os
 import re
 import shutil
+import signal
 import socket
 import struct
 import subprocess
@@ -319,6 +320,78 @@ def test_without_watchdog_usec_tick_does_nothing(manager: FakeManager) -> None:
     manager.assert_silent()
 
 
+# --- the daemon under a fake manager (what systemd sees of `seedloc run`) ----------------------------
+
+
+def test_daemon_notifies_ready_pings_and_stops_on_sigterm(manager: FakeManager, tmp_path: Path) -> None:
+    from seedloc.service.demo import free_port
+
+    cfg = tmp_path / "seedloc.toml"
+    cfg.write_text(f"""
+[node]
+name = "notifytest"
+[zenoh]
+listen = ["tcp/127.0.0.1:{free_port()}"]
+[devices]
+probe = "probe+emu://?scene=S1&seed=0"
+[estimator]
+tip_mm = [5.0, -8.0, 150.0]
+[recording]
+enabled = false
+""")
+    env = {**os.environ, **manager.env, "WATCHDOG_USEC": "1000000"}  # WatchdogSec=1s: ping every 0.5 s
+    manager.sock.settimeout(30.0)  # interpreter, numpy, zenoh start-up on a loaded CI box
+    cmd = [
+        sys.executable,
+        "-m",
+        "seedloc.service.cli",
+        "run",
+        "--config",
+        str(cfg),
+        "--state-dir",
+        str(tmp_path),
+    ]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        text, pid = manager.recv()
+        assert text.startswith("READY=1\nSTATUS=")
+        # NotifyAccess=main: systemd accepts only datagrams sent by the main PID itself.
+        assert pid == proc.pid
+        pings = [manager.recv() for _ in range(3)]
+        assert pings == [("WATCHDOG=1", proc.pid)] * 3
+        proc.send_signal(signal.SIGTERM)
+        while (text := manager.message()) == "WATCHDOG=1":
+            pass
+        assert text.startswith("STOPPING=1")
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err.decode()[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+
+
+def test_daemon_exits_78_on_a_bad_config_before_notifying(manager: FakeManager, tmp_path: Path) -> None:
+    # The exit code RestartPreventExitStatus=78 relies on; and no READY for a daemon that never ran.
+    cfg = tmp_path / "seedloc.toml"
+    cfg.write_text("[estimator]\nsigma_d_mm = -1\n")
+    env = {**os.environ, **manager.env}
+    cmd = [
+        sys.executable,
+        "-m",
+        "seedloc.service.cli",
+        "run",
+        "--config",
+        str(cfg),
+        "--state-dir",
+        str(tmp_path),
+    ]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 78
+    assert "sigma_d_mm" in proc.stderr
+    manager.assert_silent()
+
+
 # --- unit file, checked by systemd-analyze --------------------------------------------------------------
 
 needs_analyze = pytest.mark.skipif(
@@ -528,8 +601,28 @@ def test_example_config_has_exactly_the_loader_keys() -> None:
         "latency": {"tracker_s": 0.0, "probe_s": 0.0, "camera_s": 0.0},
         "recording": {"enabled": True, "dir": ""},
     }
-    # The commented alternatives must parse too once uncommented (the keys and quoting are right).
-    for line in (SYSTEMD / "seedloc.toml").read_text().splitlines():
+
+
+def test_example_config_and_its_commented_alternatives_load_with_the_daemon_loader() -> None:
+    from seedloc.service.config import load_config, parse_config
+
+    text = (SYSTEMD / "seedloc.toml").read_text()
+    cfg = load_config(SYSTEMD / "seedloc.toml")
+    assert cfg.devices.probe == "probe+usb://1209:0001"
+    assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
+    base = tomllib.loads(text)
+    section, tried = "", 0
+    for line in text.splitlines():
+        if line.startswith("["):
+            section = line.strip("[]")
         m = re.match(r"# ([a-z_]+ = .+)$", line)
-        if m:
-            tomllib.loads(m.group(1))
+        if not m:
+            continue
+        variant = {k: dict(v) for k, v in base.items()}
+        variant[section].update(tomllib.loads(m.group(1)))
+        if "camera" in m.group(1) and section == "devices":  # the camera replaces the tracker
+            variant["devices"]["tracker"] = ""
+            variant["estimator"]["tracker_noise"] = "camera"
+        parse_config(variant, f"seedloc.toml, uncommented {m.group(1)!r}")
+        tried += 1
+    assert tried >= 5
