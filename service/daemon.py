@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +93,7 @@ class Daemon:
         self._pipeline_thread = threading.Thread(target=self._pipeline_loop, name="seedloc-pipeline")
         self._pipeline_beat = time.monotonic()
         self._pipeline_error: BaseException | None = None
+        self.latency_ns: deque[int] = deque(maxlen=5000)  # sample read -> estimate published
 
     # ----- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -177,6 +179,8 @@ class Daemon:
     def _emit(self, outs: list[Output], t_ns: int) -> None:
         for o in outs:
             self.bus.publish(o.key, o.payload)
+            if o.key == "seed":
+                self.latency_ns.append(time.monotonic_ns() - t_ns)
             if o.record is not None:
                 self._record(o.record, o.payload, t_ns)
             if o.key == "calibration" and self.pipeline.calibration is not None:
@@ -228,6 +232,10 @@ class Daemon:
         st["recording"] = None if self.recorder is None else str(self.recorder.path)
         st["dropped_samples"] = self.dropped
         st["queue"] = self.queue.qsize()
+        lat = sorted(self.latency_ns)
+        st["latency_ms"] = None if not lat else {
+            "p50": lat[len(lat) // 2] * 1e-6, "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e-6, "n": len(lat),
+        }  # fmt: skip
         return st
 
     def _periodic(self) -> None:

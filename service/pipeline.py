@@ -185,7 +185,7 @@ class Pipeline:
             self._poses.append(s)
         elif self.live is not None:
             for e in self.live.add_pose(t, s.q_wxyz, s.p_mm, s.valid):
-                out += self._estimate_outputs(e)
+                out += self._estimate_outputs(e, s.host_ns)
         return out
 
     def on_distance(self, device: str, s: DistanceSample) -> list[Output]:
@@ -199,11 +199,12 @@ class Pipeline:
             self._dists.append(s)
         elif self.live is not None:
             for e in self.live.add_distance(t, s.d_mm):
-                out += self._estimate_outputs(e)
+                out += self._estimate_outputs(e, s.host_ns)
         return out
 
-    def _estimate_outputs(self, e: LiveEstimate) -> list[Output]:
+    def _estimate_outputs(self, e: LiveEstimate, trigger_ns: int) -> list[Output]:
         msg = self.seed_message(e)
+        msg["read_mono_s"] = trigger_ns * 1e-9  # when the sample that completed this estimate was read
         self.latest = msg
         out = [Output("seed", msg, record="estimate")]
         if e.anchored and e.guidance is not None:
