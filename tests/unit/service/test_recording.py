@@ -326,27 +326,52 @@ def test_a_fresh_recorder_is_already_a_readable_file(tmp_path: Path) -> None:
     r.close()
 
 
-def test_write_flushes_once_the_period_has_passed(tmp_path: Path) -> None:
+class FakeClock:
+    """Stands in for the `time` module inside recording.py, so the flush period is exact in tests."""
+
+    def __init__(self) -> None:
+        self.now_s = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now_s
+
+
+@pytest.fixture
+def clock(monkeypatch: pytest.MonkeyPatch) -> FakeClock:
+    fake = FakeClock()
+    monkeypatch.setattr(rec, "time", fake)
+    return fake
+
+
+def test_write_flushes_once_the_period_has_passed(tmp_path: Path, clock: FakeClock) -> None:
     path = tmp_path / "s.mcap"
-    with rec.Recorder(path, flush_period_s=0.05) as r:
+    with rec.Recorder(path, flush_period_s=1.0) as r:
         r.write("distance", _distance(0), 0)
-        r.flush()
+        clock.now_s += 0.75  # (binary-exact steps, so the boundary is exactly 1 s)
         r.write("distance", _distance(1), 1)
-        time.sleep(0.07)
-        r.write("distance", _distance(2), 2)  # the period has passed: this write ends the chunk
+        assert rec.read_recording(path)[0] == []  # 0.75 s: still in memory
+        clock.now_s += 0.25
+        r.write("distance", _distance(2), 2)  # 1 s since the last flush: this write ends the chunk
         assert [m.sequence for m in rec.read_recording(path)[0]] == [0, 1, 2]
+        clock.now_s += 0.5
+        r.write("distance", _distance(3), 3)  # the period restarts at each flush
+        assert len(rec.read_recording(path)[0]) == 3
+        r.flush()  # on demand, whatever the clock says
+        assert len(rec.read_recording(path)[0]) == 4
 
 
-def test_flush_if_due_serves_sparse_streams(tmp_path: Path) -> None:
+def test_flush_if_due_serves_sparse_streams(tmp_path: Path, clock: FakeClock) -> None:
     path = tmp_path / "s.mcap"
-    with rec.Recorder(path, flush_period_s=0.05) as r:
-        r.flush()
+    with rec.Recorder(path, flush_period_s=1.0) as r:
         r.write("event", {"kind": "alone"}, 0)
+        clock.now_s += 0.875
         assert r.flush_if_due() is False  # not due yet: the message stays in memory
         assert rec.read_recording(path)[0] == []
-        time.sleep(0.07)
+        clock.now_s += 0.125
         assert r.flush_if_due() is True
         assert [m.payload["kind"] for m in rec.read_recording(path)[0]] == ["alone"]
+        assert r.flush_if_due() is False  # just flushed
+    assert r.flush_if_due() is False  # closed
 
 
 def test_long_period_keeps_messages_in_memory_until_the_chunk_fills(tmp_path: Path) -> None:
