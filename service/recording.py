@@ -230,15 +230,15 @@ class Recorder:
         self._closed = False
         self._sequence = 0
         self._required = {c: tuple(schema_for(c).get("required", ())) for c in CHANNELS}
+        self._schema_ids = {c: str(schema_for(c)["$id"]) for c in CHANNELS}
         self._file: IO[bytes] = open(self._path, "xb")  # noqa: SIM115 - owned until close()
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
             self._writer.start(profile="", library=f"seedloc; {LIBRARY_IDENTIFIER}")
             self._channel_ids: dict[str, int] = {}
             for channel in CHANNELS:
-                schema = schema_for(channel)
                 schema_id = self._writer.register_schema(
-                    name=str(schema.get("$id", channel)), encoding=SCHEMA_ENCODING, data=schema_bytes(channel)
+                    name=self._schema_ids[channel], encoding=SCHEMA_ENCODING, data=schema_bytes(channel)
                 )
                 self._channel_ids[channel] = self._writer.register_channel(
                     topic=TOPIC_PREFIX + channel, message_encoding=MESSAGE_ENCODING, schema_id=schema_id
@@ -271,8 +271,9 @@ class Recorder:
 
         `log_time_ns` is the MCAP log time (also used as publish time); Foxglove shows it as a date, so
         Unix-epoch nanoseconds are the friendliest choice. Raises ValueError for an unknown channel, a
-        payload missing a field its schema requires, or a value JSON cannot carry (NaN, infinity), naming
-        the field; nothing is recorded then and the sequence number is not used.
+        payload missing a field its schema requires, a `schema` field naming another schema than the
+        channel's, or a value JSON cannot carry (NaN, infinity), naming the field; nothing is recorded
+        then and the sequence number is not used.
         """
         channel_id = self._channel_ids.get(channel)
         if channel_id is None:
@@ -285,7 +286,13 @@ class Recorder:
         if missing:
             raise ValueError(
                 f"{channel} payload lacks required field(s) {', '.join(missing)} "
-                f"(schema {schema_for(channel).get('$id')})"
+                f"(schema {self._schema_ids[channel]})"
+            )
+        tag = payload.get("schema", self._schema_ids[channel])
+        if tag != self._schema_ids[channel]:  # a message sent to the wrong channel
+            raise ValueError(
+                f"{channel} payload field schema is {tag!r}; "
+                f"the {channel} channel records {self._schema_ids[channel]}"
             )
         data = encode_payload(channel, payload)
         with self._lock:

@@ -272,6 +272,8 @@ def test_unknown_channel_missing_field_and_bad_values_are_value_errors(tmp_path:
             r.write("poses", SAMPLES["pose"], 0)
         with pytest.raises(ValueError, match=r"pose payload lacks required field.*tool"):
             r.write("pose", {k: v for k, v in SAMPLES["pose"].items() if k != "tool"}, 0)
+        with pytest.raises(ValueError, match=r"estimate payload field schema is 'seedloc.guidance/1'"):
+            r.write("estimate", {**SAMPLES["estimate"], "schema": "seedloc.guidance/1"}, 0)
         with pytest.raises(ValueError, match="event payload field when"):
             r.write("event", {"kind": "k", "when": object()}, 0)
         with pytest.raises(ValueError, match="log_time_ns"):
