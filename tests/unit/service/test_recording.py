@@ -156,6 +156,32 @@ def test_estimate_channel_uses_the_published_seed_schema() -> None:
     assert rec.schema_for("estimate")["$id"] == "seedloc.seed/1"
 
 
+def test_the_pipelines_record_shapes_match_the_schemas(tmp_path: Path) -> None:
+    # Contract with service/pipeline.py, which builds the payloads the daemon records.
+    from seedloc.estimator.samples import DistanceSample, PoseSample, PoseStatus
+    from seedloc.service.pipeline import Calibration, Command, distance_json, pose_json
+
+    nan3, nan4 = (math.nan,) * 3, (math.nan,) * 4
+    payloads = [
+        ("pose", pose_json("tracker", PoseSample(5, 1, (1.0, 0.0, 0.0, 0.0), (1.0, 2.0, 3.0), quality=0.1))),
+        ("pose", pose_json("tracker", PoseSample(6, 2, nan4, nan3, status=PoseStatus.MISSING))),
+        ("distance", distance_json("probe", DistanceSample(7, 3, 21.5))),
+        ("distance", distance_json("probe", DistanceSample(8, 4, None, status_bits=2))),
+        ("command", Command("start", {"mode": "localize"}, 9).as_dict()),
+        (
+            "calibration",
+            Calibration((0.1, 0.2, 150.0), 0.01, "tip-calibration", {"residual_rms_mm": 0.2}).as_dict(),
+        ),
+    ]
+    with rec.Recorder(tmp_path / "s.mcap") as r:
+        for channel, payload in payloads:
+            assert check_schema(payload, rec.schema_for(channel)) == [], (channel, payload)
+            r.write(channel, payload, 0)
+    messages, _ = rec.read_recording(tmp_path / "s.mcap")
+    assert messages[1].payload["q_wxyz"] is None
+    assert messages[3].payload["d_mm"] is None
+
+
 # ----- round trip ------------------------------------------------------------------------------------
 
 
