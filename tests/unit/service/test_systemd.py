@@ -428,6 +428,9 @@ def test_unit_verifies_clean(tmp_path: Path) -> None:
 def test_unit_as_shipped_fails_only_on_the_target_executable() -> None:
     proc = _analyze("verify", "--recursive-errors=no", "--man=no", str(UNIT))
     complaints = [line for line in proc.stderr.splitlines() if line.strip()]
+    if Path("/opt/seedloc/venv/bin/seedloc").exists():  # run on a deployed box: nothing to complain about
+        assert proc.returncode == 0, complaints
+        return
     assert complaints
     assert all("/opt/seedloc/venv/bin/seedloc" in line for line in complaints), complaints
 
