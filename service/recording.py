@@ -63,7 +63,7 @@ _SEQUENCE_LIMIT = 2**32  # MCAP's message sequence is a uint32: ~250 days at 200
 
 
 def _compression() -> CompressionType:
-    # zstd is what Foxglove and the mcap CLI expect; fall back to none rather than fail to record.
+    # zstd: compact, and read by Foxglove and the mcap CLI; without it, record uncompressed rather than not.
     try:
         import zstandard  # noqa: F401
     except ImportError:
@@ -153,9 +153,9 @@ def _find_bad_value(value: object, path: str) -> tuple[str, str] | None:
         return None if math.isfinite(value) else (path, f"is {value!r}")
     if isinstance(value, Mapping):
         for key, item in value.items():
-            if not isinstance(key, str):
-                return (path or "payload", f"has a non-string key {key!r}")
-            found = _find_bad_value(item, f"{path}.{key}" if path else key)
+            if not isinstance(key, str | int | float | bool) and key is not None:  # what json accepts
+                return (path or "payload", f"has a key JSON cannot carry, {key!r}")
+            found = _find_bad_value(item, f"{path}.{key}" if path else str(key))
             if found:
                 return found
         return None
