@@ -20,6 +20,7 @@ the same estimates.
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -200,6 +201,7 @@ class LiveFilter:
         self.tau = self.cfg.time_offset_s
         self._pt, self._pq, self._pp, self._pR = _Grow(()), _Grow((4,)), _Grow((3,)), _Grow((3, 3))
         self._pv = _Grow(())
+        self._pcp, self._pcr = _Grow((3, 3)), _Grow((3, 3))
         self._dt, self._dd = _Grow(()), _Grow(())
         self._next_dist = 0  # first distance not yet paired (distance-time pairing)
         self._next_pose = 0  # first pose not yet paired (pose-time pairing)
@@ -237,8 +239,14 @@ class LiveFilter:
         q_wxyz: FloatArray | tuple[float, ...],
         p_mm: FloatArray | tuple[float, ...],
         valid: bool = True,
+        cov_p_mm2: FloatArray | Sequence[Sequence[float]] | None = None,
+        cov_r_rad2: FloatArray | Sequence[Sequence[float]] | None = None,
     ) -> list[LiveEstimate]:
-        """A pose of the probe marker at its (latency-corrected) time; returns the estimates it completed."""
+        """A pose of the probe marker at its (latency-corrected) time; returns the estimates it completed.
+
+        cov_p_mm2 / cov_r_rad2: the pose's own covariance (a camera measures it per frame); None means the
+        configured tracker spec.
+        """
         if self._pt.n and t_s < self._pt.view[-1]:
             raise ValueError(f"pose time {t_s} is earlier than the previous pose {self._pt.view[-1]}")
         q = np.asarray(q_wxyz, dtype=float)
@@ -249,6 +257,10 @@ class LiveFilter:
         self._pR.append(quat_to_matrix(qn))
         self._pp.append(np.asarray(p_mm, dtype=float))
         self._pv.append(1.0 if ok else 0.0)
+        self._pcp.append(self.cfg.spec.cov_p_mm2 if cov_p_mm2 is None else np.asarray(cov_p_mm2, dtype=float))
+        self._pcr.append(
+            self.cfg.spec.cov_r_rad2 if cov_r_rad2 is None else np.asarray(cov_r_rad2, dtype=float)
+        )
         return self._advance()
 
     def add_distance(self, t_s: float, d_mm: float | None) -> list[LiveEstimate]:
@@ -267,7 +279,7 @@ class LiveFilter:
         poses = object.__new__(PoseTrack)
         for name, value in (
             ("t_s", self._pt.view), ("q_wxyz", self._pq.view), ("p_mm", self._pp.view),
-            ("valid", self._pv.view > 0.5), ("cov_p_mm2", None), ("cov_r_rad2", None),
+            ("valid", self._pv.view > 0.5), ("cov_p_mm2", self._pcp.view), ("cov_r_rad2", self._pcr.view),
             ("_R_cache", self._pR.view),  # rotations are kept as they arrive
         ):  # fmt: skip
             object.__setattr__(poses, name, value)

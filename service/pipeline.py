@@ -115,6 +115,8 @@ def pose_json(device: str, s: PoseSample) -> dict[str, Any]:
         "host_ns": s.host_ns, "device": device, "tool": s.tool, "counter": s.counter, "status": s.status.value,
         "q_wxyz": list(s.q_wxyz) if finite else None, "p_mm": list(s.p_mm) if finite else None,
         "quality": None if not np.isfinite(s.quality) else s.quality,
+        "cov_p_mm2": None if s.cov_p_mm2 is None else [list(r) for r in s.cov_p_mm2],
+        "cov_r_rad2": None if s.cov_r_rad2 is None else [list(r) for r in s.cov_r_rad2],
     }  # fmt: skip
 
 
@@ -184,7 +186,7 @@ class Pipeline:
         if self.state in ("tip-calibration", "time-calibration"):
             self._poses.append(s)
         elif self.live is not None:
-            for e in self.live.add_pose(t, s.q_wxyz, s.p_mm, s.valid):
+            for e in self.live.add_pose(t, s.q_wxyz, s.p_mm, s.valid, s.cov_p_mm2, s.cov_r_rad2):
                 out += self._estimate_outputs(e, s.host_ns)
         return out
 

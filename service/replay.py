@@ -50,7 +50,18 @@ def _pose(p: dict[str, Any]) -> PoseSample:
     return PoseSample(
         host_ns=int(p["host_ns"]), counter=int(p["counter"]), q_wxyz=(q[0], q[1], q[2], q[3]), p_mm=(x[0], x[1], x[2]),
         status=PoseStatus(p["status"]), tool=p["tool"], quality=float("nan") if p["quality"] is None else p["quality"],
+        cov_p_mm2=_mat(p.get("cov_p_mm2")), cov_r_rad2=_mat(p.get("cov_r_rad2")),
     )  # fmt: skip
+
+
+Row = tuple[float, float, float]
+
+
+def _mat(m: list[list[float]] | None) -> tuple[Row, Row, Row] | None:
+    if m is None:
+        return None
+    r0, r1, r2 = ((float(r[0]), float(r[1]), float(r[2])) for r in m)
+    return (r0, r1, r2)
 
 
 def replay_file(path: Path) -> dict[str, Any]:

@@ -81,7 +81,9 @@ dir = "{folder}"
 
 def start_daemon(cfg: Path, folder: Path, name: str) -> subprocess.Popen[bytes]:
     with open(folder / f"{name}.log", "wb") as log:
-        proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)], stdout=subprocess.PIPE, stderr=log)
+        proc = subprocess.Popen(
+            [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)], stdout=subprocess.PIPE, stderr=log
+        )
     assert proc.stdout is not None
     line = proc.stdout.readline()
     assert line, f"daemon did not start: {(folder / f'{name}.log').read_text()}"
@@ -102,7 +104,9 @@ def stop(proc: subprocess.Popen[bytes]) -> int:
     return code
 
 
-def get(session: zenoh.Session, key: str, payload: Any = None, timeout: float = 10.0) -> tuple[dict[str, Any] | None, str | None]:
+def get(
+    session: zenoh.Session, key: str, payload: Any = None, timeout: float = 10.0
+) -> tuple[dict[str, Any] | None, str | None]:
     body = payload if isinstance(payload, bytes | str) else json.dumps(payload or {})
     replies = list(session.get(key, payload=body, timeout=timeout))
     assert replies, f"no reply on {key}"
@@ -212,12 +216,18 @@ def test_a_killed_device_shows_on_health_and_comes_back(system: dict[str, Any]) 
 
     wait_for(lambda: (h := latest()) is not None and h["connected"], 10.0, "tracker connected")
     emu.kill()
-    down = wait_for(lambda: (h := latest()) is not None and not h["connected"] and h, 15.0, "tracker reported down")
+    down = wait_for(
+        lambda: (h := latest()) is not None and not h["connected"] and h, 15.0, "tracker reported down"
+    )
     assert down["errors"] >= 1 and down["last_error"]
     st, _ = get(s, f"{prefix}/status")
     assert st is not None and st["devices"]["tracker"]["connected"] is False
     emu.start()
-    up = wait_for(lambda: (h := latest()) is not None and h["connected"] and h["rate_hz"] > 30 and h, 20.0, "tracker back")
+    up = wait_for(
+        lambda: (h := latest()) is not None and h["connected"] and h["rate_hz"] > 30 and h,
+        20.0,
+        "tracker back",
+    )
     assert up["reconnects"] >= 1
     sub.undeclare()
     assert system["daemon"].poll() is None  # the daemon never died
@@ -239,7 +249,9 @@ def test_sigterm_finalises_the_recording_and_replay_reproduces_it(system: dict[s
 def test_bad_config_exits_78_naming_the_field(tmp_path: Path) -> None:
     cfg = tmp_path / "bad.toml"
     cfg.write_text('[estimator]\nsigma_d_mm = "half a mm"\n')
-    p = subprocess.run([*PY, "run", "--config", str(cfg)], check=False, capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [*PY, "run", "--config", str(cfg)], check=False, capture_output=True, text=True, timeout=60
+    )
     assert p.returncode == 78
     assert "estimator.sigma_d_mm must be a float" in p.stderr
     assert "Traceback" not in p.stderr
@@ -259,7 +271,13 @@ def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
     try:
         for node, emu in emus.items():  # one tracker per cart
             emu.start()
-            cfg = write_config(tmp_path, node, f'mode = "client"\nlisten = []\nconnect = ["tcp/127.0.0.1:{rport}"]', emu.port, epoch_ns)
+            cfg = write_config(
+                tmp_path,
+                node,
+                f'mode = "client"\nlisten = []\nconnect = ["tcp/127.0.0.1:{rport}"]',
+                emu.port,
+                epoch_ns,
+            )
             procs.append(start_daemon(cfg, tmp_path, node))
         with zenoh.open(client_config([f"tcp/127.0.0.1:{rport}"], "client")) as client:
             sub = client.declare_subscriber("seedloc/*/seed", zenoh.handlers.FifoChannel(4096))
@@ -273,7 +291,11 @@ def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
                 return set(seen) == {"a", "b"}
 
             wait_for(both, 40.0, "estimates from both nodes through the router")
-            alive = [str(r.ok.key_expr) for r in client.liveliness().get("seedloc/*/alive", timeout=3) if r.ok is not None]
+            alive = [
+                str(r.ok.key_expr)
+                for r in client.liveliness().get("seedloc/*/alive", timeout=3)
+                if r.ok is not None
+            ]
             assert sorted(alive) == ["seedloc/a/alive", "seedloc/b/alive"]
             sub.undeclare()
     finally:
@@ -286,9 +308,54 @@ def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
 def test_demo_headless_calibrates_the_tip_then_localises() -> None:
-    p = subprocess.run([*PY, "demo", "--headless", "--duration", "36"], check=False, capture_output=True, text=True, timeout=180)
+    p = subprocess.run(
+        [*PY, "demo", "--headless", "--duration", "36"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     summary = json.loads(p.stdout[p.stdout.index("{\n") :])
     assert summary["tip_error_mm"] < 0.5
     assert summary["error_mm"] < 0.5
     assert summary["daemon_exit"] == 0
+
+
+def test_camera_configuration_converges(tmp_path: Path) -> None:
+    """The camera path: synthetic 1280×720 frames of the S2 scene, marker poses with per-frame covariance."""
+    zport = free_port()
+    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    cfg = tmp_path / "cam.toml"
+    cfg.write_text(f"""
+[node]
+name = "cam"
+[zenoh]
+listen = ["tcp/127.0.0.1:{zport}"]
+[devices]
+camera = "camera+synthetic://?scene=S2&seed=0&epoch_ns={epoch_ns}&width=1280&height=720&fps=30"
+probe = "probe+emu://?scene=S2&seed=0&epoch_ns={epoch_ns}"
+[estimator]
+tip_mm = [5.0, -8.0, 150.0]
+tracker_noise = "camera"
+[recording]
+enabled = false
+""")
+    daemon = start_daemon(cfg, tmp_path, "cam")
+    truth = scenario("S2", 0).seed_mm
+    try:
+        with zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"])) as s:
+            sub = s.declare_subscriber("seedloc/cam/seed", zenoh.handlers.RingChannel(4))
+
+            def good() -> dict[str, Any] | None:
+                msg = None
+                while (x := sub.try_recv()) is not None:
+                    msg = json.loads(x.payload.to_string())
+                return msg if msg is not None and msg["r95_mm"] < 0.6 and msg["n_used"] > 60 else None
+
+            msg = wait_for(good, 60.0, "a camera-based estimate with r95 < 0.6 mm")
+            sub.undeclare()
+    finally:
+        assert stop(daemon) == 0
+    err = float(np.linalg.norm(np.asarray(msg["position_mm"]) - truth))
+    assert err < 0.6, f"error {err:.3f} mm with r95 {msg['r95_mm']:.3f}"
