@@ -94,6 +94,7 @@ class Daemon:
         self._pipeline_beat = time.monotonic()
         self._pipeline_error: BaseException | None = None
         self.latency_ns: deque[int] = deque(maxlen=5000)  # sample read -> estimate published
+        self._wall_offset_ns = round(self.wall_offset_s * 1e9)
 
     # ----- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -162,7 +163,8 @@ class Daemon:
     def _record(self, channel: str, payload: dict[str, Any], t_ns: int) -> None:
         if self.recorder is not None:
             try:
-                self.recorder.write(channel, payload, t_ns)
+                # Log time on the wall clock (Foxglove shows dates); payloads keep the monotonic host_ns.
+                self.recorder.write(channel, payload, t_ns + self._wall_offset_ns)
             except (OSError, ValueError) as exc:
                 log.error("recording %s failed: %s", channel, exc)
 
@@ -239,6 +241,8 @@ class Daemon:
         return st
 
     def _periodic(self) -> None:
+        if self.recorder is not None:
+            self.recorder.flush_if_due()  # a quiet session still reaches the disk within about a second
         self.bus.publish("status", self.status())
         for r in self.runners:
             self.bus.publish(f"health/{r.name}", r.health(self.cfg.node))

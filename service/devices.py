@@ -27,6 +27,7 @@ log = logging.getLogger(__name__)
 READ_TIMEOUT_S = 0.1
 BACKOFF_START_S = 0.2
 BACKOFF_MAX_S = 5.0
+LIVE_WINDOW_S = 20.0
 
 
 class DeviceRunner:
@@ -65,7 +66,8 @@ class DeviceRunner:
     @property
     def alive(self) -> bool:
         """The thread runs and its loop turned recently (a wedged read would stop the watchdog)."""
-        return self._thread.is_alive() and time.monotonic() - self.heartbeat < 10 * BACKOFF_MAX_S
+        # An open() may legitimately take a while (an NDI reset waits up to 7 s, PINIT 6 s).
+        return self._thread.is_alive() and time.monotonic() - self.heartbeat < LIVE_WINDOW_S
 
     def _run(self) -> None:
         backoff = BACKOFF_START_S

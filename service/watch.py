@@ -154,7 +154,9 @@ def add_watch_arguments(p: argparse.ArgumentParser) -> None:
         help="zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)",
     )
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
-    p.add_argument("--router", action="store_true", help="the endpoint is a zenoh router: connect in client mode")
+    p.add_argument(
+        "--router", action="store_true", help="the endpoint is a zenoh router: connect in client mode"
+    )
 
 
 def run_watch(args: argparse.Namespace) -> int:
