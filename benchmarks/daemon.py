@@ -5,9 +5,11 @@
 
 The daemon runs as `seedloc run` in its own process against the emulators (the NDI emulator in another
 process; the probe and the synthetic camera are in-process backends, so their emulation cost is counted
-in the daemon's CPU — the figure is an upper bound for the daemon alone). Latency: inside the daemon, from
-the host time the completing sample was read to the publish call (status.latency_ms); and at a zenoh
-subscriber on the same box, from that read time to receipt (CLOCK_MONOTONIC is shared by processes).
+in the daemon's CPU — the figure is an upper bound for the daemon alone). Latency, two ways: inside the
+daemon, from the instant the driver handed over the sample that completed an estimate to the publish call
+(status.latency_ms); and at a zenoh subscriber on the same box, from that sample's own timestamp
+(`read_mono_s`: the NDI frame clock, the probe's arrival stamp) to receipt, which adds the driver's
+polling and the zenoh hop (CLOCK_MONOTONIC is shared by processes).
 CPU is utime+stime of the daemon process over the measured window, as % of one core; RSS at the end.
 """
 

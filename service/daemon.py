@@ -75,7 +75,7 @@ class Daemon:
         self.wall_offset_s = wall_offset_now()
         self.calibration = load_calibration(cfg)
         self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
-        self.queue: queue.Queue[tuple[str, Sample]] = queue.Queue(QUEUE_MAX)
+        self.queue: queue.Queue[tuple[str, Sample, int]] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
@@ -126,7 +126,9 @@ class Daemon:
     # ----- threads -----------------------------------------------------------------------------------
     def _sink(self, device: str, sample: Sample) -> None:
         try:
-            self.queue.put_nowait((device, sample))
+            # The instant the driver handed the sample over: latency is measured from here (a driver's
+            # host_ns may be earlier on purpose, e.g. the NDI frame clock).
+            self.queue.put_nowait((device, sample, time.monotonic_ns()))
         except queue.Full:
             self.dropped += 1  # counted and published in status; the pipeline is far behind
 
@@ -168,7 +170,7 @@ class Daemon:
             except (OSError, ValueError) as exc:
                 log.error("recording %s failed: %s", channel, exc)
 
-    def _handle_sample(self, device: str, s: Sample) -> None:
+    def _handle_sample(self, device: str, s: Sample, read_ns: int) -> None:
         if isinstance(s, DistanceSample):
             self._record("distance", distance_json(device, s), s.host_ns)
             outs = self.pipeline.on_distance(device, s)
@@ -176,13 +178,13 @@ class Daemon:
             assert isinstance(s, PoseSample)
             self._record("pose", pose_json(device, s), s.host_ns)
             outs = self.pipeline.on_pose(device, s)
-        self._emit(outs, s.host_ns)
+        self._emit(outs, s.host_ns, read_ns)
 
-    def _emit(self, outs: list[Output], t_ns: int) -> None:
+    def _emit(self, outs: list[Output], t_ns: int, read_ns: int | None = None) -> None:
         for o in outs:
             self.bus.publish(o.key, o.payload)
-            if o.key == "seed":
-                self.latency_ns.append(time.monotonic_ns() - t_ns)
+            if o.key == "seed" and read_ns is not None:
+                self.latency_ns.append(time.monotonic_ns() - read_ns)
             if o.record is not None:
                 self._record(o.record, o.payload, t_ns)
             if o.key == "calibration" and self.pipeline.calibration is not None:
