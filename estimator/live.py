@@ -215,6 +215,7 @@ class LiveFilter:
         self._batch_cov: FloatArray | None = None
         self._batch_scale = 1.0
         self._since_anchor = 0
+        self._anchors = 0
         self._last_anchor_t = -np.inf
         self._last_tau_check_t: float | None = None
         self._window_start_t = -np.inf
@@ -437,7 +438,10 @@ class LiveFilter:
         warm = self._batch_cov is not None and self._n_pairs >= self.cfg.young_pairs
         fit = solve.solve_pairs(model, x0, max_iter=1 if warm else 12, scale=self._batch_scale if warm else None,
                                 eiv_steps=1 if warm else 3)  # fmt: skip
-        if not warm or not self._in_front(fit.x[:3], pairs, tips):
+        self._anchors += 1
+        # While young, every third anchor also tries fresh starts (each costs two full solves); any anchor
+        # whose solution lies behind the probe does.
+        if (not warm and self._anchors % 3 == 1) or not self._in_front(fit.x[:3], pairs, tips):
             fit = self._best_start(model, pairs, tips, fit, t_ref)
         if not np.all(np.isfinite(fit.x)):
             return
@@ -553,22 +557,23 @@ class LiveFilter:
             return
         if quality.r95(self._batch_cov) > 2.0:
             return  # the seed is not known well enough yet to judge the timing
-        poses, dists = self._tracks()
-        x = self._ekf.x[:, 0] if self._ekf is not None else None
-        if x is None:
+        if self._ekf is None:
             return
+        x = self._ekf.x[:, 0]
+        poses, dists = self._tracks()
         tau = self.tau
+        # The first test reuses the current pairs and their cached constants (it runs every few seconds
+        # in the pipeline thread, so it must cost about one evaluation); only a real move re-pairs.
+        pairs = self._all_pairs()
+        model = solve.PairModel(pairs, self.tip, self.opts, tips_mm=self._tips.view, sig_tip=self._sigs.view)
         moved = False
         for _ in range(5):
-            pairs, _ = pair_streams(poses, dists, tau, self.cfg.max_gap_s)
             if len(pairs) < 200:
                 return
             i0 = pairs.bracket
             dtp = np.maximum(poses.t_s[i0 + 1] - poses.t_s[i0], 1e-6)
-            vel = ((poses.R[i0 + 1] - poses.R[i0]) @ self.tip + poses.p_mm[i0 + 1] - poses.p_mm[i0]) / dtp[
-                :, None
-            ]
-            model = solve.PairModel(pairs, self.tip, self.opts)
+            dq = (poses.R[i0 + 1] - poses.R[i0]) @ self.tip + poses.p_mm[i0 + 1] - poses.p_mm[i0]
+            vel = dq / dtp[:, None]
             z, _, _, u, _ = model.evaluate(x)
             g = np.einsum("ni,ni->n", u, vel) * model.last_inv_sd  # ∂z/∂τ
             w = 1.0 / (1.0 + (z / (solve.CAUCHY_C * self._batch_scale)) ** 2)
@@ -583,8 +588,11 @@ class LiveFilter:
             tau = float(np.clip(tau + np.clip(step, -0.03, 0.03), -1.0, 1.0))
             if abs(step) < 0.1 * sigma:
                 break
+            pairs, _ = pair_streams(poses, self._ready_distances(dists, poses, tau), tau, self.cfg.max_gap_s)
+            model = solve.PairModel(pairs, self.tip, self.opts)
         self.tau = tau
-        pairs, st = pair_streams(poses, dists, tau, self.cfg.max_gap_s)
+        ready = self._ready_distances(dists, poses, tau)
+        pairs, st = pair_streams(poses, ready, tau, self.cfg.max_gap_s)
         self._pairs = [pairs]
         self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
         sigs = quality.tip_covariance(pairs.R, self.tip, self.cfg.spec, pairs.cov_p_mm2, pairs.cov_r_rad2)
@@ -593,7 +601,13 @@ class LiveFilter:
             self._sigs.append(sg)
         self._n_pairs = len(pairs)
         self._n_no_pose = st.n_no_pose
-        self._next_dist = len(dists)
+        self._next_dist = len(ready)  # readings past the newest pose wait for it, as before
+
+    @staticmethod
+    def _ready_distances(dists: DistanceTrack, poses: PoseTrack, tau: float) -> DistanceTrack:
+        """The readings whose corrected time a pose has already passed."""
+        last = int(np.searchsorted(dists.t_s, poses.t_s[-1] + tau, side="right"))
+        return DistanceTrack(dists.t_s[:last], dists.d_mm[:last])
 
     # ----- output ------------------------------------------------------------------------------------
     def _publish(self, t: float, anchored: bool) -> LiveEstimate:
