@@ -90,6 +90,7 @@ dir = "{work}"
         procs.append(d)
         assert d.stdout is not None
         d.stdout.readline()
+        print(f"daemon pid {d.pid}", file=sys.stderr, flush=True)
         with zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"])) as s:
             sub = s.declare_subscriber("seedloc/bench/seed", zenoh.handlers.FifoChannel(100_000))
             time.sleep(5.0)  # warm-up: connect, first anchors
