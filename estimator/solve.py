@@ -77,6 +77,17 @@ class Fit:
     ranges_mm: FloatArray
 
 
+def _counts(n_used: int, n_rejected: int, pairing: PairingStats) -> dict[str, int]:
+    """What happened to every reading: used, rejected as outlier, no distance, no pose at its time."""
+    return {
+        "n_used": n_used,
+        "n_rejected": n_rejected,
+        "n_distances": pairing.n_distances,
+        "n_no_reading": pairing.n_no_reading,
+        "n_no_pose": pairing.n_no_pose,
+    }
+
+
 @dataclass(frozen=True)
 class SeedSolution:
     seed_mm: FloatArray
@@ -106,11 +117,7 @@ class SeedSolution:
             "time_offset_sd_s": self.time_offset_sd_s,
             "residual_rms_mm": self.residual_rms_mm,
             "robust_scale": self.robust_scale,
-            "n_used": self.n_used,
-            "n_rejected": self.n_rejected,
-            "n_distances": self.pairing.n_distances,
-            "n_no_reading": self.pairing.n_no_reading,
-            "n_no_pose": self.pairing.n_no_pose,
+            **_counts(self.n_used, self.n_rejected, self.pairing),
             "gdop": self.gdop,
             "cond": self.condition,
             "coverage_cells": int(quality.covered(self.cells)),
@@ -143,11 +150,7 @@ class TipSolution:
             "time_offset_sd_s": self.time_offset_sd_s,
             "residual_rms_mm": self.residual_rms_mm,
             "robust_scale": self.robust_scale,
-            "n_used": self.n_used,
-            "n_rejected": self.n_rejected,
-            "n_distances": self.pairing.n_distances,
-            "n_no_reading": self.pairing.n_no_reading,
-            "n_no_pose": self.pairing.n_no_pose,
+            **_counts(self.n_used, self.n_rejected, self.pairing),
             "tilt_spread_deg": self.tilt_spread_deg,
         }
 

@@ -202,23 +202,13 @@ class Daemon:
         try:
             cmd = parse_command(req.verb, req.payload, req.parameters, now)
         except CommandError as exc:
-            self._record(
-                "event",
-                {"schema": "seedloc.event/1", "kind": "bad-command", "verb": req.verb, "error": str(exc)},
-                now,
-            )
-            req.reply_error(str(exc))
+            self._refuse(req, "bad-command", exc, now)
             return
         self._record("command", cmd.as_dict(), now)
         try:
             reply, outs = self.pipeline.on_command(cmd)
         except CommandError as exc:
-            self._record(
-                "event",
-                {"schema": "seedloc.event/1", "kind": "command-refused", "verb": cmd.verb, "error": str(exc)},
-                now,
-            )
-            req.reply_error(str(exc))
+            self._refuse(req, "command-refused", exc, now)
             return
         self._emit(outs, now)
         if cmd.verb == "status":
@@ -226,6 +216,13 @@ class Daemon:
         req.reply(reply)
         if cmd.verb not in ("status", "estimate"):
             self.bus.publish("status", self.status())
+
+    def _refuse(self, req: Request, kind: str, exc: CommandError, now: int) -> None:
+        """An error reply, and an event in the recording: a refused command changes nothing else."""
+        self._record(
+            "event", {"schema": "seedloc.event/1", "kind": kind, "verb": req.verb, "error": str(exc)}, now
+        )
+        req.reply_error(str(exc))
 
     def status(self) -> dict[str, Any]:
         st = self.pipeline.status()
