@@ -119,6 +119,7 @@ dir = "{work}"
             emu = subprocess.Popen([*py, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", scene_name,
                                     "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=ndi_log, env=env)  # fmt: skip
             procs.append(emu)
+            _wait_listening(ndi_port, emu)
             daemon = subprocess.Popen([*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
                                       stdout=subprocess.PIPE, stderr=daemon_log, env=env)  # fmt: skip
             procs.append(daemon)
@@ -177,6 +178,19 @@ dir = "{work}"
     if not args.keep:
         summary["work_dir"] = None
     return 0 if summary.get("error_mm", np.inf) < 1.0 and summary.get("daemon_exit") == 0 else 1
+
+
+def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> None:
+    """Start the daemon only once the emulated tracker accepts connections (a clean first connect)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise UserError(f"the NDI emulator exited with code {proc.returncode}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise UserError(f"the NDI emulator did not listen on 127.0.0.1:{port} within {timeout_s:.0f} s")
 
 
 def _wait_until_streaming(session: zenoh.Session, epoch_ns: int, timeout_s: float = 30.0) -> None:
