@@ -38,7 +38,7 @@ def _config_from_record(rec: dict[str, Any]) -> tuple[Pipeline, dict[str, Any]]:
     cal = rec.get("calibration")
     calibration = None
     if cal is not None:
-        extra = {k: v for k, v in cal.items() if k not in ("tip_mm", "time_offset_s", "source")}
+        extra = {k: v for k, v in cal.items() if k not in ("schema", "tip_mm", "time_offset_s", "source")}
         t = [float(v) for v in cal["tip_mm"]]
         calibration = Calibration((t[0], t[1], t[2]), float(cal["time_offset_s"]), str(cal["source"]), extra)
     return Pipeline(cfg, calibration, float(rec["wall_offset_s"]), None), data

@@ -1,0 +1,128 @@
+"""The daemon's core without threads: state machine, commands, and every message against its schema."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from importlib import resources
+from typing import Any
+
+import numpy as np
+import pytest
+from jsonschema import Draft202012Validator
+
+from seedloc.drivers.scene import Scene, scenario
+from seedloc.service.config import parse_config
+from seedloc.service.pipeline import Calibration, Command, CommandError, Pipeline, parse_command
+
+SCHEMA_BY_KEY = {
+    "seed": "seed.json",
+    "probe/tip": "tip.json",
+    "probe/distance": "distance.json",
+    "guidance": "guidance.json",
+    "event": "record.event.json",
+    "calibration": "record.calibration.json",
+}
+
+
+def validator(name: str) -> Draft202012Validator:
+    text = (resources.files("seedloc.service") / "schemas" / name).read_text(encoding="utf-8")
+    schema = json.loads(text)
+    Draft202012Validator.check_schema(schema)
+    return Draft202012Validator(schema)
+
+
+def feed(p: Pipeline, scene: Scene, seconds: float) -> list[Any]:
+    """Both streams of the scene, merged by time, as the daemon's queue would deliver them."""
+    kp = np.arange(int(seconds * scene.tracker.rate_hz))
+    kd = np.arange(int(seconds * scene.distance.rate_hz))
+    items = [(scene.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp] + [
+        (scene.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd
+    ]
+    out = []
+    for _, kind, k in sorted(items):
+        if kind == 0:
+            out += p.on_pose("tracker", scene.pose_sample(k))
+        else:
+            out += p.on_distance("probe", scene.distance_sample(k))
+    return out
+
+
+def pipeline(tip: tuple[float, float, float] | None) -> Pipeline:
+    cfg = parse_config({"node": {"name": "t"}, "recording": {"enabled": False}})
+    cal = None if tip is None else Calibration(tip, 0.0, "test")
+    return Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
+
+
+def test_every_published_message_matches_its_schema_and_the_estimate_converges() -> None:
+    scene = scenario("S1", 3)
+    p = pipeline(scene.tip_in_marker_mm)
+    assert p.state == "localizing"
+    outs = feed(p, scene, 12.0)
+    seen = set()
+    for o in outs:
+        validator(SCHEMA_BY_KEY[o.key]).validate(json.loads(json.dumps(o.payload)))
+        seen.add(o.key)
+    assert seen == {"seed", "probe/tip", "probe/distance", "guidance"}
+    validator("status.json").validate(
+        json.loads(json.dumps({**p.status(), "devices": {}, "recording": None}))
+    )
+    last = [o.payload for o in outs if o.key == "seed"][-1]
+    assert np.linalg.norm(np.asarray(last["position_mm"]) - scene.seed_mm) < 0.3
+    assert last["stop_ready"]
+
+
+def test_without_a_tip_the_pipeline_waits_and_says_how_to_proceed() -> None:
+    p = pipeline(None)
+    assert p.state == "idle"
+    assert "tip-calibration" in p.message
+    with pytest.raises(CommandError, match="no tip calibration"):
+        p.on_command(Command("start", {"mode": "localize"}, 0))
+    assert p.state == "idle"
+
+
+def test_tip_calibration_through_the_state_machine() -> None:
+    scene = scenario("S3", 2)
+    scene = dataclasses.replace(scene, motion=dataclasses.replace(scene.motion, duration_s=50.0))
+    p = pipeline(None)
+    p.on_command(Command("start", {"mode": "tip-calibration"}, 0))
+    feed(p, scene, 50.0)
+    reply, outs = p.on_command(Command("calibrate-tip", {}, 1))
+    cal = reply["calibration"]
+    assert np.linalg.norm(np.asarray(cal["tip_mm"]) - np.asarray(scene.tip_in_marker_mm)) < 0.3
+    assert p.state == "idle"
+    assert p.calibration is not None
+    for o in outs:
+        validator(SCHEMA_BY_KEY[o.key]).validate(json.loads(json.dumps(o.payload)))
+    r, _ = p.on_command(Command("start", {"mode": "localize"}, 2))
+    assert r["state"] == "localizing"
+
+
+@pytest.mark.parametrize(
+    ("verb", "payload", "params", "message"),
+    [
+        ("launch", b"", {}, "unknown command"),
+        ("start", b"{", {}, "not JSON"),
+        ("start", b"3", {}, "JSON object"),
+        ("start", b"{}", {}, "mode must be one of"),
+        ("start", b'{"mode": "localize", "x": 1}', {}, "unknown option"),
+        ("reset", b"", {"now": "1"}, "unknown option"),
+        ("start", b" " * 5000, {}, "limit"),
+    ],
+)
+def test_bad_commands_are_refused_with_a_reason(
+    verb: str, payload: bytes, params: dict[str, str], message: str
+) -> None:
+    with pytest.raises(CommandError, match=message):
+        parse_command(verb, payload, params, 0)
+
+
+def test_a_refused_command_changes_nothing() -> None:
+    scene = scenario("S1", 0)
+    p = pipeline(scene.tip_in_marker_mm)
+    feed(p, scene, 3.0)
+    before = (p.state, p.n_poses, p.latest)
+    with pytest.raises(CommandError, match="needs state tip-calibration"):
+        p.on_command(Command("calibrate-tip", {}, 0))
+    assert (p.state, p.n_poses, p.latest) == before
+    assert parse_command("start", b"", {"mode": "tracking"}, 0).args == {"mode": "tracking"}
