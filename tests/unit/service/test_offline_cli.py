@@ -112,3 +112,29 @@ def test_missing_file_and_bad_tip_option(tmp_path, capsys):
     _write(tmp_path / "distances.csv", GOOD_DIST)
     assert main(_solve(tmp_path, "--tip-mm", "1,2")) == 2
     assert "--tip-mm must be three" in capsys.readouterr().err
+
+
+def test_solve_live_writes_a_trace_and_is_deterministic(s1, tmp_path, capsys):
+    traces = []
+    for i in range(2):
+        trace = tmp_path / f"trace{i}.csv"
+        capsys.readouterr()
+        assert (
+            main(_solve(s1, "--tip-mm", "5,-8,150", "--time-offset", "0", "--live", "--trace", str(trace)))
+            == 0
+        )
+        out = json.loads(capsys.readouterr().out)
+        assert out["live"]["stop_ready"] is True
+        traces.append(trace.read_text())
+    lines = traces[0].splitlines()
+    assert lines[0] == "t_s,x_mm,y_mm,z_mm,r95_mm,state"
+    assert len(lines) > 1000
+    assert traces[0] == traces[1]
+    truth = json.loads((s1 / "truth.json").read_text())
+    x, y, z = (float(v) for v in lines[-1].split(",")[1:4])
+    assert np.linalg.norm(np.subtract([x, y, z], truth["seed_mm"])) < 0.2
+
+
+def test_trace_without_live_is_refused(s1, capsys):
+    assert main(_solve(s1, "--tip-mm", "5,-8,150", "--trace", "x.csv")) == 2
+    assert "--trace needs --live" in capsys.readouterr().err
