@@ -41,6 +41,7 @@ from typing import Self
 
 import numpy as np
 
+from seedloc.drivers.base import DeviceConfigError
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, rom_tool_name
 from seedloc.drivers.scene import Scene, SceneClock, scenario
@@ -916,16 +917,16 @@ def add_emulate_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_emulator(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM; prints where it listens."""
-    from seedloc.service.errors import UserError
+    """Serve until SIGINT/SIGTERM; prints where it listens. Bad options raise DeviceConfigError (the CLI
+    prints it as one line): drivers depend on nothing in the service."""
 
     if args.listen is None and args.pty is None:
-        raise UserError("give --listen HOST:PORT and/or --pty PATH")
+        raise DeviceConfigError("give --listen HOST:PORT and/or --pty PATH")
     tcp = None
     if args.listen is not None:
         host, _, port_text = args.listen.rpartition(":")
         if not port_text.isdigit():
-            raise UserError(f"--listen {args.listen!r}: expected HOST:PORT, e.g. 127.0.0.1:8765")
+            raise DeviceConfigError(f"--listen {args.listen!r}: expected HOST:PORT, e.g. 127.0.0.1:8765")
         tcp = (host or "127.0.0.1", int(port_text))
     try:
         config = EmulatorConfig(
@@ -940,7 +941,7 @@ def run_emulator(args: argparse.Namespace) -> int:
         faults = parse_faults(args.faults)
         scenario(args.scene, args.seed)
     except (ValueError, KeyError, p.ProtocolError) as exc:
-        raise UserError(str(exc)) from None
+        raise DeviceConfigError(str(exc)) from None
     done = threading.Event()
 
     def _stop(signum: int, frame: FrameType | None) -> None:
@@ -951,7 +952,7 @@ def run_emulator(args: argparse.Namespace) -> int:
         try:
             emu = Emulator(config, tcp=tcp, pty_link=args.pty)
         except (OSError, ValueError) as exc:
-            raise UserError(f"cannot serve the NDI emulator: {exc}") from None
+            raise DeviceConfigError(f"cannot serve the NDI emulator: {exc}") from None
         with emu:
             emu.faults.set(**{k: v for k, v in vars(faults).items() if not k.startswith("_")})
             if emu.tcp is not None:
