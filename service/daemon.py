@@ -77,6 +77,7 @@ class Daemon:
         self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
         self.queue: queue.Queue[tuple[str, Sample, int]] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
+        self.internal_errors = 0
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
         self.recorder: recording.Recorder | None = None
@@ -171,14 +172,27 @@ class Daemon:
                 log.error("recording %s failed: %s", channel, exc)
 
     def _handle_sample(self, device: str, s: Sample, read_ns: int) -> None:
-        if isinstance(s, DistanceSample):
-            self._record("distance", distance_json(device, s), s.host_ns)
-            outs = self.pipeline.on_distance(device, s)
-        else:
-            assert isinstance(s, PoseSample)
-            self._record("pose", pose_json(device, s), s.host_ns)
-            outs = self.pipeline.on_pose(device, s)
+        try:
+            if isinstance(s, DistanceSample):
+                self._record("distance", distance_json(device, s), s.host_ns)
+                outs = self.pipeline.on_distance(device, s)
+            else:
+                assert isinstance(s, PoseSample)
+                self._record("pose", pose_json(device, s), s.host_ns)
+                outs = self.pipeline.on_pose(device, s)
+        except Exception as exc:  # noqa: BLE001 — a bug on one sample must not stop the appliance
+            self._internal_error("sample", exc, s.host_ns)
+            return
         self._emit(outs, s.host_ns, read_ns)
+
+    def _internal_error(self, where: str, exc: Exception, t_ns: int) -> None:
+        self.internal_errors += 1
+        if self.internal_errors <= 5 or self.internal_errors % 100 == 0:
+            log.exception(
+                "internal error while handling a %s (%d so far); continuing", where, self.internal_errors
+            )
+        self._record("event", {"schema": "seedloc.event/1", "kind": "internal-error", "where": where,
+                               "error": f"{type(exc).__name__}: {exc}"}, t_ns)  # fmt: skip
 
     def _emit(self, outs: list[Output], t_ns: int, read_ns: int | None = None) -> None:
         for o in outs:
@@ -210,6 +224,10 @@ class Daemon:
         except CommandError as exc:
             self._refuse(req, "command-refused", exc, now)
             return
+        except Exception as exc:  # noqa: BLE001 — reply and keep running; the event says what happened
+            self._internal_error(f"command {cmd.verb}", exc, now)
+            req.reply_error(f"internal error while running {cmd.verb}: {type(exc).__name__}: {exc}")
+            return
         self._emit(outs, now)
         if cmd.verb == "status":
             reply = self.status()
@@ -232,6 +250,7 @@ class Daemon:
         }
         st["recording"] = None if self.recorder is None else str(self.recorder.path)
         st["dropped_samples"] = self.dropped
+        st["internal_errors"] = self.internal_errors
         st["queue"] = self.queue.qsize()
         lat = sorted(self.latency_ns)
         st["latency_ms"] = None if not lat else {

@@ -161,6 +161,9 @@ class Pipeline:
         self._dists: list[DistanceSample] = []
         self.n_poses = 0
         self.n_distances = 0
+        self.n_out_of_order = 0
+        self._last_pose_t = -np.inf
+        self._last_distance_t = -np.inf
         start_mode = cfg.estimator.mode
         if calibration is not None:
             self._start(START_MODES[start_mode])
@@ -183,12 +186,27 @@ class Pipeline:
                 "schema": "seedloc.tip/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
                 "frame": self.cfg.estimator.frame, "tip_mm": pos.tolist(), "axis": axis.tolist(), "frame_counter": s.counter,
             }))  # fmt: skip
+        if t < self._last_pose_t:
+            return out + [self._out_of_order("pose", device, t, self._last_pose_t, s.host_ns)]
+        self._last_pose_t = t
         if self.state in ("tip-calibration", "time-calibration"):
             self._poses.append(s)
         elif self.live is not None:
             for e in self.live.add_pose(t, s.q_wxyz, s.p_mm, s.valid, s.cov_p_mm2, s.cov_r_rad2):
                 out += self._estimate_outputs(e, s.host_ns)
         return out
+
+    def _out_of_order(self, kind: str, device: str, t: float, last: float, host_ns: int) -> Output:
+        """A sample stamped before its predecessor (a device that reconnected with a new clock fit): it is
+        recorded and counted, never fed to the estimator, and the daemon keeps running."""
+        self.n_out_of_order += 1
+        log.warning(
+            "%s sample from %s is %.1f ms older than the previous one; not used",
+            kind,
+            device,
+            1e3 * (last - t),
+        )
+        return self._event("out-of-order", {"stream": kind, "device": device, "late_s": last - t}, host_ns)
 
     def on_distance(self, device: str, s: DistanceSample) -> list[Output]:
         self.n_distances += 1
@@ -197,6 +215,11 @@ class Pipeline:
             "schema": "seedloc.distance/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
             "d_mm": s.d_mm, "in_range": s.d_mm is not None, "seq": s.counter,
         })]  # fmt: skip
+        if t < self._last_distance_t:
+            return out + [self._out_of_order("distance", device, t, self._last_distance_t, s.host_ns)]
+        self._last_distance_t = t
+        if s.d_mm is not None and not (np.isfinite(s.d_mm) and s.d_mm >= 0):
+            return out + [self._event("bad-distance", {"device": device, "d_mm": None}, s.host_ns)]
         if self.state in ("tip-calibration", "time-calibration"):
             self._dists.append(s)
         elif self.live is not None:
@@ -356,7 +379,7 @@ class Pipeline:
             "schema": "seedloc.status/1", "node": self.cfg.node, "state": self.state, "message": self.message,
             "calibration": None if self.calibration is None else self.calibration.as_dict(),
             "buffered": {"poses": len(self._poses), "distances": len(self._dists)},
-            "samples": {"poses": self.n_poses, "distances": self.n_distances},
+            "samples": {"poses": self.n_poses, "distances": self.n_distances, "out_of_order": self.n_out_of_order},
             "latest": None if self.latest is None else {k: self.latest[k] for k in ("position_mm", "r95_mm", "state", "stop_ready")},
         }  # fmt: skip
 

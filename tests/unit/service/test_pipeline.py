@@ -126,3 +126,17 @@ def test_a_refused_command_changes_nothing() -> None:
         p.on_command(Command("calibrate-tip", {}, 0))
     assert (p.state, p.n_poses, p.latest) == before
     assert parse_command("start", b"", {"mode": "tracking"}, 0).args == {"mode": "tracking"}
+
+
+def test_a_sample_older_than_its_predecessor_is_counted_not_fed() -> None:
+    scene = scenario("S1", 0)
+    p = pipeline(scene.tip_in_marker_mm)
+    feed(p, scene, 2.0)
+    late = dataclasses.replace(scene.pose_sample(10), host_ns=scene.pose_sample(10).host_ns)
+    outs = p.on_pose("tracker", late)
+    assert [o.payload["kind"] for o in outs if o.key == "event"] == ["out-of-order"]
+    old = scene.distance_sample(3)
+    outs = p.on_distance("probe", old)
+    assert any(o.key == "event" and o.payload["kind"] == "out-of-order" for o in outs)
+    assert p.n_out_of_order == 2
+    assert p.status()["samples"]["out_of_order"] == 2
