@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 
 QUEUE_MAX = 100_000
 PERIODIC_S = 1.0
+PIPELINE_LIVE_S = 30.0
 
 
 def config_record(cfg: Config, calibration: Calibration | None, wall_offset_s: float) -> dict[str, Any]:
@@ -121,7 +122,11 @@ class Daemon:
     def checks(self) -> dict[str, bool]:
         """Liveness of every thread, for the systemd watchdog."""
         out = {f"device-{r.name}": r.alive for r in self.runners}
-        out["pipeline"] = self._pipeline_thread.is_alive() and time.monotonic() - self._pipeline_beat < 5.0
+        # A tip calibration solves inside the pipeline thread for a few seconds (up to ~10 s on a slow box):
+        # the window is generous so that it does not trip the watchdog; a real hang still does.
+        out["pipeline"] = (
+            self._pipeline_thread.is_alive() and time.monotonic() - self._pipeline_beat < PIPELINE_LIVE_S
+        )
         return out
 
     # ----- threads -----------------------------------------------------------------------------------
