@@ -177,7 +177,12 @@ class Pipeline:
         if s.tool != "probe":
             return out
         t = s.host_ns * 1e-9 - self.pose_latency_s
-        if self.calibration is not None and s.valid:
+        if (
+            self.calibration is not None
+            and s.valid
+            and np.all(np.isfinite(s.q_wxyz))
+            and np.all(np.isfinite(s.p_mm))
+        ):
             r = quat_to_matrix(np.asarray(s.q_wxyz))
             tip = np.asarray(self.calibration.tip_mm)
             pos = r @ tip + np.asarray(s.p_mm)
@@ -211,15 +216,16 @@ class Pipeline:
     def on_distance(self, device: str, s: DistanceSample) -> list[Output]:
         self.n_distances += 1
         t = s.host_ns * 1e-9 - self.probe_latency_s
+        bad = s.d_mm is not None and not (np.isfinite(s.d_mm) and s.d_mm >= 0)
         out = [Output("probe/distance", {
             "schema": "seedloc.distance/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
-            "d_mm": s.d_mm, "in_range": s.d_mm is not None, "seq": s.counter,
+            "d_mm": None if bad else s.d_mm, "in_range": s.d_mm is not None and not bad, "seq": s.counter,
         })]  # fmt: skip
         if t < self._last_distance_t:
             return out + [self._out_of_order("distance", device, t, self._last_distance_t, s.host_ns)]
         self._last_distance_t = t
-        if s.d_mm is not None and not (np.isfinite(s.d_mm) and s.d_mm >= 0):
-            return out + [self._event("bad-distance", {"device": device, "d_mm": None}, s.host_ns)]
+        if bad:  # a driver bug, not a reading: reported, never fed to the estimator
+            return out + [self._event("bad-distance", {"device": device}, s.host_ns)]
         if self.state in ("tip-calibration", "time-calibration"):
             self._dists.append(s)
         elif self.live is not None:
