@@ -19,6 +19,7 @@ the same estimates.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -62,6 +63,7 @@ class LiveConfig:
     step_rms: float = 2.0  # ...when their normalised RMS exceeds this twice running (χ²₂₂ > 88: not noise)
     tau_check_period_s: float = 2.0
     min_pairs: int = 10
+    max_pairs: int = 20_000  # the batch keeps the newest this many (7 min at 45 Hz): bounded cost and memory
     young_pairs: int = 300  # below this many pairs every anchor also tries fresh starts
     velocity_sd_mm_s: float = 1.0  # tracking: prior on the seed's drift speed
 
@@ -154,6 +156,15 @@ class _Grow:
     @property
     def view(self) -> FloatArray:
         return self._a[: self.n]
+
+    def drop_first(self, k: int) -> None:
+        """Forget the oldest k rows (bounded memory for an always-on filter)."""
+        if k <= 0:
+            return
+        keep = self._a[k : self.n].copy()
+        self._a = np.empty((max(64, 2 * len(keep)), *self._a.shape[1:]))
+        self._a[: len(keep)] = keep
+        self.n = len(keep)
 
 
 def _vec(a: FloatArray) -> tuple[float, float, float]:
@@ -411,9 +422,43 @@ class LiveFilter:
             self._pairs = [merged]
         return self._pairs[0]
 
+    def _trim(self) -> None:
+        """Keep the newest ~max_pairs pairs and the raw samples they (and the pending readings) need.
+
+        An always-on daemon would otherwise re-solve an ever-growing batch. A static seed is known to far
+        better than the systematic floor long before max_pairs; in tracking mode the window is shorter.
+        """
+        pairs = self._all_pairs()
+        if len(pairs) <= self.cfg.max_pairs:
+            return
+        drop = len(pairs) - int(0.9 * self.cfg.max_pairs)
+        pairs = pairs.subset(np.arange(drop, len(pairs)))
+        k = int(pairs.bracket.min())  # the oldest pose a kept pair (or a later reading) uses
+        t_from = self._pt.view[k] + self.tau - 1.0
+        j = int(np.searchsorted(self._dt.view, t_from, side="left"))
+        j = min(j, self._next_dist) if not self._at_poses else j
+        if not self._at_poses:
+            j = min(j, int(pairs.index.min()))
+        pairs = dataclasses.replace(
+            pairs,
+            index=pairs.index - (k if self._at_poses else j),
+            bracket=pairs.bracket - k,
+            nearest=pairs.nearest - k,
+        )
+        for g in (self._pt, self._pq, self._pp, self._pR, self._pv, self._pcp, self._pcr):
+            g.drop_first(k)
+        self._dt.drop_first(j)
+        self._dd.drop_first(j)
+        self._tips.drop_first(drop)
+        self._sigs.drop_first(drop)
+        self._next_dist -= j
+        self._next_pose = max(self._next_pose - k, 0)
+        self._pairs = [pairs]
+
     def _reanchor(self, t: float) -> None:
         assert self._ekf is not None
         assert self._prior is not None
+        self._trim()
         pairs = self._all_pairs()
         tips, sigs = self._tips.view, self._sigs.view
         prior: tuple[FloatArray, FloatArray | float] | None = self._prior

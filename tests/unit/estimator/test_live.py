@@ -110,3 +110,27 @@ def test_tracking_follows_a_step():
     t = np.array([e.t_s for e in after])
     assert errs[t < 61.0].max() > 2.0  # the step is real...
     assert np.median(errs[(t > 66) & (t < 75)]) < 1.0  # ...and followed
+
+
+def test_an_always_on_filter_keeps_bounded_buffers_and_stays_right():
+    scene = _short("S1", 5, 60.0)
+    poses, dists = acquisition(scene)
+    live = LiveFilter(LiveConfig(tip_mm=scene.tip_in_marker_mm, max_pairs=600))
+    last = None
+    sizes = []
+    i = j = 0
+    while i < len(poses) or j < len(dists):
+        if j >= len(dists) or (i < len(poses) and poses.t_s[i] <= dists.t_s[j]):
+            out = live.add_pose(float(poses.t_s[i]), poses.q_wxyz[i], poses.p_mm[i], bool(poses.valid[i]))
+            i += 1
+        else:
+            d = float(dists.d_mm[j])
+            out = live.add_distance(float(dists.t_s[j]), None if not np.isfinite(d) else d)
+            j += 1
+        if out:
+            last = out[-1]
+        sizes.append(live._pt.n)
+    assert max(sizes[len(sizes) // 2 :]) < 1200  # 60 s of 60 Hz poses would be 3600
+    assert last is not None
+    assert np.linalg.norm(np.asarray(last.position_mm) - scene.seed_mm) < 0.2
+    assert last.stop_ready
