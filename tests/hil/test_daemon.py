@@ -128,7 +128,8 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     daemon = start_daemon(cfg, folder, "daemon")
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
     try:
-        yield {"session": session, "daemon": daemon, "emu": emu, "folder": folder, "prefix": "seedloc/hil"}
+        yield {"session": session, "daemon": daemon, "emu": emu, "folder": folder, "prefix": "seedloc/hil",
+               "endpoint": f"tcp/127.0.0.1:{zport}"}  # fmt: skip
     finally:
         session.close()
         stop(daemon)
@@ -173,6 +174,24 @@ def test_estimate_converges_to_the_truth(system: dict[str, Any]) -> None:
     assert late is not None and late["schema"] == "seedloc.seed/1"
     est, _ = get(s, f"{prefix}/cmd/estimate")
     assert est is not None and est["seq"] >= late["seq"]
+
+
+def test_the_readme_client_receives_estimates(system: dict[str, Any]) -> None:
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    start = readme.index("```python\n") + len("```python\n")
+    code = readme[start : readme.index("```", start)]
+    assert len(code.strip().splitlines()) <= 11
+    code = code.replace("tcp/127.0.0.1:7447", system["endpoint"])
+    try:
+        p = subprocess.run(
+            [sys.executable, "-u", "-c", code], capture_output=True, text=True, timeout=6, check=False
+        )
+        out = p.stdout
+    except subprocess.TimeoutExpired as exc:  # the client runs until interrupted
+        out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
+    lines = [line for line in out.splitlines() if line.startswith("hil ")]
+    assert lines, out
+    assert "r95" in lines[-1]
 
 
 def test_commands_and_bad_commands(system: dict[str, Any]) -> None:
