@@ -38,6 +38,23 @@ def quat_to_matrix(q_wxyz: ArrayLike) -> FloatArray:
     return r
 
 
+def quat_to_matrix_one(q_wxyz: ArrayLike) -> FloatArray:
+    """quat_to_matrix for a single quaternion, in plain float arithmetic (about 20× faster than the
+    vectorised form on one item; the live path converts one pose at a time)."""
+    w, x, y, z = (float(v) for v in np.asarray(q_wxyz, dtype=float).reshape(4))
+    n = (w * w + x * x + y * y + z * z) ** 0.5
+    if not (1e-12 < n < float("inf")):  # also false for NaN
+        raise ValueError("quaternion has zero or non-finite norm")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 def matrix_to_quat(r: ArrayLike) -> FloatArray:
     """Quaternion(s) (..., 4), w >= 0, from rotation matrix (..., 3, 3) (Shepperd's method)."""
     m = np.asarray(r, dtype=float)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -29,7 +30,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
 
 from seedloc.estimator import quality, solve
-from seedloc.estimator.geometry import quat_to_matrix
+from seedloc.estimator.geometry import quat_to_matrix_one
 from seedloc.estimator.quality import NoiseSpec, StopRule
 from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_at_poses, pair_streams
 
@@ -239,7 +240,7 @@ class LiveFilter:
         self._n_gated = 0
         self._last_t = -np.inf
         self._last: LiveEstimate | None = None
-        self._quality: dict[str, object] = {}
+        self._anchor_view: _AnchorView | None = None
 
     @property
     def estimate(self) -> LiveEstimate | None:
@@ -266,7 +267,7 @@ class LiveFilter:
         self._pt.append(t_s)
         qn = q / np.linalg.norm(q) if ok else np.array([1.0, 0.0, 0.0, 0.0])
         self._pq.append(qn)
-        self._pR.append(quat_to_matrix(qn))
+        self._pR.append(quat_to_matrix_one(qn))
         self._pp.append(np.asarray(p_mm, dtype=float))
         self._pv.append(1.0 if ok else 0.0)
         self._pcp.append(self.cfg.spec.cov_p_mm2 if cov_p_mm2 is None else np.asarray(cov_p_mm2, dtype=float))
@@ -315,8 +316,15 @@ class LiveFilter:
         if len(new) == 0:
             return []
         tips = new.tips(self.tip)
-        sigs = quality.tip_covariance(new.R, self.tip, self.cfg.spec, new.cov_p_mm2, new.cov_r_rad2)
-        sigs = sigs * new.noise_gain[:, None, None]
+        if len(new) == 1:  # the same Σ = Σp + [Rt]× Σr [Rt]×ᵀ as quality.tip_covariance, on 3×3 arrays
+            lx, ly, lz = new.R[0] @ self.tip
+            k = np.array([[0.0, -lz, ly], [lz, 0.0, -lx], [-ly, lx, 0.0]])
+            cp = self.cfg.spec.cov_p_mm2 if new.cov_p_mm2 is None else new.cov_p_mm2[0]
+            cr = self.cfg.spec.cov_r_rad2 if new.cov_r_rad2 is None else new.cov_r_rad2[0]
+            sigs = ((cp + k @ cr @ k.T) * new.noise_gain[0])[None]
+        else:
+            sigs = quality.tip_covariance(new.R, self.tip, self.cfg.spec, new.cov_p_mm2, new.cov_r_rad2)
+            sigs = sigs * new.noise_gain[:, None, None]
         out = []
         for i in range(len(new)):
             self._tips.append(tips[i])
@@ -343,6 +351,10 @@ class LiveFilter:
         last = int(np.searchsorted(dists.t_s, horizon, side="right"))
         if last <= self._next_dist:
             return _empty_pairs()
+        if last == self._next_dist + 1:  # the usual case: one reading at a time, without array set-up
+            pair = self._pair_one(poses, dists, self._next_dist)
+            self._next_dist = last
+            return pair
         sub = DistanceTrack(dists.t_s[self._next_dist : last], dists.d_mm[self._next_dist : last])
         pairs, stats = pair_streams(poses, sub, self.tau, self.cfg.max_gap_s)
         pairs = Pairs(
@@ -352,6 +364,29 @@ class LiveFilter:
         self._n_no_pose += stats.n_no_pose
         self._next_dist = last
         return pairs
+
+    def _pair_one(self, poses: PoseTrack, dists: DistanceTrack, k: int) -> Pairs:
+        """sync.pair_streams for the single reading k (same rule: slerp-free tip blend, gap, validity)."""
+        d = float(dists.d_mm[k])
+        if math.isnan(d):  # no reading
+            return _empty_pairs()
+        tq = float(dists.t_s[k]) - self.tau
+        t = poses.t_s
+        i0 = min(max(int(np.searchsorted(t, tq, side="right")) - 1, 0), len(t) - 2)
+        dt = float(t[i0 + 1] - t[i0])
+        w = (tq - float(t[i0])) / dt if dt > 0 else 0.0
+        if not (0.0 <= w <= 1.0 and dt <= self.cfg.max_gap_s and poses.valid[i0] and poses.valid[i0 + 1]):
+            self._n_no_pose += 1
+            return _empty_pairs()
+        r = ((1.0 - w) * poses.R[i0] + w * poses.R[i0 + 1])[None]
+        p = ((1.0 - w) * poses.p_mm[i0] + w * poses.p_mm[i0 + 1])[None]
+        near = i0 if w < 0.5 else i0 + 1
+        one = np.ones(1)
+        idx = np.array([k], dtype=np.int64)
+        cp = None if poses.cov_p_mm2 is None else poses.cov_p_mm2[near][None]
+        cr = None if poses.cov_r_rad2 is None else poses.cov_r_rad2[near][None]
+        return Pairs(np.array([tq]), np.array([d]), r, p, idx, np.array([i0], dtype=np.int64),
+                     np.array([near], dtype=np.int64), cp, cr, one * ((1.0 - w) ** 2 + w * w), one, 0.0 * one)  # fmt: skip
 
     # ----- filtering ---------------------------------------------------------------------------------
     def _range_model(
@@ -509,16 +544,20 @@ class LiveFilter:
         cells = quality.coverage_cells(u_in)
         resid = fit.resid_mm[inl] if inl.any() else fit.resid_mm
         z_in = fit.z[inl] if inl.any() else fit.z
-        self._quality = {
-            "n_used": int(inl.sum()),
-            "n_rejected": int((~inl).sum()),
-            "residual_rms_mm": float(np.sqrt(np.mean(resid**2))),
-            "residual_ratio": float(np.sqrt(np.mean(z_in**2))),
-            "gdop": quality.gdop(u_in),
-            "cond": quality.condition(u_in),
-            "cells": cells,
-            "guidance": guidance_for(cov, cells, u_in),
-        }
+        ratio = float(np.sqrt(np.mean(z_in**2)))
+        gdop = quality.gdop(u_in)
+        covered = quality.covered(cells)
+        r95 = self._batch_r95
+        ready = self.cfg.stop_rule.ready(r95, gdop, covered, ratio) and ratio <= 3.0
+        state = (
+            LiveState.DIVERGED if ratio > 3.0 else (LiveState.CONVERGED if ready else LiveState.CONVERGING)
+        )
+        self._anchor_view = _AnchorView(
+            covariance=tuple(_vec(r) for r in cov), r95=r95, weak=self._batch_weak, state=state, ready=ready,
+            n_used=int(inl.sum()), n_rejected=int((~inl).sum()), residual_rms=float(np.sqrt(np.mean(resid**2))),
+            ratio=ratio, gdop=gdop, cond=quality.condition(u_in), coverage=covered,
+            cells=tuple(int(c) for c in cells), guidance=guidance_for(cov, cells, u_in),
+        )  # fmt: skip
         self._check_time_offset(t)
 
     def _window_prior(self, start: float, t: float) -> tuple[FloatArray, FloatArray | float] | None:
@@ -656,45 +695,49 @@ class LiveFilter:
 
     # ----- output ------------------------------------------------------------------------------------
     def _publish(self, t: float, anchored: bool) -> LiveEstimate:
+        """The estimate now: the filter's position with everything else from the last anchor, which
+        changes only at anchors (so this costs a tuple, not an eigen-decomposition)."""
         assert self._ekf is not None
         x = self._ekf.x[:, 0]
-        if self._batch_cov is not None:
-            cov, r95, weak = self._batch_cov, self._batch_r95, self._batch_weak
-        else:
+        a = self._anchor_view
+        if a is None:
             cov = np.asarray(self._ekf.P)
-            r95, weak = quality.r95(cov), _vec(quality.weak_axis(cov))
-        qd = self._quality
-        if qd:
-            ratio = float(qd["residual_ratio"])  # type: ignore[arg-type]
-            gdop = float(qd["gdop"])  # type: ignore[arg-type]
-            cells = np.asarray(qd["cells"])
-            covered = quality.covered(cells)
-            ready = self.cfg.stop_rule.ready(r95, gdop, covered, ratio)
-            if not np.all(np.isfinite(x)) or ratio > 3.0:
-                state = LiveState.DIVERGED
-                ready = False
-            else:
-                state = LiveState.CONVERGED if ready else LiveState.CONVERGING
-            est = LiveEstimate(
-                t_s=t, position_mm=_vec(x), covariance_mm2=tuple(_vec(r) for r in cov), r95_mm=r95,
-                weak_axis=weak, state=state, stop_ready=ready, n_pairs=self._n_pairs,
-                n_used=int(qd["n_used"]),  # type: ignore[call-overload]
-                n_rejected=int(qd["n_rejected"]),  # type: ignore[call-overload]
-                n_gated=self._n_gated, residual_rms_mm=float(qd["residual_rms_mm"]),  # type: ignore[arg-type]
-                residual_ratio=ratio, gdop=gdop, cond=float(qd["cond"]),  # type: ignore[arg-type]
-                coverage=covered, cells=tuple(int(c) for c in cells), time_offset_s=self.tau, anchored=anchored,
-                guidance=qd["guidance"],  # type: ignore[arg-type]
+            a = _AnchorView(
+                covariance=tuple(_vec(r) for r in cov), r95=quality.r95(cov), weak=_vec(quality.weak_axis(cov)),
+                state=LiveState.INITIALISING, ready=False, n_used=self._n_pairs, n_rejected=0,
+                residual_rms=float("nan"), ratio=float("nan"), gdop=float("inf"), cond=float("inf"),
+                coverage=0, cells=(0,) * quality.N_CELLS, guidance=None,
             )  # fmt: skip
-        else:
-            est = LiveEstimate(
-                t_s=t, position_mm=_vec(x), covariance_mm2=tuple(_vec(r) for r in cov), r95_mm=r95,
-                weak_axis=weak, state=LiveState.INITIALISING, stop_ready=False,
-                n_pairs=self._n_pairs, n_used=self._n_pairs, n_rejected=0, n_gated=self._n_gated,
-                residual_rms_mm=float("nan"), residual_ratio=float("nan"), gdop=float("inf"), cond=float("inf"),
-                coverage=0, cells=(0,) * quality.N_CELLS, time_offset_s=self.tau, anchored=anchored, guidance=None,
-            )  # fmt: skip
+        finite = bool(np.all(np.isfinite(x)))
+        est = LiveEstimate(
+            t_s=t, position_mm=_vec(x), covariance_mm2=a.covariance, r95_mm=a.r95, weak_axis=a.weak,
+            state=a.state if finite else LiveState.DIVERGED, stop_ready=a.ready and finite, n_pairs=self._n_pairs,
+            n_used=a.n_used, n_rejected=a.n_rejected, n_gated=self._n_gated, residual_rms_mm=a.residual_rms,
+            residual_ratio=a.ratio, gdop=a.gdop, cond=a.cond, coverage=a.coverage, cells=a.cells,
+            time_offset_s=self.tau, anchored=anchored, guidance=a.guidance,
+        )  # fmt: skip
         self._last = est
         return est
+
+
+@dataclass(frozen=True)
+class _AnchorView:
+    """What the last anchor says, ready to publish."""
+
+    covariance: tuple[tuple[float, float, float], ...]
+    r95: float
+    weak: tuple[float, float, float]
+    state: LiveState
+    ready: bool
+    n_used: int
+    n_rejected: int
+    residual_rms: float
+    ratio: float
+    gdop: float
+    cond: float
+    coverage: int
+    cells: tuple[int, ...]
+    guidance: Guidance | None
 
 
 def _empty_pairs() -> Pairs:

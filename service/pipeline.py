@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from seedloc.estimator import quality, solve
-from seedloc.estimator.geometry import quat_to_matrix
+from seedloc.estimator.geometry import quat_to_matrix_one
 from seedloc.estimator.live import LiveConfig, LiveEstimate, LiveFilter
 from seedloc.estimator.samples import DistanceSample, PoseSample
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
@@ -183,7 +183,7 @@ class Pipeline:
             and np.all(np.isfinite(s.q_wxyz))
             and np.all(np.isfinite(s.p_mm))
         ):
-            r = quat_to_matrix(np.asarray(s.q_wxyz))
+            r = quat_to_matrix_one(s.q_wxyz)
             tip = np.asarray(self.calibration.tip_mm)
             pos = r @ tip + np.asarray(s.p_mm)
             axis = r @ (tip / np.linalg.norm(tip))

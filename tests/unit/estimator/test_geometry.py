@@ -86,3 +86,8 @@ def test_l1_mean_resists_outlier_rotations():
     err_l2 = np.degrees(g.rotation_angle(g.chordal_mean(rs), truth))
     assert err_l1 < 1.0
     assert err_l1 < err_l2
+
+
+@given(quats)
+def test_single_quaternion_fast_path_matches(q):
+    assert np.allclose(g.quat_to_matrix_one(q), g.quat_to_matrix(q), atol=1e-12)
