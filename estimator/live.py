@@ -66,6 +66,7 @@ class LiveConfig:
     min_pairs: int = 10
     max_pairs: int = 20_000  # the batch keeps the newest this many (7 min at 45 Hz): bounded cost and memory
     young_pairs: int = 300  # below this many pairs every anchor also tries fresh starts
+    stop_min_pairs: int = 150  # stop-ready also needs this much data (~3 s): early basins can look tight
     velocity_sd_mm_s: float = 1.0  # tracking: prior on the seed's drift speed
 
     def __post_init__(self) -> None:
@@ -230,6 +231,7 @@ class LiveFilter:
         self._anchors = 0
         self._last_anchor_t = -np.inf
         self._last_tau_check_t: float | None = None
+        self._tau_tested = False
         self._window_start_t = -np.inf
         self._step_suspect = False
         self._anchor_x: tuple[FloatArray, FloatArray, float] | None = None
@@ -519,9 +521,9 @@ class LiveFilter:
         fit = solve.solve_pairs(model, x0, max_iter=1 if warm else 12, scale=self._batch_scale if warm else None,
                                 eiv_steps=1 if warm else 3)  # fmt: skip
         self._anchors += 1
-        # While young, every third anchor also tries fresh starts (each costs two full solves); any anchor
-        # whose solution lies behind the probe does.
-        if (not warm and self._anchors % 3 == 1) or not self._in_front(fit.x[:3], pairs, tips):
+        # While young, every anchor also tries fresh starts (two more solves, on few pairs): skipping some
+        # let a wrong early basin through as stop-ready (S1 seed 13: 20 mm off at r95 0.7 mm, 1.8 s in).
+        if not warm or not self._in_front(fit.x[:3], pairs, tips):
             fit = self._best_start(model, pairs, tips, fit, t_ref)
         if not np.all(np.isfinite(fit.x)):
             return
@@ -548,14 +550,22 @@ class LiveFilter:
         gdop = quality.gdop(u_in)
         covered = quality.covered(cells)
         r95 = self._batch_r95
-        ready = self.cfg.stop_rule.ready(r95, gdop, covered, ratio) and ratio <= 3.0
+        cond = quality.condition(u_in)
+        # Stop-ready also needs enough data, and (pairing at reading times) a first test of τ: an early
+        # basin can look tight, and an uncorrected τ biases the seed by more than r95 says.
+        ready = (
+            self.cfg.stop_rule.ready(r95, gdop, covered, ratio, cond)
+            and ratio <= 3.0
+            and len(pairs) >= self.cfg.stop_min_pairs
+            and (self._tau_tested or bool(self._at_poses) or self.cfg.tracking)
+        )
         state = (
             LiveState.DIVERGED if ratio > 3.0 else (LiveState.CONVERGED if ready else LiveState.CONVERGING)
         )
         self._anchor_view = _AnchorView(
             covariance=tuple(_vec(r) for r in cov), r95=r95, weak=self._batch_weak, state=state, ready=ready,
             n_used=int(inl.sum()), n_rejected=int((~inl).sum()), residual_rms=float(np.sqrt(np.mean(resid**2))),
-            ratio=ratio, gdop=gdop, cond=quality.condition(u_in), coverage=covered,
+            ratio=ratio, gdop=gdop, cond=cond, coverage=covered,
             cells=tuple(int(c) for c in cells), guidance=guidance_for(cov, cells, u_in),
         )  # fmt: skip
         self._check_time_offset(t)
@@ -634,13 +644,15 @@ class LiveFilter:
 
     def _check_time_offset(self, t: float) -> None:
         """Every few seconds, test τ against the data; move it (and re-pair) when it is > 3σ off."""
-        if self._last_tau_check_t is None or t - self._last_tau_check_t < self.cfg.tau_check_period_s:
-            return
-        self._last_tau_check_t = t
         if self._at_poses or self._n_pairs < 200 or self.cfg.tracking or self._batch_cov is None:
             return
         if quality.r95(self._batch_cov) > 2.0:
             return  # the seed is not known well enough yet to judge the timing
+        due = self._last_tau_check_t is None or t - self._last_tau_check_t >= self.cfg.tau_check_period_s
+        if self._tau_tested and not due:
+            return
+        self._last_tau_check_t = t
+        self._tau_tested = True
         if self._ekf is None:
             return
         x = self._ekf.x[:, 0]

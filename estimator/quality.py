@@ -166,9 +166,10 @@ def gdop(u: FloatArray) -> float:
     """GDOP₁ = sqrt(N · tr((Σ u uᵀ)⁻¹)); 3.0 for a sphere of directions, 3.1 for a hemisphere."""
     a = u.T @ u
     try:
-        return float(np.sqrt(len(u) * np.trace(np.linalg.inv(a))))
+        tr = float(np.trace(np.linalg.inv(a)))
     except np.linalg.LinAlgError:
         return float("inf")
+    return float(np.sqrt(len(u) * tr)) if tr > 0 else float("inf")  # round-off on a singular set
 
 
 def condition(u: FloatArray) -> float:
@@ -208,17 +209,27 @@ def covered(cells: IntArray, min_count: int = 5) -> int:
 
 @dataclass(frozen=True)
 class StopRule:
-    """design §4: stop when r95, geometry, coverage and model consistency all say so."""
+    """design §4 and the study's tested rule: stop when r95, geometry (GDOP < 5 or cond(J) < 20: a narrow
+    cone through a skin plane has GDOP ≈ 6 but cond ≈ 16 and is well determined), coverage and model
+    consistency all say so."""
 
     r95_mm: float = 1.0
     max_gdop: float = 5.0
+    max_cond: float = 20.0
     min_cells: int = 5
     max_residual_ratio: float = 1.5
 
-    def ready(self, r95_mm: float, gdop_value: float, cells_covered: int, residual_ratio: float) -> bool:
-        return (
+    def ready(
+        self,
+        r95_mm: float,
+        gdop_value: float,
+        cells_covered: int,
+        residual_ratio: float,
+        cond_value: float = np.inf,
+    ) -> bool:
+        return bool(
             r95_mm < self.r95_mm
-            and gdop_value < self.max_gdop
+            and (gdop_value < self.max_gdop or cond_value < self.max_cond)
             and cells_covered >= self.min_cells
             and residual_ratio < self.max_residual_ratio
         )
