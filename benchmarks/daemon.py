@@ -9,7 +9,8 @@ in the daemon's CPU — the figure is an upper bound for the daemon alone). Late
 daemon, from the instant the driver handed over the sample that completed an estimate to the publish call
 (status.latency_ms); and at a zenoh subscriber on the same box, from that sample's own timestamp
 (`read_mono_s`: the NDI frame clock, the probe's arrival stamp) to receipt, which adds the driver's
-polling and the zenoh hop (CLOCK_MONOTONIC is shared by processes).
+polling and the zenoh hop (CLOCK_MONOTONIC is shared by processes); and that subscriber p99 again from 10 s
+into the measured window on, past the young filter's fresh starts.
 CPU is utime+stime of the daemon process over the measured window, as % of one core; RSS at the end.
 """
 
@@ -97,11 +98,13 @@ dir = "{work}"
             while sub.try_recv() is not None:
                 pass
             c0, t0 = cpu_s(d.pid), time.monotonic()
-            lat = []
+            lat, steady = [], []
             while time.monotonic() - t0 < args.seconds:
                 x = sub.recv()
                 now = time.monotonic()
                 lat.append(now - json.loads(x.payload.to_string())["read_mono_s"])
+                if now - t0 > 10.0:  # past the first anchors' fresh starts (the first ~300 pairs)
+                    steady.append(lat[-1])
             c1, t1 = cpu_s(d.pid), time.monotonic()
             st = json.loads(next(iter(s.get("seedloc/bench/cmd/status", timeout=5))).ok.payload.to_string())
             rss = rss_mb(d.pid)
@@ -115,7 +118,7 @@ dir = "{work}"
     lat_ms = np.asarray(lat) * 1e3
     print(f"| {'camera 1280×720 @ 30 fps' if args.camera else 'optical (NDI 60 Hz)'} + probe 45 Hz | {args.seconds:.0f} s | "
           f"{st['latency_ms']['p50']:.2f} / {st['latency_ms']['p99']:.2f} | {np.percentile(lat_ms, 50):.2f} / "
-          f"{np.percentile(lat_ms, 99):.2f} | {len(lat) / (t1 - t0):.1f} | {100 * (c1 - c0) / (t1 - t0):.1f} % | {rss:.0f} MB | "
+          f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(steady) * 1e3, 99):.2f} | {len(lat) / (t1 - t0):.1f} | {100 * (c1 - c0) / (t1 - t0):.1f} % | {rss:.0f} MB | "
           f"{st['dropped_samples']} |")  # fmt: skip
     return 0
 
