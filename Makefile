@@ -32,8 +32,15 @@ lint: $(VENV) typecheck
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# The figures in docs/benchmarks.md (about 30 minutes on 2 cores); each module's --help tells its options.
 bench: $(VENV)
-	$(BIN)/python -m benchmarks.accuracy
+	$(BIN)/python -m benchmarks.accuracy --runs 30
+	$(BIN)/python -m benchmarks.live --runs 20 --moving-runs 10 --plot docs/live-s1-s2.png
+	$(BIN)/python -m benchmarks.daemon --seconds 60
+	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera
+	$(BIN)/python -m benchmarks.ndi_driver --seconds 60
+	$(BIN)/python -m benchmarks.probe_driver
+	$(BIN)/python -m benchmarks.camera --frames 20
 
 clean:
 	rm -rf $(VENV) build *.egg-info
