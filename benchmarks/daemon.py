@@ -116,6 +116,14 @@ dir = "{work}"
             if p.stdout is not None:
                 p.stdout.close()
     lat_ms = np.asarray(lat) * 1e3
+    # The pipeline alone: replay the session's recording (the same Pipeline, no devices, no zenoh).
+    from seedloc.service.replay import replay_file
+
+    rec = next((work / "recordings").glob("*.mcap"))
+    r0 = time.perf_counter()
+    replay_file(rec)
+    print(f"pipeline alone (replay of {rec.name}, reading the file included): {time.perf_counter() - r0:.2f} s "
+          f"for a session of about {args.seconds + 5:.0f} s", file=sys.stderr)  # fmt: skip
     print(f"| {'camera 1280×720 @ 30 fps' if args.camera else 'optical (NDI 60 Hz)'} + probe 45 Hz | {args.seconds:.0f} s | "
           f"{st['latency_ms']['p50']:.2f} / {st['latency_ms']['p99']:.2f} | {np.percentile(lat_ms, 50):.2f} / "
           f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(steady) * 1e3, 99):.2f} | {len(lat) / (t1 - t0):.1f} | {100 * (c1 - c0) / (t1 - t0):.1f} % | {rss:.0f} MB | "

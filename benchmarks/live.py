@@ -11,6 +11,7 @@ with whatever else runs), split into plain EKF updates and updates that re-ancho
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -191,12 +192,56 @@ def plot(curves: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]], pat
     fig.savefig(path, dpi=110)
 
 
+def first_stop_ready(names: list[str], runs: int) -> None:
+    """For each scenario: the worst error of the first stop-ready estimate over `runs` seeds, its median
+    time, and how many runs ever published a stop-ready estimate more than 1 mm off (τ configured as 0)."""
+    for name in names:
+        spec = quality.CAMERA_SPEC if name == "S2" else quality.OPTICAL_SPEC
+        worst, times, bad, never = 0.0, [], 0, 0
+        for seed in range(runs):
+            scene = scenario(name, seed)
+            est, _, _ = timed_replay(
+                *acquisition(scene), LiveConfig(tip_mm=scene.tip_in_marker_mm, spec=spec)
+            )
+            ready = [e for e in est if e.stop_ready]
+            if not ready:
+                never += 1
+                continue
+            errs = [float(np.linalg.norm(np.asarray(e.position_mm) - scene.seed_mm)) for e in ready]
+            worst, bad = max(worst, errs[0]), bad + (max(errs) > 1.0)
+            times.append(ready[0].t_s)
+        print(f"{name}: first stop-ready error worst {worst:.3f} mm, median time {np.median(times):.1f} s; "
+              f"runs with a stop-ready estimate > 1 mm off: {bad} of {runs}; never ready: {never}")  # fmt: skip
+
+
+def long_session(seconds: float) -> None:
+    """One S1 session of `seconds` (the batch bounded to LiveConfig.max_pairs): mean cost per update."""
+    scene = scenario("S1", 2)
+    scene = dataclasses.replace(scene, motion=dataclasses.replace(scene.motion, duration_s=seconds))
+    poses, dists = acquisition(scene)
+    t0 = time.perf_counter()
+    est, _, _ = timed_replay(poses, dists, LiveConfig(tip_mm=scene.tip_in_marker_mm))
+    dt = time.perf_counter() - t0
+    err = float(np.linalg.norm(np.asarray(est[-1].position_mm) - scene.seed_mm))
+    print(f"{seconds:.0f} s S1 session: {len(est)} updates, {1e3 * dt / len(est):.2f} ms per update on average "
+          f"(re-anchors included), final error {err:.4f} mm, {est[-1].n_used} pairs in the batch")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--moving-runs", type=int, default=10)
     ap.add_argument("--plot", default=None, help="write the error/r95-against-time picture here (PNG)")
+    ap.add_argument("--stop-ready", default=None, metavar="S1,S5,...",
+                    help="only the first-stop-ready sweep over these scenarios (--runs seeds each)")  # fmt: skip
+    ap.add_argument("--long", type=float, default=None, metavar="SECONDS", help="only one long S1 session")
     args = ap.parse_args(argv)
+    if args.stop_ready or args.long:
+        if args.stop_ready:
+            first_stop_ready(args.stop_ready.split(","), args.runs)
+        if args.long:
+            long_session(args.long)
+        return 0
     results, curves = [], {}
     for name in ("S1", "S2"):
         r, c = run_scenario(name, args.runs)

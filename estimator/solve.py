@@ -200,10 +200,10 @@ class _Model:
         tau = float(x[-1]) if self.fit_tau else self.tau0
         return s, t, tau
 
-    def _pairs_at(self, tau: float) -> tuple[Pairs, FloatArray]:
-        """Pairs at τ and the tip velocity factor needed for ∂/∂τ (poses' p and R at brackets)."""
+    def _pairs_at(self, tau: float) -> Pairs:
+        """The pairs at τ (re-interpolated from the fixed set of readings when τ is a parameter)."""
         if not self.fit_tau:
-            return self.pairs, np.zeros(0)
+            return self.pairs
         if self.at_poses:
             pr, _ = pair_at_poses(
                 self.poses, self.dist, tau, self.opts.max_gap_s, pose_subset=self.pairs.index
@@ -213,17 +213,17 @@ class _Model:
                 d = self.pairs.d_mm.copy()
                 d[keep] = pr.d_mm
                 pr = replace(self.pairs, d_mm=d)
-            return pr, np.zeros(0)
+            return pr
         tq = self.t_dist - tau
         i0, w, _ = self.poses.brackets(tq, np.inf)
         R, p = self.poses.blend(i0, w)
         pr = replace(self.pairs, t_s=tq, R=R, p_mm=p, bracket=i0, noise_gain=(1.0 - w) ** 2 + w**2)
-        return pr, i0.astype(float)
+        return pr
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
         """z (N,), J (N, P), resid_mm (N,), u (N, 3), ranges (N,)."""
         s, t, tau = self.split(x)
-        pr, i0f = self._pairs_at(tau)
+        pr = self._pairs_at(tau)
         q = pr.R @ t + pr.p_mm
         v = s - q
         r = np.linalg.norm(v, axis=1)
@@ -259,7 +259,7 @@ class _Model:
         if self.fit_tau and self.at_poses:
             cols.append(-pr.d_slope[:, None])  # d fitted at t + τ: ∂(r − d)/∂τ = −ḋ
         elif self.fit_tau:
-            i0 = i0f.astype(np.int64)
+            i0 = pr.bracket
             t0, t1 = self.poses.t_s[i0], self.poses.t_s[i0 + 1]
             tips0 = self.poses.R[i0] @ t + self.poses.p_mm[i0]
             tips1 = self.poses.R[i0 + 1] @ t + self.poses.p_mm[i0 + 1]
@@ -683,7 +683,7 @@ def calibrate_tip(
         fit = _irls(model, x0, opts.robust, opts.max_iter)
         tau, tau_sd = tau_fixed, None
     inl = np.abs(fit.z) <= opts.outlier_k * fit.scale
-    pr, _ = model._pairs_at(tau)
+    pr = model._pairs_at(tau)
     spread = tilt_spread_deg(pr.R[inl], fit.u[inl])
     tip_cov = fit.cov[3:6, 3:6]
     tip_sd = float(np.sqrt(max(np.linalg.eigvalsh(tip_cov)[-1], 0.0)))

@@ -74,6 +74,7 @@ class Daemon:
             cfg = replace(cfg, estimator=replace(cfg.estimator, tip_file=str(self.tip_path)))
             self.cfg = cfg
         self.wall_offset_s = wall_offset_now()
+        self._wall_offset_ns = round(self.wall_offset_s * 1e9)
         self.calibration = load_calibration(cfg)
         self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
         self.queue: queue.Queue[tuple[str, Sample, int]] = queue.Queue(QUEUE_MAX)
@@ -85,7 +86,7 @@ class Daemon:
         if cfg.recording.enabled:
             path = recording.session_path(self.state_dir, cfg.node, time.time())
             self.recorder = recording.Recorder(path)
-            self.recorder.write(
+            self._record(
                 "config", config_record(cfg, self.calibration, self.wall_offset_s), time.monotonic_ns()
             )
         self.runners = [
@@ -96,7 +97,6 @@ class Daemon:
         self._pipeline_beat = time.monotonic()
         self._pipeline_error: BaseException | None = None
         self.latency_ns: deque[int] = deque(maxlen=5000)  # sample read -> estimate published
-        self._wall_offset_ns = round(self.wall_offset_s * 1e9)
 
     # ----- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:

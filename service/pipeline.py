@@ -155,7 +155,6 @@ class Pipeline:
         self.seq = 0
         self.live: LiveFilter | None = None
         self.latest: dict[str, Any] | None = None
-        self.last_result: dict[str, Any] | None = None
         self.message = ""
         self._poses: list[PoseSample] = []
         self._dists: list[DistanceSample] = []
@@ -346,8 +345,8 @@ class Pipeline:
         detail["date_unix_s"] = host_ns * 1e-9 + self.wall_offset_s
         tip = (float(sol.tip_mm[0]), float(sol.tip_mm[1]), float(sol.tip_mm[2]))
         self.calibration = Calibration(tip, sol.time_offset_s, "tip-calibration", detail)
-        self.last_result = self.calibration.as_dict()
-        return self.last_result, [Output("calibration", self.last_result, record="calibration"),
+        result = self.calibration.as_dict()
+        return result, [Output("calibration", result, record="calibration"),
                                   self._event("tip-calibrated", {"residual_rms_mm": sol.residual_rms_mm}, host_ns)]  # fmt: skip
 
     def _calibrate_time(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
@@ -372,8 +371,8 @@ class Pipeline:
         self.calibration = Calibration(
             self.calibration.tip_mm, sol.time_offset_s, self.calibration.source, detail
         )
-        self.last_result = self.calibration.as_dict()
-        return self.last_result, [Output("calibration", self.last_result, record="calibration"),
+        result = self.calibration.as_dict()
+        return result, [Output("calibration", result, record="calibration"),
                                   self._event("time-calibrated", {"time_offset_s": sol.time_offset_s}, host_ns)]  # fmt: skip
 
     def _event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:
