@@ -1,0 +1,926 @@
+"""Fuzzing of every parser that takes outside input: only the documented errors may come out.
+
+    .venv/bin/python -m benchmarks.fuzz --examples 100000 [--target NAME ...]
+
+Targets (`--list` prints them with what they check):
+
+- ndi-text      NDI text replies: reply_size, unframe_text and every text parser (TX, PHSR, PHRQ, PHINF,
+                VER, APIREV, GET, generic/ERRORxx) on random bytes and on mutated build_* replies that are
+                re-framed with a correct CRC, so the mutation reaches the parser. Allowed: ProtocolError,
+                DeviceReplyError.
+- ndi-binary    NDI binary replies: reply_size, unframe_binary, parse_bx, parse_bx2 on random bytes, text
+                frames and mutated build_bx / build_bx2 bodies re-framed with correct CRCs. Same errors.
+- ndi-command   the emulator's decode_command on random and mutated command lines. Allowed: CommandError.
+- probe-codec   each probe codec's decode (mutated frames re-checksummed) and scan (its offsets must stay
+                inside the buffer). Allowed: FrameError / ProtocolError.
+- probe-reader  FrameReader fed valid frames, garbage, valid frames, in random chunks: nothing escapes, the
+                frames before the garbage all come out, and the reader resynchronises (every valid frame
+                after the first one past the garbage comes out, in order).
+- interchange   read_poses / read_distances / read_tip on arbitrary bytes and mutated valid files.
+                Allowed: UserError, whose message starts with the file's path.
+- config        parse_config on TOML-like dicts (random and mutated valid ones) and load_config on
+                arbitrary or mutated TOML text. Allowed: ConfigError.
+- command       parse_command then Pipeline.on_command on pipelines in each state (fed real samples).
+                Allowed: CommandError, and a refused command leaves the pipeline's observable state as it
+                was (status, state, latest estimate, calibration, live filter and its pair count).
+
+Each target runs under hypothesis with `settings(max_examples=N, deadline=None, database=None,
+derandomize=False)`. Prints per target: inputs run (including hypothesis's shrinking), wall time,
+inputs/s, outcomes by exception type; exits 1 on any undocumented exception or broken property, after
+printing the minimal failing input. Progress goes to stderr. tests/unit/test_fuzz.py runs the same
+properties with a few hundred inputs each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import binascii
+import copy
+import csv
+import io
+import itertools
+import json
+import math
+import struct
+import sys
+import tempfile
+import time
+import traceback
+from collections import Counter
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from seedloc.drivers.base import DeviceReplyError, ProtocolError
+from seedloc.drivers.ndi import protocol as ndi
+from seedloc.drivers.probe import protocol as probe
+from seedloc.service import config as config_mod
+from seedloc.service import interchange, pipeline
+from seedloc.service.errors import UserError
+
+
+# ----- bookkeeping -------------------------------------------------------------------------------------
+class Broken(AssertionError):
+    """A property other than "only documented errors" failed (resynchronisation, state unchanged)."""
+
+
+@dataclass
+class Tally:
+    """Outcomes of one target: (function, outcome) -> count; the failures keep their minimal input."""
+
+    inputs: int = 0
+    outcomes: Counter[tuple[str, str]] = field(default_factory=Counter)
+    failures: dict[str, tuple[str, str]] = field(default_factory=dict)  # exception type -> (input, tb)
+    progress: Callable[[int], None] | None = None
+
+    def ok(self, fn: str) -> None:
+        self.outcomes[fn, "ok"] += 1
+
+    def error(self, fn: str, exc: BaseException) -> None:
+        self.outcomes[fn, type(exc).__name__] += 1
+
+    def by_type(self) -> Counter[str]:
+        out: Counter[str] = Counter()
+        for (_fn, outcome), n in self.outcomes.items():
+            out[outcome] += n
+        return out
+
+
+@dataclass
+class Ctx:
+    """What a check may use besides its input."""
+
+    tally: Tally
+    tmp: Path
+
+
+def _attempt(ctx: Ctx, fn: str, call: Callable[[], Any], allowed: tuple[type[BaseException], ...]) -> Any:
+    """Run one parser call: a documented error is counted and returns None; anything else propagates."""
+    try:
+        result = call()
+    except allowed as exc:
+        ctx.tally.error(fn, exc)
+        return None
+    ctx.tally.ok(fn)
+    return result
+
+
+# ----- mutations ---------------------------------------------------------------------------------------
+# Bytes that matter to one of the formats: separators, signs, digits, hex, JSON/TOML brackets, magic.
+INTERESTING = b"\x00\x7f\x80\xff\t\r\n :;,.+-_0123456789ABCDEFabcdefeExXnaif$*SP\xc4\xa5\"'[]{}=#\\/"
+REPEATS = (2, 3, 16, 300, 1100, 3000)  # long runs reach length limits and nesting depth
+
+
+def _byte(alphabet: bytes) -> st.SearchStrategy[int]:
+    return st.sampled_from(sorted(set(alphabet))) | st.integers(0, 255)
+
+
+@st.composite
+def mutated(draw: st.DrawFn, base: bytes, alphabet: bytes = INTERESTING, max_ops: int = 4) -> bytes:
+    """`base` after 0..max_ops random edits: bit flips, replacements, insertions, deletions, long runs,
+    truncation and duplicated slices."""
+    data = bytearray(base)
+    for _ in range(draw(st.integers(0, max_ops))):
+        op = draw(st.sampled_from(("flip", "replace", "insert", "delete", "repeat", "truncate", "dup")))
+        n = len(data)
+        i = draw(st.integers(0, n))
+        if op == "flip" and i < n:
+            data[i] ^= 1 << draw(st.integers(0, 7))
+        elif op == "replace" and i < n:
+            data[i] = draw(_byte(alphabet))
+        elif op == "insert":
+            data[i:i] = draw(st.lists(_byte(alphabet), min_size=1, max_size=8).map(bytes))
+        elif op == "delete" and i < n:
+            del data[i : i + draw(st.integers(1, 16))]
+        elif op == "repeat":
+            data[i:i] = bytes([draw(_byte(alphabet))]) * draw(st.sampled_from(REPEATS))
+        elif op == "truncate":
+            del data[i:]
+        elif op == "dup" and i < n:
+            j = draw(st.integers(i, n))
+            k = draw(st.integers(0, n))
+            data[k:k] = data[i:j]
+    return bytes(data)
+
+
+def _maybe_mutated(base: st.SearchStrategy[bytes], alphabet: bytes = INTERESTING) -> st.SearchStrategy[bytes]:
+    return base.flatmap(lambda b: mutated(b, alphabet))
+
+
+ASCII = st.characters(min_codepoint=0, max_codepoint=127)
+PRINTABLE = st.characters(min_codepoint=32, max_codepoint=126)
+
+
+# ----- NDI text replies --------------------------------------------------------------------------------
+def _q(finite: bool) -> st.SearchStrategy[float]:
+    return st.floats(-1.5, 1.5) if finite else st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@st.composite
+def tool_transforms(draw: st.DrawFn, finite: bool) -> ndi.ToolTransform:
+    state = draw(st.sampled_from(list(ndi.ToolState)))
+    t_range = st.floats(-99999.0, 99999.0) if finite else _q(False)
+    return ndi.ToolTransform(
+        handle=draw(st.integers(0, 255)),
+        state=state,
+        q_wxyz=(draw(_q(finite)), draw(_q(finite)), draw(_q(finite)), draw(_q(finite))),
+        t_mm=(draw(t_range), draw(t_range), draw(t_range)),
+        error_mm=draw(st.floats(0, 99.0) if finite else _q(False)),
+        port_status=draw(st.integers(0, 2**32 - 1)),
+        frame=draw(st.integers(0, 2**32 - 1)),
+    )
+
+
+def tracking_replies(finite: bool) -> st.SearchStrategy[ndi.TrackingReply]:
+    return st.builds(
+        ndi.TrackingReply,
+        tools=st.lists(tool_transforms(finite), max_size=4).map(tuple),
+        system_status=st.integers(0, 0xFFFF),
+        timestamp_ns=st.none() | st.integers(0, 2**40),
+        frame=st.none() | st.integers(0, 2**32 - 1),
+    )
+
+
+_field = st.text(PRINTABLE, max_size=12)
+VALID_TEXT_PAYLOADS: st.SearchStrategy[str] = st.one_of(
+    tracking_replies(finite=True).map(ndi.build_tx),
+    st.lists(st.tuples(st.integers(0, 255), st.integers(0, 0xFFF)), max_size=5).map(ndi.build_phsr),
+    st.integers(0, 255).map(ndi.build_phrq),
+    st.builds(ndi.PortInfo, _field, _field, _field, _field, st.integers(0, 255)).map(ndi.build_phinf),
+    st.builds(ndi.build_ver, _field, st.dictionaries(_field, _field, max_size=4)),
+    st.builds(
+        lambda f, a, b: f"{f}.{a:03d}.{b:03d}",
+        st.sampled_from("GHU"),
+        st.integers(0, 999),
+        st.integers(0, 999),
+    ),
+    st.dictionaries(_field.filter(lambda s: "=" not in s and "\n" not in s), _field, max_size=4).map(
+        ndi.build_get
+    ),
+    st.sampled_from(["OKAY", "RESET", "ERROR0D", "ERROR01", "WARNING03", "UNOCCUPIED"]),
+    st.builds(lambda c: f"ERROR{c:02X}", st.integers(0, 255)),
+)
+
+
+def ndi_text_frames() -> st.SearchStrategy[bytes]:
+    payload = VALID_TEXT_PAYLOADS.map(lambda s: s.encode("ascii"))
+    return st.one_of(
+        st.binary(max_size=200),  # pure noise: mostly stops at the framing
+        _maybe_mutated(payload).map(ndi.frame_text),  # correct CRC: reaches the parsers
+        _maybe_mutated(payload.map(ndi.frame_text)),  # damaged frame, CRC usually wrong
+    )
+
+
+TEXT_PARSERS: dict[str, Callable[[str], object]] = {
+    "parse_generic": ndi.parse_generic,
+    "check_error": lambda p: ndi.check_error("TX", p),
+    "expect_okay": lambda p: ndi.expect_okay("INIT", p),
+    "parse_tx": ndi.parse_tx,
+    "parse_phsr": ndi.parse_phsr,
+    "parse_phrq": ndi.parse_phrq,
+    "parse_phinf": ndi.parse_phinf,
+    "parse_ver": ndi.parse_ver,
+    "parse_apirev": ndi.parse_apirev,
+    "parse_get": ndi.parse_get,
+}
+NDI_ERRORS = (ProtocolError, DeviceReplyError)
+
+
+def _check_reply_size(ctx: Ctx, raw: bytes) -> None:
+    for binary_ok in (False, True):
+        size = _attempt(
+            ctx, f"reply_size[{binary_ok}]", lambda b=binary_ok: ndi.reply_size(raw, b), NDI_ERRORS
+        )
+        if size is not None and not 0 < size <= len(raw):
+            raise Broken(f"reply_size({raw!r}, {binary_ok}) = {size}, outside the buffer")
+
+
+def check_ndi_text(raw: bytes, ctx: Ctx) -> None:
+    _check_reply_size(ctx, raw)
+    payload = _attempt(ctx, "unframe_text", lambda: ndi.unframe_text(raw), NDI_ERRORS)
+    if payload is None:
+        return
+    for name, parser in TEXT_PARSERS.items():
+        _attempt(ctx, name, lambda p=parser: p(payload), NDI_ERRORS)
+
+
+# ----- NDI binary replies ------------------------------------------------------------------------------
+def _reframed_body(frame: bytes) -> st.SearchStrategy[bytes]:
+    """A binary reply whose body is mutated and then framed again with correct CRCs."""
+    return mutated(frame[ndi.BINARY_HEADER_LEN : -2]).map(ndi.frame_binary)
+
+
+def ndi_binary_frames() -> st.SearchStrategy[bytes]:
+    valid = st.one_of(
+        tracking_replies(finite=False).map(ndi.build_bx), tracking_replies(False).map(ndi.build_bx2)
+    )
+    return st.one_of(
+        st.binary(max_size=200),
+        st.binary(max_size=200).map(lambda b: ndi.BINARY_START + b),
+        st.binary(max_size=200).map(ndi.frame_binary),
+        valid.flatmap(_reframed_body),
+        _maybe_mutated(valid),
+        ndi_text_frames(),
+    )
+
+
+def check_ndi_binary(raw: bytes, ctx: Ctx) -> None:
+    _check_reply_size(ctx, raw)
+    _attempt(ctx, "unframe_binary", lambda: ndi.unframe_binary(raw), NDI_ERRORS)
+    _attempt(ctx, "parse_bx", lambda: ndi.parse_bx(raw), NDI_ERRORS)
+    _attempt(ctx, "parse_bx2", lambda: ndi.parse_bx2(raw), NDI_ERRORS)
+
+
+# ----- NDI host commands (the emulator's side) ---------------------------------------------------------
+WORDS = ("INIT", "TSTART", "TSTOP", "BX", "BX2", "TX", "PHSR", "PHRQ", "PHINF", "PINIT", "PENA", "COMM",
+         "VER", "APIREV", "GET", "SET", "BEEP", "RESET")  # fmt: skip
+
+
+@st.composite
+def _command_lines(draw: st.DrawFn) -> bytes:
+    word = draw(st.sampled_from(WORDS) | st.text(PRINTABLE, max_size=8))
+    params = draw(st.text(PRINTABLE, max_size=20))
+    line = ndi.encode_command(word, params, crc=draw(st.booleans()))
+    if draw(st.booleans()) and b":" in line:
+        # Mutate the body, then give it a correct CRC again so the decoder gets past the check.
+        body = draw(mutated(line[: line.index(b":") + 1 + len(params)]))
+        return body + f"{ndi.crc16(body):04X}".encode("ascii") + draw(st.sampled_from([b"\r", b""]))
+    return draw(mutated(line))
+
+
+def ndi_command_lines() -> st.SearchStrategy[bytes]:
+    return st.one_of(st.binary(max_size=80), _command_lines())
+
+
+def check_ndi_command(raw: bytes, ctx: Ctx) -> None:
+    cmd = _attempt(ctx, "decode_command", lambda: ndi.decode_command(raw), (ndi.CommandError,))
+    if cmd is not None and cmd.word != cmd.word.upper():
+        raise Broken(f"decode_command({raw!r}) gave a word that is not upper case: {cmd!r}")
+
+
+# ----- probe frames ------------------------------------------------------------------------------------
+CODEC_NAMES = sorted(probe.CODECS)
+
+
+@st.composite
+def probe_frames(draw: st.DrawFn) -> probe.Frame:
+    reading = draw(st.booleans())
+    status = draw(st.integers(0, 255))
+    if not reading:
+        return probe.Frame(draw(st.integers(0, 65535)), draw(st.integers(0, 2**32 - 1)), None, status)
+    d_mm = draw(st.integers(0, 65534)) * 0.01
+    status &= ~probe.STATUS_NO_READING
+    return probe.Frame(draw(st.integers(0, 65535)), draw(st.integers(0, 2**32 - 1)), d_mm, status)
+
+
+def _encode(codec: probe.FrameCodec, frame: probe.Frame) -> bytes:
+    if frame.d_mm is not None and codec.name == "ascii" and frame.d_mm >= 999.99:
+        frame = probe.Frame(frame.seq, frame.device_us, 1.0, frame.status)
+    return codec.encode(frame)
+
+
+def _resum(codec_name: str, raw: bytes) -> bytes:
+    """Give mutated frame bytes a correct checksum again, so decode checks the fields behind it."""
+    if codec_name == "sp16":
+        body = raw[:14]
+        return body + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF))
+    star = raw.rfind(b"*")
+    if not raw.startswith(b"$") or star < 0:
+        return raw
+    body = raw[1:star]
+    return b"$" + body + b"*" + f"{_xor(body):02X}".encode() + b"\r\n"
+
+
+def _xor(data: bytes) -> int:
+    out = 0
+    for b in data:
+        out ^= b
+    return out
+
+
+@st.composite
+def probe_codec_inputs(draw: st.DrawFn) -> tuple[str, bytes, int]:
+    name = draw(st.sampled_from(CODEC_NAMES))
+    codec = probe.CODECS[name]()
+    kind = draw(st.sampled_from(("noise", "mutated", "resummed")))
+    if kind == "noise":
+        raw = draw(st.binary(max_size=80))
+    else:
+        raw = draw(mutated(_encode(codec, draw(probe_frames()))))
+        if kind == "resummed":
+            raw = _resum(name, raw)
+    return name, raw, draw(st.integers(0, len(raw) + 2))
+
+
+def check_probe_codec(x: tuple[str, bytes, int], ctx: Ctx) -> None:
+    name, raw, start = x
+    codec = probe.CODECS[name]()
+    frame = _attempt(ctx, f"{name}.decode", lambda: codec.decode(raw), (probe.FrameError,))
+    if frame is not None and codec.decode(codec.encode(frame)) != frame:
+        raise Broken(f"{name}: {raw!r} decodes to {frame!r}, which does not round-trip")
+    start = min(start, len(raw))
+    offset, length = codec.scan(raw, start)  # scan never raises: the reader relies on it
+    ctx.tally.ok(f"{name}.scan")
+    if not (start <= offset <= len(raw) and length >= 0 and offset + length <= len(raw)):
+        raise Broken(f"{name}.scan({raw!r}, {start}) = ({offset}, {length}) is outside the buffer")
+
+
+@dataclass(frozen=True)
+class ReaderCase:
+    codec: str
+    before: tuple[probe.Frame, ...]
+    garbage: bytes
+    after: tuple[probe.Frame, ...]
+    cuts: tuple[int, ...]  # chunk boundaries in the whole stream
+
+
+@st.composite
+def reader_cases(draw: st.DrawFn) -> ReaderCase:
+    name = draw(st.sampled_from(CODEC_NAMES))
+    codec = probe.CODECS[name]()
+    before = tuple(draw(st.lists(probe_frames(), max_size=3)))
+    after = tuple(draw(st.lists(probe_frames(), min_size=2, max_size=5)))
+    pieces = draw(
+        st.lists(
+            st.one_of(
+                st.binary(max_size=40),
+                probe_frames().flatmap(lambda f: mutated(_encode(codec, f))),
+                st.sampled_from([b"S", b"SP", b"$", b"$SP,", b"\r\n", b"*", b"$SP,1,2,-,01*"]),
+            ),
+            max_size=5,
+        )
+    )
+    garbage = b"".join(pieces)
+    total = sum(len(_encode(codec, f)) for f in before + after) + len(garbage)
+    cuts = tuple(sorted(draw(st.lists(st.integers(0, total), max_size=8))))
+    return ReaderCase(name, before, garbage, after, cuts)
+
+
+def check_probe_reader(case: ReaderCase, ctx: Ctx) -> None:
+    codec = probe.CODECS[case.codec]()
+    before = [codec.decode(_encode(codec, f)) for f in case.before]
+    after = [codec.decode(_encode(codec, f)) for f in case.after]
+    stream = b"".join(_encode(codec, f) for f in case.before) + case.garbage
+    stream += b"".join(_encode(codec, f) for f in case.after)
+    reader = probe.FrameReader(codec)
+    got: list[probe.Frame] = []
+    bounds = [0, *case.cuts, len(stream)]
+    for a, b in itertools.pairwise(bounds):
+        got += (
+            _attempt(ctx, "FrameReader.feed", lambda a=a, b=b: reader.feed(stream[a:b]), (ProtocolError,))
+            or []
+        )
+    if reader.corrupt:  # FrameErrors the reader caught and counted, as it should
+        ctx.tally.outcomes["FrameReader.feed", "FrameError(counted)"] += reader.corrupt
+    if got[: len(before)] != before:
+        raise Broken(f"frames before the garbage were lost: {got[: len(before)]} != {before}")
+    # A false candidate that starts in the garbage may swallow the first frame after it; never more.
+    if len(got) < len(before) + len(after) - 1 or got[len(got) - len(after) + 1 :] != after[1:]:
+        raise Broken(
+            f"no resynchronisation after {case.garbage!r}: got {got}, expected to end with {after[1:]}"
+        )
+    if case.garbage and got == before + after and reader.corrupt == 0:
+        raise Broken(f"{len(case.garbage)} bytes of garbage {case.garbage!r} were not counted as corrupt")
+
+
+# ----- interchange files -------------------------------------------------------------------------------
+finite = st.floats(-1e4, 1e4, allow_nan=False)
+
+
+@st.composite
+def pose_csv(draw: st.DrawFn) -> bytes:
+    n = draw(st.integers(1, 4))
+    with_valid = draw(st.booleans())
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(interchange.POSE_COLUMNS + (["valid"] if with_valid else []))
+    t = 0.0
+    for _ in range(n):
+        t += draw(st.floats(0, 1))
+        q = [draw(st.floats(-1, 1)) for _ in range(4)]
+        norm = math.sqrt(sum(v * v for v in q)) or 1.0
+        q = [v / norm for v in q] if any(q) else [1.0, 0.0, 0.0, 0.0]
+        row = [f"{t:.6f}", *(f"{v:.9f}" for v in q), *(f"{draw(finite):.5f}" for _ in range(3))]
+        w.writerow(row + ([draw(st.sampled_from(["0", "1", ""]))] if with_valid else []))
+    return out.getvalue().encode()
+
+
+@st.composite
+def distance_csv(draw: st.DrawFn) -> bytes:
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(interchange.DISTANCE_COLUMNS)
+    t = 0.0
+    for _ in range(draw(st.integers(1, 5))):
+        t += draw(st.floats(0, 1))
+        w.writerow([f"{t:.6f}", draw(st.sampled_from(["", "12.5", "0", "49.99"]) | finite.map(str))])
+    return out.getvalue().encode()
+
+
+JSON_SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(),
+    st.integers(-(10**400), 10**400),
+    st.floats(),
+    st.text(max_size=10),
+)
+JSON_VALUES = st.recursive(
+    JSON_SCALARS,
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4),
+    max_leaves=8,
+)
+
+
+def _json_bytes(obj: object) -> bytes:
+    return json.dumps(obj).encode()
+
+
+@st.composite
+def tip_json(draw: st.DrawFn) -> bytes:
+    obj: dict[str, Any] = {"tip_mm": [draw(finite) for _ in range(3)]}
+    if draw(st.booleans()):
+        obj["time_offset_s"] = draw(st.floats(-1, 1))
+    for _ in range(draw(st.integers(0, 2))):
+        obj[draw(st.sampled_from(["tip_mm", "time_offset_s", "x"]))] = draw(JSON_VALUES)
+    return _json_bytes(obj)
+
+
+INTERCHANGE_READERS: dict[str, Callable[[Path], object]] = {
+    "poses": interchange.read_poses,
+    "distances": interchange.read_distances,
+    "tip": interchange.read_tip,
+}
+
+
+def interchange_inputs() -> st.SearchStrategy[tuple[str, bytes]]:
+    valid = {"poses": pose_csv(), "distances": distance_csv(), "tip": tip_json()}
+    return st.sampled_from(sorted(valid)).flatmap(
+        lambda kind: st.tuples(
+            st.just(kind),
+            st.one_of(
+                st.binary(max_size=200),
+                st.text(max_size=200).map(str.encode),
+                JSON_VALUES.map(_json_bytes),
+                _maybe_mutated(valid[kind]),
+                _maybe_mutated(st.sampled_from(list(valid.values())).flatmap(lambda s: s)),
+            ),
+        )
+    )
+
+
+def check_interchange(x: tuple[str, bytes], ctx: Ctx) -> None:
+    kind, data = x
+    path = ctx.tmp / f"input-{kind}.csv"
+    path.write_bytes(data)
+    try:
+        INTERCHANGE_READERS[kind](path)
+    except UserError as exc:
+        ctx.tally.error(kind, exc)
+        if not str(exc).startswith(str(path)):
+            raise Broken(f"read {kind}: the message does not start with the file name: {exc}") from None
+        return
+    ctx.tally.ok(kind)
+
+
+# ----- config ------------------------------------------------------------------------------------------
+SECTION_KEYS = {
+    "node": ("name",),
+    "zenoh": ("mode", "listen", "connect", "config_file"),
+    "devices": ("tracker", "probe", "camera"),
+    "estimator": ("tracker_noise", "sigma_d_mm", "tip_file", "tip_mm", "time_offset_s", "mode",
+                  "stop_r95_mm", "frame"),
+    "latency": ("tracker_s", "probe_s", "camera_s"),
+    "recording": ("enabled", "dir"),
+}  # fmt: skip
+CONFIG_STRINGS = ("", "peer", "client", "router", "localize", "tracking", "optical", "camera", "tracker", "a b",
+                  "n/1", "tcp/127.0.0.1:7447", "tcp/", "udp/[::1]:7447", "ndi:///dev/ttyUSB0", "ndi+socket://127.0.0.1:8765",
+                  "ndi://[", "probe+usb://", "probe+emu://?scenario=S1", "probe+serial://[::1", "camera+file:///x.mp4",
+                  "replay:///r.mcap", "http://x", "/nonexistent/tip.json")  # fmt: skip
+TOML_SCALARS = st.one_of(
+    st.text(max_size=12),
+    st.sampled_from(CONFIG_STRINGS),
+    st.integers(-(2**63), 2**63 - 1),
+    st.floats(),
+    st.booleans(),
+    st.datetimes(),
+    st.dates(),
+    st.times(),
+)
+TOML_VALUES = st.recursive(
+    TOML_SCALARS,
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4),
+    max_leaves=6,
+)
+
+
+def _valid_config() -> st.SearchStrategy[dict[str, Any]]:
+    num = st.floats(-0.5, 0.5)
+    return st.fixed_dictionaries(
+        {},
+        optional={
+            "node": st.fixed_dictionaries({"name": st.sampled_from(["cart1", "or-3"])}),
+            "zenoh": st.fixed_dictionaries(
+                {"mode": st.sampled_from(["peer", "router"])},
+                optional={"listen": st.just(["tcp/127.0.0.1:7447"]), "connect": st.just([])},
+            ),
+            "devices": st.fixed_dictionaries(
+                {},
+                optional={
+                    "tracker": st.sampled_from(["ndi:///dev/ttyUSB0", "ndi+socket://127.0.0.1:8765"]),
+                    "probe": st.sampled_from(["probe+usb://", "probe+emu://?scenario=S1"]),
+                },
+            ),
+            "estimator": st.fixed_dictionaries(
+                {},
+                optional={
+                    "tip_mm": st.lists(finite, min_size=3, max_size=3),
+                    "sigma_d_mm": st.floats(0.01, 20),
+                    "mode": st.sampled_from(["localize", "tracking"]),
+                    "tracker_noise": st.sampled_from(["optical", "camera"]),
+                    "time_offset_s": num,
+                    "stop_r95_mm": st.floats(0.01, 50),
+                    "frame": st.text(max_size=8),
+                },
+            ),
+            "latency": st.fixed_dictionaries({}, optional=dict.fromkeys(SECTION_KEYS["latency"], num)),
+            "recording": st.fixed_dictionaries(
+                {}, optional={"enabled": st.booleans(), "dir": st.text(max_size=8)}
+            ),
+        },
+    )
+
+
+@st.composite
+def config_dicts(draw: st.DrawFn) -> dict[str, Any]:
+    if draw(st.booleans()):
+        return draw(
+            st.dictionaries(
+                st.sampled_from(sorted(SECTION_KEYS)) | st.text(max_size=6), TOML_VALUES, max_size=6
+            )
+        )
+    data = copy.deepcopy(draw(_valid_config()))
+    for _ in range(draw(st.integers(0, 3))):
+        section = draw(st.sampled_from(sorted(SECTION_KEYS)) | st.text(max_size=6))
+        op = draw(st.sampled_from(("set", "set", "delete", "replace-table")))
+        if op == "replace-table":
+            data[section] = draw(TOML_VALUES)
+            continue
+        table = data.setdefault(section, {})
+        if not isinstance(table, dict):
+            continue
+        key = draw(st.sampled_from(SECTION_KEYS.get(section, ("x",))) | st.text(max_size=6))
+        if op == "delete":
+            table.pop(key, None)
+        else:
+            table[key] = draw(TOML_VALUES)
+    return data
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    return str(v)  # dates and times: isoformat, close enough to TOML for a fuzzer
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """A small TOML writer for the fuzzer's configs (tomllib only reads)."""
+    lines = []
+    for section, table in data.items():
+        if isinstance(table, dict):
+            lines.append(f"[{json.dumps(section)}]")
+            lines += [f"{json.dumps(k)} = {_toml_value(v)}" for k, v in table.items()]
+        else:
+            lines.insert(0, f"{json.dumps(section)} = {_toml_value(table)}")
+    return "\n".join(lines) + "\n"
+
+
+def config_inputs() -> st.SearchStrategy[tuple[str, Any]]:
+    return st.one_of(
+        st.tuples(st.just("parse_config"), config_dicts()),
+        st.tuples(
+            st.just("load_config"),
+            st.one_of(
+                st.binary(max_size=200),
+                st.text(max_size=200).map(str.encode),
+                _maybe_mutated(config_dicts().map(lambda d: to_toml(d).encode())),
+            ),
+        ),
+    )
+
+
+def check_config(x: tuple[str, Any], ctx: Ctx) -> None:
+    kind, data = x
+    if kind == "parse_config":
+        _attempt(ctx, kind, lambda: config_mod.parse_config(data, "fuzz.toml"), (config_mod.ConfigError,))
+        return
+    path = ctx.tmp / "seedloc.toml"
+    path.write_bytes(data)
+    _attempt(ctx, kind, lambda: config_mod.load_config(path), (config_mod.ConfigError,))
+
+
+# ----- zenoh commands ----------------------------------------------------------------------------------
+PIPELINE_STATES = (
+    "idle-uncalibrated",
+    "localizing",
+    "tracking",
+    "tip-calibration",
+    "time-calibration",
+    "idle",
+)
+
+
+def _feed(p: pipeline.Pipeline, seconds: float, scenario_name: str = "S1") -> None:
+    """Both streams of an emulated scene, merged by time (as in tests/unit/service/test_pipeline.py)."""
+    from seedloc.drivers.scene import scenario
+
+    scene = scenario(scenario_name, 0)
+    items = [(scene.pose_sample(k).host_ns, 0, k) for k in range(int(seconds * scene.tracker.rate_hz))]
+    items += [(scene.distance_sample(k).host_ns, 1, k) for k in range(int(seconds * scene.distance.rate_hz))]
+    for _, kind, k in sorted(items):
+        if kind == 0:
+            p.on_pose("tracker", scene.pose_sample(k))
+        else:
+            p.on_distance("probe", scene.distance_sample(k))
+
+
+@cache
+def pipelines() -> dict[str, pipeline.Pipeline]:
+    """One pipeline per state, each fed real samples so it has something to lose."""
+    from seedloc.drivers.scene import scenario
+
+    tip = scenario("S1", 0).tip_in_marker_mm
+    cfg = config_mod.parse_config({"node": {"name": "fuzz"}, "recording": {"enabled": False}})
+
+    def make(calibrated: bool) -> pipeline.Pipeline:
+        cal = pipeline.Calibration(tip, 0.0, "fuzz") if calibrated else None
+        return pipeline.Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
+
+    out = {"idle-uncalibrated": make(False)}
+    _feed(out["idle-uncalibrated"], 0.5)
+    for state, mode, seconds in (
+        ("localizing", "localize", 4.0),
+        ("tracking", "tracking", 3.0),
+        ("tip-calibration", "tip-calibration", 0.5),
+        ("time-calibration", "time-calibration", 0.5),
+    ):
+        p = make(True)
+        p.on_command(pipeline.Command("start", {"mode": mode}, 0))
+        _feed(p, seconds)
+        out[state] = p
+    idle = copy.deepcopy(out["localizing"])
+    idle.on_command(pipeline.Command("stop", {}, 0))
+    out["idle"] = idle
+    return out
+
+
+def pipeline_snapshot(p: pipeline.Pipeline) -> str:
+    """Everything a client or the next sample can observe, as canonical JSON."""
+    live = p.live
+    return json.dumps(
+        {
+            "status": p.status(),
+            "state": p.state,
+            "message": p.message,
+            "seq": p.seq,
+            "latest": p.latest,
+            "calibration": None if p.calibration is None else p.calibration.as_dict(),
+            "buffered": [len(p._poses), len(p._dists)],
+            "live": None
+            if live is None
+            else [id(live), live._n_pairs, live._dt.n, live._pt.n, live._next_dist, live._next_pose],
+            "last_t": [p._last_pose_t, p._last_distance_t],
+        },
+        sort_keys=True,
+        default=repr,
+    )
+
+
+VALID_PAYLOADS = [b"", b"{}", *(json.dumps({"mode": m}).encode() for m in pipeline.START_MODES)]
+
+
+def command_inputs() -> st.SearchStrategy[tuple[str, str, Any, dict[str, str] | None]]:
+    json_obj = st.dictionaries(st.sampled_from(["mode"]) | st.text(max_size=6), JSON_VALUES, max_size=3)
+    payload = st.one_of(
+        st.none(),
+        st.binary(max_size=100),
+        JSON_VALUES.map(_json_bytes),
+        json_obj.map(_json_bytes),
+        st.text(max_size=40),
+        _maybe_mutated(st.sampled_from(VALID_PAYLOADS)),
+    )
+    params = st.none() | st.dictionaries(
+        st.sampled_from(["mode", "x"]) | st.text(max_size=6),
+        st.sampled_from(list(pipeline.START_MODES)) | st.text(max_size=12),
+        max_size=3,
+    )
+    verb = st.sampled_from(pipeline.VERBS) | st.text(max_size=16)
+    return st.tuples(st.sampled_from(PIPELINE_STATES), verb, payload, params)
+
+
+def check_command(x: tuple[str, str, Any, dict[str, str] | None], ctx: Ctx) -> None:
+    state, verb, payload, params = x
+    p = copy.deepcopy(pipelines()[state])
+    before = pipeline_snapshot(p)
+    errors = (pipeline.CommandError,)
+    cmd = _attempt(ctx, "parse_command", lambda: pipeline.parse_command(verb, payload, params, 5), errors)
+    accepted = cmd is not None and _attempt(ctx, f"on_command[{cmd.verb}]", lambda: p.on_command(cmd), errors)
+    if accepted:
+        return  # carried out: the state may change
+    if pipeline_snapshot(p) != before:
+        raise Broken(f"refused command {verb!r} {payload!r} {params!r} changed the {state} pipeline")
+
+
+# ----- targets and the runner --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Target:
+    name: str
+    strategy: Callable[[], st.SearchStrategy[Any]]
+    check: Callable[[Any, Ctx], None]
+    summary: str
+
+
+TARGETS: dict[str, Target] = {
+    t.name: t
+    for t in (
+        Target("ndi-text", ndi_text_frames, check_ndi_text, "NDI text replies and their parsers"),
+        Target("ndi-binary", ndi_binary_frames, check_ndi_binary, "NDI BX/BX2 binary replies"),
+        Target("ndi-command", ndi_command_lines, check_ndi_command, "NDI host commands (emulator decode)"),
+        Target("probe-codec", probe_codec_inputs, check_probe_codec, "probe codecs: decode and scan"),
+        Target("probe-reader", reader_cases, check_probe_reader, "probe FrameReader resynchronisation"),
+        Target("interchange", interchange_inputs, check_interchange, "poses/distances CSV, tip JSON"),
+        Target("config", config_inputs, check_config, "parse_config dicts, load_config TOML text"),
+        Target("command", command_inputs, check_command, "zenoh command payloads into the pipeline"),
+    )
+}
+
+
+@dataclass
+class Result:
+    target: str
+    inputs: int
+    seconds: float
+    outcomes: Counter[tuple[str, str]]
+    failures: dict[str, tuple[str, str]]
+
+    @property
+    def by_type(self) -> Counter[str]:
+        out: Counter[str] = Counter()
+        for (_fn, outcome), n in self.outcomes.items():
+            out[outcome] += n
+        return out
+
+
+@contextmanager
+def _context(tally: Tally) -> Iterator[Ctx]:
+    with tempfile.TemporaryDirectory(prefix="seedloc-fuzz-") as tmp:
+        yield Ctx(tally, Path(tmp))
+
+
+def run_target(target: Target, examples: int, *, derandomize: bool = False, progress: bool = False) -> Result:
+    """Run one target; undocumented exceptions and broken properties end up in Result.failures."""
+    tally = Tally()
+    t0 = time.monotonic()
+    last = [t0]
+
+    with _context(tally) as ctx:
+
+        @settings(
+            max_examples=examples,
+            deadline=None,
+            database=None,
+            derandomize=derandomize,
+            suppress_health_check=list(HealthCheck),
+            report_multiple_bugs=True,
+            print_blob=False,
+        )
+        @given(target.strategy())
+        def fuzz(x: Any) -> None:
+            tally.inputs += 1
+            if progress and time.monotonic() - last[0] > 10:
+                last[0] = time.monotonic()
+                print(
+                    f"  {target.name}: {tally.inputs} inputs, {last[0] - t0:.0f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            try:
+                target.check(x, ctx)
+            except Exception as exc:
+                # Hypothesis replays the minimal example last, so this keeps the shrunk input.
+                tally.failures[type(exc).__name__] = (repr(x)[:3000], traceback.format_exc(limit=6))
+                raise
+
+        try:
+            fuzz()
+        except Exception:  # every failure is already in tally.failures, with its input
+            if not tally.failures:
+                raise
+    return Result(target.name, tally.inputs, time.monotonic() - t0, tally.outcomes, tally.failures)
+
+
+def _print_result(r: Result, verbose: bool) -> None:
+    rate = r.inputs / r.seconds if r.seconds > 0 else float("nan")
+    types = ", ".join(f"{k} {v}" for k, v in sorted(r.by_type.items(), key=lambda kv: -kv[1]))
+    verdict = "FAIL" if r.failures else "ok"
+    print(
+        f"| {r.target} | {r.inputs} | {r.seconds:.1f} s | {rate:.0f}/s | {types} | {len(r.failures)} | {verdict} |"
+    )
+    if verbose:
+        for (fn, outcome), n in sorted(r.outcomes.items()):
+            print(f"    {fn}: {outcome} {n}")
+    for kind, (inp, tb) in r.failures.items():
+        print(f"\n{r.target}: undocumented {kind}; minimal input:\n  {inp}\n{tb}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.fuzz",
+        description="Fuzz every parser of outside input with hypothesis; fail on any undocumented exception.",
+        epilog="Targets: " + "; ".join(f"{t.name} ({t.summary})" for t in TARGETS.values()),
+    )
+    ap.add_argument(
+        "--examples", type=int, default=100_000, help="hypothesis max_examples per target (100000)"
+    )
+    ap.add_argument(
+        "--target", action="append", choices=sorted(TARGETS), help="run only this target (repeatable)"
+    )
+    ap.add_argument("--derandomize", action="store_true", help="fixed seed (default: a fresh random run)")
+    ap.add_argument("--verbose", action="store_true", help="outcomes per parser function, not only per type")
+    ap.add_argument("--list", action="store_true", help="list the targets and exit")
+    args = ap.parse_args(argv)
+    if args.list:
+        for t in TARGETS.values():
+            print(f"{t.name:14} {t.summary}")
+        return 0
+    names = args.target or list(TARGETS)
+    print("| target | inputs | time | inputs/s | outcomes by type | undocumented | verdict |")
+    print("|---|---|---|---|---|---|---|")
+    failed = False
+    for name in names:
+        print(f"fuzzing {name} with {args.examples} examples...", file=sys.stderr, flush=True)
+        r = run_target(TARGETS[name], args.examples, derandomize=args.derandomize, progress=True)
+        _print_result(r, args.verbose)
+        sys.stdout.flush()
+        failed |= bool(r.failures)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""A quick run of the parser fuzzers in benchmarks/fuzz.py, and a regression test for each bug they found.
+
+The benchmark runs every target with 10^5 random inputs (docs/fuzzing.md); here each target gets a few
+hundred, derandomised so the suite is reproducible. Besides "no undocumented exception", every target must
+also reach its deep parsers (some inputs parse), which shows the structure-aware mutations get past the
+checksums rather than dying at the framing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from benchmarks import fuzz
+from seedloc.service import config as config_mod
+
+QUICK = 300
+
+# The deep functions each target must reach with at least one accepted input.
+MUST_PARSE = {
+    "ndi-text": ["unframe_text", "parse_tx", "parse_phsr", "parse_phinf", "parse_ver", "parse_get"],
+    "ndi-binary": ["unframe_binary", "parse_bx", "parse_bx2"],
+    "ndi-command": ["decode_command"],
+    "probe-codec": ["sp16.decode", "ascii.decode"],
+    "probe-reader": ["FrameReader.feed"],
+    "interchange": ["poses", "distances", "tip"],
+    "config": ["parse_config", "load_config"],
+    "command": ["parse_command"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(fuzz.TARGETS))
+def test_only_documented_errors_come_out(name: str) -> None:
+    r = fuzz.run_target(fuzz.TARGETS[name], QUICK, derandomize=True)
+    assert not r.failures, "\n".join(f"{k}: {inp}\n{tb}" for k, (inp, tb) in r.failures.items())
+    assert r.inputs >= QUICK
+    reached = {fn for (fn, outcome), n in r.outcomes.items() if outcome == "ok" and n}
+    assert set(MUST_PARSE[name]) <= reached, f"{name} never got an input through {set(MUST_PARSE[name]) - reached}"
+    assert set(r.by_type) - {"ok"}, f"{name} never produced a documented error"
+
+
+def test_the_harness_reports_an_undocumented_exception_with_its_minimal_input() -> None:
+    def check(x: bytes, ctx: fuzz.Ctx) -> None:
+        if b"\x07" in x:
+            raise IndexError("planted")
+        ctx.tally.ok("planted")
+
+    target = fuzz.Target("planted", lambda: fuzz.st.binary(max_size=20), check, "a parser with a planted bug")
+    r = fuzz.run_target(target, 500, derandomize=True)
+    assert set(r.failures) == {"IndexError"}
+    assert r.failures["IndexError"][0] == repr(b"\x07")  # shrunk to the smallest input
+
+
+def test_the_harness_catches_a_refused_command_that_changes_state() -> None:
+    p = fuzz.copy.deepcopy(fuzz.pipelines()["localizing"])
+    before = fuzz.pipeline_snapshot(p)
+    p.n_distances += 1
+    assert fuzz.pipeline_snapshot(p) != before
+
+
+def test_the_benchmark_cli_runs_one_target(capsys: pytest.CaptureFixture[str]) -> None:
+    assert fuzz.main(["--examples", "50", "--target", "ndi-command", "--derandomize"]) == 0
+    out = capsys.readouterr().out
+    assert "| ndi-command | " in out and "| ok |" in out
+
+
+# ----- regressions: one per bug the fuzzer found ---------------------------------------------------------
+def test_a_config_file_that_is_not_utf8_is_a_config_error(tmp_path: Path) -> None:
+    # Found by the config target: load_config(b"\x80") raised UnicodeDecodeError, not ConfigError.
+    p = tmp_path / "seedloc.toml"
+    p.write_bytes(b"\x80")
+    with pytest.raises(config_mod.ConfigError, match="seedloc.toml: cannot read"):
+        config_mod.load_config(p)
