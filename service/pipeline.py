@@ -104,7 +104,7 @@ def parse_command(
         )
     if verb == "start":
         mode = args.get("mode")
-        if mode not in START_MODES:
+        if not isinstance(mode, str) or mode not in START_MODES:  # a JSON list or object is unhashable
             raise CommandError(f"start: mode must be one of {', '.join(START_MODES)}, got {mode!r}")
     return Command(verb, args, host_ns)
 

@@ -14,6 +14,7 @@ import pytest
 
 from benchmarks import fuzz
 from seedloc.service import config as config_mod
+from seedloc.service import pipeline
 
 QUICK = 300
 
@@ -36,7 +37,9 @@ def test_only_documented_errors_come_out(name: str) -> None:
     assert not r.failures, "\n".join(f"{k}: {inp}\n{tb}" for k, (inp, tb) in r.failures.items())
     assert r.inputs >= QUICK
     reached = {fn for (fn, outcome), n in r.outcomes.items() if outcome == "ok" and n}
-    assert set(MUST_PARSE[name]) <= reached, f"{name} never got an input through {set(MUST_PARSE[name]) - reached}"
+    assert set(MUST_PARSE[name]) <= reached, (
+        f"{name} never got an input through {set(MUST_PARSE[name]) - reached}"
+    )
     assert set(r.by_type) - {"ok"}, f"{name} never produced a documented error"
 
 
@@ -70,5 +73,13 @@ def test_a_config_file_that_is_not_utf8_is_a_config_error(tmp_path: Path) -> Non
     # Found by the config target: load_config(b"\x80") raised UnicodeDecodeError, not ConfigError.
     p = tmp_path / "seedloc.toml"
     p.write_bytes(b"\x80")
-    with pytest.raises(config_mod.ConfigError, match="seedloc.toml: cannot read"):
+    with pytest.raises(config_mod.ConfigError, match=r"seedloc\.toml: cannot read"):
         config_mod.load_config(p)
+
+
+@pytest.mark.parametrize("payload", [b'{"mode":[]}', b'{"mode":{}}', b'{"mode":["localize"]}'])
+def test_a_start_mode_that_is_not_a_string_is_refused(payload: bytes) -> None:
+    # Found by the command target: ('start', b'{"mode":[]}') raised TypeError (unhashable list) instead
+    # of CommandError, which the daemon's command handler does not catch.
+    with pytest.raises(pipeline.CommandError, match="mode must be one of"):
+        pipeline.parse_command("start", payload, None, 0)
