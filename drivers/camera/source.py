@@ -3,13 +3,16 @@ marker-pose pipeline, exposed as one pose `Device` per URL (design §5.0).
 
     camera+v4l2:///dev/video0?width=1280&height=720&fps=30&exposure=80&calib=cam.yaml
     camera+file:///data/run.avi?calib=cam.yaml&pace=fast
-    camera+synthetic://?scene=S2&seed=0&width=1280&height=720&fps=30
+    camera+synthetic://?scene=S2&seed=0&width=1280&height=720&fps=30&fault=lost@20%2B1.5
 
 Options common to all: dict (DICT_4X4_50), id (0), marker_mm (60), calib (OpenCV YAML/JSON or ROS
 camera_info), ref_id / ref_mm (a patient-fixed reference marker), frame (tracker | reference: express the
 probe pose in the reference marker's frame), extrinsic (FileStorage `camera_to_world`, 4x4, mm: poses in
 that world frame instead of the camera frame), refine (edges | apriltag | subpix), max_rms_px, min_side_px,
 max_view_deg, min_border_px, corner_px (corner noise for the covariance).
+
+The synthetic camera's `fault=lost@T+D,...` (seconds of scene time from `epoch_ns`) makes it vanish for D s
+as an unplugged USB camera does: reads and opens fail with DeviceDisconnected until the window is over.
 
 Samples: one PoseSample per frame and tool ("probe", and "reference" when ref_id is set), stamped with the
 capture instant on the monotonic clock and the frame index; status MISSING when the marker is not seen,
@@ -342,6 +345,23 @@ class SyntheticOptions:
     occlusion: float = 0.0  # fraction of frames in which a finger covers part of the probe marker
     ss: int = 2  # supersampling; 2 keeps a 1280×720 stream at 30 fps, accuracy as with 3
     pace: str = "realtime"
+    lost_s: tuple[tuple[float, float], ...] = ()  # (start, end) windows, seconds after the epoch
+
+
+def parse_lost(spec: str) -> tuple[tuple[float, float], ...]:
+    """`lost@T+D,lost@T+D` -> ((T, T + D), ...); DeviceConfigError names the bad item."""
+    out = []
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        kind, _, when = item.partition("@")
+        at, _, dur = when.partition("+")
+        try:
+            start, length = float(at), float(dur)
+        except ValueError:
+            start = length = -1.0
+        if kind != "lost" or start < 0 or length <= 0:
+            raise DeviceConfigError(f"bad camera fault {item!r}: expected lost@START+DURATION (seconds)")
+        out.append((start, start + length))
+    return tuple(out)
 
 
 class SyntheticSource(FrameSource):
@@ -388,6 +408,7 @@ class SyntheticSource(FrameSource):
         if self._renderer is None:
             self._renderer = Renderer(self._cam, rng_seed=self.scene.rng_seed)
         epoch = self.epoch_ns if self.epoch_ns is not None else time.monotonic_ns()
+        self._check_lost(epoch, time.monotonic_ns())
         self._clock = SceneClock(epoch, self.scene.motion.duration_s)
         self._k = max(0, math.floor((time.monotonic_ns() - epoch) * 1e-9 * self.options.fps))
         if self.options.pace == "fast":
@@ -405,11 +426,18 @@ class SyntheticSource(FrameSource):
             out[self.reference.marker_id] = (ref.R, ref.t)
         return out
 
+    def _check_lost(self, epoch_ns: int, now_ns: int) -> None:
+        t = (now_ns - epoch_ns) * 1e-9
+        for start, end in self.options.lost_s:
+            if start <= t < end:
+                raise DeviceDisconnected(f"synthetic camera lost (emulated unplug, back at {end:.1f} s)")
+
     def grab(self, timeout_s: float) -> Frame | None:
         if self._clock is None or self._renderer is None:
             raise DeviceDisconnected("synthetic camera is closed")
         fps = self.options.fps
         epoch = self._clock.epoch_ns
+        self._check_lost(epoch, time.monotonic_ns())
         if self.options.pace == "realtime":
             now = time.monotonic_ns()
             k_now = math.floor((now - epoch) * 1e-9 * fps)
@@ -661,6 +689,7 @@ _COMMON = {
 _V4L2 = {"width", "height", "fps", "fourcc", "buffers", "exposure", "gain", "focus"}
 _FILE = {"pace", "fps", "loop"}
 _SYNTH = {
+    "fault",
     "scene",
     "seed",
     "epoch_ns",
@@ -772,6 +801,7 @@ def _source(
             occlusion=float(q.get("occlusion", d.occlusion)),
             ss=int(q.get("ss", d.ss)),
             pace=q.get("pace", d.pace),
+            lost_s=parse_lost(q.get("fault", "")),
         )
         epoch = int(q["epoch_ns"]) if "epoch_ns" in q else None
         return SyntheticSource(scene, CameraModel.default(width, height), probe, reference, opts, epoch)

@@ -30,6 +30,7 @@ import os
 import selectors
 import signal
 import socket
+import struct
 import termios
 import threading
 import time
@@ -74,16 +75,17 @@ _TERMIOS_SPEED = {
 class Faults:
     """Fault injection knobs; counters are one-shot and count down. Safe to change from any thread.
 
-    drop / corrupt / bad_crc: the next N tracking replies are not sent / have a body byte flipped /
-    carry a wrong CRC. stall_s: the next tracking reply is sent this late. disconnect_after: after N
-    more tracking replies the link drops (TCP: the connection is closed; pty: the device goes silent
-    for `unplug_s`, then powers up again at 9600 baud). out_of_volume: emulated tools (by name) now
+    drop / corrupt / bad_crc / truncate: the next N tracking replies are not sent / have a body byte
+    flipped / carry a wrong CRC / lose their second half. stall_s: the next tracking reply is sent this
+    late. disconnect_after: after N more tracking replies the link drops (TCP: the connection is reset,
+    as when a Vega reboots; pty: the device goes silent for `unplug_s`, then powers up again at 9600 baud). out_of_volume: emulated tools (by name) now
     outside the measurement volume.
     """
 
     drop: int = 0
     corrupt: int = 0
     bad_crc: int = 0
+    truncate: int = 0
     stall_s: float = 0.0
     disconnect_after: int | None = None
     unplug_s: float = 0.5
@@ -98,7 +100,7 @@ class Faults:
                 setattr(self, k, v)
 
     def take(self) -> tuple[str | None, float]:
-        """The fault for the next tracking reply: (None | drop | corrupt | bad_crc | disconnect, stall)."""
+        """The next tracking reply's fault: (None | drop | corrupt | bad_crc | truncate | disconnect, stall)."""
         with self._lock:
             stall, self.stall_s = self.stall_s, 0.0
             kind: str | None = None
@@ -107,7 +109,7 @@ class Faults:
                     self.disconnect_after = None
                     return "disconnect", stall
                 self.disconnect_after -= 1
-            for name in ("drop", "corrupt", "bad_crc"):
+            for name in ("drop", "corrupt", "bad_crc", "truncate"):
                 if getattr(self, name) > 0:
                     setattr(self, name, getattr(self, name) - 1)
                     kind = name
@@ -125,7 +127,7 @@ def parse_faults(text: str) -> Faults:
     for item in filter(None, (s.strip() for s in text.split(","))):
         key, _, value = item.partition("=")
         try:
-            if key in ("drop", "corrupt", "bad_crc"):
+            if key in ("drop", "corrupt", "bad_crc", "truncate"):
                 setattr(f, key, int(value))
             elif key == "stall":
                 f.stall_s = float(value)
@@ -684,6 +686,9 @@ class _Link:
         if kind in ("corrupt", "bad_crc"):
             log.info("emulator: sending a %s tracking reply", kind)
             return _corrupt(reply.data, kind), reply, False
+        if kind == "truncate":
+            log.info("emulator: sending half a tracking reply")
+            return reply.data[: len(reply.data) // 2], reply, False
         return reply.data, reply, False
 
 
@@ -733,7 +738,8 @@ class TcpServer(_Link):
             while b"\r" in buf:
                 line, _, buf = buf.partition(b"\r")
                 data, _, disconnect = self.respond(line + b"\r")
-                if disconnect:
+                if disconnect:  # a reset, not an orderly close: the host sees ECONNRESET
+                    conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
                     return
                 if data is not None:
                     try:

@@ -14,14 +14,17 @@ claimed, keeps a FIFO of `fifo_frames` readings for a slow host (older ones are 
 carries STATUS_OVERRUN), sends whole frames, at most one 64-byte packet per transfer, and re-enumerates
 at a new bus address after a replug, with its sequence number still following the scene.
 
-Faults, from the URL (`fault=KIND@START[+DURATION]`, comma-separated, seconds from the emulator's start)
-or by method on the backend (see `EmulatedUsbBackend`):
+Faults, from the URL (`fault=KIND@START[+DURATION]`, comma-separated, seconds from the scene epoch when
+the URL gives `epoch_ns`, else from the emulator's start) or by method on the backend (see
+`EmulatedUsbBackend`). With `epoch_ns` the schedule is a function of time, like the scene: the host's
+re-open after a fault builds a new backend, which must not replay the faults already over.
 
     unplug@2+0.5    gone for 0.5 s (ENODEV on every handle), then back at the next address
     timeout@2+1.5   no readings for 1.5 s (the sequence number jumps over them)
     stall@2         the IN endpoints halt (EPIPE) until the host clears the halt
     stall@2+1       a wedged endpoint: it halts again after every clear for 1 s
     corrupt@2       the first frame due at or after 2 s is damaged; with +D every frame for D s
+    truncate@2      the same, but the frame loses its second half (the reader must find the next one)
     eacces[@T+D]    opening the device fails with EACCES (no udev rule), for D s or for ever
     busy[@T+D]      claiming the interface fails with EBUSY (another process holds it)
 
@@ -75,7 +78,7 @@ Clock = Callable[[], int]
 
 
 # ----- faults ---------------------------------------------------------------------------------------
-FAULT_KINDS = ("unplug", "timeout", "stall", "corrupt", "eacces", "busy")
+FAULT_KINDS = ("unplug", "timeout", "stall", "corrupt", "truncate", "eacces", "busy")
 # "+" in a URL query decodes to a space (parse_qs), so both separate START and DURATION.
 _FAULT_RE = re.compile(r"([a-z]+)(?:@(\d+(?:\.\d*)?))?(?:[+ ](\d+(?:\.\d*)?))?")
 
@@ -127,6 +130,8 @@ class ProbeFirmware:
         self.pauses: list[tuple[int, int]] = []  # [start_ns, end_ns) of due times with no reading
         self.corrupt_windows: list[tuple[int, int]] = []
         self._corrupt_next = 0
+        self.truncate_windows: list[tuple[int, int]] = []
+        self._truncate_next = 0
         self._epoch_ns = scene_clock.epoch_ns
         self._loop_ns = round(scene_clock.duration_s * 1e9)
         self._n = scene.n_distances()
@@ -177,6 +182,12 @@ class ProbeFirmware:
 
     def corrupt_next(self, n: int) -> None:
         self._corrupt_next += n
+
+    def truncate_window(self, start_ns: int, end_ns: int) -> None:
+        self.truncate_windows.append((start_ns, end_ns))
+
+    def truncate_next(self, n: int) -> None:
+        self._truncate_next += n
 
     def next_due_ns(self) -> int:
         return self.due_ns(self._produced)
@@ -239,6 +250,9 @@ class ProbeFirmware:
         if self._corrupt_next > 0 or _inside(due, self.corrupt_windows):
             self._corrupt_next = max(0, self._corrupt_next - 1)
             raw[(big_k * 7) % len(raw)] ^= 0xFF
+        if self._truncate_next > 0 or _inside(due, self.truncate_windows):
+            self._truncate_next = max(0, self._truncate_next - 1)
+            del raw[len(raw) // 2 :]
         return bytes(raw)
 
 
@@ -395,6 +409,19 @@ class EmulatedUsbBackend(usb.backend.IBackend):
         self.transfers = 0
         for f in faults:
             self._schedule(f)
+        if start_ns is not None:
+            self._drop_past_faults(clock())
+
+    def _drop_past_faults(self, now: int) -> None:
+        """With a schedule that began before this backend (an epoch), the faults that are over happened to
+        an earlier backend of the same device (see the module docstring); one under way still applies."""
+        ends = {id(f): t for t, what, f in self._events if what == "end"}
+
+        def over(due: int, f: Fault) -> bool:
+            end = ends.get(id(f))
+            return end <= now if end is not None else (due < now and f.kind == "stall")
+
+        self._events = [(due, what, f) for due, what, f in self._events if not over(due, f)]
 
     @property
     def probe(self) -> VirtualProbe:
@@ -432,8 +459,9 @@ class EmulatedUsbBackend(usb.backend.IBackend):
         dur = f.duration_s
         if f.kind == "timeout":
             fw.pause(start, start + round((2.0 if dur is None else dur) * 1e9))
-        elif f.kind == "corrupt":
-            fw.corrupt_window(start, start + (fw.period_ns if dur is None else round(dur * 1e9)))
+        elif f.kind in ("corrupt", "truncate"):
+            window = fw.corrupt_window if f.kind == "corrupt" else fw.truncate_window
+            window(start, start + (fw.period_ns if dur is None else round(dur * 1e9)))
         else:
             self._events.append((start, "start", f))
             if f.kind == "unplug" or dur is not None:
@@ -672,7 +700,9 @@ def backend_from_params(
         address=address,
         configured=configured,
     )
-    return EmulatedUsbBackend([probe], parse_faults(params.get("fault", "")), clock=clock, start_ns=now)
+    faults = parse_faults(params.get("fault", ""))
+    start_ns = epoch_ns if "epoch_ns" in params else None
+    return EmulatedUsbBackend([probe], faults, clock=clock, start_ns=start_ns)
 
 
 def _int_param(params: dict[str, str], name: str, default: int) -> int:

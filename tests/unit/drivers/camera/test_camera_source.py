@@ -270,3 +270,27 @@ def test_v4l2_index_urls_parse() -> None:
         "YUYV",
         2,
     )  # type: ignore[attr-defined]
+
+
+def test_a_lost_synthetic_camera_fails_until_its_window_is_over() -> None:
+    epoch = time.monotonic_ns() - round(10.0 * 1e9)
+    url = f"camera+synthetic://?scene=S2&width=640&height=360&epoch_ns={epoch}&fault=lost@10.3%2B0.4"
+    dev = open_url(url)
+    dev.open()
+    try:
+        with pytest.raises(DeviceDisconnected, match="lost"):  # noqa: PT012 - reads until the window opens
+            for _ in range(100):
+                dev.read(0.1)
+    finally:
+        dev.close()
+    with pytest.raises(DeviceDisconnected, match="lost"):
+        open_url(url).open()  # still inside the window
+    time.sleep(max(0.0, epoch * 1e-9 + 10.75 - time.monotonic()))
+    with open_url(url) as back:
+        assert any(back.read(0.2) for _ in range(10))
+
+
+@pytest.mark.parametrize("spec", ["lost@1", "gone@1+2", "lost@x+1", "lost@1+0"])
+def test_bad_camera_faults_are_config_errors(spec: str) -> None:
+    with pytest.raises(DeviceConfigError, match="bad camera fault"):
+        open_url(f"camera+synthetic://?fault={spec.replace('+', '%2B')}")

@@ -215,10 +215,11 @@ def test_out_of_volume_is_a_status(emu: Emulator, transport: str) -> None:
         ({"drop": 1}, DeviceTimeout),
         ({"corrupt": 1}, ProtocolError),
         ({"bad_crc": 1}, ProtocolError),
+        ({"truncate": 1}, (DeviceTimeout, ProtocolError)),  # half a reply: the rest never comes
         ({"stall_s": 0.5}, DeviceTimeout),
         ({"disconnect_after": 3, "unplug_s": 0.2}, (DeviceDisconnected, DeviceTimeout)),
     ],
-    ids=["drop", "corrupt", "bad_crc", "stall", "disconnect"],
+    ids=["drop", "corrupt", "bad_crc", "truncate", "stall", "disconnect"],
 )
 def test_faults_are_reported_and_the_next_connect_works(
     emu: Emulator, transport: str, fault: dict[str, object], error: type[DeviceError] | tuple[type, ...]
@@ -243,7 +244,7 @@ def test_disconnect_over_tcp_is_a_disconnect() -> None:
     with Emulator(EmulatorConfig()) as emu, open_url(emu.tcp_url + "?timeout=0.3") as dev:
         assert collect(dev, 0.05)
         emu.faults.set(disconnect_after=0)
-        with pytest.raises(DeviceDisconnected):
+        with pytest.raises(DeviceDisconnected, match=r"reset|closed"):
             collect(dev, 1.0)
 
 

@@ -188,6 +188,31 @@ def test_unplug_from_the_url_recovers() -> None:
         assert dev.link.bus_address == (1, 6)
 
 
+def test_a_schedule_from_the_epoch_survives_the_hosts_reopen() -> None:
+    # The daemon builds a new device (and so a new backend) for every re-open: with epoch_ns the faults
+    # are a function of time, so an unplug that is over is not replayed, and one under way still holds.
+    epoch = time.monotonic_ns() - 2_000_000_000
+    url = f"probe+emu://?epoch_ns={epoch}&fault=unplug@1%2B0.5,unplug@2.4%2B0.4,truncate@3.0"
+
+    def scene_s() -> float:
+        return (time.monotonic_ns() - epoch) * 1e-9
+
+    first = from_url(url)
+    with first:  # at 2.0 s: the first unplug is over and not replayed
+        assert _collect(first, 3)
+        with pytest.raises(DeviceDisconnected):
+            _collect(first, 1000)
+        assert 2.3 < scene_s() < 2.8
+    with pytest.raises(DeviceDisconnected):
+        from_url(url).open()  # a new backend inside the window: still unplugged
+    while scene_s() < 2.85:
+        time.sleep(0.02)
+    with from_url(url) as again:
+        got = _collect(again, 20)  # through the truncated frame at 3.0 s
+        assert again.stats.corrupt >= 1
+    assert all(b.counter > a.counter for a, b in itertools.pairwise(got))
+
+
 def test_pause_raises_timeout_after_stale_s_and_recovers() -> None:
     dev = from_url("probe+emu://?fault=timeout@0.2%2B0.8&stale_s=0.5")
     with dev:
