@@ -24,7 +24,7 @@ from seedloc.drivers.base import Sample
 from seedloc.estimator.samples import DistanceSample, PoseSample
 from seedloc.service.bus import Bus, Request, zenoh_config
 from seedloc.service.config import EX_CONFIG, Config, ConfigError, load_config
-from seedloc.service.devices import DeviceRunner
+from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.pipeline import (
     Calibration,
     CommandError,
@@ -77,8 +77,13 @@ class Daemon:
         self._wall_offset_ns = round(self.wall_offset_s * 1e9)
         self.calibration = load_calibration(cfg)
         self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
-        self.queue: queue.Queue[tuple[str, Sample, int]] = queue.Queue(QUEUE_MAX)
+        self.queue: queue.Queue[tuple[str, Sample | DeviceEvent, int]] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
+        self._dropped_reported = 0
+        # Per stream (device, tool): the last counter seen since the device (re)connected. A jump is a
+        # gap event in the recording; a repeat is refused there: nothing is silently lost or doubled.
+        self._last_counter: dict[tuple[str, str], int] = {}
+        self.gaps: dict[str, int] = {}
         self.internal_errors = 0
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
@@ -130,7 +135,7 @@ class Daemon:
         return out
 
     # ----- threads -----------------------------------------------------------------------------------
-    def _sink(self, device: str, sample: Sample) -> None:
+    def _sink(self, device: str, sample: Sample | DeviceEvent) -> None:
         try:
             # The instant the driver handed the sample over: latency is measured from here (a driver's
             # host_ns may be earlier on purpose, e.g. the NDI frame clock).
@@ -176,7 +181,12 @@ class Daemon:
             except (OSError, ValueError) as exc:
                 log.error("recording %s failed: %s", channel, exc)
 
-    def _handle_sample(self, device: str, s: Sample, read_ns: int) -> None:
+    def _handle_sample(self, device: str, s: Sample | DeviceEvent, read_ns: int) -> None:
+        if isinstance(s, DeviceEvent):
+            self._device_event(device, s)
+            return
+        if not self._account(device, s):
+            return
         try:
             if isinstance(s, DistanceSample):
                 self._record("distance", distance_json(device, s), s.host_ns)
@@ -189,6 +199,27 @@ class Daemon:
             self._internal_error("sample", exc, s.host_ns)
             return
         self._emit(outs, s.host_ns, read_ns)
+
+    def _device_event(self, device: str, ev: DeviceEvent) -> None:
+        if ev.kind == "device-connected":  # a new connection numbers its samples afresh
+            for key in [k for k in self._last_counter if k[0] == device]:
+                del self._last_counter[key]
+        self._emit([self.pipeline.device_event(ev.kind, ev.detail, ev.host_ns)], ev.host_ns)
+
+    def _account(self, device: str, s: Sample) -> bool:
+        """Record a gap event for a counter jump; refuse a sample whose counter does not advance."""
+        key = (device, s.tool if isinstance(s, PoseSample) else "distance")
+        last = self._last_counter.get(key)
+        if last is not None and s.counter <= last:
+            self._record("event", {"schema": "seedloc.event/1", "kind": "duplicate", "device": device,
+                                   "stream": key[1], "counter": s.counter, "last": last}, s.host_ns)  # fmt: skip
+            return False
+        if last is not None and s.counter > last + 1:
+            self.gaps[device] = self.gaps.get(device, 0) + 1
+            self._record("event", {"schema": "seedloc.event/1", "kind": "gap", "device": device, "stream": key[1],
+                                   "after": last, "missed": s.counter - last - 1}, s.host_ns)  # fmt: skip
+        self._last_counter[key] = s.counter
+        return True
 
     def _internal_error(self, where: str, exc: Exception, t_ns: int) -> None:
         self.internal_errors += 1
@@ -250,7 +281,12 @@ class Daemon:
     def status(self) -> dict[str, Any]:
         st = self.pipeline.status()
         st["devices"] = {
-            r.name: {"connected": r.connected, "errors": r.errors, "reconnects": r.reconnects}
+            r.name: {
+                "connected": r.connected,
+                "errors": r.errors,
+                "reconnects": r.reconnects,
+                "gaps": self.gaps.get(r.name, 0),
+            }
             for r in self.runners
         }
         st["recording"] = None if self.recorder is None else str(self.recorder.path)
@@ -264,6 +300,12 @@ class Daemon:
         return st
 
     def _periodic(self) -> None:
+        dropped = self.dropped
+        if dropped != self._dropped_reported:  # samples the full queue refused: say so in the recording
+            t = time.monotonic_ns()
+            self._emit([self.pipeline.device_event("queue-overflow", {"dropped": dropped - self._dropped_reported,
+                                                                      "total": dropped}, t)], t)  # fmt: skip
+            self._dropped_reported = dropped
         if self.recorder is not None:
             self.recorder.flush_if_due()  # a quiet session still reaches the disk within about a second
         self.bus.publish("status", self.status())

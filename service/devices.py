@@ -1,8 +1,10 @@
 """One reader thread per device: open, read with short timeouts, hand samples on, reconnect on faults.
 
 The reader owns its Device; faults (DeviceError) are counted, reported in health and retried with capped
-exponential backoff, so a device that comes and goes never takes the daemon down. A stop event ends the
-thread within one read timeout plus the close.
+exponential backoff, so a device that comes and goes never takes the daemon down. Each outage is handed
+to the same sink as the samples, in order with them, as two DeviceEvents (the fault that began it and the
+reconnection that ended it), so the recording says where every stream has a hole and why. A stop event
+ends the thread within one read timeout plus the close.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
 
 from seedloc.drivers.base import (
     Device,
@@ -26,8 +30,20 @@ log = logging.getLogger(__name__)
 
 READ_TIMEOUT_S = 0.1
 BACKOFF_START_S = 0.2
-BACKOFF_MAX_S = 5.0
+# Capped low so a device that is back is read again within about a second (issue 8: recovery <= 2 s);
+# one failed open per second costs nothing.
+BACKOFF_MAX_S = 1.0
 LIVE_WINDOW_S = 20.0
+
+
+@dataclass(frozen=True)
+class DeviceEvent:
+    """An outage boundary, in the sample stream: "device-fault" (the first error of an outage, and any
+    later one whose message differs) or "device-connected" (the outage is over; counters restart)."""
+
+    host_ns: int
+    kind: str
+    detail: dict[str, Any] = field(default_factory=dict)
 
 
 class DeviceRunner:
@@ -35,7 +51,7 @@ class DeviceRunner:
         self,
         name: str,
         url: str,
-        sink: Callable[[str, Sample], None],
+        sink: Callable[[str, Sample | DeviceEvent], None],
         on_connected: Callable[[str, bool], None] | None = None,
         factory: Callable[[str], Device] = open_url,
     ) -> None:
@@ -54,6 +70,8 @@ class DeviceRunner:
         self._stamps: deque[float] = deque(maxlen=2000)
         self._device: Device | None = None
         self._last_sample = 0.0
+        self._outage_since_ns: int | None = None  # monotonic ns of the fault that began the outage
+        self._outage_error = ""
 
     def start(self) -> None:
         self._thread.start()
@@ -86,6 +104,7 @@ class DeviceRunner:
             if not first:
                 self.reconnects += 1
             first = False
+            self._connected_event()
             self._set_connected(True)
             log.info("%s connected (%s)", self.name, self.url)
             try:
@@ -109,9 +128,24 @@ class DeviceRunner:
             self._stop.wait(backoff)
             backoff = min(backoff * 2, BACKOFF_MAX_S)
 
+    def _connected_event(self) -> None:
+        now = time.monotonic_ns()
+        detail: dict[str, Any] = {"device": self.name, "reconnects": self.reconnects}
+        if self._outage_since_ns is not None:
+            detail["outage_s"] = round((now - self._outage_since_ns) * 1e-9, 3)
+        self._outage_since_ns, self._outage_error = None, ""
+        self._sink(self.name, DeviceEvent(now, "device-connected", detail))
+
     def _fault(self, exc: DeviceError, opening: bool) -> None:
         self.errors += 1
         self.last_error = f"{type(exc).__name__}: {exc}"
+        now = time.monotonic_ns()
+        if self._outage_since_ns is None:
+            self._outage_since_ns = now
+        if self.last_error != self._outage_error:  # a retry that fails the same way adds nothing
+            self._outage_error = self.last_error
+            self._sink(self.name, DeviceEvent(now, "device-fault", {
+                "device": self.name, "error": self.last_error, "opening": opening, "errors": self.errors}))  # fmt: skip
         hint = (
             " (fix the configuration or permissions; retrying)"
             if isinstance(exc, DeviceConfigError | DevicePermissionError)

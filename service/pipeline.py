@@ -375,6 +375,11 @@ class Pipeline:
         return result, [Output("calibration", result, record="calibration"),
                                   self._event("time-calibrated", {"time_offset_s": sol.time_offset_s}, host_ns)]  # fmt: skip
 
+    def device_event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:
+        """An event the daemon raises about its devices (fault, reconnection, overflow): published and
+        recorded like the pipeline's own; the estimator state is untouched."""
+        return self._event(kind, detail, host_ns)
+
     def _event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:
         return Output("event", {"schema": "seedloc.event/1", "node": self.cfg.node, "kind": kind,
                                 "t_unix_s": host_ns * 1e-9 + self.wall_offset_s, **detail}, record="event")  # fmt: skip
