@@ -115,6 +115,10 @@ def _attempt(ctx: Ctx, fn: str, call: Callable[[], Any], allowed: tuple[type[Bas
 # Bytes that matter to one of the formats: separators, signs, digits, hex, JSON/TOML brackets, magic.
 INTERESTING = b"\x00\x7f\x80\xff\t\r\n :;,.+-_0123456789ABCDEFabcdefeExXnaif$*SP\xc4\xa5\"'[]{}=#\\/"
 REPEATS = (2, 3, 16, 300, 1100, 3000)  # long runs reach length limits and nesting depth
+# Per format, so that mutations speak the format (brackets nest, digits make long numbers).
+JSON_ALPHABET = b'[]{}",:0123456789.eE-+ \n\\tfalsenuN'
+TOML_ALPHABET = b"[]{}\"'=.,#\n 0123456789-+:TZ_xtruefalsinf"
+CSV_ALPHABET = b',"\r\n 0123456789.eE-+_naifNI\x00\xef\xbb\xbf'
 
 
 def _byte(alphabet: bytes) -> st.SearchStrategy[int]:
@@ -484,9 +488,10 @@ def _json_bytes(obj: object) -> bytes:
 
 @st.composite
 def tip_json(draw: st.DrawFn) -> bytes:
-    obj: dict[str, Any] = {"tip_mm": [draw(finite) for _ in range(3)]}
+    element = finite | st.sampled_from([True, None, "1", 10**400, -(10**309), 1e308, 0])
+    obj: dict[str, Any] = {"tip_mm": [draw(element if draw(st.booleans()) else finite) for _ in range(3)]}
     if draw(st.booleans()):
-        obj["time_offset_s"] = draw(st.floats(-1, 1))
+        obj["time_offset_s"] = draw(st.floats(-1, 1) | element)
     for _ in range(draw(st.integers(0, 2))):
         obj[draw(st.sampled_from(["tip_mm", "time_offset_s", "x"]))] = draw(JSON_VALUES)
     return _json_bytes(obj)
@@ -508,7 +513,7 @@ def interchange_inputs() -> st.SearchStrategy[tuple[str, bytes]]:
                 st.binary(max_size=200),
                 st.text(max_size=200).map(str.encode),
                 JSON_VALUES.map(_json_bytes),
-                _maybe_mutated(valid[kind]),
+                _maybe_mutated(valid[kind], JSON_ALPHABET if kind == "tip" else CSV_ALPHABET),
                 _maybe_mutated(st.sampled_from(list(valid.values())).flatmap(lambda s: s)),
             ),
         )
@@ -560,6 +565,15 @@ TOML_VALUES = st.recursive(
 )
 
 
+URL_ALPHABET = b":/[]@?#=&%+.-_0123456789abcdefv6 \x00"
+
+
+def _near(valid: list[str]) -> st.SearchStrategy[str]:
+    """One of `valid`, or one of them after a few byte edits (URLs and endpoints with typos)."""
+    edited = st.sampled_from(valid).flatmap(lambda v: mutated(v.encode(), URL_ALPHABET, max_ops=2))
+    return st.sampled_from(valid) | edited.map(lambda b: b.decode("utf-8", "replace"))
+
+
 def _valid_config() -> st.SearchStrategy[dict[str, Any]]:
     num = st.floats(-0.5, 0.5)
     return st.fixed_dictionaries(
@@ -568,13 +582,20 @@ def _valid_config() -> st.SearchStrategy[dict[str, Any]]:
             "node": st.fixed_dictionaries({"name": st.sampled_from(["cart1", "or-3"])}),
             "zenoh": st.fixed_dictionaries(
                 {"mode": st.sampled_from(["peer", "router"])},
-                optional={"listen": st.just(["tcp/127.0.0.1:7447"]), "connect": st.just([])},
+                optional={
+                    "listen": st.lists(_near(["tcp/127.0.0.1:7447", "udp/[::1]:7447"]), max_size=2),
+                    "connect": st.lists(_near(["tcp/10.0.0.1:7447"]), max_size=2),
+                },
             ),
             "devices": st.fixed_dictionaries(
                 {},
                 optional={
-                    "tracker": st.sampled_from(["ndi:///dev/ttyUSB0", "ndi+socket://127.0.0.1:8765"]),
-                    "probe": st.sampled_from(["probe+usb://", "probe+emu://?scenario=S1"]),
+                    "tracker": _near(
+                        ["ndi:///dev/ttyUSB0", "ndi+socket://127.0.0.1:8765", "ndi+socket://[::1]:8765"]
+                    ),
+                    "probe": _near(
+                        ["probe+usb://", "probe+emu://?scenario=S1", "probe+serial:///dev/ttyACM0"]
+                    ),
                 },
             ),
             "estimator": st.fixed_dictionaries(
@@ -659,7 +680,7 @@ def config_inputs() -> st.SearchStrategy[tuple[str, Any]]:
             st.one_of(
                 st.binary(max_size=200),
                 st.text(max_size=200).map(str.encode),
-                _maybe_mutated(config_dicts().map(lambda d: to_toml(d).encode())),
+                _maybe_mutated(config_dicts().map(lambda d: to_toml(d).encode()), TOML_ALPHABET),
             ),
         ),
     )
@@ -763,7 +784,8 @@ def command_inputs() -> st.SearchStrategy[tuple[str, str, Any, dict[str, str] | 
         JSON_VALUES.map(_json_bytes),
         json_obj.map(_json_bytes),
         st.text(max_size=40),
-        _maybe_mutated(st.sampled_from(VALID_PAYLOADS)),
+        _maybe_mutated(st.sampled_from(VALID_PAYLOADS), JSON_ALPHABET),
+        _maybe_mutated(json_obj.map(_json_bytes), JSON_ALPHABET),
     )
     params = st.none() | st.dictionaries(
         st.sampled_from(["mode", "x"]) | st.text(max_size=6),
