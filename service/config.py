@@ -190,7 +190,10 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     )
     d.finish()
     for role, url in dev.named().items():
-        scheme = urlsplit(url).scheme
+        try:
+            scheme = urlsplit(url).scheme
+        except ValueError as exc:  # e.g. an unclosed IPv6 bracket
+            raise ConfigError(f"{where}: devices.{role} = {url!r} is not a URL: {exc}") from None
         if scheme not in _DEVICE_SCHEMES[role]:
             raise ConfigError(
                 f"{where}: devices.{role} = {url!r} has scheme {scheme!r}; use one of {', '.join(sorted(_DEVICE_SCHEMES[role]))}"

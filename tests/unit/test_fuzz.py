@@ -83,3 +83,12 @@ def test_a_start_mode_that_is_not_a_string_is_refused(payload: bytes) -> None:
     # of CommandError, which the daemon's command handler does not catch.
     with pytest.raises(pipeline.CommandError, match="mode must be one of"):
         pipeline.parse_command("start", payload, None, 0)
+
+
+@pytest.mark.parametrize("url", ["ndi+socket://[", "probe+serial://[::1", "ndi://]x["])
+def test_a_device_url_that_does_not_split_is_a_config_error(url: str) -> None:
+    # Found by the config target: {'devices': {'tracker': 'ndi+socket://['}} raised urlsplit's
+    # ValueError("Invalid IPv6 URL") instead of a ConfigError naming the field.
+    role = "probe" if url.startswith("probe") else "tracker"
+    with pytest.raises(config_mod.ConfigError, match=rf"devices\.{role} = .* is not a URL"):
+        config_mod.parse_config({"devices": {role: url}}, "fuzz.toml")
