@@ -154,6 +154,13 @@ def write_distances(path: str | Path, distances: DistanceTrack) -> None:
             w.writerow([f"{t:.6f}", "" if not np.isfinite(d) else f"{d:.5f}"])
 
 
+def _finite_number(v: object) -> bool:
+    try:
+        return isinstance(v, int | float) and math.isfinite(v)
+    except OverflowError:  # a JSON integer beyond the float range
+        return False
+
+
 def read_tip(path: str | Path) -> tuple[np.ndarray, float | None]:
     """Tip (marker frame, mm) and the calibrated time offset from a `calibrate-tip` output file."""
     p = Path(path)
@@ -164,13 +171,9 @@ def read_tip(path: str | Path) -> tuple[np.ndarray, float | None]:
     except (OSError, ValueError) as exc:
         raise UserError(f"{p}: not a JSON tip file: {exc}") from None
     tip = obj.get("tip_mm") if isinstance(obj, dict) else None
-    if not (
-        isinstance(tip, list)
-        and len(tip) == 3
-        and all(isinstance(v, int | float) and math.isfinite(v) for v in tip)
-    ):
+    if not (isinstance(tip, list) and len(tip) == 3 and all(_finite_number(v) for v in tip)):
         raise UserError(f"{p}: tip_mm must be a list of 3 finite numbers (mm, marker frame)")
     tau = obj.get("time_offset_s")
-    if tau is not None and not (isinstance(tau, int | float) and math.isfinite(tau)):
+    if tau is not None and not _finite_number(tau):
         raise UserError(f"{p}: time_offset_s must be a number of seconds or absent")
     return np.asarray(tip, dtype=float), (None if tau is None else float(tau))

@@ -14,7 +14,8 @@ import pytest
 
 from benchmarks import fuzz
 from seedloc.service import config as config_mod
-from seedloc.service import pipeline
+from seedloc.service import interchange, pipeline
+from seedloc.service.errors import UserError
 
 QUICK = 300
 
@@ -92,3 +93,22 @@ def test_a_device_url_that_does_not_split_is_a_config_error(url: str) -> None:
     role = "probe" if url.startswith("probe") else "tracker"
     with pytest.raises(config_mod.ConfigError, match=rf"devices\.{role} = .* is not a URL"):
         config_mod.parse_config({"devices": {role: url}}, "fuzz.toml")
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('{"tip_mm": [0, 0, 0], "time_offset_s": 1' + "0" * 400 + "}", "time_offset_s must be a number"),
+        ('{"tip_mm": [1' + "0" * 400 + ", 0, 0]}", "tip_mm must be a list of 3 finite numbers"),
+    ],
+)
+def test_a_tip_file_with_an_integer_beyond_float_range_is_a_user_error(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    # Found by the interchange target: an integer time_offset_s of 400 digits made math.isfinite raise
+    # OverflowError instead of the UserError naming the file.
+    p = tmp_path / "tip.json"
+    p.write_text(text)
+    with pytest.raises(UserError, match=message) as info:
+        interchange.read_tip(p)
+    assert str(info.value).startswith(str(p))
