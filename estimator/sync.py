@@ -255,6 +255,8 @@ def pair_at_poses(
     period = float(np.median(np.diff(poses.t_s))) if len(poses) > 1 else max_gap_s
     half = 0.5 * period
     ks = np.nonzero(poses.valid)[0] if pose_subset is None else pose_subset
+    if len(td) == 0:  # no reading yet (probe out of range): nothing to pair, and no td[-1] to look at
+        ks = ks[:0]
     tc = poses.t_s[ks] + time_offset_s  # the pose's instant on the distance clock
     lo = np.searchsorted(td, tc - half, side="left")
     hi = np.searchsorted(td, tc + half, side="right")
