@@ -168,6 +168,26 @@ class _Grow:
         self._a[: len(keep)] = keep
         self.n = len(keep)
 
+    def drop_range(self, a: int, b: int) -> None:
+        """Forget rows a..b-1, keeping the order of the rest."""
+        if b <= a:
+            return
+        self._a[a : self.n - (b - a)] = self._a[b : self.n].copy()
+        self.n -= b - a
+
+
+# Raw samples older than this (newest sample's time minus it) that no pair uses can never pair: one stream
+# would have stalled for longer than τ (≤ 1 s) plus the pairing gap. Checked every so many samples and
+# dropped in stretches of at least _UNPAIRED_DROP_ROWS (a copy of the buffers is the cost).
+_UNPAIRED_KEEP_S = 10.0
+_UNPAIRED_CHECK_EVERY = 512
+_UNPAIRED_DROP_ROWS = 4096
+
+
+def _moved(i: int, a: int, b: int) -> int:
+    """Where row index i is once rows a..b-1 are gone."""
+    return i if i < a else (a if i < b else i - (b - a))
+
 
 def _vec(a: FloatArray) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
@@ -218,6 +238,7 @@ class LiveFilter:
         self._dt, self._dd = _Grow(()), _Grow(())
         self._next_dist = 0  # first distance not yet paired (distance-time pairing)
         self._next_pose = 0  # first pose not yet paired (pose-time pairing)
+        self._since_unpaired_check = 0
         self._at_poses: bool | None = None
         self._pairs: list[Pairs] = []
         self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
@@ -276,6 +297,7 @@ class LiveFilter:
         self._pcr.append(
             self.cfg.spec.cov_r_rad2 if cov_r_rad2 is None else np.asarray(cov_r_rad2, dtype=float)
         )
+        self._check_unpaired()
         return self._advance()
 
     def add_distance(self, t_s: float, d_mm: float | None) -> list[LiveEstimate]:
@@ -286,7 +308,46 @@ class LiveFilter:
             raise ValueError(f"distance must be finite and >= 0, got {d_mm}")
         self._dt.append(t_s)
         self._dd.append(np.nan if d_mm is None else float(d_mm))
+        self._check_unpaired()
         return self._advance()
+
+    def _check_unpaired(self) -> None:
+        self._since_unpaired_check += 1
+        if self._since_unpaired_check >= _UNPAIRED_CHECK_EVERY:
+            self._since_unpaired_check = 0
+            self._drop_unpaired()
+
+    def _drop_unpaired(self) -> None:
+        """Forget the raw samples between the newest pair and the last _UNPAIRED_KEEP_S.
+
+        _trim bounds the buffers by the pairs kept, but only runs when pairs arrive: a filter left
+        localizing with the probe out of range or out of view (or one device unplugged) would otherwise
+        keep every pose and reading, ~1.5 GB a day at 60 Hz. Pairs index the raw rows before the
+        dropped stretch only, so no index moves but the next-to-pair cursors.
+        """
+        n_p, n_d = self._pt.n, self._dt.n
+        newest = max(self._pt.view[-1] if n_p else -np.inf, self._dt.view[-1] if n_d else -np.inf)
+        cut = newest - _UNPAIRED_KEEP_S
+        a_p = a_d = 0
+        last = next((p for p in reversed(self._pairs) if len(p)), None)
+        if last is not None:
+            a_p = int(max(last.bracket.max() + 2, last.nearest.max() + 1))
+            if self._at_poses:
+                a_p = max(a_p, int(last.index.max()) + 1)
+            else:
+                a_d = int(last.index.max()) + 1
+        b_p = min(int(np.searchsorted(self._pt.view, cut, side="left")), n_p - 32)
+        b_d = min(int(np.searchsorted(self._dt.view, cut, side="left")), n_d - 32)
+        if b_p - a_p < _UNPAIRED_DROP_ROWS and b_d - a_d < _UNPAIRED_DROP_ROWS:
+            return
+        if b_p > a_p:
+            for g in (self._pt, self._pq, self._pp, self._pR, self._pv, self._pcp, self._pcr):
+                g.drop_range(a_p, b_p)
+            self._next_pose = _moved(self._next_pose, a_p, b_p)
+        if b_d > a_d:
+            self._dt.drop_range(a_d, b_d)
+            self._dd.drop_range(a_d, b_d)
+            self._next_dist = _moved(self._next_dist, a_d, b_d)
 
     # ----- pairing -----------------------------------------------------------------------------------
     def _tracks(self) -> tuple[PoseTrack, DistanceTrack]:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from seedloc.drivers.scene import Scene, scenario
-from seedloc.estimator import quality
+from seedloc.estimator import live, quality
 from seedloc.estimator.live import LiveConfig, LiveEstimate, LiveFilter
 from seedloc.estimator.samples import DistanceSample, PoseSample, PoseStatus
 from seedloc.service.config import parse_config
@@ -136,6 +136,58 @@ def test_pairing_at_pose_times_waits_for_the_first_reading() -> None:
     assert lf._at_poses is True
     est = _estimates(lf, stream(scene, 4 * 10**9, 10.0), 0)
     assert est and np.linalg.norm(np.asarray(est[-1].position_mm) - scene.seed_mm) < 3.0
+
+
+# ----- a filter left localizing while nothing pairs (regression) -----------------------------------
+@pytest.mark.parametrize(("name", "tol_mm"), [("S1", 0.5), ("S2", 3.0)], ids=["reading-time", "pose-time"])
+def test_a_filter_left_localizing_without_pairs_stays_bounded_and_unchanged(
+    monkeypatch: pytest.MonkeyPatch, name: str, tol_mm: float
+) -> None:
+    """Probe out of range for minutes, then the tracker alone, then the probe alone, then back at the seed.
+    The raw buffers used to keep every sample (1.5 GB a day at 60 Hz); now the stretch that no pair uses
+    is dropped, and the estimates are exactly those of a filter that kept it. S1 pairs at reading times,
+    S2 (a 15 Hz camera) at pose times."""
+    scene = scenario(name, 5)
+    rate = scene.tracker.rate_hz
+    s = 10**9
+    phases = [
+        stream(scene, 0, 10.0),
+        stream(scene, 12 * s, 100.0, in_range=False),
+        [x for x in stream(scene, 115 * s, 60.0) if isinstance(x, PoseSample)],
+        [x for x in stream(scene, 180 * s, 60.0) if isinstance(x, DistanceSample)],
+        stream(scene, 245 * s, 10.0),
+    ]
+
+    def run() -> tuple[list[LiveEstimate], list[tuple[int, int]]]:
+        spec = quality.CAMERA_SPEC if name == "S2" else quality.OPTICAL_SPEC
+        lf = LiveFilter(LiveConfig(tip_mm=scene.tip_in_marker_mm, spec=spec))
+        est: list[LiveEstimate] = []
+        rows = []
+        for ph in phases:
+            est += _estimates(lf, ph, 0)
+            rows.append(_rows(lf))
+        return est, rows
+
+    monkeypatch.setattr(live, "_UNPAIRED_DROP_ROWS", 1024)  # a shorter test than the real threshold needs
+    # A session's rows, the 10 s kept, a stretch below the threshold, one check interval.
+    bound = 10 * 60 + 10 * 60 + 1024 + live._UNPAIRED_CHECK_EVERY + 64
+    est, rows = run()
+    monkeypatch.setattr(live, "_UNPAIRED_DROP_ROWS", 10**12)
+    kept, kept_rows = run()
+    # The same pairs and decisions; pairing at pose times sums readings cumulatively, so the positions
+    # agree to rounding there (bit for bit at reading times).
+    assert [(e.n_pairs, e.n_used, e.state, e.anchored) for e in est] == [
+        (e.n_pairs, e.n_used, e.state, e.anchored) for e in kept
+    ]
+    err = np.abs(np.array([e.position_mm for e in est]) - np.array([e.position_mm for e in kept]))
+    assert err.max() <= (0.0 if name == "S1" else 1e-3)
+    assert kept_rows[3][0] == (10 + 100 + 60) * rate  # without the drop: every pose kept
+    assert rows[1][0] < kept_rows[1][0] and rows[1][1] < kept_rows[1][1]
+    assert all(n_p < bound and n_d < bound for n_p, n_d in rows[1:4])
+    assert np.linalg.norm(np.asarray(est[-1].position_mm) - scene.seed_mm) < tol_mm
+    assert est[-1].state is not live.LiveState.DIVERGED
+    first = next(e.n_pairs for e in reversed(est) if e.t_s < 12.0)
+    assert est[-1].n_pairs > first  # the session went on with the pairs from before
 
 
 @pytest.fixture(autouse=True)
