@@ -82,12 +82,13 @@ class Bus:
     def publish(self, key: str, payload: dict[str, Any]) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            # Latest value wins for streams (DROP); events and calibrations must arrive (BLOCK).
-            block = key in ("event", "calibration")
+            # DROP for every key: with BLOCK a viewer that stops reading stalls this thread (zenoh waits up to
+            # 5 s, then closes the link), and with it every other viewer and the estimator. Only the stalled
+            # link loses messages; events and calibrations are also in the recording and `status`.
             pub = self.session.declare_publisher(
                 f"{self.prefix}/{key}",
                 encoding=zenoh.Encoding.APPLICATION_JSON,
-                congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+                congestion_control=zenoh.CongestionControl.DROP,
             )
             self._pubs[key] = pub
         try:

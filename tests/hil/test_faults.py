@@ -1,0 +1,133 @@
+"""Hardening, end to end: the fault campaign in short, and a daemon killed with SIGKILL mid-recording.
+
+The campaign is benchmarks/soak.py at a faster pace (a fault every few seconds instead of every 10–20 s):
+both daemons, every transport, a stalled zenoh viewer. The 10-minute figures are in docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from benchmarks.soak import campaign
+from seedloc.service.recording import read_recording
+from seedloc.service.replay import replay_file
+
+PY = [sys.executable, "-m", "seedloc.service.cli"]
+
+
+@pytest.fixture(scope="module")
+def short_campaign(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    work = tmp_path_factory.mktemp("soak")
+    return campaign(50.0, 14.0, ["camera", "optical"], work, progress=lambda _m: None, pace=0.3)
+
+
+def test_every_transport_takes_faults(short_campaign: dict[str, Any]) -> None:
+    kinds = {k for r in short_campaign.values() for k in r["by_kind"]}
+    for prefix in ("ndi-", "usb-", "serial-", "camera-lost", "subscriber-stall"):
+        assert any(k.startswith(prefix) for k in kinds), f"no {prefix} fault in {sorted(kinds)}"
+    assert sum(r["faults"] for r in short_campaign.values()) >= 20
+
+
+@pytest.mark.parametrize("node", ["optical", "camera"])
+def test_the_daemon_survives_and_every_device_recovers(short_campaign: dict[str, Any], node: str) -> None:
+    r = short_campaign[node]
+    assert r["exited_during_run"] is None
+    assert r["exit_code_at_sigterm"] == 0
+    assert r["recovery_s"]["unrecovered"] == 0
+    # The benchmark holds these to 2 s; a loaded CI box gets slack, a 5-s backoff would still fail.
+    assert r["recovery_s"]["max"] < 4.0, r["recovery_s"]
+
+
+@pytest.mark.parametrize("node", ["optical", "camera"])
+def test_nothing_recorded_twice_and_every_hole_is_an_event(short_campaign: dict[str, Any], node: str) -> None:
+    r = short_campaign[node]
+    assert r["recording_complete"]
+    assert r["repeats"] == 0
+    assert r["counter_jumps"] == r["jumps_with_gap_event"]
+    assert r["outages"] >= 1  # the campaign did take the devices away ...
+    assert r["outages"] == r["outages_with_fault_event"]  # ... and each time the recording says why
+
+
+@pytest.mark.parametrize("node", ["optical", "camera"])
+def test_a_stalled_viewer_does_not_stall_the_others(short_campaign: dict[str, Any], node: str) -> None:
+    r, h = short_campaign[node], short_campaign[node]["healthy_subscriber"]
+    assert r["stalled_subscriber_received"] > 0
+    # Everything the daemon published while the healthy viewer listened reached it, without extra pauses.
+    assert h["estimates"] >= 0.98 * h["published_meanwhile"] > 0, h
+    assert h["longest_silence_s"] < h["longest_publish_gap_s"] + 1.0, h
+
+
+@pytest.mark.parametrize("node", ["optical", "camera"])
+def test_the_estimate_after_the_faults_is_as_good_as_it_says(
+    short_campaign: dict[str, Any], node: str
+) -> None:
+    r = short_campaign[node]
+    assert r["final_error_mm"] is not None
+    assert r["final_error_mm"] <= 2.0 * r["final_r95_mm"], r
+
+
+def test_sigkill_leaves_a_readable_recording_that_recover_finalises(tmp_path: Path) -> None:
+    from seedloc.drivers.ndi.emulator import Emulator, EmulatorConfig
+
+    epoch = time.monotonic_ns()
+    with Emulator(EmulatorConfig(scene="S1", epoch_ns=epoch)) as ndi:
+        cfg = tmp_path / "seedloc.toml"
+        cfg.write_text(f"""[node]
+name = "kill"
+[zenoh]
+listen = ["tcp/127.0.0.1:0"]
+[devices]
+tracker = "{ndi.tcp_url}"
+probe = "probe+emu://?scene=S1&seed=0&epoch_ns={epoch}"
+[estimator]
+tip_mm = [5.0, -8.0, 150.0]
+[recording]
+dir = "{tmp_path}"
+""")
+        with open(tmp_path / "daemon.log", "wb") as log:
+            proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
+                                    stdout=subprocess.PIPE, stderr=log)  # fmt: skip
+        try:
+            assert proc.stdout is not None
+            ready = json.loads(proc.stdout.readline())
+            time.sleep(6.0)
+            killed_unix_s = time.time()
+            proc.send_signal(signal.SIGKILL)
+            assert proc.wait(10) == -signal.SIGKILL
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+            if proc.stdout is not None:
+                proc.stdout.close()
+    path = Path(ready["recording"])
+    msgs, report = read_recording(path)
+    assert not report.complete  # no footer: it was killed
+    assert {"config", "pose", "distance"} <= {m.channel for m in msgs}
+    assert report.last_log_time_ns is not None
+    lost_s = killed_unix_s - report.last_log_time_ns * 1e-9
+    assert lost_s < 2.0, f"the file ends {lost_s:.2f} s before the kill (flush period 1 s)"
+
+    out = tmp_path / "recovered.mcap"
+    res = subprocess.run(
+        [*PY, "recover", str(path), "--out", str(out)],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 0, res.stderr
+    assert "summary" in res.stdout.lower() or "cut" in res.stdout.lower(), res.stdout
+    assert f"Wrote {report.messages} messages" in res.stdout
+    again, report2 = read_recording(out)
+    assert report2.complete and len(again) == len(msgs)
+    replayed = replay_file(out)
+    assert replayed["reproduced"], replayed
