@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from seedloc.service.config import ZenohSettings
+from seedloc.service.config import ConfigError, ZenohSettings
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +28,11 @@ def zenoh_config(settings: ZenohSettings, config_file: str | None = None) -> zen
     with multicast scouting off — the default runs anywhere and talks to nobody it was not told about."""
     path = config_file or settings.config_file
     if path:
-        return zenoh.Config.from_file(path)
+        try:
+            return zenoh.Config.from_file(path)
+        except zenoh.ZError as exc:  # a config error (exit 78), not a fault to restart on
+            detail = str(exc).split(" at /", 1)[0]  # zenoh appends the Rust source location
+            raise ConfigError(f"zenoh config {path}: {detail}") from None
     d = {
         "mode": settings.mode,
         "listen": {"endpoints": list(settings.listen)},

@@ -343,6 +343,7 @@ def run(args: argparse.Namespace) -> int:
     configure_logging(args.log_level)
     try:
         cfg = load_config(args.config)
+        zenoh_config(cfg.zenoh, args.zenoh_config)  # parsed up front: a bad file must not restart-loop
     except ConfigError as exc:
         print(f"seedloc run: config error: {exc}", file=sys.stderr)
         return EX_CONFIG

@@ -276,6 +276,19 @@ def test_bad_config_exits_78_naming_the_field(tmp_path: Path) -> None:
     assert "Traceback" not in p.stderr
 
 
+def test_bad_zenoh_config_file_exits_78_naming_it(tmp_path: Path) -> None:
+    cfg = tmp_path / "ok.toml"
+    cfg.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:0"]\n')
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text('{ mode: "peer", bogus_key: 3 }')
+    for zfile, says in ((bad, "bogus_key"), (tmp_path / "missing.json5", "No such file")):
+        p = subprocess.run([*PY, "run", "--config", str(cfg), "--zenoh-config", str(zfile)],
+                           check=False, capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert p.returncode == 78, p.stderr
+        assert f"zenoh config {zfile}" in p.stderr and says in p.stderr
+        assert "Traceback" not in p.stderr
+
+
 def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
     """Two daemons (nodes a, b) in client mode on a router (a Python session in router mode stands in for
     zenohd); a client on the router's endpoint sees both estimates on their own keys."""
