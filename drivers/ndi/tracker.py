@@ -330,7 +330,7 @@ class NdiTracker(Device):
             try:
                 chunk = self._ser.read(max(want, self._ser.in_waiting))
             except _LINK_ERRORS as exc:
-                raise DeviceDisconnected(f"{self.url}: read failed: {exc}") from exc
+                raise DeviceDisconnected(f"{self.url}: link lost ({exc})") from exc
             self._buf += chunk
 
     def command(self, word: str, params: str = "", *, timeout_s: float | None = None) -> str:
@@ -546,7 +546,8 @@ class NdiTracker(Device):
     def _dump_wire(self, exc: DeviceError) -> None:
         t_end = time.monotonic_ns()
         lines = [f"{(t - t_end) * 1e-6:9.3f} ms {d:2} {b[:48].hex(' ')}" for t, d, b in self._wire]
-        log.error("%s: %s; last %d exchanges:\n%s", self.url, exc, len(lines), "\n".join(lines))
+        what = str(exc) if str(exc).startswith(self.url) else f"{self.url}: {exc}"
+        log.error("%s; last %d exchanges:\n%s", what, len(lines), "\n".join(lines))
 
     def _samples(self, reply: p.TrackingReply, sent_ns: int) -> list[Sample]:
         assert self._clock is not None
