@@ -143,7 +143,9 @@ def mutated(draw: st.DrawFn, base: bytes, alphabet: bytes = INTERESTING, max_ops
         elif op == "delete" and i < n:
             del data[i : i + draw(st.integers(1, 16))]
         elif op == "repeat":
-            data[i:i] = bytes([draw(_byte(alphabet))]) * draw(st.sampled_from(REPEATS))
+            # A run of one of the format's own characters or pairs: `[[[[`, `"a":{"a":{`, `9999`.
+            unit = draw(st.lists(st.sampled_from(sorted(set(alphabet))), min_size=1, max_size=2).map(bytes))
+            data[i:i] = unit * draw(st.sampled_from(REPEATS))
         elif op == "truncate":
             del data[i:]
         elif op == "dup" and i < n:
@@ -435,6 +437,10 @@ def check_probe_reader(case: ReaderCase, ctx: Ctx) -> None:
 
 # ----- interchange files -------------------------------------------------------------------------------
 finite = st.floats(-1e4, 1e4, allow_nan=False)
+# Integer edges: word sizes, float precision, beyond the float range (JSON and tomllib keep them exact).
+BOUNDARY_INTS = st.sampled_from(
+    [-1, 2**31, 2**32, 2**53 + 1, 2**63 - 1, 2**63, 2**64, 10**309, -(10**309)]
+) | st.integers(-(10**400), 10**400)
 
 
 @st.composite
@@ -471,7 +477,7 @@ JSON_SCALARS = st.one_of(
     st.none(),
     st.booleans(),
     st.integers(),
-    st.integers(-(10**400), 10**400),
+    BOUNDARY_INTS,
     st.floats(),
     st.text(max_size=10),
 )
@@ -493,7 +499,7 @@ def tip_json(draw: st.DrawFn) -> bytes:
     if draw(st.booleans()):
         obj["time_offset_s"] = draw(st.floats(-1, 1) | element)
     for _ in range(draw(st.integers(0, 2))):
-        obj[draw(st.sampled_from(["tip_mm", "time_offset_s", "x"]))] = draw(JSON_VALUES)
+        obj[draw(st.sampled_from(["tip_mm", "time_offset_s", "x"]))] = draw(JSON_SCALARS | JSON_VALUES)
     return _json_bytes(obj)
 
 
@@ -552,6 +558,7 @@ TOML_SCALARS = st.one_of(
     st.text(max_size=12),
     st.sampled_from(CONFIG_STRINGS),
     st.integers(-(2**63), 2**63 - 1),
+    BOUNDARY_INTS,  # TOML says 64-bit, but tomllib returns any integer it reads
     st.floats(),
     st.booleans(),
     st.datetimes(),
@@ -623,7 +630,9 @@ def config_dicts(draw: st.DrawFn) -> dict[str, Any]:
     if draw(st.booleans()):
         return draw(
             st.dictionaries(
-                st.sampled_from(sorted(SECTION_KEYS)) | st.text(max_size=6), TOML_VALUES, max_size=6
+                st.sampled_from(sorted(SECTION_KEYS)) | st.text(max_size=6),
+                st.dictionaries(st.text(max_size=6), TOML_SCALARS | TOML_VALUES, max_size=4) | TOML_VALUES,
+                max_size=6,
             )
         )
     data = copy.deepcopy(draw(_valid_config()))
@@ -640,7 +649,7 @@ def config_dicts(draw: st.DrawFn) -> dict[str, Any]:
         if op == "delete":
             table.pop(key, None)
         else:
-            table[key] = draw(TOML_VALUES)
+            table[key] = draw(TOML_SCALARS | TOML_VALUES)
     return data
 
 
@@ -777,7 +786,9 @@ VALID_PAYLOADS = [b"", b"{}", *(json.dumps({"mode": m}).encode() for m in pipeli
 
 
 def command_inputs() -> st.SearchStrategy[tuple[str, str, Any, dict[str, str] | None]]:
-    json_obj = st.dictionaries(st.sampled_from(["mode"]) | st.text(max_size=6), JSON_VALUES, max_size=3)
+    json_obj = st.dictionaries(
+        st.sampled_from(["mode"]) | st.text(max_size=6), JSON_SCALARS | JSON_VALUES, max_size=3
+    )
     payload = st.one_of(
         st.none(),
         st.binary(max_size=100),

@@ -8,6 +8,7 @@ misspelt option must not be silently ignored on an operating-room appliance.
 from __future__ import annotations
 
 import socket
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -112,7 +113,10 @@ class _Section:
             return default
         v = self.table[key]
         if kind is float and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
+            try:
+                v = float(v)
+            except OverflowError:  # tomllib returns integers of any size
+                raise ConfigError(f"{self._field(key)} is an integer beyond the float range") from None
         if not isinstance(v, kind) or (kind is not bool and isinstance(v, bool)):
             name = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
             raise ConfigError(f"{self._field(key)} must be a {name}, got {v!r}")
@@ -206,7 +210,8 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     tip: tuple[float, float, float] | None = None
     if tip_list is not None:
         if len(tip_list) != 3 or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in tip_list
+            isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= sys.float_info.max
+            for v in tip_list
         ):
             raise ConfigError(f"{where}: estimator.tip_mm must be [x, y, z] in mm (marker frame)")
         tip = (float(tip_list[0]), float(tip_list[1]), float(tip_list[2]))

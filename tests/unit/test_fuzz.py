@@ -112,3 +112,25 @@ def test_a_tip_file_with_an_integer_beyond_float_range_is_a_user_error(
     with pytest.raises(UserError, match=message) as info:
         interchange.read_tip(p)
     assert str(info.value).startswith(str(p))
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (
+            "[estimator]\nsigma_d_mm = 1" + "0" * 400 + "\n",
+            r"estimator\.sigma_d_mm is an integer beyond the float",
+        ),
+        ("[latency]\nprobe_s = -1" + "0" * 309 + "\n", r"latency\.probe_s is an integer beyond the float"),
+        ("[estimator]\ntip_mm = [1" + "0" * 400 + ", 0, 0]\n", r"estimator\.tip_mm must be \[x, y, z\]"),
+    ],
+)
+def test_a_config_integer_beyond_float_range_is_a_config_error(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    # Found by the config target: {'estimator': {'sigma_d_mm': 10**400}} raised OverflowError from float().
+    # tomllib reads integers of any size, so the file form below reaches it too.
+    p = tmp_path / "seedloc.toml"
+    p.write_text(text)
+    with pytest.raises(config_mod.ConfigError, match=message):
+        config_mod.load_config(p)
