@@ -91,6 +91,8 @@ def parse_command(
             obj = json.loads(raw)
         except (ValueError, UnicodeDecodeError) as exc:
             raise CommandError(f"command payload is not JSON: {exc}") from None
+        except RecursionError:  # 4 kB of brackets nest deeper than the json module recurses
+            raise CommandError("command payload is not JSON: nested too deeply") from None
         if not isinstance(obj, dict):
             raise CommandError('command payload must be a JSON object, e.g. {"mode": "localize"}')
         args.update(obj)

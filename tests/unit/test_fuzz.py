@@ -134,3 +134,11 @@ def test_a_config_integer_beyond_float_range_is_a_config_error(
     p.write_text(text)
     with pytest.raises(config_mod.ConfigError, match=message):
         config_mod.load_config(p)
+
+
+@pytest.mark.parametrize("payload", [b"[" * 1100, b'{"mode": ' + b"[" * 2000, b'{"a":' * 800])
+def test_a_deeply_nested_command_payload_is_refused(payload: bytes) -> None:
+    # Found by the command target: ('start', b'[' * 981) made json.loads raise RecursionError, which the
+    # daemon's command handler does not catch; a payload under the 4 kB limit can nest 4000 deep.
+    with pytest.raises(pipeline.CommandError, match="not JSON"):
+        pipeline.parse_command("start", payload, None, 0)
