@@ -41,6 +41,7 @@ import io
 import itertools
 import json
 import math
+import re
 import struct
 import sys
 import tempfile
@@ -128,10 +129,12 @@ def _byte(alphabet: bytes) -> st.SearchStrategy[int]:
 @st.composite
 def mutated(draw: st.DrawFn, base: bytes, alphabet: bytes = INTERESTING, max_ops: int = 4) -> bytes:
     """`base` after 0..max_ops random edits: bit flips, replacements, insertions, deletions, long runs,
-    truncation and duplicated slices."""
+    truncation, duplicated slices and slices wrapped in deep brackets."""
     data = bytearray(base)
     for _ in range(draw(st.integers(0, max_ops))):
-        op = draw(st.sampled_from(("flip", "replace", "insert", "delete", "repeat", "truncate", "dup")))
+        op = draw(
+            st.sampled_from(("flip", "replace", "insert", "delete", "repeat", "truncate", "dup", "nest"))
+        )
         n = len(data)
         i = draw(st.integers(0, n))
         if op == "flip" and i < n:
@@ -146,6 +149,13 @@ def mutated(draw: st.DrawFn, base: bytes, alphabet: bytes = INTERESTING, max_ops
             # A run of one of the format's own characters or pairs: `[[[[`, `"a":{"a":{`, `9999`.
             unit = draw(st.lists(st.sampled_from(sorted(set(alphabet))), min_size=1, max_size=2).map(bytes))
             data[i:i] = unit * draw(st.sampled_from(REPEATS))
+        elif op == "nest":
+            # Wrap a slice in n brackets of a kind the alphabet has: deep but well-formed nesting.
+            pairs = [p for p in (b"[]", b"{}", b"()") if p[0] in alphabet] or [b"[]"]
+            left, right = draw(st.sampled_from(pairs))
+            j = draw(st.integers(i, n))
+            k = draw(st.sampled_from(REPEATS))
+            data[i:j] = bytes([left]) * k + data[i:j] + bytes([right]) * k
         elif op == "truncate":
             del data[i:]
         elif op == "dup" and i < n:
@@ -681,6 +691,19 @@ def to_toml(data: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+@st.composite
+def toml_texts(draw: st.DrawFn) -> bytes:
+    """A config as TOML text; sometimes with one value nested 2..3000 deep (byte edits rarely land a
+    bracket run exactly on a value, and a recursive parser has a depth limit)."""
+    text = to_toml(draw(config_dicts()))
+    if draw(st.booleans()):
+        n = draw(st.sampled_from(REPEATS))
+        left, right = draw(st.sampled_from([("[", "]"), ("{a = ", "}")]))
+        value = left * n + "1" + right * n
+        text = f"{draw(st.sampled_from(['deep', 'node']))} = {value}\n" + text
+    return text.encode()
+
+
 def config_inputs() -> st.SearchStrategy[tuple[str, Any]]:
     return st.one_of(
         st.tuples(st.just("parse_config"), config_dicts()),
@@ -689,7 +712,7 @@ def config_inputs() -> st.SearchStrategy[tuple[str, Any]]:
             st.one_of(
                 st.binary(max_size=200),
                 st.text(max_size=200).map(str.encode),
-                _maybe_mutated(config_dicts().map(lambda d: to_toml(d).encode()), TOML_ALPHABET),
+                _maybe_mutated(toml_texts(), TOML_ALPHABET),
             ),
         ),
     )
@@ -860,6 +883,11 @@ class Result:
         return out
 
 
+def _shorten(text: str) -> str:
+    """A failing input for the report: long runs of one character as `c<×n>`, then at most 3000 chars."""
+    return re.sub(r"(.)\1{15,}", lambda m: f"{m.group(1)}<×{len(m.group(0))}>", text)[:3000]
+
+
 @contextmanager
 def _context(tally: Tally) -> Iterator[Ctx]:
     with tempfile.TemporaryDirectory(prefix="seedloc-fuzz-") as tmp:
@@ -897,7 +925,7 @@ def run_target(target: Target, examples: int, *, derandomize: bool = False, prog
                 target.check(x, ctx)
             except Exception as exc:
                 # Hypothesis replays the minimal example last, so this keeps the shrunk input.
-                tally.failures[type(exc).__name__] = (repr(x)[:3000], traceback.format_exc(limit=6))
+                tally.failures[type(exc).__name__] = (_shorten(repr(x)), traceback.format_exc(limit=6))
                 raise
 
         try:
