@@ -142,3 +142,12 @@ def test_a_deeply_nested_command_payload_is_refused(payload: bytes) -> None:
     # daemon's command handler does not catch; a payload under the 4 kB limit can nest 4000 deep.
     with pytest.raises(pipeline.CommandError, match="not JSON"):
         pipeline.parse_command("start", payload, None, 0)
+
+
+@pytest.mark.parametrize("value", ["[" * 1100 + "1" + "]" * 1100, "{a = " * 1100 + "1" + "}" * 1100])
+def test_a_config_value_nested_too_deeply_is_a_config_error(tmp_path: Path, value: str) -> None:
+    # Found by the config target: 'node = [[[...1]]]' 1100 deep made tomllib raise RecursionError.
+    p = tmp_path / "seedloc.toml"
+    p.write_text(f"node = {value}\n")
+    with pytest.raises(config_mod.ConfigError, match="nested too deeply"):
+        config_mod.load_config(p)
