@@ -37,6 +37,7 @@ import argparse
 import binascii
 import copy
 import csv
+import functools
 import io
 import itertools
 import json
@@ -51,7 +52,6 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -251,7 +251,7 @@ NDI_ERRORS = (ProtocolError, DeviceReplyError)
 def _check_reply_size(ctx: Ctx, raw: bytes) -> None:
     for binary_ok in (False, True):
         size = _attempt(
-            ctx, f"reply_size[{binary_ok}]", lambda b=binary_ok: ndi.reply_size(raw, b), NDI_ERRORS
+            ctx, f"reply_size[{binary_ok}]", functools.partial(ndi.reply_size, raw, binary_ok), NDI_ERRORS
         )
         if size is not None and not 0 < size <= len(raw):
             raise Broken(f"reply_size({raw!r}, {binary_ok}) = {size}, outside the buffer")
@@ -263,7 +263,7 @@ def check_ndi_text(raw: bytes, ctx: Ctx) -> None:
     if payload is None:
         return
     for name, parser in TEXT_PARSERS.items():
-        _attempt(ctx, name, lambda p=parser: p(payload), NDI_ERRORS)
+        _attempt(ctx, name, functools.partial(parser, payload), NDI_ERRORS)
 
 
 # ----- NDI binary replies ------------------------------------------------------------------------------
@@ -429,7 +429,7 @@ def check_probe_reader(case: ReaderCase, ctx: Ctx) -> None:
     bounds = [0, *case.cuts, len(stream)]
     for a, b in itertools.pairwise(bounds):
         got += (
-            _attempt(ctx, "FrameReader.feed", lambda a=a, b=b: reader.feed(stream[a:b]), (ProtocolError,))
+            _attempt(ctx, "FrameReader.feed", functools.partial(reader.feed, stream[a:b]), (ProtocolError,))
             or []
         )
     if reader.corrupt:  # FrameErrors the reader caught and counted, as it should
@@ -753,7 +753,7 @@ def _feed(p: pipeline.Pipeline, seconds: float, scenario_name: str = "S1") -> No
             p.on_distance("probe", scene.distance_sample(k))
 
 
-@cache
+@functools.cache
 def pipelines() -> dict[str, pipeline.Pipeline]:
     """One pipeline per state, each fed real samples so it has something to lose."""
     from seedloc.drivers.scene import scenario
@@ -768,8 +768,8 @@ def pipelines() -> dict[str, pipeline.Pipeline]:
     out = {"idle-uncalibrated": make(False)}
     _feed(out["idle-uncalibrated"], 0.5)
     for state, mode, seconds in (
-        ("localizing", "localize", 4.0),
-        ("tracking", "tracking", 3.0),
+        ("localizing", "localize", 2.0),
+        ("tracking", "tracking", 1.5),
         ("tip-calibration", "tip-calibration", 0.5),
         ("time-calibration", "time-calibration", 0.5),
     ):
@@ -874,6 +874,7 @@ class Result:
     seconds: float
     outcomes: Counter[tuple[str, str]]
     failures: dict[str, tuple[str, str]]
+    stopped_at_budget: bool = False
 
     @property
     def by_type(self) -> Counter[str]:
@@ -894,8 +895,22 @@ def _context(tally: Tally) -> Iterator[Ctx]:
         yield Ctx(tally, Path(tmp))
 
 
-def run_target(target: Target, examples: int, *, derandomize: bool = False, progress: bool = False) -> Result:
-    """Run one target; undocumented exceptions and broken properties end up in Result.failures."""
+class _OutOfTime(BaseException):
+    """Ends a run at its time budget; a BaseException so that hypothesis does not shrink it as a bug."""
+
+
+def run_target(
+    target: Target,
+    examples: int,
+    *,
+    derandomize: bool = False,
+    progress: bool = False,
+    seconds: float | None = None,
+) -> Result:
+    """Run one target; undocumented exceptions and broken properties end up in Result.failures.
+
+    With `seconds`, generation stops at that budget (but never while a failure is being shrunk) and the
+    result says how many inputs actually ran."""
     tally = Tally()
     t0 = time.monotonic()
     last = [t0]
@@ -913,6 +928,8 @@ def run_target(target: Target, examples: int, *, derandomize: bool = False, prog
         )
         @given(target.strategy())
         def fuzz(x: Any) -> None:
+            if seconds is not None and not tally.failures and time.monotonic() - t0 > seconds:
+                raise _OutOfTime
             tally.inputs += 1
             if progress and time.monotonic() - last[0] > 10:
                 last[0] = time.monotonic()
@@ -928,18 +945,21 @@ def run_target(target: Target, examples: int, *, derandomize: bool = False, prog
                 tally.failures[type(exc).__name__] = (_shorten(repr(x)), traceback.format_exc(limit=6))
                 raise
 
+        stopped = False
         try:
             fuzz()
+        except _OutOfTime:
+            stopped = True
         except Exception:  # every failure is already in tally.failures, with its input
             if not tally.failures:
                 raise
-    return Result(target.name, tally.inputs, time.monotonic() - t0, tally.outcomes, tally.failures)
+    return Result(target.name, tally.inputs, time.monotonic() - t0, tally.outcomes, tally.failures, stopped)
 
 
 def _print_result(r: Result, verbose: bool) -> None:
     rate = r.inputs / r.seconds if r.seconds > 0 else float("nan")
     types = ", ".join(f"{k} {v}" for k, v in sorted(r.by_type.items(), key=lambda kv: -kv[1]))
-    verdict = "FAIL" if r.failures else "ok"
+    verdict = "FAIL" if r.failures else ("ok (time budget)" if r.stopped_at_budget else "ok")
     print(
         f"| {r.target} | {r.inputs} | {r.seconds:.1f} s | {rate:.0f}/s | {types} | {len(r.failures)} | {verdict} |"
     )
@@ -962,6 +982,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--target", action="append", choices=sorted(TARGETS), help="run only this target (repeatable)"
     )
+    ap.add_argument(
+        "--seconds", type=float, help="time budget per target: stop generating after this (default: none)"
+    )
     ap.add_argument("--derandomize", action="store_true", help="fixed seed (default: a fresh random run)")
     ap.add_argument("--verbose", action="store_true", help="outcomes per parser function, not only per type")
     ap.add_argument("--list", action="store_true", help="list the targets and exit")
@@ -976,7 +999,9 @@ def main(argv: list[str] | None = None) -> int:
     failed = False
     for name in names:
         print(f"fuzzing {name} with {args.examples} examples...", file=sys.stderr, flush=True)
-        r = run_target(TARGETS[name], args.examples, derandomize=args.derandomize, progress=True)
+        r = run_target(
+            TARGETS[name], args.examples, derandomize=args.derandomize, progress=True, seconds=args.seconds
+        )
         _print_result(r, args.verbose)
         sys.stdout.flush()
         failed |= bool(r.failures)

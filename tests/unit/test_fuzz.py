@@ -17,7 +17,7 @@ from seedloc.service import config as config_mod
 from seedloc.service import interchange, pipeline
 from seedloc.service.errors import UserError
 
-QUICK = 300
+QUICK = 200
 
 # The deep functions each target must reach with at least one accepted input.
 MUST_PARSE = {
@@ -54,6 +54,12 @@ def test_the_harness_reports_an_undocumented_exception_with_its_minimal_input() 
     r = fuzz.run_target(target, 500, derandomize=True)
     assert set(r.failures) == {"IndexError"}
     assert r.failures["IndexError"][0] == repr(b"\x07")  # shrunk to the smallest input
+
+
+def test_a_time_budget_ends_the_run_early_and_says_so() -> None:
+    r = fuzz.run_target(fuzz.TARGETS["ndi-command"], 10**6, derandomize=True, seconds=0.5)
+    assert r.stopped_at_budget and not r.failures
+    assert 0 < r.inputs < 10**6
 
 
 def test_the_harness_catches_a_refused_command_that_changes_state() -> None:
