@@ -689,7 +689,10 @@ def parse_apirev(payload: str) -> ApiRevision:
     parts = payload.strip().split(".")
     if len(parts) != 3 or len(parts[0]) != 1 or not parts[1].isdigit() or not parts[2].isdigit():
         raise ProtocolError(f"bad APIREV reply {payload[:20]!r}")
-    return ApiRevision(parts[0], int(parts[1]), int(parts[2]))
+    try:
+        return ApiRevision(parts[0], int(parts[1]), int(parts[2]))
+    except ValueError:  # over 4300 digits, or non-ASCII digits that isdigit() accepts
+        raise ProtocolError(f"bad APIREV reply {payload[:20]!r}") from None
 
 
 def parse_get(payload: str) -> dict[str, str]:

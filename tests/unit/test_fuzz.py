@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 
 from benchmarks import fuzz
+from seedloc.drivers.base import ProtocolError
+from seedloc.drivers.ndi import protocol as ndi
 from seedloc.service import config as config_mod
 from seedloc.service import interchange, pipeline
 from seedloc.service.errors import UserError
@@ -157,3 +159,11 @@ def test_a_config_value_nested_too_deeply_is_a_config_error(tmp_path: Path, valu
     p.write_text(f"node = {value}\n")
     with pytest.raises(config_mod.ConfigError, match="nested too deeply"):
         config_mod.load_config(p)
+
+
+@pytest.mark.parametrize("payload", ["G." + "0" * 6003 + ".000", "G.003." + "1" * 5000, "G.\u00b2.001"])
+def test_an_apirev_reply_with_an_unconvertible_number_is_a_protocol_error(payload: str) -> None:
+    # Found by the ndi-text target: b'G.' + b'0' * 6003 + b'.000' + CRC + CR made int() raise ValueError
+    # (Python's 4300-digit limit) instead of ProtocolError.
+    with pytest.raises(ProtocolError, match="bad APIREV reply"):
+        ndi.parse_apirev(ndi.unframe_text(ndi.frame_text(payload.encode())) if payload.isascii() else payload)
