@@ -1,7 +1,8 @@
 """Fault campaign (issue 8 §1): daemons at full rates against the emulators while faults are injected.
 
-    .venv/bin/python -m benchmarks.soak --minutes 10        # the campaign behind docs/benchmarks.md
-    .venv/bin/python -m benchmarks.soak --minutes 2 --only optical
+    .venv/bin/python -m benchmarks.soak                     # the campaign behind docs/benchmarks.md (19 min)
+    .venv/bin/python -m benchmarks.soak --control           # the same run without faults, for comparison
+    .venv/bin/python -m benchmarks.soak --warmup-min 0 --minutes 2 --only optical
 
 Two daemons (`seedloc run`, each its own process) run side by side, so every transport takes faults:
 
@@ -13,20 +14,23 @@ Two daemons (`seedloc run`, each its own process) run side by side, so every tra
            this process writes (line stalls, corrupted and truncated frames).
 
 Each daemon also has a zenoh subscriber that stalls (its callback sleeps for a while) and a healthy one
-that counts estimates. The last `--quiet-s` seconds carry no fault; the estimate at the end is compared
-with the truth. After SIGTERM the recording is checked sample by sample.
+that counts estimates. The first `--warmup-min` minutes carry no fault (the live filter's window fills to
+its bound), then `--minutes` of faults of which the last `--quiet-s` seconds are quiet again; the estimate
+at the end is compared with the truth, and every minute's with the same minute of a `--control` run.
+After SIGTERM the recording is checked sample by sample.
 
 Figures per daemon: exits (must be none); faults injected; recovery time of each fault (the fault over,
 or the device's fault event if later, to the device's next recorded sample); the recording's accounting
 (samples whose counter repeats, counter jumps with and without a gap event, outages with and without a
-fault event); RSS growth from the end of the warm-up to the end; the healthy subscriber's longest silence;
-the final error against the truth and the estimate's own r95.
+fault event); RSS growth from the first to the last minute after the warm-up; the healthy subscriber's
+longest silence; the final error against the truth and the estimate's own r95.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import random
 import signal
@@ -93,6 +97,8 @@ def _schedule(
     out, t, i = [], t0_s, 0
     while True:
         t += period_s * rng.uniform(0.7, 1.3)
+        if t >= t1_s:  # also the end of an infinite period (--control)
+            return out
         kind, lo, hi = kinds[i % len(kinds)]
         dur = rng.uniform(lo, hi) if hi > 0 else 0.0
         if t + dur >= t1_s:
@@ -109,9 +115,14 @@ class Campaign:
         nodes: list[str],
         work: Path,
         pace: float = 1.0,
+        warmup_s: float = 0.0,
         rng_seed: int = 1,
     ) -> None:
         self.seconds, self.quiet_s, self.work = seconds, quiet_s, work
+        # Fault-free first: the live filter's window (20 000 pairs, 7.4 min at 45 Hz) fills, so the RSS
+        # measured over the faults is the steady state's, not the window growing to its bound.
+        self.warmup_s = warmup_s
+        self.total_s = warmup_s + seconds
         self.pace = pace  # < 1: faults come this much more often (the short version in the tests)
         self.rng = random.Random(rng_seed)
         self.epoch_ns = time.monotonic_ns() + 3_000_000_000  # scene time 0, shared by every emulator
@@ -126,7 +137,7 @@ class Campaign:
         self.ndi: Emulator | None = None
         self.serial: SerialProbeEmulator | None = None
         self._slave_fd: int | None = None
-        t_faults0, t_faults1 = 8.0, seconds - quiet_s  # seconds after the epoch
+        t_faults0, t_faults1 = warmup_s + 8.0, warmup_s + seconds - quiet_s  # seconds after the epoch
         self._runtime: list[tuple[float, Callable[[], Fault]]] = []
         if "optical" in nodes:
             self._plan_optical(t_faults0, t_faults1)
@@ -270,7 +281,7 @@ dir = "{n.folder}"
             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL))  # fmt: skip
 
     def run(self, progress: Callable[[str], None] = lambda _m: None) -> None:
-        t_end = self.epoch_ns * 1e-9 + self.seconds
+        t_end = self.epoch_ns * 1e-9 + self.total_s
         pending = list(self._runtime)
         next_report = time.monotonic()
         while time.monotonic() < t_end:
@@ -287,7 +298,7 @@ dir = "{n.folder}"
                     n.rss_mb.append((t_scene, rss_mb(n.proc.pid)))
             if now >= next_report:
                 done = sum(1 for f in self.faults if f.start_ns <= time.monotonic_ns())
-                progress(f"{t_scene:6.0f} s of {self.seconds:.0f}: {done} faults so far; RSS "
+                progress(f"{t_scene:6.0f} s of {self.total_s:.0f}: {done} faults so far; RSS "
                          + ", ".join(f"{n.name} {n.rss_mb[-1][1]:.1f} MB" for n in self.nodes.values() if n.rss_mb))  # fmt: skip
                 next_report = now + 5.0
             time.sleep(0.02)
@@ -346,6 +357,7 @@ class Accounting:
     overflow_events: int = 0
     complete: bool = False
     estimate_ns: list[int] = field(default_factory=list)  # when each published estimate was recorded
+    estimates: list[tuple[list[float], float]] = field(default_factory=list)  # (position_mm, r95_mm)
     # per device: sorted host_ns of its samples and of its fault events, for the recovery times
     sample_ns: dict[str, list[int]] = field(default_factory=dict)
     fault_event_ns: dict[str, list[int]] = field(default_factory=dict)
@@ -385,6 +397,7 @@ def account(recording: Path) -> Accounting:
                 acc.overflow_events += 1
         elif m.channel == "estimate":
             acc.estimate_ns.append(m.log_time_ns - offset_ns)
+            acc.estimates.append((p["position_mm"], p["r95_mm"]))
         elif m.channel in ("pose", "distance"):
             dev = p["device"]
             key = (dev, p.get("tool", "distance"))
@@ -434,7 +447,11 @@ def summarise(
         device_faults = [f for f in faults if f.device != "zenoh"]
         rec_s = [recovery_s(f, acc) for f in device_faults]
         measured = [r for r in rec_s if r is not None]
-        warm = [mb for t, mb in n.rss_mb if t >= 30.0]
+        # RSS: median of the first minute of the faults' window against the median of the last minute
+        # (a batch re-anchor's temporaries come and go by several MB from one sample to the next).
+        t_from = max(30.0, c.warmup_s)
+        first = [mb for t, mb in n.rss_mb if t_from <= t < t_from + 60.0]
+        last = [mb for t, mb in n.rss_mb if t >= c.total_s - 60.0]
         seeds = np.asarray(n.seed_times)
         silence = float(np.max(np.diff(seeds))) if len(seeds) > 1 else float("nan")
         # What the daemon published while the healthy viewer listened: its own pauses (no pairs while the
@@ -447,6 +464,16 @@ def summarise(
         if final is not None:
             err = float(np.linalg.norm(np.asarray(final["position_mm"]) - truth_mm(name)))
             r95 = final.get("r95_mm")
+        # The error every minute: with --control (no faults, the same counter-based scene noise) this is a
+        # paired comparison, minute by minute.
+        track = []
+        for minute in range(1, int(c.total_s // 60) + 1):
+            i = int(np.searchsorted(acc.estimate_ns, c.epoch_ns + minute * 60_000_000_000)) - 1
+            if i >= 0:
+                pos, r = acc.estimates[i]
+                track.append(
+                    [minute, round(float(np.linalg.norm(np.asarray(pos) - truth_mm(name))), 4), round(r, 4)]
+                )
         worst = max(
             zip(rec_s, device_faults, strict=True), key=lambda x: -1 if x[0] is None else x[0], default=None
         )
@@ -460,12 +487,13 @@ def summarise(
             "counter_jumps": acc.jumps, "jumps_with_gap_event": acc.jumps_with_event, "samples_in_jumps": acc.missed,
             "outages": acc.outages, "outages_with_fault_event": acc.outages_with_fault_event,
             "duplicate_events": acc.duplicate_events, "queue_overflow_events": acc.overflow_events,
-            "rss_mb": {"after_warmup": warm[0] if warm else None, "end": warm[-1] if warm else None,
-                       "growth": (warm[-1] - warm[0]) if len(warm) > 1 else None},
+            "rss_mb": {"from_s": t_from, "first_minute": _median(first), "last_minute": _median(last),
+                       "growth": float(np.median(last) - np.median(first)) if first and last else None,
+                       "max": max((mb for _t, mb in n.rss_mb), default=None)},
             "healthy_subscriber": {"estimates": len(seeds), "published_meanwhile": len(est),
                                    "longest_silence_s": silence, "longest_publish_gap_s": published_gap},
             "stalled_subscriber_received": n.stalled_received,
-            "final_error_mm": err, "final_r95_mm": r95,
+            "final_error_mm": err, "final_r95_mm": r95, "error_each_minute_mm": track,
         }  # fmt: skip
     return out
 
@@ -475,6 +503,10 @@ def _count(kinds: Any) -> dict[str, int]:
     for k in kinds:
         out[k] = out.get(k, 0) + 1
     return out
+
+
+def _median(v: list[float]) -> float | None:
+    return float(np.median(v)) if v else None
 
 
 def _pct(v: list[float], q: float) -> float | None:
@@ -488,9 +520,10 @@ def campaign(
     work: Path,
     progress: Callable[[str], None],
     pace: float = 1.0,
+    warmup_s: float = 0.0,
 ) -> dict[str, Any]:
     """Run the campaign and return the figures per daemon (see the module docstring)."""
-    c = Campaign(seconds, quiet_s, nodes, work, pace)
+    c = Campaign(seconds, quiet_s, nodes, work, pace, warmup_s)
     try:
         c.start()
         c.run(progress)
@@ -526,9 +559,13 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None and len(sys.argv) == 5 and sys.argv[1] == "--as-stalled-viewer":
         return stalled_viewer(*sys.argv[2:])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--minutes", type=float, default=10.0, help="length of the run (default 10)")
+    ap.add_argument("--minutes", type=float, default=10.0, help="length of the faults' run (default 10)")
+    ap.add_argument("--warmup-min", type=float, default=8.0,
+                    help="fault-free minutes first, while the live filter's window fills (default 8)")  # fmt: skip
     ap.add_argument("--quiet-s", type=float, default=60.0, help="fault-free seconds at the end (default 60)")
     ap.add_argument("--only", choices=sorted(SCENES), action="append", help="run one daemon (repeatable)")
+    ap.add_argument("--pace", type=float, default=1.0, help="scale the time between faults (0.3: 3x as many)")
+    ap.add_argument("--control", action="store_true", help="the same run without any fault, for comparison")
     ap.add_argument(
         "--keep", type=Path, default=None, help="folder for logs and recordings (default: a temp dir)"
     )
@@ -537,9 +574,9 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     print(f"logs and recordings in {work}", file=sys.stderr, flush=True)
     res = campaign(args.minutes * 60.0, args.quiet_s, args.only or sorted(SCENES), work,
-                   lambda m: print(m, file=sys.stderr, flush=True), args.pace)  # fmt: skip
+                   lambda m: print(m, file=sys.stderr, flush=True), math.inf if args.control else args.pace, args.warmup_min * 60.0)  # fmt: skip
     print(json.dumps(res, indent=2))
-    ok = all(r["exited_during_run"] is None and r["exit_code_at_sigterm"] == 0 and r["repeats"] == 0
+    ok = all(r["exited_during_run"] is None and r["recovery_s"]["unrecovered"] == 0 and r["exit_code_at_sigterm"] == 0 and r["repeats"] == 0
              and r["counter_jumps"] == r["jumps_with_gap_event"] and r["outages"] == r["outages_with_fault_event"]
              for r in res.values())  # fmt: skip
     return 0 if ok else 1
