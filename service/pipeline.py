@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,11 @@ from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service.config import Config
 
 log = logging.getLogger(__name__)
+
+# A calibration acquisition takes a minute or two. One left running keeps only its newest 5 minutes (60 Hz
+# poses, 45 Hz readings): bounded memory, and a solve that stays a few seconds long.
+CALIBRATION_MAX_POSES = 18_000
+CALIBRATION_MAX_DISTANCES = 13_500
 
 SEED_SCHEMA = "seedloc.seed/1"
 STATES = ("idle", "localizing", "tracking", "tip-calibration", "time-calibration")
@@ -158,8 +164,9 @@ class Pipeline:
         self.live: LiveFilter | None = None
         self.latest: dict[str, Any] | None = None
         self.message = ""
-        self._poses: list[PoseSample] = []
-        self._dists: list[DistanceSample] = []
+        self._poses: deque[PoseSample] = deque(maxlen=CALIBRATION_MAX_POSES)
+        self._dists: deque[DistanceSample] = deque(maxlen=CALIBRATION_MAX_DISTANCES)
+        self._window_warned = False
         self.n_poses = 0
         self.n_distances = 0
         self.n_out_of_order = 0
@@ -196,6 +203,7 @@ class Pipeline:
             return out + [self._out_of_order("pose", device, t, self._last_pose_t, s.host_ns)]
         self._last_pose_t = t
         if self.state in ("tip-calibration", "time-calibration"):
+            out += self._window_full(self._poses, "poses", s.host_ns)
             self._poses.append(s)
         elif self.live is not None:
             for e in self.live.add_pose(t, s.q_wxyz, s.p_mm, s.valid, s.cov_p_mm2, s.cov_r_rad2):
@@ -228,6 +236,7 @@ class Pipeline:
         if bad:  # a driver bug, not a reading: reported, never fed to the estimator
             return out + [self._event("bad-distance", {"device": device}, s.host_ns)]
         if self.state in ("tip-calibration", "time-calibration"):
+            out += self._window_full(self._dists, "distances", s.host_ns)
             self._dists.append(s)
         elif self.live is not None:
             for e in self.live.add_distance(t, s.d_mm):
@@ -316,7 +325,9 @@ class Pipeline:
 
     def _start(self, state: str) -> None:
         self.state = state
-        self._poses, self._dists = [], []
+        self._poses.clear()
+        self._dists.clear()
+        self._window_warned = False
         self.live = None
         self.latest = None if state != "idle" else self.latest
         if state in ("localizing", "tracking") and self.calibration is not None:
@@ -330,6 +341,19 @@ class Pipeline:
             "tip-calibration": "tip calibration: circle the seed above, then flipped below, tilting the probe 15–20°",
             "time-calibration": "time calibration: move the probe towards and away from the seed",
         }[state]  # fmt: skip
+
+    def _window_full(self, buf: deque[Any], what: str, host_ns: int) -> list[Output]:
+        """The one event that says a calibration acquisition left running now keeps only its newest samples."""
+        if len(buf) < (buf.maxlen or 0) or self._window_warned:
+            return []
+        self._window_warned = True
+        msg = f"calibration acquisition is long: keeping the newest {buf.maxlen} {what}; finish it with calibrate-tip or calibrate-time"
+        log.warning(msg)
+        return [
+            self._event(
+                "calibration-window-full", {"stream": what, "kept": buf.maxlen, "message": msg}, host_ns
+            )
+        ]
 
     def _tracks(self) -> tuple[PoseTrack, DistanceTrack]:
         probe = [p for p in self._poses if p.tool == "probe"]

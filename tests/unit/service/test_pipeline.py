@@ -140,3 +140,21 @@ def test_a_sample_older_than_its_predecessor_is_counted_not_fed() -> None:
     assert any(o.key == "event" and o.payload["kind"] == "out-of-order" for o in outs)
     assert p.n_out_of_order == 2
     assert p.status()["samples"]["out_of_order"] == 2
+
+
+def test_a_calibration_left_running_keeps_its_newest_samples_and_says_so(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from seedloc.service import pipeline as pl
+
+    monkeypatch.setattr(pl, "CALIBRATION_MAX_POSES", 50)
+    monkeypatch.setattr(pl, "CALIBRATION_MAX_DISTANCES", 40)
+    scene = scenario("S1", 0)
+    p = pipeline(None)
+    p.on_command(Command("start", {"mode": "tip-calibration"}, 0))
+    outs = feed(p, scene, 3.0)  # 180 poses, 135 readings
+    full = [o.payload for o in outs if o.key == "event" and o.payload["kind"] == "calibration-window-full"]
+    assert [e["stream"] for e in full] == ["poses"]  # once, naming the first stream that filled
+    assert p.status()["buffered"] == {"poses": 50, "distances": 40}
+    newest = scene.pose_sample(int(3.0 * scene.tracker.rate_hz) - 1).host_ns
+    assert p._poses[-1].host_ns == newest
