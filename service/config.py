@@ -66,6 +66,9 @@ class LatencySettings:
 class RecordingSettings:
     enabled: bool = True
     dir: str = ""
+    # A new file every this many seconds: the MCAP writer keeps each chunk's index in memory until the file
+    # closes (about 600 B a second, 50 MB a day), and an hour's file is a size people can move around.
+    rotate_s: float = 3600.0
 
 
 @dataclass(frozen=True)
@@ -236,7 +239,11 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     lat.finish()
 
     r = _Section(where, "recording", data.get("recording", {}))
-    rec = RecordingSettings(enabled=r.get("enabled", bool, True), dir=r.get("dir", str, ""))
+    rec = RecordingSettings(
+        enabled=r.get("enabled", bool, True),
+        dir=r.get("dir", str, ""),
+        rotate_s=r.number("rotate_s", 3600.0, 1.0, 86400.0),
+    )
     r.finish()
 
     return Config(

@@ -88,12 +88,9 @@ class Daemon:
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
         self.recorder: recording.Recorder | None = None
+        self._recording_since = time.monotonic()
         if cfg.recording.enabled:
-            path = recording.session_path(self.state_dir, cfg.node, time.time())
-            self.recorder = recording.Recorder(path)
-            self._record(
-                "config", config_record(cfg, self.calibration, self.wall_offset_s), time.monotonic_ns()
-            )
+            self._open_recording(None)
         self.runners = [
             DeviceRunner(name, url, self._sink, self.bus.device_alive)
             for name, url in cfg.devices.named().items()
@@ -172,6 +169,26 @@ class Daemon:
             self._pipeline_error = exc
             log.exception("pipeline thread failed")
             raise
+
+    def _open_recording(self, continues: Path | None) -> None:
+        """A new file; after a rotation its config record names the file it continues (replay chains them)."""
+        from seedloc.service import recording
+
+        path = recording.session_path(self.state_dir, self.cfg.node, time.time())
+        self.recorder = recording.Recorder(path)
+        self._recording_since = time.monotonic()
+        rec = config_record(self.cfg, self.pipeline.calibration, self.wall_offset_s)
+        if continues is not None:
+            rec["continues"] = continues.name
+        self._record("config", rec, time.monotonic_ns())
+
+    def _rotate_recording(self) -> None:
+        old = self.recorder
+        assert old is not None
+        self._open_recording(old.path)
+        old.close()
+        log.info("recording continues in %s; %s closed (%d messages)", self.status()["recording"], old.path,
+                 old.messages_written)  # fmt: skip
 
     def _record(self, channel: str, payload: dict[str, Any], t_ns: int) -> None:
         if self.recorder is not None:
@@ -307,6 +324,8 @@ class Daemon:
                                                                       "total": dropped}, t)], t)  # fmt: skip
             self._dropped_reported = dropped
         if self.recorder is not None:
+            if time.monotonic() - self._recording_since >= self.cfg.recording.rotate_s:
+                self._rotate_recording()
             self.recorder.flush_if_due()  # a quiet session still reaches the disk within about a second
         self.bus.publish("status", self.status())
         for r in self.runners:

@@ -1,4 +1,7 @@
-"""`seedloc replay FILE`: re-run a recording through the same Pipeline and check the estimates match.
+"""`seedloc replay FILE [FILE...]`: re-run a recording through the same Pipeline and check the estimates match.
+
+A session longer than `recording.rotate_s` is several files, each naming the one it continues in its
+config record; they replay together, in order, through one Pipeline.
 
 The recording holds the pipeline's inputs (poses, distances, commands) with one sequence number across
 channels, and the config, calibration and wall-clock offset it started with. Feeding the inputs in
@@ -64,7 +67,8 @@ def _mat(m: list[list[float]] | None) -> tuple[Row, Row, Row] | None:
     return (r0, r1, r2)
 
 
-def replay_file(path: Path) -> dict[str, Any]:
+def replay_file(path: Path, *more: Path) -> dict[str, Any]:
+    """Replay one recording, or the parts of a rotated session in order (path, then more)."""
     from seedloc.service.recording import read_recording
 
     messages, report = read_recording(path)
@@ -73,6 +77,21 @@ def replay_file(path: Path) -> dict[str, Any]:
         raise UserError(
             f"{path}: no config message; this is not a seedloc session recording ({report.detail})"
         )
+    if "continues" in configs[0].payload:
+        raise UserError(f"{path} continues {configs[0].payload['continues']}: replay the parts together, in order "
+                        f"(seedloc replay {configs[0].payload['continues']} ... {path.name})")  # fmt: skip
+    previous = path
+    for part in more:
+        part_messages, part_report = read_recording(part)
+        head = next((m.payload for m in part_messages if m.channel == "config"), {})
+        if head.get("continues") != previous.name:
+            raise UserError(
+                f"{part} does not continue {previous.name} (it continues {head.get('continues')!r})"
+            )
+        if not report.complete:
+            raise UserError(f"{previous} is cut short ({report.detail}); a later part cannot follow it")
+        messages += part_messages
+        report, previous = part_report, part
     pipeline, _ = _config_from_record(configs[0].payload)
     recorded = [m.payload for m in messages if m.channel == "estimate"]
     replayed: list[dict[str, Any]] = []
@@ -104,7 +123,8 @@ def replay_file(path: Path) -> dict[str, Any]:
         "file": str(path),
         "complete_file": report.complete,
         "read_report": report.detail,
-        "messages": report.messages,
+        "messages": len(messages),
+        "parts": 1 + len(more),
         "estimates_recorded": len(recorded),
         "estimates_replayed": len(replayed),
         "identical": same,
@@ -117,10 +137,13 @@ def replay_file(path: Path) -> dict[str, Any]:
 
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="a session recording (.mcap) written by `seedloc run`")
+    p.add_argument(
+        "more", type=Path, nargs="*", help="the files that continue it, in order (a rotated session)"
+    )
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    res = replay_file(args.file)
+    res = replay_file(args.file, *args.more)
     print(json.dumps(res, indent=2))
     if not res["reproduced"]:
         print(f"seedloc replay: {res['estimates_recorded'] - res['identical']} estimates differ from the recording "

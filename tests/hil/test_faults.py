@@ -6,11 +6,13 @@ both daemons, every transport, a stalled zenoh viewer. The 10-minute figures are
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -74,14 +76,18 @@ def test_the_estimate_after_the_faults_is_as_good_as_it_says(
     assert r["final_error_mm"] <= 2.0 * r["final_r95_mm"], r
 
 
-def test_sigkill_leaves_a_readable_recording_that_recover_finalises(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def running_daemon(
+    tmp_path: Path, extra_recording: str = ""
+) -> Iterator[tuple[subprocess.Popen[bytes], dict[str, Any]]]:
+    """`seedloc run` against the NDI emulator (in this process) and the emulated USB probe."""
     from seedloc.drivers.ndi.emulator import Emulator, EmulatorConfig
 
     epoch = time.monotonic_ns()
     with Emulator(EmulatorConfig(scene="S1", epoch_ns=epoch)) as ndi:
         cfg = tmp_path / "seedloc.toml"
         cfg.write_text(f"""[node]
-name = "kill"
+name = "hard"
 [zenoh]
 listen = ["tcp/127.0.0.1:0"]
 [devices]
@@ -91,23 +97,28 @@ probe = "probe+emu://?scene=S1&seed=0&epoch_ns={epoch}"
 tip_mm = [5.0, -8.0, 150.0]
 [recording]
 dir = "{tmp_path}"
+{extra_recording}
 """)
         with open(tmp_path / "daemon.log", "wb") as log:
             proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
                                     stdout=subprocess.PIPE, stderr=log)  # fmt: skip
         try:
             assert proc.stdout is not None
-            ready = json.loads(proc.stdout.readline())
-            time.sleep(6.0)
-            killed_unix_s = time.time()
-            proc.send_signal(signal.SIGKILL)
-            assert proc.wait(10) == -signal.SIGKILL
+            yield proc, json.loads(proc.stdout.readline())
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(5)
             if proc.stdout is not None:
                 proc.stdout.close()
+
+
+def test_sigkill_leaves_a_readable_recording_that_recover_finalises(tmp_path: Path) -> None:
+    with running_daemon(tmp_path) as (proc, ready):
+        time.sleep(6.0)
+        killed_unix_s = time.time()
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(10) == -signal.SIGKILL
     path = Path(ready["recording"])
     msgs, report = read_recording(path)
     assert not report.complete  # no footer: it was killed
@@ -117,13 +128,8 @@ dir = "{tmp_path}"
     assert lost_s < 2.0, f"the file ends {lost_s:.2f} s before the kill (flush period 1 s)"
 
     out = tmp_path / "recovered.mcap"
-    res = subprocess.run(
-        [*PY, "recover", str(path), "--out", str(out)],
-        check=False,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    res = subprocess.run([*PY, "recover", str(path), "--out", str(out)], check=False, capture_output=True,
+                         text=True, timeout=60)  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert "summary" in res.stdout.lower() or "cut" in res.stdout.lower(), res.stdout
     assert f"Wrote {report.messages} messages" in res.stdout
@@ -131,3 +137,23 @@ dir = "{tmp_path}"
     assert report2.complete and len(again) == len(msgs)
     replayed = replay_file(out)
     assert replayed["reproduced"], replayed
+
+
+def test_a_long_session_rotates_its_recording_and_the_parts_replay_together(tmp_path: Path) -> None:
+    from seedloc.service.errors import UserError
+
+    with running_daemon(tmp_path, "rotate_s = 2") as (proc, _ready):
+        time.sleep(7.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+    parts = sorted((tmp_path / "recordings").glob("*.mcap"))
+    assert len(parts) >= 3
+    heads = [next(m.payload for m in read_recording(p)[0] if m.channel == "config") for p in parts]
+    assert "continues" not in heads[0]
+    assert [h["continues"] for h in heads[1:]] == [p.name for p in parts[:-1]]
+    res = replay_file(*parts)
+    assert res["reproduced"] and res["parts"] == len(parts) and res["estimates_recorded"] > 0, res
+    with pytest.raises(UserError, match="replay the parts together"):
+        replay_file(parts[1])
+    with pytest.raises(UserError, match="does not continue"):
+        replay_file(parts[0], parts[2])
