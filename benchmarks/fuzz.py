@@ -42,6 +42,7 @@ import io
 import itertools
 import json
 import math
+import random
 import re
 import struct
 import sys
@@ -55,7 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
 from seedloc.drivers.base import DeviceReplyError, ProtocolError
@@ -836,9 +837,17 @@ def check_command(x: tuple[str, str, Any, dict[str, str] | None], ctx: Ctx) -> N
     before = pipeline_snapshot(p)
     errors = (pipeline.CommandError,)
     cmd = _attempt(ctx, "parse_command", lambda: pipeline.parse_command(verb, payload, params, 5), errors)
-    accepted = cmd is not None and _attempt(ctx, f"on_command[{cmd.verb}]", lambda: p.on_command(cmd), errors)
-    if accepted:
-        return  # carried out: the state may change
+    done = cmd is not None and _attempt(ctx, f"on_command[{cmd.verb}]", lambda: p.on_command(cmd), errors)
+    if done:
+        # Carried out: the state may change, but the reply and every message must be sendable as the bus
+        # sends them (service/bus.py: strict JSON, no NaN).
+        reply, outs = done
+        for obj in (reply, *(o.payload for o in outs)):
+            try:
+                json.dumps(obj, allow_nan=False)
+            except (TypeError, ValueError) as exc:
+                raise Broken(f"{verb} in {state}: the reply or a message is not strict JSON: {exc}") from None
+        return
     if pipeline_snapshot(p) != before:
         raise Broken(f"refused command {verb!r} {payload!r} {params!r} changed the {state} pipeline")
 
@@ -945,6 +954,10 @@ def run_target(
                 tally.failures[type(exc).__name__] = (_shorten(repr(x)), traceback.format_exc(limit=6))
                 raise
 
+        if not derandomize:
+            # An explicit random seed: the run stays random, and hypothesis does not print a "reproduce
+            # this failure" line when the time budget ends it.
+            fuzz = seed(random.getrandbits(64))(fuzz)
         stopped = False
         try:
             fuzz()
