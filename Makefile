@@ -32,7 +32,7 @@ lint: $(VENV) typecheck
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# The figures in docs/benchmarks.md (about 30 minutes on 2 cores); each module's --help tells its options.
+# The figures in docs/benchmarks.md (about two hours on 2 cores); each module's --help tells its options.
 bench: $(VENV)
 	$(BIN)/python -m benchmarks.accuracy --runs 30
 	$(BIN)/python -m benchmarks.live --runs 20 --moving-runs 10 --plot docs/live-s1-s2.png
@@ -41,6 +41,10 @@ bench: $(VENV)
 	$(BIN)/python -m benchmarks.ndi_driver --seconds 60
 	$(BIN)/python -m benchmarks.probe_driver
 	$(BIN)/python -m benchmarks.camera --frames 20
+	$(BIN)/python -m benchmarks.soak
+	$(BIN)/python -m benchmarks.soak --control
+	$(BIN)/python -m benchmarks.fuzz --examples 100000
+	$(BIN)/python -m benchmarks.day --hours 24
 
 clean:
 	rm -rf $(VENV) build *.egg-info
