@@ -170,6 +170,8 @@ def read_tip(path: str | Path) -> tuple[np.ndarray, float | None]:
         raise UserError(f"{p}: no such file") from None
     except (OSError, ValueError) as exc:
         raise UserError(f"{p}: not a JSON tip file: {exc}") from None
+    except RecursionError:  # brackets nested deeper than the json module recurses
+        raise UserError(f"{p}: not a JSON tip file: nested too deeply") from None
     tip = obj.get("tip_mm") if isinstance(obj, dict) else None
     if not (isinstance(tip, list) and len(tip) == 3 and all(_finite_number(v) for v in tip)):
         raise UserError(f"{p}: tip_mm must be a list of 3 finite numbers (mm, marker frame)")

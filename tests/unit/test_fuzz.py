@@ -167,3 +167,13 @@ def test_an_apirev_reply_with_an_unconvertible_number_is_a_protocol_error(payloa
     # (Python's 4300-digit limit) instead of ProtocolError.
     with pytest.raises(ProtocolError, match="bad APIREV reply"):
         ndi.parse_apirev(ndi.unframe_text(ndi.frame_text(payload.encode())) if payload.isascii() else payload)
+
+
+def test_a_tip_file_nested_too_deeply_is_a_user_error(tmp_path: Path) -> None:
+    # Not hit by the interchange target in its budget, but the same json.loads RecursionError the
+    # command target found in parse_command: confirmed by hand with a file of 1100 '['.
+    p = tmp_path / "tip.json"
+    p.write_text("[" * 1100)
+    with pytest.raises(UserError, match="nested too deeply") as info:
+        interchange.read_tip(p)
+    assert str(info.value).startswith(str(p))
