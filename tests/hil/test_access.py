@@ -15,8 +15,6 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import json
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -33,6 +31,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
+from tests.hil.support import stop, wait_for, wait_port
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 EXAMPLE = Path(__file__).resolve().parents[2] / "systemd" / "zenoh-tls-acl.json5"
@@ -124,38 +123,7 @@ def mtls(ca: Path, cert: Path | None = None, key: Path | None = None) -> dict[st
     return tls
 
 
-# ----- the daemon (the pattern of tests/hil/test_daemon.py) ----------------------------------------------
-def _wait_port(port: int, timeout_s: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
-
-
-def stop(proc: subprocess.Popen[bytes]) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        code = proc.wait(15)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        code = proc.wait(5)
-    if proc.stdout is not None:
-        proc.stdout.close()
-    return code
-
-
-def wait_for(pred: Any, timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+# ----- the daemon -----------------------------------------------------------------------------------------
 
 
 def ask(session: zenoh.Session, key: str, payload: Any = None) -> tuple[list[Any], float]:
@@ -219,7 +187,7 @@ dir = "{folder}"
                 [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", SCENE, "--epoch-ns", str(epoch_ns)],
                 stdout=subprocess.DEVNULL, stderr=f,
             ))  # fmt: skip
-        _wait_port(ndi_port)
+        wait_port(ndi_port)
         with open(folder / "daemon.log", "wb") as log:
             daemon = subprocess.Popen(
                 [*PY, "run", "--config", str(cfg), "--zenoh-config", str(zcfg), "--state-dir", str(folder)],

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -25,6 +24,7 @@ from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from seedloc.service.watch import client_config
+from tests.hil.support import stop, wait_for, wait_port
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 SCENE = "S1"
@@ -41,24 +41,12 @@ class Emulator:
                 [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{self.port}", "--scene", SCENE, "--epoch-ns", str(self.epoch_ns)],
                 stdout=subprocess.DEVNULL, stderr=f,
             )  # fmt: skip
-        _wait_port(self.port)
+        wait_port(self.port)
 
     def kill(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(10)
-
-
-def _wait_port(port: int, timeout_s: float = 15.0) -> None:
-    import socket
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
 
 
 def write_config(folder: Path, node: str, zenoh_lines: str, ndi_port: int, epoch_ns: int) -> Path:
@@ -91,19 +79,6 @@ def start_daemon(cfg: Path, folder: Path, name: str) -> subprocess.Popen[bytes]:
     return proc
 
 
-def stop(proc: subprocess.Popen[bytes]) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        code = proc.wait(15)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        code = proc.wait(5)
-    if proc.stdout is not None:
-        proc.stdout.close()
-    return code
-
-
 def get(
     session: zenoh.Session, key: str, payload: Any = None, timeout: float = 10.0
 ) -> tuple[dict[str, Any] | None, str | None]:
@@ -134,16 +109,6 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
         session.close()
         stop(daemon)
         emu.kill()
-
-
-def wait_for(pred: Any, timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_estimate_converges_to_the_truth(system: dict[str, Any]) -> None:
