@@ -506,10 +506,11 @@ def _json_bytes(obj: object) -> bytes:
 @st.composite
 def tip_json(draw: st.DrawFn) -> bytes:
     element = finite | st.sampled_from([True, None, "1", 10**400, -(10**309), 1e308, 0])
-    obj: dict[str, Any] = {"tip_mm": [draw(element if draw(st.booleans()) else finite) for _ in range(3)]}
+    odd = st.integers(0, 3).map(lambda i: i == 0)  # a quarter of the fields get an odd value
+    obj: dict[str, Any] = {"tip_mm": [draw(element if draw(odd) else finite) for _ in range(3)]}
     if draw(st.booleans()):
-        obj["time_offset_s"] = draw(st.floats(-1, 1) | element)
-    for _ in range(draw(st.integers(0, 2))):
+        obj["time_offset_s"] = draw(element if draw(odd) else st.floats(-1, 1))
+    for _ in range(draw(st.integers(0, 2)) if draw(odd) else 0):
         obj[draw(st.sampled_from(["tip_mm", "time_offset_s", "x"]))] = draw(JSON_SCALARS | JSON_VALUES)
     return _json_bytes(obj)
 

@@ -20,6 +20,7 @@ from seedloc.service import interchange, pipeline
 from seedloc.service.errors import UserError
 
 QUICK = 200
+QUICK_FOR = {"interchange": 500}  # three readers share the inputs; a valid tip file is the rarest
 
 # The deep functions each target must reach with at least one accepted input.
 MUST_PARSE = {
@@ -36,9 +37,10 @@ MUST_PARSE = {
 
 @pytest.mark.parametrize("name", sorted(fuzz.TARGETS))
 def test_only_documented_errors_come_out(name: str) -> None:
-    r = fuzz.run_target(fuzz.TARGETS[name], QUICK, derandomize=True)
+    n = QUICK_FOR.get(name, QUICK)
+    r = fuzz.run_target(fuzz.TARGETS[name], n, derandomize=True)
     assert not r.failures, "\n".join(f"{k}: {inp}\n{tb}" for k, (inp, tb) in r.failures.items())
-    assert r.inputs >= QUICK
+    assert r.inputs >= n
     reached = {fn for (fn, outcome), n in r.outcomes.items() if outcome == "ok" and n}
     assert set(MUST_PARSE[name]) <= reached, (
         f"{name} never got an input through {set(MUST_PARSE[name]) - reached}"
