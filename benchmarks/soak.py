@@ -4,7 +4,8 @@
     .venv/bin/python -m benchmarks.soak --control           # the same run without faults, for comparison
     .venv/bin/python -m benchmarks.soak --warmup-min 0 --minutes 2 --only optical
 
-Two daemons (`seedloc run`, each its own process) run side by side, so every transport takes faults:
+Two daemons (`seedloc run`, each its own process, with the allocator settings of systemd/seedloc.service)
+run side by side, so every transport takes faults:
 
   optical  NDI tracker over TCP (the emulator runs in this process; faults set while it runs: a TCP
            reset, a stalled reply, corrupted, truncated and bad-CRC replies, a lost reply) and the probe on
@@ -213,6 +214,19 @@ class Campaign:
         return inject
 
     # ----- running ---------------------------------------------------------------------------------
+    @staticmethod
+    def _unit_environment() -> dict[str, str]:
+        """The daemons run with the allocator settings of the shipped unit, as they are deployed."""
+        env = dict(os.environ)
+        unit = Path(__file__).resolve().parents[1] / "systemd" / "seedloc.service"
+        for line in unit.read_text().splitlines():
+            if line.startswith("Environment="):
+                for item in line.removeprefix("Environment=").split():
+                    key, _, value = item.partition("=")
+                    if key.startswith("MALLOC_"):
+                        env[key] = value
+        return env
+
     def _config(self, node: str) -> Path:
         n = self.nodes[node]
         scene = SCENES[node]
@@ -256,7 +270,7 @@ dir = "{n.folder}"
             cfg = self._config(node)
             with open(n.folder / "daemon.log", "wb") as log:
                 n.proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(n.folder)],
-                                          stdout=subprocess.PIPE, stderr=log)  # fmt: skip
+                                          stdout=subprocess.PIPE, stderr=log, env=self._unit_environment())  # fmt: skip
             assert n.proc.stdout is not None
             if not n.proc.stdout.readline():
                 raise RuntimeError(
