@@ -265,4 +265,6 @@ def load_config(path: str | Path) -> Config:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     except RecursionError:  # tomllib recurses once per nested array or inline table
         raise ConfigError(f"{p}: not valid TOML: a value is nested too deeply") from None
+    except ValueError as exc:  # an integer beyond Python's 4300-digit conversion limit
+        raise ConfigError(f"{p}: not a usable TOML value: {exc}") from None
     return parse_config(data, str(p))

@@ -163,6 +163,15 @@ def test_a_config_value_nested_too_deeply_is_a_config_error(tmp_path: Path, valu
         config_mod.load_config(p)
 
 
+def test_a_config_integer_beyond_the_digit_limit_is_a_config_error(tmp_path: Path) -> None:
+    # Found by the config target at 10^5 inputs: '"eevices" = 1010…' (6000 digits) made tomllib raise
+    # ValueError (Python's 4300-digit limit for int()).
+    p = tmp_path / "seedloc.toml"
+    p.write_text('"eevices" = ' + "10" * 3000 + "\n")
+    with pytest.raises(config_mod.ConfigError, match="not a usable TOML value"):
+        config_mod.load_config(p)
+
+
 @pytest.mark.parametrize("payload", ["G." + "0" * 6003 + ".000", "G.003." + "1" * 5000, "G.\u00b2.001"])
 def test_an_apirev_reply_with_an_unconvertible_number_is_a_protocol_error(payload: str) -> None:
     # Found by the ndi-text target: b'G.' + b'0' * 6003 + b'.000' + CRC + CR made int() raise ValueError
