@@ -100,7 +100,12 @@ def test_connect_track_stop(emu: Emulator, transport: str) -> None:
     words = emu.device.commands
     if transport == "pty":
         assert words[:3] == ["RESET", "INIT", "COMM"]
-        assert emu.device.baud == 9600  # put back to 9600 on a clean close
+        # Put back to 9600 on a clean close. The emulator switches its rate just after sending the reply,
+        # as the device does, so under load the switch can land a moment after close() returns.
+        deadline = time.monotonic() + 2.0
+        while emu.device.baud != 9600 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert emu.device.baud == 9600
     else:
         assert words[0] == "INIT"
         assert "COMM" not in words
