@@ -187,8 +187,11 @@ class Daemon:
         assert old is not None
         self._open_recording(old.path)
         old.close()
-        log.info("recording continues in %s; %s closed (%d messages)", self.status()["recording"], old.path,
-                 old.messages_written)  # fmt: skip
+        new = self.recorder
+        assert new is not None
+        log.info(
+            "recording continues in %s; %s closed (%d messages)", new.path, old.path, old.messages_written
+        )
 
     def _record(self, channel: str, payload: dict[str, Any], t_ns: int) -> None:
         if self.recorder is not None:
