@@ -41,6 +41,7 @@ import tempfile
 import threading
 import time
 import tty
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +50,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from benchmarks.daemon import rss_mb
 from seedloc.drivers.ndi.emulator import Emulator, EmulatorConfig
 from seedloc.drivers.probe.emulator import SerialProbeEmulator
 from seedloc.drivers.scene import scenario
@@ -82,13 +84,6 @@ class Node:
     seed_times: list[float] = field(default_factory=list)  # healthy subscriber: arrival, monotonic s
     stalled_received: int = 0
     exited: int | None = None
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def _schedule(
@@ -131,7 +126,6 @@ class Campaign:
         self.nodes = {n: Node(n, work / n, free_port()) for n in nodes}
         for n in self.nodes.values():
             n.folder.mkdir(parents=True, exist_ok=True)
-        self._stop = threading.Event()
         self._sessions: list[zenoh.Session] = []
         self._stalls: dict[str, list[tuple[int, int]]] = {n: [] for n in nodes}
         self._viewers: list[subprocess.Popen[bytes]] = []
@@ -327,7 +321,6 @@ dir = "{n.folder}"
         return out
 
     def stop(self) -> dict[str, int | None]:
-        self._stop.set()
         codes: dict[str, int | None] = {}
         for n in self.nodes.values():
             if n.proc is None:
@@ -493,7 +486,7 @@ def summarise(
         )
         out[name] = {
             "exited_during_run": n.exited, "exit_code_at_sigterm": codes.get(name),
-            "faults": len(faults), "by_kind": _count(f.kind for f in faults),
+            "faults": len(faults), "by_kind": dict(Counter(f.kind for f in faults)),
             "recovery_s": {"n": len(measured), "unrecovered": len(rec_s) - len(measured),
                            "p50": _pct(measured, 50), "p95": _pct(measured, 95), "max": max(measured, default=None),
                            "worst": None if worst is None else worst[1].kind},
@@ -509,13 +502,6 @@ def summarise(
             "stalled_subscriber_received": n.stalled_received,
             "final_error_mm": err, "final_r95_mm": r95, "error_each_minute_mm": track,
         }  # fmt: skip
-    return out
-
-
-def _count(kinds: Any) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for k in kinds:
-        out[k] = out.get(k, 0) + 1
     return out
 
 

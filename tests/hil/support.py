@@ -1,4 +1,4 @@
-"""Helpers the end-to-end tests share: wait for a port, wait for a condition, stop a daemon process."""
+"""Helpers the end-to-end tests share: a daemon config, wait for a port or a condition, stop a process."""
 
 from __future__ import annotations
 
@@ -6,7 +6,32 @@ import signal
 import socket
 import subprocess
 import time
+from pathlib import Path
 from typing import Any
+
+SCENE = "S1"
+
+
+def write_config(
+    folder: Path, node: str, zenoh_lines: str, ndi_port: int, epoch_ns: int, recording_lines: str = ""
+) -> Path:
+    """A daemon config: the NDI emulator on TCP at ndi_port, the emulated USB probe, scene S1, a known tip."""
+    cfg = folder / f"{node}.toml"
+    cfg.write_text(f"""
+[node]
+name = "{node}"
+[zenoh]
+{zenoh_lines}
+[devices]
+tracker = "ndi+socket://127.0.0.1:{ndi_port}"
+probe = "probe+emu://?scene={SCENE}&seed=0&epoch_ns={epoch_ns}"
+[estimator]
+tip_mm = [5.0, -8.0, 150.0]
+[recording]
+dir = "{folder}"
+{recording_lines}
+""")
+    return cfg
 
 
 def wait_port(port: int, timeout_s: float = 15.0) -> None:

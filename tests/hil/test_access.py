@@ -31,7 +31,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
-from tests.hil.support import stop, wait_for, wait_port
+from tests.hil.support import SCENE, stop, wait_for, wait_port, write_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 EXAMPLE = Path(__file__).resolve().parents[2] / "systemd" / "zenoh-tls-acl.json5"
@@ -39,7 +39,6 @@ EXAMPLE_TLS_DIR = '"/etc/seedloc/tls/'  # the quoted values, not the comments
 EXAMPLE_LISTEN = "tls/0.0.0.0:7447"
 NODE = "acl"
 PREFIX = f"seedloc/{NODE}"
-SCENE = "S1"
 QUERY_TIMEOUT_S = 10.0
 SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
@@ -167,18 +166,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     zcfg = folder / "zenoh-tls-acl.json5"
     zcfg.write_text(daemon_zenoh_config(tls, endpoint))
     epoch_ns = time.monotonic_ns() + 1_000_000_000
-    cfg = folder / "seedloc.toml"
-    cfg.write_text(f"""
-[node]
-name = "{NODE}"
-[devices]
-tracker = "ndi+socket://127.0.0.1:{ndi_port}"
-probe = "probe+emu://?scene={SCENE}&seed=0&epoch_ns={epoch_ns}"
-[estimator]
-tip_mm = [5.0, -8.0, 150.0]
-[recording]
-dir = "{folder}"
-""")
+    cfg = write_config(folder, NODE, "", ndi_port, epoch_ns)
     procs: list[subprocess.Popen[bytes]] = []
     sessions: list[zenoh.Session] = []
     try:

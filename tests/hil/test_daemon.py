@@ -24,10 +24,9 @@ from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from seedloc.service.watch import client_config
-from tests.hil.support import stop, wait_for, wait_port
+from tests.hil.support import SCENE, stop, wait_for, wait_port, write_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
-SCENE = "S1"
 
 
 class Emulator:
@@ -47,24 +46,6 @@ class Emulator:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(10)
-
-
-def write_config(folder: Path, node: str, zenoh_lines: str, ndi_port: int, epoch_ns: int) -> Path:
-    cfg = folder / f"{node}.toml"
-    cfg.write_text(f"""
-[node]
-name = "{node}"
-[zenoh]
-{zenoh_lines}
-[devices]
-tracker = "ndi+socket://127.0.0.1:{ndi_port}"
-probe = "probe+emu://?scene={SCENE}&seed=0&epoch_ns={epoch_ns}"
-[estimator]
-tip_mm = [5.0, -8.0, 150.0]
-[recording]
-dir = "{folder}"
-""")
-    return cfg
 
 
 def start_daemon(cfg: Path, folder: Path, name: str) -> subprocess.Popen[bytes]:

@@ -21,6 +21,7 @@ import pytest
 from benchmarks.soak import campaign
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
+from tests.hil.support import write_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 
@@ -85,20 +86,8 @@ def running_daemon(
 
     epoch = time.monotonic_ns()
     with Emulator(EmulatorConfig(scene="S1", epoch_ns=epoch)) as ndi:
-        cfg = tmp_path / "seedloc.toml"
-        cfg.write_text(f"""[node]
-name = "hard"
-[zenoh]
-listen = ["tcp/127.0.0.1:0"]
-[devices]
-tracker = "{ndi.tcp_url}"
-probe = "probe+emu://?scene=S1&seed=0&epoch_ns={epoch}"
-[estimator]
-tip_mm = [5.0, -8.0, 150.0]
-[recording]
-dir = "{tmp_path}"
-{extra_recording}
-""")
+        cfg = write_config(tmp_path, "hard", 'listen = ["tcp/127.0.0.1:0"]', ndi.tcp.address[1], epoch,
+                           extra_recording)  # fmt: skip
         with open(tmp_path / "daemon.log", "wb") as log:
             proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
                                     stdout=subprocess.PIPE, stderr=log)  # fmt: skip
