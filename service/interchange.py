@@ -1,6 +1,7 @@
 """The interchange CSV files (design §5.2) and tip-calibration JSON, read strictly.
 
-poses.csv:     t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm[,valid]   (marker -> tracker; valid 0/1, default 1)
+poses.csv:     t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm[,valid]   (marker -> tracker; valid 0/1, default 1; a row
+                                                        with valid 0 may leave all pose fields blank)
 distances.csv: t_s,d_mm                                 (empty d_mm = no reading)
 
 Every problem is reported as `FILE:LINE: what is wrong` through UserError; nothing is silently skipped.
@@ -90,15 +91,20 @@ def read_poses(path: str | Path) -> PoseTrack:
     for i, (lineno, row) in enumerate(rows):
         lines.append(lineno)
         t[i] = _number(p, lineno, "t_s", row[col["t_s"]])
-        for j, c in enumerate(("qw", "qx", "qy", "qz")):
-            q[i, j] = _number(p, lineno, c, row[col[c]])
-        for j, c in enumerate(("x_mm", "y_mm", "z_mm")):
-            xyz[i, j] = _number(p, lineno, c, row[col[c]])
         if "valid" in col:
             v = row[col["valid"]].strip()
             if v not in ("0", "1", ""):
                 raise UserError(f"{p}:{lineno}: valid must be 0 or 1, got {v!r}")
             valid[i] = v != "0"
+        pose_fields = [row[col[c]].strip() for c in POSE_COLUMNS[1:]]
+        if not valid[i] and all(f == "" for f in pose_fields):
+            # A tracker export writes a missing tool as a row with valid = 0 and no pose.
+            q[i], xyz[i] = (1.0, 0.0, 0.0, 0.0), 0.0
+            continue
+        for j, c in enumerate(("qw", "qx", "qy", "qz")):
+            q[i, j] = _number(p, lineno, c, row[col[c]])
+        for j, c in enumerate(("x_mm", "y_mm", "z_mm")):
+            xyz[i, j] = _number(p, lineno, c, row[col[c]])
         if valid[i]:
             norm = float(np.linalg.norm(q[i]))
             if norm < 1e-6:

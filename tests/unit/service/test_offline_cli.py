@@ -138,3 +138,23 @@ def test_solve_live_writes_a_trace_and_is_deterministic(s1, tmp_path, capsys):
 def test_trace_without_live_is_refused(s1, capsys):
     assert main(_solve(s1, "--tip-mm", "5,-8,150", "--trace", "x.csv")) == 2
     assert "--trace needs --live" in capsys.readouterr().err
+
+
+def test_invalid_rows_may_leave_the_pose_blank(tmp_path):
+    """A tracker export writes a missing tool as valid = 0 with no pose; a valid row must be complete."""
+    from seedloc.service.errors import UserError
+    from seedloc.service.interchange import read_poses
+
+    p = _write(
+        tmp_path / "poses.csv",
+        "t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm,valid\n0.0,1,0,0,0,0,0,0,1\n0.1,,,,,,,,0\n0.2,1,0,0,0,2,0,0,1\n",
+    )
+    poses = read_poses(p)
+    assert poses.valid.tolist() == [True, False, True]
+    assert np.all(np.isfinite(poses.p_mm)) and np.all(np.isfinite(poses.q_wxyz))
+    _write(p, "t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm,valid\n0.0,1,0,0,0,0,0,0,1\n0.1,,,,,,,,1\n")
+    with pytest.raises(UserError, match=r"poses.csv:3: qw is not a number: ''"):
+        read_poses(p)
+    _write(p, "t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm,valid\n0.0,1,0,0,0,0,0,0,1\n0.1,1,0,0,0,,,,0\n")
+    with pytest.raises(UserError, match=r"poses.csv:3: x_mm is not a number: ''"):
+        read_poses(p)  # a half-blank row is a damaged row, not a missing tool
