@@ -30,6 +30,7 @@ class NoiseSpec:
     sigma_d_mm: float = 0.5
     sigma_p_mm: tuple[float, float, float] = (0.1, 0.1, 0.1)
     sigma_r_deg: float = 0.05
+    cov_p_offdiag_mm2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # xy, xz, yz (learned, anisotropic)
 
     def __post_init__(self) -> None:
         if not self.sigma_d_mm > 0:
@@ -39,7 +40,15 @@ class NoiseSpec:
 
     @property
     def cov_p_mm2(self) -> FloatArray:
-        return np.diag(np.square(np.asarray(self.sigma_p_mm, dtype=float)))
+        (sx, sy, sz), (xy, xz, yz) = self.sigma_p_mm, self.cov_p_offdiag_mm2
+        return np.array([[sx * sx, xy, xz], [xy, sy * sy, yz], [xz, yz, sz * sz]], dtype=float)
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "sigma_d_mm": self.sigma_d_mm,
+            "cov_p_mm2": self.cov_p_mm2.tolist(),
+            "sigma_r_deg": self.sigma_r_deg,
+        }
 
     @property
     def cov_r_rad2(self) -> FloatArray:
@@ -63,6 +72,73 @@ def tip_covariance(
     cp = spec.cov_p_mm2 if cov_p is None else cov_p
     cr = spec.cov_r_rad2 if cov_r is None else cov_r
     return np.asarray(cp + k @ cr @ np.swapaxes(k, -1, -2))
+
+
+NOISE_PRIOR_WEIGHT = 0.05  # the configured noise counts as this fraction of the data's information
+
+
+def learn_noise(
+    resid_mm: FloatArray,
+    u: FloatArray,
+    R: FloatArray,
+    tip_in_marker_mm: FloatArray,
+    d_gain: FloatArray,
+    pose_gain: FloatArray,
+    weights: FloatArray,
+    prior: NoiseSpec,
+    cov_p: FloatArray | None = None,
+    cov_r: FloatArray | None = None,
+) -> NoiseSpec:
+    """Variance components from range residuals: σ_d, the full pose-translation covariance, σ_r.
+
+    Each squared residual estimates its own variance, σ_d² g_d + g_p (uᵀΣ_p u + σ_r² |t_i × u|²), which is
+    linear in (σ_d², the six entries of Σ_p, σ_r²); a weighted least-squares fit over all readings
+    (Helmert/MINQUE-style, weights 1/var² and the robust weights) gives them. The configured noise (or the
+    mean per-pose covariance) is the prior, with NOISE_PRIOR_WEIGHT of the data's information: it decides
+    what the data cannot tell apart, mainly how much of an isotropic part is range and how much pose noise.
+    Σ_p comes out positive semi-definite, σ_d at least 1 % of its prior.
+    """
+    ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
+    lever = R @ np.asarray(tip_in_marker_mm, dtype=float)
+    rot = np.sum(np.cross(lever, u) ** 2, axis=1)
+    f = np.column_stack(
+        [
+            d_gain,
+            *(pose_gain[:, None] * np.column_stack([ux * ux, uy * uy, uz * uz, 2 * ux * uy, 2 * ux * uz, 2 * uy * uz])).T,
+            pose_gain * rot,
+        ]
+    )
+    cp = prior.cov_p_mm2 if cov_p is None else np.mean(cov_p, axis=0)
+    sr2 = np.deg2rad(prior.sigma_r_deg) ** 2 if cov_r is None else float(np.mean(np.trace(cov_r, axis1=1, axis2=2)) / 3)
+    theta0 = np.array([prior.sigma_d_mm**2, cp[0, 0], cp[1, 1], cp[2, 2], cp[0, 1], cp[0, 2], cp[1, 2], sr2])
+    y = np.asarray(resid_mm, dtype=float) ** 2
+    theta = theta0
+    for _ in range(3):
+        var = np.maximum(f @ theta, 1e-6)
+        w = np.asarray(weights, dtype=float) / var**2
+        info = f.T @ (w[:, None] * f)
+        lam = NOISE_PRIOR_WEIGHT * np.diag(info) + 1e-12
+        theta = np.linalg.solve(info + np.diag(lam), f.T @ (w * y) + lam * theta0)
+        theta = _project(theta, theta0)
+    xx, yy, zz, xy, xz, yz = theta[1:7]
+    return NoiseSpec(
+        sigma_d_mm=float(np.sqrt(theta[0])),
+        sigma_p_mm=(float(np.sqrt(xx)), float(np.sqrt(yy)), float(np.sqrt(zz))),
+        sigma_r_deg=float(np.rad2deg(np.sqrt(theta[7]))),
+        cov_p_offdiag_mm2=(float(xy), float(xz), float(yz)),
+    )
+
+
+def _project(theta: FloatArray, theta0: FloatArray) -> FloatArray:
+    """Components that are variances: σ_d² ≥ (1 % of its prior)², Σ_p ⪰ 0, σ_r² ≥ 0."""
+    out = theta.copy()
+    out[0] = max(out[0], 1e-4 * theta0[0])
+    xx, yy, zz, xy, xz, yz = out[1:7]
+    w, v = np.linalg.eigh(np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))
+    c = (v * np.maximum(w, 0.0)) @ v.T
+    out[1:7] = [c[0, 0], c[1, 1], c[2, 2], c[0, 1], c[0, 2], c[1, 2]]
+    out[7] = max(out[7], 0.0)
+    return out
 
 
 def shared_pose_counts(nearest: IntArray) -> FloatArray:

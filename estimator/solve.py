@@ -27,9 +27,7 @@ from seedloc.estimator.sync import (
     PairingStats,
     Pairs,
     PoseTrack,
-    pair_at_poses,
     pair_streams,
-    pose_rate_is_slower,
 )
 
 FloatArray = NDArray[np.float64]
@@ -38,6 +36,9 @@ BoolArray = NDArray[np.bool_]
 CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian
 MAD_TO_SIGMA = 1.4826
 SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise level is averaged
+BLOCK_MIN_S, BLOCK_MAX_S = 0.2, 1.0  # sandwich time blocks (_blocks)
+SHRINK_BLOCKS = 10.0  # weight, in blocks, of the model-based meat in the sandwich
+NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
 
 
 class SolveError(ValueError):
@@ -176,13 +177,13 @@ class _Model:
         self.poses, self.dist, self.opts = poses, dist, opts
         self.fit_tip, self.fit_tau = fit_tip, fit_tau
         self.tip_fixed = None if tip_mm is None else np.asarray(tip_mm, dtype=float)
-        self.at_poses = pose_rate_is_slower(poses, dist)
-        if self.at_poses:
-            self.pairs, self.stats = pair_at_poses(poses, dist, tau0, opts.max_gap_s)
-        else:
-            self.pairs, self.stats = pair_streams(poses, dist, tau0, opts.max_gap_s)
+        # Every reading is paired with the pose interpolated at its time, also when poses come slower:
+        # interpolation halves a slow camera's noise between frames, and the sandwich covariance counts
+        # the readings that share a frame's error (pairing at the poses instead cost 0.3 mm on
+        # camera-grade data, benchmarks/honesty.py).
+        self.pairs, self.stats = pair_streams(poses, dist, tau0, opts.max_gap_s)
         self.tau0 = tau0
-        if fit_tau and not self.at_poses:
+        if fit_tau:
             # Keep the readings usable over a small window of τ, so the set does not change under us.
             keep = np.ones(len(self.pairs), dtype=bool)
             for dtau in (-0.03, 0.03):
@@ -192,33 +193,37 @@ class _Model:
             self.t_dist = dist.t_s[self.pairs.index]
         self.m = quality.shared_pose_counts(self.pairs.nearest)
         self.n_params = 3 + (3 if fit_tip else 0) + (1 if fit_tau else 0)
+        self.n_data = len(self.pairs)
 
     def split(self, x: FloatArray) -> tuple[FloatArray, FloatArray, float]:
         s = x[:3]
         t = x[3:6] if self.fit_tip else self.tip_fixed
         assert t is not None
-        tau = float(x[-1]) if self.fit_tau else self.tau0
+        tau = float(x[self.n_params - 1]) if self.fit_tau else self.tau0
         return s, t, tau
 
     def _pairs_at(self, tau: float) -> Pairs:
         """The pairs at τ (re-interpolated from the fixed set of readings when τ is a parameter)."""
         if not self.fit_tau:
             return self.pairs
-        if self.at_poses:
-            pr, _ = pair_at_poses(
-                self.poses, self.dist, tau, self.opts.max_gap_s, pose_subset=self.pairs.index
-            )
-            if len(pr) != len(self.pairs):  # a pose lost its readings at this τ: keep the last fit there
-                keep = np.isin(self.pairs.index, pr.index)
-                d = self.pairs.d_mm.copy()
-                d[keep] = pr.d_mm
-                pr = replace(self.pairs, d_mm=d)
-            return pr
         tq = self.t_dist - tau
         i0, w, _ = self.poses.brackets(tq, np.inf)
         R, p = self.poses.blend(i0, w)
         pr = replace(self.pairs, t_s=tq, R=R, p_mm=p, bracket=i0, noise_gain=(1.0 - w) ** 2 + w**2)
         return pr
+
+    def learn_noise(self, x: FloatArray, scale: float | None) -> None:
+        """Re-estimate the noise components from the residuals at x (quality.learn_noise), and use them
+        from now on in place of the configured spec and any per-pose covariances."""
+        _, t, tau = self.split(x)
+        pr = self._pairs_at(tau)
+        z, _, resid, u, _ = self.evaluate(x)
+        w = np.ones_like(z) if scale is None else 1.0 / (1.0 + (z / (CAUCHY_C * scale)) ** 2)
+        learned = quality.learn_noise(
+            resid, u, pr.R, t, pr.d_gain, pr.noise_gain, w, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2
+        )
+        self.opts = replace(self.opts, spec=learned)
+        self.pairs = replace(self.pairs, cov_p_mm2=None, cov_r_rad2=None)
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
         """z (N,), J (N, P), resid_mm (N,), u (N, 3), ranges (N,)."""
@@ -239,26 +244,23 @@ class _Model:
         )
         var = self.opts.spec.sigma_d_mm**2 * pr.d_gain + self.m * along
         if self.opts.eiv:
-            perp = np.trace(sig_tip, axis1=-2, axis2=-1) - along
-            # E||s − q̃||² ≈ r² + tr(P⊥Σ): undo the inflation, bounded where noise rivals the range.
-            pred = np.sqrt(np.maximum(r * r - np.maximum(perp, 0.0), 0.25 * r * r))
-        else:
-            pred = r
-        if self.opts.eiv:
+            perp = np.maximum(np.trace(sig_tip, axis1=-2, axis2=-1) - along, 0.0)
+            pred, var = _eiv_range(r, perp, var)
             # Second EIV term: the noisy line of sight ũ is correlated with the range error (−u·e), which
-            # biases the normal equations by P⊥Σu/r per reading. Kept for the final Gauss–Newton steps.
+            # biases the normal equations by P⊥Σu/r per reading: for anisotropic noise (a camera's depth
+            # axis) the largest bias of all, 0.5 mm at 1/1/3 mm. Kept for the final Gauss–Newton steps.
             pu = np.einsum("nij,nj->ni", sig_tip, u)
             pu -= np.einsum("ni,n->ni", u, np.einsum("ni,ni->n", u, pu))
             self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
+        else:
+            pred = r
         resid = pred - pr.d_mm
         inv_sd = 1.0 / np.sqrt(var)
         z = resid * inv_sd
         cols = [u]
         if self.fit_tip:
             cols.append(-np.einsum("nji,nj->ni", pr.R, u))  # ∂r/∂t = −uᵀR
-        if self.fit_tau and self.at_poses:
-            cols.append(-pr.d_slope[:, None])  # d fitted at t + τ: ∂(r − d)/∂τ = −ḋ
-        elif self.fit_tau:
+        if self.fit_tau:
             i0 = pr.bracket
             t0, t1 = self.poses.t_s[i0], self.poses.t_s[i0 + 1]
             tips0 = self.poses.R[i0] @ t + self.poses.p_mm[i0]
@@ -267,6 +269,17 @@ class _Model:
             cols.append(np.einsum("ni,ni->n", u, vel)[:, None])  # q(t − τ): ∂r/∂τ = u·q̇
         jac = np.concatenate(cols, axis=1) * inv_sd[:, None]
         return z, jac, resid, u, r
+
+
+def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The EIV-corrected predicted range and its variance, from the cross-track tip variance perp.
+
+    Tip noise across the line of sight inflates the range seen from the noisy tip: E||s − q̃||² ≈ r² +
+    tr(P⊥Σ); undo it, bounded where noise rivals the range. The squared cross-track error is itself noisy:
+    it adds perp²/4r² to the range variance, which counts at short range.
+    """
+    pred = np.sqrt(np.maximum(r * r - perp, 0.25 * r * r))
+    return pred, var + perp * perp / (4.0 * np.maximum(r * r, 1.0))
 
 
 class PairModel:
@@ -362,25 +375,96 @@ def solve_pairs(
     return _irls(model, x0, model.opts.robust, max_iter, scale, eiv_steps)
 
 
-def _covariance(z: FloatArray, jac: FloatArray, k: float, nd: int, robust: bool) -> FloatArray:
-    """Covariance of the estimate: k² (JᵀJ)⁻¹ for least squares; for the Cauchy M-estimator
-    (E[ψ²]/E[ψ']) (Jᵀ diag(ψ') J)⁻¹, Huber's asymptotic form with the information of each reading
-    weighted by ψ' (an outlier, ψ' ≈ 0, informs nothing). At the Gaussian this is 1.05 (JᵀJ)⁻¹, where the
-    IRLS-weighted (JᵀWJ)⁻¹ would overstate the variance by ~15 % and k²·that by more. Prior rows (beyond
-    nd) add their information as it is.
-    """
+def _psi(z: FloatArray, c: float, robust: bool) -> tuple[FloatArray, FloatArray]:
+    """Cauchy ψ(z) and ψ'(z) ≥ 0 (an outlier, ψ' ≈ 0, informs nothing); z and 1 for least squares."""
     if not robust:
-        return np.asarray(k * k * np.linalg.pinv(jac.T @ jac), dtype=float)
+        return z, np.ones_like(z)
+    a = 1.0 + (z / c) ** 2
+    return z / a, np.clip((1.0 - (z / c) ** 2) / (a * a), 0.0, None)
+
+
+def _blocks(t_s: FloatArray) -> tuple[NDArray[np.int64], int]:
+    """Time blocks for the sandwich: at least ~50 of them, each BLOCK_MIN_S..BLOCK_MAX_S long.
+
+    Readings within a block may share an error (one pose's error, a τ misfit over one stroke, a drift);
+    blocks long enough to hold such errors and numerous enough that their sum is a stable estimate.
+    """
+    if len(t_s) == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    t0, span = float(np.min(t_s)), float(np.ptp(t_s))
+    width = min(max(span / 50.0, BLOCK_MIN_S), BLOCK_MAX_S)
+    raw = np.floor((np.asarray(t_s) - t0) / width).astype(np.int64)
+    keys, ids = np.unique(raw, return_inverse=True)
+    return ids.astype(np.int64), len(keys)
+
+
+def _covariance(
+    z: FloatArray, jac: FloatArray, k: float, nd: int, robust: bool, t_s: FloatArray | None = None
+) -> FloatArray:
+    """Covariance of the estimate: the sandwich H⁻¹ B H⁻¹ of the (Cauchy) M-estimator.
+
+    H = Jᵀ diag(ψ') J is the robust information. The meat B is measured from the data, not assumed:
+    - within time blocks, the outer products of each block's summed scores Σψ_i J_i (a cluster sandwich).
+      Readings that share one pose error, a misconfigured noise level, anisotropic or heavy-tailed noise
+      are all counted as they really scatter;
+    - across blocks, a slow component of the residuals (a drifting range offset, a tip error seen through
+      slowly changing geometry) from the autocovariance of the blocks' mean residuals, propagated through
+      each block's sensitivity Σψ'_i J_i.
+    The cluster meat is shrunk towards the model-based one (Huber's E[ψ²]/E[ψ'] · H) with the weight of
+    SHRINK_BLOCKS blocks, so a short acquisition with few blocks does not report a noisy covariance.
+    Prior rows (beyond nd) add their information as it is.
+    Without times (t_s None) it is Huber's asymptotic form, as for independent readings.
+    """
     c = CAUCHY_C * k
-    zd = z[:nd]
-    a = 1.0 + (zd / c) ** 2
-    psi = zd / a
-    dpsi = np.clip((1.0 - (zd / c) ** 2) / (a * a), 0.0, None)
-    factor = float(np.mean(psi**2) / max(float(np.mean(dpsi)), 1e-12))
-    h = jac[:nd].T @ (dpsi[:, None] * jac[:nd])
+    zd, jd = z[:nd], jac[:nd]
+    psi, dpsi = _psi(zd, c, robust)
+    h = jd.T @ (dpsi[:, None] * jd)
+    factor = float(np.mean(psi**2) / max(float(np.mean(dpsi)), 1e-12)) if nd else 1.0
+    model_meat = factor * h
+    meat = model_meat
+    if t_s is not None and nd:
+        ids, g = _blocks(t_s[:nd])
+        if g >= 4:
+            scores = np.zeros((g, jd.shape[1]))
+            np.add.at(scores, ids, psi[:, None] * jd)
+            cluster = scores.T @ scores * (g / (g - 1.0))
+            meat = (g * cluster + SHRINK_BLOCKS * model_meat) / (g + SHRINK_BLOCKS)
+            meat = meat + _slow_meat(ids, g, psi, dpsi, jd)
     if len(z) > nd:
-        h = h + factor * (jac[nd:].T @ jac[nd:])
-    return np.asarray(factor * np.linalg.pinv(h), dtype=float)
+        prior_info = jac[nd:].T @ jac[nd:]
+        h = h + prior_info
+        meat = meat + prior_info
+    hinv = np.linalg.pinv(h)
+    cov = hinv @ meat @ hinv
+    return np.asarray(0.5 * (cov + cov.T), dtype=float)
+
+
+def _slow_meat(
+    ids: NDArray[np.int64], g: int, psi: FloatArray, dpsi: FloatArray, jd: FloatArray
+) -> FloatArray:
+    """Score covariance between different blocks from a slow residual component (zero when none is seen).
+
+    The blocks' robust mean residuals μ_b show a slow component as autocovariance at lags ≥ 1 (white
+    noise has none there). Its lag-1 value, when it stands out of the estimate's own noise (2 sd), and its
+    decay φ (from lags 1..L) give c(ℓ) = c₁ φ^(ℓ−1); the meat gains Σ_{b≠b'} s_b s_b'ᵀ c(|b−b'|), with s_b the
+    block's sensitivity Σψ'_i J_i.
+    """
+    if g < 8:
+        return np.zeros((jd.shape[1], jd.shape[1]))
+    sens = np.zeros((g, jd.shape[1]))
+    np.add.at(sens, ids, dpsi[:, None] * jd)
+    num = np.bincount(ids, weights=psi, minlength=g)
+    den = np.bincount(ids, weights=dpsi, minlength=g)
+    mu = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0)
+    lags = min(g // 4, 30)
+    acov = np.array([float(np.mean(mu[: g - ell] * mu[ell:])) for ell in range(lags + 1)])
+    c1 = acov[1]
+    if lags < 2 or not c1 > 2.0 * acov[0] / np.sqrt(g - 1):
+        return np.zeros((jd.shape[1], jd.shape[1]))
+    phi = float(np.clip(np.sum(acov[2:]) / max(float(np.sum(acov[1:-1])), 1e-12), 0.0, 0.98))
+    ell = np.abs(np.arange(g)[:, None] - np.arange(g)[None, :])
+    kernel = np.where(ell > 0, c1 * phi ** np.maximum(ell - 1, 0), 0.0)
+    return np.asarray(sens.T @ kernel @ sens)
 
 
 def _cauchy_cost(z: FloatArray, c: float) -> float:
@@ -400,8 +484,10 @@ def _irls(
     scale: float | None = None,
     eiv_steps: int = 3,
 ) -> Fit:
-    """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes."""
+    """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes.
+    """
     x = np.asarray(x0, dtype=float).copy()
+    tau_at = model.n_params - 1
     z, jac, resid, u, r = model.evaluate(x)
     nd = getattr(model, "n_data", len(z))
     k = _robust_scale(z[:nd]) if (robust and scale is None) else (scale or 1.0)
@@ -433,7 +519,11 @@ def _irls(
                 improved = True
                 break
             lam *= 4
-        small = improved and np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[-1]) < 1e-8)
+        small = (
+            improved
+            and np.linalg.norm(step[:6]) < 1e-6
+            and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
+        )
         if robust and scale is None:
             k_new = _robust_scale(z[:nd])
             if abs(k_new - k) > 1e-3 * k:
@@ -457,7 +547,7 @@ def _irls(
             x = x + step
             z, jac, resid, u, r = model.evaluate(x)
     w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
-    cov = _covariance(z, jac, k, nd, robust)
+    cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s)
     z, w = z[:nd], w[:nd]
     return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)
 
@@ -531,7 +621,7 @@ def localize(
         if gated is not None:
             base = _Model(gated, distances, tau_fixed, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
             _require_pairs(base, opts)
-            fit = _irls(base, fit.x, opts.robust, opts.max_iter)
+        fit = _final(base, fit.x, opts)
         return _summarise_seed(base, fit, opts, tau_fixed, None)
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
     best_tau, best_s, best_score = 0.0, x0, np.inf
@@ -551,10 +641,22 @@ def localize(
     gated = _gate_poses(poses, m, f, opts) or poses
     model = _Model(gated, distances, best_tau, opts, False, True, tip)
     _require_pairs(model, opts)
-    fit = _irls(model, np.r_[best_s, best_tau], opts.robust, opts.max_iter)
+    fit = _final(model, np.r_[best_s, best_tau], opts)
     tau = float(fit.x[-1])
     sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))))
     return sol
+
+
+def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:
+    """The last solve from a good start, with the noise components learned from its residuals.
+
+    The configured noise is only the prior (quality.learn_noise): fit, learn, fit again, NOISE_ROUNDS times.
+    """
+    fit = _irls(model, x0, opts.robust, opts.max_iter)
+    for _ in range(NOISE_ROUNDS):
+        model.learn_noise(fit.x, fit.scale if opts.robust else None)
+        fit = _irls(model, fit.x, opts.robust, opts.max_iter)
+    return fit
 
 
 def seed_in_front(seed_mm: FloatArray, pairs: Pairs, tip_mm: FloatArray) -> float:
