@@ -39,6 +39,7 @@ SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise lev
 BLOCK_MIN_S, BLOCK_MAX_S = 0.2, 1.0  # sandwich time blocks (_blocks)
 SHRINK_BLOCKS = 10.0  # weight, in blocks, of the model-based meat in the sandwich
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
+TAU_IDENTIFIED_FRACTION = 0.5  # τ's posterior sd below this fraction of its prior's: identified
 
 
 class SolveError(ValueError):
@@ -51,8 +52,10 @@ class SolveOptions:
     robust: bool = True
     eiv: bool = True
     time_offset_s: float | None = 0.0  # None: solve τ jointly (profile, then refine)
+    tau_prior_s: float = 0.0  # solving τ: the configured τ, the centre of its prior...
+    tau_prior_sd_s: float = 0.1  # ...and its spread; weak, but it holds τ where the motion cannot tell it
     tau_range_s: float = 0.2
-    tau_step_s: float = 0.01
+    tau_step_s: float = 0.02
     max_gap_s: float = DEFAULT_MAX_GAP_S
     outlier_k: float = 3.0
     min_pairs: int = 20
@@ -107,6 +110,8 @@ class SeedSolution:
     cells: NDArray[np.int64]
     inliers: BoolArray
     iterations: int
+    noise: NoiseSpec  # the noise components in use: learned from the residuals, the configured as prior
+    time_offset_identified: bool | None = None  # None: τ was given, not solved
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -116,6 +121,8 @@ class SeedSolution:
             "weak_axis": self.weak_axis.tolist(),
             "time_offset_s": self.time_offset_s,
             "time_offset_sd_s": self.time_offset_sd_s,
+            "time_offset_identified": self.time_offset_identified,
+            "noise": self.noise.as_dict(),
             "residual_rms_mm": self.residual_rms_mm,
             "robust_scale": self.robust_scale,
             **_counts(self.n_used, self.n_rejected, self.pairing),
@@ -194,6 +201,9 @@ class _Model:
         self.m = quality.shared_pose_counts(self.pairs.nearest)
         self.n_params = 3 + (3 if fit_tip else 0) + (1 if fit_tau else 0)
         self.n_data = len(self.pairs)
+        self._sig: FloatArray = np.zeros((0, 3, 3))
+        self._tr_sig: FloatArray = np.zeros(0)
+        self._sig_key: tuple[bytes, NoiseSpec] | None = None
 
     def split(self, x: FloatArray) -> tuple[FloatArray, FloatArray, float]:
         s = x[:3]
@@ -212,12 +222,30 @@ class _Model:
         pr = replace(self.pairs, t_s=tq, R=R, p_mm=p, bracket=i0, noise_gain=(1.0 - w) ** 2 + w**2)
         return pr
 
+    def _tip_covariance(self, t: FloatArray, pr: Pairs) -> tuple[FloatArray, FloatArray]:
+        """Σ_i of every pair's measured tip and its trace, cached while the tip and the noise model stay the same.
+
+        With τ a parameter the rotations at the fixed τ0 are used: a noise model need not follow the
+        few milliseconds τ moves, and the cost (one 3×3 product per pair) is most of an evaluation.
+        """
+        key = (t.tobytes(), self.opts.spec)
+        if self._sig_key != key:
+            base = self.pairs if self.fit_tau else pr
+            sig = quality.tip_covariance(base.R, t, self.opts.spec, base.cov_p_mm2, base.cov_r_rad2)
+            self._sig, self._sig_key = sig * base.noise_gain[:, None, None], key
+            self._tr_sig = np.trace(self._sig, axis1=-2, axis2=-1)
+        if self.fit_tau and self.pairs is not pr:
+            ratio = pr.noise_gain / self.pairs.noise_gain
+            return np.asarray(self._sig * ratio[:, None, None]), self._tr_sig * ratio
+        return self._sig, self._tr_sig
+
     def learn_noise(self, x: FloatArray, scale: float | None) -> None:
         """Re-estimate the noise components from the residuals at x (quality.learn_noise), and use them
         from now on in place of the configured spec and any per-pose covariances."""
         _, t, tau = self.split(x)
         pr = self._pairs_at(tau)
         z, _, resid, u, _ = self.evaluate(x)
+        z = z[: self.n_data]
         w = np.ones_like(z) if scale is None else 1.0 / (1.0 + (z / (CAUCHY_C * scale)) ** 2)
         learned = quality.learn_noise(
             resid, u, pr.R, t, pr.d_gain, pr.noise_gain, w, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2
@@ -233,24 +261,22 @@ class _Model:
         v = s - q
         r = np.linalg.norm(v, axis=1)
         u = v / np.maximum(r, 1e-9)[:, None]
-        sig_tip = quality.tip_covariance(pr.R, t, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2)
-        sig_tip = sig_tip * pr.noise_gain[:, None, None]
+        sig_tip, tr_sig = self._tip_covariance(t, pr)
         # The tip noise seen along the line of sight, uᵀΣu, depends on the probe's tilt against the line
         # of sight, and the measured tilt carries the same pose error as the residual: weighting by it
         # biases the fit (by ~0.2 mm at 1° rotation noise). Its time average over neighbouring readings is
         # nearly free of that error and keeps the geometry's slow variation.
-        along = uniform_filter1d(
-            np.einsum("ni,nij,nj->n", u, sig_tip, u), size=min(SMOOTH_N, len(u)), mode="nearest"
-        )
+        su = (sig_tip @ u[:, :, None])[:, :, 0]  # Σu, one batched matmul (einsum is 5× slower here)
+        along_raw = (u * su).sum(axis=1)
+        along = uniform_filter1d(along_raw, size=min(SMOOTH_N, len(u)), mode="nearest")
         var = self.opts.spec.sigma_d_mm**2 * pr.d_gain + self.m * along
         if self.opts.eiv:
-            perp = np.maximum(np.trace(sig_tip, axis1=-2, axis2=-1) - along, 0.0)
+            perp = np.maximum(tr_sig - along, 0.0)
             pred, var = _eiv_range(r, perp, var)
             # Second EIV term: the noisy line of sight ũ is correlated with the range error (−u·e), which
             # biases the normal equations by P⊥Σu/r per reading: for anisotropic noise (a camera's depth
             # axis) the largest bias of all, 0.5 mm at 1/1/3 mm. Kept for the final Gauss–Newton steps.
-            pu = np.einsum("nij,nj->ni", sig_tip, u)
-            pu -= np.einsum("ni,n->ni", u, np.einsum("ni,ni->n", u, pu))
+            pu = su - u * along_raw[:, None]
             self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
         else:
             pred = r
@@ -259,15 +285,20 @@ class _Model:
         z = resid * inv_sd
         cols = [u]
         if self.fit_tip:
-            cols.append(-np.einsum("nji,nj->ni", pr.R, u))  # ∂r/∂t = −uᵀR
+            cols.append(-(np.swapaxes(pr.R, 1, 2) @ u[:, :, None])[:, :, 0])  # ∂r/∂t = −uᵀR
         if self.fit_tau:
             i0 = pr.bracket
             t0, t1 = self.poses.t_s[i0], self.poses.t_s[i0 + 1]
             tips0 = self.poses.R[i0] @ t + self.poses.p_mm[i0]
             tips1 = self.poses.R[i0 + 1] @ t + self.poses.p_mm[i0 + 1]
             vel = (tips1 - tips0) / np.maximum(t1 - t0, 1e-6)[:, None]
-            cols.append(np.einsum("ni,ni->n", u, vel)[:, None])  # q(t − τ): ∂r/∂τ = u·q̇
+            cols.append((u * vel).sum(axis=1)[:, None])  # q(t − τ): ∂r/∂τ = u·q̇
         jac = np.concatenate(cols, axis=1) * inv_sd[:, None]
+        if self.fit_tau:  # τ's prior, one pseudo-measurement row after the data
+            row = np.zeros((1, jac.shape[1]))
+            row[0, -1] = 1.0 / self.opts.tau_prior_sd_s
+            z = np.r_[z, (tau - self.opts.tau_prior_s) / self.opts.tau_prior_sd_s]
+            jac = np.vstack([jac, row])
         return z, jac, resid, u, r
 
 
@@ -555,6 +586,8 @@ def _irls(
 def _summarise_seed(
     model: _Model, fit: Fit, opts: SolveOptions, tau: float, tau_sd: float | None
 ) -> SeedSolution:
+    # τ counts as identified when the data, not its prior, carry most of what is known of it.
+    identified = None if tau_sd is None else bool(tau_sd < TAU_IDENTIFIED_FRACTION * opts.tau_prior_sd_s)
     cov = fit.cov[:3, :3]
     inl = np.abs(fit.z) <= opts.outlier_k * fit.scale
     u_in = fit.u[inl] if inl.any() else fit.u
@@ -575,6 +608,8 @@ def _summarise_seed(
         cells=quality.coverage_cells(u_in),
         inliers=inl,
         iterations=fit.iterations,
+        noise=model.opts.spec,
+        time_offset_identified=identified,
     )
 
 
@@ -624,14 +659,15 @@ def localize(
         fit = _final(base, fit.x, opts)
         return _summarise_seed(base, fit, opts, tau_fixed, None)
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
-    best_tau, best_s, best_score = 0.0, x0, np.inf
+    best_tau, best_s, best_score = opts.tau_prior_s, x0, np.inf
     s_prev = x0
+    k0 = _irls(base, x0, opts.robust, 5).scale
     for tau in _tau_grid(opts):
         m = _Model(poses, distances, float(tau), opts, False, False, tip)
         if len(m.pairs) < opts.min_pairs:
             continue
-        f = _irls(m, s_prev, opts.robust, 20, scale=None)
-        score = _profile_score(f)
+        f = _irls(m, s_prev, opts.robust, 10, scale=k0)
+        score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
         s_prev = f.x
         if score < best_score:
             best_tau, best_s, best_score = float(tau), f.x, score
@@ -707,12 +743,20 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
 
 def _tau_grid(opts: SolveOptions) -> FloatArray:
     n = round(opts.tau_range_s / opts.tau_step_s)
-    return np.asarray(np.arange(-n, n + 1) * opts.tau_step_s, dtype=float)
+    return np.asarray(opts.tau_prior_s + np.arange(-n, n + 1) * opts.tau_step_s, dtype=float)
 
 
-def _profile_score(f: Fit) -> float:
-    """Scale-free robust cost per reading, comparable across τ although the pairs differ slightly."""
-    return float(np.mean(np.log1p((f.resid_mm / 1.0) ** 2)))
+def _profile_score(f: Fit, n_ref: int, k: float, opts: SolveOptions) -> float:
+    """The robust cost at one τ on a common scale k, per reading times n_ref: comparable across τ although
+    the pairs differ slightly, and in the units of τ's prior penalty."""
+    if not opts.robust:
+        return float(0.5 * np.mean(f.z**2) * n_ref)
+    c = CAUCHY_C * k
+    return float(0.5 * c * c * np.mean(np.log1p((f.z / c) ** 2)) * n_ref)
+
+
+def _tau_penalty(tau: float, opts: SolveOptions) -> float:
+    return 0.5 * ((tau - opts.tau_prior_s) / opts.tau_prior_sd_s) ** 2
 
 
 def _require_pairs(model: _Model, opts: SolveOptions) -> None:
@@ -766,23 +810,24 @@ def calibrate_tip(
     fits = [_irls(base, x, opts.robust, 12) for x in starts]
     x0 = min(fits, key=lambda f: f.cost if np.all(np.isfinite(f.x)) else np.inf).x
     if tau_fixed is None:
-        best_tau, best_x, best_score = 0.0, x0, np.inf
+        best_tau, best_x, best_score = opts.tau_prior_s, x0, np.inf
         x_prev = x0
+        k0 = _irls(base, x0, opts.robust, 5).scale
         for tau in _tau_grid(opts):
             m = _Model(poses, distances, float(tau), opts, True, False, None)
             if len(m.pairs) < opts.min_pairs:
                 continue
-            f = _irls(m, x_prev, opts.robust, 12)
+            f = _irls(m, x_prev, opts.robust, 12, scale=k0)
             x_prev = f.x
-            score = _profile_score(f)
+            score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
             if score < best_score:
                 best_tau, best_x, best_score = float(tau), f.x, score
         model = _Model(poses, distances, best_tau, opts, True, True, None)
-        fit = _irls(model, np.r_[best_x, best_tau], opts.robust, opts.max_iter)
+        fit = _final(model, np.r_[best_x, best_tau], opts)
         tau, tau_sd = float(fit.x[-1]), float(np.sqrt(max(fit.cov[-1, -1], 0.0)))
     else:
         model = base
-        fit = _irls(model, x0, opts.robust, opts.max_iter)
+        fit = _final(model, x0, opts)
         tau, tau_sd = tau_fixed, None
     inl = np.abs(fit.z) <= opts.outlier_k * fit.scale
     pr = model._pairs_at(tau)

@@ -35,7 +35,8 @@ def test_localize_recovers_noiseless_truth(robust):
 
 def test_localize_recovers_noiseless_truth_and_time_offset():
     scene, poses, dists = exact_acquisition("S1", 0.057)
-    opts = solve.SolveOptions(spec=NOISELESS, time_offset_s=None)
+    # τ's prior pulls a MAP estimate towards the configured τ; made vague, the solver itself must be exact.
+    opts = solve.SolveOptions(spec=NOISELESS, time_offset_s=None, tau_prior_sd_s=100.0)
     sol = solve.localize(poses, dists, np.asarray(scene.tip_in_marker_mm), opts)
     assert np.linalg.norm(sol.seed_mm - scene.seed_mm) < 1e-6
     assert abs(sol.time_offset_s - 0.057) < 1e-6
@@ -43,7 +44,8 @@ def test_localize_recovers_noiseless_truth_and_time_offset():
 
 def test_tip_calibration_recovers_noiseless_truth_with_time_offset():
     scene, poses, dists = exact_acquisition("S3", -0.033, duration_s=60.0)
-    sol = solve.calibrate_tip(poses, dists, solve.SolveOptions(spec=NOISELESS, time_offset_s=None))
+    opts = solve.SolveOptions(spec=NOISELESS, time_offset_s=None, tau_prior_sd_s=100.0)
+    sol = solve.calibrate_tip(poses, dists, opts)
     assert np.linalg.norm(sol.seed_mm - scene.seed_mm) < 1e-6
     assert np.linalg.norm(sol.tip_mm - np.asarray(scene.tip_in_marker_mm)) < 1e-6
     assert abs(sol.time_offset_s + 0.033) < 1e-6
