@@ -1,0 +1,978 @@
+"""Adversarial honesty benchmark: does the published 95 % ellipsoid hold the seed on data seedloc was not tuned to?
+
+    .venv/bin/python -m benchmarks.honesty --runs 50 --families all --jobs 2 --out results.json
+    .venv/bin/python -m benchmarks.honesty --runs 3 --families camera --live-seconds 0      # a smoke run
+
+The acquisitions come from this module's own trajectory and noise model, written from the physics of a hand-held
+distance probe over a tracked marker and independent of `drivers/scene.py`: a seed 1–1.5 m from the tracker, a
+probe sweeping over it from above at 20–60 mm/s (ranges 5–50 mm, blank beyond 50 mm), pointed roughly at it with
+a 10–25° tilt, poses at the family's rate, distances at 45 Hz stamped with the family's offset τ (a distance
+stamped t goes with the pose at t − τ). Each family fixes the TRUE noise and what the user CONFIGURES (the spec
+handed to the solver); the two differ on purpose in most families.
+
+Each run is written as interchange CSVs (design §5.2), read back through the real reader, then
+- batch: `solve.localize` with τ solved (the `seedloc solve` default): coverage of the 95 % ellipsoid
+  (Mahalanobis² of the truth under the reported covariance ≤ χ²₃(0.95)), 3-D error, |τ error|, solve time;
+- live: the live filter replayed over the first `--live-seconds`, with the configured spec and τ; coverage is
+  the fraction of published estimates after 10 s whose ellipsoid holds the truth;
+- a plain robust range solver (Cauchy loss, τ profile, per-pose outlier gate) on the same files;
+- the bound: the Gaussian CRLB of the seed under the generator's TRUE correlated error structure (shared and
+  interpolated pose errors, distance drift), τ known and outliers removed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import os
+import platform
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from seedloc.estimator import solve
+from seedloc.estimator.live import LiveConfig
+from seedloc.estimator.quality import CAMERA_SPEC, OPTICAL_SPEC, NoiseSpec
+from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.service import interchange
+from seedloc.service.livetrace import replay_live
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+CHI2_3_95 = 7.814727903251178  # 95 % quantile of χ² with 3 degrees of freedom
+DISTANCE_RATE_HZ = 45.0
+MAX_RANGE_MM = 50.0  # the probe reads nothing beyond this
+MAX_GAP_S = 0.1  # pairing gap used by the plain solver and the bound (the estimator's default too)
+LIVE_SETTLE_S = 10.0  # live coverage counts estimates published after this much of the acquisition
+WAYPOINT_SEP_MM = 10.0  # successive way-points of the sweep at least this far apart
+PATH_SMOOTH_MM = 6.0  # the sweep's turns are rounded over this arc length (Gaussian)
+HAND_LAG_S = 0.4  # the hand follows the line of sight to the seed with this lag (Gaussian smoothing)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Families
+
+
+@dataclass(frozen=True)
+class Family:
+    """One scenario family: the true noise of the acquisition and what the user configures."""
+
+    name: str
+    pose_rate_hz: float = 60.0
+    sigma_p_mm: tuple[float, float, float] = (0.1, 0.1, 0.1)  # per axis of the pose-noise frame
+    random_noise_frame: bool = False  # pose translation noise anisotropic in a random (camera) frame
+    sigma_r_deg: float = 0.05
+    sigma_d_mm: float = 0.5  # standard deviation of the distance noise (also for Student-t)
+    distance_nu: float | None = None  # Student-t degrees of freedom; None: Gaussian
+    outlier_frac: tuple[float, float] = (0.0, 0.0)  # fraction of gross pose outliers, drawn per run
+    outlier_mm: tuple[float, float] = (5.0, 50.0)  # their translation error magnitude
+    tau_s: tuple[float, float] = (0.0, 0.0)  # true τ drawn uniformly per run
+    drift_sd_mm: float = 0.0  # slow distance offset: Gaussian process, squared-exponential kernel
+    drift_length_s: float = 8.0
+    drop_frac: float = 0.0  # poses dropped and written as valid=0 rows with blank pose fields
+    configured: NoiseSpec = field(default_factory=lambda: OPTICAL_SPEC)
+    configured_name: str = "optical"
+    configured_tau_s: float = 0.0  # what the user tells the live filter (none of the families set one)
+
+
+FAMILIES: dict[str, Family] = {
+    f.name: f
+    for f in (
+        Family("optical"),
+        Family(
+            "camera",
+            pose_rate_hz=20.0,
+            sigma_p_mm=(1.0, 1.0, 3.0),
+            random_noise_frame=True,
+            sigma_r_deg=0.8,
+            distance_nu=3.0,
+            outlier_frac=(0.08, 0.08),
+            tau_s=(-0.02, -0.02),
+            configured=CAMERA_SPEC,
+            configured_name="camera",
+        ),
+        Family("underconfigured", sigma_p_mm=(0.3, 0.3, 0.3), sigma_r_deg=0.15, sigma_d_mm=1.5),
+        Family("overconfigured", sigma_p_mm=(0.1 / 3,) * 3, sigma_r_deg=0.05 / 3, sigma_d_mm=0.5 / 3),
+        Family("shared-pose", pose_rate_hz=15.0, sigma_p_mm=(0.3, 0.3, 0.3)),
+        Family("student-t", distance_nu=2.5),
+        Family("outliers", outlier_frac=(0.05, 0.10)),
+        Family(
+            "drift",
+            pose_rate_hz=30.0,
+            sigma_p_mm=(2.0, 2.0, 2.0),
+            sigma_r_deg=0.5,
+            sigma_d_mm=1.0,
+            drift_sd_mm=0.2,
+            tau_s=(0.045, 0.045),
+            configured=CAMERA_SPEC,
+            configured_name="camera",
+        ),
+        Family("tau", tau_s=(0.0, 0.1)),
+        Family("blank-rows", drop_frac=0.10),
+    )
+}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Generator
+
+
+@dataclass
+class Run:
+    """One synthetic acquisition with everything the evaluation needs to know about its truth."""
+
+    family: str
+    seed_mm: FloatArray  # truth, tracker frame
+    tip_mm: FloatArray  # marker frame, known to the solver
+    tau_s: float
+    configured: NoiseSpec
+    configured_tau_s: float
+    # pose stream as written (stamps, measured pose), plus the truth behind it
+    pose_t_s: FloatArray
+    pose_q_wxyz: FloatArray
+    pose_p_mm: FloatArray
+    pose_valid: BoolArray  # False: dropped (written blank)
+    pose_outlier: BoolArray  # gross error added
+    pose_R_true: FloatArray  # (N, 3, 3) marker -> tracker
+    pose_p_true_mm: FloatArray
+    pose_cov_tip_mm2: (
+        FloatArray  # (N, 3, 3) covariance of the measured tip (translation + lever-arm rotation)
+    )
+    # distance stream as written (NaN: no reading), plus the truth behind it
+    dist_t_s: FloatArray
+    dist_d_mm: FloatArray
+    dist_range_true_mm: FloatArray  # |seed − tip| at the reading's physical time
+    dist_tip_true_mm: FloatArray  # true tip at the reading's physical time
+    drift_mm: FloatArray  # the slow offset included in dist_d_mm
+    sigma_d_mm: float
+    drift_sd_mm: float
+    drift_length_s: float
+    tilt_deg: FloatArray  # angle between the probe axis and the line of sight to the seed, per pose
+    speed_mm_s: FloatArray  # tip speed per pose
+
+    def pose_track(self) -> PoseTrack:
+        return PoseTrack.from_arrays(self.pose_t_s, self.pose_q_wxyz, self.pose_p_mm, self.pose_valid)
+
+    def distance_track(self) -> DistanceTrack:
+        return DistanceTrack(self.dist_t_s.copy(), self.dist_d_mm.copy())
+
+
+def _unit(v: FloatArray) -> FloatArray:
+    return np.asarray(v / np.linalg.norm(v, axis=-1, keepdims=True), dtype=float)
+
+
+def _smooth_series(
+    rng: np.random.Generator, t: FloatArray, n_terms: int, period_s: tuple[float, float]
+) -> Any:
+    """A smooth random signal in [-1, 1]: a normalised sum of sinusoids with random periods and phases."""
+    periods = rng.uniform(*period_s, n_terms)
+    phases = rng.uniform(0, 2 * np.pi, n_terms)
+    amps = rng.uniform(0.5, 1.0, n_terms)
+    x = np.sum(amps[:, None] * np.sin(2 * np.pi * t[None, :] / periods[:, None] + phases[:, None]), axis=0)
+    return x / np.sum(amps)
+
+
+def _tip_path(rng: np.random.Generator, seed: FloatArray, up: FloatArray, t_phys: FloatArray) -> FloatArray:
+    """Tip positions (tracker frame) over physical time: a smooth sweep above the seed at 20–60 mm/s."""
+    from scipy.interpolate import CubicSpline
+
+    duration = float(t_phys[-1] - t_phys[0])
+    # Speed profile first, so the path is long enough for it.
+    tt = np.linspace(t_phys[0], t_phys[-1], max(int(duration * 200), 200))
+    speed = 40.0 + 20.0 * _smooth_series(rng, tt, 3, (4.0, 15.0))
+    arc = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(tt))])
+    # Way-points in a cone above the seed (polar angle ≤ 50° from `up`, range 6–50 mm), each a fresh spot.
+    e1 = _unit(np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0]))
+    e2 = np.cross(up, e1)
+    pts: list[FloatArray] = []
+    total = 0.0
+    while total < arc[-1] * 1.3 + 50.0:
+        r = rng.uniform(6.0, 50.0)
+        cth = rng.uniform(np.cos(np.deg2rad(50.0)), 1.0)
+        phi = rng.uniform(0, 2 * np.pi)
+        sth = np.sqrt(1 - cth**2)
+        p = seed + r * (cth * up + sth * (np.cos(phi) * e1 + np.sin(phi) * e2))
+        if pts and np.linalg.norm(p - pts[-1]) < WAYPOINT_SEP_MM:
+            continue
+        if pts:
+            total += float(np.linalg.norm(p - pts[-1]))
+        pts.append(p)
+    P = np.array(pts)
+    chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    spline = CubicSpline(chord, P, axis=0)
+    fine = np.linspace(0, chord[-1], int(chord[-1] * 20) + 2)
+    fp = spline(fine)
+    if PATH_SMOOTH_MM > 0:  # a hand rounds its turns: smooth along the path, which keeps the speed profile
+        fp = _gaussian_smooth(np.asarray(fp, dtype=float), float(fine[1] - fine[0]), PATH_SMOOTH_MM)
+    fine_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fp, axis=0), axis=1))])
+    # Arc length of each physical time -> spline parameter -> position.
+    arc_t = np.interp(t_phys, tt, arc)
+    along = np.interp(arc_t, fine_arc, np.arange(len(fp)))
+    i = np.minimum(along.astype(int), len(fp) - 2)
+    f = (along - i)[:, None]
+    q = (1 - f) * fp[i] + f * fp[i + 1]
+    # The spline overshoots a little; keep the tip off the seed (a probe cannot sit on it).
+    off = q - seed
+    r = np.linalg.norm(off, axis=1)
+    q = np.where((r < 5.0)[:, None], seed + off / r[:, None] * 5.0, q)
+    return np.asarray(q, dtype=float)
+
+
+def _gaussian_smooth(x: FloatArray, dt_s: float, sigma_s: float) -> FloatArray:
+    """Zero-phase Gaussian smoothing along axis 0 (edges padded by reflection)."""
+    half = int(np.ceil(3 * sigma_s / dt_s))
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) * dt_s / sigma_s) ** 2)
+    k /= k.sum()
+    pad = np.pad(x, ((half, half), (0, 0)), mode="reflect")
+    out = np.stack([np.convolve(pad[:, j], k, mode="valid") for j in range(x.shape[1])], axis=1)
+    return np.asarray(out, dtype=float)
+
+
+def _orientations(
+    rng: np.random.Generator,
+    t_phys: FloatArray,
+    seed: FloatArray,
+    tips: FloatArray,
+    up: FloatArray,
+    tip_mm: FloatArray,
+) -> FloatArray:
+    """Marker -> tracker rotations: the probe axis (direction of the tip offset) points roughly at the seed.
+
+    The hand follows the line of sight with a lag (Gaussian smoothing over HAND_LAG_S) and holds a tilt of
+    10–25° from it, whose direction and the roll about the axis wander slowly."""
+    dt = float(t_phys[1] - t_phys[0])
+    los = _unit(_gaussian_smooth(_unit(seed - tips), dt, HAND_LAG_S))
+    ref = _unit(np.cross(up, [0.0, 0.0, 1.0] if abs(up[2]) < 0.9 else [1.0, 0.0, 0.0]))  # fixed, ⊥ up
+    b1 = _unit(np.cross(ref, los))
+    b2 = np.cross(los, b1)
+    tilt = np.deg2rad(17.5 + 7.5 * _smooth_series(rng, t_phys, 2, (5.0, 15.0)))
+    azim = rng.uniform(0, 2 * np.pi) + rng.choice([-1, 1]) * rng.uniform(0.2, 0.6) * t_phys
+    azim = azim + 0.8 * _smooth_series(rng, t_phys, 2, (3.0, 10.0))
+    axis = np.cos(tilt)[:, None] * los + np.sin(tilt)[:, None] * (
+        np.cos(azim)[:, None] * b1 + np.sin(azim)[:, None] * b2
+    )
+    roll = rng.uniform(0, 2 * np.pi) + np.deg2rad(40.0) * _smooth_series(rng, t_phys, 2, (4.0, 12.0))
+    w1 = _unit(np.cross(ref, axis))
+    w2 = np.cross(axis, w1)
+    x_w = np.cos(roll)[:, None] * w1 + np.sin(roll)[:, None] * w2
+    F_world = np.stack([x_w, np.cross(axis, x_w), axis], axis=2)  # columns
+    a_m = _unit(tip_mm)
+    m1 = _unit(np.cross([0.0, 1.0, 0.0], a_m))
+    F_marker = np.stack([m1, np.cross(a_m, m1), a_m], axis=1)
+    return np.asarray(F_world @ F_marker.T, dtype=float)
+
+
+def _rotation_between(a: FloatArray, b: FloatArray) -> Any:
+    return np.rad2deg(np.arccos(np.clip(np.sum(_unit(a) * _unit(b), axis=-1), -1.0, 1.0)))
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def generate(family_name: str, rng: np.random.Generator, duration_s: float = 60.0) -> Run:
+    """One acquisition of the family, drawn with `rng`."""
+    fam = FAMILIES[family_name]
+    direction = _unit(rng.normal(size=3) + np.array([0.0, 0.0, 2.5]))  # in front of the tracker
+    seed = direction * rng.uniform(1000.0, 1500.0)
+    up = _unit(-direction + 0.6 * rng.normal(size=3))  # the skin faces the tracker, roughly
+    tip = np.array([rng.uniform(0, 10), rng.uniform(0, 10), rng.uniform(120, 180)])
+    tau = float(rng.uniform(*fam.tau_s))
+
+    # Physical motion on a fine grid; both streams sample it.
+    margin = 0.5
+    t_phys = np.arange(-margin, duration_s + margin, 1.0 / 600.0)
+    tips_f = _tip_path(rng, seed, up, t_phys)
+    R_f = _orientations(rng, t_phys, seed, tips_f, up, tip)
+    rot_f = Rotation.from_matrix(R_f)
+
+    def motion_at(t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """True tip and rotation at physical times t (cubic tip, slerp rotation on the 600 Hz grid)."""
+        from scipy.interpolate import CubicSpline
+        from scipy.spatial.transform import Slerp
+
+        tip_t = CubicSpline(t_phys, tips_f, axis=0)(t)
+        return np.asarray(tip_t, dtype=float), np.asarray(Slerp(t_phys, rot_f)(t).as_matrix(), dtype=float)
+
+    # Poses: the tracker's clock is the reference; stamps are physical times.
+    pose_t = rng.uniform(0, 1.0 / fam.pose_rate_hz) + np.arange(0.0, duration_s, 1.0 / fam.pose_rate_hz)
+    n = len(pose_t)
+    tip_true, R_true = motion_at(pose_t)
+    p_true = tip_true - np.einsum("nij,j->ni", R_true, tip)
+    frame = Rotation.random(random_state=rng).as_matrix() if fam.random_noise_frame else np.eye(3)
+    cov_p = frame @ np.diag(np.square(fam.sigma_p_mm)) @ frame.T
+    e_p = rng.multivariate_normal(np.zeros(3), cov_p, size=n)
+    sr = np.deg2rad(fam.sigma_r_deg)
+    dtheta = rng.normal(0.0, sr, size=(n, 3))  # marker frame
+    R_meas = R_true @ Rotation.from_rotvec(dtheta).as_matrix()
+    p_meas = p_true + e_p
+    frac = rng.uniform(*fam.outlier_frac)
+    outlier = rng.random(n) < frac
+    n_out = int(outlier.sum())
+    p_meas[outlier] += _unit(rng.normal(size=(n_out, 3))) * rng.uniform(*fam.outlier_mm, n_out)[:, None]
+    valid = rng.random(n) >= fam.drop_frac
+    q_meas = Rotation.from_matrix(R_meas).as_quat()[:, [3, 0, 1, 2]]
+    # A tracker sends a continuous quaternion: keep the hemisphere of the previous one.
+    for i in range(1, n):
+        if q_meas[i] @ q_meas[i - 1] < 0:
+            q_meas[i] = -q_meas[i]
+    lever = np.einsum("nij,j->ni", R_true, tip)  # rotation error moves the tip across the lever arm
+    S = _skew(lever)
+    cov_tip = cov_p[None] + sr**2 * S @ np.transpose(S, (0, 2, 1))
+
+    # Distances at 45 Hz on the probe's stamps; the reading stamped t was measured at physical time t − τ.
+    dist_t = rng.uniform(0, 1.0 / DISTANCE_RATE_HZ) + np.arange(0.0, duration_s, 1.0 / DISTANCE_RATE_HZ)
+    dtip, _ = motion_at(dist_t - tau)
+    rng_true = np.linalg.norm(seed - dtip, axis=1)
+    if fam.distance_nu is None:
+        noise = rng.normal(0.0, fam.sigma_d_mm, len(dist_t))
+    else:
+        nu = fam.distance_nu
+        noise = rng.standard_t(nu, len(dist_t)) * fam.sigma_d_mm * np.sqrt((nu - 2.0) / nu)
+    drift = np.zeros(len(dist_t))
+    if fam.drift_sd_mm > 0:
+        # Random Fourier features of a squared-exponential kernel: smooth, stationary, known covariance.
+        m = 64
+        omega = rng.normal(0.0, 1.0 / fam.drift_length_s, m)
+        phase = rng.uniform(0, 2 * np.pi, m)
+        drift = fam.drift_sd_mm * np.sqrt(2.0 / m) * np.cos(np.outer(dist_t - tau, omega) + phase).sum(axis=1)
+    d = rng_true + noise + drift
+    d = np.where(rng_true > MAX_RANGE_MM, np.nan, np.maximum(d, 0.0))
+
+    speed = np.linalg.norm(np.gradient(tip_true, pose_t, axis=0), axis=1)
+    tilt = _rotation_between(np.einsum("nij,j->ni", R_true, tip), seed - tip_true)
+    return Run(
+        family=family_name,
+        seed_mm=seed,
+        tip_mm=tip,
+        tau_s=tau,
+        configured=fam.configured,
+        configured_tau_s=fam.configured_tau_s,
+        pose_t_s=pose_t,
+        pose_q_wxyz=q_meas,
+        pose_p_mm=p_meas,
+        pose_valid=valid,
+        pose_outlier=outlier,
+        pose_R_true=R_true,
+        pose_p_true_mm=p_true,
+        pose_cov_tip_mm2=cov_tip,
+        dist_t_s=dist_t,
+        dist_d_mm=d,
+        dist_range_true_mm=rng_true,
+        dist_tip_true_mm=dtip,
+        drift_mm=drift,
+        sigma_d_mm=fam.sigma_d_mm,
+        drift_sd_mm=fam.drift_sd_mm,
+        drift_length_s=fam.drift_length_s,
+        tilt_deg=tilt,
+        speed_mm_s=speed,
+    )
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Interchange files (design §5.2), written here so that dropped poses are rows with blank pose fields
+
+
+def write_csvs(run: Run, folder: Path) -> tuple[Path, Path]:
+    poses, dists = folder / "poses.csv", folder / "distances.csv"
+    with open(poses, "w", encoding="utf-8") as f:
+        f.write("t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm,valid\n")
+        for i in range(len(run.pose_t_s)):
+            if not run.pose_valid[i]:
+                f.write(f"{run.pose_t_s[i]:.6f},,,,,,,,0\n")
+                continue
+            q, p = run.pose_q_wxyz[i], run.pose_p_mm[i]
+            f.write(
+                f"{run.pose_t_s[i]:.6f},{q[0]:.9f},{q[1]:.9f},{q[2]:.9f},{q[3]:.9f},"
+                f"{p[0]:.5f},{p[1]:.5f},{p[2]:.5f},1\n"
+            )
+    with open(dists, "w", encoding="utf-8") as f:
+        f.write("t_s,d_mm\n")
+        f.writelines(
+            f"{t:.6f},{'' if not np.isfinite(d) else f'{d:.5f}'}\n"
+            for t, d in zip(run.dist_t_s, run.dist_d_mm, strict=True)
+        )
+    return poses, dists
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Plain robust range solver (the "no worse than simple" reference)
+
+
+@dataclass
+class _Paired:
+    tips: FloatArray
+    d: FloatArray
+    nearest: Any  # index of the nearest pose in the original track, per pair
+    i0: Any  # the two bracketing poses, per pair
+    i1: Any
+
+
+def pair_plain(
+    poses: PoseTrack, dists: DistanceTrack, tip: FloatArray, tau: float, keep: BoolArray
+) -> _Paired:
+    """Pair each reading with the pose interpolated (linear + slerp) at t − τ between usable poses."""
+    idx = np.flatnonzero(poses.valid & keep)
+    tv = poses.t_s[idx]
+    tq = dists.t_s - tau
+    k = np.searchsorted(tv, tq, side="right") - 1
+    ok = (k >= 0) & (k < len(tv) - 1) & np.isfinite(dists.d_mm)
+    k = np.where(ok, k, 0)
+    ok &= (tv[np.minimum(k + 1, len(tv) - 1)] - tv[k]) <= MAX_GAP_S
+    k = k[ok]
+    i0, i1 = idx[k], idx[k + 1]
+    w = (tq[ok] - poses.t_s[i0]) / (poses.t_s[i1] - poses.t_s[i0])
+    qx = poses.q_wxyz[:, [1, 2, 3, 0]]
+    r0, r1 = Rotation.from_quat(qx[i0]), Rotation.from_quat(qx[i1])
+    rot = r0 * Rotation.from_rotvec(w[:, None] * (r0.inv() * r1).as_rotvec())
+    p = (1 - w)[:, None] * poses.p_mm[i0] + w[:, None] * poses.p_mm[i1]
+    tips = rot.apply(tip) + p
+    nearest = np.where(w < 0.5, i0, i1)
+    return _Paired(np.asarray(tips, dtype=float), dists.d_mm[ok], nearest, i0, i1)
+
+
+def _fit_seed(pr: _Paired, s0: FloatArray, c: float) -> tuple[FloatArray, float, FloatArray]:
+    def f(s: FloatArray) -> FloatArray:
+        return np.asarray(np.linalg.norm(s - pr.tips, axis=1) - pr.d, dtype=float)
+
+    def jac(s: FloatArray) -> FloatArray:
+        return _unit(s - pr.tips)
+
+    sol = least_squares(f, s0, jac=jac, loss="cauchy", f_scale=c, method="trf", x_scale=1.0, max_nfev=50)
+    r = f(sol.x)
+    cost = float(np.mean(np.log1p((r / c) ** 2)))
+    return np.asarray(sol.x, dtype=float), cost, r
+
+
+def _mad_sigma(r: FloatArray) -> float:
+    return float(max(1.4826 * np.median(np.abs(r - np.median(r))), 1e-3))
+
+
+def _median_by_pose(a: FloatArray, pr: _Paired, n_poses: int) -> FloatArray:
+    """Per pose, the median of `a` over the readings interpolated from it (0 where there are none)."""
+    pose = np.concatenate([pr.i0, pr.i1])
+    vals = np.concatenate([a, a])
+    order = np.argsort(pose, kind="stable")
+    pose, vals = pose[order], vals[order]
+    cuts = np.flatnonzero(np.diff(pose)) + 1
+    med = np.zeros(n_poses)
+    med[pose[np.r_[0, cuts]]] = [float(np.median(g)) for g in np.split(vals, cuts)]
+    return med
+
+
+def plain_solve(poses: PoseTrack, dists: DistanceTrack, tip: FloatArray) -> dict[str, Any]:
+    """Cauchy range fit (scale 2.385·σ̂, σ̂ from the MAD), τ profiled over ±0.2 s at 5 ms and refined,
+    poses whose readings' median |residual| exceeds 3·σ̂ dropped, then fitted again.
+
+    The coarse profile scores τ by the median |residual|; τ is then refined near its estimate, on the poses
+    kept, by the Cauchy cost."""
+    keep = np.ones(len(poses), dtype=bool)
+    pr = pair_plain(poses, dists, tip, 0.0, keep)
+    if len(pr.d) < 20:
+        raise ValueError("too few pairs for the plain solver")
+    near = np.argsort(pr.d)[:30]
+    p0 = pr
+    # Initial seed: the closest readings pushed along the probe axis (tip offset direction) by their range.
+    qx = poses.q_wxyz[:, [1, 2, 3, 0]]
+    axis_dir = Rotation.from_quat(qx[p0.nearest[near]]).apply(_unit(tip))
+    s0 = np.median(p0.tips[near] + p0.d[near, None] * axis_dir, axis=0)
+    s, _, r = _fit_seed(pr, s0, 5.0)
+    c0 = 2.385 * _mad_sigma(r)
+
+    def profile(
+        tau: float, s_start: FloatArray, c: float, kp: BoolArray, mean: bool = False
+    ) -> tuple[float, FloatArray]:
+        """The seed fitted at τ, scored by the median |residual| (or the mean Cauchy cost): before the gate,
+        readings spoilt by a gross pose error change with τ (their interpolation weights do), which makes a
+        mean cost jump by more than τ's own signal."""
+        p = pair_plain(poses, dists, tip, tau, kp)
+        if len(p.d) < 20:
+            return np.inf, s_start
+        s_t, cost, r = _fit_seed(p, s_start, c)
+        return (cost if mean else float(np.median(np.abs(r)))), s_t
+
+    def best_tau(
+        s_start: FloatArray, c: float, kp: BoolArray, grid: FloatArray, mean: bool = False
+    ) -> tuple[float, FloatArray]:
+        costs, seeds = [], []
+        s_prev = s_start
+        for tau in grid:
+            cost, s_prev = profile(float(tau), s_prev, c, kp, mean)
+            costs.append(cost)
+            seeds.append(s_prev)
+        j = int(np.argmin(costs))
+        # Refine: the vertex of a parabola through the grid points around the minimum.
+        lo, hi = max(j - 2, 0), min(j + 3, len(grid))
+        tau_b = float(grid[j])
+        if hi - lo >= 3 and np.all(np.isfinite(costs[lo:hi])):
+            a, b, _ = np.polyfit(grid[lo:hi] - grid[j], costs[lo:hi], 2)
+            if a > 0:
+                step = float(grid[1] - grid[0])
+                tau_b = float(grid[j] + np.clip(-b / (2 * a), -step, step))
+        return tau_b, profile(tau_b, seeds[j], c, kp, mean)[1]
+
+    tau, s = best_tau(s, c0, keep, np.arange(-0.2, 0.2 + 1e-9, 0.005))
+    for _ in range(2):  # scale from the residuals at the current fit
+        pr = pair_plain(poses, dists, tip, tau, keep)
+        sig = _mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
+        s, _, r = _fit_seed(pr, s, 2.385 * sig)
+    # Per-pose gate: a pose whose readings sit far off the fit is a gross pose error. Every reading counts for
+    # both poses it is interpolated between (at 60 Hz some poses are nobody's nearest), so a clean neighbour
+    # shares an outlier's readings: drop only the worst of neighbours, re-pair (the neighbour's readings are
+    # then interpolated across the gap and clean) and repeat until nothing more goes.
+    bad = np.zeros(len(poses), dtype=bool)
+    for _ in range(6):
+        sig = _mad_sigma(r)
+        med = _median_by_pose(np.abs(r), pr, len(poses))
+        left = np.r_[-np.inf, med[:-1]]
+        right = np.r_[med[1:], -np.inf]
+        new_bad = (med > 3.0 * sig) & (med >= left) & (med >= right) & ~bad
+        if not new_bad.any():
+            break
+        bad |= new_bad
+        for _ in range(2):
+            pr = pair_plain(poses, dists, tip, tau, ~bad)
+            sig = _mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
+            s, _, r = _fit_seed(pr, s, 2.385 * sig)
+    # τ again on the poses kept, near where it was, by the Cauchy cost: with the gross errors gone it is the
+    # sharper criterion.
+    tau, s = best_tau(s, 2.385 * sig, ~bad, tau + np.arange(-0.01, 0.01 + 1e-9, 0.0025), mean=True)
+    for _ in range(2):
+        pr = pair_plain(poses, dists, tip, tau, ~bad)
+        sig = _mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
+        s, _, r = _fit_seed(pr, s, 2.385 * sig)
+    # Its own covariance, white and from the robust scale over the inliers: what a plain solver would publish.
+    inl = np.abs(r) < 3.0 * sig
+    J = _unit(s - pr.tips[inl])
+    cov = sig**2 * np.linalg.inv(J.T @ J)
+    return {
+        "seed_mm": s,
+        "tau_s": tau,
+        "cov_mm2": cov,
+        "gated_poses": bad,
+        "n_gated_poses": int(bad.sum()),
+        "sigma_mm": sig,
+        "n_pairs": len(pr.d),
+    }
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The bound of the correlated-error model
+
+
+def correlated_bound(run: Run) -> dict[str, Any]:
+    """sqrt(trace((Uᵀ C⁻¹ U)⁻¹)) at the truth, τ known, outliers and dropped poses removed.
+
+    C over readings = distance variance + the pose errors they share (uᵢᵀ Σ_k uⱼ weighted by the interpolation
+    weights of common poses) + the drift kernel."""
+    usable = run.pose_valid & ~run.pose_outlier
+    idx = np.flatnonzero(usable)
+    tv = run.pose_t_s[idx]
+    tq = run.dist_t_s - run.tau_s
+    k = np.searchsorted(tv, tq, side="right") - 1
+    ok = (k >= 0) & (k < len(tv) - 1) & np.isfinite(run.dist_d_mm)
+    k = np.where(ok, k, 0)
+    ok &= (tv[np.minimum(k + 1, len(tv) - 1)] - tv[k]) <= MAX_GAP_S
+    k = k[ok]
+    i0, i1 = idx[k], idx[k + 1]
+    w1 = (tq[ok] - run.pose_t_s[i0]) / (run.pose_t_s[i1] - run.pose_t_s[i0])
+    w0 = 1.0 - w1
+    u = _unit(run.seed_mm - run.dist_tip_true_mm[ok])
+    m = len(u)
+    C = np.eye(m) * run.sigma_d_mm**2
+    # Pose part: Σ_k (w_ik u_i)ᵀ Σ_k (w_jk u_j) over readings touching pose k.
+    a = np.concatenate([i0, i1])
+    wts = np.concatenate([w0, w1])
+    rows = np.concatenate([np.arange(m), np.arange(m)])
+    order = np.argsort(a, kind="stable")
+    a, wts, rows = a[order], wts[order], rows[order]
+    cuts = np.flatnonzero(np.diff(a)) + 1
+    for grp_rows, grp_w, pose in zip(
+        np.split(rows, cuts), np.split(wts, cuts), a[np.r_[0, cuts]], strict=True
+    ):
+        v = grp_w[:, None] * u[grp_rows]
+        C[np.ix_(grp_rows, grp_rows)] += v @ run.pose_cov_tip_mm2[pose] @ v.T
+    if run.drift_sd_mm > 0:
+        dt = tq[ok][:, None] - tq[ok][None, :]
+        C += run.drift_sd_mm**2 * np.exp(-0.5 * (dt / run.drift_length_s) ** 2)
+    L = np.linalg.cholesky(C)
+    from scipy.linalg import solve_triangular
+
+    X = solve_triangular(L, u, lower=True)
+    J = X.T @ X
+    cov = np.linalg.inv(J)
+    J_white = (u / np.sqrt(np.diag(C))[:, None]).T @ (u / np.sqrt(np.diag(C))[:, None])
+    # What an unweighted least-squares fit's error covariance is under the true C (sandwich): the generator
+    # check for the plain solver, which weighs every reading alike.
+    A = np.linalg.inv(u.T @ u)
+    sandwich = A @ (u.T @ C @ u) @ A
+    return {
+        "bound_cov_mm2": cov,
+        "sandwich_cov_mm2": sandwich,
+        "bound_mm": float(np.sqrt(np.trace(cov))),
+        "bound_white_mm": float(np.sqrt(np.trace(np.linalg.inv(J_white)))),
+        "n_bound_pairs": m,
+    }
+
+
+def interpolation_floor(run: Run) -> float:
+    """Seed error of a least-squares fit to noise-free poses and ranges (τ known): what pairing by interpolating
+    between pose samples costs on this motion, a systematic error the bound does not contain."""
+    R = Rotation.from_matrix(run.pose_R_true)
+    q = R.as_quat()[:, [3, 0, 1, 2]]
+    poses = PoseTrack.from_arrays(run.pose_t_s, q, run.pose_p_true_mm, run.pose_valid & ~run.pose_outlier)
+    d = np.where(np.isfinite(run.dist_d_mm), run.dist_range_true_mm, np.nan)
+    pr = pair_plain(
+        poses, DistanceTrack(run.dist_t_s, d), run.tip_mm, run.tau_s, np.ones(len(poses), dtype=bool)
+    )
+    sol = least_squares(
+        lambda s: np.linalg.norm(s - pr.tips, axis=1) - pr.d,
+        run.seed_mm,
+        jac=lambda s: _unit(s - pr.tips),
+    )
+    return float(np.linalg.norm(sol.x - run.seed_mm))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Evaluation
+
+
+def _mahalanobis2(err: FloatArray, cov: FloatArray) -> float:
+    try:
+        return float(err @ np.linalg.solve(cov, err))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
+def realised_noise(run: Run) -> dict[str, Any]:
+    """What the generator actually produced: a check that each family is what it says."""
+    ok = run.pose_valid & ~run.pose_outlier
+    ep = run.pose_p_mm[ok] - run.pose_p_true_mm[ok]
+    qx = run.pose_q_wxyz[ok][:, [1, 2, 3, 0]]
+    rot_err = (Rotation.from_matrix(run.pose_R_true[ok]).inv() * Rotation.from_quat(qx)).as_rotvec()
+    fin = np.isfinite(run.dist_d_mm)
+    de = run.dist_d_mm[fin] - run.dist_range_true_mm[fin] - run.drift_mm[fin]
+    ev = np.sqrt(np.linalg.eigvalsh(np.cov(ep.T)))
+    return {
+        "pose_sd_axes_mm": [float(x) for x in ev],
+        "rot_sd_deg": float(np.rad2deg(np.sqrt(np.mean(rot_err**2)))),
+        "dist_sd_mm": float(np.std(de)),
+        "dist_mad_sigma_mm": float(_mad_sigma(de)),
+        "drift_max_mm": float(np.max(np.abs(run.drift_mm))),
+        "range_min_mm": float(np.min(run.dist_range_true_mm)),
+        "range_p50_mm": float(np.median(run.dist_range_true_mm)),
+        "range_max_mm": float(np.max(run.dist_range_true_mm)),
+        "frac_blank": float(np.mean(~fin)),
+        "speed_p5_mm_s": float(np.percentile(run.speed_mm_s, 5)),
+        "speed_p95_mm_s": float(np.percentile(run.speed_mm_s, 95)),
+        "tilt_p5_deg": float(np.percentile(run.tilt_deg, 5)),
+        "tilt_p95_deg": float(np.percentile(run.tilt_deg, 95)),
+        "frac_outlier": float(np.mean(run.pose_outlier)),
+        "frac_dropped": float(np.mean(~run.pose_valid)),
+    }
+
+
+def evaluate(run: Run, live: bool = True, live_seconds: float = 30.0) -> dict[str, Any]:
+    """Write the run's CSVs, read them back, and measure batch, live, plain solver and bound."""
+    out: dict[str, Any] = {"family": run.family, "tau_true_s": run.tau_s, "noise": realised_noise(run)}
+    with tempfile.TemporaryDirectory(prefix="honesty-") as tmp:
+        pose_csv, dist_csv = write_csvs(run, Path(tmp))
+        try:
+            poses = interchange.read_poses(pose_csv)
+            dists = interchange.read_distances(dist_csv)
+        except Exception as exc:  # noqa: BLE001 — the reader refusing a file is a failed run, with its message
+            out["error"] = f"read: {type(exc).__name__}: {exc}"
+            return out
+    bound = correlated_bound(run)
+    bound_cov = bound.pop("bound_cov_mm2")
+    sandwich_cov = bound.pop("sandwich_cov_mm2")
+    out.update(bound)
+    out["interp_floor_mm"] = interpolation_floor(run)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
+    try:
+        t0 = time.perf_counter()
+        sol = solve.localize(poses, dists, run.tip_mm, opts)
+        out["solve_s"] = time.perf_counter() - t0
+        e = sol.seed_mm - run.seed_mm
+        out["err_mm"] = float(np.linalg.norm(e))
+        out["m2"] = _mahalanobis2(e, sol.covariance_mm2)
+        out["covered"] = out["m2"] <= CHI2_3_95
+        out["r95_mm"] = float(sol.r95_mm)
+        out["tau_err_ms"] = (sol.time_offset_s - run.tau_s) * 1e3
+        out["tau_sd_ms"] = None if sol.time_offset_sd_s is None else sol.time_offset_sd_s * 1e3
+        out["robust_scale"] = float(sol.robust_scale)
+    except Exception as exc:  # noqa: BLE001 — a solver failure is a failed run, with its message
+        out["error"] = f"batch: {type(exc).__name__}: {exc}"
+    try:
+        t0 = time.perf_counter()
+        pl = plain_solve(poses, dists, run.tip_mm)
+        out["plain_s"] = time.perf_counter() - t0
+        out["plain_err_mm"] = float(np.linalg.norm(pl["seed_mm"] - run.seed_mm))
+        out["plain_tau_err_ms"] = (pl["tau_s"] - run.tau_s) * 1e3
+        out["plain_gated_poses"] = pl["n_gated_poses"]
+        # Generator check: an efficient estimator's error lies inside the bound's 95 % ellipsoid ~95 % of runs.
+        out["plain_m2_bound"] = _mahalanobis2(pl["seed_mm"] - run.seed_mm, bound_cov)
+        out["plain_m2_sandwich"] = _mahalanobis2(pl["seed_mm"] - run.seed_mm, sandwich_cov)
+        out["plain_m2_own"] = _mahalanobis2(pl["seed_mm"] - run.seed_mm, pl["cov_mm2"])
+    except Exception as exc:  # noqa: BLE001 — recorded, the other measurements still count
+        out["plain_error"] = f"{type(exc).__name__}: {exc}"
+    if live and live_seconds > 0:
+        try:
+            out.update(_evaluate_live(run, poses, dists, live_seconds))
+        except Exception as exc:  # noqa: BLE001 — recorded, the batch measurements still count
+            out["live_error"] = f"{type(exc).__name__}: {exc}"
+    return out
+
+
+def _evaluate_live(run: Run, poses: PoseTrack, dists: DistanceTrack, seconds: float) -> dict[str, Any]:
+    t_start = float(min(poses.t_s[0], dists.t_s[0]))
+    pm = poses.t_s <= t_start + seconds
+    dm = dists.t_s <= t_start + seconds
+    p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
+    d = DistanceTrack(dists.t_s[dm], dists.d_mm[dm])
+    tip = (float(run.tip_mm[0]), float(run.tip_mm[1]), float(run.tip_mm[2]))
+    cfg = LiveConfig(tip_mm=tip, spec=run.configured, time_offset_s=run.configured_tau_s)
+    t0 = time.perf_counter()
+    ests = replay_live(p, d, cfg)
+    dt = time.perf_counter() - t0
+    late = [e for e in ests if e.t_s >= t_start + LIVE_SETTLE_S]
+    inside = []
+    for e in late:
+        err = np.asarray(e.position_mm) - run.seed_mm
+        inside.append(_mahalanobis2(err, np.asarray(e.covariance_mm2)) <= CHI2_3_95)
+    final_err = float(np.linalg.norm(np.asarray(ests[-1].position_mm) - run.seed_mm)) if ests else None
+    return {
+        "live_n": len(late),
+        "live_inside": int(np.sum(inside)),
+        "live_coverage": float(np.mean(inside)) if inside else None,
+        "live_final_err_mm": final_err,
+        "live_s": dt,
+    }
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Driver
+
+
+def _run_seed(family: str, index: int) -> int:
+    return (sum(ord(c) * 131**i for i, c in enumerate(family)) * 1_000_003 + index) % (2**63)
+
+
+def _task(args: tuple[str, int, float, float]) -> dict[str, Any]:
+    family, index, duration, live_seconds = args
+    rng = np.random.default_rng(_run_seed(family, index))
+    t0 = time.perf_counter()
+    run = generate(family, rng, duration)
+    res = evaluate(run, live=live_seconds > 0, live_seconds=live_seconds)
+    res["index"] = index
+    res["wall_s"] = time.perf_counter() - t0
+    return res
+
+
+def _finite(xs: list[Any]) -> list[float]:
+    return [float(x) for x in xs if x is not None and np.isfinite(x)]
+
+
+def _frac_inside(m2: list[Any]) -> float:
+    xs = [x for x in m2 if x is not None]
+    return float(np.mean([x <= CHI2_3_95 for x in xs])) if xs else float("nan")
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for fam in dict.fromkeys(r["family"] for r in results):
+        rs = [r for r in results if r["family"] == fam]
+        ok = [r for r in rs if "err_mm" in r]
+        errs = _finite([r["err_mm"] for r in ok])
+        plain = _finite([r.get("plain_err_mm") for r in rs])
+        bounds = _finite([r.get("bound_mm") for r in rs if "err_mm" in r])
+        tau = _finite([abs(r["tau_err_ms"]) for r in ok])
+        live_n = sum(r.get("live_n", 0) for r in rs)
+        live_in = sum(r.get("live_inside", 0) for r in rs)
+        live_runs = _finite([r.get("live_coverage") for r in rs])
+        rms = float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
+        bound = float(np.sqrt(np.mean(np.square(bounds)))) if bounds else float("nan")
+        out[fam] = {
+            "runs": len(rs),
+            "failed": len(rs) - len(ok),
+            "errors": sorted({r["error"] for r in rs if "error" in r}),
+            "batch_coverage": float(np.mean([r["covered"] for r in ok])) if ok else float("nan"),
+            "live_coverage": live_in / live_n if live_n else float("nan"),
+            "live_coverage_run_median": float(np.median(live_runs)) if live_runs else float("nan"),
+            "rms_mm": rms,
+            "plain_rms_mm": float(np.sqrt(np.mean(np.square(plain)))) if plain else float("nan"),
+            "bound_mm": bound,
+            "rms_over_bound": rms / bound if bounds else float("nan"),
+            "tau_err_ms_median": float(np.median(tau)) if tau else float("nan"),
+            "tau_err_ms_max": float(np.max(tau)) if tau else float("nan"),
+            "solve_s_median": float(np.median([r["solve_s"] for r in ok])) if ok else float("nan"),
+            "m2_median": float(np.median([r["m2"] for r in ok])) if ok else float("nan"),
+            # generator checks: the plain solver's error against the bound's ellipsoid, and against its own
+            "plain_coverage_bound": _frac_inside([r.get("plain_m2_bound") for r in rs]),
+            "plain_coverage_own": _frac_inside([r.get("plain_m2_own") for r in rs]),
+            "plain_coverage_sandwich": _frac_inside([r.get("plain_m2_sandwich") for r in rs]),
+            "interp_floor_mm_rms": float(
+                np.sqrt(np.mean(np.square(_finite([r.get("interp_floor_mm") for r in rs]))))
+            ),
+        }
+    return out
+
+
+def machine() -> dict[str, Any]:
+    src = Path(solve.__file__)
+    return {
+        # which estimator was measured: its source and a digest of solve.py
+        "estimator": f"{src.parent} (solve.py sha256 {hashlib.sha256(src.read_bytes()).hexdigest()[:12]})",
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "nproc": os.cpu_count(),
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+def table(summary: dict[str, dict[str, Any]]) -> str:
+    def f(x: float, fmt: str) -> str:
+        return "–" if x is None or not np.isfinite(x) else format(x, fmt)
+
+    lines = [
+        (
+            "| family | runs | failed | batch cov | live cov | RMS mm | plain RMS mm | bound mm | RMS/bound "
+            "| med \\|τ err\\| ms | max \\|τ err\\| ms | med solve s |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for fam, s in summary.items():
+        lines.append(
+            f"| {fam} | {s['runs']} | {s['failed']} | {f(s['batch_coverage'], '.2f')} | "
+            f"{f(s['live_coverage'], '.2f')} | {f(s['rms_mm'], '.3f')} | {f(s['plain_rms_mm'], '.3f')} | "
+            f"{f(s['bound_mm'], '.3f')} | {f(s['rms_over_bound'], '.2f')} | {f(s['tau_err_ms_median'], '.1f')} | "
+            f"{f(s['tau_err_ms_max'], '.1f')} | {f(s['solve_s_median'], '.2f')} |"
+        )
+    return "\n".join(lines)
+
+
+def generator_table(results: list[dict[str, Any]], summary: dict[str, dict[str, Any]]) -> str:
+    """Realised noise and geometry per family (medians over runs), and the plain solver's coverage."""
+    lines = [
+        (
+            "| family | pose σ axes mm | rot σ ° | dist σ (MAD σ) mm | drift max mm | range min/med/max mm "
+            "| blank % | speed p5–p95 mm/s | tilt p5–p95 ° | outliers % | dropped % | plain cov: bound "
+            "| true-C sandwich | own | interp. floor mm |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for fam, s in summary.items():
+        ns = [r["noise"] for r in results if r["family"] == fam]
+
+        def med(k: str, ns: list[dict[str, Any]] = ns) -> Any:
+            return np.median([n[k] for n in ns], axis=0)
+
+        ax = med("pose_sd_axes_mm")
+        lines.append(
+            f"| {fam} | {ax[0]:.3f}/{ax[1]:.3f}/{ax[2]:.3f} | {med('rot_sd_deg'):.3f} | "
+            f"{med('dist_sd_mm'):.3f} ({med('dist_mad_sigma_mm'):.3f}) | {med('drift_max_mm'):.2f} | "
+            f"{med('range_min_mm'):.1f}/{med('range_p50_mm'):.1f}/{med('range_max_mm'):.1f} | "
+            f"{100 * med('frac_blank'):.1f} | {med('speed_p5_mm_s'):.0f}–{med('speed_p95_mm_s'):.0f} | "
+            f"{med('tilt_p5_deg'):.0f}–{med('tilt_p95_deg'):.0f} | {100 * med('frac_outlier'):.1f} | "
+            f"{100 * med('frac_dropped'):.1f} | {s['plain_coverage_bound']:.2f} | "
+            f"{s['plain_coverage_sandwich']:.2f} | {s['plain_coverage_own']:.2f} | {s['interp_floor_mm_rms']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument(
+        "--families", default="all", help="comma-separated names or 'all': " + ", ".join(FAMILIES)
+    )
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds per acquisition")
+    ap.add_argument("--live-seconds", type=float, default=30.0, help="live replay span; 0 skips live")
+    ap.add_argument("--out", type=Path, default=None, help="write per-run results and the summary as JSON")
+    a = ap.parse_args(argv)
+    names = list(FAMILIES) if a.families == "all" else [n.strip() for n in a.families.split(",") if n.strip()]
+    unknown = [n for n in names if n not in FAMILIES]
+    if unknown:
+        ap.error(
+            f"unknown famil{'y' if len(unknown) == 1 else 'ies'} {', '.join(unknown)}; known: {', '.join(FAMILIES)}"
+        )
+    if a.runs < 1 or a.jobs < 1 or a.duration < 15 or a.live_seconds < 0:
+        ap.error("--runs and --jobs must be >= 1, --duration >= 15 s, --live-seconds >= 0")
+    m = machine()
+    print(f"machine: {m['platform']}, Python {m['python']}, nproc {m['nproc']}, load average {m['loadavg']}")
+    print(f"estimator: {m['estimator']}")
+    print(
+        f"command: python -m benchmarks.honesty --runs {a.runs} --families {a.families} --jobs {a.jobs} "
+        f"--duration {a.duration:g} --live-seconds {a.live_seconds:g}\n"
+    )
+    tasks = [(n, i, a.duration, a.live_seconds) for n in names for i in range(a.runs)]
+    t0 = time.perf_counter()
+    if a.jobs == 1:
+        results = [_task(t) for t in tasks]
+    else:
+        with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
+            results = pool.map(_task, tasks, chunksize=1)
+    wall = time.perf_counter() - t0
+    summary = summarise(results)
+    print(table(summary))
+    print(
+        "\nGenerator check (medians over runs). plain cov: the fraction of runs whose plain-solver error lies "
+        "inside the 95 % ellipsoid of the bound, of the unweighted fit's covariance under the true error model "
+        "(sandwich), and of the plain solver's own white covariance. interp. floor: RMS seed error of a least-squares "
+        "fit to the noise-free data (pairing by interpolation on this motion; not in the bound).\n"
+    )
+    print(generator_table(results, summary))
+    print(f"\nwall time {wall:.0f} s")
+    for fam, s in summary.items():
+        for err in s["errors"]:
+            print(f"{fam}: failed run: {err}")
+    if a.out is not None:
+        a.out.write_text(
+            json.dumps(
+                {
+                    "machine": m,
+                    "args": vars(a) | {"out": str(a.out)},
+                    "wall_s": wall,
+                    "summary": summary,
+                    "runs": results,
+                },
+                indent=1,
+                default=_json_default,
+            )
+        )
+    return 0
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if dataclasses.is_dataclass(o):
+        return dataclasses.asdict(o)  # type: ignore[arg-type]
+    raise TypeError(type(o).__name__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
