@@ -62,7 +62,14 @@ class LiveConfig:
     step_window_s: float = 0.5  # tracking: residuals over this span reveal a step...
     step_sd_mm: float = 8.0  # prior widening across a detected step
     step_rms: float = 2.0  # ...when their normalised RMS exceeds this twice running (χ²₂₂ > 88: not noise)
-    tau_check_period_s: float = 2.0
+    time_offset_sd_s: float = 0.1  # τ's prior around time_offset_s
+    tau_period_s: float = 1.0  # τ is profiled at an anchor this often...
+    tau_step_s: float = 0.01  # ...at τ and τ ± this...
+    tau_repair_s: float = (
+        0.002  # ...and moved (every reading re-paired) when off by more than this and its sd
+    )
+    min_tau_pairs: int = 100  # τ and the noise are learned once this many pairs exist
+    noise_period_s: float = 2.0  # the noise components are re-learned from the anchor this often
     min_pairs: int = 10
     max_pairs: int = 20_000  # the batch keeps the newest this many (7 min at 45 Hz): bounded cost and memory
     young_pairs: int = 300  # below this many pairs every anchor also tries fresh starts
@@ -76,6 +83,8 @@ class LiveConfig:
             raise ValueError("reanchor_every must be >= 1 and reanchor_period_s > 0")
         if abs(self.time_offset_s) > 1.0:
             raise ValueError("time_offset_s must be within ±1 s")
+        if not self.time_offset_sd_s > 0:
+            raise ValueError("time_offset_sd_s must be > 0")
 
 
 @dataclass(frozen=True)
@@ -109,6 +118,8 @@ class LiveEstimate:
     time_offset_s: float
     anchored: bool
     guidance: Guidance | None
+    time_offset_sd_s: float = float("nan")
+    time_offset_identified: bool = False
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready; a figure that is not defined yet (NaN, infinite) is None."""
@@ -133,6 +144,8 @@ class LiveEstimate:
             "cond": self.cond,
             "coverage": self.coverage,
             "time_offset_s": self.time_offset_s,
+            "time_offset_sd_s": self.time_offset_sd_s,
+            "time_offset_identified": self.time_offset_identified,
         }
 
 
@@ -182,6 +195,9 @@ class _Grow:
 _UNPAIRED_KEEP_S = 10.0
 _UNPAIRED_CHECK_EVERY = 512
 _UNPAIRED_DROP_ROWS = 4096
+
+
+NOISE_MAX_R95_MM = 2.0  # the noise is learned from anchors at most this uncertain (LiveFilter._learn_noise)
 
 
 def _moved(i: int, a: int, b: int) -> int:
@@ -251,8 +267,13 @@ class LiveFilter:
         self._since_anchor = 0
         self._anchors = 0
         self._last_anchor_t = -np.inf
-        self._last_tau_check_t: float | None = None
-        self._tau_tested = False
+        self.spec = self.cfg.spec  # the noise in use: configured, then learned from the anchors
+        self._noise_learned_t = -np.inf
+        self.tau_sd = self.cfg.time_offset_sd_s
+        self._tau_identified = False
+        self._tau_profiled_t = -np.inf
+        self._tau_gain = np.zeros(3)  # ∂seed/∂τ (mm/s) from the last profile
+        self._eiv_shift = np.zeros(3)  # how far the EIV correction moved the seed at the last learning
         self._window_start_t = -np.inf
         self._step_suspect = False
         self._anchor_x: tuple[FloatArray, FloatArray, float] | None = None
@@ -332,10 +353,11 @@ class LiveFilter:
         last = next((p for p in reversed(self._pairs) if len(p)), None)
         if last is not None:
             a_p = int(max(last.bracket.max() + 2, last.nearest.max() + 1))
-            if self._at_poses:
-                a_p = max(a_p, int(last.index.max()) + 1)
-            else:
-                a_d = int(last.index.max()) + 1
+            a_d = int(last.index.max()) + 1
+            # The τ profile re-pairs at τ ± 3 steps: keep the samples just past the newest pair that it may use.
+            reach = 3 * self.cfg.tau_step_s + self.cfg.max_gap_s
+            a_p = max(a_p, int(np.searchsorted(self._pt.view, self._pt.view[a_p - 1] + reach, side="right")))
+            a_d = max(a_d, int(np.searchsorted(self._dt.view, self._dt.view[a_d - 1] + reach, side="right")))
         b_p = min(int(np.searchsorted(self._pt.view, cut, side="left")), n_p - 32)
         b_d = min(int(np.searchsorted(self._dt.view, cut, side="left")), n_d - 32)
         if b_p - a_p < _UNPAIRED_DROP_ROWS and b_d - a_d < _UNPAIRED_DROP_ROWS:
@@ -369,24 +391,23 @@ class LiveFilter:
         ):
             return []  # nothing new can be paired yet: skip building the tracks
         poses, dists = self._tracks()
-        if self._at_poses is None:
-            if poses.__len__() < 10 or len(dists) < 10:
-                return []
-            from seedloc.estimator.sync import pose_rate_is_slower
-
-            self._at_poses = pose_rate_is_slower(poses, dists)
+        # Every reading pairs with the pose interpolated at its time, as in the batch (solve._Model).
+        self._at_poses = False
         new = self._pairs_ready(poses, dists)
         if len(new) == 0:
             return []
         tips = new.tips(self.tip)
+        learned = self._noise_learned_t > -np.inf  # learned noise replaces the per-pose covariances
+        cov_p = None if learned else new.cov_p_mm2
+        cov_r = None if learned else new.cov_r_rad2
         if len(new) == 1:  # the same Σ = Σp + [Rt]× Σr [Rt]×ᵀ as quality.tip_covariance, on 3×3 arrays
             lx, ly, lz = new.R[0] @ self.tip
             k = np.array([[0.0, -lz, ly], [lz, 0.0, -lx], [-ly, lx, 0.0]])
-            cp = self.cfg.spec.cov_p_mm2 if new.cov_p_mm2 is None else new.cov_p_mm2[0]
-            cr = self.cfg.spec.cov_r_rad2 if new.cov_r_rad2 is None else new.cov_r_rad2[0]
+            cp = self.spec.cov_p_mm2 if cov_p is None else cov_p[0]
+            cr = self.spec.cov_r_rad2 if cov_r is None else cov_r[0]
             sigs = ((cp + k @ cr @ k.T) * new.noise_gain[0])[None]
         else:
-            sigs = quality.tip_covariance(new.R, self.tip, self.cfg.spec, new.cov_p_mm2, new.cov_r_rad2)
+            sigs = quality.tip_covariance(new.R, self.tip, self.spec, cov_p, cov_r)
             sigs = sigs * new.noise_gain[:, None, None]
         out = []
         for i in range(len(new)):
@@ -459,7 +480,7 @@ class LiveFilter:
         r = max(float(np.sqrt(v @ v)), 1e-6)
         u = v / r
         along = float(u @ sig @ u)
-        var = self.cfg.spec.sigma_d_mm**2 * float(pair.d_gain[0]) + along
+        var = self.spec.sigma_d_mm**2 * float(pair.d_gain[0]) + along
         perp = max(float(np.trace(sig)) - along, 0.0)
         h = float(np.sqrt(max(r * r - perp, 0.25 * r * r)))
         return h, u, var
@@ -480,7 +501,6 @@ class LiveFilter:
             ekf.Q = np.zeros((3, 3))
             self._ekf = ekf
             self._last_t = t
-            self._last_tau_check_t = t
             return self._publish(t, anchored=False)
         ekf = self._ekf
         if self.cfg.tracking:
@@ -588,8 +608,34 @@ class LiveFilter:
             fit = self._best_start(model, pairs, tips, fit, t_ref)
         if not np.all(np.isfinite(fit.x)):
             return
-        self._ekf.x = fit.x[:3].reshape(3, 1).copy()
-        cov = 0.5 * (fit.cov[:3, :3] + fit.cov[:3, :3].T)
+        bad = self._bad_poses(pairs, fit) if t_ref is None else np.zeros(0, dtype=np.int64)
+        n_gated_out = 0
+        if len(bad):
+            # A gross pose error spoils every reading interpolated from it, some by little enough to pass
+            # as inliers and all biased the same way: leave them out, as the batch does (solve._gate_poses).
+            keep = ~(np.isin(pairs.bracket, bad) | np.isin(pairs.bracket + 1, bad))
+            if keep.sum() < self.cfg.min_tau_pairs:  # most of it "bad": the fit is what is wrong
+                return
+            n_gated_out = int((~keep).sum())
+            pairs, tips, sigs = pairs.subset(keep), tips[keep], sigs[keep]
+            model = solve.PairModel(pairs, self.tip, self.opts, prior=prior, tips_mm=tips, sig_tip=sigs)
+            fit = solve.solve_pairs(model, fit.x, max_iter=2 if warm else 12, scale=fit.scale)
+            if not np.all(np.isfinite(fit.x)):
+                return
+        if self._learn_noise(t, fit, pairs) and self.opts.eiv:
+            # As the batch (solve._final): the EIV correction is known to within EIV_REL_SD of its shift.
+            m0 = solve.PairModel(pairs, self.tip, dataclasses.replace(self.opts, eiv=False), prior=prior,
+                                 tips_mm=tips, sig_tip=sigs)  # fmt: skip
+            self._eiv_shift = fit.x[:3] - solve.solve_pairs(m0, fit.x, max_iter=4, scale=fit.scale).x[:3]
+        x_anchor = self._profile_time_offset(t, fit, bad)
+        self._ekf.x = x_anchor.reshape(3, 1).copy()
+        # Marginal over τ (the seed moves by ∂s/∂τ for every second τ is off) and over the EIV correction.
+        cov = (
+            fit.cov[:3, :3]
+            + np.outer(self._tau_gain, self._tau_gain) * self.tau_sd**2
+            + solve.EIV_REL_SD**2 * np.outer(self._eiv_shift, self._eiv_shift)
+        )
+        cov = 0.5 * (cov + cov.T)
         self._ekf.P = cov.copy()
         self._batch_cov = cov
         self._batch_r95 = quality.r95(cov)
@@ -612,24 +658,114 @@ class LiveFilter:
         covered = quality.covered(cells)
         r95 = self._batch_r95
         cond = quality.condition(u_in)
-        # Stop-ready also needs enough data, and (pairing at reading times) a first test of τ: an early
-        # basin can look tight, and an uncorrected τ biases the seed by more than r95 says.
+        # Stop-ready also needs enough data, and τ known from the data: an early basin can look tight,
+        # and a τ still at its prior biases the seed by more than r95 says.
         ready = (
             self.cfg.stop_rule.ready(r95, gdop, covered, ratio, cond)
             and ratio <= 3.0
             and len(pairs) >= self.cfg.stop_min_pairs
-            and (self._tau_tested or bool(self._at_poses) or self.cfg.tracking)
+            and (self._tau_identified or self.cfg.tracking)
         )
         state = (
             LiveState.DIVERGED if ratio > 3.0 else (LiveState.CONVERGED if ready else LiveState.CONVERGING)
         )
         self._anchor_view = _AnchorView(
             covariance=tuple(_vec(r) for r in cov), r95=r95, weak=self._batch_weak, state=state, ready=ready,
-            n_used=int(inl.sum()), n_rejected=int((~inl).sum()), residual_rms=float(np.sqrt(np.mean(resid**2))),
+            n_used=int(inl.sum()), n_rejected=int((~inl).sum()) + n_gated_out, residual_rms=float(np.sqrt(np.mean(resid**2))),
             ratio=ratio, gdop=gdop, cond=cond, coverage=covered,
             cells=tuple(int(c) for c in cells), guidance=guidance_for(cov, cells, u_in),
         )  # fmt: skip
-        self._check_time_offset(t)
+
+    def _bad_poses(self, pairs: Pairs, fit: solve.Fit) -> NDArray[np.int64]:
+        """Poses whose readings' median |z| exceeds gate_k robust sd: gross pose errors."""
+        if len(fit.z) < self.cfg.min_tau_pairs:
+            return np.zeros(0, dtype=np.int64)
+        order = np.argsort(pairs.nearest, kind="stable")
+        keys, starts = np.unique(pairs.nearest[order], return_index=True)
+        absz = np.abs(fit.z)[order]
+        med = np.array([np.median(g) for g in np.split(absz, starts[1:])])
+        return np.asarray(keys[med > self.cfg.gate_k * max(fit.scale, 1.0)], dtype=np.int64)
+
+    def _profile_time_offset(self, t: float, fit: solve.Fit, bad: NDArray[np.int64]) -> FloatArray:
+        """Every tau_period_s, the robust cost at τ and τ ± tau_step_s (every reading re-paired, so the
+        residuals are exact), with τ's prior: the parabola's vertex is τ's estimate, its curvature τ's
+        information (Huber's E[ψ²]/E[ψ'] for the robust cost), and the seeds at τ ± step give ∂s/∂τ.
+        τ moves (and every reading is re-paired there) when the vertex is off by more than tau_repair_s
+        and its sd. Returns the seed at the τ now in use."""
+        x = fit.x[:3]
+        if (
+            self.cfg.tracking
+            or self._n_pairs < self.cfg.min_tau_pairs
+            or t - self._tau_profiled_t < self.cfg.tau_period_s
+        ):
+            return np.asarray(x)
+        self._tau_profiled_t = t
+        poses, dists = self._tracks()
+        if len(bad):
+            valid = poses.valid.copy()
+            valid[bad] = False
+            object.__setattr__(poses, "valid", valid)
+        step = self.cfg.tau_step_s
+        k = max(self._batch_scale, fit.scale, 1.0)
+        n_ref = max(len(fit.z), 1)
+        costs, seeds, factor = [], [], 1.0
+        for dtau in (-step, 0.0, step):
+            tau = self.tau + dtau
+            pr, _ = pair_streams(poses, self._ready_distances(dists, poses, tau), tau, self.cfg.max_gap_s)
+            if len(pr) < self.cfg.min_tau_pairs:
+                return np.asarray(x)
+            f = solve.solve_pairs(
+                solve.PairModel(pr, self.tip, self.opts), x, max_iter=4, scale=k, eiv_steps=1
+            )
+            psi, dpsi = solve._psi(f.z, solve.CAUCHY_C * k, True)
+            if dtau == 0.0:
+                factor = float(np.mean(psi**2) / max(float(np.mean(dpsi)), 1e-12))
+            cost = (
+                0.5 * (solve.CAUCHY_C * k) ** 2 * float(np.mean(np.log1p((f.z / (solve.CAUCHY_C * k)) ** 2)))
+            )
+            costs.append(cost * n_ref)
+            seeds.append(f.x[:3])
+        prior = [
+            0.5 * ((self.tau + d - self.cfg.time_offset_s) / self.cfg.time_offset_sd_s) ** 2
+            for d in (-step, 0.0, step)
+        ]
+        c_m, c_0, c_p = (c / factor + q for c, q in zip(costs, prior, strict=True))
+        curv = (c_p - 2 * c_0 + c_m) / (step * step)  # d²cost/dτ²: τ's information
+        if not curv > 0:
+            return np.asarray(seeds[1])
+        move = float(np.clip(-(c_p - c_m) / (2 * step) / curv, -3 * step, 3 * step))
+        self.tau_sd = float(1.0 / np.sqrt(curv))
+        self._tau_identified = self.tau_sd < solve.TAU_IDENTIFIED_FRACTION * self.cfg.time_offset_sd_s
+        self._tau_gain = (seeds[2] - seeds[0]) / (2 * step)
+        if abs(move) > max(self.cfg.tau_repair_s, self.tau_sd):
+            self._repair(float(np.clip(self.tau + move, -1.0, 1.0)))
+            return np.asarray(seeds[1] + self._tau_gain * move)
+        return np.asarray(seeds[1])
+
+    def _learn_noise(self, t: float, fit: solve.Fit, pairs: Pairs) -> bool:
+        """Every noise_period_s, the variance components from the anchor's residuals over `pairs` (as the
+        batch does), and every pair's tip covariance with them."""
+        if self._n_pairs < self.cfg.young_pairs or t - self._noise_learned_t < self.cfg.noise_period_s:
+            return False
+        # Residuals teach the noise only about a seed that is already known well: an early basin's
+        # residuals would teach a huge Σ, and the EIV corrections built on it would push the seed further.
+        if self.cfg.tracking or quality.r95(fit.cov[:3, :3]) > NOISE_MAX_R95_MM:
+            return False
+        w = solve.noise_weights(fit.z, max(fit.scale, 1.0))
+        self.spec = quality.learn_noise(
+            fit.resid_mm, fit.u, pairs.R, self.tip, pairs.d_gain, pairs.noise_gain, w, self.cfg.spec,
+            pairs.cov_p_mm2, pairs.cov_r_rad2,
+        )  # fmt: skip
+        self.opts = dataclasses.replace(self.opts, spec=self.spec)
+        self._noise_learned_t = t
+        every = self._all_pairs()
+        sigs = (
+            quality.tip_covariance(every.R, self.tip, self.spec, None, None) * every.noise_gain[:, None, None]
+        )
+        self._sigs = _Grow((3, 3))
+        for sg in sigs:
+            self._sigs.append(sg)
+        return True
 
     def _window_prior(self, start: float, t: float) -> tuple[FloatArray, FloatArray | float] | None:
         """Tracking: what the readings before the window said, as a prior on the seed now.
@@ -663,7 +799,7 @@ class LiveFilter:
         """Young or implausible solutions: also try the closest reading pushed along the probe axis and the
         closed-form start, and keep the lowest-cost solution that has the seed in front of the probe (a
         narrow early patch of readings also fits the seed's mirror image behind the tips)."""
-        extra = np.zeros(3) if t_ref is not None else np.zeros(0)
+        extra = np.zeros(model.n_params - 3)  # velocity (tracking) and Δτ start at zero
         fits = [fit]
         for s0 in (solve.init_seed_closest(pairs, self.tip), solve.init_seed_linear(tips, pairs.d_mm)):
             if np.all(np.isfinite(s0)):
@@ -703,57 +839,21 @@ class LiveFilter:
         else:
             self._step_suspect = bad
 
-    def _check_time_offset(self, t: float) -> None:
-        """Every few seconds, test τ against the data; move it (and re-pair) when it is > 3σ off."""
-        if self._at_poses or self._n_pairs < 200 or self.cfg.tracking or self._batch_cov is None:
-            return
-        if quality.r95(self._batch_cov) > 2.0:
-            return  # the seed is not known well enough yet to judge the timing
-        due = self._last_tau_check_t is None or t - self._last_tau_check_t >= self.cfg.tau_check_period_s
-        if self._tau_tested and not due:
-            return
-        self._last_tau_check_t = t
-        self._tau_tested = True
-        if self._ekf is None:
-            return
-        x = self._ekf.x[:, 0]
+    def _repair(self, tau: float) -> None:
+        """Re-pair every reading at a new τ, with the tip covariances and velocities that go with it."""
         poses, dists = self._tracks()
-        tau = self.tau
-        # The first test reuses the current pairs and their cached constants (it runs every few seconds
-        # in the pipeline thread, so it must cost about one evaluation); only a real move re-pairs.
-        pairs = self._all_pairs()
-        model = solve.PairModel(pairs, self.tip, self.opts, tips_mm=self._tips.view, sig_tip=self._sigs.view)
-        moved = False
-        for _ in range(5):
-            if len(pairs) < 200:
-                return
-            i0 = pairs.bracket
-            dtp = np.maximum(poses.t_s[i0 + 1] - poses.t_s[i0], 1e-6)
-            dq = (poses.R[i0 + 1] - poses.R[i0]) @ self.tip + poses.p_mm[i0 + 1] - poses.p_mm[i0]
-            vel = dq / dtp[:, None]
-            z, _, _, u, _ = model.evaluate(x)
-            g = np.einsum("ni,ni->n", u, vel) * model.last_inv_sd  # ∂z/∂τ
-            w = 1.0 / (1.0 + (z / (solve.CAUCHY_C * self._batch_scale)) ** 2)
-            info = float(np.sum(w * g * g))
-            if info <= 0:
-                return
-            step = -float(np.sum(w * g * z)) / info
-            sigma = self._batch_scale / np.sqrt(info)
-            if not moved and (abs(step) < 3 * sigma or abs(step) < 0.002):
-                return
-            moved = True
-            tau = float(np.clip(tau + np.clip(step, -0.03, 0.03), -1.0, 1.0))
-            if abs(step) < 0.1 * sigma:
-                break
-            pairs, _ = pair_streams(poses, self._ready_distances(dists, poses, tau), tau, self.cfg.max_gap_s)
-            model = solve.PairModel(pairs, self.tip, self.opts)
         self.tau = tau
         ready = self._ready_distances(dists, poses, tau)
         pairs, st = pair_streams(poses, ready, tau, self.cfg.max_gap_s)
+        learned = self._noise_learned_t > -np.inf
+        cov_p, cov_r = (None, None) if learned else (pairs.cov_p_mm2, pairs.cov_r_rad2)
+        sigs = (
+            quality.tip_covariance(pairs.R, self.tip, self.spec, cov_p, cov_r)
+            * pairs.noise_gain[:, None, None]
+        )
         self._pairs = [pairs]
         self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
-        sigs = quality.tip_covariance(pairs.R, self.tip, self.cfg.spec, pairs.cov_p_mm2, pairs.cov_r_rad2)
-        for q, sg in zip(pairs.tips(self.tip), sigs * pairs.noise_gain[:, None, None], strict=True):
+        for q, sg in zip(pairs.tips(self.tip), sigs, strict=True):
             self._tips.append(q)
             self._sigs.append(sg)
         self._n_pairs = len(pairs)
@@ -787,7 +887,8 @@ class LiveFilter:
             state=a.state if finite else LiveState.DIVERGED, stop_ready=a.ready and finite, n_pairs=self._n_pairs,
             n_used=a.n_used, n_rejected=a.n_rejected, n_gated=self._n_gated, residual_rms_mm=a.residual_rms,
             residual_ratio=a.ratio, gdop=a.gdop, cond=a.cond, coverage=a.coverage, cells=a.cells,
-            time_offset_s=self.tau, anchored=anchored, guidance=a.guidance,
+            time_offset_s=self.tau, anchored=anchored, guidance=a.guidance, time_offset_sd_s=self.tau_sd,
+            time_offset_identified=self._tau_identified,
         )  # fmt: skip
         self._last = est
         return est

@@ -75,6 +75,8 @@ def tip_covariance(
 
 
 NOISE_PRIOR_WEIGHT = 0.05  # the configured noise counts as this fraction of the data's information
+ROTATION_PRIOR_WEIGHT = 1.0  # ...except σ_r's, which counts as much as the data's
+MIN_NOISE_READINGS = 30  # fewer inliers than this teach nothing: the prior is returned as it is
 
 
 def learn_noise(
@@ -98,18 +100,27 @@ def learn_noise(
     what the data cannot tell apart, mainly how much of an isotropic part is range and how much pose noise.
     Σ_p comes out positive semi-definite, σ_d at least 1 % of its prior.
     """
+    if np.count_nonzero(weights) < MIN_NOISE_READINGS:
+        return prior
     ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
     lever = R @ np.asarray(tip_in_marker_mm, dtype=float)
     rot = np.sum(np.cross(lever, u) ** 2, axis=1)
     f = np.column_stack(
         [
             d_gain,
-            *(pose_gain[:, None] * np.column_stack([ux * ux, uy * uy, uz * uz, 2 * ux * uy, 2 * ux * uz, 2 * uy * uz])).T,
+            *(
+                pose_gain[:, None]
+                * np.column_stack([ux * ux, uy * uy, uz * uz, 2 * ux * uy, 2 * ux * uz, 2 * uy * uz])
+            ).T,
             pose_gain * rot,
         ]
     )
     cp = prior.cov_p_mm2 if cov_p is None else np.mean(cov_p, axis=0)
-    sr2 = np.deg2rad(prior.sigma_r_deg) ** 2 if cov_r is None else float(np.mean(np.trace(cov_r, axis1=1, axis2=2)) / 3)
+    sr2 = (
+        np.deg2rad(prior.sigma_r_deg) ** 2
+        if cov_r is None
+        else float(np.mean(np.trace(cov_r, axis1=1, axis2=2)) / 3)
+    )
     theta0 = np.array([prior.sigma_d_mm**2, cp[0, 0], cp[1, 1], cp[2, 2], cp[0, 1], cp[0, 2], cp[1, 2], sr2])
     y = np.asarray(resid_mm, dtype=float) ** 2
     theta = theta0
@@ -118,6 +129,9 @@ def learn_noise(
         w = np.asarray(weights, dtype=float) / var**2
         info = f.T @ (w[:, None] * f)
         lam = NOISE_PRIOR_WEIGHT * np.diag(info) + 1e-12
+        # σ_r shows in the range variance only through the tilt (|t × u|² is small while the probe points at
+        # the seed), yet sets most of the cross-track EIV correction: hold it to its prior more firmly.
+        lam[7] = ROTATION_PRIOR_WEIGHT * info[7, 7] + 1e-12
         theta = np.linalg.solve(info + np.diag(lam), f.T @ (w * y) + lam * theta0)
         theta = _project(theta, theta0)
     xx, yy, zz, xy, xz, yz = theta[1:7]

@@ -39,6 +39,7 @@ SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise lev
 BLOCK_MIN_S, BLOCK_MAX_S = 0.2, 1.0  # sandwich time blocks (_blocks)
 SHRINK_BLOCKS = 10.0  # weight, in blocks, of the model-based meat in the sandwich
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
+EIV_REL_SD = 0.5  # the EIV correction's uncertainty, as a fraction of the shift it makes (_final)
 TAU_IDENTIFIED_FRACTION = 0.5  # τ's posterior sd below this fraction of its prior's: identified
 
 
@@ -246,7 +247,7 @@ class _Model:
         pr = self._pairs_at(tau)
         z, _, resid, u, _ = self.evaluate(x)
         z = z[: self.n_data]
-        w = np.ones_like(z) if scale is None else 1.0 / (1.0 + (z / (CAUCHY_C * scale)) ** 2)
+        w = noise_weights(z, 1.0 if scale is None else scale)
         learned = quality.learn_noise(
             resid, u, pr.R, t, pr.d_gain, pr.noise_gain, w, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2
         )
@@ -300,6 +301,14 @@ class _Model:
             z = np.r_[z, (tau - self.opts.tau_prior_s) / self.opts.tau_prior_sd_s]
             jac = np.vstack([jac, row])
         return z, jac, resid, u, r
+
+
+def noise_weights(z: FloatArray, scale: float) -> FloatArray:
+    """Weights for learning the noise from squared residuals: the robust weights of the readings within
+    3 robust sd. A squared residual weighs an outlier's pull twice over, enough to inflate Σ (and so the
+    EIV corrections) by 2–3× at 8 % gross pose errors."""
+    k = CAUCHY_C * scale
+    return np.asarray(np.where(np.abs(z) <= 3.0 * scale, 1.0 / (1.0 + (z / k) ** 2), 0.0))
 
 
 def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -371,8 +380,7 @@ class PairModel:
         along = uniform_filter1d(along_raw, size=min(SMOOTH_N, max(len(u), 1)), mode="nearest")
         var = self.opts.spec.sigma_d_mm**2 * self.pairs.d_gain + self.m * along
         if self.opts.eiv:
-            perp = np.maximum(self.tr_sig - along, 0.0)
-            pred = np.sqrt(np.maximum(r * r - perp, 0.25 * r * r))
+            pred, var = _eiv_range(r, np.maximum(self.tr_sig - along, 0.0), var)
             pu = su - u * along_raw[:, None]
             self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
         else:
@@ -515,8 +523,7 @@ def _irls(
     scale: float | None = None,
     eiv_steps: int = 3,
 ) -> Fit:
-    """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes.
-    """
+    """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes."""
     x = np.asarray(x0, dtype=float).copy()
     tau_at = model.n_params - 1
     z, jac, resid, u, r = model.evaluate(x)
@@ -551,9 +558,7 @@ def _irls(
                 break
             lam *= 4
         small = (
-            improved
-            and np.linalg.norm(step[:6]) < 1e-6
-            and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
+            improved and np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
         )
         if robust and scale is None:
             k_new = _robust_scale(z[:nd])
@@ -692,7 +697,16 @@ def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:
     for _ in range(NOISE_ROUNDS):
         model.learn_noise(fit.x, fit.scale if opts.robust else None)
         fit = _irls(model, fit.x, opts.robust, opts.max_iter)
-    return fit
+    if not opts.eiv:
+        return fit
+    # The EIV correction rests on learned noise components that are themselves uncertain (σ_r above
+    # all): count it as known to within EIV_REL_SD of its own size, along the direction it moved the seed.
+    learned = model.opts
+    model.opts = replace(learned, eiv=False)
+    plain = _irls(model, fit.x, opts.robust, 8, scale=fit.scale)
+    model.opts = learned
+    shift = fit.x - plain.x
+    return replace(fit, cov=fit.cov + EIV_REL_SD**2 * np.outer(shift, shift))
 
 
 def seed_in_front(seed_mm: FloatArray, pairs: Pairs, tip_mm: FloatArray) -> float:

@@ -266,13 +266,13 @@ def test_the_ndi_frame_counter_wraps_without_a_duplicate_a_jump_or_a_step_back()
 
 # ----- pairing at pose times before any reading (regression) --------------------------------------
 def test_pairing_at_pose_times_waits_for_the_first_reading() -> None:
-    """A camera (poses slower than readings: pairing at pose times) with the probe out of range from the
-    start: pair_at_poses used to index the last of no readings (IndexError on every sample, an internal
-    error each in the daemon). Now nothing pairs until a reading comes, then the session converges."""
+    """A camera (poses slower than readings) with the probe out of range from the start: pairing at pose
+    times used to index the last of no readings (IndexError on every sample, an internal error each in
+    the daemon). Readings now pair at their own times; nothing pairs until a reading comes, then the
+    session converges."""
     scene = scenario("S2", 1)
     lf = LiveFilter(LiveConfig(tip_mm=scene.tip_in_marker_mm, spec=quality.CAMERA_SPEC))
     assert _estimates(lf, stream(scene, 0, 3.0, in_range=False), 0) == []
-    assert lf._at_poses is True
     est = _estimates(lf, stream(scene, 4 * 10**9, 10.0), 0)
     assert est and np.linalg.norm(np.asarray(est[-1].position_mm) - scene.seed_mm) < 3.0
 
