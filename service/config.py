@@ -72,6 +72,13 @@ class RecordingSettings:
 
 
 @dataclass(frozen=True)
+class OpenIGTLinkSettings:
+    listen: str = ""  # "host:port"; empty: no OpenIGTLink server
+    queue: int = 256  # messages per client before its oldest are dropped
+    send_timeout_s: float = 5.0  # a client that accepts nothing this long is dropped (stalled or half-open)
+
+
+@dataclass(frozen=True)
 class Config:
     node: str = field(default_factory=socket.gethostname)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
@@ -79,6 +86,7 @@ class Config:
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
     latency: LatencySettings = field(default_factory=LatencySettings)
     recording: RecordingSettings = field(default_factory=RecordingSettings)
+    openigtlink: OpenIGTLinkSettings = field(default_factory=OpenIGTLinkSettings)
     source: str = "<defaults>"
 
     def as_dict(self) -> dict[str, Any]:
@@ -88,11 +96,11 @@ class Config:
         return asdict(self)
 
 
-_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording"}
+_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink"}
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
 _DEVICE_SCHEMES = {
-    "tracker": {"ndi", "ndi+socket", "replay"},
+    "tracker": {"ndi", "ndi+socket", "igtl", "replay"},
     "probe": {"probe+usb", "probe+serial", "probe+emu", "replay"},
     "camera": {"camera+v4l2", "camera+file", "camera+synthetic", "replay"},
 }
@@ -246,9 +254,36 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     )
     r.finish()
 
-    return Config(
-        node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, source=where
+    o = _Section(where, "openigtlink", data.get("openigtlink", {}))
+    igtl = OpenIGTLinkSettings(
+        listen=_host_port(where, "openigtlink.listen", o.get("listen", str, "")),
+        queue=o.get("queue", int, 256),
+        send_timeout_s=o.number("send_timeout_s", 5.0, 0.1, 600.0),
     )
+    o.finish()
+    if not 1 <= igtl.queue <= 100_000:
+        raise ConfigError(f"{where}: openigtlink.queue = {igtl.queue} is out of range; use a value in [1, 100000]")
+    # The longest OpenIGTLink device name is ProbeTipTo<Frame>; the protocol allows 20 ASCII bytes.
+    if igtl.listen and (not est.frame.isascii() or len("ProbeTipTo" + est.frame) > 20):
+        raise ConfigError(
+            f"{where}: estimator.frame = {est.frame!r} cannot name OpenIGTLink devices (ProbeTipTo<frame> must "
+            "fit in 20 ASCII bytes); use a frame name of at most 10 ASCII characters"
+        )
+
+    return Config(
+        node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, openigtlink=igtl,
+        source=where,
+    )  # fmt: skip
+
+
+def _host_port(where: str, key: str, value: str) -> str:
+    """An empty string, or "host:port" with an IP address or host name and a port in 1..65535."""
+    if not value:
+        return value
+    host, sep, port = value.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536 or any(c in host for c in "/ []"):
+        raise ConfigError(f"{where}: {key} = {value!r} is not host:port like 127.0.0.1:18944 (or empty: off)")
+    return value
 
 
 def load_config(path: str | Path) -> Config:

@@ -18,7 +18,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from seedloc.drivers.base import Sample
 from seedloc.estimator.samples import DistanceSample, PoseSample
@@ -37,6 +37,9 @@ from seedloc.service.pipeline import (
     save_calibration,
     wall_offset_now,
 )
+
+if TYPE_CHECKING:
+    from seedloc.service.openigtlink import IgtlAdapter
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +90,15 @@ class Daemon:
         self.internal_errors = 0
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
+        self.igtl: IgtlAdapter | None = None
+        if cfg.openigtlink.listen:  # an address in use raises here, before any thread runs: "cannot start"
+            from seedloc.service.openigtlink import IgtlAdapter
+
+            try:
+                self.igtl = IgtlAdapter(self.bus.session, self.bus.prefix, cfg.openigtlink)
+            except OSError as exc:
+                self.bus.close()
+                raise OSError(f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}") from exc
         self.recorder: recording.Recorder | None = None
         self._recording_since = time.monotonic()
         if cfg.recording.enabled:
@@ -102,6 +114,8 @@ class Daemon:
 
     # ----- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.igtl is not None:
+            self.igtl.start()
         self._pipeline_thread.start()
         for r in self.runners:
             r.start()
@@ -116,6 +130,8 @@ class Daemon:
         self._pipeline_thread.join(5.0)
         if self._pipeline_thread.is_alive():
             log.error("pipeline thread did not stop in time")
+        if self.igtl is not None and not self.igtl.stop():
+            log.error("OpenIGTLink server did not stop in time")
         if self.recorder is not None:
             self.recorder.close()
             log.info("recording closed: %s (%d messages)", self.recorder.path, self.recorder.messages_written)
@@ -129,6 +145,8 @@ class Daemon:
         out["pipeline"] = (
             self._pipeline_thread.is_alive() and time.monotonic() - self._pipeline_beat < PIPELINE_LIVE_S
         )
+        if self.igtl is not None:
+            out["openigtlink"] = self.igtl.alive
         return out
 
     # ----- threads -----------------------------------------------------------------------------------
@@ -313,6 +331,8 @@ class Daemon:
         st["dropped_samples"] = self.dropped
         st["internal_errors"] = self.internal_errors
         st["queue"] = self.queue.qsize()
+        if self.igtl is not None:
+            st["openigtlink"] = self.igtl.stats()
         lat = sorted(self.latency_ns)
         st["latency_ms"] = None if not lat else {
             "p50": lat[len(lat) // 2] * 1e-6, "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e-6, "n": len(lat),

@@ -28,6 +28,17 @@ from seedloc.drivers.scene import scenario
 from seedloc.service.errors import UserError
 from seedloc.service.watch import View, client_config, render, watch_loop
 
+IGTL_PORT = 18944
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -83,6 +94,7 @@ def run_demo(args: argparse.Namespace) -> int:
     truth = scene.seed_mm
     work = Path(tempfile.mkdtemp(prefix="seedloc-demo-"))
     ndi_port, zenoh_port = free_port(), free_port()
+    igtl_port = IGTL_PORT if _port_free(IGTL_PORT) else free_port()  # Slicer's default, unless taken
     epoch_ns = time.monotonic_ns() + 3_000_000_000  # scene time 0 once everything is up
     cfg_path = work / "seedloc.toml"
     cfg_path.write_text(
@@ -98,6 +110,8 @@ probe = "probe+emu://?scene={scene_name}&seed=0&epoch_ns={epoch_ns}"
 tip_file = "{work / "tip.json"}"
 [recording]
 dir = "{work}"
+[openigtlink]
+listen = "127.0.0.1:{igtl_port}"
 """
     )
     py = [sys.executable, "-m", "seedloc.service.cli"]
@@ -131,6 +145,8 @@ dir = "{work}"
         say(
             f"daemon up (zenoh tcp/127.0.0.1:{zenoh_port}, NDI emulator on 127.0.0.1:{ndi_port}); folder {work}"
         )
+        say(f"OpenIGTLink for 3D Slicer on 127.0.0.1:{igtl_port} (docs/slicer.md)")
+        summary["openigtlink"] = f"127.0.0.1:{igtl_port}"
         with zenoh.open(client_config([f"tcp/127.0.0.1:{zenoh_port}"])) as session:
             view = View(session, "demo")
             _wait_until_streaming(session, epoch_ns)

@@ -198,6 +198,7 @@ class Pipeline:
             out.append(Output("probe/tip", {
                 "schema": "seedloc.tip/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
                 "frame": self.cfg.estimator.frame, "tip_mm": pos.tolist(), "axis": axis.tolist(), "frame_counter": s.counter,
+                "marker_q_wxyz": list(s.q_wxyz), "marker_p_mm": list(s.p_mm),
             }))  # fmt: skip
         if t < self._last_pose_t:
             return out + [self._out_of_order("pose", device, t, self._last_pose_t, s.host_ns)]

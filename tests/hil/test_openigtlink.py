@@ -1,0 +1,78 @@
+"""The daemon's OpenIGTLink server end to end: emulated NDI tracker and probe, pyigtl's client as Slicer."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pyigtl
+import pytest
+import zenoh
+
+from seedloc.drivers.scene import scenario
+from seedloc.service.demo import free_port
+from seedloc.service.watch import client_config
+from tests.hil.support import SCENE, stop, wait_for, write_config
+from tests.hil.test_daemon import Emulator, get, start_daemon
+
+TIP_MM = np.array([5.0, -8.0, 150.0])  # write_config's tip
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    folder = tmp_path_factory.mktemp("igtl")
+    ndi_port, zport, igtl_port = free_port(), free_port(), free_port()
+    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    emu = Emulator(ndi_port, epoch_ns, folder / "ndi.log")
+    emu.start()
+    cfg = write_config(folder, "igtl", f'listen = ["tcp/127.0.0.1:{zport}"]', ndi_port, epoch_ns)
+    cfg.write_text(cfg.read_text() + f'[openigtlink]\nlisten = "127.0.0.1:{igtl_port}"\n')
+    daemon = start_daemon(cfg, folder, "daemon")
+    client = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_port)
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
+    try:
+        yield {"client": client, "session": session}
+    finally:
+        client.stop()
+        client._client_thread.join(5)
+        session.close()
+        stop(daemon)
+        emu.kill()
+
+
+def test_slicer_sees_the_probe_and_its_tip_consistently(system: dict[str, Any]) -> None:
+    c = system["client"]
+    probe = wait_for(lambda: c.wait_for_message("ProbeToTracker", timeout=0.5), 30.0, "ProbeToTracker")
+    tip = wait_for(lambda: c.wait_for_message("ProbeTipToTracker", timeout=0.5), 10.0, "ProbeTipToTracker")
+    assert abs(probe.timestamp - time.time()) < 5.0
+    r = probe.matrix[:3, :3]
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-5)
+    # The tip is the marker pose applied to the calibrated tip; the two messages may be a frame apart.
+    np.testing.assert_allclose(tip.matrix[:3, 3], r @ TIP_MM + probe.matrix[:3, 3], atol=5.0)
+
+
+def test_slicer_sees_the_seed_its_ellipsoid_and_status(system: dict[str, Any]) -> None:
+    c = system["client"]
+    truth = scenario(SCENE, 0).seed_mm
+
+    def converged() -> dict[str, Any] | None:
+        m = c.wait_for_message("SeedStatus", timeout=0.5)
+        seed = None if m is None else json.loads(m.string)
+        return seed if seed is not None and seed["stop_ready"] else None
+
+    seed = wait_for(converged, 60.0, "a stop-ready SeedStatus")
+    assert seed["schema"] == "seedloc.seed/1"
+    assert np.linalg.norm(np.asarray(seed["position_mm"]) - truth) < 0.5
+    st = wait_for(lambda: c.wait_for_message("SeedToTracker", timeout=0.5), 10.0, "SeedToTracker")
+    cov = wait_for(lambda: c.wait_for_message("SeedCovToTracker", timeout=0.5), 10.0, "SeedCovToTracker")
+    point = wait_for(lambda: c.wait_for_message("Seed", timeout=0.5), 10.0, "Seed")
+    assert np.linalg.norm(st.matrix[:3, 3] - truth) < 0.5
+    a = cov.matrix[:3, :3]
+    assert np.linalg.det(a) > 0 and 0 < np.linalg.norm(a, axis=0).max() < 1.0  # r95 below 1 mm by now
+    assert 0 < point.diameters[0] < 2.0
+    status, _ = get(system["session"], "seedloc/igtl/status")
+    assert status is not None
+    assert len(status["openigtlink"]["clients"]) == 1 and status["openigtlink"]["errors"] == 0
