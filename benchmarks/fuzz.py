@@ -20,6 +20,10 @@ Targets (`--list` prints them with what they check):
                 Allowed: UserError, whose message starts with the file's path.
 - config        parse_config on TOML-like dicts (random and mutated valid ones) and load_config on
                 arbitrary or mutated TOML text. Allowed: ConfigError.
+- igtl          OpenIGTLink streams (pyigtl-packed TRANSFORM/POSITION/STRING/POINT, header v1/v2 with
+                metadata, mutated with and without a corrected CRC, noise) fed to MessageReader in random
+                chunks, then decode_pose. Allowed: ProtocolError; intact leading messages all come out and
+                a pose marked valid is finite.
 - command       parse_command then Pipeline.on_command on pipelines in each state (fed real samples).
                 Allowed: CommandError, and a refused command leaves the pipeline's observable state as it
                 was (status, state, latest estimate, calibration, live filter and its pair count).
@@ -444,6 +448,109 @@ def check_probe_reader(case: ReaderCase, ctx: Ctx) -> None:
         )
     if case.garbage and got == before + after and reader.corrupt == 0:
         raise Broken(f"{len(case.garbage)} bytes of garbage {case.garbage!r} were not counted as corrupt")
+
+
+# ----- OpenIGTLink --------------------------------------------------------------------------------------
+IGTL_ALPHABET = b"\x00\x01\x02\xff TRANSFORMPOSITIONSTRINGGET_STT_ProbeToTracker"
+
+
+@st.composite
+def igtl_messages(draw: st.DrawFn) -> bytes:
+    """A message as pyigtl packs it: TRANSFORM, POSITION (standard layout), STRING or POINT, header
+    version 1 or 2, with metadata sometimes (TransformStatus among it)."""
+    import numpy as np
+    import pyigtl
+
+    name = draw(st.sampled_from(["Probe", "ProbeToTracker", "", "x" * 20]))
+    kind = draw(st.sampled_from(("TRANSFORM", "POSITION", "STRING", "POINT")))
+    if draw(st.booleans()):  # a rigid pose (a rotation about z, a translation), or any 12 float32s
+        a = draw(st.integers(-180, 180)) * math.pi / 180
+        c, si = math.cos(a), math.sin(a)
+        vals = [c, -si, 0.0, 1.0, si, c, 0.0, 2.0, 0.0, 0.0, 1.0, 3.0]
+    else:
+        vals = list(struct.unpack(">12f", draw(st.binary(min_size=48, max_size=48))))
+    msg: Any
+    if kind == "TRANSFORM":
+        m = np.eye(4)
+        m[:3, :] = np.asarray(vals, dtype=float).reshape(3, 4)
+        msg = pyigtl.TransformMessage(m, device_name=name)
+    elif kind == "STRING":
+        # ASCII only: pyigtl 0.3.4's encode_text catches the wrong exception and raises on anything else.
+        msg = pyigtl.StringMessage(draw(st.text(ASCII, max_size=30)), device_name=name)
+    elif kind == "POINT":
+        msg = pyigtl.PointMessage(positions=vals[:3], names="Seed", device_name=name)
+    else:
+        n = draw(st.sampled_from((3, 6, 7)))
+        h = draw(st.integers(0, 180)) * math.pi / 360  # x y z, then qx qy qz w
+        raw = struct.pack(f">{n}f", *(vals[:3] + [0.0, 0.0, math.sin(h), math.cos(h)])[:n])
+        msg = pyigtl.MessageBase(device_name=name)
+        msg._message_type = "POSITION"
+        msg._pack_content = lambda: raw
+    msg.header_version = draw(st.sampled_from((1, 2)))
+    if msg.header_version == 2 and draw(st.booleans()):
+        msg.metadata = {"TransformStatus": draw(st.sampled_from(["OK", "INVALID", ""])), "k": "v"}
+    return bytes(msg.pack())
+
+
+def _igtl_recrc(raw: bytes) -> bytes:
+    """A mutated message with its header's body size and CRC made right again, so the body is parsed."""
+    from pyigtl.messages import CRC64
+
+    if len(raw) < 58:
+        return raw
+    head, body = raw[:58], raw[58:]
+    return head[:42] + struct.pack(">QQ", len(body), CRC64(body)) + body
+
+
+@st.composite
+def igtl_streams(draw: st.DrawFn) -> tuple[bytes, tuple[int, ...], int]:
+    """A stream of messages (some mutated, with or without a fixed CRC) or noise, cut into chunks; and
+    how many leading messages are intact."""
+    parts: list[bytes] = []
+    intact = 0
+    for _ in range(draw(st.integers(1, 4))):
+        kind = draw(st.sampled_from(("valid", "mutated", "recrc", "noise")))
+        raw = draw(igtl_messages()) if kind != "noise" else draw(st.binary(max_size=120))
+        if kind == "mutated":
+            raw = draw(mutated(raw, IGTL_ALPHABET))
+        elif kind == "recrc":
+            raw = _igtl_recrc(draw(mutated(raw, IGTL_ALPHABET)))
+        if kind == "valid" and intact == len(parts):
+            intact += 1
+        parts.append(raw)
+    stream = b"".join(parts)
+    cuts = tuple(sorted(draw(st.lists(st.integers(0, len(stream)), max_size=6))))
+    return stream, cuts, intact
+
+
+def check_igtl(x: tuple[bytes, tuple[int, ...], int], ctx: Ctx) -> None:
+    from seedloc.drivers.igtl import codec as igtl
+
+    stream, cuts, intact = x
+    reader = igtl.MessageReader()
+    got: list[igtl.Message] = []
+    bounds = [0, *cuts, len(stream)]
+    for a, b in itertools.pairwise(bounds):
+        msgs = _attempt(
+            ctx, "MessageReader.feed", functools.partial(reader.feed, stream[a:b]), (ProtocolError,)
+        )
+        if msgs is None:
+            break  # the stream is lost after a protocol error; the owner drops the link
+        got += msgs
+        if reader.error is not None:  # returned with the messages before the bad one
+            ctx.tally.error("MessageReader.feed", reader.error)
+            break
+    if len(got) < intact:
+        raise Broken(f"{intact} intact leading messages, only {len(got)} came out")
+    for m in got:
+        if m.header.type in ("TRANSFORM", "POSITION"):
+            pose = _attempt(ctx, "decode_pose", functools.partial(igtl.decode_pose, m), (ProtocolError,))
+            if (
+                pose is not None
+                and pose.valid
+                and not all(math.isfinite(v) for v in (*pose.q_wxyz, *pose.p_mm))
+            ):
+                raise Broken(f"a valid pose with non-finite values: {pose}")
 
 
 # ----- interchange files -------------------------------------------------------------------------------
@@ -873,6 +980,7 @@ TARGETS: dict[str, Target] = {
         Target("interchange", interchange_inputs, check_interchange, "poses/distances CSV, tip JSON"),
         Target("config", config_inputs, check_config, "parse_config dicts, load_config TOML text"),
         Target("command", command_inputs, check_command, "zenoh command payloads into the pipeline"),
+        Target("igtl", igtl_streams, check_igtl, "OpenIGTLink framing, CRC, metadata and pose decoding"),
     )
 }
 

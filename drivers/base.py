@@ -154,6 +154,7 @@ _BACKENDS = {
     "camera+v4l2": "seedloc.drivers.camera.source:from_url",
     "camera+file": "seedloc.drivers.camera.source:from_url",
     "camera+synthetic": "seedloc.drivers.camera.source:from_url",
+    "igtl": "seedloc.drivers.igtl.source:from_url",
 }
 
 

@@ -99,7 +99,9 @@ def seed_messages(seed: dict[str, Any], raw_json: str | None = None) -> list[pyi
     )  # fmt: skip
     point.header_version = HEADER_VERSION
     out.append(point)
-    text = raw_json if raw_json is not None else json.dumps(seed, separators=(",", ":"))
+    text = raw_json if raw_json is not None and raw_json.isascii() else None
+    if text is None:  # pyigtl 0.3.4 packs only ASCII strings (its encode_text catches the wrong error)
+        text = json.dumps(seed, separators=(",", ":"))
     status = pyigtl.StringMessage(text, timestamp=t, device_name="SeedStatus")
     status.header_version = HEADER_VERSION
     out.append(status)
@@ -301,6 +303,8 @@ class IgtlServer:
         c.received_messages += len(msgs)
         for m in msgs:  # Slicer's status and query messages: nothing to answer for a streaming server
             log.debug("OpenIGTLink client %s sent %s %r", c.peer, m.header.type, m.header.device)
+        if c.reader.error is not None:
+            self._drop(c, "bad-message", str(c.reader.error))
 
     def _send(self, c: _Client) -> None:
         if c.sock.fileno() < 0:

@@ -137,11 +137,15 @@ def _metadata(raw: bytes, header_size: int) -> dict[str, str]:
 
 
 class MessageReader:
-    """Frames a byte stream into Messages. After a ProtocolError the stream is lost (there is no resync
-    marker in OpenIGTLink): the owner drops the connection."""
+    """Frames a byte stream into Messages.
+
+    OpenIGTLink has no resynchronisation marker, so a ProtocolError ends the stream: the owner drops the
+    connection. The messages that came before the bad one in the same `feed` are still returned, with
+    the error kept in `error`; the owner handles them, then raises it. A later `feed` raises it too."""
 
     def __init__(self, max_body_bytes: int = MAX_BODY_BYTES) -> None:
         self.max_body_bytes = max_body_bytes
+        self.error: ProtocolError | None = None
         self._buf = bytearray()
         self._header: Header | None = None
 
@@ -151,16 +155,27 @@ class MessageReader:
         return len(self._buf)
 
     def feed(self, data: bytes) -> list[Message]:
+        if self.error is not None:
+            raise self.error
         self._buf += data
         out: list[Message] = []
+        try:
+            self._frame(out)
+        except ProtocolError as exc:
+            self.error = exc
+            if not out:
+                raise
+        return out
+
+    def _frame(self, out: list[Message]) -> None:
         while True:
             if self._header is None:
                 if len(self._buf) < HEADER_SIZE:
-                    return out
+                    return
                 self._header = parse_header(bytes(self._buf[:HEADER_SIZE]), self.max_body_bytes)
                 del self._buf[:HEADER_SIZE]
             if len(self._buf) < self._header.body_size:
-                return out
+                return
             size = self._header.body_size
             body = bytes(self._buf[:size])
             del self._buf[:size]

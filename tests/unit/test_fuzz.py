@@ -32,6 +32,7 @@ MUST_PARSE = {
     "interchange": ["poses", "distances", "tip"],
     "config": ["parse_config", "load_config"],
     "command": ["parse_command"],
+    "igtl": ["MessageReader.feed", "decode_pose"],
 }
 
 
