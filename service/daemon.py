@@ -25,6 +25,7 @@ from seedloc.estimator.samples import DistanceSample, PoseSample
 from seedloc.service.bus import Bus, Request, zenoh_config
 from seedloc.service.config import EX_CONFIG, Config, ConfigError, load_config
 from seedloc.service.devices import DeviceEvent, DeviceRunner
+from seedloc.service.foxglove import FoxgloveScene
 from seedloc.service.pipeline import (
     Calibration,
     CommandError,
@@ -100,6 +101,7 @@ class Daemon:
                 self.bus.close()
                 raise OSError(f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}") from exc
         self.recorder: recording.Recorder | None = None
+        self.foxglove = FoxgloveScene()  # Foxglove's 3-D view, recorded alongside
         self._recording_since = time.monotonic()
         if cfg.recording.enabled:
             self._open_recording(None)
@@ -275,6 +277,9 @@ class Daemon:
                 self.latency_ns.append(time.monotonic_ns() - read_ns)
             if o.record is not None:
                 self._record(o.record, o.payload, t_ns)
+            if self.recorder is not None:
+                for channel, payload in self.foxglove.messages(o.key, o.payload):
+                    self._record(channel, payload, t_ns)
             if o.key == "calibration" and self.pipeline.calibration is not None:
                 save_calibration(self.pipeline.calibration, self.tip_path)
                 log.info("calibration saved to %s", self.tip_path)

@@ -59,6 +59,18 @@ SCHEMA_FILES = {
     "calibration": "record.calibration.json",
 }
 
+# Foxglove's own message types (design §5.4), so its 3-D panel draws a session with no setup: channel ->
+# (topic, schema name). The schema names are Foxglove's; the schema files are ours and describe only the
+# fields written (Foxglove recognises a type by its name). Registered on first use: a session without
+# them (replay, tests) keeps its channel list.
+FOXGLOVE_CHANNELS = {
+    "foxglove/tf": ("/foxglove/tf", "foxglove.FrameTransforms"),
+    "foxglove/scene": ("/foxglove/scene", "foxglove.SceneUpdate"),
+}
+SCHEMA_FILES.update(
+    {"foxglove/tf": "foxglove.FrameTransforms.json", "foxglove/scene": "foxglove.SceneUpdate.json"}
+)
+
 _SEQUENCE_LIMIT = 2**32  # MCAP's message sequence is a uint32: ~250 days at 200 messages/s
 
 
@@ -229,8 +241,10 @@ class Recorder:
         self._lock = threading.Lock()
         self._closed = False
         self._sequence = 0
-        self._required = {c: tuple(schema_for(c).get("required", ())) for c in CHANNELS}
-        self._schema_ids = {c: str(schema_for(c)["$id"]) for c in CHANNELS}
+        self._required = {
+            c: tuple(schema_for(c).get("required", ())) for c in (*CHANNELS, *FOXGLOVE_CHANNELS)
+        }
+        self._schema_ids = {c: str(schema_for(c)["$id"]) for c in (*CHANNELS, *FOXGLOVE_CHANNELS)}
         self._file: IO[bytes] = open(self._path, "xb")  # noqa: SIM115 - owned until close()
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
@@ -276,8 +290,9 @@ class Recorder:
         then and the sequence number is not used.
         """
         channel_id = self._channel_ids.get(channel)
-        if channel_id is None:
-            raise ValueError(f"unknown recording channel {channel!r}; expected one of {', '.join(CHANNELS)}")
+        if channel_id is None and channel not in FOXGLOVE_CHANNELS:
+            known = ", ".join((*CHANNELS, *FOXGLOVE_CHANNELS))
+            raise ValueError(f"unknown recording channel {channel!r}; expected one of {known}")
         if not isinstance(payload, Mapping):
             raise TypeError(f"{channel} payload must be a JSON object (dict), got {type(payload).__name__}")
         if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or log_time_ns < 0:
@@ -299,6 +314,8 @@ class Recorder:
             if self._closed:
                 raise ValueError(f"recording {self._path} is closed")
             sequence = self._sequence
+            if channel_id is None:
+                channel_id = self._register_foxglove(channel)
             if sequence >= _SEQUENCE_LIMIT:
                 raise ValueError(
                     f"recording {self._path} is full: {sequence} messages (MCAP sequence is 32-bit)"
@@ -314,6 +331,19 @@ class Recorder:
             if time.monotonic() - self._last_flush >= self._flush_period_s:
                 self._flush_locked()
         return sequence
+
+    def _register_foxglove(self, channel: str) -> int:
+        """With the lock held: the schema and channel records go into the chunk in progress, before the
+        channel's first message, so a reader of a cut-off file still finds them."""
+        topic, name = FOXGLOVE_CHANNELS[channel]
+        schema_id = self._writer.register_schema(
+            name=name, encoding=SCHEMA_ENCODING, data=schema_bytes(channel)
+        )
+        channel_id: int = self._writer.register_channel(
+            topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema_id
+        )
+        self._channel_ids[channel] = channel_id
+        return channel_id
 
     def flush(self) -> None:
         """Write the chunk in progress and flush the file: everything written so far is then on disk in

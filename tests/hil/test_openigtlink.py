@@ -1,10 +1,12 @@
-"""The daemon's OpenIGTLink server end to end: emulated NDI tracker and probe, pyigtl's client as Slicer."""
+"""The daemon's navigation clients end to end: emulated NDI tracker and probe, pyigtl's client as 3D
+Slicer on the OpenIGTLink server, and the recording's Foxglove channels against Foxglove's schemas."""
 
 from __future__ import annotations
 
 import json
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -14,6 +16,7 @@ import zenoh
 
 from seedloc.drivers.scene import scenario
 from seedloc.service.demo import free_port
+from seedloc.service.recording import read_recording
 from seedloc.service.watch import client_config
 from tests.hil.support import SCENE, stop, wait_for, write_config
 from tests.hil.test_daemon import Emulator, get, start_daemon
@@ -34,7 +37,7 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_port)
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
     try:
-        yield {"client": client, "session": session}
+        yield {"client": client, "session": session, "recording": Path(daemon.ready["recording"])}  # type: ignore[attr-defined]
     finally:
         client.stop()
         client._client_thread.join(5)
@@ -76,3 +79,21 @@ def test_slicer_sees_the_seed_its_ellipsoid_and_status(system: dict[str, Any]) -
     status, _ = get(system["session"], "seedloc/igtl/status")
     assert status is not None
     assert len(status["openigtlink"]["clients"]) == 1 and status["openigtlink"]["errors"] == 0
+
+
+def test_the_recording_carries_foxglove_channels_foxglove_accepts(system: dict[str, Any]) -> None:
+    from jsonschema import Draft202012Validator
+
+    data = Path(__file__).resolve().parents[1] / "data" / "foxglove"
+    theirs = {topic: Draft202012Validator(json.loads((data / f"{name}.json").read_text()))
+              for topic, name in (("/foxglove/tf", "FrameTransforms"), ("/foxglove/scene", "SceneUpdate"))}  # fmt: skip
+
+    def foxglove_messages() -> list[Any] | None:
+        messages, _ = read_recording(system["recording"])  # flushed every second while the daemon runs
+        fox = [m for m in messages if m.channel in theirs]
+        ids = {e["id"] for m in fox if m.channel == "/foxglove/scene" for e in m.payload["entities"]}
+        return fox if {"seed", "probe", "tip-path"} <= ids else None
+
+    fox = wait_for(foxglove_messages, 30.0, "tf and the seed, probe and tip-path entities in the recording")
+    for m in fox:
+        theirs[m.channel].validate(m.payload)

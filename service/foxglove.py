@@ -1,0 +1,175 @@
+"""Foxglove's 3-D view of a session: the daemon's messages as foxglove.FrameTransforms and SceneUpdate.
+
+Recorded on `/foxglove/tf` and `/foxglove/scene` (service/recording.py, jsonschema encoding), in metres, so
+that Foxglove's 3-D panel draws a recording with no setup (design §5.4):
+
+- `/foxglove/tf`: `<frame>` → `probe` (the probe marker's pose) at the pose rate, from `probe/tip`;
+- `/foxglove/scene`, entity `probe`: an arrow from the marker origin to the tip, locked to the `probe`
+  frame (sent again only when the calibrated tip moves);
+- entity `tip-path`: the tip's last `PATH_S` seconds as a line strip in `<frame>`, sampled every
+  `PATH_STEP_S` and sent every `PATH_EVERY_S`;
+- entity `seed`: a sphere primitive shaped as the 95 % ellipsoid (orientation = the eigenvectors,
+  size = 2·k·√λ per axis) and a small solid sphere at its centre, per estimate.
+
+Foxglove draws an entity only when a transform path to the display frame is valid at its timestamp; all
+of them carry the time of the message they come from. `<frame>` is the estimate's frame (`tracker`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
+MM = 1e-3
+PATH_S = 30.0
+PATH_STEP_S = 0.05
+PATH_EVERY_S = 0.5
+PROBE_FRAME = "probe"
+
+_SEED_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.35}
+_CENTRE_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 1.0}
+_PROBE_COLOR = {"r": 0.9, "g": 0.6, "b": 0.1, "a": 1.0}
+_PATH_COLOR = {"r": 0.3, "g": 0.5, "b": 1.0, "a": 0.8}
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def stamp(t_unix_s: float) -> dict[str, int]:
+    sec = math.floor(t_unix_s)
+    nsec = min(999_999_999, round((t_unix_s - sec) * 1e9))
+    return {"sec": max(0, int(sec)), "nsec": int(nsec)}
+
+
+def _xyz_m(v_mm: Any) -> dict[str, float]:
+    return {"x": float(v_mm[0]) * MM, "y": float(v_mm[1]) * MM, "z": float(v_mm[2]) * MM}
+
+
+def _entity(t: dict[str, int], frame: str, entity_id: str, frame_locked: bool = False) -> dict[str, Any]:
+    return {"timestamp": t, "frame_id": frame, "id": entity_id, "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": frame_locked, "metadata": [], "arrows": [], "cubes": [], "spheres": [],
+            "cylinders": [], "lines": [], "triangles": [], "texts": [], "models": []}  # fmt: skip
+
+
+def _quat_xyzw(r: np.ndarray) -> dict[str, float]:
+    """Scalar-last quaternion of a rotation matrix (Shepperd's method)."""
+    tr = float(np.trace(r))
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return {"x": float(x / n), "y": float(y / n), "z": float(z / n), "w": float(w / n)}
+
+
+def _rotation(q_wxyz: Any) -> np.ndarray:
+    w, x, y, z = (float(v) for v in q_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def seed_entity(seed: dict[str, Any]) -> dict[str, Any]:
+    """The seed as a SceneEntity: its 95 % ellipsoid (translucent) and its centre."""
+    t = stamp(float(seed["t_unix_s"]))
+    e = _entity(t, str(seed["frame"]), "seed")
+    pos = _xyz_m(seed["position_mm"])
+    cov = np.asarray(seed["covariance_mm2"], dtype=float).reshape(3, 3)
+    if np.all(np.isfinite(cov)):
+        lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+        if np.linalg.det(vec) < 0:  # a rotation, so that it has a quaternion
+            vec[:, 0] = -vec[:, 0]
+        d = 2.0 * np.sqrt(CHI2_3_95 * np.clip(lam, 0.0, None)) * MM
+        e["spheres"].append({"pose": {"position": pos, "orientation": _quat_xyzw(vec)},
+                             "size": {"x": float(d[0]), "y": float(d[1]), "z": float(d[2])}, "color": _SEED_COLOR})  # fmt: skip
+    centre = 1.0 * MM
+    e["spheres"].append({"pose": {"position": pos, "orientation": _IDENTITY},
+                         "size": {"x": centre, "y": centre, "z": centre}, "color": _CENTRE_COLOR})  # fmt: skip
+    return e
+
+
+class FoxgloveScene:
+    """Keeps the tip path and the probe arrow; `messages` turns one daemon message into recording messages
+    (channel, payload) for the recorder's `foxglove/tf` and `foxglove/scene` channels."""
+
+    def __init__(self) -> None:
+        self._path: deque[tuple[float, dict[str, float]]] = deque(maxlen=int(PATH_S / PATH_STEP_S) + 1)
+        self._last_path_point_s = -math.inf
+        self._last_path_sent_s = -math.inf
+        self._tip_in_marker_mm: np.ndarray | None = None
+
+    def messages(self, key: str, payload: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+        if key == "seed":
+            return [("foxglove/scene", {"deletions": [], "entities": [seed_entity(payload)]})]
+        if key == "probe/tip":
+            return self._tip(payload)
+        return []
+
+    def _tip(self, tip: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+        t_s = float(tip["t_unix_s"])
+        t = stamp(t_s)
+        frame = str(tip["frame"])
+        out: list[tuple[str, dict[str, Any]]] = []
+        entities: list[dict[str, Any]] = []
+        q, p = tip.get("marker_q_wxyz"), tip.get("marker_p_mm")
+        if q is not None and p is not None:
+            r = _rotation(q)
+            out.append(("foxglove/tf", {"transforms": [{
+                "timestamp": t, "parent_frame_id": frame, "child_frame_id": PROBE_FRAME,
+                "translation": _xyz_m(p), "rotation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
+            }]}))  # fmt: skip
+            tip_in_marker = r.T @ (np.asarray(tip["tip_mm"], dtype=float) - np.asarray(p, dtype=float))
+            moved = (
+                self._tip_in_marker_mm is None
+                or np.linalg.norm(tip_in_marker - self._tip_in_marker_mm) > 0.01
+            )
+            if moved and np.linalg.norm(tip_in_marker) > 0:
+                self._tip_in_marker_mm = tip_in_marker
+                entities.append(self._probe_entity(t, tip_in_marker))
+        if t_s - self._last_path_point_s >= PATH_STEP_S:
+            self._last_path_point_s = t_s
+            self._path.append((t_s, _xyz_m(tip["tip_mm"])))
+        if t_s - self._last_path_sent_s >= PATH_EVERY_S and len(self._path) >= 2:
+            self._last_path_sent_s = t_s
+            e = _entity(t, frame, "tip-path")
+            e["lines"].append({"type": 0, "pose": {"position": _xyz_m((0, 0, 0)), "orientation": _IDENTITY},
+                               "thickness": 2.0, "scale_invariant": True, "points": [pt for _, pt in self._path],
+                               "color": _PATH_COLOR, "colors": [], "indices": []})  # fmt: skip
+            entities.append(e)
+        if entities:
+            out.append(("foxglove/scene", {"deletions": [], "entities": entities}))
+        return out
+
+    def _probe_entity(self, t: dict[str, int], tip_in_marker_mm: np.ndarray) -> dict[str, Any]:
+        """An arrow along the probe, from the marker origin to the tip, in the marker's own frame."""
+        length = float(np.linalg.norm(tip_in_marker_mm))
+        u = tip_in_marker_mm / length
+        # The arrow primitive points along its pose's +x: rotate +x onto u (about x × u).
+        axis = np.cross([1.0, 0.0, 0.0], u)
+        s, c = float(np.linalg.norm(axis)), float(u[0])
+        if s < 1e-12:
+            orientation = _IDENTITY if c > 0 else {"x": 0.0, "y": 0.0, "z": 1.0, "w": 0.0}
+        else:
+            half = 0.5 * math.atan2(s, c)
+            k = axis / s * math.sin(half)
+            orientation = {"x": float(k[0]), "y": float(k[1]), "z": float(k[2]), "w": math.cos(half)}
+        e = _entity(t, PROBE_FRAME, "probe", frame_locked=True)
+        head = min(10.0, 0.2 * length) * MM
+        e["arrows"].append({"pose": {"position": _xyz_m((0, 0, 0)), "orientation": orientation},
+                            "shaft_length": length * MM - head, "shaft_diameter": 3.0 * MM,
+                            "head_length": head, "head_diameter": 6.0 * MM, "color": _PROBE_COLOR})  # fmt: skip
+        return e
