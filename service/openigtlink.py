@@ -140,7 +140,8 @@ class _Client:
     queue: deque[bytes]
     reader: MessageReader = field(default_factory=lambda: MessageReader(CLIENT_MAX_BODY_BYTES))
     out: memoryview = field(default_factory=lambda: memoryview(b""))
-    waiting_since: float | None = None  # monotonic s when it last had data pending and the socket took none
+    progress_s: float = 0.0  # monotonic s of the last send that moved bytes (or when data began to wait)
+    error: str = ""  # a send failed on a publishing thread; the server thread drops the client
     sent_messages: int = 0
     dropped_messages: int = 0
     received_messages: int = 0
@@ -197,17 +198,51 @@ class IgtlServer:
         return self._thread.is_alive() and time.monotonic() - self.heartbeat < 10.0
 
     def broadcast(self, data: bytes) -> None:
-        """Queue one packed message (or several, concatenated) for every client; never blocks on I/O."""
+        """Queue one packed message (or several, concatenated) for every client, and send it at once to
+        each client with nothing else waiting (non-blocking: the socket takes it or the server thread
+        sends it later). Sending here spares a thread hop and a GIL hand-over, which would otherwise add
+        up to the interpreter's switch interval (5 ms) while the publishing thread computes on."""
+        wake = False
         with self._lock:
             self.broadcasts += 1
             for c in self._clients.values():
+                if c.error:
+                    continue
+                idle = not c.out and not c.queue
                 if len(c.queue) == c.queue.maxlen:
                     c.dropped_messages += 1  # the deque drops its oldest on append
                 c.queue.append(data)
-            wake = bool(self._clients) and not self._woken
+                if idle:
+                    c.progress_s = time.monotonic()
+                    c.error = self._flush_locked(c)
+                wake = wake or bool(c.error or c.out or c.queue)
+            wake = wake and not self._woken
             self._woken = self._woken or wake
         if wake:
             self._wake()
+
+    def _flush_locked(self, c: _Client) -> str:
+        """Send what waits until the socket would block; with the lock held. An error text, or ""."""
+        while True:
+            if not c.out:
+                if not c.queue:
+                    return ""
+                parts, size = [], 0
+                while c.queue and size < SEND_CHUNK_BYTES:
+                    parts.append(c.queue.popleft())
+                    size += len(parts[-1])
+                c.out = memoryview(b"".join(parts))
+                c.sent_messages += len(parts)
+            try:
+                n = c.sock.send(c.out)
+            except BlockingIOError:
+                return ""
+            except OSError as exc:  # ECONNRESET, EPIPE, ETIMEDOUT (TCP_USER_TIMEOUT on a half-open link)
+                return f"send failed: {exc}"
+            if n == 0:
+                return ""
+            c.out = c.out[n:]
+            c.progress_s = time.monotonic()
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
@@ -309,40 +344,20 @@ class IgtlServer:
     def _send(self, c: _Client) -> None:
         if c.sock.fileno() < 0:
             return
-        while True:
-            if not c.out:
-                with self._lock:
-                    if not c.queue:
-                        break
-                    parts, size = [], 0
-                    while c.queue and size < SEND_CHUNK_BYTES:
-                        parts.append(c.queue.popleft())
-                        size += len(parts[-1])
-                c.out = memoryview(b"".join(parts))
-                c.sent_messages += len(parts)
-            try:
-                n = c.sock.send(c.out)
-            except BlockingIOError:
-                n = 0
-            except OSError as exc:  # ECONNRESET, EPIPE, ETIMEDOUT (TCP_USER_TIMEOUT on a half-open link)
-                self._drop(c, "connection-error", f"send failed: {exc}")
-                return
-            if n == 0:
-                break
-            c.out = c.out[n:]
-            c.waiting_since = None
-        pending = bool(c.out)
-        if pending:
+        with self._lock:
+            was_pending = bool(c.out or c.queue)
+            error = c.error or self._flush_locked(c)
+            pending = bool(c.out or c.queue)
             now = time.monotonic()
-            if c.waiting_since is None:
-                c.waiting_since = now
-            elif now - c.waiting_since > self.send_timeout_s:
-                self._drop(
-                    c, "stalled", f"accepted no data for {self.send_timeout_s:g} s (stalled or half-open)"
-                )
-                return
-        else:
-            c.waiting_since = None
+            if pending and not was_pending:
+                c.progress_s = now
+            stalled = pending and now - c.progress_s > self.send_timeout_s
+        if error:
+            self._drop(c, "connection-error", error)
+            return
+        if stalled:
+            self._drop(c, "stalled", f"accepted no data for {self.send_timeout_s:g} s (stalled or half-open)")
+            return
         want = selectors.EVENT_READ | (selectors.EVENT_WRITE if pending else 0)
         if self._sel.get_key(c.sock).events != want:
             self._sel.modify(c.sock, want, c)
