@@ -1,6 +1,7 @@
 """OpenIGTLink benchmark (issue 14): estimate published → OpenIGTLink client, with and without a stalled client.
 
     .venv/bin/python -m benchmarks.igtl --seconds 20
+    .venv/bin/python -m benchmarks.igtl --source --seconds 60
 
 The daemon's side as it runs: a zenoh session with the IgtlAdapter subscribed to it, and seedloc's Bus
 publishing `seed` at 45 Hz and `probe/tip` at 60 Hz on that session (a same-session publication reaches the
@@ -11,11 +12,16 @@ it polls its inbox every 10 ms. Two runs: one client, then the same client with 
 connected and never reads (its queue fills and drops its oldest; the send timeout is raised for this run
 so it stays connected throughout). Targets: p50 ≤ 2 ms, p99 ≤ 5 ms; with the stalled client, the live
 client's p99 within 10 % of the first run.
+
+`--source`: the `igtl://` pose source reading 60 Hz TRANSFORMs from pyigtl's OpenIGTLinkServer (as PLUS
+stands in) in a child process; frames lost (the sender numbers them in the translation) and the reader's
+CPU (its thread's CPU time over the run, as % of one core). Targets: no frame lost, CPU ≤ 3 %.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import socket
 import struct
@@ -134,10 +140,82 @@ def run(seconds: float, stalled: bool) -> dict[str, Any]:
     }  # fmt: skip
 
 
+_PLUS_CHILD = """
+import signal, sys, time
+import numpy as np, pyigtl
+port, seconds = int(sys.argv[1]), float(sys.argv[2])
+server = pyigtl.OpenIGTLinkServer(port=port, local_server=True, start_now=False)
+signal.signal(signal.SIGTERM, signal.SIG_DFL)
+import threading
+threading.Thread(target=server.serve_forever, daemon=True).start()
+while not server.is_connected():
+    time.sleep(0.01)
+t0 = time.monotonic()
+k = 0
+while time.monotonic() - t0 < seconds:
+    m = np.eye(4)
+    m[0, 3] = k
+    server.send_message(pyigtl.TransformMessage(m, device_name="ProbeToReference"), wait=False)
+    k += 1
+    time.sleep(max(0.0, t0 + k / 60 - time.monotonic()))
+time.sleep(0.5)
+print(k, flush=True)
+"""
+
+
+def run_source(seconds: float) -> dict[str, Any]:
+    import subprocess
+
+    from seedloc.drivers.base import DeviceError, open_url
+    from seedloc.estimator.samples import PoseSample
+
+    port = free_port()
+    child = subprocess.Popen(
+        [sys.executable, "-c", _PLUS_CHILD, str(port), str(seconds)], stdout=subprocess.PIPE
+    )
+    dev = open_url(f"igtl://127.0.0.1:{port}?tool=ProbeToReference")
+    deadline = time.monotonic() + 20
+    while not dev.is_open:
+        try:
+            dev.open()
+        except DeviceError:  # refused until the child listens
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+    frames: list[int] = []
+    missing = 0
+    cpu0, t0 = time.thread_time(), time.monotonic()
+    try:
+        while child.poll() is None:
+            for s in dev.read(0.1):
+                assert isinstance(s, PoseSample)
+                if s.valid:
+                    frames.append(round(s.p_mm[0]))
+                else:
+                    missing += 1
+    except DeviceError:  # the child closing the link ends the run
+        if child.poll() is None:
+            raise
+    cpu, wall = time.thread_time() - cpu0, time.monotonic() - t0
+    dev.close()
+    assert child.stdout is not None
+    sent = int(child.stdout.read().strip() or 0)
+    child.wait(10)
+    got = sorted(set(frames))
+    return {"sent": sent, "received": len(frames), "distinct": len(got), "lost": sent - len(got),
+            "out_of_order": sum(1 for a, b in itertools.pairwise(frames) if b <= a),
+            "missing_samples": missing, "cpu_percent": 100 * cpu / wall, "seconds": wall}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0, help="per run (two runs)")
+    ap.add_argument("--source", action="store_true", help="benchmark the igtl:// pose source instead")
     args = ap.parse_args(argv)
+    if args.source:
+        r = run_source(args.seconds)
+        print(json.dumps(r))
+        return 0 if r["lost"] == 0 and r["cpu_percent"] <= 3.0 else 1
     results = [run(args.seconds, stalled=False), run(args.seconds, stalled=True)]
     print("| run | estimates | received | p50 | p99 | max | stalled client's dropped messages |")
     print("|---|---|---|---|---|---|---|")
