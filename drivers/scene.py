@@ -29,7 +29,7 @@ from seedloc.estimator.samples import DistanceSample, PoseSample, PoseStatus
 FloatArray = NDArray[np.float64]
 _BLOCK = 256
 _STREAM_DISTANCE = 1
-_STREAM_POSE = {"probe": 2, "reference": 3}
+_STREAM_POSE = {"probe": 2, "reference": 3, "pointer": 4}
 _STREAM_MISC = 9
 
 
@@ -120,6 +120,8 @@ class Scene:
     seed_motion: SeedMotion = field(default_factory=SeedMotion)
     # A patient-fixed reference marker, static in the tracker frame (its pose in the local frame).
     reference_in_local_mm: tuple[float, float, float] = (80.0, 60.0, 20.0)
+    # A second tool of the same tracker, a pointer the surgeon navigates to the seed (design §5.4).
+    pointer_tip_in_marker_mm: tuple[float, float, float] = (0.0, 0.0, 120.0)
 
     # ----- truth -------------------------------------------------------------------------------------
     @property
@@ -149,6 +151,34 @@ class Scene:
         r = self._R_lt @ r_local
         tip = q_local @ self._R_lt.T + self.seed_mm
         p = tip - r @ np.asarray(self.tip_in_marker_mm)
+        return r, p
+
+    def pointer_tip_at(self, t_s: float | FloatArray) -> FloatArray:
+        """True pointer tip (tracker frame): the emulated surgeon brings it in towards the seed and back out,
+        90 mm → 12 mm → 90 mm every 30 s, along an approach from above that turns slowly."""
+        t = np.asarray(t_s, dtype=float)
+        d = 51.0 + 39.0 * np.cos(2 * np.pi * t / 30.0)
+        az = 0.4 + 0.6 * np.sin(2 * np.pi * t / 47.0)
+        el = np.deg2rad(50.0 + 10.0 * np.sin(2 * np.pi * t / 37.0))
+        u_local = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
+        return np.asarray(self.seed_at(t) + d[..., None] * (u_local @ self._R_lt.T))
+
+    def pointer_pose_at(self, t_s: float | FloatArray) -> tuple[FloatArray, FloatArray]:
+        """True pointer marker -> tracker pose: marker +z along the pointer, which is held 5–11° off the
+        line to the seed (its `ahead` angle), turning about it."""
+        t = np.asarray(t_s, dtype=float)
+        tip = self.pointer_tip_at(t)
+        los = _unit(self.seed_at(t) - tip)
+        ref = np.where(np.abs(los[..., 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+        e1 = _unit(np.cross(ref, los))
+        e2 = np.cross(los, e1)
+        off = np.deg2rad(8.0 + 3.0 * np.sin(2 * np.pi * t / 13.0))
+        turn = 2 * np.pi * t / 11.0
+        axis = (np.cos(off)[..., None] * los
+                + np.sin(off)[..., None] * (np.cos(turn)[..., None] * e1 + np.sin(turn)[..., None] * e2))  # fmt: skip
+        x0 = _unit(np.cross(np.where(np.abs(axis[..., 2:3]) < 0.9, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]), axis))
+        r = np.stack([x0, np.cross(axis, x0), axis], axis=-1)
+        p = tip - r @ np.asarray(self.pointer_tip_in_marker_mm)
         return r, p
 
     def true_range(self, t_s: float | FloatArray) -> FloatArray:
@@ -203,6 +233,8 @@ class Scene:
             r0, p0 = self.reference_pose()
             r_true = np.broadcast_to(r0, (len(ks), 3, 3))
             p_true = np.broadcast_to(p0, (len(ks), 3))
+        elif tool == "pointer":
+            r_true, p_true = self.pointer_pose_at(t)
         else:
             r_true, p_true = self.pose_at(t)
         z = self._noise(_STREAM_POSE[tool], ks, 10)

@@ -79,6 +79,22 @@ class OpenIGTLinkSettings:
 
 
 @dataclass(frozen=True)
+class ToolSettings:
+    """A navigated tool of the pose tracker (design §5.4): its name on the tracker, its tip in its marker
+    frame (tip_mm, or a `calibrate-tip` output file) and the tip's uncertainty."""
+
+    name: str
+    tip_mm: tuple[float, float, float] | None = None
+    tip_file: str = ""
+    tip_sd_mm: float = 0.25
+
+
+@dataclass(frozen=True)
+class NavigationSettings:
+    tools: tuple[ToolSettings, ...] = ()
+
+
+@dataclass(frozen=True)
 class Config:
     node: str = field(default_factory=socket.gethostname)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
@@ -87,6 +103,7 @@ class Config:
     latency: LatencySettings = field(default_factory=LatencySettings)
     recording: RecordingSettings = field(default_factory=RecordingSettings)
     openigtlink: OpenIGTLinkSettings = field(default_factory=OpenIGTLinkSettings)
+    navigation: NavigationSettings = field(default_factory=NavigationSettings)
     source: str = "<defaults>"
 
     def as_dict(self) -> dict[str, Any]:
@@ -96,7 +113,7 @@ class Config:
         return asdict(self)
 
 
-_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink"}
+_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink", "navigation"}
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
 _DEVICE_SCHEMES = {
@@ -217,15 +234,7 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
         raise ConfigError(f"{where}: set devices.tracker or devices.camera, not both (one pose source)")
 
     e = _Section(where, "estimator", data.get("estimator", {}))
-    tip_list = e.get("tip_mm", list, None)
-    tip: tuple[float, float, float] | None = None
-    if tip_list is not None:
-        if len(tip_list) != 3 or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= sys.float_info.max
-            for v in tip_list
-        ):
-            raise ConfigError(f"{where}: estimator.tip_mm must be [x, y, z] in mm (marker frame)")
-        tip = (float(tip_list[0]), float(tip_list[1]), float(tip_list[2]))
+    tip = _tip(where, "estimator.tip_mm", e.get("tip_mm", list, None))
     est = EstimatorSettings(
         tracker_noise=e.choice("tracker_noise", "optical", _NOISES),
         sigma_d_mm=e.number("sigma_d_mm", 0.5, 0.01, 20.0),
@@ -262,7 +271,9 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     )
     o.finish()
     if not 1 <= igtl.queue <= 100_000:
-        raise ConfigError(f"{where}: openigtlink.queue = {igtl.queue} is out of range; use a value in [1, 100000]")
+        raise ConfigError(
+            f"{where}: openigtlink.queue = {igtl.queue} is out of range; use a value in [1, 100000]"
+        )
     # The longest OpenIGTLink device name is ProbeTipTo<Frame>; the protocol allows 20 ASCII bytes.
     if igtl.listen and (not est.frame.isascii() or len("ProbeTipTo" + est.frame) > 20):
         raise ConfigError(
@@ -270,10 +281,61 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
             "fit in 20 ASCII bytes); use a frame name of at most 10 ASCII characters"
         )
 
+    navigation = _navigation(where, data.get("navigation", {}), est.frame if igtl.listen else None)
+
     return Config(
         node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, openigtlink=igtl,
-        source=where,
+        navigation=navigation, source=where,
     )  # fmt: skip
+
+
+def _tip(where: str, key: str, tip_list: list[Any] | None) -> tuple[float, float, float] | None:
+    if tip_list is None:
+        return None
+    if len(tip_list) != 3 or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= sys.float_info.max
+        for v in tip_list
+    ):
+        raise ConfigError(f"{where}: {key} must be [x, y, z] in mm (marker frame)")
+    return (float(tip_list[0]), float(tip_list[1]), float(tip_list[2]))
+
+
+def _navigation(where: str, table: Any, igtl_frame: str | None) -> NavigationSettings:
+    nav = _Section(where, "navigation", table)
+    names = nav.strings("tools", ())
+    tools = []
+    for name in names:
+        if not name or not name.isascii() or any(c in name for c in "/*?#$ ") or name == "probe":
+            raise ConfigError(
+                f"{where}: navigation.tools entry {name!r} must be a tool name of the tracker (ASCII, no / * ? # $ "
+                "or spaces; not the localising probe)"
+            )
+        if names.count(name) > 1:
+            raise ConfigError(f"{where}: navigation.tools names {name!r} twice")
+        if igtl_frame is not None:  # <Tool>TipTo<Frame> and <Tool>ToSeed are OpenIGTLink device names
+            longest = max(len(name) + 5 + len(igtl_frame), len(name) + 6)
+            if longest > 20:
+                raise ConfigError(
+                    f"{where}: navigation tool {name!r} with openigtlink.listen: {name[:1].upper() + name[1:]}TipTo"
+                    f"{igtl_frame[:1].upper() + igtl_frame[1:]} must fit in 20 ASCII bytes; use a shorter name"
+                )
+        t = _Section(where, f"navigation.{name}", nav.get(name, dict, {}))
+        tool = ToolSettings(
+            name=name,
+            tip_mm=_tip(where, f"navigation.{name}.tip_mm", t.get("tip_mm", list, None)),
+            tip_file=t.get("tip_file", str, ""),
+            tip_sd_mm=t.number("tip_sd_mm", 0.25, 0.0, 50.0),
+        )
+        t.finish()
+        if (tool.tip_mm is None) == (not tool.tip_file):
+            raise ConfigError(
+                f"{where}: [navigation.{name}] needs tip_mm = [x, y, z] or tip_file (one of them)"
+            )
+        if tool.tip_file and not Path(tool.tip_file).is_file():
+            raise ConfigError(f"{where}: navigation.{name}.tip_file {tool.tip_file!r} does not exist")
+        tools.append(tool)
+    nav.finish()
+    return NavigationSettings(tuple(tools))
 
 
 def _host_port(where: str, key: str, value: str) -> str:
@@ -281,7 +343,13 @@ def _host_port(where: str, key: str, value: str) -> str:
     if not value:
         return value
     host, sep, port = value.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536 or any(c in host for c in "/ []"):
+    if (
+        not sep
+        or not host
+        or not port.isdigit()
+        or not 0 < int(port) < 65536
+        or any(c in host for c in "/ []")
+    ):
         raise ConfigError(f"{where}: {key} = {value!r} is not host:port like 127.0.0.1:18944 (or empty: off)")
     return value
 

@@ -26,6 +26,7 @@ from seedloc.service.bus import Bus, Request, zenoh_config
 from seedloc.service.config import EX_CONFIG, Config, ConfigError, load_config
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.foxglove import FoxgloveScene
+from seedloc.service.navigation import Navigator
 from seedloc.service.pipeline import (
     Calibration,
     CommandError,
@@ -81,6 +82,7 @@ class Daemon:
         self._wall_offset_ns = round(self.wall_offset_s * 1e9)
         self.calibration = load_calibration(cfg)
         self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
+        self.navigator = Navigator(cfg, self.wall_offset_s) if cfg.navigation.tools else None
         self.queue: queue.Queue[tuple[str, Sample | DeviceEvent, int]] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
         self._dropped_reported = 0
@@ -99,7 +101,9 @@ class Daemon:
                 self.igtl = IgtlAdapter(self.bus.session, self.bus.prefix, cfg.openigtlink)
             except OSError as exc:
                 self.bus.close()
-                raise OSError(f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}") from exc
+                raise OSError(
+                    f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}"
+                ) from exc
         self.recorder: recording.Recorder | None = None
         self.foxglove = FoxgloveScene()  # Foxglove's 3-D view, recorded alongside
         self._recording_since = time.monotonic()
@@ -235,6 +239,8 @@ class Daemon:
                 assert isinstance(s, PoseSample)
                 self._record("pose", pose_json(device, s), s.host_ns)
                 outs = self.pipeline.on_pose(device, s)
+                if self.navigator is not None:  # a navigated tool against the latest estimate
+                    outs += self.navigator.on_pose(s, self.pipeline.latest)
         except Exception as exc:  # noqa: BLE001 — a bug on one sample must not stop the appliance
             self._internal_error("sample", exc, s.host_ns)
             return

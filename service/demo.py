@@ -104,10 +104,14 @@ name = "demo"
 [zenoh]
 listen = ["tcp/127.0.0.1:{zenoh_port}"]
 [devices]
-tracker = "ndi+socket://127.0.0.1:{ndi_port}"
+tracker = "ndi+socket://127.0.0.1:{ndi_port}?tools=probe,pointer"
 probe = "probe+emu://?scene={scene_name}&seed=0&epoch_ns={epoch_ns}"
 [estimator]
 tip_file = "{work / "tip.json"}"
+[navigation]
+tools = ["pointer"]
+[navigation.pointer]
+tip_mm = {list(scene.pointer_tip_in_marker_mm)}
 [recording]
 dir = "{work}"
 [openigtlink]
@@ -172,6 +176,12 @@ listen = "127.0.0.1:{igtl_port}"
             err = float(np.linalg.norm(np.asarray(est["position_mm"]) - truth))
             summary.update(seed_mm=est["position_mm"], error_mm=err, r95_mm=est["r95_mm"], state=est["state"],
                            stop_ready=est["stop_ready"], stop_ready_after_s=first_ready, n_used=est["n_used"])  # fmt: skip
+            view.pump()
+            pointer = view.tools.get("pointer")
+            if pointer is not None and pointer["distance_mm"] is not None:
+                summary.update(_pointer_check(scene, pointer, epoch_ns))
+                say(f"pointer: {pointer['distance_mm']:.1f} ± {pointer['distance_sd_mm']:.2f} mm to the seed "
+                    f"(truth {summary['pointer_true_distance_mm']:.1f} mm), {pointer['ahead_deg']:.1f}° off its axis")  # fmt: skip
             command(session, "demo", "stop")
         ready_text = "" if first_ready is None else f", stop-ready after {first_ready:.1f} s"
         say(f"final: error {err:.3f} mm, r95 {est['r95_mm']:.3f} mm, {est['state']}{ready_text}")
@@ -194,6 +204,17 @@ listen = "127.0.0.1:{igtl_port}"
     if not args.keep:
         summary["work_dir"] = None
     return 0 if summary.get("error_mm", np.inf) < 1.0 and summary.get("daemon_exit") == 0 else 1
+
+
+def _pointer_check(scene: Any, pointer: dict[str, Any], epoch_ns: int) -> dict[str, Any]:
+    """The navigated pointer's reported distance against the emulated truth at the message's time."""
+    from seedloc.drivers.scene import SceneClock
+
+    mono_ns = round((pointer["t_unix_s"] - (time.time() - time.monotonic())) * 1e9)
+    t = SceneClock(epoch_ns, scene.motion.duration_s).scene_time_s(mono_ns)
+    true_d = float(np.linalg.norm(scene.seed_at(t) - scene.pointer_tip_at(t)))
+    return {"pointer_distance_mm": pointer["distance_mm"], "pointer_distance_sd_mm": pointer["distance_sd_mm"],
+            "pointer_true_distance_mm": true_d, "pointer_error_mm": pointer["distance_mm"] - true_d}  # fmt: skip
 
 
 def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> None:

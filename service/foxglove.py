@@ -34,6 +34,7 @@ _SEED_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.35}
 _CENTRE_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 1.0}
 _PROBE_COLOR = {"r": 0.9, "g": 0.6, "b": 0.1, "a": 1.0}
 _PATH_COLOR = {"r": 0.3, "g": 0.5, "b": 1.0, "a": 0.8}
+_TOOL_COLOR = {"r": 0.9, "g": 0.2, "b": 0.7, "a": 1.0}
 _IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
@@ -102,6 +103,28 @@ def seed_entity(seed: dict[str, Any]) -> dict[str, Any]:
     return e
 
 
+def tool_entity(tool: dict[str, Any]) -> dict[str, Any]:
+    """A navigated tool: a sphere at its tip and, once there is an estimate, a line to the seed and the
+    distance as text."""
+    t = stamp(float(tool["t_unix_s"]))
+    e = _entity(t, str(tool["frame"]), f"tool-{tool['tool']}")
+    tip = _xyz_m(tool["tip_mm"])
+    size = 3.0 * MM
+    e["spheres"].append({"pose": {"position": tip, "orientation": _IDENTITY},
+                         "size": {"x": size, "y": size, "z": size}, "color": _TOOL_COLOR})  # fmt: skip
+    d = tool.get("distance_mm")
+    if d is not None and tool.get("direction") is not None:
+        seed_mm = np.asarray(tool["tip_mm"], dtype=float) + d * np.asarray(tool["direction"], dtype=float)
+        e["lines"].append({"type": 0, "pose": {"position": _xyz_m((0, 0, 0)), "orientation": _IDENTITY},
+                           "thickness": 1.5, "scale_invariant": True, "points": [tip, _xyz_m(seed_mm)],
+                           "color": _TOOL_COLOR, "colors": [], "indices": []})  # fmt: skip
+        sd = tool.get("distance_sd_mm")
+        label = f"{tool['tool']} {d:.1f} mm" + (f" ± {sd:.1f}" if sd is not None else "")
+        e["texts"].append({"pose": {"position": tip, "orientation": _IDENTITY}, "billboard": True,
+                           "font_size": 14.0, "scale_invariant": True, "color": _TOOL_COLOR, "text": label})  # fmt: skip
+    return e
+
+
 class FoxgloveScene:
     """Keeps the tip path and the probe arrow; `messages` turns one daemon message into recording messages
     (channel, payload) for the recorder's `foxglove/tf` and `foxglove/scene` channels."""
@@ -117,6 +140,8 @@ class FoxgloveScene:
             return [("foxglove/scene", {"deletions": [], "entities": [seed_entity(payload)]})]
         if key == "probe/tip":
             return self._tip(payload)
+        if key.startswith("tool/"):
+            return [("foxglove/scene", {"deletions": [], "entities": [tool_entity(payload)]})]
         return []
 
     def _tip(self, tip: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:

@@ -8,7 +8,8 @@ at most 20 bytes, the frame named `Tracker` or after the reference tool):
 - TRANSFORM `SeedToTracker` (translation = seed, identity rotation), per estimate;
 - TRANSFORM `SeedCovToTracker`: affine, columns = the 95 % ellipsoid's principal axes scaled by their
   semi-axis lengths, translation = seed (a unit sphere model under it draws the ellipsoid);
-- POINT `Seed` (diameter 2·r95) and STRING `SeedStatus` (the seed JSON message as published).
+- POINT `Seed` (diameter 2·r95) and STRING `SeedStatus` (the seed JSON message as published);
+- for each navigated tool (`tool/<name>`): TRANSFORM `<Tool>TipTo<Frame>` and STRING `<Tool>ToSeed`.
 
 `IgtlServer` is a socket server of our own (pyigtl's blocks, serves one client and replaces the process's
 signal handlers): one thread with a selector, any number of clients, each with a bounded queue that drops
@@ -130,6 +131,21 @@ def tip_messages(tip: dict[str, Any]) -> list[pyigtl.MessageBase]:
     m[:3, 3] = np.asarray(tip["tip_mm"], dtype=float)
     out.append(_transform(f"ProbeTipTo{f}", m, t))
     return out
+
+
+def tool_messages(tool: dict[str, Any], raw_json: str | None = None) -> list[pyigtl.MessageBase]:
+    """<Tool>TipTo<Frame> (tip, identity rotation) and <Tool>ToSeed (the tool JSON) for `tool/<name>`."""
+    f = frame_device(str(tool["frame"]))
+    name = frame_device(str(tool["tool"]))
+    t = float(tool["t_unix_s"])
+    m = np.eye(4)
+    m[:3, 3] = np.asarray(tool["tip_mm"], dtype=float)
+    text = (
+        raw_json if raw_json is not None and raw_json.isascii() else json.dumps(tool, separators=(",", ":"))
+    )
+    status = pyigtl.StringMessage(text, timestamp=t, device_name=f"{name}ToSeed")
+    status.header_version = HEADER_VERSION
+    return [_transform(f"{name}TipTo{f}", m, t), status]
 
 
 # ----- the socket server ---------------------------------------------------------------------------------
@@ -382,7 +398,8 @@ class IgtlServer:
 
 # ----- the adapter ---------------------------------------------------------------------------------------
 class IgtlAdapter:
-    """Subscribes to `<prefix>/seed` and `<prefix>/probe/tip` on a zenoh session and feeds the server.
+    """Subscribes to `<prefix>/seed`, `<prefix>/probe/tip` and `<prefix>/tool/*` on a zenoh session and
+    feeds the server.
 
     The callbacks run on whichever thread zenoh delivers on (for the daemon's own session, the publishing
     pipeline thread): they only decode JSON, pack and append to bounded queues, never touch a socket."""
@@ -400,6 +417,7 @@ class IgtlAdapter:
         self._subs = [
             self._session.declare_subscriber(f"{self._prefix}/seed", self._callback(self._on_seed)),
             self._session.declare_subscriber(f"{self._prefix}/probe/tip", self._callback(self._on_tip)),
+            self._session.declare_subscriber(f"{self._prefix}/tool/*", self._callback(self._on_tool)),
         ]
 
     def stop(self) -> bool:
@@ -441,3 +459,6 @@ class IgtlAdapter:
 
     def _on_tip(self, msg: dict[str, Any], _text: str) -> list[pyigtl.MessageBase]:
         return tip_messages(msg)
+
+    def _on_tool(self, msg: dict[str, Any], text: str) -> list[pyigtl.MessageBase]:
+        return tool_messages(msg, text)

@@ -37,10 +37,11 @@ class View:
         self.prefix = f"seedloc/{node}"
         self.subs = {
             k: session.declare_subscriber(f"{self.prefix}/{k}", zenoh.handlers.RingChannel(64))
-            for k in ("seed", "guidance", "status", "health/*", "event", "calibration")
+            for k in ("seed", "guidance", "status", "health/*", "event", "calibration", "tool/*")
         }
         self.latest: dict[str, Any] = {}
         self.health: dict[str, Any] = {}
+        self.tools: dict[str, Any] = {}
         self.events: list[str] = []
         self.n_seed = 0
 
@@ -56,6 +57,8 @@ class View:
                     continue
                 if k == "health/*":
                     self.health[str(s.key_expr).rsplit("/", 1)[-1]] = msg
+                elif k == "tool/*":
+                    self.tools[str(s.key_expr).rsplit("/", 1)[-1]] = msg
                 elif k == "event":
                     self.events = ([*self.events, f"{msg.get('kind')}"])[-4:]
                 else:
@@ -102,6 +105,14 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
         lines.append(
             f"tip     [{t[0]:.2f} {t[1]:.2f} {t[2]:.2f}] mm (marker frame), τ {1e3 * cal['time_offset_s']:.1f} ms"
         )
+    for name, t in sorted(view.tools.items()):
+        if t.get("distance_mm") is None:
+            lines.append(
+                f"tool    {name:8s} tip [{t['tip_mm'][0]:.1f} {t['tip_mm'][1]:.1f} {t['tip_mm'][2]:.1f}] mm, no estimate yet"
+            )
+        else:
+            lines.append(f"tool    {name:8s} {t['distance_mm']:7.1f} ± {t.get('distance_sd_mm') or float('nan'):.2f} mm to the seed, "
+                         f"{t['ahead_deg']:5.1f}° off its axis")  # fmt: skip
     for name, h in sorted(view.health.items()):
         lines.append(f"device  {name:8s} {'up  ' if h['connected'] else 'DOWN'} {h['rate_hz']:5.0f} Hz  "
                      f"errors {h['errors']}  reconnects {h['reconnects']}"

@@ -54,7 +54,8 @@ _MAX_HANDLES = 12
 _POSE_BLOCK = 64
 _COMMAND_LOG = 20_000
 _ROM_BYTES = 0x800
-_TOOL_NAMES = ("probe", "reference")
+_TOOL_NAMES = ("probe", "reference")  # what untagged definitions are tracked as, in loading order
+_SCENE_TOOLS = (*_TOOL_NAMES, "pointer")  # tools the scene moves (a tagged definition may name any)
 _TRACKING_WORDS = {"TX", "BX", "BX2"}
 _SETUP_ONLY = {"PHSR", "PHRQ", "PHF", "PVWR", "PINIT", "PENA", "PDIS", "PHINF", "TSTART", "COMM", "IRATE"}
 _NEEDS_INIT = {"PHSR", "PHRQ", "PHF", "PVWR", "PINIT", "PENA", "PDIS", "PHINF", "TSTART", "TSTOP"}
@@ -575,9 +576,9 @@ class PolarisDevice:
             if len(self._pose_cache) > 16:
                 self._pose_cache.clear()
             ks = np.arange(block * _POSE_BLOCK, (block + 1) * _POSE_BLOCK, dtype=np.int64)
-            scene_tool = tool if tool in _TOOL_NAMES else "reference"
+            scene_tool = tool if tool in _SCENE_TOOLS else "reference"
             _, q, pos, valid = self._scene.poses(ks, scene_tool)
-            if tool not in _TOOL_NAMES:
+            if tool not in _SCENE_TOOLS:
                 # Extra tools: static markers placed 100 mm apart beside the reference.
                 idx = int(tool[4:]) if tool[4:].isdigit() else 3
                 pos = pos + np.array([100.0 * (idx - 2), 0.0, 0.0])
@@ -598,7 +599,7 @@ class PolarisDevice:
                 continue
             status = port.status
             name = port.tool or ""
-            in_view = name in self._names
+            in_view = name in self._names or name in _SCENE_TOOLS[len(_TOOL_NAMES) :]  # a tagged pointer
             oov = in_view and self.faults.is_out_of_volume(name)
             if oov:
                 status |= p.PortStatus.OUT_OF_VOLUME

@@ -32,7 +32,10 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     emu = Emulator(ndi_port, epoch_ns, folder / "ndi.log")
     emu.start()
     cfg = write_config(folder, "igtl", f'listen = ["tcp/127.0.0.1:{zport}"]', ndi_port, epoch_ns)
-    cfg.write_text(cfg.read_text() + f'[openigtlink]\nlisten = "127.0.0.1:{igtl_port}"\n')
+    text = cfg.read_text().replace(f':{ndi_port}"', f':{ndi_port}?tools=probe,pointer"')
+    pointer_tip = list(scenario(SCENE, 0).pointer_tip_in_marker_mm)
+    cfg.write_text(text + f'[openigtlink]\nlisten = "127.0.0.1:{igtl_port}"\n'
+                   f'[navigation]\ntools = ["pointer"]\n[navigation.pointer]\ntip_mm = {pointer_tip}\n')  # fmt: skip
     daemon = start_daemon(cfg, folder, "daemon")
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_port)
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
@@ -92,8 +95,27 @@ def test_the_recording_carries_foxglove_channels_foxglove_accepts(system: dict[s
         messages, _ = read_recording(system["recording"])  # flushed every second while the daemon runs
         fox = [m for m in messages if m.channel in theirs]
         ids = {e["id"] for m in fox if m.channel == "/foxglove/scene" for e in m.payload["entities"]}
-        return fox if {"seed", "probe", "tip-path"} <= ids else None
+        return fox if {"seed", "probe", "tip-path", "tool-pointer"} <= ids else None
 
     fox = wait_for(foxglove_messages, 30.0, "tf and the seed, probe and tip-path entities in the recording")
     for m in fox:
         theirs[m.channel].validate(m.payload)
+
+
+def test_slicer_sees_the_navigated_pointer_and_its_distance_to_the_seed(system: dict[str, Any]) -> None:
+    c = system["client"]
+    scene = scenario(SCENE, 0)
+
+    def with_distance() -> dict[str, Any] | None:
+        m = c.wait_for_message("PointerToSeed", timeout=0.5)
+        tool = None if m is None else json.loads(m.string)
+        return tool if tool is not None and tool["distance_mm"] is not None else None
+
+    tool = wait_for(with_distance, 60.0, "a PointerToSeed with a distance")
+    assert tool["schema"] == "seedloc.tool/1" and tool["tool"] == "pointer"
+    # The scene keeps the pointer 12–90 mm from the seed, 5–11° off its line.
+    assert 11.0 < tool["distance_mm"] < 91.0 and tool["distance_sd_mm"] > 0
+    tip = wait_for(
+        lambda: c.wait_for_message("PointerTipToTracker", timeout=0.5), 10.0, "PointerTipToTracker"
+    )
+    assert 11.0 < np.linalg.norm(tip.matrix[:3, 3] - scene.seed_mm) < 91.0
