@@ -79,6 +79,11 @@ class OpenIGTLinkSettings:
 
 
 @dataclass(frozen=True)
+class FoxgloveSettings:
+    listen: str = ""  # "host:port" of a live Foxglove WebSocket server; empty: off
+
+
+@dataclass(frozen=True)
 class ToolSettings:
     """A navigated tool of the pose tracker (design §5.4): its name on the tracker, its tip in its marker
     frame (tip_mm, or a `calibrate-tip` output file) and the tip's uncertainty."""
@@ -104,6 +109,7 @@ class Config:
     recording: RecordingSettings = field(default_factory=RecordingSettings)
     openigtlink: OpenIGTLinkSettings = field(default_factory=OpenIGTLinkSettings)
     navigation: NavigationSettings = field(default_factory=NavigationSettings)
+    foxglove: FoxgloveSettings = field(default_factory=FoxgloveSettings)
     source: str = "<defaults>"
 
     def as_dict(self) -> dict[str, Any]:
@@ -113,7 +119,9 @@ class Config:
         return asdict(self)
 
 
-_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink", "navigation"}
+_SECTIONS = {
+    "node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink", "navigation", "foxglove",
+}  # fmt: skip
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
 _DEVICE_SCHEMES = {
@@ -283,9 +291,19 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
 
     navigation = _navigation(where, data.get("navigation", {}), est.frame if igtl.listen else None)
 
+    fx = _Section(where, "foxglove", data.get("foxglove", {}))
+    fox = FoxgloveSettings(listen=_host_port(where, "foxglove.listen", fx.get("listen", str, "")))
+    fx.finish()
+    if fox.listen.endswith(":8765"):
+        raise ConfigError(
+            f"{where}: foxglove.listen = {fox.listen!r}: 8765 is the Polaris Vega's port; use another, e.g. 8766"
+        )
+    if fox.listen and igtl.listen and fox.listen == igtl.listen:
+        raise ConfigError(f"{where}: foxglove.listen and openigtlink.listen are both {fox.listen!r}")
+
     return Config(
         node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, openigtlink=igtl,
-        navigation=navigation, source=where,
+        navigation=navigation, foxglove=fox, source=where,
     )  # fmt: skip
 
 

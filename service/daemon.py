@@ -41,6 +41,7 @@ from seedloc.service.pipeline import (
 )
 
 if TYPE_CHECKING:
+    from seedloc.service.foxglove_live import FoxgloveLive
     from seedloc.service.openigtlink import IgtlAdapter
 
 log = logging.getLogger(__name__)
@@ -94,6 +95,7 @@ class Daemon:
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
         self.igtl: IgtlAdapter | None = None
+        self.foxglove_live: FoxgloveLive | None = None
         if cfg.openigtlink.listen:  # an address in use raises here, before any thread runs: "cannot start"
             from seedloc.service.openigtlink import IgtlAdapter
 
@@ -104,6 +106,16 @@ class Daemon:
                 raise OSError(
                     f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}"
                 ) from exc
+        if cfg.foxglove.listen:
+            from seedloc.service.foxglove_live import FoxgloveLive
+
+            try:
+                self.foxglove_live = FoxgloveLive(self.bus.session, self.bus.prefix, cfg.foxglove.listen)
+            except OSError:
+                if self.igtl is not None:
+                    self.igtl.stop()
+                self.bus.close()
+                raise
         self.recorder: recording.Recorder | None = None
         self.foxglove = FoxgloveScene()  # Foxglove's 3-D view, recorded alongside
         self._recording_since = time.monotonic()
@@ -122,6 +134,8 @@ class Daemon:
     def start(self) -> None:
         if self.igtl is not None:
             self.igtl.start()
+        if self.foxglove_live is not None:
+            self.foxglove_live.start()
         self._pipeline_thread.start()
         for r in self.runners:
             r.start()
@@ -138,6 +152,8 @@ class Daemon:
             log.error("pipeline thread did not stop in time")
         if self.igtl is not None and not self.igtl.stop():
             log.error("OpenIGTLink server did not stop in time")
+        if self.foxglove_live is not None:
+            self.foxglove_live.stop()
         if self.recorder is not None:
             self.recorder.close()
             log.info("recording closed: %s (%d messages)", self.recorder.path, self.recorder.messages_written)
@@ -344,6 +360,8 @@ class Daemon:
         st["queue"] = self.queue.qsize()
         if self.igtl is not None:
             st["openigtlink"] = self.igtl.stats()
+        if self.foxglove_live is not None:
+            st["foxglove"] = self.foxglove_live.stats()
         lat = sorted(self.latency_ns)
         st["latency_ms"] = None if not lat else {
             "p50": lat[len(lat) // 2] * 1e-6, "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e-6, "n": len(lat),
