@@ -603,6 +603,8 @@ def test_example_config_has_exactly_the_loader_keys() -> None:
         },
         "latency": {"tracker_s": 0.0, "probe_s": 0.0, "camera_s": 0.0},
         "recording": {"enabled": True, "dir": "", "rotate_s": 3600},
+        "openigtlink": {"listen": ""},
+        "foxglove": {"listen": ""},
     }
 
 
