@@ -300,7 +300,12 @@ class Daemon:
             if o.record is not None:
                 self._record(o.record, o.payload, t_ns)
             if self.recorder is not None:
-                for channel, payload in self.foxglove.messages(o.key, o.payload):
+                try:
+                    fox = self.foxglove.messages(o.key, o.payload)
+                except Exception as exc:  # noqa: BLE001 — the 3-D view must not cost the estimate
+                    self._internal_error("foxglove scene", exc, t_ns)
+                    fox = []
+                for channel, payload in fox:
                     self._record(channel, payload, t_ns)
             if o.key == "calibration" and self.pipeline.calibration is not None:
                 save_calibration(self.pipeline.calibration, self.tip_path)
