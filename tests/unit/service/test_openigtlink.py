@@ -328,3 +328,20 @@ def test_an_address_in_use_raises_at_construction(session: zenoh.Session) -> Non
         with pytest.raises(OSError, match="in use"):
             IgtlAdapter(session, "seedloc/x", OpenIGTLinkSettings(f"127.0.0.1:{port}"))
     assert not [t for t in threading.enumerate() if t.name == "seedloc-openigtlink"]
+
+
+def test_each_client_socket_has_keepalive_a_user_timeout_and_a_small_send_buffer(
+    adapter: IgtlAdapter,
+) -> None:
+    # Half-open detection on an idle link rests on these; a stalled one on the send timeout tested above.
+    server = adapter.server
+    with socket.create_connection(server.address, timeout=5):
+        wait_clients(adapter, 1)
+        with server._lock:
+            (c,) = server._clients.values()
+            sock = c.sock
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE) == 1
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPIDLE) == 5
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT) == 500  # send_timeout_s 0.5
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) <= 4 * 64 * 1024
