@@ -49,6 +49,7 @@ log = logging.getLogger(__name__)
 QUEUE_MAX = 100_000
 PERIODIC_S = 1.0
 PIPELINE_LIVE_S = 30.0
+RECORDING_CHUNK_BYTES = 4 * 1024 * 1024  # a second of a session is ~100 kB; a chunk ends at each flush
 
 
 def config_record(cfg: Config, calibration: Calibration | None, wall_offset_s: float) -> dict[str, Any]:
@@ -192,6 +193,8 @@ class Daemon:
                 n = 0
                 while item is not None:
                     self._handle_sample(*item)
+                    if self.recorder is not None:
+                        self.recorder.flush_if_due()
                     n += 1
                     if n >= 500:
                         break
@@ -201,6 +204,8 @@ class Daemon:
                         item = None
                 for req in self.bus.poll():
                     self._handle_request(req)
+                    if self.recorder is not None:
+                        self.recorder.flush_if_due()
                 now = time.monotonic()
                 if now >= next_periodic:
                     next_periodic = now + PERIODIC_S
@@ -215,7 +220,10 @@ class Daemon:
         from seedloc.service import recording
 
         path = recording.session_path(self.state_dir, self.cfg.node, time.time())
-        self.recorder = recording.Recorder(path)
+        # Flushed between samples only (flush_if_due below), and chunks large enough that only those flushes
+        # end them: a kill then never separates a sample from the estimate it produced, and a replay of the
+        # recovered file reproduces every estimate in it.
+        self.recorder = recording.Recorder(path, flush_on_write=False, chunk_size=RECORDING_CHUNK_BYTES)
         self._recording_since = time.monotonic()
         rec = config_record(self.cfg, self.pipeline.calibration, self.wall_offset_s)
         if continues is not None:

@@ -25,9 +25,9 @@ import numpy as np
 
 CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
 MM = 1e-3
-PATH_S = 30.0
-PATH_STEP_S = 0.05
-PATH_EVERY_S = 0.5
+PATH_S = 20.0
+PATH_STEP_S = 0.1
+PATH_EVERY_S = 1.0  # 200 points, ~12 kB a second in the recording
 PROBE_FRAME = "probe"
 
 _SEED_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.35}

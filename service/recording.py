@@ -228,16 +228,26 @@ class Recorder:
     chunk in progress is written out and the file flushed whenever `flush_period_s` of monotonic time
     has passed since the last flush (checked on each `write` and by `flush_if_due`), or when a chunk
     exceeds `chunk_size` bytes, so a killed process loses at most about `flush_period_s` of messages.
+    With `flush_on_write=False` the owner calls `flush_if_due` where a cut is harmless (the daemon: between
+    samples, so that a sample and the estimate it produced are on the same side of a kill).
     Safe to call from several threads (one lock), though the pipeline thread is meant to own it.
     """
 
-    def __init__(self, path: Path, *, flush_period_s: float = 1.0, chunk_size: int = 64 * 1024) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        flush_period_s: float = 1.0,
+        chunk_size: int = 64 * 1024,
+        flush_on_write: bool = True,
+    ) -> None:
         if not flush_period_s > 0:
             raise ValueError(f"flush_period_s must be > 0, got {flush_period_s!r}")
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be > 0, got {chunk_size!r}")
         self._path = Path(path)
         self._flush_period_s = float(flush_period_s)
+        self._flush_on_write = flush_on_write
         self._lock = threading.Lock()
         self._closed = False
         self._sequence = 0
@@ -328,7 +338,7 @@ class Recorder:
                 sequence=sequence,
             )
             self._sequence += 1
-            if time.monotonic() - self._last_flush >= self._flush_period_s:
+            if self._flush_on_write and time.monotonic() - self._last_flush >= self._flush_period_s:
                 self._flush_locked()
         return sequence
 
