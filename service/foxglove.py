@@ -3,13 +3,15 @@
 Recorded on `/foxglove/tf` and `/foxglove/scene` (service/recording.py, jsonschema encoding), in metres, so
 that Foxglove's 3-D panel draws a recording with no setup (design §5.4):
 
-- `/foxglove/tf`: `<frame>` → `probe` (the probe marker's pose) at the pose rate, from `probe/tip`;
+- `/foxglove/tf`: `<frame>` → `probe` (the probe marker's pose) at up to ~30 Hz, from `probe/tip`;
 - `/foxglove/scene`, entity `probe`: an arrow from the marker origin to the tip, locked to the `probe`
   frame (sent again only when the calibrated tip moves);
 - entity `tip-path`: the tip's last `PATH_S` seconds as a line strip in `<frame>`, sampled every
   `PATH_STEP_S` and sent every `PATH_EVERY_S`;
 - entity `seed`: a sphere primitive shaped as the 95 % ellipsoid (orientation = the eigenvectors,
-  size = 2·k·√λ per axis) and a small solid sphere at its centre, per estimate.
+  size = 2·k·√λ per axis) and a small solid sphere at its centre, at most every `ENTITY_EVERY_S`;
+- entity `tool-<name>` for each navigated tool: its tip, a line to the seed and the distance as text, at
+  most every `ENTITY_EVERY_S`.
 
 Foxglove draws an entity only when a transform path to the display frame is valid at its timestamp; all
 of them carry the time of the message they come from. `<frame>` is the estimate's frame (`tracker`).
@@ -29,6 +31,10 @@ PATH_S = 20.0
 PATH_STEP_S = 0.1
 PATH_EVERY_S = 1.0  # 200 points, ~12 kB a second in the recording
 PROBE_FRAME = "probe"
+# The seed and the tools change slowly on screen: at most ten scene updates a second each keeps the
+# recording small (an entity is about 1 kB of JSON; estimates come at 45 Hz, tool poses at 60 Hz).
+ENTITY_EVERY_S = 0.1
+TF_EVERY_S = 0.03  # the probe's transform at up to ~30 Hz: smooth on screen, half the pose rate's bytes
 
 _SEED_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.35}
 _CENTRE_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 1.0}
@@ -134,15 +140,30 @@ class FoxgloveScene:
         self._last_path_point_s = -math.inf
         self._last_path_sent_s = -math.inf
         self._tip_in_marker_mm: np.ndarray | None = None
+        self._entity_sent_s: dict[str, float] = {}
 
     def messages(self, key: str, payload: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         if key == "seed":
+            if not self._due("seed", payload):
+                return []
             return [("foxglove/scene", {"deletions": [], "entities": [seed_entity(payload)]})]
         if key == "probe/tip":
             return self._tip(payload)
         if key.startswith("tool/"):
+            if not self._due(key, payload):
+                return []
             return [("foxglove/scene", {"deletions": [], "entities": [tool_entity(payload)]})]
         return []
+
+    def _due(self, entity: str, payload: dict[str, Any]) -> bool:
+        return self._due_every(entity, float(payload["t_unix_s"]), ENTITY_EVERY_S)
+
+    def _due_every(self, what: str, t: float, every_s: float) -> bool:
+        last = self._entity_sent_s.get(what)
+        if last is not None and 0 <= t - last < every_s:
+            return False
+        self._entity_sent_s[what] = t
+        return True
 
     def _tip(self, tip: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         t_s = float(tip["t_unix_s"])
@@ -151,7 +172,7 @@ class FoxgloveScene:
         out: list[tuple[str, dict[str, Any]]] = []
         entities: list[dict[str, Any]] = []
         q, p = tip.get("marker_q_wxyz"), tip.get("marker_p_mm")
-        if q is not None and p is not None:
+        if q is not None and p is not None and self._due_every("tf", t_s, TF_EVERY_S):
             r = _rotation(q)
             out.append(("foxglove/tf", {"transforms": [{
                 "timestamp": t, "parent_frame_id": frame, "child_frame_id": PROBE_FRAME,

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 
 from seedloc.drivers.scene import scenario
 from seedloc.service import recording as rec
-from seedloc.service.foxglove import CHI2_3_95, FoxgloveScene
+from seedloc.service.foxglove import CHI2_3_95, ENTITY_EVERY_S, FoxgloveScene, stamp
 from seedloc.service.pipeline import Output
 from tests.unit.service.test_pipeline import feed, pipeline
 
@@ -49,14 +49,20 @@ def test_every_message_validates_against_foxgloves_schema_and_ours(session: Any)
         OURS[channel].validate(payload)
     ids = {e["id"] for c, p in made if c == "foxglove/scene" for e in p["entities"]}
     assert ids == {"seed", "probe", "tip-path"}
+    seeds = [
+        e["timestamp"] for c, p in made if c == "foxglove/scene" for e in p["entities"] if e["id"] == "seed"
+    ]
+    gaps = np.diff([t["sec"] + t["nsec"] * 1e-9 for t in seeds])
+    assert gaps.min() >= ENTITY_EVERY_S - 1e-6 and len(seeds) > 30  # throttled, yet ten a second
 
 
 def test_the_tf_is_the_marker_pose_in_metres_and_the_arrow_ends_at_the_tip(session: Any) -> None:
     outs, made = session
     tips = [o.payload for o in outs if o.key == "probe/tip"]
     tfs = [p["transforms"][0] for c, p in made if c == "foxglove/tf"]
-    assert len(tfs) == len(tips)
-    tip, tf = tips[10], tfs[10]
+    assert len(tips) / 2 - 2 <= len(tfs) <= len(tips) / 2 + 2  # 60 Hz poses, the tf at up to ~30 Hz
+    tf = tfs[10]
+    tip = next(x for x in tips if stamp(x["t_unix_s"]) == tf["timestamp"])
     assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("tracker", "probe")
     q = tf["rotation"]
     assert [q["w"], q["x"], q["y"], q["z"]] == pytest.approx(tip["marker_q_wxyz"])
@@ -73,8 +79,11 @@ def test_the_tf_is_the_marker_pose_in_metres_and_the_arrow_ends_at_the_tip(sessi
 
 def test_the_seed_sphere_is_the_95_percent_ellipsoid(session: Any) -> None:
     outs, made = session
-    seed = [o.payload for o in outs if o.key == "seed"][-1]
     entity = [e for c, p in made if c == "foxglove/scene" for e in p["entities"] if e["id"] == "seed"][-1]
+    # Entities come at most ten times a second: the estimate this one was made from has its time.
+    seed = next(
+        o.payload for o in outs if o.key == "seed" and stamp(o.payload["t_unix_s"]) == entity["timestamp"]
+    )
     sphere = entity["spheres"][0]
     o = sphere["pose"]["orientation"]
     w, x, y, z = o["w"], o["x"], o["y"], o["z"]
