@@ -18,13 +18,15 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from seedloc.drivers.base import Sample
 from seedloc.estimator.samples import DistanceSample, PoseSample
 from seedloc.service.bus import Bus, Request, zenoh_config
 from seedloc.service.config import EX_CONFIG, Config, ConfigError, load_config
 from seedloc.service.devices import DeviceEvent, DeviceRunner
+from seedloc.service.foxglove import FoxgloveScene
+from seedloc.service.navigation import Navigator
 from seedloc.service.pipeline import (
     Calibration,
     CommandError,
@@ -38,11 +40,16 @@ from seedloc.service.pipeline import (
     wall_offset_now,
 )
 
+if TYPE_CHECKING:
+    from seedloc.service.foxglove_live import FoxgloveLive
+    from seedloc.service.openigtlink import IgtlAdapter
+
 log = logging.getLogger(__name__)
 
 QUEUE_MAX = 100_000
 PERIODIC_S = 1.0
 PIPELINE_LIVE_S = 30.0
+RECORDING_CHUNK_BYTES = 4 * 1024 * 1024  # a second of a session is ~100 kB; a chunk ends at each flush
 
 
 def config_record(cfg: Config, calibration: Calibration | None, wall_offset_s: float) -> dict[str, Any]:
@@ -77,6 +84,7 @@ class Daemon:
         self._wall_offset_ns = round(self.wall_offset_s * 1e9)
         self.calibration = load_calibration(cfg)
         self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
+        self.navigator = Navigator(cfg, self.wall_offset_s) if cfg.navigation.tools else None
         self.queue: queue.Queue[tuple[str, Sample | DeviceEvent, int]] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
         self._dropped_reported = 0
@@ -87,7 +95,30 @@ class Daemon:
         self.internal_errors = 0
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
+        self.igtl: IgtlAdapter | None = None
+        self.foxglove_live: FoxgloveLive | None = None
+        if cfg.openigtlink.listen:  # an address in use raises here, before any thread runs: "cannot start"
+            from seedloc.service.openigtlink import IgtlAdapter
+
+            try:
+                self.igtl = IgtlAdapter(self.bus.session, self.bus.prefix, cfg.openigtlink)
+            except OSError as exc:
+                self.bus.close()
+                raise OSError(
+                    f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}"
+                ) from exc
+        if cfg.foxglove.listen:
+            from seedloc.service.foxglove_live import FoxgloveLive
+
+            try:
+                self.foxglove_live = FoxgloveLive(self.bus.session, self.bus.prefix, cfg.foxglove.listen)
+            except OSError:
+                if self.igtl is not None:
+                    self.igtl.stop()
+                self.bus.close()
+                raise
         self.recorder: recording.Recorder | None = None
+        self.foxglove = FoxgloveScene()  # Foxglove's 3-D view, recorded alongside
         self._recording_since = time.monotonic()
         if cfg.recording.enabled:
             self._open_recording(None)
@@ -102,6 +133,10 @@ class Daemon:
 
     # ----- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.igtl is not None:
+            self.igtl.start()
+        if self.foxglove_live is not None:
+            self.foxglove_live.start()
         self._pipeline_thread.start()
         for r in self.runners:
             r.start()
@@ -116,6 +151,10 @@ class Daemon:
         self._pipeline_thread.join(5.0)
         if self._pipeline_thread.is_alive():
             log.error("pipeline thread did not stop in time")
+        if self.igtl is not None and not self.igtl.stop():
+            log.error("OpenIGTLink server did not stop in time")
+        if self.foxglove_live is not None:
+            self.foxglove_live.stop()
         if self.recorder is not None:
             self.recorder.close()
             log.info("recording closed: %s (%d messages)", self.recorder.path, self.recorder.messages_written)
@@ -129,6 +168,8 @@ class Daemon:
         out["pipeline"] = (
             self._pipeline_thread.is_alive() and time.monotonic() - self._pipeline_beat < PIPELINE_LIVE_S
         )
+        if self.igtl is not None:
+            out["openigtlink"] = self.igtl.alive
         return out
 
     # ----- threads -----------------------------------------------------------------------------------
@@ -152,6 +193,8 @@ class Daemon:
                 n = 0
                 while item is not None:
                     self._handle_sample(*item)
+                    if self.recorder is not None:
+                        self.recorder.flush_if_due()
                     n += 1
                     if n >= 500:
                         break
@@ -161,6 +204,8 @@ class Daemon:
                         item = None
                 for req in self.bus.poll():
                     self._handle_request(req)
+                    if self.recorder is not None:
+                        self.recorder.flush_if_due()
                 now = time.monotonic()
                 if now >= next_periodic:
                     next_periodic = now + PERIODIC_S
@@ -175,7 +220,10 @@ class Daemon:
         from seedloc.service import recording
 
         path = recording.session_path(self.state_dir, self.cfg.node, time.time())
-        self.recorder = recording.Recorder(path)
+        # Flushed between samples only (flush_if_due below), and chunks large enough that only those flushes
+        # end them: a kill then never separates a sample from the estimate it produced, and a replay of the
+        # recovered file reproduces every estimate in it.
+        self.recorder = recording.Recorder(path, flush_on_write=False, chunk_size=RECORDING_CHUNK_BYTES)
         self._recording_since = time.monotonic()
         rec = config_record(self.cfg, self.pipeline.calibration, self.wall_offset_s)
         if continues is not None:
@@ -215,6 +263,8 @@ class Daemon:
                 assert isinstance(s, PoseSample)
                 self._record("pose", pose_json(device, s), s.host_ns)
                 outs = self.pipeline.on_pose(device, s)
+                if self.navigator is not None:  # a navigated tool against the latest estimate
+                    outs += self.navigator.on_pose(s, self.pipeline.latest)
         except Exception as exc:  # noqa: BLE001 — a bug on one sample must not stop the appliance
             self._internal_error("sample", exc, s.host_ns)
             return
@@ -257,6 +307,14 @@ class Daemon:
                 self.latency_ns.append(time.monotonic_ns() - read_ns)
             if o.record is not None:
                 self._record(o.record, o.payload, t_ns)
+            if self.recorder is not None:
+                try:
+                    fox = self.foxglove.messages(o.key, o.payload)
+                except Exception as exc:  # noqa: BLE001 — the 3-D view must not cost the estimate
+                    self._internal_error("foxglove scene", exc, t_ns)
+                    fox = []
+                for channel, payload in fox:
+                    self._record(channel, payload, t_ns)
             if o.key == "calibration" and self.pipeline.calibration is not None:
                 save_calibration(self.pipeline.calibration, self.tip_path)
                 log.info("calibration saved to %s", self.tip_path)
@@ -313,6 +371,10 @@ class Daemon:
         st["dropped_samples"] = self.dropped
         st["internal_errors"] = self.internal_errors
         st["queue"] = self.queue.qsize()
+        if self.igtl is not None:
+            st["openigtlink"] = self.igtl.stats()
+        if self.foxglove_live is not None:
+            st["foxglove"] = self.foxglove_live.stats()
         lat = sorted(self.latency_ns)
         st["latency_ms"] = None if not lat else {
             "p50": lat[len(lat) // 2] * 1e-6, "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e-6, "n": len(lat),
