@@ -27,6 +27,8 @@ VERBS = {
              "emulators + daemon + live view: tip calibration, then localisation, against the emulated truth"),
     "watch": ("seedloc.service.watch", "add_watch_arguments", "run_watch",
               "a zenoh client showing the live estimate, r95, coverage, guidance and device health"),
+    "ui": ("seedloc.service.ui.server", "add_ui_arguments", "run_ui",
+           "the cart's web page: a zenoh client of the daemon serving live 3-D view, status and commands"),
     "replay": ("seedloc.service.replay", "add_replay_arguments", "run_replay",
                "re-run a session recording and check that it reproduces the recorded estimates"),
     "recover": ("seedloc.service.recording", "add_recover_arguments", "run_recover",

@@ -72,6 +72,16 @@ class RecordingSettings:
 
 
 @dataclass(frozen=True)
+class UiSettings:
+    """`seedloc ui` (docs/ui.md). The token itself lives in token_file, never in this file: the config is
+    recorded with every session and the token must not be."""
+
+    listen: str = "127.0.0.1:8080"
+    token_file: str = ""
+    loopback_operator: bool = True
+
+
+@dataclass(frozen=True)
 class Config:
     node: str = field(default_factory=socket.gethostname)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
@@ -79,6 +89,7 @@ class Config:
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
     latency: LatencySettings = field(default_factory=LatencySettings)
     recording: RecordingSettings = field(default_factory=RecordingSettings)
+    ui: UiSettings = field(default_factory=UiSettings)
     source: str = "<defaults>"
 
     def as_dict(self) -> dict[str, Any]:
@@ -88,7 +99,7 @@ class Config:
         return asdict(self)
 
 
-_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording"}
+_SECTIONS = {"node", "zenoh", "devices", "estimator", "latency", "recording", "ui"}
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
 _DEVICE_SCHEMES = {
@@ -246,9 +257,26 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     )
     r.finish()
 
-    return Config(
-        node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, source=where
+    u = _Section(where, "ui", data.get("ui", {}))
+    ui = UiSettings(
+        listen=listen_address(u.get("listen", str, UiSettings.listen), f"{where}: ui.listen"),
+        token_file=u.get("token_file", str, ""),
+        loopback_operator=u.get("loopback_operator", bool, True),
     )
+    u.finish()
+
+    return Config(
+        node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, ui=ui, source=where
+    )
+
+
+def listen_address(text: str, what: str) -> str:
+    """HOST:PORT for a server socket ([::1]:8080 for IPv6); ConfigError naming `what` otherwise."""
+    host, sep, port = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"{what} = {text!r} is not HOST:PORT, e.g. 127.0.0.1:8080")
+    return text
 
 
 def load_config(path: str | Path) -> Config:

@@ -1,0 +1,539 @@
+"""`seedloc ui`: the cart's page, served by its own process that is a zenoh client of the daemon.
+
+One asyncio loop does everything: aiohttp serves the static page and a WebSocket at /ws; a task polls the
+zenoh subscriptions (ring channels, so no zenoh callback thread ever runs Python) and pushes each message
+to every page; commands from a page become zenoh queries on seedloc/<node>/cmd/<verb>, exactly as any
+other client sends them (docs/zenoh.md), run on a small executor of our own because `get` blocks.
+
+Roles: a page is an operator if it comes from loopback (unless `loopback_operator = false`) or once it has
+sent the configured token in an `auth` message; otherwise it is view-only and told so. The token is
+compared in constant time, never logged and never part of a URL.
+
+WebSocket protocol (JSON text frames; docs/ui.md):
+  server → page  {"type": "hello", "node", "role", "why", "token_accepted", "verbs", "limit_bytes"}
+                 {"type": "msg", "key": "seed" | "probe/tip" | ..., "data": {...}}
+                 {"type": "link", "up": bool, "why": str}
+                 {"type": "role", "role", "why"}
+                 {"type": "reply", "id", "verb", "ok": bool, "result" | "error"}
+                 {"type": "error", "error": str}          (a message the server could not use)
+  page → server  {"type": "auth", "token": str}
+                 {"type": "cmd", "id": int, "verb": str, "args": {...}}
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import hmac
+import ipaddress
+import json
+import logging
+import signal
+import time
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import zenoh
+from aiohttp import WSMsgType, web
+
+log = logging.getLogger(__name__)
+
+STATIC = Path(__file__).resolve().parent / "static"
+# The daemon's verbs (docs/zenoh.md); anything else is refused here and never reaches the daemon.
+VERBS = ("start", "stop", "reset", "calibrate-time", "calibrate-tip", "estimate", "status")
+KEYS = ("seed", "probe/tip", "guidance", "status", "health/*", "event", "calibration")
+MAX_COMMAND_BYTES = 4096  # the daemon's own limit on a command payload
+MAX_MESSAGE_BYTES = 8192  # a page message above this is refused, the connection kept
+MAX_FRAME_BYTES = 65536  # above this aiohttp closes the connection (1009, message too big)
+CLIENT_QUEUE = 512  # messages waiting for one slow page; it loses its own oldest, nobody else's
+POLL_S = 0.005
+LINK_LOST_S = 3.0  # the daemon publishes status every second
+KEEP_TIPS = 600  # the tip path a newly opened page starts with (10 s at 60 Hz)
+KEEP_EVENTS = 30
+COMMAND_TIMEOUT_S = {"calibrate-tip": 120.0, "calibrate-time": 120.0, "stop": 120.0}
+AUTH_FAIL_DELAY_S = 1.0
+MAX_COMMANDS_IN_FLIGHT = 4
+
+
+@dataclass
+class UiOptions:
+    node: str
+    listen: str = "127.0.0.1:8080"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    zenoh_mode: str = "peer"
+    zenoh_config_file: str = ""
+    token: str = ""  # empty: no LAN operators
+    loopback_operator: bool = True
+
+
+def is_loopback(remote: str | None) -> bool:
+    if not remote:
+        return False
+    try:
+        return ipaddress.ip_address(remote.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False
+
+
+def session_config(opts: UiOptions) -> zenoh.Config:
+    """A client of the daemon: it connects, listens nowhere, scouts for nobody (like `seedloc watch`)."""
+    if opts.zenoh_config_file:
+        return zenoh.Config.from_file(opts.zenoh_config_file)
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": opts.zenoh_mode, "connect": {"endpoints": list(opts.connect)}, "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }))  # fmt: skip
+
+
+def _dumps(obj: dict[str, Any]) -> str:
+    return json.dumps(obj, allow_nan=False, separators=(",", ":"))
+
+
+@dataclass(eq=False)  # identity: each connection is its own page
+class Page:
+    """One connected page: its role and its own bounded outgoing queue."""
+
+    ws: web.WebSocketResponse
+    remote: str
+    operator: bool
+    queue: deque[str] = field(default_factory=lambda: deque(maxlen=CLIENT_QUEUE))
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+    commands: set[asyncio.Task[None]] = field(default_factory=set)
+    dropped: int = 0
+
+    def push(self, text: str) -> None:
+        if len(self.queue) == self.queue.maxlen:
+            self.dropped += 1
+        self.queue.append(text)
+        self.wake.set()
+
+
+class UiServer:
+    def __init__(self, opts: UiOptions) -> None:
+        self.opts = opts
+        self.prefix = f"seedloc/{opts.node}"
+        self.session: zenoh.Session | None = None
+        self.subs: dict[str, Any] = {}
+        self.pages: set[Page] = set()
+        self.latest: dict[str, dict[str, Any]] = {}  # seed, guidance, status, calibration, health/<d>
+        self.tips: deque[dict[str, Any]] = deque(maxlen=KEEP_TIPS)
+        self.events: deque[dict[str, Any]] = deque(maxlen=KEEP_EVENTS)
+        self.last_status_mono = 0.0
+        self.link_up = False
+        self.bad_messages = 0
+        self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="seedloc-ui-cmd")
+        self._tasks: list[asyncio.Task[None]] = []
+        self.runner: web.AppRunner | None = None
+        self.address = ""
+
+    # ----- lifecycle ---------------------------------------------------------------------------------
+    async def start(self) -> str:
+        """Open zenoh, subscribe, bind the HTTP server; returns the page's URL."""
+        self.session = zenoh.open(session_config(self.opts))
+        self.subs = {
+            k: self.session.declare_subscriber(f"{self.prefix}/{k}", zenoh.handlers.RingChannel(256))
+            for k in KEYS
+        }
+        app = web.Application(middlewares=[_headers])
+        app.router.add_get("/", self._index)
+        app.router.add_get("/ws", self._ws)
+        app.router.add_static("/static/", STATIC, follow_symlinks=False)
+        self.runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=2.0)
+        await self.runner.setup()
+        host, _, port = self.opts.listen.rpartition(":")
+        host = host.strip("[]")
+        site = web.TCPSite(self.runner, host, int(port))
+        try:
+            await site.start()
+        except OSError as exc:
+            await self.stop()
+            raise OSError(f"cannot listen on {self.opts.listen}: {exc.strerror or exc}") from None
+        bound = site._server.sockets[0].getsockname()  # type: ignore[union-attr]
+        shown = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
+        self.address = f"http://{shown}:{bound[1]}/"
+        self._tasks = [asyncio.create_task(self._pump(), name="seedloc-ui-pump")]
+        self._tasks.append(asyncio.create_task(self._ask_latest(), name="seedloc-ui-late-join"))
+        return self.address
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        self._tasks = []
+        for p in list(self.pages):
+            await p.ws.close(code=1001, message=b"seedloc ui is stopping")
+        if self.runner is not None:
+            await self.runner.cleanup()
+            self.runner = None
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        if self.session is not None and not self.session.is_closed():
+            for s in self.subs.values():
+                s.undeclare()
+            self.session.close()
+
+    # ----- zenoh → pages -----------------------------------------------------------------------------
+    async def _pump(self) -> None:
+        while True:
+            n = self.pump_once()
+            up = time.monotonic() - self.last_status_mono < LINK_LOST_S
+            if up != self.link_up:
+                self.link_up = up
+                self._broadcast({"type": "link", "up": up, "why": self._link_why()})
+                if up:  # (re)joined: ask for the estimate the daemon already has
+                    self._tasks.append(asyncio.create_task(self._ask_latest()))
+            await asyncio.sleep(0 if n else POLL_S)
+
+    def pump_once(self) -> int:
+        n = 0
+        for k, sub in self.subs.items():
+            while (s := sub.try_recv()) is not None:
+                n += 1
+                key = str(s.key_expr).removeprefix(self.prefix + "/")
+                try:
+                    data = json.loads(s.payload.to_bytes())
+                except ValueError:
+                    self.bad_messages += 1
+                    log.warning("%s: a message that is not JSON; ignored (%d so far)", key, self.bad_messages)
+                    continue
+                if not isinstance(data, dict):
+                    self.bad_messages += 1
+                    continue
+                self._take(k, key, data)
+        return n
+
+    def _take(self, sub: str, key: str, data: dict[str, Any]) -> None:
+        if sub == "probe/tip":
+            self.tips.append(data)
+        elif sub == "event":
+            self.events.append(data)
+        else:
+            self.latest[key] = data
+            if sub == "status":
+                self.last_status_mono = time.monotonic()
+        self._broadcast({"type": "msg", "key": key, "data": data})
+
+    def _link_why(self) -> str:
+        if self.link_up:
+            return ""
+        return f"no status from seedloc/{self.opts.node} for {LINK_LOST_S:.0f} s: is the daemon running?"
+
+    def _broadcast(self, obj: dict[str, Any]) -> None:
+        text = _dumps(obj)
+        for p in self.pages:
+            p.push(text)
+
+    async def _ask_latest(self) -> None:
+        """A late joiner asks the daemon's `status` and `seed` queryables (docs/zenoh.md)."""
+        for key in ("status", "seed"):
+            ok, data = await self._query(key, None, 5.0)
+            if ok and isinstance(data, dict) and key not in self.latest:
+                self._take(key, key, data)
+
+    async def _query(self, key: str, payload: str | None, timeout_s: float) -> tuple[bool, Any]:
+        assert self.session is not None
+        session = self.session
+
+        def get() -> tuple[bool, Any]:
+            replies = list(session.get(f"{self.prefix}/{key}", payload=payload, timeout=timeout_s))
+            if not replies:
+                return False, f"no reply from the daemon on {self.prefix}/{key}: is it running?"
+            r = replies[0]
+            if r.ok is not None:
+                return True, json.loads(r.ok.payload.to_bytes())
+            text = r.err.payload.to_bytes() if r.err is not None else b"{}"
+            try:
+                err = json.loads(text).get("error")
+            except (ValueError, AttributeError):
+                err = None
+            return False, str(err or text.decode(errors="replace"))
+
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self._executor, get)
+        except (zenoh.ZError, ValueError) as exc:
+            return False, f"{self.prefix}/{key}: {exc}"
+
+    # ----- HTTP --------------------------------------------------------------------------------------
+    async def _index(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(STATIC / "index.html")
+
+    def _same_origin(self, request: web.Request) -> bool:
+        """A page from another site must not drive the cart through the operator's browser."""
+        origin = request.headers.get("Origin")
+        if origin is None:  # not a browser (tests, tools); the role rules still apply
+            return True
+        try:
+            return urlsplit(origin).netloc == request.host
+        except ValueError:
+            return False
+
+    async def _ws(self, request: web.Request) -> web.StreamResponse:
+        if not self._same_origin(request):
+            log.warning(
+                "refused a WebSocket from origin %r (host %s)", request.headers.get("Origin"), request.host
+            )
+            return web.Response(status=403, text="cross-origin WebSocket refused\n")
+        ws = web.WebSocketResponse(max_msg_size=MAX_FRAME_BYTES, heartbeat=20.0)
+        await ws.prepare(request)
+        remote = request.remote or "?"
+        page = Page(ws, remote, operator=self.opts.loopback_operator and is_loopback(request.remote))
+        # The greeting and the current picture go out before the page joins the broadcast, so a long
+        # snapshot cannot push the greeting out of the page's bounded queue.
+        writer: asyncio.Task[None] | None = None
+        try:
+            await ws.send_str(_dumps(self._hello(page)))
+            for snap in self._snapshot():
+                await ws.send_str(_dumps(snap))
+            self.pages.add(page)
+            writer = asyncio.create_task(self._write(page), name="seedloc-ui-writer")
+            async for msg in ws:
+                if msg.type == WSMsgType.TEXT:
+                    await self._on_message(page, msg.data)
+                elif msg.type == WSMsgType.BINARY:
+                    page.push(
+                        _dumps({"type": "error", "error": "binary frames are not accepted; send JSON text"})
+                    )
+                elif msg.type == WSMsgType.ERROR:
+                    log.warning("page %s: %s", remote, ws.exception())
+        except ConnectionError:
+            pass
+        finally:
+            self.pages.discard(page)
+            for task in list(page.commands):
+                task.cancel()
+            if writer is not None:
+                writer.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await writer
+        return ws
+
+    async def _write(self, page: Page) -> None:
+        while not page.ws.closed:
+            await page.wake.wait()
+            page.wake.clear()
+            while page.queue and not page.ws.closed:
+                try:
+                    await page.ws.send_str(page.queue.popleft())
+                except (ConnectionError, RuntimeError):
+                    return
+
+    def _hello(self, page: Page) -> dict[str, Any]:
+        return {
+            "type": "hello", "node": self.opts.node, "role": self._role(page), "why": self._why(page),
+            "token_accepted": bool(self.opts.token), "verbs": list(VERBS), "limit_bytes": MAX_MESSAGE_BYTES,
+        }  # fmt: skip
+
+    def _role(self, page: Page) -> str:
+        return "operator" if page.operator else "viewer"
+
+    def _why(self, page: Page) -> str:
+        if page.operator:
+            return "operator: commands allowed"
+        if self.opts.token:
+            return "view only: enter the operator token to send commands"
+        return "view only: commands are allowed from the cart itself (loopback) only"
+
+    def _snapshot(self) -> Iterator[dict[str, Any]]:
+        yield {"type": "link", "up": self.link_up, "why": self._link_why()}
+        for key, data in self.latest.items():
+            yield {"type": "msg", "key": key, "data": data}
+        for data in self.tips:
+            yield {"type": "msg", "key": "probe/tip", "data": data}
+        for data in self.events:
+            yield {"type": "msg", "key": "event", "data": data}
+
+    # ----- page → daemon -----------------------------------------------------------------------------
+    async def _on_message(self, page: Page, text: str) -> None:
+        size = len(text.encode())
+        if size > MAX_MESSAGE_BYTES:
+            return self._refuse(page, f"message is {size} bytes; the limit is {MAX_MESSAGE_BYTES}")
+        try:
+            msg = json.loads(text)
+        except ValueError as exc:
+            return self._refuse(page, f"message is not JSON: {exc}")
+        except RecursionError:
+            return self._refuse(page, "message is not JSON: nested too deeply")
+        if not isinstance(msg, dict):
+            return self._refuse(page, 'message must be a JSON object, e.g. {"type": "cmd", "verb": "stop"}')
+        kind = msg.get("type")
+        if kind == "auth":
+            return await self._auth(page, msg.get("token"))
+        if kind == "cmd":
+            # A command waits for the daemon (a tip solve can take a minute); the page's other messages,
+            # a Stop among them, are read meanwhile.
+            if len(page.commands) >= MAX_COMMANDS_IN_FLIGHT:
+                return self._refuse(page, f"{MAX_COMMANDS_IN_FLIGHT} commands are still waiting for the daemon",
+                                    msg.get("id"), msg.get("verb"))  # fmt: skip
+            task = asyncio.create_task(self._command(page, msg), name="seedloc-ui-command")
+            page.commands.add(task)
+            task.add_done_callback(page.commands.discard)
+            return None
+        return self._refuse(page, f"unknown message type {kind!r}; use auth or cmd")
+
+    def _refuse(self, page: Page, error: str, msg_id: Any = None, verb: Any = None) -> None:
+        if not isinstance(msg_id, int) or isinstance(msg_id, bool):
+            page.push(_dumps({"type": "error", "error": error}))
+        else:
+            page.push(_dumps({"type": "reply", "id": msg_id, "verb": verb, "ok": False, "error": error}))
+
+    async def _auth(self, page: Page, token: Any) -> None:
+        if not self.opts.token:
+            return self._refuse(page, "this ui has no operator token configured (ui.token_file)")
+        given = token.encode() if isinstance(token, str) else b""
+        if not hmac.compare_digest(given, self.opts.token.encode()):
+            log.warning("operator token refused for page %s", page.remote)
+            await asyncio.sleep(AUTH_FAIL_DELAY_S)  # slows guessing down
+            page.push(_dumps({"type": "role", "role": self._role(page), "why": "wrong operator token"}))
+            return None
+        page.operator = True
+        log.info("page %s is an operator (token)", page.remote)
+        page.push(_dumps({"type": "role", "role": "operator", "why": self._why(page)}))
+        return None
+
+    async def _command(self, page: Page, msg: dict[str, Any]) -> None:
+        msg_id = msg.get("id")
+        if not isinstance(msg_id, int) or isinstance(msg_id, bool):
+            return self._refuse(page, "cmd needs an integer id")
+        verb = msg.get("verb")
+        if not page.operator:
+            return self._refuse(page, f"{self._why(page)}; {verb!r} not sent", msg_id, verb)
+        if verb not in VERBS:
+            return self._refuse(page, f"unknown command {verb!r}; commands: {', '.join(VERBS)}", msg_id, verb)
+        args = msg.get("args", {})
+        if not isinstance(args, dict):
+            return self._refuse(page, 'args must be a JSON object, e.g. {"mode": "localize"}', msg_id, verb)
+        payload = _dumps(args) if args else None
+        if payload is not None and len(payload.encode()) > MAX_COMMAND_BYTES:
+            return self._refuse(page, f"args are over {MAX_COMMAND_BYTES} bytes", msg_id, verb)
+        log.info("page %s: cmd/%s %s", page.remote, verb, payload or "")
+        ok, result = await self._query(f"cmd/{verb}", payload, COMMAND_TIMEOUT_S.get(verb, 15.0))
+        reply: dict[str, Any] = {"type": "reply", "id": msg_id, "verb": verb, "ok": ok}
+        reply["result" if ok else "error"] = result
+        page.push(_dumps(reply))
+        return None
+
+
+@web.middleware
+async def _headers(request: web.Request, handler: Any) -> web.StreamResponse:
+    resp: web.StreamResponse = await handler(request)
+    # Everything the page needs comes from this server; the policy makes the browser refuse anything else.
+    resp.headers["Content-Security-Policy"] = (
+        "default-src 'self'; connect-src 'self'; img-src 'self' data: blob:; style-src 'self'; "
+        "script-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'"
+    )
+    resp.headers["X-Content-Type-Options"] = "nosniff"
+    resp.headers["Referrer-Policy"] = "no-referrer"
+    resp.headers["Cache-Control"] = "no-cache"
+    return resp
+
+
+# ----- command line ------------------------------------------------------------------------------------
+
+
+def add_ui_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="the daemon's seedloc.toml: node, zenoh endpoints and [ui]")
+    p.add_argument(
+        "--node", default=None, help="the daemon's node name (default: from --config, else the host name)"
+    )
+    p.add_argument(
+        "--listen", default=None, help="HOST:PORT for the page (default [ui] listen, 127.0.0.1:8080)"
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        help="zenoh endpoint of the daemon or router (default: the config's, else tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--router", action="store_true", help="the endpoint is a zenoh router: connect in client mode"
+    )
+    p.add_argument("--zenoh-config", default=None, help="a full zenoh JSON5 file for this client (TLS, ACL)")
+    p.add_argument(
+        "--token-file",
+        default=None,
+        help="file holding the operator token for pages from the LAN (default [ui] token_file)",
+    )
+    p.add_argument("--no-loopback-operator", action="store_true",
+                   help="pages from loopback are view-only too, unless they send the token")  # fmt: skip
+
+
+def options_from_args(args: argparse.Namespace) -> UiOptions:
+    import socket
+
+    from seedloc.service.config import Config, ConfigError, listen_address, load_config
+    from seedloc.service.errors import UserError
+
+    try:
+        cfg = load_config(args.config) if args.config else Config()
+        listen = listen_address(args.listen, "--listen") if args.listen else cfg.ui.listen
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    if args.connect:
+        connect = tuple(args.connect)
+    elif args.config:
+        z = cfg.zenoh
+        connect = z.connect if z.mode == "client" or not z.listen else z.listen
+    else:
+        connect = ("tcp/127.0.0.1:7447",)
+    mode = (
+        "client"
+        if args.router or (args.config and not args.connect and cfg.zenoh.mode == "client")
+        else "peer"
+    )
+    token_file = args.token_file if args.token_file is not None else cfg.ui.token_file
+    token = ""
+    if token_file:
+        try:
+            token = Path(token_file).read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"token file {token_file}: cannot read: {exc}") from None
+        if len(token) < 16:
+            raise UserError(f"token file {token_file}: the token must be at least 16 characters")
+    zcfg = args.zenoh_config or ""
+    if zcfg and not Path(zcfg).is_file():
+        raise UserError(f"--zenoh-config {zcfg}: no such file")
+    return UiOptions(
+        node=args.node or (cfg.node if args.config else socket.gethostname()), listen=listen,
+        connect=connect, zenoh_mode=mode, zenoh_config_file=zcfg, token=token,
+        loopback_operator=cfg.ui.loopback_operator and not args.no_loopback_operator,
+    )  # fmt: skip
+
+
+async def serve(opts: UiOptions, ready: Any = None) -> None:
+    """Run until SIGTERM or SIGINT. `ready(address)` is called once the page can be opened."""
+    server = UiServer(opts)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        address = await server.start()
+        if ready is not None:
+            ready(address)
+        await stop.wait()
+    finally:
+        await server.stop()
+
+
+def run_ui(args: argparse.Namespace) -> int:
+    from seedloc.service.errors import UserError
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    opts = options_from_args(args)
+
+    def ready(address: str) -> None:
+        # One JSON line on stdout, like `seedloc run`, so a parent process knows where the page is.
+        print(json.dumps({"ui": address, "node": opts.node, "connect": list(opts.connect)}), flush=True)
+
+    try:
+        asyncio.run(serve(opts, ready))
+    except zenoh.ZError as exc:
+        raise UserError(f"zenoh: {str(exc).split(' at /', 1)[0]}") from None
+    return 0

@@ -1,0 +1,478 @@
+// The cart's page: one WebSocket to `seedloc ui`, which relays the daemon's zenoh messages and commands.
+// Lengths are millimetres in the estimate's frame (tracker, or the reference marker's name).
+import * as THREE from "./vendor/three/three.module.min.js";
+
+const $ = (id) => document.getElementById(id);
+const K95 = Math.sqrt(7.814727903251178); // chi-square, 3 degrees of freedom, 95 %: semi-axes are K95·√λ
+const PATH_MAX = 3000;
+const fmt = (x, d = 2) => (x === null || x === undefined || !Number.isFinite(x) ? "—" : x.toFixed(d));
+const vec = (v, d = 2) => (v ? `[${v.map((x) => fmt(x, d)).join(", ")}]` : "—");
+
+const page = { seeds: 0, lastSeq: null, lastSeedDrawnMs: null, tips: 0 }; // read by tests and benchmarks
+window.seedlocPage = page;
+
+// ----- connection ---------------------------------------------------------------------------------------
+let ws = null;
+let role = "viewer";
+let token = ""; // kept in memory only: re-sent after a reconnect, never put in a URL or in storage
+let tokenAccepted = false;
+let nextId = 1;
+const pending = new Map();
+
+function connect() {
+  ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  ws.onmessage = (ev) => {
+    let m;
+    try { m = JSON.parse(ev.data); } catch (e) { return; }
+    handle(m);
+  };
+  ws.onclose = () => {
+    setLink(false, "no connection to seedloc ui; retrying…");
+    setRole("viewer", "view only: not connected");
+    setTimeout(connect, 1000);
+  };
+}
+
+function send(obj) {
+  if (ws && ws.readyState === WebSocket.OPEN) { ws.send(JSON.stringify(obj)); return true; }
+  return false;
+}
+
+function handle(m) {
+  switch (m.type) {
+    case "hello":
+      $("node").textContent = `node ${m.node}`;
+      tokenAccepted = m.token_accepted;
+      setRole(m.role, m.why);
+      if (token && m.role !== "operator") send({ type: "auth", token });
+      break;
+    case "role":
+      setRole(m.role, m.why);
+      if (m.role !== "operator" && m.why) showReply(false, m.why);
+      break;
+    case "link": setLink(m.up, m.why); break;
+    case "msg": onMessage(m.key, m.data); break;
+    case "reply": onReply(m); break;
+    case "error": showReply(false, m.error); break;
+  }
+}
+
+function setLink(up, why) {
+  const el = $("link");
+  el.textContent = up ? "daemon connected" : "no daemon";
+  el.title = why || "";
+  el.className = `badge ${up ? "ok" : "bad"}`;
+  if (!up && why) $("guidance").textContent = why;
+}
+
+function setRole(r, why) {
+  role = r;
+  const el = $("role");
+  el.textContent = r === "operator" ? "operator" : "view only";
+  el.className = `badge ${r === "operator" ? "ok" : "warn"}`;
+  const vo = $("viewonly");
+  vo.hidden = r === "operator";
+  vo.textContent = why || "view only";
+  $("auth").hidden = r === "operator" || !tokenAccepted;
+  for (const b of document.querySelectorAll("button.cmd")) b.disabled = r !== "operator";
+}
+
+// ----- commands -----------------------------------------------------------------------------------------
+function command(verb, args) {
+  const id = nextId++;
+  const label = args && args.mode ? `${verb} ${args.mode}` : verb;
+  pending.set(id, label);
+  if (!send({ type: "cmd", id, verb, args: args || {} })) {
+    pending.delete(id);
+    showReply(false, `${label}: not sent, no connection to seedloc ui`);
+    return;
+  }
+  showReply(null, `${label}: sent, waiting for the daemon…`);
+}
+
+function onReply(m) {
+  const label = pending.get(m.id) || m.verb;
+  pending.delete(m.id);
+  if (m.ok) {
+    const r = m.result || {};
+    let text = `${label}: done`;
+    if (r.state) text += `, state ${r.state}`;
+    if (r.calibration) {
+      const c = r.calibration;
+      text += `; tip ${vec(c.tip_mm)} mm, τ ${fmt(1e3 * c.time_offset_s, 1)} ms`;
+    }
+    showReply(true, text);
+  } else {
+    showReply(false, `${label} refused: ${m.error}`);
+  }
+}
+
+function showReply(ok, text) {
+  const el = $("reply");
+  el.textContent = text;
+  el.className = `reply ${ok === true ? "ok" : ok === false ? "bad" : ""}`;
+}
+
+for (const b of document.querySelectorAll("button.cmd")) {
+  b.addEventListener("click", () => command(b.dataset.verb, b.dataset.mode ? { mode: b.dataset.mode } : {}));
+}
+$("auth").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  token = $("token").value;
+  $("token").value = "";
+  if (token) send({ type: "auth", token });
+});
+
+// ----- the panel ----------------------------------------------------------------------------------------
+const latest = { seed: null, status: null, guidance: null, calibration: null, seedAt: 0 };
+const health = {};
+const events = [];
+
+function onMessage(key, d) {
+  if (key === "seed") {
+    latest.seed = d; latest.seedAt = performance.now();
+    page.seeds += 1; page.lastSeq = d.seq;
+    showSeed(); scene3d.seed(d);
+  } else if (key === "probe/tip") {
+    page.tips += 1; scene3d.tip(d);
+  } else if (key === "guidance") {
+    latest.guidance = d; showGuidance(); scene3d.guidance(d);
+  } else if (key === "status") {
+    latest.status = d; showStatus();
+  } else if (key === "calibration") {
+    latest.calibration = d; showCalibration();
+  } else if (key.startsWith("health/")) {
+    health[key.slice(7)] = d; showHealth();
+  } else if (key === "event") {
+    events.unshift(d); events.length = Math.min(events.length, 12); showEvents();
+    if (d.kind === "start" || d.kind === "reset") scene3d.clearPath();
+  }
+}
+
+function showStatus() {
+  const s = latest.status;
+  $("state").textContent = s.state;
+  $("state").title = s.message || "";
+  if (!latest.calibration && s.calibration) showCalibration();
+  if (!latest.seed || s.state === "idle") showSeed();
+}
+
+function showSeed() {
+  const d = latest.seed;
+  const st = latest.status ? latest.status.state : null;
+  if (!d) { $("r95").textContent = "—"; $("estimate").textContent = "no estimate yet"; return; }
+  $("r95").innerHTML = '<span></span> <span class="unit">mm</span>';
+  $("r95").firstChild.textContent = fmt(d.r95_mm);
+  const ready = d.stop_ready && st !== "idle";
+  const el = $("stop-ready");
+  el.textContent = ready ? "STOP-READY" : `not stop-ready (${d.state})`;
+  el.className = `stop ${ready ? "yes" : "no"}`;
+  $("estimate").textContent =
+    `seed ${vec(d.position_mm)} mm (${d.frame}) · ${d.state} · ${d.n_used} used, ${d.n_rejected} rejected · ` +
+    `residual ${fmt(d.residual_rms_mm)} mm · GDOP ${fmt(d.gdop, 1)} · ${d.coverage}/20 directions`;
+}
+
+function showGuidance() {
+  const g = latest.guidance;
+  const t = g.move_toward;
+  const empty = g.uncovered_cells.length;
+  $("guidance").textContent = g.stop_ready
+    ? "Enough readings: the estimate is stop-ready."
+    : `Move the probe toward (${t.map((x) => (x >= 0 ? "+" : "") + x.toFixed(2)).join(", ")}) from the seed` +
+      ` · ${empty} of 20 directions still empty`;
+  const cov = $("coverage");
+  if (cov.children.length !== g.cells.length) {
+    cov.replaceChildren(...g.cells.map(() => document.createElement("div")));
+  }
+  g.cells.forEach((n, i) => {
+    const a = Math.min(1, n / 15);
+    cov.children[i].style.background = n === 0 ? "#2a313b" : `rgba(74,163,255,${0.25 + 0.75 * a})`;
+    cov.children[i].title = `ring ${Math.floor(i / 5) + 1}, sector ${(i % 5) + 1}: ${n} readings`;
+  });
+}
+
+function showCalibration() {
+  const c = latest.calibration || (latest.status && latest.status.calibration);
+  if (!c) { $("calibration").textContent = "none: run a tip calibration"; return; }
+  const when = c.date_unix_s ? new Date(1e3 * c.date_unix_s).toLocaleString() : "date unknown";
+  $("calibration").textContent =
+    `tip ${vec(c.tip_mm)} mm (marker frame) · τ ${fmt(1e3 * c.time_offset_s, 1)} ms · ` +
+    (c.residual_rms_mm !== undefined && c.residual_rms_mm !== null ? `residual ${fmt(c.residual_rms_mm)} mm · ` : "") +
+    (c.date_unix_s ? `${when} · ` : "") + `from ${c.source}`;
+}
+
+function showHealth() {
+  const rows = Object.keys(health).sort().map((name) => {
+    const h = health[name];
+    const row = document.createElement("div");
+    row.className = "device";
+    const age = h.last_sample_age_s === null ? "no samples" : `${fmt(h.last_sample_age_s, 1)} s ago`;
+    row.innerHTML = "<b></b><span></span><span></span>";
+    row.children[0].textContent = name;
+    row.children[1].textContent = h.connected ? "up" : "DOWN";
+    row.children[1].className = h.connected ? "up" : "down";
+    row.children[2].textContent = `${fmt(h.rate_hz, 0)} Hz · ${h.errors} errors · ${h.reconnects} reconnects · ${age}`;
+    if (h.last_error) {
+      const e = document.createElement("div");
+      e.className = "err"; e.textContent = `last error: ${h.last_error}`;
+      row.append(e);
+    }
+    return row;
+  });
+  $("devices").replaceChildren(...rows);
+}
+
+function showEvents() {
+  $("events").replaceChildren(...events.map((e) => {
+    const li = document.createElement("li");
+    const t = e.t_unix_s ? new Date(1e3 * e.t_unix_s).toLocaleTimeString() : "";
+    const what = [e.verb, e.device, e.message, e.error].filter(Boolean).join(" · ");
+    li.textContent = `${t} ${e.kind}${what ? ": " + what : ""}`;
+    if (e.error || /fault|refused|bad|error/.test(e.kind)) li.className = "bad";
+    return li;
+  }));
+}
+
+setInterval(() => { // an estimate that stops arriving must not look live
+  if (latest.seed && performance.now() - latest.seedAt > 3000) {
+    $("estimate").textContent = `last estimate ${fmt((performance.now() - latest.seedAt) / 1e3, 0)} s ago · ` +
+      `seed ${vec(latest.seed.position_mm)} mm`;
+  }
+}, 1000);
+
+// ----- the 3-D view -------------------------------------------------------------------------------------
+const scene3d = (() => {
+  const canvas = $("scene");
+  const renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
+  renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+  renderer.setClearColor(0x111418);
+  const scene = new THREE.Scene();
+  const camera = new THREE.PerspectiveCamera(40, 1, 0.05, 50000);
+  const inset = new THREE.PerspectiveCamera(40, 1, 0.01, 1000);
+  const camTarget = new THREE.Vector3();
+  const label = $("inset-label");
+  scene.add(new THREE.AmbientLight(0xffffff, 0.6));
+  const sun = new THREE.DirectionalLight(0xffffff, 1.6);
+  scene.add(sun);
+
+  const ellipsoid = new THREE.Mesh(
+    new THREE.SphereGeometry(1, 40, 20),
+    new THREE.MeshPhongMaterial({ color: 0xff6b9a, transparent: true, opacity: 0.7, side: THREE.DoubleSide }),
+  );
+  ellipsoid.matrixAutoUpdate = false;
+  ellipsoid.visible = false;
+  scene.add(ellipsoid);
+  const centre = new THREE.Mesh(new THREE.SphereGeometry(1, 12, 8), new THREE.MeshBasicMaterial({ color: 0xffffff }));
+  centre.visible = false;
+  scene.add(centre);
+  const axes = new THREE.AxesHelper(1);
+  axes.visible = false;
+  scene.add(axes);
+
+  const line = (color, n) => {
+    const g = new THREE.BufferGeometry();
+    g.setAttribute("position", new THREE.BufferAttribute(new Float32Array(3 * n), 3));
+    g.setDrawRange(0, 0);
+    const l = new THREE.Line(g, new THREE.LineBasicMaterial({ color }));
+    l.frustumCulled = false;
+    scene.add(l);
+    return l;
+  };
+  const weak = line(0xf0b429, 2);
+  const probe = line(0xd0d8e0, 2);
+  const path = line(0x4aa3ff, PATH_MAX);
+  const tipDot = new THREE.Mesh(new THREE.SphereGeometry(1, 16, 10), new THREE.MeshPhongMaterial({ color: 0x7fdbff }));
+  tipDot.visible = false;
+  scene.add(tipDot);
+  const arrow = new THREE.ArrowHelper(new THREE.Vector3(0, 0, 1), new THREE.Vector3(), 1, 0x37c871);
+  arrow.visible = false;
+  scene.add(arrow);
+
+  let nPath = 0;
+  let seedPos = null;
+  let r95 = 1;
+  const lo = new THREE.Vector3(Infinity, Infinity, Infinity);
+  const hi = new THREE.Vector3(-Infinity, -Infinity, -Infinity);
+  let framing = "all";
+  let az = 0.8, el = 0.5, zoom = 1;
+  let dirty = true;
+
+  function setLine(l, pts) {
+    const a = l.geometry.attributes.position;
+    pts.forEach((p, i) => a.setXYZ(i, p[0], p[1], p[2]));
+    a.needsUpdate = true;
+    l.geometry.setDrawRange(0, pts.length);
+  }
+
+  function seed(d) {
+    const p = d.position_mm, C = d.covariance_mm2;
+    seedPos = new THREE.Vector3(p[0], p[1], p[2]);
+    r95 = Math.max(d.r95_mm || 1, 0.05);
+    const { values, vectors } = eigSym3(C);
+    const s = values.map((v) => K95 * Math.sqrt(Math.max(v, 0)) || 1e-3);
+    const m = new THREE.Matrix4();
+    m.set(
+      vectors[0][0] * s[0], vectors[0][1] * s[1], vectors[0][2] * s[2], p[0],
+      vectors[1][0] * s[0], vectors[1][1] * s[1], vectors[1][2] * s[2], p[1],
+      vectors[2][0] * s[0], vectors[2][1] * s[1], vectors[2][2] * s[2], p[2],
+      0, 0, 0, 1,
+    );
+    ellipsoid.matrix.copy(m);
+    ellipsoid.matrixWorldNeedsUpdate = true;
+    ellipsoid.visible = true;
+    const w = d.weak_axis, L = 1.5 * r95;
+    setLine(weak, [[p[0] - L * w[0], p[1] - L * w[1], p[2] - L * w[2]], [p[0] + L * w[0], p[1] + L * w[1], p[2] + L * w[2]]]);
+    centre.position.copy(seedPos); centre.visible = true;
+    axes.position.copy(seedPos); axes.scale.setScalar(1.3 * r95); axes.visible = true;
+    grow(seedPos);
+    dirty = true;
+    page.lastSeedDrawnMs = null;
+    page.pendingSeq = d.seq;
+  }
+
+  function tip(d) {
+    const t = d.tip_mm, a = d.axis;
+    const pos = path.geometry.attributes.position;
+    if (nPath === PATH_MAX) { // keep the newest: shift by a tenth at a time
+      const k = PATH_MAX / 10;
+      pos.array.copyWithin(0, 3 * k);
+      nPath -= k;
+    }
+    pos.setXYZ(nPath++, t[0], t[1], t[2]);
+    pos.needsUpdate = true;
+    path.geometry.setDrawRange(0, nPath);
+    tipDot.position.set(t[0], t[1], t[2]); tipDot.visible = true;
+    setLine(probe, [t, [t[0] - 120 * a[0], t[1] - 120 * a[1], t[2] - 120 * a[2]]]);
+    grow(tipDot.position);
+    dirty = true;
+  }
+
+  function guidance(g) {
+    if (!seedPos || g.stop_ready) { arrow.visible = false; dirty = true; return; }
+    const v = new THREE.Vector3(...g.move_toward).normalize();
+    const L = Math.max(0.25 * extent(), 10);
+    arrow.position.copy(seedPos); arrow.setDirection(v); arrow.setLength(L, 0.2 * L, 0.1 * L);
+    arrow.visible = true;
+    dirty = true;
+  }
+
+  function clearPath() { nPath = 0; path.geometry.setDrawRange(0, 0); lo.set(Infinity, Infinity, Infinity); hi.set(-Infinity, -Infinity, -Infinity); if (seedPos) grow(seedPos); dirty = true; }
+  function grow(v) { lo.min(v); hi.max(v); }
+  function extent() { return Number.isFinite(lo.x) ? hi.clone().sub(lo).length() : 100; }
+
+  function place() {
+    let target, radius;
+    if (framing === "seed" && seedPos) { target = seedPos; radius = Math.max(4 * r95, 2); }
+    else if (Number.isFinite(lo.x)) { target = lo.clone().add(hi).multiplyScalar(0.5); radius = Math.max(extent() / 2, 10); }
+    else { target = new THREE.Vector3(); radius = 100; }
+    const dist = (zoom * radius) / Math.sin(THREE.MathUtils.degToRad(camera.fov / 2));
+    const dir = new THREE.Vector3(Math.cos(el) * Math.cos(az), Math.cos(el) * Math.sin(az), Math.sin(el));
+    camTarget.copy(target);
+    camera.position.copy(target).addScaledVector(dir, dist);
+    camera.up.set(0, 0, 1);
+    camera.lookAt(target);
+    camera.near = Math.max(dist / 1000, 0.01); camera.far = dist * 10 + 1000;
+    camera.updateProjectionMatrix();
+    sun.position.copy(camera.position);
+    const mm = radius * 2;
+    $("scale").textContent = `view ≈ ${mm >= 10 ? mm.toFixed(0) : mm.toFixed(1)} mm across · drag to turn, wheel to zoom`;
+    return radius;
+  }
+
+  function placeInset() { // same direction as the main view, framed on the ellipsoid
+    const r = Math.max(1.6 * r95, 0.05);
+    const dir = camera.position.clone().sub(camTarget).normalize();
+    const dist = r / Math.sin(THREE.MathUtils.degToRad(inset.fov / 2));
+    inset.position.copy(seedPos).addScaledVector(dir, dist);
+    inset.up.set(0, 0, 1);
+    inset.lookAt(seedPos);
+    inset.near = dist / 100; inset.far = dist * 100;
+    inset.updateProjectionMatrix();
+    return r;
+  }
+
+  function resize() {
+    const w = canvas.clientWidth, h = canvas.clientHeight;
+    if (canvas.width !== Math.floor(w * renderer.getPixelRatio()) || canvas.height !== Math.floor(h * renderer.getPixelRatio())) {
+      renderer.setSize(w, h, false);
+      camera.aspect = w / Math.max(h, 1);
+      dirty = true;
+    }
+  }
+
+  function frame() {
+    resize();
+    if (dirty) {
+      const w = canvas.clientWidth, h = canvas.clientHeight;
+      const radius = place();
+      centre.scale.setScalar(radius * 0.012);
+      tipDot.scale.setScalar(Math.max(radius * 0.015, 0.2));
+      renderer.setScissorTest(false);
+      renderer.setViewport(0, 0, w, h);
+      renderer.render(scene, camera);
+      // The 95 % ellipsoid is often under a millimetre in a view of the whole path: a close-up of the seed
+      // in the corner shows it at a scale where its shape and the weak axis can be read.
+      const s = Math.floor(Math.min(w, h) * 0.38);
+      if (seedPos && s > 60) {
+        const r = placeInset();
+        centre.scale.setScalar(r * 0.03);
+        renderer.setScissorTest(true);
+        renderer.setScissor(w - s - 8, 8, s, s);
+        renderer.setViewport(w - s - 8, 8, s, s);
+        renderer.setClearColor(0x1b2027);
+        renderer.clear();
+        renderer.render(scene, inset);
+        renderer.setClearColor(0x111418);
+        renderer.setScissorTest(false);
+        const mm = 2 * r;
+        label.textContent = `seed close-up · ${mm >= 10 ? mm.toFixed(0) : mm.toFixed(2)} mm across`;
+        label.style.bottom = `${s + 12}px`; label.style.width = `${s}px`; label.hidden = false;
+      } else {
+        label.hidden = true;
+      }
+      dirty = false;
+      if (page.pendingSeq !== undefined) { page.lastSeedDrawnMs = performance.now(); page.drawnSeq = page.pendingSeq; }
+    }
+    requestAnimationFrame(frame);
+  }
+  requestAnimationFrame(frame);
+
+  let drag = null;
+  canvas.addEventListener("pointerdown", (e) => { drag = [e.clientX, e.clientY]; canvas.setPointerCapture(e.pointerId); });
+  canvas.addEventListener("pointerup", () => { drag = null; });
+  canvas.addEventListener("pointermove", (e) => {
+    if (!drag) return;
+    az -= (e.clientX - drag[0]) * 0.01;
+    el = Math.min(1.5, Math.max(-1.5, el + (e.clientY - drag[1]) * 0.01));
+    drag = [e.clientX, e.clientY]; dirty = true;
+  });
+  canvas.addEventListener("wheel", (e) => { e.preventDefault(); zoom = Math.min(20, Math.max(0.05, zoom * Math.exp(e.deltaY * 0.001))); dirty = true; }, { passive: false });
+  $("frame-all").addEventListener("click", () => { framing = "all"; zoom = 1; dirty = true; });
+  $("frame-seed").addEventListener("click", () => { framing = "seed"; zoom = 1; dirty = true; });
+  window.addEventListener("resize", () => { dirty = true; });
+
+  return { seed, tip, guidance, clearPath };
+})();
+
+// Eigen-decomposition of a symmetric 3×3 matrix (cyclic Jacobi): values and the vectors as columns.
+function eigSym3(A) {
+  const a = A.map((r) => r.slice());
+  const v = [[1, 0, 0], [0, 1, 0], [0, 0, 1]];
+  for (let sweep = 0; sweep < 50; sweep++) {
+    const off = a[0][1] ** 2 + a[0][2] ** 2 + a[1][2] ** 2;
+    if (off <= 1e-24 * (a[0][0] ** 2 + a[1][1] ** 2 + a[2][2] ** 2) || off === 0) break;
+    for (const [p, q] of [[0, 1], [0, 2], [1, 2]]) {
+      if (a[p][q] === 0) continue;
+      const theta = (a[q][q] - a[p][p]) / (2 * a[p][q]);
+      const t = (theta >= 0 ? 1 : -1) / (Math.abs(theta) + Math.sqrt(theta * theta + 1));
+      const c = 1 / Math.sqrt(t * t + 1), s = t * c;
+      for (let k = 0; k < 3; k++) { const x = a[k][p], y = a[k][q]; a[k][p] = c * x - s * y; a[k][q] = s * x + c * y; }
+      for (let k = 0; k < 3; k++) { const x = a[p][k], y = a[q][k]; a[p][k] = c * x - s * y; a[q][k] = s * x + c * y; }
+      for (let k = 0; k < 3; k++) { const x = v[k][p], y = v[k][q]; v[k][p] = c * x - s * y; v[k][q] = s * x + c * y; }
+    }
+  }
+  return { values: [a[0][0], a[1][1], a[2][2]], vectors: v };
+}
+window.seedlocEig = eigSym3; // checked against numpy by the tests
+
+connect();

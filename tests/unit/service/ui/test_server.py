@@ -1,0 +1,353 @@
+"""`seedloc ui` server: its WebSocket protocol, roles and refusals, against a real zenoh peer as the daemon.
+
+The daemon here is a zenoh session on loopback that publishes like the daemon and answers cmd/* the way
+the daemon does (an ok reply or an error reply); every query it receives is kept, so "the daemon was not
+touched" is checked where it matters. The page is aiohttp's own WebSocket client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+import pytest
+import zenoh
+
+from seedloc.service.config import ConfigError, parse_config
+from seedloc.service.demo import free_port
+from seedloc.service.ui import server as ui
+from seedloc.service.ui.server import UiOptions, UiServer
+
+NODE = "uitest"
+TOKEN = "correct-horse-battery-staple-42"
+
+
+class FakeDaemon:
+    """The daemon's side of the zenoh contract, enough for the ui: publish, answer cmd/*, keep queries."""
+
+    def __init__(self, port: int) -> None:
+        self.session = zenoh.open(zenoh.Config.from_json5(json.dumps({
+            "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        })))  # fmt: skip
+        self.queryable = self.session.declare_queryable(f"seedloc/{NODE}/cmd/*")
+        self.queries: list[tuple[str, str]] = []
+        self.state = "localizing"
+
+    def publish(self, key: str, payload: dict[str, Any]) -> None:
+        self.session.put(
+            f"seedloc/{NODE}/{key}", json.dumps(payload), encoding=zenoh.Encoding.APPLICATION_JSON
+        )
+
+    async def serve(self) -> None:
+        while True:
+            q = self.queryable.try_recv()
+            if q is None:
+                await asyncio.sleep(0.005)
+                continue
+            verb = str(q.key_expr).rsplit("/", 1)[-1]
+            body = q.payload.to_string() if q.payload is not None else ""
+            self.queries.append((verb, body))
+            with q:
+                if verb == "start" and json.loads(body or "{}").get("mode") == "localize":
+                    self.state = "localizing"
+                    q.reply(str(q.key_expr), json.dumps({"ok": True, "state": self.state}))
+                elif verb == "stop":
+                    self.state = "idle"
+                    q.reply(str(q.key_expr), json.dumps({"ok": True, "state": self.state}))
+                else:
+                    q.reply_err(
+                        json.dumps({"error": f"{verb} needs state tip-calibration (now {self.state})"})
+                    )
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@asynccontextmanager
+async def system(**opts: Any) -> AsyncIterator[tuple[UiServer, FakeDaemon, str]]:
+    port = free_port()
+    daemon = FakeDaemon(port)
+    serving = asyncio.create_task(daemon.serve())
+    server = UiServer(UiOptions(node=NODE, listen="127.0.0.1:0", connect=(f"tcp/127.0.0.1:{port}",), **opts))
+    try:
+        url = await server.start()
+        yield server, daemon, url
+    finally:
+        await server.stop()
+        serving.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await serving
+        daemon.close()
+
+
+async def until(
+    ws: aiohttp.ClientWebSocketResponse, pred: Callable[[dict[str, Any]], bool]
+) -> dict[str, Any]:
+    """The next message from the server that satisfies pred (others are skipped), within 10 s."""
+    async with asyncio.timeout(10):
+        while True:
+            m = await ws.receive_json()
+            if pred(m):
+                return m
+
+
+def run(test: Callable[[], Awaitable[None]]) -> None:
+    asyncio.run(test())
+
+
+SEED = {
+    "schema": "seedloc.seed/1", "node": NODE, "seq": 7, "t_unix_s": 1.0, "frame": "tracker",
+    "position_mm": [1.0, 2.0, 3.0], "covariance_mm2": [[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
+    "r95_mm": 0.56, "weak_axis": [1.0, 0.0, 0.0], "state": "converging", "stop_ready": False, "n_used": 40,
+    "n_rejected": 1, "residual_rms_mm": 0.5, "gdop": 3.0, "coverage": 5, "time_offset_s": 0.0,
+}  # fmt: skip
+
+
+def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon() -> None:
+    async def body() -> None:
+        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
+            async with http.ws_connect(url + "ws") as ws:
+                hello = await ws.receive_json()
+                assert hello["type"] == "hello" and hello["role"] == "operator" and hello["node"] == NODE
+                assert hello["verbs"] == list(ui.VERBS)
+                await asyncio.sleep(0.3)  # the ui's subscriptions reach the daemon's session
+                daemon.publish("seed", SEED)
+                m = await until(ws, lambda m: m.get("key") == "seed")
+                assert m["data"]["seq"] == 7 and m["data"]["r95_mm"] == 0.56
+                await ws.send_json({"type": "cmd", "id": 1, "verb": "stop"})
+                r = await until(ws, lambda m: m["type"] == "reply")
+                assert r == {
+                    "type": "reply",
+                    "id": 1,
+                    "verb": "stop",
+                    "ok": True,
+                    "result": {"ok": True, "state": "idle"},
+                }
+                await ws.send_json({"type": "cmd", "id": 2, "verb": "start", "args": {"mode": "localize"}})
+                r = await until(ws, lambda m: m["type"] == "reply")
+                assert r["ok"] and r["result"]["state"] == "localizing"
+                # A refusal comes back with the daemon's own text.
+                await ws.send_json({"type": "cmd", "id": 3, "verb": "calibrate-tip"})
+                r = await until(ws, lambda m: m["type"] == "reply")
+                assert r == {"type": "reply", "id": 3, "verb": "calibrate-tip", "ok": False,
+                             "error": "calibrate-tip needs state tip-calibration (now localizing)"}  # fmt: skip
+            assert daemon.queries == [("stop", ""), ("start", '{"mode":"localize"}'), ("calibrate-tip", "")]
+
+    run(body)
+
+
+@pytest.mark.parametrize(
+    ("message", "expected"),
+    [
+        ("{not json", "message is not JSON"),
+        ("[1, 2]", "message must be a JSON object"),
+        ('{"type": "shout"}', "unknown message type 'shout'"),
+        ('{"type": "cmd", "verb": "stop"}', "cmd needs an integer id"),
+        (
+            '{"type": "cmd", "id": 5, "verb": "selfdestruct"}',
+            "unknown command 'selfdestruct'; commands: start",
+        ),
+        ('{"type": "cmd", "id": 6, "verb": "start", "args": ["localize"]}', "args must be a JSON object"),
+        (
+            '{"type": "cmd", "id": 7, "verb": "start", "args": {"mode": "' + "x" * 5000 + '"}}',
+            "args are over 4096",
+        ),
+        ("[" * 8000, "message is not JSON: nested too deeply"),
+    ],
+)
+def test_bad_messages_are_refused_clearly_and_the_connection_stays(message: str, expected: str) -> None:
+    async def body() -> None:
+        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
+            async with http.ws_connect(url + "ws") as ws:
+                await until(ws, lambda m: m["type"] == "hello")
+                await ws.send_str(message)
+                r = await until(ws, lambda m: m["type"] in ("error", "reply"))
+                assert expected in r["error"], r
+                await ws.send_json({"type": "cmd", "id": 9, "verb": "stop"})  # still connected and working
+                r = await until(ws, lambda m: m["type"] == "reply")
+                assert r["id"] == 9 and r["ok"]
+            assert [v for v, _ in daemon.queries] == ["stop"]  # the bad message never reached the daemon
+
+    run(body)
+
+
+def test_message_over_the_limit_is_refused_with_its_size() -> None:
+    async def body() -> None:
+        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
+            async with http.ws_connect(url + "ws") as ws:
+                await until(ws, lambda m: m["type"] == "hello")
+                await ws.send_str(json.dumps({"type": "cmd", "id": 1, "verb": "stop", "pad": "x" * 9000}))
+                r = await until(ws, lambda m: m["type"] == "error")
+                assert r["error"].startswith("message is 90") and "the limit is 8192" in r["error"]
+                await ws.send_bytes(b"\x00\x01")
+                r = await until(ws, lambda m: m["type"] == "error")
+                assert "binary frames are not accepted" in r["error"]
+            assert daemon.queries == []
+
+    run(body)
+
+
+def test_oversize_frame_closes_the_connection_with_1009_and_the_server_goes_on() -> None:
+    async def body() -> None:
+        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
+            async with http.ws_connect(url + "ws") as ws:
+                await until(ws, lambda m: m["type"] == "hello")
+                await ws.send_str("x" * (ui.MAX_FRAME_BYTES + 1))
+                async with asyncio.timeout(10):
+                    msg = await ws.receive()
+                    while msg.type == aiohttp.WSMsgType.TEXT:
+                        msg = await ws.receive()
+                assert msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
+                assert ws.close_code == aiohttp.WSCloseCode.MESSAGE_TOO_BIG
+            async with http.ws_connect(url + "ws") as ws:  # the next page is served as before
+                assert (await until(ws, lambda m: m["type"] == "hello"))["role"] == "operator"
+            assert daemon.queries == []
+
+    run(body)
+
+
+def test_view_only_page_cannot_command_until_it_sends_the_token(caplog: pytest.LogCaptureFixture) -> None:
+    async def body() -> None:
+        async with (
+            system(token=TOKEN, loopback_operator=False) as (_, daemon, url),
+            aiohttp.ClientSession() as http,
+        ):
+            async with http.ws_connect(url + "ws") as ws:
+                hello = await until(ws, lambda m: m["type"] == "hello")
+                assert hello["role"] == "viewer" and hello["token_accepted"]
+                assert "view only" in hello["why"]
+                await ws.send_json({"type": "cmd", "id": 1, "verb": "stop"})
+                r = await until(ws, lambda m: m["type"] == "reply")
+                assert not r["ok"] and "view only" in r["error"]
+                await ws.send_json({"type": "auth", "token": TOKEN[:-1] + "x"})
+                r = await until(ws, lambda m: m["type"] == "role")
+                assert r["role"] == "viewer" and r["why"] == "wrong operator token"
+                await ws.send_json({"type": "auth", "token": 12345})
+                assert (await until(ws, lambda m: m["type"] == "role"))["role"] == "viewer"
+                assert daemon.queries == []
+                await ws.send_json({"type": "auth", "token": TOKEN})
+                assert (await until(ws, lambda m: m["type"] == "role"))["role"] == "operator"
+                await ws.send_json({"type": "cmd", "id": 2, "verb": "stop"})
+                assert (await until(ws, lambda m: m["type"] == "reply"))["ok"]
+            async with http.ws_connect(url + "ws") as ws:  # the role belongs to that connection only
+                assert (await until(ws, lambda m: m["type"] == "hello"))["role"] == "viewer"
+            assert daemon.queries == [("stop", "")]
+
+    with caplog.at_level(logging.DEBUG):
+        run(body)
+    assert "operator token refused" in caplog.text
+    assert TOKEN not in caplog.text and TOKEN[:-1] not in caplog.text
+
+
+def test_without_a_token_a_lan_page_is_told_commands_are_loopback_only() -> None:
+    async def body() -> None:
+        async with system(loopback_operator=False) as (_, _d, url), aiohttp.ClientSession() as http:
+            async with http.ws_connect(url + "ws") as ws:
+                hello = await until(ws, lambda m: m["type"] == "hello")
+                assert hello["role"] == "viewer" and not hello["token_accepted"]
+                await ws.send_json({"type": "auth", "token": "anything"})
+                r = await until(ws, lambda m: m["type"] == "error")
+                assert "no operator token configured" in r["error"]
+
+    run(body)
+
+
+def test_cross_origin_websocket_is_refused() -> None:
+    # Another site open in the cart's browser must not reach the loopback operator role.
+    async def body() -> None:
+        async with system() as (_, _d, url), aiohttp.ClientSession() as http:
+            with pytest.raises(aiohttp.WSServerHandshakeError) as err:
+                await http.ws_connect(url + "ws", headers={"Origin": "http://evil.example"})
+            assert err.value.status == 403
+            async with http.ws_connect(url + "ws", headers={"Origin": url.rstrip("/")}) as ws:
+                assert (await until(ws, lambda m: m["type"] == "hello"))["role"] == "operator"
+
+    run(body)
+
+
+def test_no_daemon_gives_a_clear_reply_and_link_down() -> None:
+    async def body() -> None:
+        server = UiServer(
+            UiOptions(node="nobody", listen="127.0.0.1:0", connect=(f"tcp/127.0.0.1:{free_port()}",))
+        )
+        url = await server.start()
+        try:
+            async with aiohttp.ClientSession() as http, http.ws_connect(url + "ws") as ws:
+                link = await until(ws, lambda m: m["type"] == "link")
+                assert not link["up"] and "is the daemon running?" in link["why"]
+                await ws.send_json({"type": "cmd", "id": 1, "verb": "status"})
+                r = await until(ws, lambda m: m["type"] == "reply")
+                assert (
+                    not r["ok"]
+                    and r["error"] == "no reply from the daemon on seedloc/nobody/cmd/status: is it running?"
+                )
+        finally:
+            await server.stop()
+
+    run(body)
+
+
+def test_page_and_assets_are_served_with_a_same_origin_policy() -> None:
+    async def body() -> None:
+        async with system() as (_, _d, url), aiohttp.ClientSession() as http:
+            async with http.get(url) as r:
+                assert r.status == 200
+                csp = r.headers["Content-Security-Policy"]
+                assert "default-src 'self'" in csp and "connect-src 'self'" in csp
+                html = await r.text()
+            assert 'src="/static/app.js"' in html
+            async with http.get(url + "static/vendor/three/three.module.min.js") as r:
+                assert r.status == 200 and "javascript" in r.headers["Content-Type"]
+            async with http.get(url + "static/../server.py") as r:
+                assert r.status in (403, 404)
+
+    run(body)
+
+
+def test_ui_verbs_are_the_daemons() -> None:
+    from seedloc.service.pipeline import VERBS
+
+    assert tuple(ui.VERBS) == tuple(VERBS)
+
+
+def test_ui_config_section(tmp_path: Path) -> None:
+    cfg = parse_config({"ui": {"listen": "0.0.0.0:9000", "token_file": "/etc/seedloc/ui.token"}})
+    assert cfg.ui.listen == "0.0.0.0:9000" and cfg.ui.loopback_operator
+    assert parse_config({}).ui.listen == "127.0.0.1:8080"
+    with pytest.raises(ConfigError, match=r"ui\.listen = '8080' is not HOST:PORT"):
+        parse_config({"ui": {"listen": "8080"}})
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) ui\.token"):
+        parse_config({"ui": {"token": "secret"}})  # the token lives in a file, never in the recorded config
+    with pytest.raises(ConfigError, match=r"ui\.loopback_operator must be a bool"):
+        parse_config({"ui": {"loopback_operator": "no"}})
+
+
+def test_cli_options_read_the_token_file_and_refuse_a_short_token(tmp_path: Path) -> None:
+    import argparse
+
+    from seedloc.service.errors import UserError
+
+    cfg = tmp_path / "seedloc.toml"
+    tok = tmp_path / "ui.token"
+    tok.write_text(TOKEN + "\n")
+    cfg.write_text(
+        f'[node]\nname = "cart"\n[zenoh]\nlisten = ["tcp/127.0.0.1:7999"]\n[ui]\ntoken_file = "{tok}"\n'
+    )
+    p = argparse.ArgumentParser()
+    ui.add_ui_arguments(p)
+    o = ui.options_from_args(p.parse_args(["--config", str(cfg), "--listen", "127.0.0.1:9001"]))
+    assert (o.node, o.listen, o.connect, o.token, o.loopback_operator) == (
+        "cart", "127.0.0.1:9001", ("tcp/127.0.0.1:7999",), TOKEN, True,
+    )  # fmt: skip
+    tok.write_text("short")
+    with pytest.raises(UserError, match="at least 16 characters"):
+        ui.options_from_args(p.parse_args(["--config", str(cfg)]))
+    with pytest.raises(UserError, match="--listen = 'nowhere' is not HOST:PORT"):
+        ui.options_from_args(p.parse_args(["--listen", "nowhere"]))
