@@ -155,7 +155,9 @@ function showStatus() {
   $("state").title = s.message || "";
   if (!latest.calibration && s.calibration) showCalibration();
   if (!latest.seed || s.state === "idle") showSeed();
+  if (s.state !== shownState) { shownState = s.state; showGuidance(); }
 }
+let shownState = null;
 
 function showSeed() {
   const d = latest.seed;
@@ -165,7 +167,7 @@ function showSeed() {
   $("r95").firstChild.textContent = fmt(d.r95_mm);
   const ready = d.stop_ready && st !== "idle";
   const el = $("stop-ready");
-  el.textContent = ready ? "STOP-READY" : `not stop-ready (${d.state})`;
+  el.textContent = ready ? "STOP-READY" : st === "idle" ? "idle: last estimate shown" : `not stop-ready (${d.state})`;
   el.className = `stop ${ready ? "yes" : "no"}`;
   $("estimate").textContent =
     `seed ${vec(d.position_mm)} mm (${d.frame}) · ${d.state} · ${d.n_used} used, ${d.n_rejected} rejected · ` +
@@ -174,6 +176,11 @@ function showSeed() {
 
 function showGuidance() {
   const g = latest.guidance;
+  if (!g) return;
+  if (latest.status && latest.status.state === "idle") {
+    $("guidance").textContent = "Idle: press Localize or Track to start an acquisition.";
+    return;
+  }
   const t = g.move_toward;
   const empty = g.uncovered_cells.length;
   $("guidance").textContent = g.stop_ready
@@ -226,7 +233,8 @@ function showEvents() {
   $("events").replaceChildren(...events.map((e) => {
     const li = document.createElement("li");
     const t = e.t_unix_s ? new Date(1e3 * e.t_unix_s).toLocaleTimeString() : "";
-    const what = [e.verb, e.device, e.message, e.error].filter(Boolean).join(" · ");
+    const what = [e.mode, e.previous && `was ${e.previous}`, e.verb, e.device, e.message, e.error]
+      .filter(Boolean).join(" · ");
     li.textContent = `${t} ${e.kind}${what ? ": " + what : ""}`;
     if (e.error || /fault|refused|bad|error/.test(e.kind)) li.className = "bad";
     return li;
@@ -257,7 +265,7 @@ const scene3d = (() => {
 
   const ellipsoid = new THREE.Mesh(
     new THREE.SphereGeometry(1, 40, 20),
-    new THREE.MeshPhongMaterial({ color: 0xff6b9a, transparent: true, opacity: 0.7, side: THREE.DoubleSide }),
+    new THREE.MeshPhongMaterial({ color: 0xff6b9a, transparent: true, opacity: 0.85, side: THREE.DoubleSide }),
   );
   ellipsoid.matrixAutoUpdate = false;
   ellipsoid.visible = false;
@@ -265,9 +273,6 @@ const scene3d = (() => {
   const centre = new THREE.Mesh(new THREE.SphereGeometry(1, 12, 8), new THREE.MeshBasicMaterial({ color: 0xffffff }));
   centre.visible = false;
   scene.add(centre);
-  const axes = new THREE.AxesHelper(1);
-  axes.visible = false;
-  scene.add(axes);
 
   const line = (color, n) => {
     const g = new THREE.BufferGeometry();
@@ -323,7 +328,6 @@ const scene3d = (() => {
     const w = d.weak_axis, L = 1.5 * r95;
     setLine(weak, [[p[0] - L * w[0], p[1] - L * w[1], p[2] - L * w[2]], [p[0] + L * w[0], p[1] + L * w[1], p[2] + L * w[2]]]);
     centre.position.copy(seedPos); centre.visible = true;
-    axes.position.copy(seedPos); axes.scale.setScalar(1.3 * r95); axes.visible = true;
     grow(seedPos);
     dirty = true;
     page.lastSeedDrawnMs = null;
@@ -380,7 +384,7 @@ const scene3d = (() => {
   }
 
   function placeInset() { // same direction as the main view, framed on the ellipsoid
-    const r = Math.max(1.6 * r95, 0.05);
+    const r = Math.max(1.2 * r95, 0.05);
     const dir = camera.position.clone().sub(camTarget).normalize();
     const dist = r / Math.sin(THREE.MathUtils.degToRad(inset.fov / 2));
     inset.position.copy(seedPos).addScaledVector(dir, dist);

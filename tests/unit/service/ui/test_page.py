@@ -1,0 +1,283 @@
+"""The cart's page in headless Chromium, as a person uses it, against the whole system on emulators.
+
+Processes: the NDI emulator on TCP, `seedloc run` with the emulated USB probe (a known tip, so it starts
+localising), and two `seedloc ui`: one as on the cart (loopback pages are operators) and one as a LAN
+would see it (loopback is view-only, the operator token unlocks). The browser is Debian's chromium driven
+by Playwright; these tests skip only when no chromium is installed (.ci/run installs it).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+import pytest
+
+from seedloc.drivers.scene import scenario
+from seedloc.service.demo import free_port
+from tests.hil.support import SCENE, stop, wait_port, write_config
+
+CHROMIUM = next(
+    (p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and os.path.exists(p)), None
+)
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
+)
+
+PY = [sys.executable, "-m", "seedloc.service.cli"]
+TOKEN = "cart-7-operator-token-for-tests"
+SHOTS = Path(os.environ.get("SEEDLOC_UI_SHOTS", "")) if os.environ.get("SEEDLOC_UI_SHOTS") else None
+
+
+def _start_ui(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
+    with open(log, "wb") as f:
+        proc = subprocess.Popen([*PY, "ui", *args], stdout=subprocess.PIPE, stderr=f)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line, f"seedloc ui did not start: {log.read_text()}"
+    return proc, json.loads(line)["ui"]
+
+
+@pytest.fixture(scope="module")
+def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    folder = tmp_path_factory.mktemp("ui")
+    ndi_port, zport = free_port(), free_port()
+    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        with open(folder / "ndi.log", "wb") as f:
+            procs.append(subprocess.Popen(
+                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", SCENE,
+                 "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=f))  # fmt: skip
+        wait_port(ndi_port)
+        cfg = write_config(folder, "uipage", f'listen = ["tcp/127.0.0.1:{zport}"]', ndi_port, epoch_ns,
+                           "enabled = false")  # fmt: skip
+        with open(folder / "daemon.log", "wb") as f:
+            daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
+                                      stdout=subprocess.PIPE, stderr=f)  # fmt: skip
+        procs.append(daemon)
+        assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
+        operator, op_url = _start_ui(
+            ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}"], folder / "ui.log"
+        )
+        procs.append(operator)
+        (folder / "ui.token").write_text(TOKEN + "\n")
+        lan, lan_url = _start_ui(
+            ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}", "--no-loopback-operator",
+             "--token-file", str(folder / "ui.token")], folder / "ui-lan.log")  # fmt: skip
+        procs.append(lan)
+        from playwright.sync_api import sync_playwright
+
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            try:
+                yield {"browser": browser, "url": op_url, "lan_url": lan_url, "folder": folder}
+            finally:
+                browser.close()
+    finally:
+        for p in reversed(procs):
+            stop(p)
+    for name in ("ui.log", "ui-lan.log"):
+        assert TOKEN not in (folder / name).read_text()
+
+
+@pytest.fixture
+def page(cart: dict[str, Any]) -> Iterator[Any]:
+    ctx = cart["browser"].new_context(viewport={"width": 1280, "height": 800})
+    p = ctx.new_page()
+    errors: list[str] = []
+    p.on("pageerror", lambda e: errors.append(str(e)))
+    yield p
+    ctx.close()
+    assert errors == [], errors
+
+
+def _text(page: Any, sel: str) -> str:
+    return str(page.locator(sel).inner_text())
+
+
+def _shot(page: Any, name: str) -> None:
+    if SHOTS is not None:
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        # Bytes, not path=: Playwright writes a path from a thread pool of its own loop.
+        (SHOTS / f"{name}.png").write_bytes(page.screenshot(full_page=True))
+
+
+def _wait_text(page: Any, sel: str, pattern: str, timeout_s: float = 30.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    text = ""
+    while time.monotonic() < deadline:
+        text = _text(page, sel)
+        if re.search(pattern, text):
+            return text
+        page.wait_for_timeout(100)
+    raise AssertionError(f"{sel} never matched {pattern!r}; last {text!r}")
+
+
+def test_page_loads_only_from_loopback_and_weighs_under_1_mb(cart: dict[str, Any], page: Any) -> None:
+    requests: list[str] = []
+    sizes: dict[str, int] = {}
+
+    def on_response(r: Any) -> None:
+        if r.url.startswith("http"):
+            sizes[r.url] = len(r.body())
+
+    page.on("request", lambda r: requests.append(r.url))
+    page.on("websocket", lambda ws: requests.append(ws.url))
+    page.on("response", on_response)
+    page.goto(cart["url"])
+    _wait_text(page, "#link", "daemon connected")
+    page.wait_for_load_state("networkidle")
+    hosts = {urlsplit(u).hostname for u in requests if not u.startswith("data:")}
+    assert hosts == {"127.0.0.1"}, requests
+    assert any(u.startswith("ws://127.0.0.1:") and u.endswith("/ws") for u in requests)
+    assert any("three.module.min.js" in u for u in requests)
+    total = sum(sizes.values())
+    assert total <= 1_000_000, sizes
+    assert total > 700_000  # three.js is in it: the sum measures what the page really loads
+
+
+def test_shows_a_converging_estimate_from_the_emulated_devices(cart: dict[str, Any], page: Any) -> None:
+    page.goto(cart["url"])
+    _wait_text(page, "#role", "operator")
+    page.click("button.cmd[data-mode=localize]")  # a new acquisition: watch it converge from the start
+    _wait_text(page, "#reply", r"start localize: done, state localizing")
+    r95: list[float] = []
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        m = re.match(r"([0-9.]+)", _text(page, "#r95"))
+        if m and page.evaluate("window.seedlocPage.seeds") > 0:
+            r95.append(float(m.group(1)))
+            if r95[-1] < 1.0 and len(r95) > 20:
+                break
+        page.wait_for_timeout(250)
+    _shot(page, "converged-1280")
+    assert _text(page, "#state") == "localizing"
+    # From many millimetres down to under one: the page follows the estimate as it converges.
+    assert r95[-1] < 1.0 and max(r95) > 4 * r95[-1], " ".join(f"{x:.2f}" for x in r95)
+    seed = re.search(r"seed \[([-0-9., ]+)\] mm \(tracker\)", _text(page, "#estimate"))
+    assert seed, _text(page, "#estimate")
+    pos = np.array([float(x) for x in seed.group(1).split(",")])
+    assert np.linalg.norm(pos - scenario(SCENE, 0).seed_mm) < 1.0
+    assert re.search(r"probe\s+up", _text(page, "#devices")) and re.search(
+        r"tracker\s+up", _text(page, "#devices")
+    )
+    assert "tip [5.00, -8.00, 150.00] mm" in _text(page, "#calibration")
+    assert "start" in _text(page, "#events")
+
+
+def test_buttons_change_the_state_and_a_refusal_shows_the_daemons_text(
+    cart: dict[str, Any], page: Any
+) -> None:
+    page.goto(cart["url"])
+    _wait_text(page, "#role", "operator")
+    page.click("button.cmd[data-verb=stop]")
+    _wait_text(page, "#reply", r"stop: done, state idle")
+    _wait_text(page, "#state", r"^idle$")
+    page.click("button.cmd[data-verb=calibrate-tip]")
+    reply = _wait_text(page, "#reply", "refused")
+    assert reply.startswith("calibrate-tip refused: calibrate-tip needs state tip-calibration (now idle)"), (
+        reply
+    )
+    assert "bad" in (page.get_attribute("#reply", "class") or "")
+    _shot(page, "refused-1280")
+    page.click("button.cmd[data-mode=tracking]")
+    _wait_text(page, "#state", r"^tracking$")
+    page.click("button.cmd[data-mode=localize]")
+    _wait_text(page, "#state", r"^localizing$")
+
+
+def test_a_view_only_page_cannot_command_until_unlocked(cart: dict[str, Any], page: Any) -> None:
+    page.goto(cart["lan_url"])
+    _wait_text(page, "#link", "daemon connected")
+    assert _text(page, "#role") == "view only"
+    assert "enter the operator token" in _text(page, "#viewonly")
+    assert page.locator("button.cmd").count() == 8
+    assert all(b.is_disabled() for b in page.locator("button.cmd").all())
+    _shot(page, "view-only-1280")
+    state = _text(page, "#state")
+    # Enabled by hand in the page, the button still gets nowhere: the server refuses, the daemon is untouched.
+    page.evaluate("document.querySelector('button.cmd[data-verb=stop]').disabled = false")
+    page.click("button.cmd[data-verb=stop]")
+    assert "view only" in _wait_text(page, "#reply", "refused")
+    page.wait_for_timeout(1500)  # a status message a second: long enough to see a change if one happened
+    assert _text(page, "#state") == state
+    page.fill("#token", "not-the-token-at-all")
+    page.click("#auth button")
+    _wait_text(page, "#reply", "wrong operator token")
+    assert _text(page, "#role") == "view only"
+    page.fill("#token", TOKEN)
+    page.click("#auth button")
+    _wait_text(page, "#role", "operator")
+    assert page.input_value("#token") == ""  # not left in the form
+    assert TOKEN not in page.url
+    assert not any(b.is_disabled() for b in page.locator("button.cmd").all())
+
+
+def test_the_3d_view_draws_the_seed_probe_and_path(cart: dict[str, Any], page: Any) -> None:
+    from PIL import Image
+
+    page.goto(cart["url"])
+    _wait_text(page, "#stop-ready", "STOP-READY", 60)
+    page.wait_for_function("window.seedlocPage.tips > 100")
+    png = page.locator("#scene").screenshot()
+    if SHOTS is not None:
+        (SHOTS / "canvas.png").write_bytes(png)
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    h, w, _ = img.shape
+    background = np.array([0x11, 0x14, 0x18])
+    drawn = np.abs(img - background).sum(axis=2) > 40
+    assert drawn.mean() > 0.01, f"only {drawn.mean():.4f} of the canvas is drawn"
+    # The close-up in the bottom right shows the ellipsoid (pink), the path shows blue lines.
+    s = int(min(w, h) * 0.38)
+    inset = img[h - 8 - s : h - 8, w - 8 - s : w - 8]
+    pink = (inset[..., 0] > 80) & (inset[..., 0] > inset[..., 1] + 30) & (inset[..., 2] > inset[..., 1])
+    assert pink.mean() > 0.1, f"ellipsoid pixels {pink.mean():.4f}"
+    blue = (img[..., 2] > 150) & (img[..., 2] > img[..., 0] + 60)
+    assert blue.sum() > 200, "no tip path drawn"
+
+
+def test_the_page_fits_a_768_px_tablet(cart: dict[str, Any]) -> None:
+    ctx = cart["browser"].new_context(viewport={"width": 768, "height": 1024})
+    try:
+        p = ctx.new_page()
+        p.goto(cart["url"])
+        _wait_text(p, "#link", "daemon connected")
+        p.wait_for_function("window.seedlocPage.seeds > 0")
+        assert p.evaluate("document.documentElement.scrollWidth") <= 768
+        for sel in ("#scene", "#state", "#r95", "#stop-ready", "button.cmd[data-verb=stop]", "#devices"):
+            box = p.locator(sel).bounding_box()
+            assert (
+                box is not None and box["width"] > 0 and box["x"] >= 0 and box["x"] + box["width"] <= 768
+            ), sel
+        _shot(p, "tablet-768")
+    finally:
+        ctx.close()
+
+
+def test_eigen_decomposition_in_the_page_matches_numpy(cart: dict[str, Any], page: Any) -> None:
+    # The ellipsoid's axes come from the page's own 3×3 solver; check it against numpy on hard cases.
+    page.goto(cart["url"])
+    page.wait_for_function("typeof window.seedlocEig === 'function'")
+    rng = np.random.default_rng(3)
+    cases = [np.diag([4.0, 1.0, 0.25]), np.eye(3) * 0.01, np.diag([1e-6, 1e-6, 1.0])]
+    for _ in range(20):
+        a = rng.normal(size=(3, 3))
+        cases.append(a @ a.T * 10 ** rng.uniform(-3, 1))
+    for c in cases:
+        out = page.evaluate("(c) => window.seedlocEig(c)", c.tolist())
+        vals, vecs = np.array(out["values"]), np.array(out["vectors"])
+        assert np.allclose(np.sort(vals), np.linalg.eigvalsh(c), rtol=1e-9, atol=1e-12 * np.abs(c).max())
+        assert np.allclose(vecs @ np.diag(vals) @ vecs.T, c, atol=1e-9 * np.abs(c).max())
+        assert np.allclose(vecs.T @ vecs, np.eye(3), atol=1e-9)
