@@ -1,7 +1,8 @@
 """`seedloc demo`: the whole system on emulated devices, as a user would run it.
 
 It starts the NDI emulator (a separate process on TCP, as a Vega on the network would be), writes a
-config whose probe is the emulated USB device, starts `seedloc run` on it, and then acts as an operator
+config whose probe is the emulated USB device, starts `seedloc run` on it and `seedloc ui` (the cart's
+page, on 127.0.0.1:8080 when that port is free), and then acts as an operator
 over zenoh: tip calibration (Protocol 2: around the seed above, then flipped below), then localisation,
 showing the live estimate against the emulated truth. Every process it starts, it stops.
 """
@@ -131,6 +132,18 @@ dir = "{work}"
         say(
             f"daemon up (zenoh tcp/127.0.0.1:{zenoh_port}, NDI emulator on 127.0.0.1:{ndi_port}); folder {work}"
         )
+        ui_port = UI_PORT if _port_free(UI_PORT) else free_port()
+        with open(work / "ui.log", "wb") as ui_log:
+            ui = subprocess.Popen([*py, "ui", "--node", "demo", "--connect", f"tcp/127.0.0.1:{zenoh_port}",
+                                   "--listen", f"127.0.0.1:{ui_port}"], stdout=subprocess.PIPE, stderr=ui_log, env=env)  # fmt: skip
+        procs.append(ui)
+        assert ui.stdout is not None
+        ui_ready = ui.stdout.readline()
+        if ui_ready:
+            summary["ui"] = json.loads(ui_ready)["ui"]
+            say(f"the cart's page: {summary['ui']} (open it in a browser; it follows the demo live)")
+        else:  # the demo goes on without it
+            say(f"the page did not start; see {work / 'ui.log'}")
         with zenoh.open(client_config([f"tcp/127.0.0.1:{zenoh_port}"])) as session:
             view = View(session, "demo")
             _wait_until_streaming(session, epoch_ns)
@@ -173,11 +186,24 @@ dir = "{work}"
             if p.stdout is not None:
                 p.stdout.close()
         summary["daemon_exit"] = procs[1].returncode if len(procs) > 1 else None
+        summary["ui_exit"] = procs[2].returncode if len(procs) > 2 else None
     if args.headless:
         print(json.dumps(summary, indent=2))
     if not args.keep:
         summary["work_dir"] = None
     return 0 if summary.get("error_mm", np.inf) < 1.0 and summary.get("daemon_exit") == 0 else 1
+
+
+UI_PORT = 8080  # the page's usual address; another free port when something already listens there
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
 
 
 def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> None:

@@ -180,6 +180,9 @@ class UiServer:
             self.session.close()
 
     # ----- zenoh → pages -----------------------------------------------------------------------------
+    def pumping(self) -> bool:
+        return bool(self._tasks) and not self._tasks[0].done()
+
     async def _pump(self) -> None:
         while True:
             n = self.pump_once()
@@ -508,7 +511,10 @@ def options_from_args(args: argparse.Namespace) -> UiOptions:
 
 async def serve(opts: UiOptions, ready: Any = None) -> None:
     """Run until SIGTERM or SIGINT. `ready(address)` is called once the page can be opened."""
+    from seedloc.service.sdnotify import Notifier
+
     server = UiServer(opts)
+    notifier = Notifier()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -517,16 +523,31 @@ async def serve(opts: UiOptions, ready: Any = None) -> None:
         address = await server.start()
         if ready is not None:
             ready(address)
-        await stop.wait()
+        notifier.ready(f"serving {address} for seedloc/{opts.node}")
+        period = notifier.watchdog_interval_s()
+        while not stop.is_set():
+            # The watchdog is pinged from the loop that serves the pages, and only while zenoh is pumped.
+            if period is not None and server.pumping():
+                notifier.watchdog()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), timeout=(period or 2.0) / 2)
+        notifier.stopping()
     finally:
         await server.stop()
 
 
 def run_ui(args: argparse.Namespace) -> int:
+    import sys
+
+    from seedloc.service.config import EX_CONFIG
     from seedloc.service.errors import UserError
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    opts = options_from_args(args)
+    try:
+        opts = options_from_args(args)
+    except UserError as exc:  # a bad config or token file: 78, which the unit does not restart on
+        print(f"seedloc ui: error: {exc}", file=sys.stderr)
+        return EX_CONFIG
 
     def ready(address: str) -> None:
         # One JSON line on stdout, like `seedloc run`, so a parent process knows where the page is.

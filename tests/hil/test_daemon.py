@@ -298,6 +298,8 @@ def test_demo_headless_calibrates_the_tip_then_localises() -> None:
     assert summary["tip_error_mm"] < 0.5
     assert summary["error_mm"] < 0.5
     assert summary["daemon_exit"] == 0
+    # Without a terminal too, the demo starts the cart's page and stops it cleanly.
+    assert summary["ui"].startswith("http://127.0.0.1:") and summary["ui_exit"] == 0
 
 
 def test_camera_configuration_converges(tmp_path: Path) -> None:

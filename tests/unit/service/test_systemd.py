@@ -603,6 +603,7 @@ def test_example_config_has_exactly_the_loader_keys() -> None:
         },
         "latency": {"tracker_s": 0.0, "probe_s": 0.0, "camera_s": 0.0},
         "recording": {"enabled": True, "dir": "", "rotate_s": 3600},
+        "ui": {"listen": "127.0.0.1:8080", "token_file": "", "loopback_operator": True},
     }
 
 
@@ -629,3 +630,68 @@ def test_example_config_and_its_commented_alternatives_load_with_the_daemon_load
         parse_config(variant, f"seedloc.toml, uncommented {m.group(1)!r}")
         tried += 1
     assert tried >= 5
+
+
+# --- seedloc-ui.service -------------------------------------------------------------------------------
+
+UI_UNIT = SYSTEMD / "seedloc-ui.service"
+
+
+@needs_analyze
+def test_ui_unit_verifies_clean_and_is_tightly_sandboxed(tmp_path: Path) -> None:
+    exe = shutil.which("seedloc", path=str(Path(sys.executable).parent))
+    assert exe
+    text = UI_UNIT.read_text()
+    assert "ExecStart=/opt/seedloc/venv/bin/seedloc ui --config /etc/seedloc/seedloc.toml" in text
+    copy = tmp_path / "seedloc-ui.service"
+    copy.write_text(text.replace("ExecStart=/opt/seedloc/venv/bin/seedloc", f"ExecStart={exe}"))
+    proc = _analyze("verify", "--recursive-errors=no", "--man=no", str(copy))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip() == ""
+    sec = _analyze("security", "--offline=yes", str(UI_UNIT))
+    if sec.returncode != 0 and "offline" in sec.stderr:
+        pytest.skip(f"this systemd-analyze has no --offline: {sec.stderr.strip()}")
+    found = re.search(r"Overall exposure level for seedloc-ui\.service: (\d+\.\d+)", sec.stdout)
+    assert found, sec.stdout[-2000:]
+    assert float(found.group(1)) <= 2.0  # no devices at all: tighter than the daemon's 2.5
+
+
+def test_ui_unit_policy() -> None:
+    e = _unit_entries(UI_UNIT)
+    one = {k: v[0] for k, v in e.items() if len(v) == 1}
+    assert one[("Service", "Type")] == "notify" and one[("Service", "NotifyAccess")] == "main"
+    assert one[("Service", "Restart")] == "on-failure"
+    assert "78" in one[("Service", "RestartPreventExitStatus")].split()
+    assert one[("Service", "PrivateDevices")] == "yes" and ("Service", "DeviceAllow") not in e
+    assert one[("Service", "User")] == "seedloc"
+    assert ("Unit", "Requires") not in e  # the page outlives a daemon restart and says so
+    assert "seedloc.service" in one[("Unit", "After")].split()
+
+
+def test_ui_notifies_ready_and_exits_78_on_a_bad_token_file(manager: FakeManager, tmp_path: Path) -> None:
+    from seedloc.service.demo import free_port
+
+    cfg = tmp_path / "seedloc.toml"
+    cfg.write_text(f'[node]\nname = "uiunit"\n[ui]\nlisten = "127.0.0.1:{free_port()}"\n')
+    env = {**os.environ, **manager.env, "WATCHDOG_USEC": "1000000"}
+    manager.sock.settimeout(30.0)
+    cmd = [sys.executable, "-m", "seedloc.service.cli", "ui", "--config", str(cfg)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        text, pid = manager.recv()
+        assert text.startswith("READY=1\nSTATUS=serving http://127.0.0.1:") and pid == proc.pid
+        assert [manager.recv() for _ in range(2)] == [("WATCHDOG=1", proc.pid)] * 2
+        proc.send_signal(signal.SIGTERM)
+        while (text := manager.message()) == "WATCHDOG=1":
+            pass
+        assert text.startswith("STOPPING=1")
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err.decode()[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+    bad = subprocess.run([*cmd, "--token-file", str(tmp_path / "missing.token")], env=env, capture_output=True,
+                         text=True, timeout=60, check=False)  # fmt: skip
+    assert bad.returncode == 78
+    assert "missing.token: cannot read" in bad.stderr

@@ -248,13 +248,16 @@ def test_view_only_page_cannot_command_until_it_sends_the_token(caplog: pytest.L
 
 def test_without_a_token_a_lan_page_is_told_commands_are_loopback_only() -> None:
     async def body() -> None:
-        async with system(loopback_operator=False) as (_, _d, url), aiohttp.ClientSession() as http:
-            async with http.ws_connect(url + "ws") as ws:
-                hello = await until(ws, lambda m: m["type"] == "hello")
-                assert hello["role"] == "viewer" and not hello["token_accepted"]
-                await ws.send_json({"type": "auth", "token": "anything"})
-                r = await until(ws, lambda m: m["type"] == "error")
-                assert "no operator token configured" in r["error"]
+        async with (
+            system(loopback_operator=False) as (_, _d, url),
+            aiohttp.ClientSession() as http,
+            http.ws_connect(url + "ws") as ws,
+        ):
+            hello = await until(ws, lambda m: m["type"] == "hello")
+            assert hello["role"] == "viewer" and not hello["token_accepted"]
+            await ws.send_json({"type": "auth", "token": "anything"})
+            r = await until(ws, lambda m: m["type"] == "error")
+            assert "no operator token configured" in r["error"]
 
     run(body)
 
@@ -351,3 +354,22 @@ def test_cli_options_read_the_token_file_and_refuse_a_short_token(tmp_path: Path
         ui.options_from_args(p.parse_args(["--config", str(cfg)]))
     with pytest.raises(UserError, match="--listen = 'nowhere' is not HOST:PORT"):
         ui.options_from_args(p.parse_args(["--listen", "nowhere"]))
+
+
+def test_three_js_is_the_pinned_release_with_its_licence() -> None:
+    import hashlib
+
+    pinned = {  # three@0.185.0 from the npm registry, as listed in docs/ui.md
+        "three.module.min.js": "86bcee248b64f44bcfc23c331ae74619061957d59cab040171dcb6fb5900beb6",
+        "three.core.min.js": "0e9dd2793e01d0d9eb4f2ab00b4ffcdd4488275ebebee5c31fa8d347bc29f0bf",
+        "LICENSE": "8b378ebe60e2fe500158cb0ac71cb5e8b7d92953c2abcc63a0eb90499653b5bc",
+    }
+    folder = ui.STATIC / "vendor" / "three"
+    assert sorted(p.name for p in folder.iterdir()) == sorted(pinned)
+    for name, digest in pinned.items():
+        assert hashlib.sha256((folder / name).read_bytes()).hexdigest() == digest, name
+    assert "MIT License" in (folder / "LICENSE").read_text()
+    docs = (Path(__file__).resolve().parents[4] / "docs" / "ui.md").read_text()
+    assert all(d in docs for d in pinned.values()) and "three@0.185.0" in docs
+    # Everything the page can load, together, within the page budget.
+    assert sum(p.stat().st_size for p in ui.STATIC.rglob("*") if p.is_file()) <= 1_000_000
