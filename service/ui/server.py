@@ -44,6 +44,8 @@ from aiohttp import WSMsgType, web
 
 log = logging.getLogger(__name__)
 
+UI_HELP = "The cart's web page: a zenoh client of the daemon serving the live 3-D view, status and commands."
+
 STATIC = Path(__file__).resolve().parent / "static"
 # The daemon's verbs (docs/zenoh.md); anything else is refused here and never reaches the daemon.
 VERBS = ("start", "stop", "reset", "calibrate-time", "calibrate-tip", "estimate", "status")
@@ -558,3 +560,24 @@ def run_ui(args: argparse.Namespace) -> int:
     except zenoh.ZError as exc:
         raise UserError(f"zenoh: {str(exc).split(' at /', 1)[0]}") from None
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`seedloc ui` on its own parser (service/cli.py hands over before building the others)."""
+    import sys
+
+    from seedloc.service.errors import UserError
+
+    p = argparse.ArgumentParser(prog="seedloc ui", description=UI_HELP)
+    add_ui_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run_ui(args)
+    except UserError as exc:
+        print(f"seedloc ui: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the listen address is taken or not ours
+        print(f"seedloc ui: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

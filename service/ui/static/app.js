@@ -8,7 +8,7 @@ const PATH_MAX = 3000;
 const fmt = (x, d = 2) => (x === null || x === undefined || !Number.isFinite(x) ? "—" : x.toFixed(d));
 const vec = (v, d = 2) => (v ? `[${v.map((x) => fmt(x, d)).join(", ")}]` : "—");
 
-const page = { seeds: 0, lastSeq: null, lastSeedDrawnMs: null, tips: 0 }; // read by tests and benchmarks
+const page = { seeds: 0, lastSeq: null, lastSeedDrawnMs: null, tips: 0, drawLog: [] }; // read by tests and benchmarks
 window.seedlocPage = page;
 
 // ----- connection ---------------------------------------------------------------------------------------
@@ -132,7 +132,8 @@ function onMessage(key, d) {
   if (key === "seed") {
     latest.seed = d; latest.seedAt = performance.now();
     page.seeds += 1; page.lastSeq = d.seq;
-    showSeed(); scene3d.seed(d);
+    scene3d.seed(d);
+    panelSoon();
   } else if (key === "probe/tip") {
     page.tips += 1; scene3d.tip(d);
   } else if (key === "guidance") {
@@ -147,6 +148,13 @@ function onMessage(key, d) {
     events.unshift(d); events.length = Math.min(events.length, 12); showEvents();
     if (d.kind === "start" || d.kind === "reset") scene3d.clearPath();
   }
+}
+
+// The text follows at 10 Hz: 45 redraws a second of the panel cannot be read, and on a cart without a GPU
+// they take the time the 3-D view needs.
+let panelTimer = null;
+function panelSoon() {
+  if (panelTimer === null) panelTimer = setTimeout(() => { panelTimer = null; showSeed(); }, 100);
 }
 
 function showStatus() {
@@ -251,7 +259,7 @@ setInterval(() => { // an estimate that stops arriving must not look live
 // ----- the 3-D view -------------------------------------------------------------------------------------
 const scene3d = (() => {
   const canvas = $("scene");
-  const renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
+  const renderer = new THREE.WebGLRenderer({ canvas, antialias: false });
   renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
   renderer.setClearColor(0x111418);
   const scene = new THREE.Scene();
@@ -284,6 +292,10 @@ const scene3d = (() => {
     return l;
   };
   const weak = line(0xf0b429, 2);
+  // Seen through the ellipsoid it lies in: drawn after it (transparent objects come last), without depth.
+  weak.material.depthTest = false;
+  weak.material.transparent = true;
+  weak.renderOrder = 2;
   const probe = line(0xd0d8e0, 2);
   const path = line(0x4aa3ff, PATH_MAX);
   const tipDot = new THREE.Mesh(new THREE.SphereGeometry(1, 16, 10), new THREE.MeshPhongMaterial({ color: 0x7fdbff }));
@@ -332,6 +344,7 @@ const scene3d = (() => {
     dirty = true;
     page.lastSeedDrawnMs = null;
     page.pendingSeq = d.seq;
+    page.pendingAt = performance.now();
   }
 
   function tip(d) {
@@ -435,7 +448,13 @@ const scene3d = (() => {
         label.hidden = true;
       }
       dirty = false;
-      if (page.pendingSeq !== undefined) { page.lastSeedDrawnMs = performance.now(); page.drawnSeq = page.pendingSeq; }
+      if (page.pendingSeq !== undefined && page.drawnSeq !== page.pendingSeq) {
+        page.lastSeedDrawnMs = performance.now();
+        page.drawnSeq = page.pendingSeq;
+        // Wall-clock ms at which each estimate was first on screen (benchmarks/ui.py reads it).
+        page.drawLog.push([page.drawnSeq, performance.timeOrigin + page.lastSeedDrawnMs, performance.timeOrigin + page.pendingAt]);
+        if (page.drawLog.length > 20000) page.drawLog.splice(0, 10000);
+      }
     }
     requestAnimationFrame(frame);
   }

@@ -151,13 +151,20 @@ def test_page_loads_only_from_loopback_and_weighs_under_1_mb(cart: dict[str, Any
 def test_shows_a_converging_estimate_from_the_emulated_devices(cart: dict[str, Any], page: Any) -> None:
     page.goto(cart["url"])
     _wait_text(page, "#role", "operator")
+    _wait_text(page, "#estimate", r"\d+ used")
+
+    def used() -> int:
+        m = re.search(r"(\d+) used", _text(page, "#estimate"))
+        return int(m.group(1)) if m else 0
+
+    used_before = used()
     page.click("button.cmd[data-mode=localize]")  # a new acquisition: watch it converge from the start
     _wait_text(page, "#reply", r"start localize: done, state localizing")
     r95: list[float] = []
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
         m = re.match(r"([0-9.]+)", _text(page, "#r95"))
-        if m and page.evaluate("window.seedlocPage.seeds") > 0:
+        if m and (r95 or used() < used_before):  # from the new acquisition's first estimate on
             r95.append(float(m.group(1)))
             if r95[-1] < 1.0 and len(r95) > 20:
                 break
@@ -244,6 +251,8 @@ def test_the_3d_view_draws_the_seed_probe_and_path(cart: dict[str, Any], page: A
     inset = img[h - 8 - s : h - 8, w - 8 - s : w - 8]
     pink = (inset[..., 0] > 80) & (inset[..., 0] > inset[..., 1] + 30) & (inset[..., 2] > inset[..., 1])
     assert pink.mean() > 0.1, f"ellipsoid pixels {pink.mean():.4f}"
+    yellow = (inset[..., 0] > 150) & (inset[..., 1] > 100) & (inset[..., 2] < 90)
+    assert yellow.sum() > 20, "no weak axis in the close-up"
     blue = (img[..., 2] > 150) & (img[..., 2] > img[..., 0] + 60)
     assert blue.sum() > 200, "no tip path drawn"
 

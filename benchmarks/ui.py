@@ -1,0 +1,136 @@
+"""`seedloc ui` benchmark (issue 15): publish → drawn on the page, measured in the browser; the ui's CPU, RSS.
+
+    .venv/bin/python -m benchmarks.ui --seconds 60
+
+This process is the daemon's side of zenoh: a peer on loopback that publishes `seed` at 45 Hz and
+`probe/tip` at 60 Hz (and `status` every second), each seed stamped with its publish wall-clock time.
+`seedloc ui` runs in its own process, and one page is open in headless Chromium (Debian's, through
+Playwright) at 1280×800. The page logs the wall-clock time at which each estimate was first rendered
+(performance.timeOrigin + performance.now(), after renderer.render in the animation frame); the latency is
+that minus the publish time, on one host and one clock. An estimate superseded before the next frame is
+never drawn and not counted (its count is printed). CPU is utime+stime of the ui process over the measured
+window as % of one core, RSS at the end. WebGL runs on SwiftShader here (no GPU), on the same 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import zenoh
+
+from benchmarks.daemon import cpu_s, rss_mb
+from seedloc.service.demo import free_port
+
+PY = [sys.executable, "-m", "seedloc.service.cli"]
+NODE = "bench"
+
+
+def _seed(seq: int, t: float, rng: np.random.Generator) -> dict[str, object]:
+    r = 0.4 + 0.1 * np.sin(seq / 50)
+    a = rng.normal(size=(3, 3)) * 0.05
+    cov = (np.diag([r**2 / 7.8, (r / 2) ** 2 / 7.8, (r / 3) ** 2 / 7.8]) + a @ a.T * 0.01).tolist()
+    return {
+        "schema": "seedloc.seed/1", "node": NODE, "seq": seq, "t_unix_s": t, "frame": "tracker",
+        "position_mm": (np.array([60.0, -110.0, -1450.0]) + rng.normal(size=3) * 0.05).tolist(),
+        "covariance_mm2": cov, "r95_mm": r, "weak_axis": [1.0, 0.0, 0.0], "state": "converging",
+        "stop_ready": False, "n_used": seq, "n_rejected": 0, "residual_rms_mm": 0.5, "gdop": 3.0,
+        "coverage": 10, "time_offset_s": 0.0,
+    }  # fmt: skip
+
+
+def _tip(k: int, t: float) -> dict[str, object]:
+    phase = k / 60
+    tip = [60 + 30 * np.cos(phase), -110 + 30 * np.sin(phase), -1450 + 20 + 5 * np.sin(3 * phase)]
+    return {"schema": "seedloc.tip/1", "node": NODE, "t_unix_s": t, "frame": "tracker", "tip_mm": tip,
+            "axis": [0.0, 0.0, -1.0]}  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--chromium", default="/usr/bin/chromium")
+    ap.add_argument("--hide-canvas", action="store_true", help="no 3-D view: what the rendering costs")
+    args = ap.parse_args(argv)
+    zport, ui_port = free_port(), free_port()
+    session = zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    })))  # fmt: skip
+    pubs = {
+        k: session.declare_publisher(f"seedloc/{NODE}/{k}", encoding=zenoh.Encoding.APPLICATION_JSON)
+        for k in ("seed", "probe/tip", "status")
+    }
+    ui = subprocess.Popen(
+        [*PY, "ui", "--node", NODE, "--connect", f"tcp/127.0.0.1:{zport}", "--listen", f"127.0.0.1:{ui_port}"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert ui.stdout is not None
+    url = json.loads(ui.stdout.readline())["ui"]
+    from playwright.sync_api import sync_playwright
+
+    rng = np.random.default_rng(0)
+    published: dict[int, float] = {}
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=args.chromium, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(url)
+            page.wait_for_function("window.seedlocPage !== undefined")
+            if args.hide_canvas:
+                page.evaluate("document.getElementById('view3d').style.display = 'none'")
+            t0 = time.monotonic()
+            warm_s = 5.0
+            cpu0 = None
+            n_seed = n_tip = 0
+            next_seed = next_tip = next_status = t0
+            while (now := time.monotonic()) < t0 + warm_s + args.seconds:
+                if cpu0 is None and now >= t0 + warm_s:
+                    cpu0, t_cpu0 = cpu_s(ui.pid), now
+                if now >= next_status:
+                    pubs["status"].put(json.dumps({"schema": "seedloc.status/1", "node": NODE, "state": "localizing",
+                                                   "message": "benchmark", "calibration": None, "devices": {},
+                                                   "recording": None}))  # fmt: skip
+                    next_status += 1.0
+                if now >= next_tip:
+                    pubs["probe/tip"].put(json.dumps(_tip(n_tip, time.time())))
+                    n_tip += 1
+                    next_tip += 1 / 60
+                if now >= next_seed:
+                    wall = time.time()
+                    pubs["seed"].put(json.dumps(_seed(n_seed, wall, rng)))
+                    if now >= t0 + warm_s:
+                        published[n_seed] = wall
+                    n_seed += 1
+                    next_seed += 1 / 45
+                # Let Playwright's loop run (it serves the page's events) between publishes.
+                page.wait_for_timeout(max(1.0, 1e3 * (min(next_seed, next_tip) - time.monotonic())))
+            assert cpu0 is not None
+            cpu_pct = 100 * (cpu_s(ui.pid) - cpu0) / (time.monotonic() - t_cpu0)
+            rss = rss_mb(ui.pid)
+            page.wait_for_timeout(500)
+            log = page.evaluate("window.seedlocPage.drawLog")
+            browser.close()
+    finally:
+        ui.terminate()
+        ui.wait(15)
+        session.close()
+    lat = np.array([t_ms - 1e3 * published[seq] for seq, t_ms, _ in log if seq in published])
+    recv = np.array([r_ms - 1e3 * published[seq] for seq, _, r_ms in log if seq in published])
+    out = {
+        "seconds": args.seconds, "seeds_published": len(published), "seeds_drawn": int(lat.size),
+        "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                       "max": float(lat.max())},
+        "publish_to_page_message_ms": {"p50": float(np.percentile(recv, 50)), "p99": float(np.percentile(recv, 99))},
+        "ui_cpu_pct_of_one_core": cpu_pct, "ui_rss_mb": rss,
+    }  # fmt: skip
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
