@@ -45,6 +45,7 @@ bench: $(VENV)
 	$(BIN)/python -m benchmarks.soak --control
 	$(BIN)/python -m benchmarks.fuzz --examples 100000
 	$(BIN)/python -m benchmarks.day --hours 24
+	$(BIN)/python -m benchmarks.ui --seconds 60
 
 clean:
 	rm -rf $(VENV) build *.egg-info
