@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             browser = pw.chromium.launch(executable_path=args.chromium, args=["--no-sandbox"])
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(url)
-            page.wait_for_function("window.seedlocPage !== undefined")
+            page.wait_for_function("() => window.seedlocPage !== undefined")
             if args.hide_canvas:
                 page.evaluate("document.getElementById('view3d').style.display = 'none'")
             t0 = time.monotonic()

@@ -124,6 +124,7 @@ class UiServer:
         self.subs: dict[str, Any] = {}
         self.pages: set[Page] = set()
         self.latest: dict[str, dict[str, Any]] = {}  # seed, guidance, status, calibration, health/<d>
+        self.latest_mono: dict[str, float] = {}  # when each arrived: a page that opens later is told its age
         self.tips: deque[dict[str, Any]] = deque(maxlen=KEEP_TIPS)
         self.events: deque[dict[str, Any]] = deque(maxlen=KEEP_EVENTS)
         self.last_status_mono = 0.0
@@ -221,6 +222,7 @@ class UiServer:
             self.events.append(data)
         else:
             self.latest[key] = data
+            self.latest_mono[key] = time.monotonic()
             if sub == "status":
                 self.last_status_mono = time.monotonic()
         self._broadcast({"type": "msg", "key": key, "data": data})
@@ -347,8 +349,9 @@ class UiServer:
 
     def _snapshot(self) -> Iterator[dict[str, Any]]:
         yield {"type": "link", "up": self.link_up, "why": self._link_why()}
+        now = time.monotonic()
         for key, data in self.latest.items():
-            yield {"type": "msg", "key": key, "data": data}
+            yield {"type": "msg", "key": key, "data": data, "age_s": round(now - self.latest_mono[key], 3)}
         for data in self.tips:
             yield {"type": "msg", "key": "probe/tip", "data": data}
         for data in self.events:

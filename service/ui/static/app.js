@@ -51,7 +51,7 @@ function handle(m) {
       if (m.role !== "operator" && m.why) showReply(false, m.why);
       break;
     case "link": setLink(m.up, m.why); break;
-    case "msg": onMessage(m.key, m.data); break;
+    case "msg": onMessage(m.key, m.data, m.age_s || 0); break;
     case "reply": onReply(m); break;
     case "error": showReply(false, m.error); break;
   }
@@ -128,9 +128,9 @@ const latest = { seed: null, status: null, guidance: null, calibration: null, se
 const health = {};
 const events = [];
 
-function onMessage(key, d) {
+function onMessage(key, d, ageS) {
   if (key === "seed") {
-    latest.seed = d; latest.seedAt = performance.now();
+    latest.seed = d; latest.seedAt = performance.now() - 1e3 * ageS; // age: a page that opens late
     page.seeds += 1; page.lastSeq = d.seq;
     scene3d.seed(d);
     panelSoon();
@@ -160,10 +160,10 @@ function panelSoon() {
 function showStatus() {
   const s = latest.status;
   $("state").textContent = s.state;
+  $("state").classList.toggle("long", s.state.length > 10);
   $("state").title = s.message || "";
   if (!latest.calibration && s.calibration) showCalibration();
-  if (!latest.seed || s.state === "idle") showSeed();
-  if (s.state !== shownState) { shownState = s.state; showGuidance(); }
+  if (s.state !== shownState) { shownState = s.state; showGuidance(); showSeed(); }
 }
 let shownState = null;
 
@@ -173,37 +173,45 @@ function showSeed() {
   if (!d) { $("r95").textContent = "—"; $("estimate").textContent = "no estimate yet"; return; }
   $("r95").innerHTML = '<span></span> <span class="unit">mm</span>';
   $("r95").firstChild.textContent = fmt(d.r95_mm);
-  const ready = d.stop_ready && st !== "idle";
+  const fresh = performance.now() - latest.seedAt < 3000;
+  const ready = d.stop_ready && acquiring() && fresh;
   const el = $("stop-ready");
-  el.textContent = ready ? "STOP-READY" : st === "idle" ? "idle: last estimate shown" : `not stop-ready (${d.state})`;
+  el.textContent = ready ? "STOP-READY" : !acquiring() ? `${st || "?"}: last estimate shown` :
+    !fresh ? "no fresh estimate" : `not stop-ready (${d.state})`;
   el.className = `stop ${ready ? "yes" : "no"}`;
   $("estimate").textContent =
     `seed ${vec(d.position_mm)} mm (${d.frame}) · ${d.state} · ${d.n_used} used, ${d.n_rejected} rejected · ` +
     `residual ${fmt(d.residual_rms_mm)} mm · GDOP ${fmt(d.gdop, 1)} · ${d.coverage}/20 directions`;
 }
 
+const MODE_HINT = {
+  idle: "Idle: press Localize or Track to start an acquisition.",
+  "tip-calibration": "Tip calibration: circle the seed with the probe above it, then flipped below it; then press Solve tip.",
+  "time-calibration": "Time calibration: move the probe to and fro over the seed; then press Solve τ.",
+};
+const acquiring = () => latest.status !== null && ["localizing", "tracking"].includes(latest.status.state);
+
 function showGuidance() {
+  const st = latest.status ? latest.status.state : null;
   const g = latest.guidance;
-  if (!g) return;
-  if (latest.status && latest.status.state === "idle") {
-    $("guidance").textContent = "Idle: press Localize or Track to start an acquisition.";
-    return;
+  if (g) {
+    const cov = $("coverage");
+    if (cov.children.length !== g.cells.length) {
+      cov.replaceChildren(...g.cells.map(() => document.createElement("div")));
+    }
+    g.cells.forEach((n, i) => {
+      const a = Math.min(1, n / 15);
+      cov.children[i].style.background = n === 0 ? "#2a313b" : `rgba(74,163,255,${0.25 + 0.75 * a})`;
+      cov.children[i].title = `ring ${Math.floor(i / 5) + 1}, sector ${(i % 5) + 1}: ${n} readings`;
+    });
   }
+  if (MODE_HINT[st]) { $("guidance").textContent = MODE_HINT[st]; return; }
+  if (!g) return;
   const t = g.move_toward;
-  const empty = g.uncovered_cells.length;
   $("guidance").textContent = g.stop_ready
     ? "Enough readings: the estimate is stop-ready."
     : `Move the probe toward (${t.map((x) => (x >= 0 ? "+" : "") + x.toFixed(2)).join(", ")}) from the seed` +
-      ` · ${empty} of 20 directions still empty`;
-  const cov = $("coverage");
-  if (cov.children.length !== g.cells.length) {
-    cov.replaceChildren(...g.cells.map(() => document.createElement("div")));
-  }
-  g.cells.forEach((n, i) => {
-    const a = Math.min(1, n / 15);
-    cov.children[i].style.background = n === 0 ? "#2a313b" : `rgba(74,163,255,${0.25 + 0.75 * a})`;
-    cov.children[i].title = `ring ${Math.floor(i / 5) + 1}, sector ${(i % 5) + 1}: ${n} readings`;
-  });
+      ` · ${g.uncovered_cells.length} of 20 directions still empty`;
 }
 
 function showCalibration() {

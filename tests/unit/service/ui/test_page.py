@@ -166,13 +166,14 @@ def test_shows_a_converging_estimate_from_the_emulated_devices(cart: dict[str, A
         m = re.match(r"([0-9.]+)", _text(page, "#r95"))
         if m and (r95 or used() < used_before):  # from the new acquisition's first estimate on
             r95.append(float(m.group(1)))
-            if r95[-1] < 1.0 and len(r95) > 20:
+            # As tests/hil waits for: a fresh acquisition can be briefly overconfident in its first hundreds.
+            if r95[-1] < 0.5 and used() > 600:
                 break
         page.wait_for_timeout(250)
     _shot(page, "converged-1280")
     assert _text(page, "#state") == "localizing"
     # From many millimetres down to under one: the page follows the estimate as it converges.
-    assert r95[-1] < 1.0 and max(r95) > 4 * r95[-1], " ".join(f"{x:.2f}" for x in r95)
+    assert r95[-1] < 0.5 and max(r95) > 4 * r95[-1], " ".join(f"{x:.2f}" for x in r95)
     seed = re.search(r"seed \[([-0-9., ]+)\] mm \(tracker\)", _text(page, "#estimate"))
     assert seed, _text(page, "#estimate")
     pos = np.array([float(x) for x in seed.group(1).split(",")])
@@ -237,7 +238,7 @@ def test_the_3d_view_draws_the_seed_probe_and_path(cart: dict[str, Any], page: A
 
     page.goto(cart["url"])
     _wait_text(page, "#stop-ready", "STOP-READY", 60)
-    page.wait_for_function("window.seedlocPage.tips > 100")
+    page.wait_for_function("() => window.seedlocPage.tips > 100")
     png = page.locator("#scene").screenshot()
     if SHOTS is not None:
         (SHOTS / "canvas.png").write_bytes(png)
@@ -263,7 +264,7 @@ def test_the_page_fits_a_768_px_tablet(cart: dict[str, Any]) -> None:
         p = ctx.new_page()
         p.goto(cart["url"])
         _wait_text(p, "#link", "daemon connected")
-        p.wait_for_function("window.seedlocPage.seeds > 0")
+        p.wait_for_function("() => window.seedlocPage.seeds > 0")
         assert p.evaluate("document.documentElement.scrollWidth") <= 768
         for sel in ("#scene", "#state", "#r95", "#stop-ready", "button.cmd[data-verb=stop]", "#devices"):
             box = p.locator(sel).bounding_box()
@@ -278,7 +279,7 @@ def test_the_page_fits_a_768_px_tablet(cart: dict[str, Any]) -> None:
 def test_eigen_decomposition_in_the_page_matches_numpy(cart: dict[str, Any], page: Any) -> None:
     # The ellipsoid's axes come from the page's own 3×3 solver; check it against numpy on hard cases.
     page.goto(cart["url"])
-    page.wait_for_function("typeof window.seedlocEig === 'function'")
+    page.wait_for_function("() => typeof window.seedlocEig === 'function'")
     rng = np.random.default_rng(3)
     cases = [np.diag([4.0, 1.0, 0.25]), np.eye(3) * 0.01, np.diag([1e-6, 1e-6, 1.0])]
     for _ in range(20):

@@ -121,6 +121,10 @@ def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon
                 daemon.publish("seed", SEED)
                 m = await until(ws, lambda m: m.get("key") == "seed")
                 assert m["data"]["seq"] == 7 and m["data"]["r95_mm"] == 0.56
+                await asyncio.sleep(0.2)
+                async with http.ws_connect(url + "ws") as late:  # a page opened later gets it, with its age
+                    m = await until(late, lambda m: m.get("key") == "seed")
+                    assert m["data"] == SEED and 0.2 <= m["age_s"] < 5
                 await ws.send_json({"type": "cmd", "id": 1, "verb": "stop"})
                 r = await until(ws, lambda m: m["type"] == "reply")
                 assert r == {
