@@ -153,7 +153,8 @@ dir = "{work}"
                 f"phase 1: tip calibration for {t1:.0f} s — the emulated surgeon circles the seed above, then below"
             )
             command(session, "demo", "start", {"mode": "tip-calibration"})
-            _show(view, t1, truth, "tip calibration: collecting", args.headless)
+            page = f" · page {summary['ui']}" if "ui" in summary else ""  # the live view clears the screen
+            _show(view, t1, truth, "tip calibration: collecting" + page, args.headless)
             say("solving the tip (seed, tip and time offset together)...")
             cal = command(session, "demo", "calibrate-tip", timeout_s=120.0)["calibration"]
             tip_err = float(np.linalg.norm(np.asarray(cal["tip_mm"]) - np.asarray(scene.tip_in_marker_mm)))
@@ -164,7 +165,7 @@ dir = "{work}"
             say(f"phase 2: localisation for {t2:.0f} s")
             t_start = time.monotonic()
             command(session, "demo", "start", {"mode": "localize"})
-            first_ready = _show(view, t2, truth, "localising", args.headless, t_start)
+            first_ready = _show(view, t2, truth, "localising" + page, args.headless, t_start)
             est = command(session, "demo", "estimate")
             err = float(np.linalg.norm(np.asarray(est["position_mm"]) - truth))
             summary.update(seed_mm=est["position_mm"], error_mm=err, r95_mm=est["r95_mm"], state=est["state"],

@@ -132,6 +132,7 @@ class UiServer:
         self.bad_messages = 0
         self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="seedloc-ui-cmd")
         self._tasks: list[asyncio.Task[None]] = []
+        self._pump_task: asyncio.Task[None] | None = None
         self.runner: web.AppRunner | None = None
         self.address = ""
 
@@ -160,7 +161,8 @@ class UiServer:
         bound = site._server.sockets[0].getsockname()  # type: ignore[union-attr]
         shown = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
         self.address = f"http://{shown}:{bound[1]}/"
-        self._tasks = [asyncio.create_task(self._pump(), name="seedloc-ui-pump")]
+        self._pump_task = asyncio.create_task(self._pump(), name="seedloc-ui-pump")
+        self._tasks = [self._pump_task]
         self._tasks.append(asyncio.create_task(self._ask_latest(), name="seedloc-ui-late-join"))
         return self.address
 
@@ -171,6 +173,7 @@ class UiServer:
             with contextlib.suppress(asyncio.CancelledError):
                 await t
         self._tasks = []
+        self._pump_task = None
         for p in list(self.pages):
             await p.ws.close(code=1001, message=b"seedloc ui is stopping")
         if self.runner is not None:
@@ -184,7 +187,7 @@ class UiServer:
 
     # ----- zenoh → pages -----------------------------------------------------------------------------
     def pumping(self) -> bool:
-        return bool(self._tasks) and not self._tasks[0].done()
+        return self._pump_task is not None and not self._pump_task.done()
 
     async def _pump(self) -> None:
         while True:
@@ -194,7 +197,8 @@ class UiServer:
                 self.link_up = up
                 self._broadcast({"type": "link", "up": up, "why": self._link_why()})
                 if up:  # (re)joined: ask for the estimate the daemon already has
-                    self._tasks.append(asyncio.create_task(self._ask_latest()))
+                    self._tasks = [t for t in self._tasks if not t.done()]
+                    self._tasks.append(asyncio.create_task(self._ask_latest(), name="seedloc-ui-late-join"))
             await asyncio.sleep(0 if n else POLL_S)
 
     def pump_once(self) -> int:
