@@ -274,7 +274,8 @@ def listen_address(text: str, what: str) -> str:
     """HOST:PORT for a server socket ([::1]:8080 for IPv6); ConfigError naming `what` otherwise."""
     host, sep, port = text.rpartition(":")
     host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    # isascii: "²".isdigit() is true too, and int() refuses it.
+    if not sep or not host or not (port.isascii() and port.isdigit() and len(port) <= 5) or not 0 < int(port) < 65536:
         raise ConfigError(f"{what} = {text!r} is not HOST:PORT, e.g. 127.0.0.1:8080")
     return text
 

@@ -328,8 +328,9 @@ def test_ui_config_section(tmp_path: Path) -> None:
     cfg = parse_config({"ui": {"listen": "0.0.0.0:9000", "token_file": "/etc/seedloc/ui.token"}})
     assert cfg.ui.listen == "0.0.0.0:9000" and cfg.ui.loopback_operator
     assert parse_config({}).ui.listen == "127.0.0.1:8080"
-    with pytest.raises(ConfigError, match=r"ui\.listen = '8080' is not HOST:PORT"):
-        parse_config({"ui": {"listen": "8080"}})
+    for bad in ("8080", "host:²", "host:0", "host:" + "9" * 5000, ":8080"):
+        with pytest.raises(ConfigError, match=r"ui\.listen = .* is not HOST:PORT"):
+            parse_config({"ui": {"listen": bad}})
     with pytest.raises(ConfigError, match=r"unknown key\(s\) ui\.token"):
         parse_config({"ui": {"token": "secret"}})  # the token lives in a file, never in the recorded config
     with pytest.raises(ConfigError, match=r"ui\.loopback_operator must be a bool"):
