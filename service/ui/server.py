@@ -179,11 +179,13 @@ class UiServer:
         if self.runner is not None:
             await self.runner.cleanup()
             self.runner = None
-        self._executor.shutdown(wait=True, cancel_futures=True)
+        # The session first: closing it ends a command still waiting for the daemon (a solve may take a
+        # minute), so the executor's threads are free to join at once.
         if self.session is not None and not self.session.is_closed():
             for s in self.subs.values():
                 s.undeclare()
             self.session.close()
+        self._executor.shutdown(wait=True, cancel_futures=True)
 
     # ----- zenoh → pages -----------------------------------------------------------------------------
     def pumping(self) -> bool:

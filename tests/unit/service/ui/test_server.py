@@ -378,3 +378,27 @@ def test_three_js_is_the_pinned_release_with_its_licence() -> None:
     assert all(d in docs for d in pinned.values()) and "three@0.185.0" in docs
     # Everything the page can load, together, within the page budget.
     assert sum(p.stat().st_size for p in ui.STATIC.rglob("*") if p.is_file()) <= 1_000_000
+
+
+def test_stopping_ends_a_command_still_waiting_for_the_daemon(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A tip solve can keep cmd/calibrate-tip open for a minute; SIGTERM must not wait for it. The wait here
+    # is longer than the test's own timeout, so a stop that waited for the reply fails the test.
+    monkeypatch.setitem(ui.COMMAND_TIMEOUT_S, "calibrate-tip", 600.0)
+
+    async def body() -> None:
+        port = free_port()
+        daemon = FakeDaemon(port)  # declares cmd/* but nobody serves it here: the query stays open
+        server = UiServer(UiOptions(node=NODE, listen="127.0.0.1:0", connect=(f"tcp/127.0.0.1:{port}",)))
+        url = await server.start()
+        try:
+            async with aiohttp.ClientSession() as http, http.ws_connect(url + "ws") as ws:
+                await until(ws, lambda m: m["type"] == "hello")
+                await ws.send_json({"type": "cmd", "id": 1, "verb": "calibrate-tip"})
+                await asyncio.sleep(0.5)
+                await server.stop()
+                assert not server.pumping() and server.session is not None and server.session.is_closed()
+        finally:
+            await server.stop()
+            daemon.close()
+
+    run(body)
