@@ -27,6 +27,8 @@ VERBS = {
              "emulators + daemon + live view: tip calibration, then localisation, against the emulated truth"),
     "watch": ("seedloc.service.watch", "add_watch_arguments", "run_watch",
               "a zenoh client showing the live estimate, r95, coverage, guidance and device health"),
+    "ui": ("seedloc.service.ui.server", "add_ui_arguments", "run_ui",
+           "the cart's web page: a zenoh client of the daemon serving live 3-D view, status and commands"),
     "replay": ("seedloc.service.replay", "add_replay_arguments", "run_replay",
                "re-run a session recording and check that it reproduces the recorded estimates"),
     "recover": ("seedloc.service.recording", "add_recover_arguments", "run_recover",
@@ -89,6 +91,11 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    words = sys.argv[1:] if argv is None else argv
+    if words[:1] == ["ui"]:  # the page's server stays small: building every verb's parser imports OpenCV
+        from seedloc.service.ui.server import main as ui_main
+
+        return ui_main(words[1:])
     parser = _build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func

@@ -100,6 +100,16 @@ class NavigationSettings:
 
 
 @dataclass(frozen=True)
+class UiSettings:
+    """`seedloc ui` (docs/ui.md). The token itself lives in token_file, never in this file: the config is
+    recorded with every session and the token must not be."""
+
+    listen: str = "127.0.0.1:8080"
+    token_file: str = ""
+    loopback_operator: bool = True
+
+
+@dataclass(frozen=True)
 class Config:
     node: str = field(default_factory=socket.gethostname)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
@@ -110,6 +120,7 @@ class Config:
     openigtlink: OpenIGTLinkSettings = field(default_factory=OpenIGTLinkSettings)
     navigation: NavigationSettings = field(default_factory=NavigationSettings)
     foxglove: FoxgloveSettings = field(default_factory=FoxgloveSettings)
+    ui: UiSettings = field(default_factory=UiSettings)
     source: str = "<defaults>"
 
     def as_dict(self) -> dict[str, Any]:
@@ -121,6 +132,7 @@ class Config:
 
 _SECTIONS = {
     "node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink", "navigation", "foxglove",
+    "ui",
 }  # fmt: skip
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
@@ -301,9 +313,17 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     if fox.listen and igtl.listen and fox.listen == igtl.listen:
         raise ConfigError(f"{where}: foxglove.listen and openigtlink.listen are both {fox.listen!r}")
 
+    u = _Section(where, "ui", data.get("ui", {}))
+    ui = UiSettings(
+        listen=listen_address(u.get("listen", str, UiSettings.listen), f"{where}: ui.listen"),
+        token_file=u.get("token_file", str, ""),
+        loopback_operator=u.get("loopback_operator", bool, True),
+    )
+    u.finish()
+
     return Config(
         node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, openigtlink=igtl,
-        navigation=navigation, foxglove=fox, source=where,
+        navigation=navigation, foxglove=fox, ui=ui, source=where,
     )  # fmt: skip
 
 
@@ -370,6 +390,21 @@ def _host_port(where: str, key: str, value: str) -> str:
     ):
         raise ConfigError(f"{where}: {key} = {value!r} is not host:port like 127.0.0.1:18944 (or empty: off)")
     return value
+
+
+def listen_address(text: str, what: str) -> str:
+    """HOST:PORT for a server socket ([::1]:8080 for IPv6); ConfigError naming `what` otherwise."""
+    host, sep, port = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    # isascii: "²".isdigit() is true too, and int() refuses it.
+    if (
+        not sep
+        or not host
+        or not (port.isascii() and port.isdigit() and len(port) <= 5)
+        or not 0 < int(port) < 65536
+    ):
+        raise ConfigError(f"{what} = {text!r} is not HOST:PORT, e.g. 127.0.0.1:8080")
+    return text
 
 
 def load_config(path: str | Path) -> Config:

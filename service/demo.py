@@ -1,7 +1,8 @@
 """`seedloc demo`: the whole system on emulated devices, as a user would run it.
 
 It starts the NDI emulator (a separate process on TCP, as a Vega on the network would be), writes a
-config whose probe is the emulated USB device, starts `seedloc run` on it, and then acts as an operator
+config whose probe is the emulated USB device, starts `seedloc run` on it and `seedloc ui` (the cart's
+page, on 127.0.0.1:8080 when that port is free), and then acts as an operator
 over zenoh: tip calibration (Protocol 2: around the seed above, then flipped below), then localisation,
 showing the live estimate against the emulated truth. Every process it starts, it stops.
 """
@@ -29,6 +30,7 @@ from seedloc.service.errors import UserError
 from seedloc.service.watch import View, client_config, render, watch_loop
 
 IGTL_PORT = 18944
+UI_PORT = 8080  # the page's usual address; another free port when something already listens there
 
 
 def _port_free(port: int) -> bool:
@@ -151,6 +153,18 @@ listen = "127.0.0.1:{igtl_port}"
         )
         say(f"OpenIGTLink for 3D Slicer on 127.0.0.1:{igtl_port} (docs/slicer.md)")
         summary["openigtlink"] = f"127.0.0.1:{igtl_port}"
+        ui_port = UI_PORT if _port_free(UI_PORT) else free_port()
+        with open(work / "ui.log", "wb") as ui_log:
+            ui = subprocess.Popen([*py, "ui", "--node", "demo", "--connect", f"tcp/127.0.0.1:{zenoh_port}",
+                                   "--listen", f"127.0.0.1:{ui_port}"], stdout=subprocess.PIPE, stderr=ui_log, env=env)  # fmt: skip
+        procs.append(ui)
+        assert ui.stdout is not None
+        ui_ready = ui.stdout.readline()
+        if ui_ready:
+            summary["ui"] = json.loads(ui_ready)["ui"]
+            say(f"the cart's page: {summary['ui']} (open it in a browser; it follows the demo live)")
+        else:  # the demo goes on without it
+            say(f"the page did not start; see {work / 'ui.log'}")
         with zenoh.open(client_config([f"tcp/127.0.0.1:{zenoh_port}"])) as session:
             view = View(session, "demo")
             _wait_until_streaming(session, epoch_ns)
@@ -160,7 +174,8 @@ listen = "127.0.0.1:{igtl_port}"
                 f"phase 1: tip calibration for {t1:.0f} s — the emulated surgeon circles the seed above, then below"
             )
             command(session, "demo", "start", {"mode": "tip-calibration"})
-            _show(view, t1, truth, "tip calibration: collecting", args.headless)
+            page = f" · page {summary['ui']}" if "ui" in summary else ""  # the live view clears the screen
+            _show(view, t1, truth, "tip calibration: collecting" + page, args.headless)
             say("solving the tip (seed, tip and time offset together)...")
             cal = command(session, "demo", "calibrate-tip", timeout_s=120.0)["calibration"]
             tip_err = float(np.linalg.norm(np.asarray(cal["tip_mm"]) - np.asarray(scene.tip_in_marker_mm)))
@@ -171,7 +186,7 @@ listen = "127.0.0.1:{igtl_port}"
             say(f"phase 2: localisation for {t2:.0f} s")
             t_start = time.monotonic()
             command(session, "demo", "start", {"mode": "localize"})
-            first_ready = _show(view, t2, truth, "localising", args.headless, t_start)
+            first_ready = _show(view, t2, truth, "localising" + page, args.headless, t_start)
             est = command(session, "demo", "estimate")
             err = float(np.linalg.norm(np.asarray(est["position_mm"]) - truth))
             summary.update(seed_mm=est["position_mm"], error_mm=err, r95_mm=est["r95_mm"], state=est["state"],
@@ -199,6 +214,7 @@ listen = "127.0.0.1:{igtl_port}"
             if p.stdout is not None:
                 p.stdout.close()
         summary["daemon_exit"] = procs[1].returncode if len(procs) > 1 else None
+        summary["ui_exit"] = procs[2].returncode if len(procs) > 2 else None
     if args.headless:
         print(json.dumps(summary, indent=2))
     if not args.keep:
