@@ -754,7 +754,7 @@ class LiveFilter:
         w = solve.noise_weights(fit.z, max(fit.scale, 1.0))
         self.spec = quality.learn_noise(
             fit.resid_mm, fit.u, pairs.R, self.tip, pairs.d_gain, pairs.noise_gain, w, self.cfg.spec,
-            pairs.cov_p_mm2, pairs.cov_r_rad2,
+            pairs.cov_p_mm2, pairs.cov_r_rad2, solve.TRIM_VAR,
         )  # fmt: skip
         self.opts = dataclasses.replace(self.opts, spec=self.spec)
         self._noise_learned_t = t

@@ -90,6 +90,7 @@ def learn_noise(
     prior: NoiseSpec,
     cov_p: FloatArray | None = None,
     cov_r: FloatArray | None = None,
+    trimmed_fraction: float = 1.0,
 ) -> NoiseSpec:
     """Variance components from range residuals: σ_d, the full pose-translation covariance, σ_r.
 
@@ -98,7 +99,8 @@ def learn_noise(
     (Helmert/MINQUE-style, weights 1/var² and the robust weights) gives them. The configured noise (or the
     mean per-pose covariance) is the prior, with NOISE_PRIOR_WEIGHT of the data's information: it decides
     what the data cannot tell apart, mainly how much of an isotropic part is range and how much pose noise.
-    Σ_p comes out positive semi-definite, σ_d at least 1 % of its prior.
+    Σ_p comes out positive semi-definite, σ_d at least 1 % of its prior. `trimmed_fraction`: the variance
+    kept by the weights' trimming (the squared residuals are divided by it).
     """
     if np.count_nonzero(weights) < MIN_NOISE_READINGS:
         return prior
@@ -122,7 +124,7 @@ def learn_noise(
         else float(np.mean(np.trace(cov_r, axis1=1, axis2=2)) / 3)
     )
     theta0 = np.array([prior.sigma_d_mm**2, cp[0, 0], cp[1, 1], cp[2, 2], cp[0, 1], cp[0, 2], cp[1, 2], sr2])
-    y = np.asarray(resid_mm, dtype=float) ** 2
+    y = np.asarray(resid_mm, dtype=float) ** 2 / trimmed_fraction
     theta = theta0
     for _ in range(3):
         var = np.maximum(f @ theta, 1e-6)

@@ -39,6 +39,8 @@ SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise lev
 BLOCK_MIN_S, BLOCK_MAX_S = 0.2, 1.0  # sandwich time blocks (_blocks)
 SHRINK_BLOCKS = 10.0  # weight, in blocks, of the model-based meat in the sandwich
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
+TRIM_SD = 3.0  # noise_weights: residuals beyond this many robust sd teach the noise nothing...
+TRIM_VAR = 0.9733  # ...and the Gaussian's variance within ±3 sd is this fraction of its own
 EIV_REL_SD = 0.5  # the EIV correction's uncertainty, as a fraction of the shift it makes (_final)
 TAU_IDENTIFIED_FRACTION = 0.5  # τ's posterior sd below this fraction of its prior's: identified
 
@@ -247,10 +249,11 @@ class _Model:
         pr = self._pairs_at(tau)
         z, _, resid, u, _ = self.evaluate(x)
         z = z[: self.n_data]
-        w = noise_weights(z, 1.0 if scale is None else scale)
+        w = noise_weights(z, _robust_scale(z) if scale is None else scale)
         learned = quality.learn_noise(
-            resid, u, pr.R, t, pr.d_gain, pr.noise_gain, w, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2
-        )
+            resid, u, pr.R, t, pr.d_gain, pr.noise_gain, w, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2,
+            TRIM_VAR,
+        )  # fmt: skip
         self.opts = replace(self.opts, spec=learned)
         self.pairs = replace(self.pairs, cov_p_mm2=None, cov_r_rad2=None)
 
@@ -304,11 +307,10 @@ class _Model:
 
 
 def noise_weights(z: FloatArray, scale: float) -> FloatArray:
-    """Weights for learning the noise from squared residuals: the robust weights of the readings within
-    3 robust sd. A squared residual weighs an outlier's pull twice over, enough to inflate Σ (and so the
-    EIV corrections) by 2–3× at 8 % gross pose errors."""
-    k = CAUCHY_C * scale
-    return np.asarray(np.where(np.abs(z) <= 3.0 * scale, 1.0 / (1.0 + (z / k) ** 2), 0.0))
+    """Weights for learning the noise from squared residuals: the readings within 3 robust sd count, the
+    rest not at all. A squared residual weighs an outlier's pull twice over (8 % gross pose errors inflated
+    Σ, and so the EIV corrections, 2–3×); a soft robust weight instead would bias every variance low."""
+    return np.asarray(np.abs(z) <= TRIM_SD * scale, dtype=float)
 
 
 def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -533,12 +535,19 @@ def _irls(
     converged = False
     it = 0
 
+    # Prior rows (beyond nd) are Gaussian, never robust: a prior that the data contradict must still pull.
     def cost_of(zz: FloatArray, kk: float) -> float:
-        return _cauchy_cost(zz, CAUCHY_C * kk) if robust else 0.5 * float(zz @ zz)
+        tail = 0.5 * float(zz[nd:] @ zz[nd:])
+        return (_cauchy_cost(zz[:nd], CAUCHY_C * kk) if robust else 0.5 * float(zz[:nd] @ zz[:nd])) + tail
+
+    def weights(zz: FloatArray, kk: float) -> FloatArray:
+        w = 1.0 / (1.0 + (zz / (CAUCHY_C * kk)) ** 2) if robust else np.ones_like(zz)
+        w[nd:] = 1.0
+        return w
 
     cost = cost_of(z, k)
     for it in range(1, max_iter + 1):  # noqa: B007 (iterations are reported)
-        w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+        w = weights(z, k)
         h = jac.T @ (w[:, None] * jac)
         g = jac.T @ (w * z)
         improved = False
@@ -574,7 +583,7 @@ def _irls(
         # Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
         # optimum (the correction is small, so no line search is needed).
         for _ in range(eiv_steps):
-            w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+            w = weights(z, k)
             h = jac.T @ (w[:, None] * jac)
             g = jac.T @ (w * z)
             corr = np.zeros_like(g)
@@ -582,7 +591,7 @@ def _irls(
             step = -np.linalg.solve(h + 1e-9 * np.eye(len(h)), g - corr)
             x = x + step
             z, jac, resid, u, r = model.evaluate(x)
-    w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+    w = weights(z, k)
     cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s)
     z, w = z[:nd], w[:nd]
     return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)

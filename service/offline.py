@@ -84,15 +84,19 @@ def _add_common(p: argparse.ArgumentParser) -> None:
         "--time-offset",
         default="auto",
         help="τ in seconds (a distance stamped t goes with the pose at t − τ), or 'auto' to solve it within "
-        "±0.2 s (default auto)",
+        "±0.2 s of its prior (the tip file's τ, else 0; sd 0.1 s), marginalised into the covariance; the output's "
+        "time_offset_identified says whether the motion told τ (default auto)",
     )
     p.add_argument(
         "--tracker",
         choices=sorted(TRACKER_SPECS),
         default="optical",
-        help="pose-noise model: optical (NDI, 0.1 mm / 0.05°) or camera (marker, 0.8/0.8/2.5 mm / 1°)",
+        help="prior of the pose noise: optical (NDI, 0.1 mm / 0.05°) or camera (marker, 0.8/0.8/2.5 mm / 1°). The "
+        "noise in use is learned from the residuals (reported as `noise`); this only starts it (default optical)",
     )
-    p.add_argument("--sigma-d", type=float, default=None, help="distance noise σ in mm (default 0.5)")
+    p.add_argument(
+        "--sigma-d", type=float, default=None, help="prior of the distance noise σ in mm (default 0.5)"
+    )
     p.add_argument("--no-robust", action="store_true", help="plain least squares instead of the Cauchy loss")
 
 
@@ -142,8 +146,10 @@ def add_parsers(sub: Any) -> None:
     m.set_defaults(func=cmd_simulate)
 
 
-def _options(args: argparse.Namespace, tau: float | None) -> solve.SolveOptions:
-    return solve.SolveOptions(spec=_spec(args), robust=not args.no_robust, time_offset_s=tau)
+def _options(args: argparse.Namespace, tau: float | None, tau_prior_s: float = 0.0) -> solve.SolveOptions:
+    return solve.SolveOptions(
+        spec=_spec(args), robust=not args.no_robust, time_offset_s=tau, tau_prior_s=tau_prior_s
+    )
 
 
 def _load(args: argparse.Namespace) -> tuple[PoseTrack, DistanceTrack]:
@@ -154,13 +160,14 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if args.trace and not args.live:
         raise UserError("--trace needs --live")
     poses, dists = _load(args)
+    tip_tau: float | None = None
     if args.tip is not None:
-        tip, _ = interchange.read_tip(args.tip)
+        tip, tip_tau = interchange.read_tip(args.tip)
     else:
         tip = _parse_vec3(args.tip_mm, "--tip-mm")
     tau = _time_offset(args.time_offset)
     try:
-        sol = solve.localize(poses, dists, tip, _options(args, tau))
+        sol = solve.localize(poses, dists, tip, _options(args, tau, tip_tau or 0.0))
     except solve.SolveError as exc:
         raise UserError(str(exc)) from None
     out: dict[str, Any] = sol.as_dict()

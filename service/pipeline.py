@@ -268,7 +268,9 @@ class Pipeline:
             "weak_axis": d["weak_axis"], "state": d["state"], "stop_ready": d["stop_ready"], "n_pairs": d["n_pairs"],
             "n_used": d["n_used"], "n_rejected": d["n_rejected"], "residual_rms_mm": d["residual_rms_mm"],
             "residual_ratio": d["residual_ratio"], "gdop": d["gdop"], "coverage": d["coverage"],
-            "time_offset_s": d["time_offset_s"],
+            "time_offset_s": d["time_offset_s"], "time_offset_sd_s": d["time_offset_sd_s"],
+            "time_offset_identified": d["time_offset_identified"],
+            "noise": None if self.live is None else self.live.spec.as_dict(),
         }  # fmt: skip
 
     # ----- commands ----------------------------------------------------------------------------------
@@ -417,7 +419,7 @@ class Pipeline:
             "calibration": None if self.calibration is None else self.calibration.as_dict(),
             "buffered": {"poses": len(self._poses), "distances": len(self._dists)},
             "samples": {"poses": self.n_poses, "distances": self.n_distances, "out_of_order": self.n_out_of_order},
-            "latest": None if self.latest is None else {k: self.latest[k] for k in ("position_mm", "r95_mm", "state", "stop_ready")},
+            "latest": None if self.latest is None else {k: self.latest[k] for k in ("position_mm", "r95_mm", "state", "stop_ready", "time_offset_identified")},
         }  # fmt: skip
 
 

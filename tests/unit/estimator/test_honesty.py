@@ -1,0 +1,135 @@
+"""The uncertainty stays honest on data the estimator was not built from (issue: honest everywhere).
+
+The acquisitions come from benchmarks/honesty.py, a generator written without drivers/scene.py. Each test
+pins one property that, when broken, let the 95 % ellipsoid miss the truth there.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from benchmarks import honesty
+from seedloc.estimator import live, solve
+from seedloc.estimator.live import LiveConfig
+from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.service.livetrace import replay_live
+
+
+def test_the_covariance_counts_errors_that_readings_share() -> None:
+    """Readings in groups of ten share one error (a slow camera frame): their information is that of one
+    reading each, and a covariance that treats them as independent is ten times too small."""
+    rng = np.random.default_rng(3)
+    n, group = 2000, 10
+    # Readings close in time see the seed from nearly the same direction.
+    u = np.repeat(rng.normal(size=(n // group, 3)), group, axis=0) + 0.05 * rng.normal(size=(n, 3))
+    jac = u / np.linalg.norm(u, axis=1)[:, None]
+    t_s = np.arange(n) * 0.02  # 50 Hz: a group spans 0.2 s, inside one block of the sandwich
+    estimates, reported, naive = [], [], []
+    for _ in range(300):
+        e = np.repeat(rng.normal(size=n // group), group) + 0.1 * rng.normal(size=n)
+        estimates.append(np.linalg.lstsq(jac, e, rcond=None)[0])
+        reported.append(solve._covariance(e, jac, 1.0, n, False, t_s))
+        naive.append(solve._covariance(e, jac, 1.0, n, False, None))
+    actual = np.cov(np.array(estimates).T)
+    ratio = np.trace(np.mean(reported, axis=0)) / np.trace(actual)
+    assert 0.75 < ratio < 1.35
+    assert np.trace(np.mean(naive, axis=0)) < 0.25 * np.trace(actual)  # what ignoring them would report
+
+
+def _run(family: str, seed: int, seconds: float = 40.0, **changes: object) -> honesty.Run:
+    fam = honesty.FAMILIES[family]
+    if changes:
+        honesty.FAMILIES[family] = dataclasses.replace(fam, **changes)  # type: ignore[arg-type]
+    try:
+        return honesty.generate(family, np.random.default_rng(seed), seconds)
+    finally:
+        honesty.FAMILIES[family] = fam
+
+
+def test_batch_covariance_carries_the_time_offset_uncertainty() -> None:
+    """With τ solved, the seed's covariance is marginal over τ: wider, along ∂s/∂τ, than at τ fixed."""
+    run = _run("tau", 1)
+    poses, dists = run.pose_track(), run.distance_track()
+    free = solve.localize(
+        poses, dists, run.tip_mm, solve.SolveOptions(spec=run.configured, time_offset_s=None)
+    )
+    assert free.time_offset_identified is True
+    assert free.time_offset_sd_s is not None and free.time_offset_sd_s > 0
+    fixed = solve.localize(
+        poses, dists, run.tip_mm, solve.SolveOptions(spec=run.configured, time_offset_s=free.time_offset_s)
+    )
+    extra = free.covariance_mm2 - fixed.covariance_mm2
+    assert np.linalg.eigvalsh(extra)[0] > -0.05 * np.trace(fixed.covariance_mm2)
+    assert np.trace(extra) > 0.05 * np.trace(fixed.covariance_mm2)
+
+
+def test_an_unidentified_time_offset_stays_at_its_prior_and_says_so() -> None:
+    """Readings taken while the probe hardly moves cannot tell τ: the solver keeps the configured τ and
+    reports it as not identified, instead of a confident jump to a far minimum."""
+    run = _run("optical", 2, 20.0)
+    poses = run.pose_track()
+    # Freeze the probe: every pose is the first one, so the ranges do not change with τ.
+    still = PoseTrack.from_arrays(
+        poses.t_s, np.repeat(poses.q_wxyz[:1], len(poses), 0), np.repeat(poses.p_mm[:1], len(poses), 0)
+    )
+    rng = np.random.default_rng(0)
+    r0 = float(np.linalg.norm(run.seed_mm - (still.R[0] @ run.tip_mm + still.p_mm[0])))
+    d = DistanceTrack(run.dist_t_s, r0 + rng.normal(0, 0.5, len(run.dist_t_s)))
+    # One pose gives no geometry: add a second frozen probe position seen later, still without motion.
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tau_prior_s=0.03)
+    with pytest.raises(solve.SolveError):  # one direction cannot locate a seed at all: said, not guessed
+        solve.localize(still, d, run.tip_mm, opts)
+    # With the usual motion but τ's prior far tighter than the data, τ is the prior's and flagged.
+    sol = solve.localize(
+        poses, run.distance_track(), run.tip_mm, dataclasses.replace(opts, tau_prior_sd_s=1e-4)
+    )
+    assert sol.time_offset_identified is False
+    assert abs(sol.time_offset_s - 0.03) < 1e-3
+
+
+def test_noise_components_are_learned_from_the_residuals() -> None:
+    """Configured 0.5 mm, the distances really have 1.5 mm; camera pose noise of 1/1/3 mm lies along an
+    axis nobody configured. The solver reports what it learned, and finds the camera's depth axis."""
+    under = _run("underconfigured", 4)
+    sol = solve.localize(
+        under.pose_track(), under.distance_track(), under.tip_mm,
+        solve.SolveOptions(spec=under.configured, time_offset_s=0.0),
+    )  # fmt: skip
+    # What the ranges tell is the total along each line of sight (range noise and pose noise seen along
+    # it add up); how much of an isotropic part is which, the prior decides. True: 1.5² + 0.3² mm².
+    pr = solve._Model(
+        under.pose_track(), under.distance_track(), 0.0, solve.SolveOptions(), False, False, under.tip_mm
+    ).pairs
+    v = sol.seed_mm - pr.tips(under.tip_mm)
+    u = v / np.linalg.norm(v, axis=1)[:, None]
+    along = sol.noise.sigma_d_mm**2 + np.einsum("ni,ij,nj->n", u, sol.noise.cov_p_mm2, u)
+    assert 0.8 * (1.5**2 + 0.3**2) < float(np.median(along)) < 1.25 * (1.5**2 + 0.3**2)
+    assert sol.noise.sigma_d_mm > 1.0  # far from the configured 0.5
+    cam = _run("camera", 5, 60.0, sigma_r_deg=0.0, outlier_frac=(0.0, 0.0), distance_nu=None)
+    sol = solve.localize(
+        cam.pose_track(), cam.distance_track(), cam.tip_mm,
+        solve.SolveOptions(spec=cam.configured, time_offset_s=cam.tau_s),
+    )  # fmt: skip
+    true_axis = np.linalg.eigh(cam.pose_cov_tip_mm2[0])[1][:, -1]
+    learned_axis = np.linalg.eigh(sol.noise.cov_p_mm2)[1][:, -1]
+    assert abs(float(true_axis @ learned_axis)) > np.cos(np.radians(25))
+    assert np.linalg.norm(sol.seed_mm - cam.seed_mm) < 3 * np.sqrt(np.trace(sol.covariance_mm2))
+
+
+def test_live_covariance_carries_the_time_offset_uncertainty() -> None:
+    """The live filter publishes a covariance marginal over τ: the same stream with τ's prior made exact
+    publishes a smaller one."""
+    run = _run("tau", 3, 12.0)
+    poses, dists = run.pose_track(), run.distance_track()
+    tip = (float(run.tip_mm[0]), float(run.tip_mm[1]), float(run.tip_mm[2]))
+    loose = replay_live(poses, dists, LiveConfig(tip_mm=tip, spec=run.configured))[-1]
+    exact = replay_live(
+        poses,
+        dists,
+        LiveConfig(tip_mm=tip, spec=run.configured, time_offset_s=run.tau_s, time_offset_sd_s=1e-6),
+    )[-1]
+    assert loose.time_offset_identified and np.isfinite(loose.time_offset_sd_s)
+    assert abs(loose.time_offset_s - run.tau_s) < 5 * loose.time_offset_sd_s + 1e-3
+    assert np.trace(loose.covariance_mm2) > 1.02 * np.trace(exact.covariance_mm2)
+    assert live.LiveState(loose.state) is not live.LiveState.DIVERGED
