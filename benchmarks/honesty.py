@@ -928,11 +928,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     tasks = [(n, i, a.duration, a.live_seconds) for n in names for i in range(a.runs)]
     t0 = time.perf_counter()
-    if a.jobs == 1:
-        results = [_task(t) for t in tasks]
-    else:
-        with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
-            results = pool.map(_task, tasks, chunksize=1)
+    results: list[dict[str, Any]] = []
+    with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
+        # Progress on stderr: a full run takes about half an hour on two cores.
+        for r in pool.imap_unordered(_task, tasks, chunksize=1):
+            results.append(r)
+            done = len(results)
+            left = (time.perf_counter() - t0) / done * (len(tasks) - done)
+            print(
+                f"\r{done}/{len(tasks)} runs, about {left / 60:.0f} min left ",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+    print(file=sys.stderr)
+    order = {(n, i): k for k, (n, i, *_rest) in enumerate(tasks)}
+    results.sort(key=lambda r: order[(r["family"], r["index"])])
     wall = time.perf_counter() - t0
     summary = summarise(results)
     print(table(summary))

@@ -63,7 +63,8 @@ class LiveConfig:
     step_sd_mm: float = 8.0  # prior widening across a detected step
     step_rms: float = 2.0  # ...when their normalised RMS exceeds this twice running (χ²₂₂ > 88: not noise)
     time_offset_sd_s: float = 0.1  # τ's prior around time_offset_s
-    tau_period_s: float = 1.0  # τ is profiled at an anchor this often...
+    tau_period_s: float = 2.0  # τ is profiled at an anchor this often...
+    tau_window_s: float = 30.0  # ...over the readings of this last span (bounded cost, conservative σ_τ)...
     tau_step_s: float = 0.01  # ...at τ and τ ± this...
     tau_repair_s: float = (
         0.002  # ...and moved (every reading re-paired) when off by more than this and its sd
@@ -687,8 +688,8 @@ class LiveFilter:
         return np.asarray(keys[med > self.cfg.gate_k * max(fit.scale, 1.0)], dtype=np.int64)
 
     def _profile_time_offset(self, t: float, fit: solve.Fit, bad: NDArray[np.int64]) -> FloatArray:
-        """Every tau_period_s, the robust cost at τ and τ ± tau_step_s (every reading re-paired, so the
-        residuals are exact), with τ's prior: the parabola's vertex is τ's estimate, its curvature τ's
+        """Every tau_period_s, the robust cost at τ and τ ± tau_step_s over the readings of the last
+        tau_window_s (every one re-paired, so the residuals are exact), with τ's prior: the parabola's vertex is τ's estimate, its curvature τ's
         information (Huber's E[ψ²]/E[ψ'] for the robust cost), and the seeds at τ ± step give ∂s/∂τ.
         τ moves (and every reading is re-paired there) when the vertex is off by more than tau_repair_s
         and its sd. Returns the seed at the τ now in use."""
@@ -707,8 +708,9 @@ class LiveFilter:
             object.__setattr__(poses, "valid", valid)
         step = self.cfg.tau_step_s
         k = max(self._batch_scale, fit.scale, 1.0)
-        n_ref = max(len(fit.z), 1)
-        costs, seeds, factor = [], [], 1.0
+        costs, seeds, factor, n_common = [], [], 1.0, 0
+        recent = dists.t_s >= dists.t_s[-1] - self.cfg.tau_window_s
+        dists = DistanceTrack(dists.t_s[recent], dists.d_mm[recent])
         for dtau in (-step, 0.0, step):
             tau = self.tau + dtau
             pr, _ = pair_streams(poses, self._ready_distances(dists, poses, tau), tau, self.cfg.max_gap_s)
@@ -720,11 +722,13 @@ class LiveFilter:
             psi, dpsi = solve._psi(f.z, solve.CAUCHY_C * k, True)
             if dtau == 0.0:
                 factor = float(np.mean(psi**2) / max(float(np.mean(dpsi)), 1e-12))
+                n_common = len(f.z)
             cost = (
                 0.5 * (solve.CAUCHY_C * k) ** 2 * float(np.mean(np.log1p((f.z / (solve.CAUCHY_C * k)) ** 2)))
             )
-            costs.append(cost * n_ref)
+            costs.append(cost)  # per reading: the pairs differ slightly with τ
             seeds.append(f.x[:3])
+        costs = [c * n_common for c in costs]  # one count for all three, so they compare
         prior = [
             0.5 * ((self.tau + d - self.cfg.time_offset_s) / self.cfg.time_offset_sd_s) ** 2
             for d in (-step, 0.0, step)
@@ -732,15 +736,16 @@ class LiveFilter:
         c_m, c_0, c_p = (c / factor + q for c, q in zip(costs, prior, strict=True))
         curv = (c_p - 2 * c_0 + c_m) / (step * step)  # d²cost/dτ²: τ's information
         if not curv > 0:
-            return np.asarray(seeds[1])
+            return np.asarray(x)
         move = float(np.clip(-(c_p - c_m) / (2 * step) / curv, -3 * step, 3 * step))
         self.tau_sd = float(1.0 / np.sqrt(curv))
         self._tau_identified = self.tau_sd < solve.TAU_IDENTIFIED_FRACTION * self.cfg.time_offset_sd_s
         self._tau_gain = (seeds[2] - seeds[0]) / (2 * step)
+        # The window's seeds only measure how τ moves the seed: the anchor (all pairs) stays the estimate.
         if abs(move) > max(self.cfg.tau_repair_s, self.tau_sd):
             self._repair(float(np.clip(self.tau + move, -1.0, 1.0)))
-            return np.asarray(seeds[1] + self._tau_gain * move)
-        return np.asarray(seeds[1])
+            return np.asarray(x + self._tau_gain * move)
+        return np.asarray(x)
 
     def _learn_noise(self, t: float, fit: solve.Fit, pairs: Pairs) -> bool:
         """Every noise_period_s, the variance components from the anchor's residuals over `pairs` (as the

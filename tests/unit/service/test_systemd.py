@@ -359,16 +359,21 @@ enabled = false
         assert pid == proc.pid
         pings = [manager.recv() for _ in range(3)]
         assert pings == [("WATCHDOG=1", proc.pid)] * 3
-        proc.send_signal(signal.SIGTERM)
-        while (text := manager.message()) == "WATCHDOG=1":
-            pass
-        assert text.startswith("STOPPING=1")
-        _, err = proc.communicate(timeout=30)
-        assert proc.returncode == 0, err.decode()[-2000:]
+        _stop_cleanly(manager, proc)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate(timeout=10)
+
+
+def _stop_cleanly(manager: FakeManager, proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM: the watchdog pings stop with STOPPING=1, and the process exits 0."""
+    proc.send_signal(signal.SIGTERM)
+    while (text := manager.message()) == "WATCHDOG=1":
+        pass
+    assert text.startswith("STOPPING=1")
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err.decode()[-2000:]
 
 
 def test_daemon_exits_78_on_a_bad_config_before_notifying(manager: FakeManager, tmp_path: Path) -> None:
@@ -683,12 +688,7 @@ def test_ui_notifies_ready_and_exits_78_on_a_bad_token_file(manager: FakeManager
         text, pid = manager.recv()
         assert text.startswith("READY=1\nSTATUS=serving http://127.0.0.1:") and pid == proc.pid
         assert [manager.recv() for _ in range(2)] == [("WATCHDOG=1", proc.pid)] * 2
-        proc.send_signal(signal.SIGTERM)
-        while (text := manager.message()) == "WATCHDOG=1":
-            pass
-        assert text.startswith("STOPPING=1")
-        _, err = proc.communicate(timeout=30)
-        assert proc.returncode == 0, err.decode()[-2000:]
+        _stop_cleanly(manager, proc)
     finally:
         if proc.poll() is None:
             proc.kill()
