@@ -32,9 +32,10 @@ lint: $(VENV) typecheck
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# The figures in docs/benchmarks.md (about two hours on 2 cores); each module's --help tells its options.
+# The figures in docs/benchmarks.md (about three hours on 2 cores); each module's --help tells its options.
 bench: $(VENV)
 	$(BIN)/python -m benchmarks.accuracy --runs 30
+	$(BIN)/python -m benchmarks.honesty --runs 50 --families all --jobs 2 --duration 60 --live-seconds 30
 	$(BIN)/python -m benchmarks.live --runs 20 --moving-runs 10 --plot docs/live-s1-s2.png
 	$(BIN)/python -m benchmarks.daemon --seconds 60
 	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera
@@ -46,6 +47,9 @@ bench: $(VENV)
 	$(BIN)/python -m benchmarks.fuzz --examples 100000
 	$(BIN)/python -m benchmarks.day --hours 24
 	$(BIN)/python -m benchmarks.ui --seconds 60
+	$(BIN)/python -m benchmarks.igtl --seconds 20
+	$(BIN)/python -m benchmarks.igtl --source --seconds 600
+	$(BIN)/python -m benchmarks.navigation --seconds 30 --runs 3
 
 clean:
 	rm -rf $(VENV) build *.egg-info
