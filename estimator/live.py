@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from seedloc.estimator import quality, solve
 from seedloc.estimator.geometry import quat_to_matrix_one
 from seedloc.estimator.quality import NoiseSpec, StopRule
-from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_at_poses, pair_streams
+from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_streams
 
 FloatArray = NDArray[np.float64]
 
@@ -254,9 +254,7 @@ class LiveFilter:
         self._pcp, self._pcr = _Grow((3, 3)), _Grow((3, 3))
         self._dt, self._dd = _Grow(()), _Grow(())
         self._next_dist = 0  # first distance not yet paired (distance-time pairing)
-        self._next_pose = 0  # first pose not yet paired (pose-time pairing)
         self._since_unpaired_check = 0
-        self._at_poses: bool | None = None
         self._pairs: list[Pairs] = []
         self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
         self._n_pairs = 0
@@ -366,7 +364,6 @@ class LiveFilter:
         if b_p > a_p:
             for g in (self._pt, self._pq, self._pp, self._pR, self._pv, self._pcp, self._pcr):
                 g.drop_range(a_p, b_p)
-            self._next_pose = _moved(self._next_pose, a_p, b_p)
         if b_d > a_d:
             self._dt.drop_range(a_d, b_d)
             self._dd.drop_range(a_d, b_d)
@@ -387,13 +384,9 @@ class LiveFilter:
     def _advance(self) -> list[LiveEstimate]:
         if self._pt.n < 2 or self._dt.n < 2:
             return []
-        if self._at_poses is False and (
-            self._next_dist >= self._dt.n or self._dt.view[self._next_dist] > self._pt.view[-1] + self.tau
-        ):
+        if self._next_dist >= self._dt.n or self._dt.view[self._next_dist] > self._pt.view[-1] + self.tau:
             return []  # nothing new can be paired yet: skip building the tracks
         poses, dists = self._tracks()
-        # Every reading pairs with the pose interpolated at its time, as in the batch (solve._Model).
-        self._at_poses = False
         new = self._pairs_ready(poses, dists)
         if len(new) == 0:
             return []
@@ -420,18 +413,8 @@ class LiveFilter:
         return out
 
     def _pairs_ready(self, poses: PoseTrack, dists: DistanceTrack) -> Pairs:
-        if self._at_poses:
-            period = float(np.median(np.diff(poses.t_s[-20:])))
-            horizon = dists.t_s[-1] - self.tau - 0.5 * period
-            last = int(np.searchsorted(poses.t_s, horizon, side="right"))
-            ks = np.arange(self._next_pose, last, dtype=np.int64)
-            ks = ks[poses.valid[ks]]
-            self._next_pose = max(self._next_pose, last)
-            if len(ks) == 0:
-                return _empty_pairs()
-            pairs, _ = pair_at_poses(poses, dists, self.tau, self.cfg.max_gap_s, pose_subset=ks)
-            return pairs
-        # Distance-time pairing: a reading is final once a pose at or after its corrected time exists.
+        """Every reading pairs with the pose interpolated at its time, as in the batch (solve._Model): a
+        reading is final once a pose at or after its corrected time exists."""
         horizon = poses.t_s[-1] + self.tau
         last = int(np.searchsorted(dists.t_s, horizon, side="right"))
         if last <= self._next_dist:
@@ -555,12 +538,10 @@ class LiveFilter:
         k = int(pairs.bracket.min())  # the oldest pose a kept pair (or a later reading) uses
         t_from = self._pt.view[k] + self.tau - 1.0
         j = int(np.searchsorted(self._dt.view, t_from, side="left"))
-        j = min(j, self._next_dist) if not self._at_poses else j
-        if not self._at_poses:
-            j = min(j, int(pairs.index.min()))
+        j = min(j, self._next_dist, int(pairs.index.min()))
         pairs = dataclasses.replace(
             pairs,
-            index=pairs.index - (k if self._at_poses else j),
+            index=pairs.index - j,
             bracket=pairs.bracket - k,
             nearest=pairs.nearest - k,
         )
@@ -571,7 +552,6 @@ class LiveFilter:
         self._tips.drop_first(drop)
         self._sigs.drop_first(drop)
         self._next_dist -= j
-        self._next_pose = max(self._next_pose - k, 0)
         self._pairs = [pairs]
 
     def _reanchor(self, t: float) -> None:
