@@ -36,7 +36,7 @@ BoolArray = NDArray[np.bool_]
 CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian
 MAD_TO_SIGMA = 1.4826
 SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise level is averaged
-BLOCK_MIN_S, BLOCK_MAX_S = 0.2, 1.0  # sandwich time blocks (_blocks)
+BLOCK_MIN_S, BLOCK_MAX_S, MAX_BLOCKS = 0.2, 1.0, 400  # sandwich time blocks (_blocks)
 SHRINK_BLOCKS = 10.0  # weight, in blocks, of the model-based meat in the sandwich
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
 TRIM_SD = 3.0  # noise_weights: residuals beyond this many robust sd teach the noise nothing...
@@ -425,7 +425,7 @@ def _psi(z: FloatArray, c: float, robust: bool) -> tuple[FloatArray, FloatArray]
 
 
 def _blocks(t_s: FloatArray) -> tuple[NDArray[np.int64], int]:
-    """Time blocks for the sandwich: at least ~50 of them, each BLOCK_MIN_S..BLOCK_MAX_S long.
+    """Time blocks for the sandwich: ~50 or more, each BLOCK_MIN_S..BLOCK_MAX_S long, at most MAX_BLOCKS.
 
     Readings within a block may share an error (one pose's error, a τ misfit over one stroke, a drift);
     blocks long enough to hold such errors and numerous enough that their sum is a stable estimate.
@@ -433,7 +433,9 @@ def _blocks(t_s: FloatArray) -> tuple[NDArray[np.int64], int]:
     if len(t_s) == 0:
         return np.zeros(0, dtype=np.int64), 0
     t0, span = float(np.min(t_s)), float(np.ptp(t_s))
-    width = min(max(span / 50.0, BLOCK_MIN_S), BLOCK_MAX_S)
+    # At most MAX_BLOCKS: the slow component's kernel is blocks × blocks (an hour-long file at 1 s would
+    # need 100 MB for it).
+    width = max(min(max(span / 50.0, BLOCK_MIN_S), BLOCK_MAX_S), span / MAX_BLOCKS)
     raw = np.floor((np.asarray(t_s) - t0) / width).astype(np.int64)
     keys, ids = np.unique(raw, return_inverse=True)
     return ids.astype(np.int64), len(keys)
