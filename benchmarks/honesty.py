@@ -50,6 +50,7 @@ from seedloc.service.livetrace import replay_live
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
 
 CHI2_3_95 = 7.814727903251178  # 95 % quantile of χ² with 3 degrees of freedom
 DISTANCE_RATE_HZ = 45.0
@@ -428,20 +429,27 @@ class _Paired:
     i1: Any
 
 
-def pair_plain(
-    poses: PoseTrack, dists: DistanceTrack, tip: FloatArray, tau: float, keep: BoolArray
-) -> _Paired:
-    """Pair each reading with the pose interpolated (linear + slerp) at t − τ between usable poses."""
-    idx = np.flatnonzero(poses.valid & keep)
-    tv = poses.t_s[idx]
-    tq = dists.t_s - tau
-    k = np.searchsorted(tv, tq, side="right") - 1
-    ok = (k >= 0) & (k < len(tv) - 1) & np.isfinite(dists.d_mm)
+def _brackets(
+    pose_t_s: FloatArray, usable: BoolArray, tq_s: FloatArray, has_reading: BoolArray
+) -> tuple[IntArray, IntArray, FloatArray, BoolArray]:
+    """For each reading at pose time tq_s: its bracketing usable poses i0, i1 (at most MAX_GAP_S apart),
+    the interpolation weight of i1, and which readings have them (the mask over all readings)."""
+    idx = np.flatnonzero(usable)
+    tv = pose_t_s[idx]
+    k = np.searchsorted(tv, tq_s, side="right") - 1
+    ok = (k >= 0) & (k < len(tv) - 1) & has_reading
     k = np.where(ok, k, 0)
     ok &= (tv[np.minimum(k + 1, len(tv) - 1)] - tv[k]) <= MAX_GAP_S
     k = k[ok]
     i0, i1 = idx[k], idx[k + 1]
-    w = (tq[ok] - poses.t_s[i0]) / (poses.t_s[i1] - poses.t_s[i0])
+    return i0, i1, (tq_s[ok] - pose_t_s[i0]) / (pose_t_s[i1] - pose_t_s[i0]), ok
+
+
+def pair_plain(
+    poses: PoseTrack, dists: DistanceTrack, tip: FloatArray, tau: float, keep: BoolArray
+) -> _Paired:
+    """Pair each reading with the pose interpolated (linear + slerp) at t − τ between usable poses."""
+    i0, i1, w, ok = _brackets(poses.t_s, poses.valid & keep, dists.t_s - tau, np.isfinite(dists.d_mm))
     qx = poses.q_wxyz[:, [1, 2, 3, 0]]
     r0, r1 = Rotation.from_quat(qx[i0]), Rotation.from_quat(qx[i1])
     rot = r0 * Rotation.from_rotvec(w[:, None] * (r0.inv() * r1).as_rotvec())
@@ -586,16 +594,8 @@ def correlated_bound(run: Run) -> dict[str, Any]:
     C over readings = distance variance + the pose errors they share (uᵢᵀ Σ_k uⱼ weighted by the interpolation
     weights of common poses) + the drift kernel."""
     usable = run.pose_valid & ~run.pose_outlier
-    idx = np.flatnonzero(usable)
-    tv = run.pose_t_s[idx]
     tq = run.dist_t_s - run.tau_s
-    k = np.searchsorted(tv, tq, side="right") - 1
-    ok = (k >= 0) & (k < len(tv) - 1) & np.isfinite(run.dist_d_mm)
-    k = np.where(ok, k, 0)
-    ok &= (tv[np.minimum(k + 1, len(tv) - 1)] - tv[k]) <= MAX_GAP_S
-    k = k[ok]
-    i0, i1 = idx[k], idx[k + 1]
-    w1 = (tq[ok] - run.pose_t_s[i0]) / (run.pose_t_s[i1] - run.pose_t_s[i0])
+    i0, i1, w1, ok = _brackets(run.pose_t_s, usable, tq, np.isfinite(run.dist_d_mm))
     w0 = 1.0 - w1
     u = _unit(run.seed_mm - run.dist_tip_true_mm[ok])
     m = len(u)
