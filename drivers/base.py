@@ -2,7 +2,8 @@
 
 A driver translates its library's exceptions (serial, usb, cv2) into this small tree at its boundary, so
 the service can tell "retry" (DeviceTimeout, DeviceDisconnected, ProtocolError) from "fix the config"
-(DeviceConfigError, DevicePermissionError). Reconnection is the caller's policy, not the driver's.
+(DeviceConfigError, DevicePermissionError) and from "finished" (DeviceEnded: a file at its end).
+Reconnection is the caller's policy, not the driver's.
 
 URL schemes pick the backend (design §5.0); an emulator is selected exactly like hardware.
 """
@@ -41,6 +42,11 @@ class DeviceTimeout(DeviceError, TimeoutError):
 
 class DeviceDisconnected(DeviceError, ConnectionError):
     """The link went away (unplugged, socket closed)."""
+
+
+class DeviceEnded(DeviceDisconnected):
+    """The source has nothing more to give (a video file at its end). Re-opening would start it again, so
+    a reader stops reading it instead of reconnecting."""
 
 
 class ProtocolError(DeviceError):

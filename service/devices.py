@@ -1,7 +1,11 @@
 """One reader thread per device: open, read with short timeouts, hand samples on, reconnect on faults.
 
 The reader owns its Device; faults (DeviceError) are counted, reported in health and retried with capped
-exponential backoff, so a device that comes and goes never takes the daemon down. Each outage is handed
+exponential backoff, so a device that comes and goes never takes the daemon down. Two are not retried: a
+configuration error (DeviceConfigError: a wrong option, a missing library; a retry fails the same way) and
+the end of a source (DeviceEnded: a video file at its end; a re-open would replay it). The reader then
+stops for good, says why once in the log, in health (`stopped`) and as a "device-stopped" event, and the
+daemon runs on without that device. Each outage is handed
 to the same sink as the samples, in order with them, as two DeviceEvents (the fault that began it and the
 reconnection that ended it), so the recording says where every stream has a hole and why. A stop event
 ends the thread within one read timeout plus the close.
@@ -20,6 +24,7 @@ from typing import Any
 from seedloc.drivers.base import (
     Device,
     DeviceConfigError,
+    DeviceEnded,
     DeviceError,
     DevicePermissionError,
     Sample,
@@ -72,6 +77,7 @@ class DeviceRunner:
         self._last_sample = 0.0
         self._outage_since_ns: int | None = None  # monotonic ns of the fault that began the outage
         self._outage_error = ""
+        self.stopped = ""  # why the reader stopped for good (a configuration error, the end of a file)
 
     def start(self) -> None:
         self._thread.start()
@@ -85,6 +91,8 @@ class DeviceRunner:
     def alive(self) -> bool:
         """The thread runs and its loop turned recently (a wedged read would stop the watchdog)."""
         # An open() may legitimately take a while (an NDI reset waits up to 7 s, PINIT 6 s).
+        if self.stopped:  # ended on purpose and reported: not a wedged thread for the watchdog
+            return True
         return self._thread.is_alive() and time.monotonic() - self.heartbeat < LIVE_WINDOW_S
 
     def _run(self) -> None:
@@ -96,6 +104,9 @@ class DeviceRunner:
                 dev = self._factory(self.url)
                 self._device = dev
                 dev.open()
+            except DeviceConfigError as exc:
+                self._stop_for_good(exc, opening=True)
+                return
             except DeviceError as exc:
                 self._fault(exc, opening=True)
                 self._stop.wait(backoff)
@@ -117,6 +128,8 @@ class DeviceRunner:
                             self._last_sample = now
                         self._sink(self.name, s)
                     backoff = BACKOFF_START_S
+            except (DeviceConfigError, DeviceEnded) as exc:
+                self._stop_for_good(exc, opening=False)
             except DeviceError as exc:
                 self._fault(exc, opening=False)
             finally:
@@ -127,6 +140,23 @@ class DeviceRunner:
                     log.warning("%s: error while closing: %s", self.name, exc)
             self._stop.wait(backoff)
             backoff = min(backoff * 2, BACKOFF_MAX_S)
+
+    def _stop_for_good(self, exc: DeviceError, opening: bool) -> None:
+        """End the reader: a configuration error or the end of the source, which no retry changes."""
+        ended = isinstance(exc, DeviceEnded)
+        self.stopped = f"{'ended' if ended else 'configuration error'}: {exc}"
+        if not ended:
+            self.errors += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+        self._stop.set()
+        self._sink(self.name, DeviceEvent(time.monotonic_ns(), "device-stopped", {
+            "device": self.name, "reason": "ended" if ended else "config", "error": f"{type(exc).__name__}: {exc}",
+            "opening": opening}))  # fmt: skip
+        if ended:
+            log.info("%s: %s; not re-opened (loop=1 repeats a file)", self.name, exc)
+        else:
+            log.error("%s: configuration error, not retried: %s (fix devices.%s and restart)", self.name, exc,
+                      self.name)  # fmt: skip
 
     def _connected_event(self) -> None:
         now = time.monotonic_ns()
@@ -142,16 +172,13 @@ class DeviceRunner:
         now = time.monotonic_ns()
         if self._outage_since_ns is None:
             self._outage_since_ns = now
-        if self.last_error != self._outage_error:  # a retry that fails the same way adds nothing
+        new = self.last_error != self._outage_error  # a retry that fails the same way adds nothing
+        if new:
             self._outage_error = self.last_error
             self._sink(self.name, DeviceEvent(now, "device-fault", {
                 "device": self.name, "error": self.last_error, "opening": opening, "errors": self.errors}))  # fmt: skip
-        hint = (
-            " (fix the configuration or permissions; retrying)"
-            if isinstance(exc, DeviceConfigError | DevicePermissionError)
-            else ""
-        )
-        level = logging.ERROR if hint or self.errors <= 3 or self.errors % 50 == 0 else logging.DEBUG
+        hint = " (fix the permissions; retrying)" if isinstance(exc, DevicePermissionError) else ""
+        level = logging.ERROR if new or self.errors <= 3 or self.errors % 50 == 0 else logging.DEBUG
         log.log(level, "%s %s: %s%s", self.name, "cannot open" if opening else "fault", exc, hint)
 
     def _set_connected(self, c: bool) -> None:
@@ -172,5 +199,5 @@ class DeviceRunner:
             "schema": "seedloc.health/1", "node": node, "device": self.name, "url": self.url,
             "connected": self.connected, "rate_hz": float(recent), "errors": self.errors, "reconnects": self.reconnects,
             "last_error": self.last_error or None, "last_sample_age_s": None if age is None else round(age, 3),
-            "driver": stats,
+            "stopped": self.stopped or None, "driver": stats,
         }  # fmt: skip

@@ -1,4 +1,9 @@
-"""`seedloc monitor URL`: open one device, print its samples as JSON lines, then a summary."""
+"""`seedloc monitor URL`: open one device, print its samples as JSON lines, then a summary.
+
+A device fault is printed and the device re-opened; the same fault again and again is printed once, then
+once more with its count when the run of repeats ends. A configuration error (DeviceConfigError) stops at
+once: retrying cannot fix it. A source that ends (a file: DeviceEnded) stops the monitor, which says so.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +11,13 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass, field
 from typing import TextIO
 
-from seedloc.drivers.base import Device, DeviceError, open_url
+from seedloc.drivers.base import Device, DeviceConfigError, DeviceEnded, DeviceError, open_url
 from seedloc.estimator.samples import DistanceSample, PoseSample
+
+FAULT_PAUSE_S = 0.2  # between a fault and the re-open
 
 
 def sample_json(sample: PoseSample | DistanceSample, t0_ns: int) -> dict[str, object]:
@@ -30,42 +38,90 @@ def sample_json(sample: PoseSample | DistanceSample, t0_ns: int) -> dict[str, ob
     }
 
 
+@dataclass
+class _Tally:
+    """What the monitor saw: samples, faults (a run of identical ones counted, not repeated) and the end."""
+
+    out: TextIO
+    samples: int = 0
+    faults: list[str] = field(default_factory=list)
+    repeat_text: str = ""  # the fault being repeated, and how many times in a row
+    repeat_n: int = 0
+    ended: str | None = None
+
+    def line(self, obj: dict[str, object]) -> None:
+        self.out.write(json.dumps(obj, ensure_ascii=False) + "\n")
+
+    def fault(self, exc: DeviceError) -> None:
+        text = f"{type(exc).__name__}: {exc}"
+        self.faults.append(text)
+        if text == self.repeat_text:
+            self.repeat_n += 1
+            return
+        self.end_repeats()
+        self.repeat_text, self.repeat_n = text, 1
+        self.line({"kind": "fault", "error": type(exc).__name__, "message": str(exc)})
+
+    def end_repeats(self) -> None:
+        """Close a run of identical faults: one more line with the count, if it repeated."""
+        if self.repeat_n > 1:
+            error, message = self.repeat_text.split(": ", 1)
+            self.line({"kind": "fault", "error": error, "message": f"{message} (×{self.repeat_n})",
+                       "count": self.repeat_n})  # fmt: skip
+        self.repeat_text, self.repeat_n = "", 0
+
+
 def run_monitor(url: str, seconds: float, out: TextIO | None = None, max_samples: int | None = None) -> int:
-    """Print samples for `seconds`; device faults are printed and counted, and the device re-opened."""
-    out = sys.stdout if out is None else out  # looked up at call time, so redirected stdout is honoured
+    """Print samples for `seconds`; 0 when any arrived. A configuration error is raised after the summary."""
+    # stdout is looked up at call time, so a redirected stdout is honoured.
+    tally = _Tally(sys.stdout if out is None else out)
     device: Device = open_url(url)
     t0_ns = time.monotonic_ns()
-    deadline = t0_ns + int(seconds * 1e9)
-    n = 0
-    faults: list[str] = []
     try:
-        while time.monotonic_ns() < deadline and (max_samples is None or n < max_samples):
-            try:
-                if not device.is_open:
-                    device.open()
-                for s in device.read(0.1):
-                    out.write(json.dumps(sample_json(s, t0_ns)) + "\n")
-                    n += 1
-            except DeviceError as exc:
-                faults.append(f"{type(exc).__name__}: {exc}")
-                out.write(
-                    json.dumps({"kind": "fault", "error": type(exc).__name__, "message": str(exc)}) + "\n"
-                )
-                device.close()
-                device.stats.reconnects += 1
-                time.sleep(0.2)
-            out.flush()
+        _read_until(device, tally, t0_ns, t0_ns + int(seconds * 1e9), max_samples)
     finally:
         device.close()
+        tally.end_repeats()
+        _summary(tally, url, device, t0_ns)
+    return 0 if tally.samples > 0 else 1
+
+
+def _read_until(device: Device, tally: _Tally, t0_ns: int, deadline_ns: int, max_samples: int | None) -> None:
+    while time.monotonic_ns() < deadline_ns and (max_samples is None or tally.samples < max_samples):
+        try:
+            if not device.is_open:
+                device.open()
+            for s in device.read(0.1):
+                tally.end_repeats()
+                tally.line(sample_json(s, t0_ns))
+                tally.samples += 1
+        except DeviceEnded as exc:
+            tally.ended = str(exc)
+            tally.line({"kind": "end", "message": str(exc)})
+            return
+        except DeviceConfigError as exc:
+            tally.fault(exc)
+            raise  # the console script names it and exits 2: a re-open would fail the same way
+        except DeviceError as exc:
+            tally.fault(exc)
+            device.close()
+            device.stats.reconnects += 1
+            time.sleep(FAULT_PAUSE_S)
+        finally:
+            tally.out.flush()
+
+
+def _summary(tally: _Tally, url: str, device: Device, t0_ns: int) -> None:
     elapsed = (time.monotonic_ns() - t0_ns) * 1e-9
     summary: dict[str, object] = {
         "kind": "summary",
         "url": url,
         "seconds": round(elapsed, 3),
-        "rate_hz": round(n / elapsed, 2) if elapsed > 0 else 0.0,
-        "faults": len(faults),
+        "rate_hz": round(tally.samples / elapsed, 2) if elapsed > 0 else 0.0,
+        "faults": len(tally.faults),
     }
+    if tally.ended is not None:
+        summary["ended"] = tally.ended
     summary.update(device.stats.as_dict())
-    out.write(json.dumps(summary) + "\n")
-    out.flush()
-    return 0 if n > 0 else 1
+    tally.line(summary)
+    tally.out.flush()

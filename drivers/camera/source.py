@@ -42,6 +42,7 @@ from seedloc.drivers.base import (
     Device,
     DeviceConfigError,
     DeviceDisconnected,
+    DeviceEnded,
     DevicePermissionError,
     DeviceTimeout,
     Sample,
@@ -226,7 +227,8 @@ class FileSource(FrameSource):
 
     pace "realtime": frame k is delivered when its time since the first frame has passed on the host
     clock; "fast": as fast as they decode. Either way capture_ns = start + frame time, so the samples carry
-    the recording's time line. At the end: loop again, or report DeviceDisconnected ("end of file").
+    the recording's time line. At the end: loop again (loop=1), or raise DeviceEnded ("end of file after N
+    frames"), on every later grab too, so a reader stops instead of re-opening and repeating the file.
     """
 
     def __init__(
@@ -300,7 +302,7 @@ class FileSource(FrameSource):
             nxt = self._next()
             if nxt is None:
                 if not self.loop:
-                    raise DeviceDisconnected(f"{self.path}: end of file")
+                    raise DeviceEnded(f"{self.path}: file ended after {self._index} frames (end of file)")
                 assert self.fps is not None
                 self._lap_offset_s = self._last_t_s + 1.0 / self.fps
                 self._rewind()

@@ -1,0 +1,164 @@
+"""What a new user meets in the first hour: a file that ends, a configuration error, a repeated fault,
+a coordinate that starts with '-', and `watch` with nothing on the other end."""
+
+from __future__ import annotations
+
+import io
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from seedloc.drivers.base import DeviceEnded, open_url
+from seedloc.drivers.camera.model import CameraModel
+from seedloc.service.cli import main
+from seedloc.service.devices import DeviceEvent, DeviceRunner
+from seedloc.service.monitor import run_monitor
+
+
+def _video(path: Path, n_frames: int) -> Path:
+    """An MJPG AVI of n plain grey 320×240 frames at 10 fps."""
+    writer = cv2.VideoWriter(
+        str(path), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*"MJPG"), 10.0, (320, 240), False
+    )
+    for k in range(n_frames):
+        writer.write(np.full((240, 320), 60 + 10 * k, np.uint8))
+    writer.release()
+    return path
+
+
+def _lines(text: str) -> list[dict[str, object]]:
+    return [json.loads(x) for x in text.splitlines()]
+
+
+def _wait(pred: object, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():  # type: ignore[operator]
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+# ----- a file ends --------------------------------------------------------------------------------------
+def test_file_source_reports_its_end_on_every_later_read(tmp_path: Path) -> None:
+    video = _video(tmp_path / "run.avi", 4)
+    with open_url(f"camera+file://{video}?pace=fast") as dev:
+        frames = 0
+        while frames < 4:
+            frames += len(dev.read(0.1))
+        for _ in range(2):
+            with pytest.raises(DeviceEnded, match="file ended after 4 frames"):
+                dev.read(0.1)
+
+
+def test_monitor_stops_at_the_end_of_a_file_and_says_so(tmp_path: Path) -> None:
+    video = _video(tmp_path / "run.avi", 5)
+    out = io.StringIO()
+    assert run_monitor(f"camera+file://{video}?pace=fast", seconds=3.0, out=out) == 0
+    lines = _lines(out.getvalue())
+    poses = [x for x in lines if x["kind"] == "pose"]
+    assert [x["frame"] for x in poses] == [0, 1, 2, 3, 4]  # once, not repeated until the time is up
+    assert [x["kind"] for x in lines[-2:]] == ["end", "summary"]
+    assert "file ended after 5 frames" in str(lines[-1]["ended"])
+    assert lines[-1]["faults"] == 0 and lines[-1]["reconnects"] == 0
+
+
+def _runner_events(url: str) -> tuple[DeviceRunner, list[DeviceEvent]]:
+    events: list[DeviceEvent] = []
+    lock = threading.Lock()
+
+    def sink(_name: str, s: object) -> None:
+        if isinstance(s, DeviceEvent):
+            with lock:
+                events.append(s)
+
+    runner = DeviceRunner("camera", url, sink)
+    runner.start()
+    return runner, events
+
+
+def test_daemon_reader_stops_at_the_end_of_a_file_and_reports_it(tmp_path: Path) -> None:
+    video = _video(tmp_path / "run.avi", 3)
+    runner, events = _runner_events(f"camera+file://{video}?pace=fast")
+    try:
+        _wait(lambda: runner.stopped, 20.0, "the reader to stop at the end of the file")
+    finally:
+        assert runner.stop()
+    assert runner.stopped.startswith("ended: ") and "after 3 frames" in runner.stopped
+    assert [e.kind for e in events] == ["device-connected", "device-stopped"]  # not re-opened
+    assert events[-1].detail["reason"] == "ended"
+    assert runner.alive  # a finished source is not a wedged thread: the watchdog stays quiet
+    health = runner.health("n")
+    assert health["stopped"] == runner.stopped and health["connected"] is False
+
+
+# ----- configuration errors stop at once; repeated faults print once with a count -----------------------
+def _mismatched_camera(tmp_path: Path) -> str:
+    """A camera whose frames (640×360) do not match its calibration (1280×720): a configuration error at
+    the first frame, every time it is opened."""
+    calib = tmp_path / "cam.yaml"
+    CameraModel.default(1280, 720).save_opencv(calib)
+    return f"camera+synthetic://?scene=S2&width=640&height=360&pace=fast&calib={calib}"
+
+
+def test_monitor_stops_at_a_configuration_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["monitor", _mismatched_camera(tmp_path), "--seconds", "2"]) == 2
+    captured = capsys.readouterr()
+    lines = _lines(captured.out)
+    faults = [x for x in lines if x["kind"] == "fault"]
+    assert len(faults) == 1 and faults[0]["error"] == "DeviceConfigError"
+    assert lines[-1]["kind"] == "summary" and lines[-1]["faults"] == 1
+    assert "640x360" in captured.err and "seedloc monitor: error:" in captured.err
+
+
+def test_daemon_reader_does_not_retry_a_configuration_error(tmp_path: Path) -> None:
+    runner, events = _runner_events(_mismatched_camera(tmp_path))
+    try:
+        _wait(lambda: runner.stopped, 20.0, "the reader to stop at the configuration error")
+    finally:
+        assert runner.stop()
+    assert runner.stopped.startswith("configuration error: ") and "640x360" in runner.stopped
+    assert runner.errors == 1 and runner.reconnects == 0
+    assert [e.kind for e in events] == ["device-connected", "device-stopped"]
+    assert events[-1].detail["reason"] == "config"
+
+
+def test_monitor_prints_a_repeated_fault_once_with_its_count() -> None:
+    out = io.StringIO()
+    # The emulated probe refuses every open the same way (no udev rule).
+    assert run_monitor("probe+emu://?fault=eacces", seconds=1.2, out=out) == 1
+    lines = _lines(out.getvalue())
+    faults = [x for x in lines if x["kind"] == "fault"]
+    summary = lines[-1]
+    assert int(summary["faults"]) >= 3  # type: ignore[call-overload]
+    assert len(faults) == 2, faults  # the first at once, then one line for the repeats
+    assert faults[0]["error"] == faults[1]["error"] == "DevicePermissionError"
+    assert faults[1]["count"] == summary["faults"]
+    assert str(faults[1]["message"]) == f"{faults[0]['message']} (×{summary['faults']})"
+
+
+def test_monitor_a_repeat_run_ends_when_samples_come_back() -> None:
+    out = io.StringIO()
+    # Unplugged for 0.7 s: the re-opens fail alike ("not found"), then readings resume.
+    assert run_monitor("probe+emu://?scene=S1&seed=0&fault=unplug@0.3%2B0.7", seconds=2.0, out=out) == 0
+    lines = _lines(out.getvalue())
+    counted = [k for k, x in enumerate(lines) if "count" in x]
+    assert len(counted) == 1, lines
+    k = counted[0]
+    assert lines[k - 1]["kind"] == "fault" and str(lines[k]["message"]).startswith(
+        str(lines[k - 1]["message"])
+    )
+    assert lines[k + 1]["kind"] == "distance"  # the run is closed when readings come back
+    assert sum(x["kind"] == "fault" for x in lines) == 3  # gone, not found, not found (×N)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
