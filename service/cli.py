@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Callable
 
@@ -36,6 +37,30 @@ VERBS = {
     "camera-calibrate": ("seedloc.drivers.camera.calibrate", "add_calibrate_arguments", "run_calibrate",
                          "calibrate a camera with a ChArUco board (folder of images or live camera)"),
 }  # fmt: skip
+
+
+# Options whose value is a list of coordinates: a negative first one ("-112.5,38,-1437") looks like an
+# option to argparse, so such a value is joined to its option ("--seed-at=-112.5,38,-1437") first.
+COORDINATE_OPTIONS = ("--seed-at", "--tip-mm")
+_NEGATIVE_NUMBER = re.compile(r"-\.?\d")
+
+
+def join_coordinates(words: list[str]) -> list[str]:
+    """The command line with every coordinate option's negative value written as --option=value."""
+    out: list[str] = []
+    k = 0
+    while k < len(words):
+        w = words[k]
+        if w == "--":  # after it nothing is an option
+            return out + words[k:]
+        nxt = words[k + 1] if k + 1 < len(words) else ""
+        if w in COORDINATE_OPTIONS and _NEGATIVE_NUMBER.match(nxt):
+            out.append(f"{w}={nxt}")
+            k += 2
+        else:
+            out.append(w)
+            k += 1
+    return out
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -97,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return ui_main(words[1:])
     parser = _build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(join_coordinates(words))
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import io
 import json
 import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -13,10 +15,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import zenoh
 
 from seedloc.drivers.base import DeviceEnded, open_url
 from seedloc.drivers.camera.model import CameraModel
-from seedloc.service.cli import main
+from seedloc.service.cli import _build_parser, join_coordinates, main
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
 
@@ -162,3 +165,78 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def test_daemon_refuses_a_bad_device_option_at_start(tmp_path: Path) -> None:
+    cfg = tmp_path / "seedloc.toml"
+    cfg.write_text(
+        '[node]\nname = "n"\n[devices]\nprobe = "probe+emu://?scene=S1&bogus=1"\n[recording]\nenabled = false\n'
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "seedloc.service.cli", "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 78, proc.stderr  # EX_CONFIG: systemd does not restart into the same error
+    assert "devices.probe" in proc.stderr and "bogus" in proc.stderr
+
+
+# ----- coordinates that start with '-' -------------------------------------------------------------------
+def test_a_negative_coordinate_is_taken_as_written(capsys: pytest.CaptureFixture[str]) -> None:
+    args = _build_parser().parse_args(
+        join_coordinates(["demo", "--seed-at", "-112.5,38,-1437", "--headless"])
+    )
+    assert args.seed_at == "-112.5,38,-1437" and args.headless
+    args = _build_parser().parse_args(join_coordinates(["solve", "--poses", "p.csv", "--distances", "d.csv",
+                                                        "--tip-mm", "-5,8,-150"]))  # fmt: skip
+    assert args.tip_mm == "-5,8,-150"
+    # Through the console script: the value reaches the demo, which checks --duration first.
+    assert main(["demo", "--seed-at", "-112.5,38,-1437", "--duration", "1"]) == 2
+    assert "--duration must be at least 20 s" in capsys.readouterr().err
+
+
+def test_an_option_is_still_not_a_coordinate(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["demo", "--seed-at", "--headless"])
+    assert "--seed-at: expected one argument" in capsys.readouterr().err
+    assert join_coordinates(["x", "--", "--seed-at", "-1,2,3"]) == ["x", "--", "--seed-at", "-1,2,3"]
+
+
+# ----- watch with nothing on the other end -----------------------------------------------------------------
+def test_watch_says_when_nothing_answers(capsys: pytest.CaptureFixture[str]) -> None:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    assert (
+        main(["watch", "--node", "X", "--connect", endpoint, "--seconds", "2.5", "--no-answer-s", "0.5"]) == 0
+    )
+    lines = capsys.readouterr().out.splitlines()
+    notes = [x for x in lines if "nothing answers" in x]
+    assert len(notes) == 1, lines  # said once, then it keeps waiting
+    assert endpoint in notes[0] and "--connect" in notes[0]
+    assert lines[-1].endswith("(no estimate yet)")
+
+
+def test_watch_names_the_nodes_that_are_there(capsys: pytest.CaptureFixture[str]) -> None:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    cfg = zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "listen": {"endpoints": [endpoint]}, "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }))  # fmt: skip
+    with zenoh.open(cfg) as session:
+        token = session.liveliness().declare_token("seedloc/or1/alive")
+        try:
+            assert (
+                main(
+                    ["watch", "--node", "or2", "--connect", endpoint, "--seconds", "3", "--no-answer-s", "1"]
+                )
+                == 0
+            )
+        finally:
+            token.undeclare()
+    notes = [x for x in capsys.readouterr().out.splitlines() if "answers" in x]
+    assert len(notes) == 1 and "no node 'or2'" in notes[0] and "or1" in notes[0] and "--node" in notes[0]
+
+
+def test_watch_through_a_router_that_is_not_there(capsys: pytest.CaptureFixture[str]) -> None:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    assert main(["watch", "--node", "X", "--connect", endpoint, "--router", "--seconds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert endpoint in err and "--connect" in err and "Traceback" not in err
