@@ -14,12 +14,16 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, TextIO
 
 import numpy as np
 import zenoh
 
+from seedloc.service.errors import UserError
+
 CELL = {0: "·", 1: "░", 2: "▒", 3: "▓"}
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # zenoh's usual port; `seedloc demo` listens there too
 
 
 def client_config(connect: list[str], mode: str = "peer") -> zenoh.Config:
@@ -44,6 +48,8 @@ class View:
         self.tools: dict[str, Any] = {}
         self.events: list[str] = []
         self.n_seed = 0
+        self.n_messages = 0  # of any kind: 0 means nothing has answered yet
+        self.notice = ""  # shown while nothing answers (watch_loop sets it)
 
     def pump(self) -> None:
         for k, sub in self.subs.items():
@@ -55,6 +61,7 @@ class View:
                     msg = json.loads(s.payload.to_string())
                 except ValueError:
                     continue
+                self.n_messages += 1
                 if k == "health/*":
                     self.health[str(s.key_expr).rsplit("/", 1)[-1]] = msg
                 elif k == "tool/*":
@@ -119,6 +126,8 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
                      f"{'  last: ' + h['last_error'] if h.get('last_error') else ''}")  # fmt: skip
     if view.events:
         lines.append(f"events  {' · '.join(view.events)}")
+    if view.notice and not view.n_messages:
+        lines.append(f"note    {view.notice}")
     return "\n".join(lines)
 
 
@@ -129,12 +138,21 @@ def watch_loop(
     truth: np.ndarray | None,
     title: str,
     stop: threading.Event | None = None,
+    silence: tuple[float, Callable[[], str]] | None = None,
 ) -> None:
+    """Redraw (a terminal) or print a line a second until `seconds` or `stop`. With `silence` = (s, note):
+    when nothing has answered after s seconds, note() says why; it shows until a message arrives."""
     tty = out.isatty()
-    t_end = None if seconds is None else time.monotonic() + seconds
+    t_start = time.monotonic()
+    t_end = None if seconds is None else t_start + seconds
     last_line = 0.0
     while (t_end is None or time.monotonic() < t_end) and not (stop is not None and stop.is_set()):
         view.pump()
+        if silence is not None and not view.n_messages and time.monotonic() - t_start >= silence[0]:
+            view.notice = silence[1]()
+            silence = None  # said once; the view keeps showing it while nothing answers
+            if not tty:
+                out.write(f"{title}: {view.notice}\n")
         if tty:
             out.write("\x1b[H\x1b[2J" + render(view, truth, title) + "\n")
             out.flush()
@@ -162,7 +180,13 @@ def add_watch_arguments(p: argparse.ArgumentParser) -> None:
         "--connect",
         action="append",
         default=None,
-        help="zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)",
+        help=f"zenoh endpoint of the daemon (default {DEFAULT_ENDPOINT}); repeat for more",
+    )
+    p.add_argument(
+        "--no-answer-s",
+        type=float,
+        default=3.0,
+        help="say so when nothing has answered after this many seconds (default 3)",
     )
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     p.add_argument(
@@ -170,10 +194,29 @@ def add_watch_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def silence_note(session: zenoh.Session, node: str, endpoints: list[str]) -> str:
+    """Why nothing answers: no daemon on the endpoint, or daemons there under other node names."""
+    where = ", ".join(endpoints)
+    replies = session.liveliness().get("seedloc/*/alive", timeout=1.0)
+    nodes = sorted({str(r.ok.key_expr).split("/")[1] for r in replies if r.ok is not None})
+    if nodes:
+        return (f"no node {node!r} answers on {where}; nodes there: {', '.join(nodes)} (pick one with --node); "
+                "still waiting")  # fmt: skip
+    return (f"nothing answers on {where}: is the daemon running? Point watch at its endpoint with "
+            "--connect ENDPOINT (`seedloc demo` prints it; --router for a zenoh router); still waiting")  # fmt: skip
+
+
 def run_watch(args: argparse.Namespace) -> int:
-    endpoints = args.connect or ["tcp/127.0.0.1:7447"]
-    with zenoh.open(client_config(endpoints, "client" if args.router else "peer")) as session:
+    endpoints = args.connect or [DEFAULT_ENDPOINT]
+    try:
+        session = zenoh.open(client_config(endpoints, "client" if args.router else "peer"))
+    except zenoh.ZError:  # client mode needs its router at once
+        raise UserError(
+            f"no zenoh router answers on {', '.join(endpoints)}; point watch at it with --connect ENDPOINT"
+        ) from None
+    with session:
         view = View(session, args.node)
+        silence = (args.no_answer_s, lambda: silence_note(session, args.node, endpoints))
         with contextlib.suppress(KeyboardInterrupt):
-            watch_loop(view, args.seconds, sys.stdout, None, f"node {args.node}")
+            watch_loop(view, args.seconds, sys.stdout, None, f"node {args.node}", silence=silence)
     return 0
