@@ -423,11 +423,24 @@ def configure_logging(level: str) -> None:
     logging.basicConfig(level=getattr(logging, level), format=fmt, stream=sys.stderr)
 
 
+def check_device_urls(cfg: Config, where: str) -> None:
+    """Build (not open) every configured device, so a bad URL option is a config error at start (exit 78)
+    rather than a reader that stops later; faults that need the device itself still show in health."""
+    from seedloc.drivers.base import DeviceConfigError, open_url
+
+    for role, url in cfg.devices.named().items():
+        try:
+            open_url(url)
+        except DeviceConfigError as exc:
+            raise ConfigError(f"{where}: devices.{role}: {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     configure_logging(args.log_level)
     try:
         cfg = load_config(args.config)
         zenoh_config(cfg.zenoh, args.zenoh_config)  # parsed up front: a bad file must not restart-loop
+        check_device_urls(cfg, str(args.config))
     except ConfigError as exc:
         print(f"seedloc run: config error: {exc}", file=sys.stderr)
         return EX_CONFIG
