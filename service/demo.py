@@ -10,8 +10,10 @@ showing the live estimate against the emulated truth. Every process it starts, i
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -19,6 +21,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +33,7 @@ from seedloc.service.errors import UserError
 from seedloc.service.watch import View, client_config, render, watch_loop
 
 IGTL_PORT = 18944
+ZENOH_PORT = 7447  # zenoh's usual port: the README's client and `seedloc watch` connect there by default
 UI_PORT = 8080  # the page's usual address; another free port when something already listens there
 
 
@@ -79,8 +83,27 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed-at", default=None, help="place the emulated seed at X,Y,Z mm in the tracker frame")
     p.add_argument(
-        "--keep", action="store_true", help="keep the demo's folder (config, recording, calibration)"
+        "--zenoh-port",
+        type=int,
+        default=ZENOH_PORT,
+        help=f"the daemon's zenoh port on 127.0.0.1 (default {ZENOH_PORT}, where the README's client and "
+        "`seedloc watch` connect; another free one, said so, when it is taken)",
     )
+    p.add_argument(
+        "--keep",
+        action="store_true",
+        help="keep the demo's folder (config, logs, recording, calibration) and print its path; without it "
+        "the folder is removed at exit unless the demo failed",
+    )
+
+
+def pick_port(wanted: int, what: str, say: Callable[[str], None]) -> int:
+    """`wanted` when nothing listens on 127.0.0.1:wanted, else a free port, saying so."""
+    if _port_free(wanted):
+        return wanted
+    port = free_port()
+    say(f"{what} port 127.0.0.1:{wanted} is taken (another seedloc or zenoh router?); using {port} instead")
+    return port
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -93,20 +116,62 @@ def run_demo(args: argparse.Namespace) -> int:
         scene = scenario(scene_name, 0)
     except KeyError as exc:
         raise UserError(f"--seed-at: {exc.args[0]}") from None
-    truth = scene.seed_mm
+    say = (
+        (lambda m: print(m, flush=True))
+        if args.headless
+        else (lambda m: print(m, file=sys.stderr, flush=True))
+    )
+    ports = {"zenoh": pick_port(args.zenoh_port, "zenoh", say), "ndi": free_port()}
+    ports["igtl"] = IGTL_PORT if _port_free(IGTL_PORT) else free_port()  # Slicer's default, unless taken
     work = Path(tempfile.mkdtemp(prefix="seedloc-demo-"))
-    ndi_port, zenoh_port = free_port(), free_port()
-    igtl_port = IGTL_PORT if _port_free(IGTL_PORT) else free_port()  # Slicer's default, unless taken
-    epoch_ns = time.monotonic_ns() + 3_000_000_000  # scene time 0 once everything is up
+    summary: dict[str, Any] = {"work_dir": str(work)}
+    previous = {sig: signal.signal(sig, _exit_on_signal) for sig in STOP_SIGNALS}
+    failed = True  # until the demo ends well, or is stopped by a signal: then the folder has the logs
+    try:
+        code = _run(args, scene_name, scene, work, ports, summary, say)
+        failed = code != 0
+    except SystemExit:
+        failed = False
+        raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        _tidy(work, args.keep, failed, summary, say)
+    if args.headless:
+        print(json.dumps(summary, indent=2))
+    return code
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
+def _exit_on_signal(signum: int, _frame: object) -> None:
+    """Leave through the `finally` blocks (children stopped, folder tidied); a second signal is ignored so
+    that the clean-up runs to its end."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    raise SystemExit(128 + signum)
+
+
+def _tidy(work: Path, keep: bool, failed: bool, summary: dict[str, Any], say: Callable[[str], None]) -> None:
+    if keep or failed:
+        say(f"{'the demo failed; ' if failed and not keep else ''}its folder is kept: {work}")
+        return
+    shutil.rmtree(work, ignore_errors=True)
+    summary["work_dir"] = None
+    summary["recording"] = None
+
+
+def _write_config(work: Path, scene_name: str, scene: Any, ports: dict[str, int], epoch_ns: int) -> Path:
     cfg_path = work / "seedloc.toml"
     cfg_path.write_text(
         f"""# written by seedloc demo
 [node]
 name = "demo"
 [zenoh]
-listen = ["tcp/127.0.0.1:{zenoh_port}"]
+listen = ["tcp/127.0.0.1:{ports["zenoh"]}"]
 [devices]
-tracker = "ndi+socket://127.0.0.1:{ndi_port}?tools=probe,pointer"
+tracker = "ndi+socket://127.0.0.1:{ports["ndi"]}?tools=probe,pointer"
 probe = "probe+emu://?scene={scene_name}&seed=0&epoch_ns={epoch_ns}"
 [estimator]
 tip_file = "{work / "tip.json"}"
@@ -117,109 +182,162 @@ tip_mm = {list(scene.pointer_tip_in_marker_mm)}
 [recording]
 dir = "{work}"
 [openigtlink]
-listen = "127.0.0.1:{igtl_port}"
+listen = "127.0.0.1:{ports["igtl"]}"
 """
     )
-    py = [sys.executable, "-m", "seedloc.service.cli"]
-    env = dict(os.environ, NO_COLOR="1")
+    return cfg_path
+
+
+def _run(
+    args: argparse.Namespace,
+    scene_name: str,
+    scene: Any,
+    work: Path,
+    ports: dict[str, int],
+    summary: dict[str, Any],
+    say: Callable[[str], None],
+) -> int:
+    """Start the emulator, the daemon and the page, operate over zenoh, stop them all; the exit code."""
+    epoch_ns = time.monotonic_ns() + 3_000_000_000  # scene time 0 once everything is up
+    cfg_path = _write_config(work, scene_name, scene, ports, epoch_ns)
+    summary.update(truth_seed_mm=scene.seed_mm.tolist(), truth_tip_mm=list(scene.tip_in_marker_mm))
     procs: list[subprocess.Popen[bytes]] = []
-    say = (
-        (lambda m: print(m, flush=True))
-        if args.headless
-        else (lambda m: print(m, file=sys.stderr, flush=True))
-    )
-    summary: dict[str, Any] = {
-        "truth_seed_mm": truth.tolist(),
-        "truth_tip_mm": list(scene.tip_in_marker_mm),
-        "work_dir": str(work),
-    }
     try:
-        with open(work / "ndi.log", "wb") as ndi_log, open(work / "daemon.log", "wb") as daemon_log:
-            # The children hold their own copies of the log descriptors.
-            emu = subprocess.Popen([*py, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", scene_name,
-                                    "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=ndi_log, env=env)  # fmt: skip
-            procs.append(emu)
-            _wait_listening(ndi_port, emu)
-            daemon = subprocess.Popen([*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
-                                      stdout=subprocess.PIPE, stderr=daemon_log, env=env)  # fmt: skip
-            procs.append(daemon)
-        assert daemon.stdout is not None
-        ready = daemon.stdout.readline()
-        if not ready:
-            raise UserError(f"the daemon did not start; see {work / 'daemon.log'}")
-        summary["recording"] = json.loads(ready).get("recording")
-        say(
-            f"daemon up (zenoh tcp/127.0.0.1:{zenoh_port}, NDI emulator on 127.0.0.1:{ndi_port}); folder {work}"
-        )
-        say(f"OpenIGTLink for 3D Slicer on 127.0.0.1:{igtl_port} (docs/slicer.md)")
-        summary["openigtlink"] = f"127.0.0.1:{igtl_port}"
-        ui_port = UI_PORT if _port_free(UI_PORT) else free_port()
-        with open(work / "ui.log", "wb") as ui_log:
-            ui = subprocess.Popen([*py, "ui", "--node", "demo", "--connect", f"tcp/127.0.0.1:{zenoh_port}",
-                                   "--listen", f"127.0.0.1:{ui_port}"], stdout=subprocess.PIPE, stderr=ui_log, env=env)  # fmt: skip
-        procs.append(ui)
-        assert ui.stdout is not None
-        ui_ready = ui.stdout.readline()
-        if ui_ready:
-            summary["ui"] = json.loads(ui_ready)["ui"]
-            say(f"the cart's page: {summary['ui']} (open it in a browser; it follows the demo live)")
-        else:  # the demo goes on without it
-            say(f"the page did not start; see {work / 'ui.log'}")
-        with zenoh.open(client_config([f"tcp/127.0.0.1:{zenoh_port}"])) as session:
-            view = View(session, "demo")
-            _wait_until_streaming(session, epoch_ns)
-            t1 = 0.55 * args.duration
-            t2 = args.duration - t1
-            say(
-                f"phase 1: tip calibration for {t1:.0f} s — the emulated surgeon circles the seed above, then below"
-            )
-            command(session, "demo", "start", {"mode": "tip-calibration"})
-            page = f" · page {summary['ui']}" if "ui" in summary else ""  # the live view clears the screen
-            _show(view, t1, truth, "tip calibration: collecting" + page, args.headless)
-            say("solving the tip (seed, tip and time offset together)...")
-            cal = command(session, "demo", "calibrate-tip", timeout_s=120.0)["calibration"]
-            tip_err = float(np.linalg.norm(np.asarray(cal["tip_mm"]) - np.asarray(scene.tip_in_marker_mm)))
-            summary.update(tip_mm=cal["tip_mm"], tip_error_mm=tip_err, time_offset_s=cal["time_offset_s"])
-            say(
-                f"tip {np.round(cal['tip_mm'], 3).tolist()} mm (error {tip_err:.3f} mm), τ {1e3 * cal['time_offset_s']:.1f} ms"
-            )
-            say(f"phase 2: localisation for {t2:.0f} s")
-            t_start = time.monotonic()
-            command(session, "demo", "start", {"mode": "localize"})
-            first_ready = _show(view, t2, truth, "localising" + page, args.headless, t_start)
-            est = command(session, "demo", "estimate")
-            err = float(np.linalg.norm(np.asarray(est["position_mm"]) - truth))
-            summary.update(seed_mm=est["position_mm"], error_mm=err, r95_mm=est["r95_mm"], state=est["state"],
-                           stop_ready=est["stop_ready"], stop_ready_after_s=first_ready, n_used=est["n_used"])  # fmt: skip
-            view.pump()
-            pointer = view.tools.get("pointer")
-            if pointer is not None and pointer["distance_mm"] is not None:
-                summary.update(_pointer_check(scene, pointer, epoch_ns))
-                say(f"pointer: {pointer['distance_mm']:.1f} ± {pointer['distance_sd_mm']:.2f} mm to the seed "
-                    f"(truth {summary['pointer_true_distance_mm']:.1f} mm), {pointer['ahead_deg']:.1f}° off its axis")  # fmt: skip
-            command(session, "demo", "stop")
-        ready_text = "" if first_ready is None else f", stop-ready after {first_ready:.1f} s"
-        say(f"final: error {err:.3f} mm, r95 {est['r95_mm']:.3f} mm, {est['state']}{ready_text}")
+        _start(procs, work, cfg_path, scene_name, ports, epoch_ns, summary, say)
+        endpoint = f"tcp/127.0.0.1:{ports['zenoh']}"
+        with zenoh.open(client_config([endpoint])) as session:
+            _operate(session, args, scene, epoch_ns, summary, say)
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in reversed(procs):
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-        for p in procs:
-            if p.stdout is not None:
-                p.stdout.close()
+        _stop_all(procs)
         summary["daemon_exit"] = procs[1].returncode if len(procs) > 1 else None
         summary["ui_exit"] = procs[2].returncode if len(procs) > 2 else None
-    if args.headless:
-        print(json.dumps(summary, indent=2))
-    if not args.keep:
-        summary["work_dir"] = None
     return 0 if summary.get("error_mm", np.inf) < 1.0 and summary.get("daemon_exit") == 0 else 1
+
+
+def _start(
+    procs: list[subprocess.Popen[bytes]],
+    work: Path,
+    cfg_path: Path,
+    scene_name: str,
+    ports: dict[str, int],
+    epoch_ns: int,
+    summary: dict[str, Any],
+    say: Callable[[str], None],
+) -> None:
+    """The NDI emulator, the daemon and the page, in `procs` as they start (so that all are stopped)."""
+    py = [sys.executable, "-m", "seedloc.service.cli"]
+    kw: dict[str, Any] = {"env": dict(os.environ, NO_COLOR="1"), "preexec_fn": die_with_parent()}
+    zenoh_at = f"tcp/127.0.0.1:{ports['zenoh']}"
+    with open(work / "ndi.log", "wb") as ndi_log, open(work / "daemon.log", "wb") as daemon_log:
+        # The children hold their own copies of the log descriptors.
+        procs.append(subprocess.Popen([*py, "emulate", "ndi", "--listen", f"127.0.0.1:{ports['ndi']}", "--scene",
+                                       scene_name, "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL,
+                                      stderr=ndi_log, **kw))  # fmt: skip
+        _wait_listening(ports["ndi"], procs[0])
+        procs.append(subprocess.Popen([*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
+                                      stdout=subprocess.PIPE, stderr=daemon_log, **kw))  # fmt: skip
+    assert procs[1].stdout is not None
+    ready = procs[1].stdout.readline()
+    if not ready:
+        raise UserError(f"the daemon did not start; see {work / 'daemon.log'}")
+    summary.update(recording=json.loads(ready).get("recording"), zenoh=zenoh_at, seed_key="seedloc/demo/seed")
+    say(f"daemon up (NDI emulator on 127.0.0.1:{ports['ndi']}); folder {work}")
+    say(f"zenoh: connect to {zenoh_at}; the estimate is published on seedloc/demo/seed (the README's client "
+        f"subscribes to seedloc/*/seed; or: seedloc watch --node demo --connect {zenoh_at})")  # fmt: skip
+    say(f"OpenIGTLink for 3D Slicer on 127.0.0.1:{ports['igtl']} (docs/slicer.md)")
+    summary["openigtlink"] = f"127.0.0.1:{ports['igtl']}"
+    ui_port = UI_PORT if _port_free(UI_PORT) else free_port()
+    with open(work / "ui.log", "wb") as ui_log:
+        procs.append(subprocess.Popen([*py, "ui", "--node", "demo", "--connect", zenoh_at, "--listen",
+                                       f"127.0.0.1:{ui_port}"], stdout=subprocess.PIPE, stderr=ui_log, **kw))  # fmt: skip
+    assert procs[2].stdout is not None
+    ui_ready = procs[2].stdout.readline()
+    if ui_ready:
+        summary["ui"] = json.loads(ui_ready)["ui"]
+        say(f"the cart's page: {summary['ui']} (open it in a browser; it follows the demo live)")
+    else:  # the demo goes on without it
+        say(f"the page did not start; see {work / 'ui.log'}")
+
+
+def _operate(
+    session: zenoh.Session,
+    args: argparse.Namespace,
+    scene: Any,
+    epoch_ns: int,
+    summary: dict[str, Any],
+    say: Callable[[str], None],
+) -> None:
+    """The operator: tip calibration, then localisation, against the emulated truth."""
+    truth = scene.seed_mm
+    view = View(session, "demo")
+    _wait_until_streaming(session, epoch_ns)
+    t1 = 0.55 * args.duration
+    t2 = args.duration - t1
+    say(f"phase 1: tip calibration for {t1:.0f} s — the emulated surgeon circles the seed above, then below")
+    command(session, "demo", "start", {"mode": "tip-calibration"})
+    # The live view clears the screen: its title keeps where to connect in sight.
+    page = f" · page {summary['ui']}" if "ui" in summary else ""
+    page += f" · zenoh {summary['zenoh']}"
+    _show(view, t1, truth, "tip calibration: collecting" + page, args.headless)
+    say("solving the tip (seed, tip and time offset together)...")
+    cal = command(session, "demo", "calibrate-tip", timeout_s=120.0)["calibration"]
+    tip_err = float(np.linalg.norm(np.asarray(cal["tip_mm"]) - np.asarray(scene.tip_in_marker_mm)))
+    summary.update(tip_mm=cal["tip_mm"], tip_error_mm=tip_err, time_offset_s=cal["time_offset_s"])
+    say(
+        f"tip {np.round(cal['tip_mm'], 3).tolist()} mm (error {tip_err:.3f} mm), τ {1e3 * cal['time_offset_s']:.1f} ms"
+    )
+    say(f"phase 2: localisation for {t2:.0f} s")
+    t_start = time.monotonic()
+    command(session, "demo", "start", {"mode": "localize"})
+    first_ready = _show(view, t2, truth, "localising" + page, args.headless, t_start)
+    est = command(session, "demo", "estimate")
+    err = float(np.linalg.norm(np.asarray(est["position_mm"]) - truth))
+    summary.update(seed_mm=est["position_mm"], error_mm=err, r95_mm=est["r95_mm"], state=est["state"],
+                   stop_ready=est["stop_ready"], stop_ready_after_s=first_ready, n_used=est["n_used"])  # fmt: skip
+    view.pump()
+    pointer = view.tools.get("pointer")
+    if pointer is not None and pointer["distance_mm"] is not None:
+        summary.update(_pointer_check(scene, pointer, epoch_ns))
+        say(f"pointer: {pointer['distance_mm']:.1f} ± {pointer['distance_sd_mm']:.2f} mm to the seed "
+            f"(truth {summary['pointer_true_distance_mm']:.1f} mm), {pointer['ahead_deg']:.1f}° off its axis")  # fmt: skip
+    command(session, "demo", "stop")
+    ready_text = "" if first_ready is None else f", stop-ready after {first_ready:.1f} s"
+    say(f"final: error {err:.3f} mm, r95 {est['r95_mm']:.3f} mm, {est['state']}{ready_text}")
+
+
+def _stop_all(procs: list[subprocess.Popen[bytes]]) -> None:
+    """SIGTERM in reverse order of start, then SIGKILL whatever has not ended within 10 s."""
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in reversed(procs):
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+    for p in procs:
+        if p.stdout is not None:
+            p.stdout.close()
+
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A preexec_fn that has Linux send the child SIGTERM when this process dies, however it dies (even
+    SIGKILL, which runs no clean-up here); None elsewhere, where the signal handlers are all there is."""
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up before the fork: the child only calls it
+    parent_pid = os.getpid()
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os._exit(1)
+
+    return preexec
 
 
 def _pointer_check(scene: Any, pointer: dict[str, Any], epoch_ns: int) -> dict[str, Any]:

@@ -20,6 +20,7 @@ import zenoh
 from seedloc.drivers.base import DeviceEnded, open_url
 from seedloc.drivers.camera.model import CameraModel
 from seedloc.service.cli import _build_parser, join_coordinates, main
+from seedloc.service.demo import pick_port
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
 
@@ -240,3 +241,24 @@ def test_watch_through_a_router_that_is_not_there(capsys: pytest.CaptureFixture[
     assert main(["watch", "--node", "X", "--connect", endpoint, "--router", "--seconds", "1"]) == 2
     err = capsys.readouterr().err
     assert endpoint in err and "--connect" in err and "Traceback" not in err
+
+
+# ----- the demo's zenoh port --------------------------------------------------------------------------------
+def test_the_demo_listens_where_the_readme_client_connects_by_default() -> None:
+    assert _build_parser().parse_args(["demo"]).zenoh_port == 7447
+    assert _build_parser().parse_args(["demo", "--zenoh-port", "17447"]).zenoh_port == 17447
+
+
+def test_a_taken_demo_port_is_said_and_another_used() -> None:
+    said: list[str] = []
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        taken = held.getsockname()[1]
+        port = pick_port(taken, "zenoh", said.append)
+    assert port != taken
+    assert said == [
+        f"zenoh port 127.0.0.1:{taken} is taken (another seedloc or zenoh router?); using {port} instead"
+    ]
+    free = _free_port()
+    assert pick_port(free, "zenoh", said.append) == free and len(said) == 1

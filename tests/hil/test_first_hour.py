@@ -1,0 +1,194 @@
+"""`seedloc demo` as a new user meets it: where to connect, a port already taken, a signal from `timeout`
+or systemd, and the demo's folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from seedloc.service.demo import free_port
+
+pytestmark = pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
+
+PY = [sys.executable, "-m", "seedloc.service.cli"]
+
+
+class Demo:
+    """`seedloc demo --headless` in a child process, its stdout lines collected by a thread."""
+
+    def __init__(self, tmp: Path, *args: str) -> None:
+        env = dict(os.environ, TMPDIR=str(tmp))  # the demo's folder goes under the test's own
+        self.proc = subprocess.Popen([*PY, "demo", "--headless", *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, env=env)  # fmt: skip
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, name="demo-stdout")
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for raw in self.proc.stdout:
+            self.lines.append(raw.decode(errors="replace").rstrip("\n"))
+
+    def wait_line(self, pattern: str, timeout_s: float = 90.0) -> re.Match[str]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                m = re.search(pattern, line)
+                if m:
+                    return m
+            if self.proc.poll() is not None and not self._reader.is_alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no line matching {pattern!r}: {self.lines}")
+
+    def finish(self, timeout_s: float = 60.0) -> int:
+        try:
+            code = self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            code = self.proc.wait(10)
+        self._reader.join(10)
+        assert self.proc.stdout is not None and self.proc.stderr is not None
+        self.proc.stdout.close()
+        self.stderr = self.proc.stderr.read().decode(errors="replace")
+        self.proc.stderr.close()
+        return code
+
+
+def children_of(pid: int) -> set[int]:
+    """Live (not zombie) processes whose parent is pid, from /proc."""
+    out = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+            if int(ppid) == pid and state != "Z":
+                out.add(int(entry.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def wait_for(pred: object, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():  # type: ignore[operator]
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def assert_they_end(pids: set[int], timeout_s: float = 30.0) -> None:
+    """Every pid ends within timeout_s; any that did not is killed, so a failure leaves nothing behind."""
+    try:
+        wait_for(lambda: not any(alive(p) for p in pids), timeout_s, "the demo's children to end")
+    finally:
+        for p in pids:
+            if alive(p):
+                os.kill(p, signal.SIGKILL)
+
+
+@contextmanager
+def held_port() -> Iterator[int]:
+    """A port something already listens on, as when a zenoh router or another demo runs."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield int(s.getsockname()[1])
+
+
+def readme_client_gets_a_seed(endpoint: str, timeout_s: float) -> dict[str, object]:
+    """The README's ten-line client, connected where the demo said."""
+    cfg = zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))  # fmt: skip
+    with zenoh.open(cfg) as session:
+        sub = session.declare_subscriber("seedloc/*/seed", zenoh.handlers.RingChannel(16))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            sample = sub.try_recv()
+            if sample is not None:
+                msg: dict[str, object] = json.loads(sample.payload.to_string())
+                return msg
+            time.sleep(0.1)
+    raise AssertionError(f"no seedloc/*/seed on {endpoint} within {timeout_s:.0f} s")
+
+
+def test_demo_on_a_taken_port_says_where_to_connect_and_sigterm_ends_everything(tmp_path: Path) -> None:
+    with held_port() as taken:
+        demo = Demo(tmp_path, "--duration", "20", "--zenoh-port", str(taken))
+        try:
+            m = demo.wait_line(rf"zenoh port 127\.0\.0\.1:{taken} is taken.*using (\d+) instead")
+            endpoint = f"tcp/127.0.0.1:{m.group(1)}"
+            demo.wait_line(rf"zenoh: connect to {re.escape(endpoint)}; .*seedloc/demo/seed")
+            children = children_of(demo.proc.pid)
+            assert len(children) >= 2  # the NDI emulator and the daemon (the page starts next)
+            msg = readme_client_gets_a_seed(endpoint, 90.0)
+            assert msg["node"] == "demo"
+            children |= children_of(demo.proc.pid)
+            assert len(children) == 3  # emulator, daemon, page
+            demo.proc.send_signal(signal.SIGTERM)
+            code = demo.finish()
+        finally:
+            if demo.proc.poll() is None:
+                demo.proc.kill()
+                demo.finish()
+    assert_they_end(children)
+    assert code == 128 + signal.SIGTERM, demo.stderr[-2000:]
+    assert not list(tmp_path.glob("seedloc-demo-*"))  # the folder goes with the demo
+
+
+def test_demo_keep_keeps_its_folder_and_prints_it(tmp_path: Path) -> None:
+    demo = Demo(tmp_path, "--duration", "20", "--zenoh-port", str(free_port()), "--keep")
+    try:
+        demo.wait_line(r"^daemon up")
+        children = children_of(demo.proc.pid)
+        demo.proc.send_signal(signal.SIGTERM)
+        code = demo.finish()
+    finally:
+        if demo.proc.poll() is None:
+            demo.proc.kill()
+            demo.finish()
+    assert_they_end(children)
+    assert code == 128 + signal.SIGTERM
+    folders = list(tmp_path.glob("seedloc-demo-*"))
+    assert len(folders) == 1 and (folders[0] / "daemon.log").is_file()
+    assert any(line.endswith(f"its folder is kept: {folders[0]}") for line in demo.lines), demo.lines
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_demo_children_end_even_when_the_demo_is_killed(tmp_path: Path) -> None:
+    demo = Demo(tmp_path, "--duration", "20", "--zenoh-port", str(free_port()))
+    try:
+        demo.wait_line(r"^daemon up")
+        children = children_of(demo.proc.pid)
+        assert len(children) >= 2
+        demo.proc.kill()  # no clean-up runs in the demo: the kernel tells its children
+        demo.finish()
+    finally:
+        if demo.proc.poll() is None:
+            demo.proc.kill()
+            demo.finish()
+    assert_they_end(children)
