@@ -4,7 +4,10 @@ It starts the NDI emulator (a separate process on TCP, as a Vega on the network 
 config whose probe is the emulated USB device, starts `seedloc run` on it and `seedloc ui` (the cart's
 page, on 127.0.0.1:8080 when that port is free), and then acts as an operator
 over zenoh: tip calibration (Protocol 2: around the seed above, then flipped below), then localisation,
-showing the live estimate against the emulated truth. Every process it starts, it stops.
+showing the live estimate against the emulated truth. Its zenoh endpoint is tcp/127.0.0.1:7447 (zenoh's
+usual port, where the README's client and `seedloc watch` connect), another free port when that one is
+taken; it prints which. Every process it starts, it stops, also when the demo is stopped by a signal; on
+Linux the kernel stops them if the demo is killed outright. Its temporary folder goes too, unless --keep.
 """
 
 from __future__ import annotations
@@ -111,6 +114,8 @@ def run_demo(args: argparse.Namespace) -> int:
         raise UserError(
             "--duration must be at least 20 s (tip calibration needs the probe to go round the seed)"
         )
+    if not 1 <= args.zenoh_port <= 65535:
+        raise UserError(f"--zenoh-port must be 1..65535, got {args.zenoh_port}")
     scene_name = "demo" if args.seed_at is None else f"demo:{args.seed_at}"
     try:
         scene = scenario(scene_name, 0)

@@ -262,3 +262,8 @@ def test_a_taken_demo_port_is_said_and_another_used() -> None:
     ]
     free = _free_port()
     assert pick_port(free, "zenoh", said.append) == free and len(said) == 1
+
+
+def test_a_demo_port_out_of_range_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--zenoh-port", "70000"]) == 2
+    assert "--zenoh-port must be 1..65535, got 70000" in capsys.readouterr().err
