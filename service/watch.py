@@ -121,6 +121,9 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
             lines.append(f"tool    {name:8s} {t['distance_mm']:7.1f} ± {t.get('distance_sd_mm') or float('nan'):.2f} mm to the seed, "
                          f"{t['ahead_deg']:5.1f}° off its axis")  # fmt: skip
     for name, h in sorted(view.health.items()):
+        if h.get("stopped"):  # for good: a configuration error or a file at its end, not retried
+            lines.append(f"device  {name:8s} STOPPED  {h['stopped']}")
+            continue
         lines.append(f"device  {name:8s} {'up  ' if h['connected'] else 'DOWN'} {h['rate_hz']:5.0f} Hz  "
                      f"errors {h['errors']}  reconnects {h['reconnects']}"
                      f"{'  last: ' + h['last_error'] if h.get('last_error') else ''}")  # fmt: skip

@@ -23,6 +23,7 @@ from seedloc.service.cli import _build_parser, join_coordinates, main
 from seedloc.service.demo import pick_port
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
+from seedloc.service.watch import View, client_config, render
 
 
 def _video(path: Path, n_frames: int) -> Path:
@@ -267,3 +268,18 @@ def test_a_taken_demo_port_is_said_and_another_used() -> None:
 def test_a_demo_port_out_of_range_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["demo", "--zenoh-port", "70000"]) == 2
     assert "--zenoh-port must be 1..65535, got 70000" in capsys.readouterr().err
+
+
+def test_an_unknown_device_option_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["monitor", "probe+emu://?scene=S1&bogus=1", "--seconds", "1"]) == 2
+    captured = capsys.readouterr()
+    assert "unknown option(s) bogus" in captured.err and captured.out == ""
+
+
+def test_watch_shows_a_device_stopped_for_good() -> None:
+    with zenoh.open(client_config([])) as session:
+        view = View(session, "n")
+        view.health["camera"] = {"connected": False, "rate_hz": 0.0, "errors": 0, "reconnects": 0,
+                                 "last_error": None, "stopped": "ended: run.avi: file ended after 3 frames"}  # fmt: skip
+        text = render(view, None, "t")
+    assert "device  camera   STOPPED  ended: run.avi: file ended after 3 frames" in text
