@@ -364,6 +364,7 @@ class Daemon:
                 "errors": r.errors,
                 "reconnects": r.reconnects,
                 "gaps": self.gaps.get(r.name, 0),
+                "stopped": r.stopped or None,  # for good: a configuration error or the end of a file
             }
             for r in self.runners
         }

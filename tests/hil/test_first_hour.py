@@ -16,10 +16,13 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import zenoh
 
 from seedloc.service.demo import free_port
+from tests.hil.support import stop
 
 pytestmark = pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
 
@@ -192,3 +195,52 @@ def test_demo_children_end_even_when_the_demo_is_killed(tmp_path: Path) -> None:
             demo.proc.kill()
             demo.finish()
     assert_they_end(children)
+
+
+def test_the_daemon_reports_a_file_that_ended_and_runs_on(tmp_path: Path) -> None:
+    video = tmp_path / "run.avi"
+    writer = cv2.VideoWriter(
+        str(video), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*"MJPG"), 10.0, (320, 240), False
+    )
+    for k in range(5):
+        writer.write(np.full((240, 320), 60 + 10 * k, np.uint8))
+    writer.release()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = tmp_path / "seedloc.toml"
+    cfg.write_text(f"""
+[node]
+name = "files"
+[zenoh]
+listen = ["{endpoint}"]
+[devices]
+camera = "camera+file://{video}?pace=fast"
+probe = "probe+emu://?scene=S1&seed=0"
+[recording]
+enabled = false
+""")
+    with open(tmp_path / "daemon.log", "wb") as log:
+        proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
+                                stdout=subprocess.PIPE, stderr=log)  # fmt: skip
+    try:
+        assert proc.stdout is not None and proc.stdout.readline(), (tmp_path / "daemon.log").read_text()
+        with zenoh.open(zenoh.Config.from_json5(json.dumps({
+            "mode": "peer", "connect": {"endpoints": [endpoint]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))) as session:  # fmt: skip
+
+            def camera_status() -> dict[str, object] | None:
+                replies = [r.ok for r in session.get("seedloc/files/status", timeout=2.0) if r.ok is not None]
+                if not replies:
+                    return None
+                cam: dict[str, object] = json.loads(replies[0].payload.to_string())["devices"]["camera"]
+                return cam if cam.get("stopped") else None
+
+            wait_for(camera_status, 30.0, "the camera to be reported stopped")
+            cam = camera_status()
+            assert cam is not None and str(cam["stopped"]).startswith("ended: ") and cam["reconnects"] == 0
+            time.sleep(1.0)  # it stays stopped: not re-opened and replayed
+            again = camera_status()
+            assert again is not None and again["reconnects"] == 0 and again["errors"] == 0
+        assert proc.poll() is None  # the daemon runs on
+    finally:
+        code = stop(proc)
+    assert code == 0, (tmp_path / "daemon.log").read_text()[-2000:]
