@@ -213,9 +213,11 @@ def run_watch(args: argparse.Namespace) -> int:
     endpoints = args.connect or [DEFAULT_ENDPOINT]
     try:
         session = zenoh.open(client_config(endpoints, "client" if args.router else "peer"))
-    except zenoh.ZError:  # client mode needs its router at once
+    except zenoh.ZError as exc:  # a malformed endpoint, or (client mode) no router there
+        detail = str(exc).split(" at /", 1)[0].rstrip("!. ")  # zenoh appends the Rust source location
         raise UserError(
-            f"no zenoh router answers on {', '.join(endpoints)}; point watch at it with --connect ENDPOINT"
+            f"cannot connect to {', '.join(endpoints)}: {detail}; point watch at the daemon with "
+            "--connect ENDPOINT, e.g. tcp/127.0.0.1:7447"
         ) from None
     with session:
         view = View(session, args.node)

@@ -241,7 +241,16 @@ def test_watch_through_a_router_that_is_not_there(capsys: pytest.CaptureFixture[
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     assert main(["watch", "--node", "X", "--connect", endpoint, "--router", "--seconds", "1"]) == 2
     err = capsys.readouterr().err
-    assert endpoint in err and "--connect" in err and "Traceback" not in err
+    assert endpoint in err and "--connect" in err and "Traceback" not in err and " at /" not in err
+
+
+def test_watch_with_a_malformed_endpoint_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["watch", "--node", "X", "--connect", "127.0.0.1:7447", "--seconds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith("seedloc watch: error: cannot connect to 127.0.0.1:7447: ")
+        and "<protocol>/<address>" in err
+    )
 
 
 # ----- the demo's zenoh port --------------------------------------------------------------------------------
