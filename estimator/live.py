@@ -250,7 +250,6 @@ class LiveFilter:
         """Forget everything (new acquisition), keep the configuration."""
         self.tau = self.cfg.time_offset_s
         self._pt, self._pq, self._pp, self._pR = _Grow(()), _Grow((4,)), _Grow((3,)), _Grow((3, 3))
-        self._pv = _Grow(())
         self._pcp, self._pcr = _Grow((3, 3)), _Grow((3, 3))
         self._dt, self._dd = _Grow(()), _Grow(())
         self._next_dist = 0  # first distance not yet paired (distance-time pairing)
@@ -306,13 +305,15 @@ class LiveFilter:
         if self._pt.n and t_s < self._pt.view[-1]:
             raise ValueError(f"pose time {t_s} is earlier than the previous pose {self._pt.view[-1]}")
         q = np.asarray(q_wxyz, dtype=float)
-        ok = bool(valid) and float(np.linalg.norm(q)) > 1e-9
+        if not (valid and float(np.linalg.norm(q)) > 1e-9):
+            # Not kept: a reading pairs across a dropped frame, between the valid poses either side within
+            # max_gap_s, as the batch does (PoseTrack.valid_only).
+            return []
         self._pt.append(t_s)
-        qn = q / np.linalg.norm(q) if ok else np.array([1.0, 0.0, 0.0, 0.0])
+        qn = q / np.linalg.norm(q)
         self._pq.append(qn)
         self._pR.append(quat_to_matrix_one(qn))
         self._pp.append(np.asarray(p_mm, dtype=float))
-        self._pv.append(1.0 if ok else 0.0)
         self._pcp.append(self.cfg.spec.cov_p_mm2 if cov_p_mm2 is None else np.asarray(cov_p_mm2, dtype=float))
         self._pcr.append(
             self.cfg.spec.cov_r_rad2 if cov_r_rad2 is None else np.asarray(cov_r_rad2, dtype=float)
@@ -362,7 +363,7 @@ class LiveFilter:
         if b_p - a_p < _UNPAIRED_DROP_ROWS and b_d - a_d < _UNPAIRED_DROP_ROWS:
             return
         if b_p > a_p:
-            for g in (self._pt, self._pq, self._pp, self._pR, self._pv, self._pcp, self._pcr):
+            for g in (self._pt, self._pq, self._pp, self._pR, self._pcp, self._pcr):
                 g.drop_range(a_p, b_p)
         if b_d > a_d:
             self._dt.drop_range(a_d, b_d)
@@ -375,7 +376,7 @@ class LiveFilter:
         poses = object.__new__(PoseTrack)
         for name, value in (
             ("t_s", self._pt.view), ("q_wxyz", self._pq.view), ("p_mm", self._pp.view),
-            ("valid", self._pv.view > 0.5), ("cov_p_mm2", self._pcp.view), ("cov_r_rad2", self._pcr.view),
+            ("valid", np.ones(self._pt.n, dtype=bool)), ("cov_p_mm2", self._pcp.view), ("cov_r_rad2", self._pcr.view),
             ("_R_cache", self._pR.view),  # rotations are kept as they arrive
         ):  # fmt: skip
             object.__setattr__(poses, name, value)
@@ -446,15 +447,19 @@ class LiveFilter:
         if not (0.0 <= w <= 1.0 and dt <= self.cfg.max_gap_s and poses.valid[i0] and poses.valid[i0 + 1]):
             self._n_no_pose += 1
             return _empty_pairs()
-        r = ((1.0 - w) * poses.R[i0] + w * poses.R[i0 + 1])[None]
-        p = ((1.0 - w) * poses.p_mm[i0] + w * poses.p_mm[i0 + 1])[None]
+        if i0 >= 1 and i0 + 2 < len(t):  # the poses a cubic needs have come (after a re-pairing, mostly)
+            r, p, gain = poses.blend(np.array([i0]), np.array([w]))
+        else:  # the usual case, the newest reading: linear, as PoseTrack.tip_weights does at the track's end
+            r = ((1.0 - w) * poses.R[i0] + w * poses.R[i0 + 1])[None]
+            p = ((1.0 - w) * poses.p_mm[i0] + w * poses.p_mm[i0 + 1])[None]
+            gain = np.array([(1.0 - w) ** 2 + w * w])
         near = i0 if w < 0.5 else i0 + 1
         one = np.ones(1)
         idx = np.array([k], dtype=np.int64)
         cp = None if poses.cov_p_mm2 is None else poses.cov_p_mm2[near][None]
         cr = None if poses.cov_r_rad2 is None else poses.cov_r_rad2[near][None]
         return Pairs(np.array([tq]), np.array([d]), r, p, idx, np.array([i0], dtype=np.int64),
-                     np.array([near], dtype=np.int64), cp, cr, one * ((1.0 - w) ** 2 + w * w), one, 0.0 * one)  # fmt: skip
+                     np.array([near], dtype=np.int64), cp, cr, gain, one, 0.0 * one)  # fmt: skip
 
     # ----- filtering ---------------------------------------------------------------------------------
     def _range_model(
@@ -545,7 +550,7 @@ class LiveFilter:
             bracket=pairs.bracket - k,
             nearest=pairs.nearest - k,
         )
-        for g in (self._pt, self._pq, self._pp, self._pR, self._pv, self._pcp, self._pcr):
+        for g in (self._pt, self._pq, self._pp, self._pR, self._pcp, self._pcr):
             g.drop_first(k)
         self._dt.drop_first(j)
         self._dd.drop_first(j)
@@ -594,7 +599,8 @@ class LiveFilter:
         if len(bad):
             # A gross pose error spoils every reading interpolated from it, some by little enough to pass
             # as inliers and all biased the same way: leave them out, as the batch does (solve._gate_poses).
-            keep = ~(np.isin(pairs.bracket, bad) | np.isin(pairs.bracket + 1, bad))
+            uses = pairs.bracket[:, None] + np.arange(-1, 3)  # the poses a tip may be interpolated from
+            keep = np.asarray(~np.isin(uses, bad).any(axis=1))
             if keep.sum() < self.cfg.min_tau_pairs:  # most of it "bad": the fit is what is wrong
                 return
             n_gated_out = int((~keep).sum())
@@ -725,6 +731,9 @@ class LiveFilter:
         if abs(move) > max(self.cfg.tau_repair_s, self.tau_sd):
             self._repair(float(np.clip(self.tau + move, -1.0, 1.0)))
             return np.asarray(x + self._tau_gain * move)
+        # Re-pair at the same τ all the same: readings paired linearly while they were the newest now have
+        # the poses after them, and their tips are interpolated as the batch does (PoseTrack.tip_weights).
+        self._repair(self.tau)
         return np.asarray(x)
 
     def _learn_noise(self, t: float, fit: solve.Fit, pairs: Pairs) -> bool:

@@ -37,11 +37,11 @@ CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian
 MAD_TO_SIGMA = 1.4826
 SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise level is averaged
 BLOCK_MIN_S, BLOCK_MAX_S, MAX_BLOCKS = 0.2, 1.0, 400  # sandwich time blocks (_blocks)
-SHRINK_BLOCKS = 10.0  # weight, in blocks, of the model-based meat in the sandwich
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
 TRIM_SD = 3.0  # noise_weights: residuals beyond this many robust sd teach the noise nothing...
 TRIM_VAR = 0.9733  # ...and the Gaussian's variance within ±3 sd is this fraction of its own
 EIV_REL_SD = 0.5  # the EIV correction's uncertainty, as a fraction of the shift it makes (_final)
+MIN_TIP_EXTENT_MM = 2.0  # localize refuses an acquisition whose tip stayed within this (_require_motion)
 TAU_IDENTIFIED_FRACTION = 0.5  # τ's posterior sd below this fraction of its prior's: identified
 
 
@@ -221,8 +221,8 @@ class _Model:
             return self.pairs
         tq = self.t_dist - tau
         i0, w, _ = self.poses.brackets(tq, np.inf)
-        R, p = self.poses.blend(i0, w)
-        pr = replace(self.pairs, t_s=tq, R=R, p_mm=p, bracket=i0, noise_gain=(1.0 - w) ** 2 + w**2)
+        R, p, gain = self.poses.blend(i0, w)
+        pr = replace(self.pairs, t_s=tq, R=R, p_mm=p, bracket=i0, noise_gain=gain)
         return pr
 
     def _tip_covariance(self, t: FloatArray, pr: Pairs) -> tuple[FloatArray, FloatArray]:
@@ -453,8 +453,9 @@ def _covariance(
     - across blocks, a slow component of the residuals (a drifting range offset, a tip error seen through
       slowly changing geometry) from the autocovariance of the blocks' mean residuals, propagated through
       each block's sensitivity Σψ'_i J_i.
-    The cluster meat is shrunk towards the model-based one (Huber's E[ψ²]/E[ψ'] · H) with the weight of
-    SHRINK_BLOCKS blocks, so a short acquisition with few blocks does not report a noisy covariance.
+    The measured meat (both parts) never lies below the model-based one (Huber's E[ψ²]/E[ψ'] · H) in any
+    direction (_floor_meat): a sum over ~60 blocks is noisy (its smallest eigenvalue ~40 % low by chance,
+    Marchenko–Pastur), and a narrowing the data only seem to show is the one error a surgeon cannot see.
     Prior rows (beyond nd) add their information as it is.
     Without times (t_s None) it is Huber's asymptotic form, as for independent readings.
     """
@@ -471,8 +472,7 @@ def _covariance(
             scores = np.zeros((g, jd.shape[1]))
             np.add.at(scores, ids, psi[:, None] * jd)
             cluster = scores.T @ scores * (g / (g - 1.0))
-            meat = (g * cluster + SHRINK_BLOCKS * model_meat) / (g + SHRINK_BLOCKS)
-            meat = meat + _slow_meat(ids, g, psi, dpsi, jd)
+            meat = _floor_meat(cluster + _slow_meat(ids, g, psi, dpsi, jd), model_meat)
     if len(z) > nd:
         prior_info = jac[nd:].T @ jac[nd:]
         h = h + prior_info
@@ -480,6 +480,20 @@ def _covariance(
     hinv = np.linalg.pinv(h)
     cov = hinv @ meat @ hinv
     return np.asarray(0.5 * (cov + cov.T), dtype=float)
+
+
+def _floor_meat(measured: FloatArray, model_meat: FloatArray) -> FloatArray:
+    """The measured meat with every eigenvalue relative to the model meat raised to at least 1.
+
+    In the model meat's whitened frame the measured meat is M = V Λ Vᵀ; Λ is clipped below at 1, so the
+    covariance widens where the blocks scatter more than the model says and never narrows below it.
+    """
+    w, v = np.linalg.eigh(model_meat)
+    keep = w > 1e-12 * max(float(w.max(initial=0.0)), 1e-300)
+    root, inv_root = v[:, keep] * np.sqrt(w[keep]), v[:, keep] / np.sqrt(w[keep])
+    m = inv_root.T @ measured @ inv_root
+    lam, q = np.linalg.eigh(0.5 * (m + m.T))
+    return np.asarray(root @ ((q * np.maximum(lam, 1.0)) @ q.T) @ root.T, dtype=float)
 
 
 def _slow_meat(
@@ -656,11 +670,13 @@ def localize(
 ) -> SeedSolution:
     """Seed position with the tip known; τ fixed (opts.time_offset_s) or solved jointly (None)."""
     opts = opts or SolveOptions()
+    poses = poses.valid_only()
     tip = np.asarray(tip_mm, dtype=float)
     tau_fixed = opts.time_offset_s
     tau_start = 0.0 if tau_fixed is None else tau_fixed
     base = _Model(poses, distances, tau_start, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
     _require_pairs(base, opts)
+    _require_motion(base.pairs.tips(tip))
     if x0 is None:
         tips = base.pairs.tips(tip)
         cands = [init_seed_closest(base.pairs, tip), init_seed_linear(tips, base.pairs.d_mm)]
@@ -744,12 +760,12 @@ def _prefer_in_front(model: _Model, fit: Fit, tip: FloatArray, opts: SolveOption
 
 
 def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -> PoseTrack | None:
-    """Poses whose own readings are outliers (median |z| > k·scale) are marked invalid.
+    """The track without the poses whose own readings are outliers (median |z| > k·scale).
 
     A camera pose that is off by centimetres also spoils the readings interpolated between it and its
-    good neighbour, with errors small enough to pass as inliers and a range bias that does not average
-    out (the perpendicular part of a tip error always lengthens the range). Dropping the pose drops both.
-    Returns None when no pose is flagged.
+    good neighbours, with errors small enough to pass as inliers and a range bias that does not average
+    out (the perpendicular part of a tip error always lengthens the range). Without the pose, those
+    readings pair between its good neighbours instead. Returns None when no pose is flagged.
     """
     if not opts.robust or len(fit.z) == 0:
         return None
@@ -763,7 +779,7 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
         return None
     valid = poses.valid.copy()
     valid[bad] = False
-    return replace(poses, valid=valid)
+    return replace(poses, valid=valid).valid_only()
 
 
 def _tau_grid(opts: SolveOptions) -> FloatArray:
@@ -782,6 +798,17 @@ def _profile_score(f: Fit, n_ref: int, k: float, opts: SolveOptions) -> float:
 
 def _tau_penalty(tau: float, opts: SolveOptions) -> float:
     return 0.5 * ((tau - opts.tau_prior_s) / opts.tau_prior_sd_s) ** 2
+
+
+def _require_motion(tips_mm: FloatArray) -> None:
+    """Ranges from (nearly) one point lie on one sphere: no seed to find, and a solver would still return
+    one, far out along an unconstrained direction."""
+    extent = float(np.ptp(tips_mm, axis=0).max()) if len(tips_mm) else 0.0
+    if extent < MIN_TIP_EXTENT_MM:
+        raise SolveError(
+            f"the probe tip moved {extent:.2f} mm over the acquisition (need {MIN_TIP_EXTENT_MM:g} mm): ranges "
+            "from one point cannot locate a seed; sweep the probe over the skin above it"
+        )
 
 
 def _require_pairs(model: _Model, opts: SolveOptions) -> None:
@@ -820,6 +847,7 @@ def calibrate_tip(
     sight), naming the measured tilt spread and the tip's uncertainty.
     """
     opts = opts or SolveOptions()
+    poses = poses.valid_only()
     tau_fixed = opts.time_offset_s
     tau_start = 0.0 if tau_fixed is None else tau_fixed
     base = _Model(poses, distances, tau_start, opts, fit_tip=True, fit_tau=False, tip_mm=None)

@@ -1,9 +1,9 @@
 """Pairing the distance stream with the pose stream.
 
-A distance stamped t goes with the pose at t − τ (τ > 0: distances are stamped late). The pose there is
-interpolated between its two bracketing poses (slerp for rotation, linear for translation); a pair is not
-formed when the brackets are more than `max_gap_s` apart, when either bracketing pose is invalid (tool
-missing), or when the distance is "no reading" (NaN). Nothing is invented: a dropped pair is counted.
+A distance stamped t goes with the pose at t − τ (τ > 0: distances are stamped late). The probe tip there
+is interpolated through the poses around it (PoseTrack.blend); a pair is not formed when the two bracketing
+poses are more than `max_gap_s` apart, when either is invalid (tool missing), or when the distance is
+"no reading" (NaN). Nothing is invented: a dropped pair is counted.
 """
 
 from __future__ import annotations
@@ -22,6 +22,17 @@ BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 
 DEFAULT_MAX_GAP_S = 0.1
+CUBIC_MAX_SPAN = 3.5  # the four poses of a cubic span at most this many times the bracket's interval
+
+
+def cubic_weights(t4: FloatArray, tq: FloatArray) -> FloatArray:
+    """Lagrange weights (M, 4) at times tq (M,) of the cubic through the four times t4 (M, 4)."""
+    c = np.ones((len(tq), 4))
+    for k in range(4):
+        for j in range(4):
+            if j != k:
+                c[:, k] *= (tq - t4[:, j]) / (t4[:, k] - t4[:, j])
+    return c
 
 
 @dataclass(frozen=True)
@@ -99,25 +110,63 @@ class PoseTrack:
         p = (1.0 - w)[:, None] * self.p_mm[i0] + w[:, None] * self.p_mm[i0 + 1]
         return quat_to_matrix(q), p
 
+    def valid_only(self) -> PoseTrack:
+        """The track without its invalid poses (tool missing, gated out): a reading then pairs across a
+        dropped frame, between the valid poses either side, as long as they are within max_gap_s. Pairing on
+        the full track instead loses every reading next to a dropped frame (19 % of them at 10 % dropped)."""
+        if bool(np.all(self.valid)):
+            return self
+        v = self.valid
+        return PoseTrack(
+            self.t_s[v], self.q_wxyz[v], self.p_mm[v], self.valid[v],
+            None if self.cov_p_mm2 is None else self.cov_p_mm2[v],
+            None if self.cov_r_rad2 is None else self.cov_r_rad2[v],
+        )  # fmt: skip
+
     @property
     def R(self) -> FloatArray:
         if not hasattr(self, "_R_cache"):
             object.__setattr__(self, "_R_cache", quat_to_matrix(self.q_wxyz))
         return np.asarray(self.__dict__["_R_cache"])
 
-    def blend(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(A, b) such that A t + b is the tip t (marker frame) interpolated linearly between the brackets.
+    def blend(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(A, b, gain): A t + b is the tip t (marker frame) interpolated at the brackets (i0, w), and gain
+        Σ weights² the factor by which interpolation scales independent pose noise.
 
         The estimator interpolates the *tip*, not the marker origin: near the seed the probe swings fast
         (angular rate ≈ speed / range), and slerp + linear on the marker origin then puts the tip off its
-        path by L·θ²/8 — about 1 mm along the probe axis at 15 Hz, 0.06 mm at 60 Hz. The tip itself moves
-        slowly and smoothly, so its linear interpolation is accurate. A is a blend of two rotations, not
+        path by L·θ²/8 — about 1 mm along the probe axis at 15 Hz, 0.06 mm at 60 Hz. The tip moves slowly
+        and smoothly; it is interpolated with the weights of `tip_weights`. A is a blend of rotations, not
         a rotation.
         """
-        wa = w[:, None, None]
-        a = (1.0 - wa) * self.R[i0] + wa * self.R[i0 + 1]
-        b = (1.0 - w)[:, None] * self.p_mm[i0] + w[:, None] * self.p_mm[i0 + 1]
-        return np.asarray(a), np.asarray(b)
+        c, idx = self.tip_weights(i0, w)
+        a = np.einsum("nk,nkij->nij", c, self.R[idx])
+        b = np.einsum("nk,nki->ni", c, self.p_mm[idx])
+        return np.asarray(a), np.asarray(b), np.asarray(np.sum(c * c, axis=1))
+
+    def tip_weights(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray, IntArray]:
+        """Weights (M, 4) on the poses idx (M, 4) = i0 − 1 … i0 + 2 that interpolate the tip at (i0, w).
+
+        A cubic through the four poses around the query (Lagrange, at their real times) where all four are
+        valid and evenly enough spaced; linear between the brackets elsewhere (the ends of the track, next
+        to a missing pose). At 15 Hz a hand's turns put the linearly interpolated tip 0.07 mm RMS off in
+        range and 0.014 mm short on average, a bias that does not average out; the cubic halves the
+        first and removes the second. Its noise gain Σ weights² is 0.78 on average against the line's 0.67:
+        each reading sees a little more pose noise, but a pose's error still spreads over the same readings.
+        """
+        n = len(self.t_s)
+        idx = np.clip(np.asarray(i0)[:, None] + np.arange(-1, 3)[None, :], 0, max(n - 1, 0))
+        c = np.zeros((len(i0), 4))
+        c[:, 1], c[:, 2] = 1.0 - w, w
+        if n < 4:
+            return c, idx
+        t = self.t_s[idx]
+        inner = t[:, 2] - t[:, 1]
+        cubic = (i0 >= 1) & (i0 + 2 <= n - 1) & self.valid[idx[:, 0]] & self.valid[idx[:, 3]]
+        cubic &= (t[:, 3] - t[:, 0]) <= CUBIC_MAX_SPAN * np.maximum(inner, 1e-9)
+        if np.any(cubic):
+            c[cubic] = cubic_weights(t[cubic], t[cubic, 1] + w[cubic] * inner[cubic])
+        return c, idx
 
     def cov_at(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray | None, FloatArray | None]:
         """Per-pair pose covariances: the nearer bracket's (interpolation does not reduce correlated noise)."""
@@ -156,7 +205,7 @@ class DistanceTrack:
 class Pairs:
     """Struct of arrays: distance d_mm at corrected time t_s, with the interpolated pose (R, p).
 
-    R is the blend of the bracketing rotations (PoseTrack.blend), so R t + p is the interpolated tip.
+    R is a blend of the rotations around the pair (PoseTrack.blend), so R t + p is the interpolated tip.
 
     index: position of each pair's distance in the DistanceTrack; bracket: earlier bracketing pose;
     nearest: the nearer bracketing pose (pairs that share it share its noise).
@@ -171,7 +220,7 @@ class Pairs:
     nearest: IntArray
     cov_p_mm2: FloatArray | None
     cov_r_rad2: FloatArray | None
-    noise_gain: FloatArray  # (1−w)² + w²: an interpolated pose averages two poses' independent noise
+    noise_gain: FloatArray  # Σ weights² (PoseTrack.tip_weights): an interpolated tip averages poses' noise
     d_gain: FloatArray  # variance of d_mm in units of σ_d² (1 for a raw reading, < 1 for a local fit)
     d_slope: FloatArray  # ∂d/∂t at the pair (mm/s), for pose-time pairs; 0 otherwise
 
@@ -218,11 +267,10 @@ def pair_streams(
     i0, w, ok = poses.brackets(tq, max_gap_s)
     use = has & ok
     idx = np.nonzero(use)[0].astype(np.int64)
-    R, p = poses.blend(i0[use], w[use])
+    R, p, gain = poses.blend(i0[use], w[use])
     cp, cr = poses.cov_at(i0[use], w[use])
     wu = w[use]
     nearest = np.where(wu < 0.5, i0[use], i0[use] + 1)
-    gain = (1.0 - wu) ** 2 + wu**2
     ones = np.ones(len(idx))
     pairs = Pairs(tq[use], distances.d_mm[use], R, p, idx, i0[use], nearest, cp, cr, gain, ones, 0.0 * ones)
     stats = PairingStats(len(distances), int((~has).sum()), int((has & ~ok).sum()), len(idx))

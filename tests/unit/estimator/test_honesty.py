@@ -37,6 +37,44 @@ def test_the_covariance_counts_errors_that_readings_share() -> None:
     assert np.trace(np.mean(naive, axis=0)) < 0.25 * np.trace(actual)  # what ignoring them would report
 
 
+def test_the_covariance_never_narrows_below_the_model() -> None:
+    """Independent errors: the sandwich over ~60 blocks scatters around the model-based covariance (its
+    smallest eigenvalue ~40 % low in some direction, by chance). The reported covariance stays at least as
+    wide as the model's in every direction, and where the blocks do scatter more it follows them."""
+    rng = np.random.default_rng(11)
+    n = 3000
+    jac = rng.normal(size=(n, 3))
+    t_s = np.arange(n) / 45.0  # 67 s: 60 blocks of about a second
+    lowest = []
+    for _ in range(30):
+        e = rng.normal(size=n)
+        reported = solve._covariance(e, jac, 1.0, n, False, t_s)
+        model = solve._covariance(e, jac, 1.0, n, False, None)
+        lowest.append(np.linalg.eigvals(np.linalg.solve(model, reported)).real.min())
+    assert min(lowest) > 1.0 - 1e-9
+    # 15 readings, seen from nearly one direction, share one error
+    jac = np.repeat(rng.normal(size=(n // 15, 3)), 15, axis=0) + 0.05 * rng.normal(size=(n, 3))
+    shared = np.repeat(rng.normal(size=n // 15), 15) + 0.3 * rng.normal(size=n)
+    reported = solve._covariance(shared, jac, 1.0, n, False, t_s)
+    model = solve._covariance(shared, jac, 1.0, n, False, None)
+    assert np.trace(reported) > 5.0 * np.trace(model)
+
+
+def test_a_slow_pose_stream_does_not_bias_the_seed_through_interpolation() -> None:
+    """15 Hz poses of a hand that turns: tips interpolated on straight lines between poses cut the turns,
+    ranges come out short and the seed moves by tens of µm, a bias no covariance counts. Noise-free poses
+    and ranges isolate it: the seed stays well within what linear pairing costs (honesty.interpolation_floor)."""
+    run = _run("shared-pose", 5, 40.0, sigma_p_mm=(0.0, 0.0, 0.0), sigma_r_deg=0.0, sigma_d_mm=0.001)
+    run.dist_d_mm = np.where(np.isfinite(run.dist_d_mm), run.dist_range_true_mm, np.nan)
+    sol = solve.localize(
+        run.pose_track(), run.distance_track(), run.tip_mm,
+        solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s, robust=False, eiv=False),
+    )  # fmt: skip
+    floor = honesty.interpolation_floor(run)
+    assert floor > 0.01  # the motion does bend between poses
+    assert np.linalg.norm(sol.seed_mm - run.seed_mm) < 0.3 * floor
+
+
 def _run(family: str, seed: int, seconds: float = 40.0, **changes: object) -> honesty.Run:
     fam = honesty.FAMILIES[family]
     if changes:
@@ -61,7 +99,14 @@ def test_batch_covariance_carries_the_time_offset_uncertainty() -> None:
     )
     extra = free.covariance_mm2 - fixed.covariance_mm2
     assert np.linalg.eigvalsh(extra)[0] > -0.05 * np.trace(fixed.covariance_mm2)
-    assert np.trace(extra) > 0.05 * np.trace(fixed.covariance_mm2)
+    # What τ's uncertainty moves the seed by: ∂s/∂τ from solves at τ̂ ± 2 ms, times τ's variance.
+    at = [
+        solve.localize(poses, dists, run.tip_mm, solve.SolveOptions(spec=run.configured, time_offset_s=tau))
+        for tau in (free.time_offset_s - 0.002, free.time_offset_s + 0.002)
+    ]
+    gain = (at[1].seed_mm - at[0].seed_mm) / 0.004
+    expected = float(gain @ gain) * free.time_offset_sd_s**2
+    assert 0.5 * expected < np.trace(extra) < 2.0 * expected
 
 
 def test_an_unidentified_time_offset_stays_at_its_prior_and_says_so() -> None:
@@ -133,3 +178,18 @@ def test_live_covariance_carries_the_time_offset_uncertainty() -> None:
     assert abs(loose.time_offset_s - run.tau_s) < 5 * loose.time_offset_sd_s + 1e-3
     assert np.trace(loose.covariance_mm2) > 1.02 * np.trace(exact.covariance_mm2)
     assert live.LiveState(loose.state) is not live.LiveState.DIVERGED
+
+
+def test_readings_pair_across_dropped_frames_batch_and_live() -> None:
+    """A tracker export marks 10 % of the frames invalid (tool missing for one frame): a reading next to one
+    pairs between the valid frames either side, so almost no reading is lost (pairing only between
+    adjacent valid frames loses one in five)."""
+    run = _run("blank-rows", 4, 15.0)
+    poses, dists = run.pose_track(), run.distance_track()
+    assert 0.05 < np.mean(~poses.valid) < 0.15
+    readings = int(np.sum(np.isfinite(dists.d_mm) & (dists.t_s > poses.t_s[0]) & (dists.t_s < poses.t_s[-1])))
+    sol = solve.localize(poses, dists, run.tip_mm, solve.SolveOptions(spec=run.configured))
+    assert sol.n_used + sol.n_rejected >= 0.97 * readings
+    tip = (float(run.tip_mm[0]), float(run.tip_mm[1]), float(run.tip_mm[2]))
+    last = replay_live(poses, dists, LiveConfig(tip_mm=tip, spec=run.configured))[-1]
+    assert last.n_pairs >= 0.97 * readings

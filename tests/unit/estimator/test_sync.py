@@ -42,3 +42,40 @@ def test_pair_at_poses_fits_a_line_through_the_readings():
     assert np.all(
         pairs.d_gain[1:] < 1.0
     )  # readings either side: less noise than one (the first extrapolates)
+
+
+def _cubic_path(t):
+    t = np.asarray(t, float)
+    return np.c_[3.0 + 40.0 * t - 25.0 * t**2 + 8.0 * t**3, 5.0 * t**2 - 2.0 * t**3, 60.0 * t**3]
+
+
+def test_the_tip_between_poses_follows_a_curved_path() -> None:
+    """A 15 Hz pose stream of a tip moving on a cubic path: the tip interpolated at every reading lies on
+    the path (a straight line between the brackets cuts the curve, by ~0.1 mm here)."""
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, 2.0, 1 / 15) + rng.uniform(-0.004, 0.004, 30)
+    t.sort()
+    poses = PoseTrack.from_arrays(t, np.tile([1.0, 0, 0, 0], (len(t), 1)), _cubic_path(t))
+    td = np.arange(0.1, 1.85, 1 / 45)
+    pairs, _ = pair_streams(poses, DistanceTrack(td, np.full(len(td), 20.0)))
+    tips = pairs.tips(np.zeros(3))
+    assert np.abs(tips - _cubic_path(pairs.t_s)).max() < 1e-9
+    i0, w, _ = poses.brackets(pairs.t_s, 0.1)
+    chord = (1 - w)[:, None] * poses.p_mm[i0] + w[:, None] * poses.p_mm[i0 + 1]
+    assert np.abs(chord - _cubic_path(pairs.t_s)).max() > 0.05  # what a straight line would give
+    assert np.all((pairs.noise_gain > 0.55) & (pairs.noise_gain <= 1.0))  # 0.64–1 at even spacing
+
+
+def test_next_to_a_missing_pose_the_tip_is_interpolated_on_a_straight_line() -> None:
+    t = np.arange(0.0, 1.0, 0.05)
+    valid = np.ones(len(t), bool)
+    valid[9] = False  # readings between poses 10 and 11 have no cubic: pose 9 is one of its four
+    poses = PoseTrack.from_arrays(t, np.tile([1.0, 0, 0, 0], (len(t), 1)), _cubic_path(t), valid)
+    td = np.array([0.51, 0.53, 0.58])
+    pairs, _ = pair_streams(poses, DistanceTrack(td, np.full(3, 20.0)))
+    w = (pairs.t_s - t[10]) / 0.05
+    chord = (1 - w)[:, None] * poses.p_mm[10] + w[:, None] * poses.p_mm[11]
+    # 0.51 and 0.53 lie between poses 10 and 11, whose cubic would need the missing pose 9
+    assert np.allclose(pairs.tips(np.zeros(3))[:2], chord[:2])
+    assert np.allclose(pairs.noise_gain[:2], (1 - w[:2]) ** 2 + w[:2] ** 2)
+    assert np.abs(pairs.tips(np.zeros(3))[2] - _cubic_path([0.58])[0]).max() < 1e-9  # 11–12: cubic again
