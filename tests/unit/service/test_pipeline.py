@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from importlib import resources
 from typing import Any
@@ -25,6 +26,7 @@ SCHEMA_BY_KEY = {
 }
 
 
+@functools.cache  # checking a schema costs 30 ms; the tests validate thousands of messages
 def validator(name: str) -> Draft202012Validator:
     text = (resources.files("seedloc.service") / "schemas" / name).read_text(encoding="utf-8")
     schema = json.loads(text)
