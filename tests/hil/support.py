@@ -1,15 +1,63 @@
-"""Helpers the end-to-end tests share: a daemon config, wait for a port or a condition, stop a process."""
+"""Helpers the end-to-end tests share: a free port, a daemon config, wait for a port or a condition, stop a
+process."""
 
 from __future__ import annotations
 
+import itertools
+import os
+import random
+import re
 import signal
 import socket
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 SCENE = "S1"
+
+# Test servers take their ports from a block below Linux's ephemeral range (32768–60999), where bind(0) and
+# outgoing connections take theirs, one block per xdist worker: between the check below and the server's
+# own bind, no client's source port, no zenoh link and no other worker can take the port. A test process
+# runs at most one block's worth of servers; the random start keeps two suites on one box apart.
+_PORT_BLOCK = 800
+_PORT_BASE = 20000
+
+
+def _worker_index() -> int:
+    m = re.fullmatch(r"gw(\d+)", os.environ.get("PYTEST_XDIST_WORKER", ""))
+    i = int(m.group(1)) if m else 0
+    if _PORT_BASE + (i + 1) * _PORT_BLOCK > 32768:
+        raise RuntimeError(
+            f"xdist worker {i}: at most {(32768 - _PORT_BASE) // _PORT_BLOCK} workers have ports"
+        )
+    return i
+
+
+def _port_cycle() -> Iterator[int]:
+    lo = _PORT_BASE + _worker_index() * _PORT_BLOCK
+    start = random.randrange(_PORT_BLOCK)
+    return itertools.cycle([lo + (start + i) % _PORT_BLOCK for i in range(_PORT_BLOCK)])
+
+
+_ports = _port_cycle()
+
+
+def free_port() -> int:
+    """A loopback TCP port that nothing holds now and that this process has not handed out before (until
+    the block wraps). The port is not held: the server binds it itself; see the block above for why no
+    one else takes it meanwhile."""
+    for _ in range(_PORT_BLOCK):
+        port = next(_ports)
+        with socket.socket() as s:  # no SO_REUSEADDR: a port with connections in TIME_WAIT counts as taken
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    lo = _PORT_BASE + _worker_index() * _PORT_BLOCK
+    raise RuntimeError(f"no free port on 127.0.0.1 in {lo}–{lo + _PORT_BLOCK - 1}")
 
 
 def write_config(

@@ -29,9 +29,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
-from tests.hil.support import SCENE, stop, wait_for, wait_port, write_config
+from tests.hil.support import SCENE, free_port, stop, wait_for, wait_port, write_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 EXAMPLE = Path(__file__).resolve().parents[2] / "systemd" / "zenoh-tls-acl.json5"

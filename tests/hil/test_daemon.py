@@ -20,11 +20,10 @@ import pytest
 import zenoh
 
 from seedloc.drivers.scene import scenario
-from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from seedloc.service.watch import client_config
-from tests.hil.support import SCENE, stop, wait_for, wait_port, write_config
+from tests.hil.support import SCENE, free_port, stop, wait_for, wait_port, write_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 

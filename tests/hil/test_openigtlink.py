@@ -15,10 +15,9 @@ import pytest
 import zenoh
 
 from seedloc.drivers.scene import scenario
-from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
 from seedloc.service.watch import client_config
-from tests.hil.support import SCENE, stop, wait_for, write_config
+from tests.hil.support import SCENE, free_port, stop, wait_for, write_config
 from tests.hil.test_daemon import Emulator, get, start_daemon
 
 TIP_MM = np.array([5.0, -8.0, 150.0])  # write_config's tip

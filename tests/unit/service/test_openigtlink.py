@@ -26,6 +26,7 @@ import zenoh
 from seedloc.service.bus import zenoh_config
 from seedloc.service.config import ConfigError, OpenIGTLinkSettings, ZenohSettings, parse_config
 from seedloc.service.openigtlink import CHI2_3_95, IgtlAdapter, ellipsoid_axes_mm, seed_messages, tip_messages
+from tests.hil.support import free_port
 
 NODE = "igtltest"
 COV = [[0.30, 0.05, 0.0], [0.05, 0.20, 0.02], [0.0, 0.02, 0.90]]
@@ -47,12 +48,6 @@ def tip_msg(k: int) -> dict[str, Any]:
         "tip_mm": [1.0, 2.0, 3.0 + k], "axis": [0.0, 0.0, 1.0], "frame_counter": k,
         "marker_q_wxyz": [float(np.cos(half)), 0.0, 0.0, float(np.sin(half))], "marker_p_mm": [5.0, 6.0, 7.0],
     }  # fmt: skip
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # ----- conversions -----------------------------------------------------------------------------------

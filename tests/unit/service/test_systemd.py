@@ -324,7 +324,7 @@ def test_without_watchdog_usec_tick_does_nothing(manager: FakeManager) -> None:
 
 
 def test_daemon_notifies_ready_pings_and_stops_on_sigterm(manager: FakeManager, tmp_path: Path) -> None:
-    from seedloc.service.demo import free_port
+    from tests.hil.support import free_port
 
     cfg = tmp_path / "seedloc.toml"
     cfg.write_text(f"""
@@ -676,7 +676,7 @@ def test_ui_unit_policy() -> None:
 
 
 def test_ui_notifies_ready_and_exits_78_on_a_bad_token_file(manager: FakeManager, tmp_path: Path) -> None:
-    from seedloc.service.demo import free_port
+    from tests.hil.support import free_port
 
     cfg = tmp_path / "seedloc.toml"
     cfg.write_text(f'[node]\nname = "uiunit"\n[ui]\nlisten = "127.0.0.1:{free_port()}"\n')

@@ -22,12 +22,7 @@ from seedloc.estimator.samples import PoseSample, PoseStatus
 from seedloc.service.config import parse_config
 from seedloc.service.devices import DeviceRunner
 from seedloc.service.monitor import run_monitor
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.hil.support import free_port
 
 
 class Plus:

@@ -25,8 +25,7 @@ import numpy as np
 import pytest
 
 from seedloc.drivers.scene import scenario
-from seedloc.service.demo import free_port
-from tests.hil.support import SCENE, stop, wait_port, write_config
+from tests.hil.support import SCENE, free_port, stop, wait_port, write_config
 
 CHROMIUM = next(
     (p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and os.path.exists(p)), None

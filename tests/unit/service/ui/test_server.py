@@ -20,9 +20,9 @@ import pytest
 import zenoh
 
 from seedloc.service.config import ConfigError, parse_config
-from seedloc.service.demo import free_port
 from seedloc.service.ui import server as ui
 from seedloc.service.ui.server import UiOptions, UiServer
+from tests.hil.support import free_port
 
 NODE = "uitest"
 TOKEN = "correct-horse-battery-staple-42"
