@@ -114,7 +114,22 @@ def test_missing_file_and_bad_tip_option(tmp_path, capsys):
     assert "--tip-mm must be three" in capsys.readouterr().err
 
 
+def _first_seconds(folder: Path, out: Path, seconds: float) -> Path:
+    """The acquisition in folder cut after `seconds` (both files start with t_s), with its truth."""
+    out.mkdir()
+    for name in ("poses.csv", "distances.csv"):
+        head, *rows = (folder / name).read_text().splitlines()
+        kept = [r for r in rows if float(r.split(",", 1)[0]) <= seconds]
+        assert 0 < len(kept) < len(rows)
+        _write(out / name, "\n".join([head, *kept]) + "\n")
+    (out / "truth.json").write_text((folder / "truth.json").read_text())
+    return out
+
+
 def test_solve_live_writes_a_trace_and_is_deterministic(s1, tmp_path, capsys):
+    # The first 45 s of the 120 s: stop-ready comes within 5 s, and the live filter's cost grows faster
+    # than the acquisition's length (the whole of it takes minutes for the two runs).
+    s1 = _first_seconds(s1, tmp_path / "s1-45s", 45.0)
     traces = []
     for i in range(2):
         trace = tmp_path / f"trace{i}.csv"
