@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,7 @@ import pytest
 from benchmarks.soak import campaign
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
-from tests.hil.support import write_config
+from tests.hil.support import wait_for, write_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 
@@ -102,9 +103,16 @@ def running_daemon(
                 proc.stdout.close()
 
 
+def _channels_flushed(path: Path) -> Counter[str]:
+    """How many messages of each channel the daemon has flushed to its recording so far."""
+    return Counter(m.channel for m in read_recording(path)[0]) if path.exists() else Counter()
+
+
 def test_sigkill_leaves_a_readable_recording_that_recover_finalises(tmp_path: Path) -> None:
     with running_daemon(tmp_path) as (proc, ready):
-        time.sleep(6.0)
+        # Killed mid-session, once the file holds every kind of sample and estimates for replay to check.
+        wait_for(lambda: (c := _channels_flushed(Path(ready["recording"])))["estimate"] >= 20
+                 and c["config"] and c["pose"] and c["distance"], 30.0, "20 estimates in the recording")  # fmt: skip
         killed_unix_s = time.time()
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(10) == -signal.SIGKILL
@@ -132,7 +140,12 @@ def test_a_long_session_rotates_its_recording_and_the_parts_replay_together(tmp_
     from seedloc.service.errors import UserError
 
     with running_daemon(tmp_path, "rotate_s = 2") as (proc, _ready):
-        time.sleep(7.0)
+        # Two rotations, and the third part has its head on disk; the stop finalises the third.
+        def three_parts() -> bool:
+            parts = sorted((tmp_path / "recordings").glob("*.mcap"))
+            return len(parts) >= 3 and _channels_flushed(parts[-1])["config"] > 0
+
+        wait_for(three_parts, 30.0, "a third part of the recording")
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(20) == 0
     parts = sorted((tmp_path / "recordings").glob("*.mcap"))
