@@ -6,6 +6,7 @@ device (pyusb backend inside the daemon), zenoh on loopback with scouting off.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -127,14 +128,29 @@ def test_the_readme_client_receives_estimates(system: dict[str, Any]) -> None:
     code = readme[start : readme.index("```", start)]
     assert len(code.strip().splitlines()) <= 11
     code = code.replace("tcp/127.0.0.1:7447", system["endpoint"])
+    # The client runs until interrupted: read what it prints until its first estimate line, then stop it.
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    assert proc.stdout is not None
+    fd = proc.stdout.fileno()
+    os.set_blocking(fd, False)
+    out = b""
+
+    def estimate_lines() -> list[str]:
+        nonlocal out
+        with contextlib.suppress(BlockingIOError):
+            out += os.read(fd, 1 << 16)
+        whole = out[: out.rfind(b"\n") + 1].decode()  # a line still being written is not looked at
+        return [line for line in whole.splitlines() if line.startswith("hil ")]
+
     try:
-        p = subprocess.run(
-            [sys.executable, "-u", "-c", code], capture_output=True, text=True, timeout=6, check=False
+        wait_for(
+            lambda: estimate_lines() or proc.poll() is not None, 20.0, "the README client's first estimate"
         )
-        out = p.stdout
-    except subprocess.TimeoutExpired as exc:  # the client runs until interrupted
-        out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
-    lines = [line for line in out.splitlines() if line.startswith("hil ")]
+        lines = estimate_lines()
+    finally:
+        stop(proc)
     assert lines, out
     assert "r95" in lines[-1]
 
