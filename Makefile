@@ -24,9 +24,16 @@ typecheck: $(VENV)
 	for d in drivers estimator service; do ln -sfn ../../../$$d build/mypy/seedloc/$$d; done
 	cd build/mypy && ../../$(BIN)/mypy --config-file ../../pyproject.toml seedloc
 
+# The suite on xdist workers, two unless the machine has more cores (at most 8: tests/hil/support.py
+# gives each worker its own block of ports). Much of it waits on real-time emulators and daemons, so two
+# workers halve it even on two cores. --dist loadfile keeps each file on one worker: several files share
+# a daemon, a browser or a fault campaign in a module fixture, and their tests run in order against it
+# (one stops the daemon at the end). TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( n < 2 ? 2 : (n > 8 ? 8 : n) )))
+
 test: $(VENV) typecheck
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(VENV) typecheck
 	$(BIN)/ruff check .

@@ -26,6 +26,8 @@ from seedloc.service.replay import replay_file
 from seedloc.service.watch import client_config
 from tests.hil.support import SCENE, free_port, stop, wait_for, wait_port, write_config
 
+pytestmark = pytest.mark.slow  # daemons in real time
+
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 
 

@@ -24,6 +24,8 @@ from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from tests.hil.support import wait_for, write_config
 
+pytestmark = pytest.mark.slow  # daemons in real time
+
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 
 

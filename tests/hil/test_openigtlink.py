@@ -20,6 +20,8 @@ from seedloc.service.watch import client_config
 from tests.hil.support import SCENE, free_port, stop, wait_for, write_config
 from tests.hil.test_daemon import Emulator, get, start_daemon
 
+pytestmark = pytest.mark.slow  # daemons in real time
+
 TIP_MM = np.array([5.0, -8.0, 150.0])  # write_config's tip
 
 

@@ -20,6 +20,7 @@ def _nees(est, truth):
     return float(v @ np.linalg.solve(np.asarray(est.covariance_mm2), v))
 
 
+@pytest.mark.slow  # six acquisitions through the live filter
 def test_live_estimate_is_consistent_over_seeded_runs():
     nees = []
     for seed in range(6):

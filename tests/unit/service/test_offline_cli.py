@@ -126,6 +126,7 @@ def _first_seconds(folder: Path, out: Path, seconds: float) -> Path:
     return out
 
 
+@pytest.mark.slow  # two replays through the live filter
 def test_solve_live_writes_a_trace_and_is_deterministic(s1, tmp_path, capsys):
     # The first 45 s of the 120 s: stop-ready comes within 5 s, and the live filter's cost grows faster
     # than the acquisition's length (the whole of it takes minutes for the two runs).

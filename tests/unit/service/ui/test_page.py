@@ -30,9 +30,12 @@ from tests.hil.support import SCENE, free_port, stop, wait_port, write_config
 CHROMIUM = next(
     (p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and os.path.exists(p)), None
 )
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
-)
+pytestmark = [
+    pytest.mark.skipif(
+        CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
+    ),
+    pytest.mark.slow,  # the daemon in real time
+]
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 TOKEN = "cart-7-operator-token-for-tests"
