@@ -264,6 +264,8 @@ def _bad_crc() -> bytes:
         (_bad_crc(), "bad CRC"),
         (_header(b"FOO", b"x", 0, 0), "not an OpenIGTLink type"),
     ],
+    # Named, not shown: some payloads carry a timestamp, and xdist's workers must collect the same ids.
+    ids=["http", "too-long", "bad-crc", "unknown-type"],
 )
 def test_a_peer_sending_garbage_is_dropped_and_logged_others_keep_receiving(
     session: zenoh.Session,

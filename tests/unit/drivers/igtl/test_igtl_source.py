@@ -192,6 +192,8 @@ def _bad_crc() -> bytes:
         (transform("Probe", 0, (1, 2, 3)).pack()[:70], DeviceDisconnected, "in the middle of a message"),
         (_header(b"TRANSFORM", b"Probe", 0, 0), ProtocolError, "TRANSFORM content is 0 bytes"),
     ],
+    # Named, not shown: some payloads carry a timestamp, and xdist's workers must collect the same ids.
+    ids=["not-ascii", "too-long", "bad-crc", "unknown-type", "cut-short", "empty-transform"],
 )
 def test_a_bad_server_is_a_device_fault(payload: bytes, error: type[Exception], match: str) -> None:
     srv = RawServer(payload, close=error is DeviceDisconnected)
