@@ -11,7 +11,13 @@ from seedloc.service.cli import main
 
 
 def test_monitor_prints_marker_poses_and_a_summary(capsys: pytest.CaptureFixture[str]) -> None:
-    # Start the real-time scene at 89.3 s, where the probe marker faces the camera (S2 starts edge-on).
+    # The parser imports every verb's module (1-2 s on a loaded box); done first, so that the second
+    # monitored falls where it is meant to.
+    with pytest.raises(SystemExit):
+        main(["monitor", "--help"])
+    capsys.readouterr()
+    # Start the real-time scene at 89.3 s, where the probe marker faces the camera (S2 starts edge-on and
+    # turns away again after 91.7 s).
     epoch_ns = time.monotonic_ns() - round(89.3e9)
     url = f"camera+synthetic://?scene=S2&width=640&height=360&fps=15&ref_id=1&epoch_ns={epoch_ns}"
     assert main(["monitor", url, "--seconds", "1.0"]) == 0
