@@ -34,6 +34,7 @@ class FakeCapture:
         self.clamp_exposure = clamp_exposure
         self.fail = False
         self.released = False
+        self.stamps_ms: list[float] = []  # every buffer stamp handed out
         FakeCapture.instances.append(self)
 
     def isOpened(self) -> bool:
@@ -50,7 +51,8 @@ class FakeCapture:
 
     def get(self, prop: int) -> float:
         if prop == cv2.CAP_PROP_POS_MSEC:
-            return time.monotonic_ns() * 1e-6 - 5.0 + self.clock_offset_ms
+            self.stamps_ms.append(time.monotonic_ns() * 1e-6 - 5.0 + self.clock_offset_ms)
+            return self.stamps_ms[-1]
         return self.props.get(prop, 0.0)
 
     def read(self) -> tuple[bool, np.ndarray | None]:
@@ -102,10 +104,12 @@ def test_settings_clock_and_decode(
         assert sets[cv2.CAP_PROP_BUFFERSIZE] == 1
         assert sets[cv2.CAP_PROP_CONVERT_RGB] == 0
         assert sets[cv2.CAP_PROP_AUTO_EXPOSURE] == 1  # manual
-        # The device's buffer stamp (5 ms before the read, on CLOCK_MONOTONIC) is the capture time.
+        # The device's buffer stamp (5 ms before the read, on CLOCK_MONOTONIC) is the capture time, not the
+        # time the frame came in (which a loaded box delays past `before`: compare with the stamp itself).
         probe = samples[0]
         assert probe.status is PoseStatus.OK
-        assert before - 6_000_000 <= probe.host_ns <= before
+        assert probe.host_ns in {round(ms * 1e6) for ms in cap.stamps_ms}
+        assert before - 6_000_000 <= probe.host_ns
         # Face at (10, 5, 300) mm facing the camera; the probe frame shares its origin.
         assert np.linalg.norm(np.asarray(probe.p_mm) - np.array([10.0, 5.0, 300.0])) < 1.0
     assert cap.released
