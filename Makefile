@@ -10,6 +10,8 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
+	# Older venvs have the contrib wheel; both install the same cv2 package, so it goes first.
+	$(BIN)/pip uninstall --quiet --yes opencv-contrib-python-headless 2>/dev/null || true
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
