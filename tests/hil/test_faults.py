@@ -32,7 +32,9 @@ PY = [sys.executable, "-m", "seedloc.service.cli"]
 @pytest.fixture(scope="module")
 def short_campaign(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("soak")
-    return campaign(50.0, 14.0, ["camera", "optical"], work, progress=lambda _m: None, pace=0.3)
+    # 40 s: 8 s before the first fault, 22 s of faults (29 planned with this seed, every kind of each
+    # transport; the checks below want 20), 10 s quiet for the last recoveries and the final estimate.
+    return campaign(40.0, 10.0, ["camera", "optical"], work, progress=lambda _m: None, pace=0.22)
 
 
 def test_every_transport_takes_faults(short_campaign: dict[str, Any]) -> None:
