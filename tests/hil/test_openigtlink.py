@@ -70,11 +70,13 @@ def test_slicer_sees_the_seed_its_ellipsoid_and_status(system: dict[str, Any]) -
     def converged() -> dict[str, Any] | None:
         m = c.wait_for_message("SeedStatus", timeout=0.5)
         seed = None if m is None else json.loads(m.string)
-        # r95 below 1 mm rather than stop-ready: on a loaded box the NDI frames arrive late and the
+        # r95 below 0.3 mm rather than stop-ready: on a loaded box the NDI frames arrive late and the
         # residual test behind "converged" can hold off for minutes; the geometry below is what matters.
-        return seed if seed is not None and seed["r95_mm"] < 1.0 and seed["n_used"] > 300 else None
+        # Not below 1 mm: an honest estimate with r95 0.9 mm is 0.5 mm off about one time in two; at
+        # 0.3 mm the 0.5 mm check below fails only for an estimate that is off by more than it says.
+        return seed if seed is not None and seed["r95_mm"] < 0.3 and seed["n_used"] > 300 else None
 
-    seed = wait_for(converged, 90.0, "a SeedStatus with r95 below 1 mm")
+    seed = wait_for(converged, 90.0, "a SeedStatus with r95 below 0.3 mm")
     assert seed["schema"] == "seedloc.seed/1"
     assert np.linalg.norm(np.asarray(seed["position_mm"]) - truth) < 0.5
     st = wait_for(lambda: c.wait_for_message("SeedToTracker", timeout=0.5), 10.0, "SeedToTracker")
