@@ -36,17 +36,16 @@ def validator(name: str) -> Draft202012Validator:
 
 def feed(p: Pipeline, scene: Scene, seconds: float) -> list[Any]:
     """Both streams of the scene, merged by time, as the daemon's queue would deliver them."""
-    kp = np.arange(int(seconds * scene.tracker.rate_hz))
-    kd = np.arange(int(seconds * scene.distance.rate_hz))
-    items = [(scene.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp] + [
-        (scene.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd
-    ]
+    poses = [scene.pose_sample(k) for k in range(int(seconds * scene.tracker.rate_hz))]
+    dists = [scene.distance_sample(k) for k in range(int(seconds * scene.distance.rate_hz))]
+    # Each sample made once (a pose costs a millisecond); sorted by (time, poses first, counter).
+    items = [(s.host_ns, 0, s.counter) for s in poses] + [(s.host_ns, 1, s.counter) for s in dists]
     out = []
     for _, kind, k in sorted(items):
         if kind == 0:
-            out += p.on_pose("tracker", scene.pose_sample(k))
+            out += p.on_pose("tracker", poses[k])
         else:
-            out += p.on_distance("probe", scene.distance_sample(k))
+            out += p.on_distance("probe", dists[k])
     return out
 
 
