@@ -10,6 +10,8 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
+	# Older venvs have the contrib wheel; both install the same cv2 package, so it goes first.
+	$(BIN)/pip uninstall --quiet --yes opencv-contrib-python-headless 2>/dev/null || true
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
@@ -24,9 +26,16 @@ typecheck: $(VENV)
 	for d in drivers estimator service; do ln -sfn ../../../$$d build/mypy/seedloc/$$d; done
 	cd build/mypy && ../../$(BIN)/mypy --config-file ../../pyproject.toml seedloc
 
+# The suite on xdist workers, two unless the machine has more cores (at most 8: tests/hil/support.py
+# gives each worker its own block of ports). Much of it waits on real-time emulators and daemons, so two
+# workers halve it even on two cores. --dist loadfile keeps each file on one worker: several files share
+# a daemon, a browser or a fault campaign in a module fixture, and their tests run in order against it
+# (one stops the daemon at the end). TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( n < 2 ? 2 : (n > 8 ? 8 : n) )))
+
 test: $(VENV) typecheck
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(VENV) typecheck
 	$(BIN)/ruff check .

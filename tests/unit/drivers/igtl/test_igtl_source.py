@@ -22,12 +22,7 @@ from seedloc.estimator.samples import PoseSample, PoseStatus
 from seedloc.service.config import parse_config
 from seedloc.service.devices import DeviceRunner
 from seedloc.service.monitor import run_monitor
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.hil.support import free_port
 
 
 class Plus:
@@ -197,6 +192,8 @@ def _bad_crc() -> bytes:
         (transform("Probe", 0, (1, 2, 3)).pack()[:70], DeviceDisconnected, "in the middle of a message"),
         (_header(b"TRANSFORM", b"Probe", 0, 0), ProtocolError, "TRANSFORM content is 0 bytes"),
     ],
+    # Named, not shown: some payloads carry a timestamp, and xdist's workers must collect the same ids.
+    ids=["not-ascii", "too-long", "bad-crc", "unknown-type", "cut-short", "empty-transform"],
 )
 def test_a_bad_server_is_a_device_fault(payload: bytes, error: type[Exception], match: str) -> None:
     srv = RawServer(payload, close=error is DeviceDisconnected)
