@@ -21,8 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from seedloc.service.demo import free_port
-from tests.hil.support import stop
+from tests.hil.support import free_port, stop
 
 pytestmark = pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
 

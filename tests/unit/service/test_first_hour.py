@@ -24,6 +24,7 @@ from seedloc.service.demo import pick_port
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
 from seedloc.service.watch import View, client_config, render
+from tests.hil.support import free_port
 
 
 def _video(path: Path, n_frames: int) -> Path:
@@ -163,12 +164,6 @@ def test_monitor_a_repeat_run_ends_when_samples_come_back() -> None:
     assert sum(x["kind"] == "fault" for x in lines) == 3  # gone, not found, not found (×N)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_daemon_refuses_a_bad_device_option_at_start(tmp_path: Path) -> None:
     cfg = tmp_path / "seedloc.toml"
     cfg.write_text(
@@ -205,7 +200,7 @@ def test_an_option_is_still_not_a_coordinate(capsys: pytest.CaptureFixture[str])
 
 # ----- watch with nothing on the other end -----------------------------------------------------------------
 def test_watch_says_when_nothing_answers(capsys: pytest.CaptureFixture[str]) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     assert (
         main(["watch", "--node", "X", "--connect", endpoint, "--seconds", "2.5", "--no-answer-s", "0.5"]) == 0
     )
@@ -217,7 +212,7 @@ def test_watch_says_when_nothing_answers(capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_watch_names_the_nodes_that_are_there(capsys: pytest.CaptureFixture[str]) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = zenoh.Config.from_json5(json.dumps({
         "mode": "peer", "listen": {"endpoints": [endpoint]}, "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
@@ -238,7 +233,7 @@ def test_watch_names_the_nodes_that_are_there(capsys: pytest.CaptureFixture[str]
 
 
 def test_watch_through_a_router_that_is_not_there(capsys: pytest.CaptureFixture[str]) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     assert main(["watch", "--node", "X", "--connect", endpoint, "--router", "--seconds", "1"]) == 2
     err = capsys.readouterr().err
     assert endpoint in err and "--connect" in err and "Traceback" not in err and " at /" not in err
@@ -270,7 +265,7 @@ def test_a_taken_demo_port_is_said_and_another_used() -> None:
     assert said == [
         f"zenoh port 127.0.0.1:{taken} is taken (another seedloc or zenoh router?); using {port} instead"
     ]
-    free = _free_port()
+    free = free_port()
     assert pick_port(free, "zenoh", said.append) == free and len(said) == 1
 
 
