@@ -74,8 +74,8 @@ def tip_covariance(
     return np.asarray(cp + k @ cr @ np.swapaxes(k, -1, -2))
 
 
-NOISE_PRIOR_WEIGHT = 0.05  # the configured noise counts as this fraction of the data's information
-ROTATION_PRIOR_WEIGHT = 1.0  # ...except σ_r's, which counts as much as the data's
+NOISE_PRIOR_REL_SD = 6.0  # each configured variance is known to within this many times itself...
+ROTATION_PRIOR_WEIGHT = 1.0  # ...and σ_r² at least as well as the data know it
 MIN_NOISE_READINGS = 30  # fewer inliers than this teach nothing: the prior is returned as it is
 
 
@@ -97,8 +97,11 @@ def learn_noise(
     Each squared residual estimates its own variance, σ_d² g_d + g_p (uᵀΣ_p u + σ_r² |t_i × u|²), which is
     linear in (σ_d², the six entries of Σ_p, σ_r²); a weighted least-squares fit over all readings
     (Helmert/MINQUE-style, weights 1/var² and the robust weights) gives them. The configured noise (or the
-    mean per-pose covariance) is the prior, with NOISE_PRIOR_WEIGHT of the data's information: it decides
-    what the data cannot tell apart, mainly how much of an isotropic part is range and how much pose noise.
+    mean per-pose covariance) is the prior: each variance known to within NOISE_PRIOR_REL_SD times itself
+    (off-diagonals on the scale of their diagonals). It decides what the data cannot tell apart: an
+    isotropic part of the pose noise adds to every reading exactly as range noise does, and Σ_p's shape
+    shows only as far as the lines of sight vary. A prior on the data's scale instead let a 3× range noise
+    teach 1 mm of pose noise where there was 0.3 mm, and the EIV correction then biased the seed.
     Σ_p comes out positive semi-definite, σ_d at least 1 % of its prior. `trimmed_fraction`: the variance
     kept by the weights' trimming (the squared residuals are divided by it).
     """
@@ -125,15 +128,17 @@ def learn_noise(
     )
     theta0 = np.array([prior.sigma_d_mm**2, cp[0, 0], cp[1, 1], cp[2, 2], cp[0, 1], cp[0, 2], cp[1, 2], sr2])
     y = np.asarray(resid_mm, dtype=float) ** 2 / trimmed_fraction
+    diag = np.maximum(theta0[1:4], 1e-8)
+    scale = np.r_[theta0[0], diag, np.sqrt(diag[[0, 0, 1]] * diag[[1, 2, 2]]), theta0[7]]
+    lam = 1.0 / (NOISE_PRIOR_REL_SD * np.maximum(scale, 1e-8)) ** 2
     theta = theta0
     for _ in range(3):
         var = np.maximum(f @ theta, 1e-6)
         w = np.asarray(weights, dtype=float) / var**2
         info = f.T @ (w[:, None] * f)
-        lam = NOISE_PRIOR_WEIGHT * np.diag(info) + 1e-12
         # σ_r shows in the range variance only through the tilt (|t × u|² is small while the probe points at
-        # the seed), yet sets most of the cross-track EIV correction: hold it to its prior more firmly.
-        lam[7] = ROTATION_PRIOR_WEIGHT * info[7, 7] + 1e-12
+        # the seed), yet sets most of the cross-track EIV correction: hold it as firmly as the data.
+        lam[7] = max(float(lam[7]), ROTATION_PRIOR_WEIGHT * float(info[7, 7]))
         theta = np.linalg.solve(info + np.diag(lam), f.T @ (w * y) + lam * theta0)
         theta = _project(theta, theta0)
     xx, yy, zz, xy, xz, yz = theta[1:7]
