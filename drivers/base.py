@@ -3,7 +3,9 @@
 A driver translates its library's exceptions (serial, usb, cv2) into this small tree at its boundary, so
 the service can tell "retry" (DeviceTimeout, DeviceDisconnected, ProtocolError) from "fix the config"
 (DeviceConfigError, DevicePermissionError) and from "finished" (DeviceEnded: a file at its end).
-Reconnection is the caller's policy, not the driver's.
+A driver reports faults by raising; what to do about them is `Reconnecting`'s policy (below), which the
+daemon's readers and `seedloc monitor` both use: built once from its URL, a device is re-opened after a
+fault with capped exponential backoff, and its `DeviceStats` are the one set of counters.
 
 URL schemes pick the backend (design §5.0); an emulator is selected exactly like hardware.
 """
@@ -11,9 +13,12 @@ URL schemes pick the backend (design §5.0); an emulator is selected exactly lik
 from __future__ import annotations
 
 import abc
+import contextlib
 import importlib
+import logging
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Literal, Self
@@ -22,6 +27,8 @@ from urllib.parse import parse_qs, urlsplit
 from seedloc.estimator.samples import DistanceSample, PoseSample
 
 Sample = PoseSample | DistanceSample
+
+log = logging.getLogger(__name__)
 
 
 class DeviceError(Exception):
@@ -108,7 +115,8 @@ class Device(abc.ABC):
     def open(self) -> None:
         with self._lock:
             if not self._is_open:
-                self._open()
+                with self._counting_errors():
+                    self._open()
                 self._is_open = True
 
     def close(self) -> None:
@@ -120,7 +128,8 @@ class Device(abc.ABC):
     def read(self, timeout_s: float) -> list[Sample]:
         if not self._is_open:
             raise DeviceDisconnected(f"{self.url}: read on a closed device")
-        samples = self._read(timeout_s)
+        with self._counting_errors():
+            samples = self._read(timeout_s)
         for s in samples:
             self.stats.samples += 1
             self.stats.last_sample_ns = time.monotonic_ns()
@@ -130,6 +139,17 @@ class Device(abc.ABC):
             elif not s.valid:
                 self.stats.no_reading += 1
         return samples
+
+    @contextlib.contextmanager
+    def _counting_errors(self) -> Iterator[None]:
+        """Count every fault once, here, whichever driver raised it; the end of a source is not a fault."""
+        try:
+            yield
+        except DeviceEnded:
+            raise
+        except DeviceError:
+            self.stats.errors += 1
+            raise
 
     @abc.abstractmethod
     def _open(self) -> None: ...
@@ -148,6 +168,120 @@ class Device(abc.ABC):
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+BACKOFF_START_S = 0.2
+# Capped low so a device that is back is read again within about a second (issue 8: recovery <= 2 s);
+# one failed open per second costs nothing.
+BACKOFF_MAX_S = 1.0
+
+
+class ReaderListener:
+    """What `Reconnecting.run` reports, in order, on the thread that runs it. Every method may be left out."""
+
+    def on_sample(self, sample: Sample) -> None:
+        """A sample, as read."""
+
+    def on_open(self) -> None:
+        """The device is open (again: `device.stats.reconnects` says how many times)."""
+
+    def on_fault(self, exc: DeviceError, opening: bool) -> None:
+        """A fault that will be retried; the device is closed and re-opened after the backoff."""
+
+    def on_close(self) -> None:
+        """The device was open and is now closed (after a fault, at its end, or at the stop)."""
+
+
+class Reconnecting:
+    """The one open/read/close policy for a device built once from its URL: open, read with short
+    timeouts, and after a fault close, wait (capped exponential backoff) and re-open the same object.
+
+    Two faults end it instead, because a retry cannot help: DeviceConfigError (a wrong option, a library
+    missing) and DeviceEnded (a file at its end; a re-open would replay it). Counters live in
+    `device.stats` (errors counted by Device, reconnects here). `stop` ends `run` within one read timeout.
+    """
+
+    def __init__(
+        self,
+        device: Device,
+        *,
+        read_timeout_s: float = 0.1,
+        backoff_start_s: float = BACKOFF_START_S,
+        backoff_max_s: float = BACKOFF_MAX_S,
+    ) -> None:
+        self.device = device
+        self.read_timeout_s = read_timeout_s
+        self.backoff_start_s, self.backoff_max_s = backoff_start_s, backoff_max_s
+        self.stop = threading.Event()
+        self.heartbeat = time.monotonic()  # the loop turned: a wedged read stops it
+        self.last_error = ""
+        self.opening = False  # the fault that ended the run, if any, came from open()
+
+    def run(self, listener: ReaderListener, until_ns: int | None = None) -> DeviceError | None:
+        """Read until `stop` is set or the monotonic clock passes `until_ns`. Returns the DeviceConfigError
+        or DeviceEnded that ended it for good, or None."""
+        backoff, opened = self.backoff_start_s, False
+        while not self._over(until_ns):
+            self.heartbeat = time.monotonic()
+            self.opening = True
+            try:
+                self.device.open()
+            except (DeviceConfigError, DeviceEnded) as exc:
+                return self._failed(exc)
+            except DeviceError as exc:
+                self._failed(exc)
+                listener.on_fault(exc, True)
+            else:
+                if opened:
+                    self.device.stats.reconnects += 1
+                opened, self.opening = True, False
+                listener.on_open()
+                try:
+                    if self._read(listener, until_ns):
+                        backoff = self.backoff_start_s
+                except (DeviceConfigError, DeviceEnded) as exc:
+                    return self._failed(exc)
+                except DeviceError as exc:
+                    self._failed(exc)
+                    listener.on_fault(exc, False)
+                finally:
+                    self._close()
+                    listener.on_close()
+            if self._over(until_ns):
+                break
+            self.stop.wait(self._wait_s(backoff, until_ns))
+            backoff = min(backoff * 2, self.backoff_max_s)
+        return None
+
+    def _read(self, listener: ReaderListener, until_ns: int | None) -> bool:
+        """Read until a fault or the end of the run; True when samples came (the backoff starts over)."""
+        any_samples = False
+        while not self._over(until_ns):
+            self.heartbeat = time.monotonic()
+            for s in self.device.read(self.read_timeout_s):
+                any_samples = True
+                listener.on_sample(s)
+        return any_samples
+
+    def _close(self) -> None:
+        try:
+            self.device.close()
+        except DeviceError as exc:  # it is being given up anyway; the next open starts afresh
+            log.warning("%s: error while closing: %s", self.device.url, exc)
+
+    def _failed(self, exc: DeviceError) -> DeviceError:
+        if not isinstance(exc, DeviceEnded):
+            self.last_error = f"{type(exc).__name__}: {exc}"
+        return exc
+
+    def _over(self, until_ns: int | None) -> bool:
+        return self.stop.is_set() or (until_ns is not None and time.monotonic_ns() >= until_ns)
+
+    @staticmethod
+    def _wait_s(backoff_s: float, until_ns: int | None) -> float:
+        if until_ns is None:
+            return backoff_s
+        return max(0.0, min(backoff_s, (until_ns - time.monotonic_ns()) * 1e-9))
 
 
 # scheme -> "module:function"; the function takes the URL and returns an unopened Device.

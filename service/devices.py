@@ -1,7 +1,8 @@
-"""One reader thread per device: open, read with short timeouts, hand samples on, reconnect on faults.
+"""One reader thread per device: `drivers.base.Reconnecting` opens, reads and re-opens it; this hands the
+samples on and reports the outages.
 
-The reader owns its Device; faults (DeviceError) are counted, reported in health and retried with capped
-exponential backoff, so a device that comes and goes never takes the daemon down. Two are not retried: a
+The reader owns its Device, built once from its URL; faults (DeviceError) are counted in its DeviceStats,
+reported in health and retried with capped exponential backoff, so a device that comes and goes never takes the daemon down. Two are not retried: a
 configuration error (DeviceConfigError: a wrong option, a missing library; a retry fails the same way) and
 the end of a source (DeviceEnded: a video file at its end; a re-open would replay it). The reader then
 stops for good, says why once in the log, in health (`stopped`) and as a "device-stopped" event, and the
@@ -23,10 +24,11 @@ from typing import Any
 
 from seedloc.drivers.base import (
     Device,
-    DeviceConfigError,
     DeviceEnded,
     DeviceError,
     DevicePermissionError,
+    ReaderListener,
+    Reconnecting,
     Sample,
     open_url,
 )
@@ -34,10 +36,6 @@ from seedloc.drivers.base import (
 log = logging.getLogger(__name__)
 
 READ_TIMEOUT_S = 0.1
-BACKOFF_START_S = 0.2
-# Capped low so a device that is back is read again within about a second (issue 8: recovery <= 2 s);
-# one failed open per second costs nothing.
-BACKOFF_MAX_S = 1.0
 LIVE_WINDOW_S = 20.0
 
 
@@ -51,7 +49,11 @@ class DeviceEvent:
     detail: dict[str, Any] = field(default_factory=dict)
 
 
-class DeviceRunner:
+class DeviceRunner(ReaderListener):
+    """The reader thread of one device: `Reconnecting` reads it; this hands samples and outage events to
+    the sink, keeps the rate and presence, and logs. The device is built here, once: a bad URL or a
+    missing library raises DeviceConfigError from the constructor, before any thread runs."""
+
     def __init__(
         self,
         name: str,
@@ -63,27 +65,34 @@ class DeviceRunner:
         self.name, self.url = name, url
         self._sink = sink
         self._on_connected = on_connected or (lambda _n, _c: None)
-        self._factory = factory
-        self._stop = threading.Event()
+        self.device = factory(url)
+        self._reader = Reconnecting(self.device, read_timeout_s=READ_TIMEOUT_S)
         self._thread = threading.Thread(target=self._run, name=f"seedloc-device-{name}")
         self._lock = threading.Lock()
         self.connected = False
-        self.errors = 0
-        self.reconnects = 0
-        self.last_error = ""
-        self.heartbeat = time.monotonic()
         self._stamps: deque[float] = deque(maxlen=2000)
-        self._device: Device | None = None
         self._last_sample = 0.0
         self._outage_since_ns: int | None = None  # monotonic ns of the fault that began the outage
         self._outage_error = ""
         self.stopped = ""  # why the reader stopped for good (a configuration error, the end of a file)
 
+    @property
+    def errors(self) -> int:
+        return self.device.stats.errors
+
+    @property
+    def reconnects(self) -> int:
+        return self.device.stats.reconnects
+
+    @property
+    def last_error(self) -> str:
+        return self._reader.last_error
+
     def start(self) -> None:
         self._thread.start()
 
     def stop(self, timeout_s: float = 3.0) -> bool:
-        self._stop.set()
+        self._reader.stop.set()
         self._thread.join(timeout_s)
         return not self._thread.is_alive()
 
@@ -93,82 +102,35 @@ class DeviceRunner:
         # An open() may legitimately take a while (an NDI reset waits up to 7 s, PINIT 6 s).
         if self.stopped:  # ended on purpose and reported: not a wedged thread for the watchdog
             return True
-        return self._thread.is_alive() and time.monotonic() - self.heartbeat < LIVE_WINDOW_S
+        return self._thread.is_alive() and time.monotonic() - self._reader.heartbeat < LIVE_WINDOW_S
 
     def _run(self) -> None:
-        backoff = BACKOFF_START_S
-        first = True
-        while not self._stop.is_set():
-            self.heartbeat = time.monotonic()
-            try:
-                dev = self._factory(self.url)
-                self._device = dev
-                dev.open()
-            except DeviceConfigError as exc:
-                self._stop_for_good(exc, opening=True)
-                return
-            except DeviceError as exc:
-                self._fault(exc, opening=True)
-                self._stop.wait(backoff)
-                backoff = min(backoff * 2, BACKOFF_MAX_S)
-                continue
-            if not first:
-                self.reconnects += 1
-            first = False
-            self._connected_event()
-            self._set_connected(True)
-            log.info("%s connected (%s)", self.name, self.url)
-            try:
-                while not self._stop.is_set():
-                    self.heartbeat = time.monotonic()
-                    for s in dev.read(READ_TIMEOUT_S):
-                        now = time.monotonic()
-                        with self._lock:
-                            self._stamps.append(now)
-                            self._last_sample = now
-                        self._sink(self.name, s)
-                    backoff = BACKOFF_START_S
-            except (DeviceConfigError, DeviceEnded) as exc:
-                self._stop_for_good(exc, opening=False)
-            except DeviceError as exc:
-                self._fault(exc, opening=False)
-            finally:
-                self._set_connected(False)
-                try:
-                    dev.close()
-                except DeviceError as exc:
-                    log.warning("%s: error while closing: %s", self.name, exc)
-            self._stop.wait(backoff)
-            backoff = min(backoff * 2, BACKOFF_MAX_S)
+        final = self._reader.run(self)
+        if final is not None:
+            self._stop_for_good(final, opening=self._reader.opening)
 
-    def _stop_for_good(self, exc: DeviceError, opening: bool) -> None:
-        """End the reader: a configuration error or the end of the source, which no retry changes."""
-        ended = isinstance(exc, DeviceEnded)
-        self.stopped = f"{'ended' if ended else 'configuration error'}: {exc}"
-        if not ended:
-            self.errors += 1
-            self.last_error = f"{type(exc).__name__}: {exc}"
-        self._stop.set()
-        self._sink(self.name, DeviceEvent(time.monotonic_ns(), "device-stopped", {
-            "device": self.name, "reason": "ended" if ended else "config", "error": f"{type(exc).__name__}: {exc}",
-            "opening": opening}))  # fmt: skip
-        if ended:
-            log.info("%s: %s; not re-opened (loop=1 repeats a file)", self.name, exc)
-        else:
-            log.error("%s: configuration error, not retried: %s (fix devices.%s and restart)", self.name, exc,
-                      self.name)  # fmt: skip
+    # ----- what the reader reports (ReaderListener) -------------------------------------------------
+    def on_sample(self, sample: Sample) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._stamps.append(now)
+            self._last_sample = now
+        self._sink(self.name, sample)
 
-    def _connected_event(self) -> None:
+    def on_open(self) -> None:
         now = time.monotonic_ns()
         detail: dict[str, Any] = {"device": self.name, "reconnects": self.reconnects}
         if self._outage_since_ns is not None:
             detail["outage_s"] = round((now - self._outage_since_ns) * 1e-9, 3)
         self._outage_since_ns, self._outage_error = None, ""
         self._sink(self.name, DeviceEvent(now, "device-connected", detail))
+        self._set_connected(True)
+        log.info("%s connected (%s)", self.name, self.url)
 
-    def _fault(self, exc: DeviceError, opening: bool) -> None:
-        self.errors += 1
-        self.last_error = f"{type(exc).__name__}: {exc}"
+    def on_close(self) -> None:
+        self._set_connected(False)
+
+    def on_fault(self, exc: DeviceError, opening: bool) -> None:
         now = time.monotonic_ns()
         if self._outage_since_ns is None:
             self._outage_since_ns = now
@@ -180,6 +142,19 @@ class DeviceRunner:
         hint = " (fix the permissions; retrying)" if isinstance(exc, DevicePermissionError) else ""
         level = logging.ERROR if new or self.errors <= 3 or self.errors % 50 == 0 else logging.DEBUG
         log.log(level, "%s %s: %s%s", self.name, "cannot open" if opening else "fault", exc, hint)
+
+    def _stop_for_good(self, exc: DeviceError, opening: bool) -> None:
+        """Report the end of the reader: a configuration error or the end of the source."""
+        ended = isinstance(exc, DeviceEnded)
+        self.stopped = f"{'ended' if ended else 'configuration error'}: {exc}"
+        self._sink(self.name, DeviceEvent(time.monotonic_ns(), "device-stopped", {
+            "device": self.name, "reason": "ended" if ended else "config", "error": f"{type(exc).__name__}: {exc}",
+            "opening": opening}))  # fmt: skip
+        if ended:
+            log.info("%s: %s; not re-opened (loop=1 repeats a file)", self.name, exc)
+        else:
+            log.error("%s: configuration error, not retried: %s (fix devices.%s and restart)", self.name, exc,
+                      self.name)  # fmt: skip
 
     def _set_connected(self, c: bool) -> None:
         if c != self.connected:
@@ -194,7 +169,7 @@ class DeviceRunner:
         with self._lock:
             recent = sum(1 for t in self._stamps if now - t <= 1.0)
             age = (now - self._last_sample) if self._last_sample else None
-        stats = self._device.stats.as_dict() if self._device is not None else {}
+        stats = self.device.stats.as_dict()
         return {
             "schema": "seedloc.health/1", "node": node, "device": self.name, "url": self.url,
             "connected": self.connected, "rate_hz": float(recent), "errors": self.errors, "reconnects": self.reconnects,

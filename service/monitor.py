@@ -1,7 +1,8 @@
 """`seedloc monitor URL`: open one device, print its samples as JSON lines, then a summary.
 
-A device fault is printed and the device re-opened; the same fault again and again is printed once, then
-once more with its count when the run of repeats ends. A configuration error (DeviceConfigError) stops at
+The device is read by `drivers.base.Reconnecting`, as the daemon reads it: a fault is printed and the
+device re-opened after the same capped backoff (0.2 s, doubling to 1 s); the same fault again and again is
+printed once, then once more with its count when the run of repeats ends. A configuration error (DeviceConfigError) stops at
 once: retrying cannot fix it. A source that ends (a file: DeviceEnded) stops the monitor, which says so.
 """
 
@@ -14,10 +15,16 @@ import time
 from dataclasses import dataclass, field
 from typing import TextIO
 
-from seedloc.drivers.base import Device, DeviceConfigError, DeviceEnded, DeviceError, open_url
+from seedloc.drivers.base import (
+    Device,
+    DeviceConfigError,
+    DeviceEnded,
+    DeviceError,
+    ReaderListener,
+    Reconnecting,
+    open_url,
+)
 from seedloc.estimator.samples import DistanceSample, PoseSample
-
-FAULT_PAUSE_S = 0.2  # between a fault and the re-open
 
 
 def sample_json(sample: PoseSample | DistanceSample, t0_ns: int) -> dict[str, object]:
@@ -71,44 +78,45 @@ class _Tally:
         self.repeat_text, self.repeat_n = "", 0
 
 
+class _Listener(ReaderListener):
+    def __init__(self, tally: _Tally, t0_ns: int, reader: Reconnecting, max_samples: int | None) -> None:
+        self.tally, self.t0_ns, self.reader, self.max_samples = tally, t0_ns, reader, max_samples
+
+    def on_sample(self, sample: PoseSample | DistanceSample) -> None:
+        tally = self.tally
+        tally.end_repeats()
+        tally.line(sample_json(sample, self.t0_ns))
+        tally.samples += 1
+        if self.max_samples is not None and tally.samples >= self.max_samples:
+            self.reader.stop.set()
+
+    def on_fault(self, exc: DeviceError, opening: bool) -> None:
+        self.tally.fault(exc)
+        self.tally.out.flush()
+
+
 def run_monitor(url: str, seconds: float, out: TextIO | None = None, max_samples: int | None = None) -> int:
     """Print samples for `seconds`; 0 when any arrived. A configuration error is raised after the summary."""
     # stdout is looked up at call time, so a redirected stdout is honoured.
     tally = _Tally(sys.stdout if out is None else out)
     device: Device = open_url(url)
+    reader = Reconnecting(device)
     t0_ns = time.monotonic_ns()
+    final: DeviceError | None = None
     try:
-        _read_until(device, tally, t0_ns, t0_ns + int(seconds * 1e9), max_samples)
+        final = reader.run(_Listener(tally, t0_ns, reader, max_samples), until_ns=t0_ns + int(seconds * 1e9))
     finally:
         device.close()
+        if isinstance(final, DeviceConfigError):
+            tally.fault(final)
         tally.end_repeats()
+        if isinstance(final, DeviceEnded):
+            tally.ended = str(final)
+            tally.line({"kind": "end", "message": str(final)})
         _summary(tally, url, device, t0_ns)
+    if isinstance(final, DeviceConfigError):
+        raise final  # the console script names it and exits 2: a re-open would fail the same way
     return 0 if tally.samples > 0 else 1
-
-
-def _read_until(device: Device, tally: _Tally, t0_ns: int, deadline_ns: int, max_samples: int | None) -> None:
-    while time.monotonic_ns() < deadline_ns and (max_samples is None or tally.samples < max_samples):
-        try:
-            if not device.is_open:
-                device.open()
-            for s in device.read(0.1):
-                tally.end_repeats()
-                tally.line(sample_json(s, t0_ns))
-                tally.samples += 1
-        except DeviceEnded as exc:
-            tally.ended = str(exc)
-            tally.line({"kind": "end", "message": str(exc)})
-            return
-        except DeviceConfigError as exc:
-            tally.fault(exc)
-            raise  # the console script names it and exits 2: a re-open would fail the same way
-        except DeviceError as exc:
-            tally.fault(exc)
-            device.close()
-            device.stats.reconnects += 1
-            time.sleep(FAULT_PAUSE_S)
-        finally:
-            tally.out.flush()
 
 
 def _summary(tally: _Tally, url: str, device: Device, t0_ns: int) -> None:

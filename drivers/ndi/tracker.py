@@ -518,7 +518,6 @@ class NdiTracker(Device):
             try:
                 reply, sent_ns = self._poll(self.options.timeout_s)
             except DeviceError as exc:
-                self.stats.errors += 1
                 self._dump_wire(exc)
                 raise
             samples = self._samples(reply, sent_ns)

@@ -402,9 +402,6 @@ class ProbeDevice(Device):
     def _open(self) -> None:
         try:
             self.link.open()
-        except DeviceError:
-            self.stats.errors += 1
-            raise
         finally:
             self._sync_stats()
         if self.dump_path is not None:
@@ -453,9 +450,6 @@ class ProbeDevice(Device):
                     )
                 if now >= deadline:
                     return []
-        except DeviceError:
-            self.stats.errors += 1
-            raise
         finally:
             self._sync_stats()
 
