@@ -1,9 +1,10 @@
 """`seedloc monitor URL`: open one device, print its samples as JSON lines, then a summary.
 
-The device is read by `drivers.base.Reconnecting`, as the daemon reads it: a fault is printed and the
-device re-opened after the same capped backoff (0.2 s, doubling to 1 s); the same fault again and again is
-printed once, then once more with its count when the run of repeats ends. A configuration error (DeviceConfigError) stops at
-once: retrying cannot fix it. A source that ends (a file: DeviceEnded) stops the monitor, which says so.
+The device is read by `drivers.base.Reconnecting`, as the daemon reads it, but re-opened a fixed
+FAULT_PAUSE_S after each fault (someone is watching: no growing backoff). The same fault again and again
+is printed once, then once more with its count when the run of repeats ends. A configuration error
+(DeviceConfigError) stops at once: retrying cannot fix it. A source that ends (a file: DeviceEnded) stops
+the monitor, which says so.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from seedloc.drivers.base import (
     open_url,
 )
 from seedloc.estimator.samples import DistanceSample, PoseSample
+
+FAULT_PAUSE_S = 0.2  # between a fault and the re-open
 
 
 def sample_json(sample: PoseSample | DistanceSample, t0_ns: int) -> dict[str, object]:
@@ -100,7 +103,7 @@ def run_monitor(url: str, seconds: float, out: TextIO | None = None, max_samples
     # stdout is looked up at call time, so a redirected stdout is honoured.
     tally = _Tally(sys.stdout if out is None else out)
     device: Device = open_url(url)
-    reader = Reconnecting(device)
+    reader = Reconnecting(device, backoff_start_s=FAULT_PAUSE_S, backoff_max_s=FAULT_PAUSE_S)
     t0_ns = time.monotonic_ns()
     final: DeviceError | None = None
     try:
