@@ -46,6 +46,7 @@ from seedloc.drivers.base import (
     DevicePermissionError,
     DeviceTimeout,
     Sample,
+    emulator,
     query_params,
 )
 from seedloc.drivers.camera.marker import (
@@ -409,7 +410,9 @@ class SyntheticSource(FrameSource):
     def open(self) -> None:
         if self._renderer is None:
             self._renderer = Renderer(self._cam, rng_seed=self.scene.rng_seed)
-        epoch = self.epoch_ns if self.epoch_ns is not None else time.monotonic_ns()
+        if self.epoch_ns is None:  # scene time 0 is the first open; a re-open after a fault goes on from it
+            self.epoch_ns = time.monotonic_ns()
+        epoch = self.epoch_ns
         self._check_lost(epoch, time.monotonic_ns())
         self._clock = SceneClock(epoch, self.scene.motion.duration_s)
         self._k = max(0, math.floor((time.monotonic_ns() - epoch) * 1e-9 * self.options.fps))
@@ -742,7 +745,7 @@ def from_url(url: str) -> CameraDevice:
         frame = q.get("frame", "tracker")
         if frame not in ("tracker", "reference"):
             raise DeviceConfigError(f"frame must be 'tracker' or 'reference', got {frame!r}")
-        source = _source(scheme, parts.netloc, unquote(parts.path), q, probe, reference)
+        source = _source(url, q, probe, reference)
     except CalibrationFileError as exc:
         raise DeviceConfigError(f"{url!r}: {exc}") from exc
     except (ValueError, KeyError) as exc:
@@ -760,9 +763,9 @@ def _dictionary(name: str) -> int:
     return value
 
 
-def _source(
-    scheme: str, netloc: str, path: str, q: dict[str, str], probe: MarkerSpec, reference: MarkerSpec | None
-) -> FrameSource:
+def _source(url: str, q: dict[str, str], probe: MarkerSpec, reference: MarkerSpec | None) -> FrameSource:
+    parts = urlsplit(url)
+    scheme, netloc, path = parts.scheme, parts.netloc, unquote(parts.path)
     if scheme == "camera+v4l2":
         dev: str | int = path if path else int(netloc or "0")
         return V4L2Source(
@@ -806,5 +809,6 @@ def _source(
             lost_s=parse_lost(q.get("fault", "")),
         )
         epoch = int(q["epoch_ns"]) if "epoch_ns" in q else None
-        return SyntheticSource(scene, CameraModel.default(width, height), probe, reference, opts, epoch)
+        camera = CameraModel.default(width, height)
+        return emulator(url, lambda: SyntheticSource(scene, camera, probe, reference, opts, epoch))
     raise DeviceConfigError(f"not a camera URL scheme: {scheme!r}")

@@ -14,10 +14,10 @@ claimed, keeps a FIFO of `fifo_frames` readings for a slow host (older ones are 
 carries STATUS_OVERRUN), sends whole frames, at most one 64-byte packet per transfer, and re-enumerates
 at a new bus address after a replug, with its sequence number still following the scene.
 
-Faults, from the URL (`fault=KIND@START[+DURATION]`, comma-separated, seconds from the scene epoch when
-the URL gives `epoch_ns`, else from the emulator's start) or by method on the backend (see
-`EmulatedUsbBackend`). With `epoch_ns` the schedule is a function of time, like the scene: the host's
-re-open after a fault builds a new backend, which must not replay the faults already over.
+Faults, from the URL (`fault=KIND@START[+DURATION]`, comma-separated, seconds of scene time: from
+`epoch_ns`, else from the emulator's start) or by method on the backend (see `EmulatedUsbBackend`). A
+`probe+emu://` backend belongs to its URL (`drivers.base.emulator`), not to one connection, so the host's
+re-open after a fault meets the same schedule, with the faults already over behind it.
 
     unplug@2+0.5    gone for 0.5 s (ENODEV on every handle), then back at the next address
     timeout@2+1.5   no readings for 1.5 s (the sequence number jumps over them)
@@ -409,19 +409,6 @@ class EmulatedUsbBackend(usb.backend.IBackend):
         self.transfers = 0
         for f in faults:
             self._schedule(f)
-        if start_ns is not None:
-            self._drop_past_faults(clock())
-
-    def _drop_past_faults(self, now: int) -> None:
-        """With a schedule that began before this backend (an epoch), the faults that are over happened to
-        an earlier backend of the same device (see the module docstring); one under way still applies."""
-        ends = {id(f): t for t, what, f in self._events if what == "end"}
-
-        def over(due: int, f: Fault) -> bool:
-            end = ends.get(id(f))
-            return end <= now if end is not None else (due < now and f.kind == "stall")
-
-        self._events = [(due, what, f) for due, what, f in self._events if not over(due, f)]
 
     @property
     def probe(self) -> VirtualProbe:
@@ -700,9 +687,7 @@ def backend_from_params(
         address=address,
         configured=configured,
     )
-    faults = parse_faults(params.get("fault", ""))
-    start_ns = epoch_ns if "epoch_ns" in params else None
-    return EmulatedUsbBackend([probe], faults, clock=clock, start_ns=start_ns)
+    return EmulatedUsbBackend([probe], parse_faults(params.get("fault", "")), clock=clock, start_ns=epoch_ns)
 
 
 def _int_param(params: dict[str, str], name: str, default: int) -> int:

@@ -44,6 +44,7 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     ProtocolError,
     Sample,
+    emulator,
     query_params,
 )
 from seedloc.drivers.probe.protocol import (
@@ -554,7 +555,7 @@ def from_url(url: str, *, backend: Any = None) -> ProbeDevice:
         if scheme == "probe+emu" and backend is None:
             from seedloc.drivers.probe.emulator import backend_from_params
 
-            backend = backend_from_params(params, codec, vid, pid)
+            backend = emulator(url, lambda: backend_from_params(params, codec, vid, pid))
         ep = params.get("ep")
         link = UsbLink(
             vid,
