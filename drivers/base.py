@@ -307,18 +307,24 @@ def emulator(url: str, build: Callable[[], E]) -> E:
         return emu  # type: ignore[return-value]
 
 
-# scheme -> "module:function"; the function takes the URL and returns an unopened Device.
+# scheme -> (the config role it fills, "module:function"); the function takes the URL and returns an
+# unopened Device. The config's accepted schemes are derived from this table, so the two cannot disagree.
 _BACKENDS = {
-    "ndi": "seedloc.drivers.ndi.tracker:from_url",
-    "ndi+socket": "seedloc.drivers.ndi.tracker:from_url",
-    "probe+usb": "seedloc.drivers.probe.usb:from_url",
-    "probe+serial": "seedloc.drivers.probe.usb:from_url",
-    "probe+emu": "seedloc.drivers.probe.usb:from_url",
-    "camera+v4l2": "seedloc.drivers.camera.source:from_url",
-    "camera+file": "seedloc.drivers.camera.source:from_url",
-    "camera+synthetic": "seedloc.drivers.camera.source:from_url",
-    "igtl": "seedloc.drivers.igtl.source:from_url",
+    "ndi": ("tracker", "seedloc.drivers.ndi.tracker:from_url"),
+    "ndi+socket": ("tracker", "seedloc.drivers.ndi.tracker:from_url"),
+    "igtl": ("tracker", "seedloc.drivers.igtl.source:from_url"),
+    "probe+usb": ("probe", "seedloc.drivers.probe.usb:from_url"),
+    "probe+serial": ("probe", "seedloc.drivers.probe.usb:from_url"),
+    "probe+emu": ("probe", "seedloc.drivers.probe.usb:from_url"),
+    "camera+v4l2": ("camera", "seedloc.drivers.camera.source:from_url"),
+    "camera+file": ("camera", "seedloc.drivers.camera.source:from_url"),
+    "camera+synthetic": ("camera", "seedloc.drivers.camera.source:from_url"),
 }
+
+
+def schemes(role: str) -> set[str]:
+    """The URL schemes of the backends that can fill a config role ("tracker", "probe" or "camera")."""
+    return {scheme for scheme, (r, _) in _BACKENDS.items() if r == role}
 
 
 def open_url(url: str) -> Device:
@@ -329,7 +335,7 @@ def open_url(url: str) -> Device:
         raise DeviceConfigError(
             f"unknown device URL scheme {scheme!r} in {url!r}; known: {', '.join(sorted(_BACKENDS))}"
         )
-    module, func = target.split(":")
+    module, func = target[1].split(":")
     try:
         factory = getattr(importlib.import_module(module), func)
     except (ImportError, AttributeError) as exc:

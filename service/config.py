@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from seedloc.drivers.base import schemes
+
 EX_CONFIG = 78
 
 
@@ -136,11 +138,6 @@ _SECTIONS = {
 }  # fmt: skip
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
-_DEVICE_SCHEMES = {
-    "tracker": {"ndi", "ndi+socket", "igtl", "replay"},
-    "probe": {"probe+usb", "probe+serial", "probe+emu", "replay"},
-    "camera": {"camera+v4l2", "camera+file", "camera+synthetic", "replay"},
-}
 
 
 class _Section:
@@ -246,9 +243,14 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
             scheme = urlsplit(url).scheme
         except ValueError as exc:  # e.g. an unclosed IPv6 bracket
             raise ConfigError(f"{where}: devices.{role} = {url!r} is not a URL: {exc}") from None
-        if scheme not in _DEVICE_SCHEMES[role]:
+        if scheme == "replay":  # design §5.0 lists it; a recording is replayed whole, not as one device
             raise ConfigError(
-                f"{where}: devices.{role} = {url!r} has scheme {scheme!r}; use one of {', '.join(sorted(_DEVICE_SCHEMES[role]))}"
+                f"{where}: devices.{role} = {url!r}: a recording is not played back as a live device; "
+                f"run `seedloc replay {urlsplit(url).path or 'SESSION.mcap'}` to re-run it"
+            )
+        if scheme not in schemes(role):
+            raise ConfigError(
+                f"{where}: devices.{role} = {url!r} has scheme {scheme!r}; use one of {', '.join(sorted(schemes(role)))}"
             )
     if dev.tracker and dev.camera:
         raise ConfigError(f"{where}: set devices.tracker or devices.camera, not both (one pose source)")
