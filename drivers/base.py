@@ -16,6 +16,7 @@ import abc
 import contextlib
 import importlib
 import logging
+import math
 import threading
 import time
 import weakref
@@ -25,9 +26,29 @@ from types import TracebackType
 from typing import Literal, Self, TypeVar
 from urllib.parse import parse_qs, urlsplit
 
-from seedloc.estimator.samples import DistanceSample, PoseSample
+from seedloc.estimator.samples import DistanceSample, Mat3, PoseSample, PoseStatus
 
 Sample = PoseSample | DistanceSample
+
+_NAN4 = (math.nan, math.nan, math.nan, math.nan)
+_NAN3 = (math.nan, math.nan, math.nan)
+
+
+def no_pose(
+    host_ns: int,
+    counter: int,
+    status: PoseStatus,
+    tool: str,
+    cov_p_mm2: Mat3 | None = None,
+    cov_r_rad2: Mat3 | None = None,
+) -> PoseSample:
+    """A pose that is not there (tool missing, out of volume): NaN rotation and position, in every driver,
+    so no consumer can take it for the identity. A driver that gives per-pose covariances gives ones that
+    say "no information", so a track of its samples keeps them throughout."""
+    return PoseSample(
+        host_ns, counter, _NAN4, _NAN3, status, tool, cov_p_mm2=cov_p_mm2, cov_r_rad2=cov_r_rad2
+    )
+
 
 log = logging.getLogger(__name__)
 

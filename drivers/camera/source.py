@@ -47,6 +47,7 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     Sample,
     emulator,
+    no_pose,
     query_params,
 )
 from seedloc.drivers.camera.marker import (
@@ -62,6 +63,7 @@ from seedloc.drivers.camera.marker import (
 )
 from seedloc.drivers.camera.model import CalibrationFileError, CameraModel, load_extrinsic
 from seedloc.drivers.camera.render import Imaging, Renderer, marker_target
+from seedloc.drivers.faults import parse_faults
 from seedloc.drivers.scene import Scene, SceneClock, scene_from_query
 from seedloc.estimator.geometry import matrix_to_quat
 from seedloc.estimator.samples import PoseSample, PoseStatus
@@ -352,19 +354,10 @@ class SyntheticOptions:
 
 
 def parse_lost(spec: str) -> tuple[tuple[float, float], ...]:
-    """`lost@T+D,lost@T+D` -> ((T, T + D), ...); DeviceConfigError names the bad item."""
-    out = []
-    for item in filter(None, (x.strip() for x in spec.split(","))):
-        kind, _, when = item.partition("@")
-        at, _, dur = when.partition("+")
-        try:
-            start, length = float(at), float(dur)
-        except ValueError:
-            start = length = -1.0
-        if kind != "lost" or start < 0 or length <= 0:
-            raise DeviceConfigError(f"bad camera fault {item!r}: expected lost@START+DURATION (seconds)")
-        out.append((start, start + length))
-    return tuple(out)
+    """`lost@T+D,lost@T+D` (drivers/faults.py) -> ((T, T + D), ...); DeviceConfigError names the bad item."""
+    return tuple(
+        (f.at_s, f.at_s + (f.duration_s or 0.0)) for f in parse_faults(spec, ("lost",), "camera", ("lost",))
+    )
 
 
 class SyntheticSource(FrameSource):
@@ -629,18 +622,9 @@ class CameraDevice(Device):
 
     @staticmethod
     def _missing(frame: Frame, tool: str) -> PoseSample:
-        # A missing pose carries no information; its covariance says so, rather than None ("use the
-        # spec"), so a track of camera samples keeps per-pose covariances throughout.
-        return PoseSample(
-            frame.capture_ns,
-            frame.index,
-            (1.0, 0.0, 0.0, 0.0),
-            (0.0, 0.0, 0.0),
-            PoseStatus.MISSING,
-            tool,
-            cov_p_mm2=_NO_INFO_P,
-            cov_r_rad2=_NO_INFO_R,
-        )
+        # Covariances that say "no information" rather than None ("use the spec"), so a track of camera
+        # samples keeps per-pose covariances throughout.
+        return no_pose(frame.capture_ns, frame.index, PoseStatus.MISSING, tool, _NO_INFO_P, _NO_INFO_R)
 
     def _sample(self, frame: Frame, tool: str, mp: MarkerPose, tf: Transform | None) -> PoseSample:
         if not mp.seen or tf is None:

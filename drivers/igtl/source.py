@@ -32,6 +32,7 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     ProtocolError,
     Sample,
+    no_pose,
     query_params,
 )
 from seedloc.drivers.igtl import codec
@@ -39,8 +40,6 @@ from seedloc.estimator.samples import PoseSample, PoseStatus
 
 DEFAULT_PORT = 18944
 _OPTIONS = {"tool", "missing", "timeout", "as"}
-_NAN3 = (math.nan, math.nan, math.nan)
-_NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
 
 def _seconds(params: dict[str, str], key: str, default: float, url: str) -> float:
@@ -164,13 +163,13 @@ class IgtlPoseSource(Device):
         self._last_tool_ns = read_ns
         self._next_missing_ns = read_ns + int(self.missing_s * 1e9)
         if not pose.valid:
-            return PoseSample(read_ns, self._counter, _NAN4, _NAN3, PoseStatus.MISSING, self.role)
+            return no_pose(read_ns, self._counter, PoseStatus.MISSING, self.role)
         return PoseSample(read_ns, self._counter, pose.q_wxyz, pose.p_mm, PoseStatus.OK, self.role)
 
     def _missing(self, now_ns: int) -> PoseSample:
         self._counter += 1
         self._next_missing_ns = now_ns + int(self.missing_s * 1e9)
-        return PoseSample(now_ns, self._counter, _NAN4, _NAN3, PoseStatus.MISSING, self.role)
+        return no_pose(now_ns, self._counter, PoseStatus.MISSING, self.role)
 
 
 def from_url(url: str) -> Device:

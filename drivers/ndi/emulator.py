@@ -14,8 +14,9 @@ initialised / enabled, 04 for a bad command CRC, ...). Two transports wrap it:
   pty, so only the `RESET` command (or the emulator's power-on state, 9600 baud) resets the rate.
 
 `Faults` injects dropped, corrupted and bad-CRC replies, stalls, a disconnect after N tracking frames
-and tools leaving the volume; faults act on tracking replies (TX/BX/BX2), where a running system meets
-them. Not modelled: marker geometry (a .rom is matched to an emulated tool by a tag, see `roms.py`),
+and tools leaving the volume, by method or on a schedule in the emulators' one grammar (`--faults
+drop@2,stall@4+1.5,disconnect@10`, drivers/faults.py); faults act on tracking replies (TX/BX/BX2), where
+a running system meets them. Not modelled: marker geometry (a .rom is matched to an emulated tool by a tag, see `roms.py`),
 active and wired tools, strays, alerts, volumes, STREAM, device-side command timeouts.
 """
 
@@ -42,7 +43,9 @@ from typing import Self
 
 import numpy as np
 
+from seedloc.drivers import faults
 from seedloc.drivers.base import DeviceConfigError
+from seedloc.drivers.faults import Fault
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, rom_tool_name
 from seedloc.drivers.scene import Scene, SceneClock, scenario
@@ -90,7 +93,8 @@ class Faults:
     stall_s: float = 0.0
     disconnect_after: int | None = None
     unplug_s: float = 0.5
-    out_of_volume: set[str] = field(default_factory=set)
+    out_of_volume: set[str] = field(default_factory=set)  # tool names; "*": every tool
+    schedule: list[Fault] = field(default_factory=list)  # KIND@T[+D] (parse_faults), turned into the above
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def set(self, **changes: object) -> None:
@@ -100,9 +104,12 @@ class Faults:
                     raise AttributeError(f"unknown fault {k!r}")
                 setattr(self, k, v)
 
-    def take(self) -> tuple[str | None, float]:
-        """The next tracking reply's fault: (None | drop | corrupt | bad_crc | truncate | disconnect, stall)."""
+    def take(self, now_s: float | None = None) -> tuple[str | None, float]:
+        """The next tracking reply's fault: (None | drop | corrupt | bad_crc | truncate | disconnect, stall).
+        `now_s` (scene time) applies the scheduled faults that are due."""
         with self._lock:
+            if now_s is not None:
+                self._apply_schedule(now_s)
             stall, self.stall_s = self.stall_s, 0.0
             kind: str | None = None
             if self.disconnect_after is not None:
@@ -119,30 +126,38 @@ class Faults:
 
     def is_out_of_volume(self, tool: str) -> bool:
         with self._lock:
-            return tool in self.out_of_volume
+            return tool in self.out_of_volume or "*" in self.out_of_volume
+
+    def _apply_schedule(self, now_s: float) -> None:
+        """A reply fault at T hits the first tracking reply at or after T, with +D every reply until T + D;
+        stall@T+D delays one reply D s; disconnect@T[+D] drops the link (a pty goes silent D s); oov@T+D
+        takes every tool out of the volume."""
+        keep = []
+        for f in self.schedule:
+            if now_s < f.at_s:
+                keep.append(f)
+                continue
+            over = f.duration_s is None or now_s >= f.at_s + f.duration_s
+            if f.kind == "stall":
+                self.stall_s = 1.0 if f.duration_s is None else f.duration_s
+            elif f.kind == "disconnect":
+                self.disconnect_after = 0
+                self.unplug_s = self.unplug_s if f.duration_s is None else f.duration_s
+            elif f.kind == "oov":
+                (self.out_of_volume.discard if over else self.out_of_volume.add)("*")
+            elif not over or f.duration_s is None:
+                setattr(self, f.kind, getattr(self, f.kind) + 1)
+            if f.kind in ("drop", "corrupt", "bad_crc", "truncate", "oov") and not over:
+                keep.append(f)
+        self.schedule = keep
+
+
+FAULT_KINDS = ("drop", "corrupt", "bad_crc", "truncate", "stall", "disconnect", "oov")
 
 
 def parse_faults(text: str) -> Faults:
-    """`drop=1,corrupt=2,bad_crc=1,stall=3.0,disconnect=100,oov=probe+reference` -> Faults."""
-    f = Faults()
-    for item in filter(None, (s.strip() for s in text.split(","))):
-        key, _, value = item.partition("=")
-        try:
-            if key in ("drop", "corrupt", "bad_crc", "truncate"):
-                setattr(f, key, int(value))
-            elif key == "stall":
-                f.stall_s = float(value)
-            elif key == "disconnect":
-                f.disconnect_after = int(value)
-            elif key == "unplug":
-                f.unplug_s = float(value)
-            elif key == "oov":
-                f.out_of_volume = set(filter(None, value.split("+")))
-            else:
-                raise ValueError(f"unknown fault {key!r}")
-        except ValueError as exc:
-            raise ValueError(f"bad fault {item!r}: {exc}") from None
-    return f
+    """`drop@2,corrupt@3+0.5,stall@4+1.5,disconnect@10+0.5,oov@12+2` (drivers/faults.py) -> Faults."""
+    return Faults(schedule=faults.parse_faults(text, FAULT_KINDS, "NDI", ("oov",)))
 
 
 @dataclass(frozen=True)
@@ -270,6 +285,10 @@ class PolarisDevice:
         """Camera frames since the epoch (an absolute count; the wire frame adds an offset)."""
         now = self._clock_ns() if now_ns is None else now_ns
         return math.floor((now - self._epoch_ns) * 1e-9 * self.rate_hz)
+
+    def scene_time_s(self) -> float:
+        """Seconds since the scene epoch: the time base of the fault schedule."""
+        return (self._clock_ns() - self._epoch_ns) * 1e-9
 
     def wire_frame(self, j: int) -> int:
         return (self._frame_offset + j) % p.UINT32
@@ -674,7 +693,7 @@ class _Link:
             log.debug("emulator: %r -> %r", line, reply.data[:40])
         if not reply.tracking:
             return reply.data, reply, False
-        kind, stall = self.device.faults.take()
+        kind, stall = self.device.faults.take(self.device.scene_time_s())
         if stall > 0:
             log.info("emulator: stalling a tracking reply for %.2f s", stall)
             self.stop.wait(stall)
@@ -920,7 +939,11 @@ def add_emulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epoch-ns", type=int, default=None, help="scene time 0 on CLOCK_MONOTONIC")
     parser.add_argument("--apirev", default="G.001.005", help="APIREV reply; G.003.xxx offers BX2 (Vega)")
     parser.add_argument("--freeze-tag", default="Polaris Vicra Rev 007.000", help="VER 0 Freeze Tag")
-    parser.add_argument("--faults", default="", help="e.g. drop=1,corrupt=1,bad_crc=1,stall=3,disconnect=100")
+    parser.add_argument(
+        "--faults",
+        default="",
+        help="KIND@T[+D] in scene seconds, e.g. drop@2,corrupt@3+0.5,stall@4+1.5,disconnect@10+0.5,oov@12+2",
+    )
 
 
 def run_emulator(args: argparse.Namespace) -> int:

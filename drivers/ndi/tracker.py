@@ -51,6 +51,7 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     ProtocolError,
     Sample,
+    no_pose,
     query_params,
 )
 from seedloc.drivers.ndi import protocol as p
@@ -67,8 +68,6 @@ _POLL_S = 0.02  # pyserial read granularity; deadlines are kept by this module
 # What a dead port raises through pyserial (termios.error is not an OSError).
 _LINK_ERRORS = (serial.SerialException, OSError, termios.error)
 _PROBE_EVERY = 8  # frames between polls that probe for an earlier frame boundary
-_NAN3 = (math.nan, math.nan, math.nan)
-_NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -619,11 +618,11 @@ def _pose_sample(name: str, t: p.ToolTransform, host_ns: int) -> PoseSample:
                 qn = (-qn[0], -qn[1], -qn[2], -qn[3])
             return PoseSample(host_ns, t.frame, qn, t.t_mm, PoseStatus.OK, name, float(t.error_mm))
     status = PoseStatus.OUT_OF_VOLUME if t.port_status & p.PortStatus.OUT_OF_VOLUME else PoseStatus.MISSING
-    return PoseSample(host_ns, t.frame, _NAN4, _NAN3, status, name)
+    return no_pose(host_ns, t.frame, status, name)
 
 
 def _invalid(s: PoseSample, status: PoseStatus) -> PoseSample:
-    return PoseSample(s.host_ns, s.counter, _NAN4, _NAN3, status, s.tool)
+    return no_pose(s.host_ns, s.counter, status, s.tool)
 
 
 def _qmul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:

@@ -39,13 +39,11 @@ import errno
 import logging
 import math
 import os
-import re
 import threading
 import time
 import tty
 from array import array
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
 
@@ -53,7 +51,9 @@ import numpy as np
 import usb.backend
 import usb.core
 
+from seedloc.drivers import faults
 from seedloc.drivers.base import DeviceConfigError
+from seedloc.drivers.faults import Fault
 from seedloc.drivers.probe.protocol import (
     DEFAULT_PID,
     DEFAULT_VID,
@@ -79,31 +79,11 @@ Clock = Callable[[], int]
 
 # ----- faults ---------------------------------------------------------------------------------------
 FAULT_KINDS = ("unplug", "timeout", "stall", "corrupt", "truncate", "eacces", "busy")
-# "+" in a URL query decodes to a space (parse_qs), so both separate START and DURATION.
-_FAULT_RE = re.compile(r"([a-z]+)(?:@(\d+(?:\.\d*)?))?(?:[+ ](\d+(?:\.\d*)?))?")
-
-
-@dataclass(frozen=True)
-class Fault:
-    """One scheduled fault: `kind` at `at_s` seconds after the emulator's start, for `duration_s`."""
-
-    kind: str
-    at_s: float = 0.0
-    duration_s: float | None = None
 
 
 def parse_faults(spec: str) -> list[Fault]:
-    """Faults from a URL's `fault=` value; DeviceConfigError names the bad item."""
-    out = []
-    for item in filter(None, (s.strip() for s in spec.split(","))):
-        m = _FAULT_RE.fullmatch(item)
-        if m is None or m.group(1) not in FAULT_KINDS:
-            raise DeviceConfigError(
-                f"bad fault {item!r}: expected KIND@START[+DURATION] with KIND one of {', '.join(FAULT_KINDS)}"
-            )
-        kind, at, dur = m.groups()
-        out.append(Fault(kind, float(at or 0.0), None if dur is None else float(dur)))
-    return out
+    """Faults from a URL's `fault=` value (drivers/faults.py); DeviceConfigError names the bad item."""
+    return faults.parse_faults(spec, FAULT_KINDS)
 
 
 # ----- the device's firmware: which bytes, when ---------------------------------------------------------
