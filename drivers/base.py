@@ -20,7 +20,7 @@ import math
 import threading
 import time
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Literal, Self, TypeVar
@@ -365,17 +365,64 @@ def open_url(url: str) -> Device:
     return device
 
 
-def query_params(url: str, allowed: set[str]) -> dict[str, str]:
-    """The query of a device URL as single values; an unknown or repeated option is a DeviceConfigError."""
-    q = parse_qs(urlsplit(url).query, keep_blank_values=True)
-    unknown = set(q) - allowed
-    if unknown:
-        raise DeviceConfigError(
-            f"unknown option(s) {', '.join(sorted(unknown))} in {url!r}; allowed: {', '.join(sorted(allowed)) or 'none'}"
-        )
-    out = {}
-    for k, v in q.items():
-        if len(v) != 1:
-            raise DeviceConfigError(f"option {k!r} given {len(v)} times in {url!r}")
-        out[k] = v[0]
-    return out
+class UrlOptions:
+    """The query of a device URL, read with types: every parser reads its options through this, so an
+    unknown or repeated option, a value that is not a number or outside its range all fail the same way,
+    with a DeviceConfigError naming the option, the value and the URL."""
+
+    def __init__(self, url: str, allowed: set[str]) -> None:
+        self.url = url
+        q = parse_qs(urlsplit(url).query, keep_blank_values=True)
+        unknown = set(q) - allowed
+        if unknown:
+            raise DeviceConfigError(
+                f"unknown option(s) {', '.join(sorted(unknown))} in {url!r}; allowed: {', '.join(sorted(allowed)) or 'none'}"
+            )
+        for k, v in q.items():
+            if len(v) != 1:
+                raise DeviceConfigError(f"option {k!r} given {len(v)} times in {url!r}")
+        self.raw = {k: v[0] for k, v in q.items()}
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.raw
+
+    def bad(self, name: str, need: str) -> DeviceConfigError:
+        return DeviceConfigError(f"bad option in {self.url!r}: {name}={self.raw.get(name)!r} ({need})")
+
+    def text(self, name: str, default: str = "") -> str:
+        return self.raw.get(name, default)
+
+    def choice(self, name: str, default: str, choices: Collection[str]) -> str:
+        """One of `choices`; `default` when absent."""
+        value = self.raw.get(name)
+        if value is None:
+            return default
+        if value not in choices:
+            raise self.bad(name, f"one of {', '.join(choices)}")
+        return value
+
+    def number(self, name: str, default: float, lo: float = -math.inf, hi: float = math.inf) -> float:
+        """A float (or 0x… integer) in lo..hi; `default` when absent."""
+        raw = self.raw.get(name)
+        if raw is None:
+            return default
+        try:
+            value = float(int(raw, 0)) if raw.lower().startswith("0x") else float(raw)
+        except ValueError:
+            value = math.nan
+        if not lo <= value <= hi:  # NaN fails too
+            raise self.bad(name, f"a number in {lo:g}..{hi:g}" if math.isfinite(lo + hi) else "a number")
+        return value
+
+    def integer(self, name: str, default: int, lo: int | None = None, hi: int | None = None) -> int:
+        """An integer (decimal or 0x…) in lo..hi; `default` when absent."""
+        raw = self.raw.get(name)
+        if raw is None:
+            return default
+        try:
+            value = int(raw, 0)
+        except ValueError:
+            raise self.bad(name, "an integer") from None
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise self.bad(name, f"an integer in {lo}..{hi}")
+        return value

@@ -46,9 +46,9 @@ from seedloc.drivers.base import (
     DevicePermissionError,
     DeviceTimeout,
     Sample,
+    UrlOptions,
     emulator,
     no_pose,
-    query_params,
 )
 from seedloc.drivers.camera.marker import (
     PROBE_IN_FACE,
@@ -702,31 +702,31 @@ def from_url(url: str) -> CameraDevice:
     allowed = _COMMON | {"camera+v4l2": _V4L2, "camera+file": _FILE, "camera+synthetic": _SYNTH}.get(
         scheme, set()
     )
-    q = query_params(url, allowed)
+    q = UrlOptions(url, allowed)
     try:
         probe = MarkerSpec(
-            _dictionary(q.get("dict", "DICT_4X4_50")), int(q.get("id", "0")), float(q.get("marker_mm", "60"))
+            _dictionary(q.text("dict", "DICT_4X4_50")), q.integer("id", 0), q.number("marker_mm", 60)
         )
         reference = None
         if "ref_id" in q:
             reference = MarkerSpec(
-                probe.dictionary, int(q["ref_id"]), float(q.get("ref_mm", q.get("marker_mm", "60")))
+                probe.dictionary, q.integer("ref_id", 0), q.number("ref_mm", q.number("marker_mm", 60))
             )
-        calib = CameraModel.load(q["calib"]) if "calib" in q else None
+        calib = CameraModel.load(q.raw["calib"]) if "calib" in q else None
         extrinsic = None
         if "extrinsic" in q:
-            r, t = load_extrinsic(q["extrinsic"])
+            r, t = load_extrinsic(q.raw["extrinsic"])
             extrinsic = Transform(r, t)
         d = QualityGates()
         gates = QualityGates(
-            max_rms_px=float(q.get("max_rms_px", d.max_rms_px)),
-            min_side_px=float(q.get("min_side_px", d.min_side_px)),
-            max_view_deg=float(q.get("max_view_deg", d.max_view_deg)),
-            min_border_px=float(q.get("min_border_px", d.min_border_px)),
-            corner_sigma_px=float(q.get("corner_px", d.corner_sigma_px)),
+            max_rms_px=q.number("max_rms_px", d.max_rms_px),
+            min_side_px=q.number("min_side_px", d.min_side_px),
+            max_view_deg=q.number("max_view_deg", d.max_view_deg),
+            min_border_px=q.number("min_border_px", d.min_border_px),
+            corner_sigma_px=q.number("corner_px", d.corner_sigma_px),
         )
-        refine = Refine(q.get("refine", "edges"))
-        frame = q.get("frame", "tracker")
+        refine = Refine(q.text("refine", "edges"))
+        frame = q.text("frame", "tracker")
         if frame not in ("tracker", "reference"):
             raise DeviceConfigError(f"frame must be 'tracker' or 'reference', got {frame!r}")
         source = _source(url, q, probe, reference)
@@ -747,52 +747,52 @@ def _dictionary(name: str) -> int:
     return value
 
 
-def _source(url: str, q: dict[str, str], probe: MarkerSpec, reference: MarkerSpec | None) -> FrameSource:
+def _source(url: str, q: UrlOptions, probe: MarkerSpec, reference: MarkerSpec | None) -> FrameSource:
     parts = urlsplit(url)
     scheme, netloc, path = parts.scheme, parts.netloc, unquote(parts.path)
     if scheme == "camera+v4l2":
         dev: str | int = path if path else int(netloc or "0")
         return V4L2Source(
             dev,
-            int(q.get("width", "1280")),
-            int(q.get("height", "720")),
-            float(q.get("fps", "30")),
-            fourcc=q.get("fourcc", "MJPG"),
-            buffers=int(q.get("buffers", "1")),
-            exposure=float(q["exposure"]) if "exposure" in q else None,
-            gain=float(q["gain"]) if "gain" in q else None,
-            focus=float(q["focus"]) if "focus" in q else None,
+            q.integer("width", 1280),
+            q.integer("height", 720),
+            q.number("fps", 30),
+            fourcc=q.text("fourcc", "MJPG"),
+            buffers=q.integer("buffers", 1),
+            exposure=q.number("exposure", math.nan) if "exposure" in q else None,
+            gain=q.number("gain", math.nan) if "gain" in q else None,
+            focus=q.number("focus", math.nan) if "focus" in q else None,
         )
     if scheme == "camera+file":
         if not path:
             raise DeviceConfigError("camera+file needs a path: camera+file:///path/video.avi")
         return FileSource(
             path,
-            q.get("pace", "realtime"),
-            float(q["fps"]) if "fps" in q else None,
-            q.get("loop", "0") == "1",
+            q.text("pace", "realtime"),
+            q.number("fps", math.nan) if "fps" in q else None,
+            q.text("loop", "0") == "1",
         )
     if scheme == "camera+synthetic":
-        scene_q: dict[str, str] = {k: q[k] for k in ("scene", "seed") if k in q}
+        scene_q: dict[str, str] = {k: q.raw[k] for k in ("scene", "seed") if k in q}
         scene_q.setdefault("scene", "S2")
         try:
             scene = scene_from_query(scene_q)
         except KeyError as exc:
             raise DeviceConfigError(str(exc.args[0])) from None
-        width, height = int(q.get("width", "1280")), int(q.get("height", "720"))
+        width, height = q.integer("width", 1280), q.integer("height", 720)
         d = SyntheticOptions()
         opts = SyntheticOptions(
-            fps=float(q.get("fps", d.fps)),
-            blur_px=float(q.get("blur", d.blur_px)),
-            noise_dn=float(q.get("noise", d.noise_dn)),
-            jpeg_quality=int(q.get("jpeg", d.jpeg_quality)),
-            lighting=float(q.get("lighting", d.lighting)),
-            occlusion=float(q.get("occlusion", d.occlusion)),
-            ss=int(q.get("ss", d.ss)),
-            pace=q.get("pace", d.pace),
-            lost_s=parse_lost(q.get("fault", "")),
+            fps=q.number("fps", d.fps),
+            blur_px=q.number("blur", d.blur_px),
+            noise_dn=q.number("noise", d.noise_dn),
+            jpeg_quality=q.integer("jpeg", d.jpeg_quality),
+            lighting=q.number("lighting", d.lighting),
+            occlusion=q.number("occlusion", d.occlusion),
+            ss=q.integer("ss", d.ss),
+            pace=q.text("pace", d.pace),
+            lost_s=parse_lost(q.text("fault")),
         )
-        epoch = int(q["epoch_ns"]) if "epoch_ns" in q else None
+        epoch = q.integer("epoch_ns", 0) if "epoch_ns" in q else None
         camera = CameraModel.default(width, height)
         return emulator(url, lambda: SyntheticSource(scene, camera, probe, reference, opts, epoch))
     raise DeviceConfigError(f"not a camera URL scheme: {scheme!r}")

@@ -19,7 +19,6 @@ and reconnects.
 
 from __future__ import annotations
 
-import math
 import select
 import socket
 import time
@@ -32,27 +31,14 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     ProtocolError,
     Sample,
+    UrlOptions,
     no_pose,
-    query_params,
 )
 from seedloc.drivers.igtl import codec
 from seedloc.estimator.samples import PoseSample, PoseStatus
 
 DEFAULT_PORT = 18944
 _OPTIONS = {"tool", "missing", "timeout", "as"}
-
-
-def _seconds(params: dict[str, str], key: str, default: float, url: str) -> float:
-    raw = params.get(key)
-    if raw is None:
-        return default
-    try:
-        v = float(raw)
-    except ValueError:
-        v = math.nan
-    if not 0.01 <= v <= 600:
-        raise DeviceConfigError(f"{url}: {key}={raw!r} must be a number of seconds in [0.01, 600]")
-    return v
 
 
 class IgtlPoseSource(Device):
@@ -67,16 +53,16 @@ class IgtlPoseSource(Device):
             raise DeviceConfigError(f"{url}: not a host:port URL: {exc}") from None
         if parts.scheme != "igtl" or not parts.hostname or parts.path not in ("", "/"):
             raise DeviceConfigError(f"{url}: expected igtl://host:port?tool=NAME")
-        params = query_params(url, _OPTIONS)
-        tool = params.get("tool", "")
+        params = UrlOptions(url, _OPTIONS)
+        tool = params.text("tool")
         if not tool or not tool.isascii() or not tool.isprintable() or len(tool) > codec.DEVICE_NAME_BYTES:
             raise DeviceConfigError(
                 f"{url}: tool must name the OpenIGTLink device (1 to 20 printable ASCII characters), e.g. ?tool=ProbeToReference"
             )
         self.host, self.port, self.tool = parts.hostname, port, tool
-        self.role = params.get("as", "probe") or "probe"
-        self.missing_s = _seconds(params, "missing", 0.25, url)
-        self.timeout_s = _seconds(params, "timeout", 5.0, url)
+        self.role = params.text("as") or "probe"
+        self.missing_s = params.number("missing", 0.25, 0.01, 600)  # seconds
+        self.timeout_s = params.number("timeout", 5.0, 0.01, 600)
         self._sock: socket.socket | None = None
         self._reader = codec.MessageReader()
         self._counter = 0

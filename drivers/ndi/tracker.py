@@ -51,8 +51,8 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     ProtocolError,
     Sample,
+    UrlOptions,
     no_pose,
-    query_params,
 )
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, make_rom
@@ -95,7 +95,7 @@ class TrackerOptions:
 def parse_url(url: str) -> TrackerOptions:
     """Validate a device URL into options; raises DeviceConfigError naming the bad part."""
     parts = urlsplit(url)
-    q = query_params(url, _OPTIONS)
+    q = UrlOptions(url, _OPTIONS)
     if parts.scheme == "ndi":
         if parts.netloc or not parts.path:
             raise DeviceConfigError(f"{url!r}: expected ndi:///dev/ttyUSB0 (a device path)")
@@ -108,42 +108,25 @@ def parse_url(url: str) -> TrackerOptions:
         link, is_serial = f"socket://{parts.hostname}:{parts.port}", False
     else:
         raise DeviceConfigError(f"{url!r}: not an ndi:// or ndi+socket:// URL")
-
-    def number(name: str, default: float, lo: float, hi: float) -> float:
-        try:
-            v = float(q.get(name, default))
-        except ValueError:
-            raise DeviceConfigError(f"{url!r}: {name} must be a number, got {q[name]!r}") from None
-        if not lo <= v <= hi:
-            raise DeviceConfigError(f"{url!r}: {name}={v:g} outside {lo:g}..{hi:g}")
-        return v
-
-    tools = _parse_tools(url, q.get("tools", "probe"))
-    frame = q.get("frame", "tracker")
+    tools = _parse_tools(url, q.text("tools", "probe"))
+    frame = q.text("frame", "tracker")
     if frame != "tracker" and frame not in {t.name for t in tools}:
         raise DeviceConfigError(f"{url!r}: frame={frame!r} names no tool in tools=")
-    baud = int(number("baud", 115200, 9600, 1228739))
+    baud = q.integer("baud", 115200)
     if baud not in p.BAUD_COMM:
-        raise DeviceConfigError(
-            f"{url!r}: baud={baud} is not a Polaris rate; use one of {sorted(p.BAUD_COMM)}"
-        )
-    bx2 = q.get("bx2", "auto")
-    if bx2 not in ("auto", "0", "1"):
-        raise DeviceConfigError(f"{url!r}: bx2 must be auto, 0 or 1")
-    rate = q.get("rate")
-    if rate is not None and rate not in ("20", "30", "60"):
-        raise DeviceConfigError(f"{url!r}: rate must be 20, 30 or 60 (Hz)")
+        raise q.bad("baud", f"a Polaris rate: one of {sorted(p.BAUD_COMM)}")
+    rate = q.choice("rate", "", ("20", "30", "60"))
     return TrackerOptions(
         link_url=link,
         serial=is_serial,
         tools=tools,
         frame=frame,
         baud=baud,
-        timeout_s=number("timeout", 0.5, 0.01, 60),
-        setup_timeout_s=number("setup_timeout", 6.0, 0.05, 60),
-        reset_wait_s=number("reset_wait", 7.0, 0.0, 30),
-        bx2=bx2,  # type: ignore[arg-type]
-        rate_hz=float(rate) if rate is not None else None,
+        timeout_s=q.number("timeout", 0.5, 0.01, 60),
+        setup_timeout_s=q.number("setup_timeout", 6.0, 0.05, 60),
+        reset_wait_s=q.number("reset_wait", 7.0, 0.0, 30),
+        bx2=q.choice("bx2", "auto", ("auto", "0", "1")),  # type: ignore[arg-type]
+        rate_hz=float(rate) if rate else None,
     )
 
 

@@ -52,7 +52,7 @@ import usb.backend
 import usb.core
 
 from seedloc.drivers import faults
-from seedloc.drivers.base import DeviceConfigError
+from seedloc.drivers.base import DeviceConfigError, UrlOptions
 from seedloc.drivers.faults import Fault
 from seedloc.drivers.probe.protocol import (
     DEFAULT_PID,
@@ -645,39 +645,27 @@ EMU_OPTIONS = {"scene", "seed", "epoch_ns", "fault", "address", "emu_serial", "c
 
 
 def backend_from_params(
-    params: dict[str, str], codec: FrameCodec, vid: int, pid: int, clock: Clock = time.monotonic_ns
+    params: UrlOptions, codec: FrameCodec, vid: int, pid: int, clock: Clock = time.monotonic_ns
 ) -> EmulatedUsbBackend:
     """The emulated backend a `probe+emu://` URL describes (options in EMU_OPTIONS)."""
     try:
-        scene = scene_from_query(params)
+        scene = scene_from_query(params.raw)
     except (KeyError, ValueError) as exc:
         raise DeviceConfigError(str(exc)) from None
     now = clock()
-    epoch_ns = _int_param(params, "epoch_ns", now)
-    address = _int_param(params, "address", 5)
-    if not 1 <= address <= MAX_ADDRESS:
-        raise DeviceConfigError(f"address must be 1..{MAX_ADDRESS}, got {address}")
-    configured = params.get("configured", "1") not in ("0", "false", "no")
+    epoch_ns = params.integer("epoch_ns", now)
+    address = params.integer("address", 5, 1, MAX_ADDRESS)
+    configured = params.text("configured", "1") not in ("0", "false", "no")
     firmware = ProbeFirmware(scene, SceneClock(epoch_ns, scene.motion.duration_s), codec, boot_ns=now)
     probe = VirtualProbe(
         firmware,
         vid=vid,
         pid=pid,
-        serial=params.get("emu_serial", "EMU0001"),
+        serial=params.text("emu_serial", "EMU0001"),
         address=address,
         configured=configured,
     )
-    return EmulatedUsbBackend([probe], parse_faults(params.get("fault", "")), clock=clock, start_ns=epoch_ns)
-
-
-def _int_param(params: dict[str, str], name: str, default: int) -> int:
-    raw = params.get(name)
-    if raw is None:
-        return default
-    try:
-        return int(raw, 0)
-    except ValueError:
-        raise DeviceConfigError(f"{name} must be an integer, got {raw!r}") from None
+    return EmulatedUsbBackend([probe], parse_faults(params.text("fault")), clock=clock, start_ns=epoch_ns)
 
 
 # ----- CDC-ACM over a pty -----------------------------------------------------------------------------

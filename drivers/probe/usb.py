@@ -44,8 +44,8 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     ProtocolError,
     Sample,
+    UrlOptions,
     emulator,
-    query_params,
 )
 from seedloc.drivers.probe.protocol import (
     DEFAULT_PID,
@@ -512,19 +512,6 @@ def _parse_ids(netloc: str, url: str) -> tuple[int, int]:
     return vid, pid
 
 
-def _number(params: dict[str, str], name: str, default: float, lo: float, hi: float) -> float:
-    raw = params.get(name)
-    if raw is None:
-        return default
-    try:
-        value = float(int(raw, 0)) if raw.lower().startswith("0x") else float(raw)
-    except ValueError:
-        raise DeviceConfigError(f"{name} must be a number, got {raw!r}") from None
-    if not lo <= value <= hi:
-        raise DeviceConfigError(f"{name}={raw} outside {lo:g}..{hi:g}")
-    return value
-
-
 def from_url(url: str, *, backend: Any = None) -> ProbeDevice:
     """The probe a URL names (not yet opened). `backend` overrides pyusb's backend for probe+usb://."""
     parts = urlsplit(url)
@@ -539,33 +526,32 @@ def from_url(url: str, *, backend: Any = None) -> ProbeDevice:
         allowed = _COMMON_OPTIONS | _USB_OPTIONS | EMU_OPTIONS
     else:
         raise DeviceConfigError(f"not a probe URL: {url!r}")
-    params = query_params(url, allowed)
-    codec = codec_by_name(params.get("codec", "sp16"))
-    stale_s = _number(params, "stale_s", 1.0, 0.05, 60.0)
-    max_corrupt = int(_number(params, "max_corrupt", 10, 1, 1_000_000))
+    params = UrlOptions(url, allowed)
+    codec = codec_by_name(params.text("codec", "sp16"))
+    stale_s = params.number("stale_s", 1.0, 0.05, 60.0)
+    max_corrupt = params.integer("max_corrupt", 10, 1, 1_000_000)
 
     link: Link
     if scheme == "probe+serial":
         port = unquote(parts.netloc + parts.path)
         if not port:
             raise DeviceConfigError(f"no port in {url!r}; e.g. probe+serial:///dev/ttyACM0")
-        link = SerialLink(port, int(_number(params, "baud", 115200, 50, 12_000_000)))
+        link = SerialLink(port, params.integer("baud", 115200, 50, 12_000_000))
     else:
         vid, pid = _parse_ids(parts.netloc, url)
         if scheme == "probe+emu" and backend is None:
             from seedloc.drivers.probe.emulator import backend_from_params
 
             backend = emulator(url, lambda: backend_from_params(params, codec, vid, pid))
-        ep = params.get("ep")
         link = UsbLink(
             vid,
             pid,
-            serial_number=params.get("serial"),
-            interface=int(_number(params, "interface", 0, 0, 255)),
-            endpoint=None if ep is None else int(_number(params, "ep", 0, 0x81, 0x8F)),
-            read_size=int(_number(params, "read_size", 256, 8, 65536)),
+            serial_number=params.raw.get("serial"),
+            interface=params.integer("interface", 0, 0, 255),
+            endpoint=params.integer("ep", 0, 0x81, 0x8F) if "ep" in params else None,
+            read_size=params.integer("read_size", 256, 8, 65536),
             backend=backend,
         )
     return ProbeDevice(
-        url, link, codec, stale_s=stale_s, max_corrupt=max_corrupt, dump_path=params.get("dump") or None
+        url, link, codec, stale_s=stale_s, max_corrupt=max_corrupt, dump_path=params.text("dump") or None
     )
