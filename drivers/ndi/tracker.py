@@ -54,6 +54,7 @@ from seedloc.drivers.base import (
     UrlOptions,
     no_pose,
 )
+from seedloc.drivers.clock import CounterUnwrapper, MinOffsetClock
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, make_rom
 from seedloc.estimator.samples import PoseSample, PoseStatus
@@ -153,7 +154,8 @@ def _parse_tools(url: str, text: str) -> tuple[ToolSpec, ...]:
 
 
 class _FrameClock:
-    """host_ns of frame f = min over recent frames of (poll send time − f·period): a one-sided fit.
+    """host_ns of frame f = min over recent frames of (poll send time − f·period): a one-sided fit
+    (drivers/clock.py).
 
     A poll that returns a new frame f was sent no earlier than (about) the instant frame f became
     available, so send − f·period bounds the clock offset from above; the minimum over a sliding
@@ -164,20 +166,13 @@ class _FrameClock:
 
     def __init__(self, period_ns: float, window: int = 256) -> None:
         self.period_ns = period_ns
-        self._window = window
-        self._q: collections.deque[tuple[int, float]] = collections.deque()
+        self._fit = MinOffsetClock(window - 1)  # keyed by update count: the last `window` updates
         self._n = 0
 
     def update(self, frame_rel: int, sent_ns: int) -> int:
-        offset = sent_ns - frame_rel * self.period_ns
-        q = self._q
-        while q and q[-1][1] >= offset:
-            q.pop()
-        q.append((self._n, offset))
-        while q[0][0] <= self._n - self._window:
-            q.popleft()
+        self._fit.observe(self._n, frame_rel * self.period_ns, sent_ns)
         self._n += 1
-        return round(q[0][1] + frame_rel * self.period_ns)
+        return round(self._fit.host(frame_rel * self.period_ns))
 
 
 class NdiTracker(Device):
@@ -194,8 +189,7 @@ class NdiTracker(Device):
         # The last exchanges, dumped at ERROR when tracking fails: the evidence without DEBUG logs.
         self._wire: collections.deque[tuple[int, str, bytes]] = collections.deque(maxlen=32)
         self._handles: dict[int, str] = {}  # handle -> tool name
-        self._last_frame: dict[str, int] = {}
-        self._unwrapped: dict[str, int] = {}
+        self._frames: dict[str, CounterUnwrapper] = {}  # per tool: frame numbers since the origin
         self._clock: _FrameClock | None = None
         self._frame_origin: int | None = None
         self._use_bx2 = False
@@ -395,8 +389,7 @@ class NdiTracker(Device):
             missing = [self._handles[h] for h in set(self._handles) - enabled]
             raise DeviceReplyError(f"{self.url}: tools not enabled after PENA: {', '.join(missing)}")
         self._okay("TSTART")
-        self._last_frame = {}
-        self._unwrapped = {}
+        self._frames = {}
         self._clock = _FrameClock(self._period_s * 1e9)
         self._frame_origin = None
         self._next_poll_ns = 0
@@ -542,28 +535,23 @@ class NdiTracker(Device):
             t = by_name.get(name)
             if t is None:
                 continue
-            last = self._last_frame.get(name)
-            if last is not None:
-                step = (t.frame - last) % p.UINT32
-                if step == 0:
-                    continue  # the same camera frame again: never reported twice
-                if step >= 1 << 31:
-                    # The counter went back (device reset or TSTART 80): restart the timing model.
-                    log.warning("%s: %s frame went back from %d to %d", self.url, name, last, t.frame)
-                    self._clock = _FrameClock(self._period_s * 1e9)
-                    self._frame_origin, self._unwrapped, self._last_frame = t.frame, {}, {}
-                    last = None
-            if last is not None:
-                if step > 1:
-                    lost = self.stats.extra.get("lost_frames", 0) + step - 1
-                    self.stats.extra["lost_frames"] = lost
-                self._unwrapped[name] = self._unwrapped[name] + step
-            else:
+            frames = self._frames.setdefault(name, CounterUnwrapper(p.UINT32))
+            last = frames.last
+            step = frames.update(t.frame)
+            if step == 0:
+                continue  # the same camera frame again: never reported twice
+            if step is None and last is not None:
+                # The counter went back (device reset or TSTART 80): restart the timing model.
+                log.warning("%s: %s frame went back from %d to %d", self.url, name, last, t.frame)
+                self._clock = _FrameClock(self._period_s * 1e9)
+                self._frame_origin, self._frames = t.frame, {name: frames}
+            if step is None:
                 if self._frame_origin is None:
                     self._frame_origin = t.frame
-                self._unwrapped[name] = (t.frame - self._frame_origin) % p.UINT32
-            self._last_frame[name] = t.frame
-            host_ns = self._clock.update(self._unwrapped[name], sent_ns)
+                frames.value = (t.frame - self._frame_origin) % p.UINT32
+            elif step > 1:
+                self.stats.extra["lost_frames"] = self.stats.extra.get("lost_frames", 0) + step - 1
+            host_ns = self._clock.update(frames.value, sent_ns)
             out.append(_pose_sample(name, t, host_ns))
         result: list[Sample] = [*self._to_frame(out)]
         return result

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
 from seedloc.drivers.base import DeviceConfigError, ProtocolError
+from seedloc.drivers.clock import CounterUnwrapper
 
 # Status bits (one byte). Bits 5..7 are reserved and passed through in DistanceSample.status_bits.
 STATUS_NO_READING = 0x01  # seed beyond range (~50 mm): no distance, never 0 or 50
@@ -305,21 +306,24 @@ class SeqUnwrapper:
     """
 
     def __init__(self) -> None:
-        self.last_seq: int | None = None
-        self.counter = -1
-        self.lost = 0
+        self._u = CounterUnwrapper(SEQ_MOD)
         self.restarts = 0
 
+    @property
+    def counter(self) -> int:
+        return self._u.value if self._u.last is not None else -1
+
+    @property
+    def lost(self) -> int:
+        return self._u.lost
+
     def __call__(self, seq: int) -> int:
-        if self.last_seq is None:
-            self.counter = seq
-        else:
-            step = (seq - self.last_seq) % SEQ_MOD
-            if 0 < step < SEQ_MOD // 2:
-                self.lost += step - 1
-                self.counter += step
-            else:
-                self.restarts += 1
-                self.counter = (self.counter // SEQ_MOD + 1) * SEQ_MOD + seq
-        self.last_seq = seq
-        return self.counter
+        u = self._u
+        first = u.last is None
+        step = u.update(seq)
+        if first:
+            u.value = seq
+        elif not step:  # backwards, or the same number again: the device started over
+            self.restarts += 1
+            u.value = (u.value // SEQ_MOD + 1) * SEQ_MOD + seq
+        return u.value

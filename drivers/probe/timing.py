@@ -11,8 +11,7 @@ itself, never more than `max_backdate_s` before it, and never before the previou
 
 from __future__ import annotations
 
-import collections
-
+from seedloc.drivers.clock import CounterUnwrapper, MinOffsetClock
 from seedloc.drivers.probe.protocol import DEVICE_US_MOD
 
 
@@ -20,18 +19,19 @@ class ArrivalStamper:
     """Stamps frames with host monotonic time from their 32-bit µs device time (see module docstring)."""
 
     def __init__(self, window_s: float = 2.0, max_backdate_s: float = 1.0) -> None:
-        self._window_ns = round(window_s * 1e9)
+        self._fit = MinOffsetClock(round(window_s * 1e9))  # keyed by read_ns
         self._max_backdate_ns = round(max_backdate_s * 1e9)
-        self._mins: collections.deque[tuple[int, int]] = collections.deque()  # (read_ns, offset_ns)
-        self._last_us: int | None = None
-        self._device_us = 0  # unwrapped device time
+        self._device_us = CounterUnwrapper(DEVICE_US_MOD)
         self._prev_ns: int | None = None
-        self.restarts = 0
+
+    @property
+    def restarts(self) -> int:
+        return self._device_us.restarts
 
     def reset(self) -> None:
         """Forget the clock mapping (a new connection: the device may have restarted its clock)."""
-        self._mins.clear()
-        self._last_us = None
+        self._fit.reset()
+        self._device_us.last = None
         self._prev_ns = None
 
     def stamp(self, device_us: int, read_ns: int) -> int:
@@ -42,17 +42,10 @@ class ArrivalStamper:
         device_ns = [self._unwrap(us) * 1000 for us in device_us]
         if not device_ns:
             return []
-        offset = read_ns - device_ns[-1]
-        # Sliding-window minimum: a deque of increasing offsets, oldest first.
-        mins = self._mins
-        while mins and mins[-1][1] >= offset:
-            mins.pop()
-        mins.append((read_ns, offset))
-        while mins[0][0] < read_ns - self._window_ns:
-            mins.popleft()
+        self._fit.observe(read_ns, device_ns[-1], read_ns)
         out = []
         for d_ns in device_ns:
-            host_ns = max(d_ns + mins[0][1], read_ns - self._max_backdate_ns)
+            host_ns = max(int(self._fit.host(d_ns)), read_ns - self._max_backdate_ns)
             if self._prev_ns is not None and host_ns <= self._prev_ns:
                 host_ns = min(self._prev_ns + 1, read_ns)
             self._prev_ns = host_ns
@@ -60,14 +53,11 @@ class ArrivalStamper:
         return out
 
     def _unwrap(self, device_us: int) -> int:
-        if self._last_us is None:
-            self._device_us = device_us
-        else:
-            step = (device_us - self._last_us) % DEVICE_US_MOD
-            if step >= DEVICE_US_MOD // 2:  # backwards: the device clock restarted
-                self.restarts += 1
-                self._mins.clear()
-                step = 0
-            self._device_us += step
-        self._last_us = device_us
-        return self._device_us
+        u = self._device_us
+        first = u.last is None
+        if u.update(device_us) is None:
+            if first:
+                u.value = device_us
+            else:  # backwards: the device clock restarted; its time goes on from where it was
+                self._fit.reset()
+        return u.value
