@@ -6,6 +6,8 @@ normalised on input where it matters; a zero quaternion is a caller error and ra
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -94,6 +96,31 @@ def quat_multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:
         ],
         axis=-1,
     )
+
+
+def quat_multiply_one(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
+    """quat_multiply for one pair, in plain float arithmetic (a driver converts one pose at a time)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def relative_pose(
+    q_ref: Sequence[float], p_ref: Sequence[float], q: Sequence[float], t: Sequence[float]
+) -> tuple[tuple[float, float, float, float], tuple[float, float, float]]:
+    """Pose marker -> reference (w >= 0, mm) from marker -> tracker and reference -> tracker."""
+    conj = (q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3])
+    q_rel = quat_multiply_one(conj, q)
+    if q_rel[0] < 0:
+        q_rel = (-q_rel[0], -q_rel[1], -q_rel[2], -q_rel[3])
+    d = (0.0, t[0] - p_ref[0], t[1] - p_ref[1], t[2] - p_ref[2])
+    v = quat_multiply_one(quat_multiply_one(conj, d), q_ref)
+    return q_rel, (v[1], v[2], v[3])
 
 
 def quat_conjugate(q_wxyz: ArrayLike) -> FloatArray:

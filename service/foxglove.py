@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from seedloc.estimator.geometry import matrix_to_quat, quat_to_matrix_one
+
 CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
 MM = 1e-3
 PATH_S = 20.0
@@ -61,33 +63,9 @@ def _entity(t: dict[str, int], frame: str, entity_id: str, frame_locked: bool = 
 
 
 def _quat_xyzw(r: np.ndarray) -> dict[str, float]:
-    """Scalar-last quaternion of a rotation matrix (Shepperd's method)."""
-    tr = float(np.trace(r))
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    return {"x": float(x / n), "y": float(y / n), "z": float(z / n), "w": float(w / n)}
-
-
-def _rotation(q_wxyz: Any) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q_wxyz)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    """Scalar-last quaternion of a rotation matrix, as Foxglove wants it."""
+    w, x, y, z = (float(v) for v in matrix_to_quat(r))
+    return {"x": x, "y": y, "z": z, "w": w}
 
 
 def seed_entity(seed: dict[str, Any]) -> dict[str, Any]:
@@ -173,7 +151,7 @@ class FoxgloveScene:
         entities: list[dict[str, Any]] = []
         q, p = tip.get("marker_q_wxyz"), tip.get("marker_p_mm")
         if q is not None and p is not None and self._due_every("tf", t_s, TF_EVERY_S):
-            r = _rotation(q)
+            r = quat_to_matrix_one(q)
             out.append(("foxglove/tf", {"transforms": [{
                 "timestamp": t, "parent_frame_id": frame, "child_frame_id": PROBE_FRAME,
                 "translation": _xyz_m(p), "rotation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},

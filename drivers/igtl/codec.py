@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pyigtl.messages import CRC64
 
 from seedloc.drivers.base import ProtocolError
+from seedloc.estimator.geometry import matrix_to_quat
 
 HEADER = struct.Struct(">H12s20sIIQQ")
 HEADER_SIZE = HEADER.size  # 58
@@ -210,8 +211,8 @@ def decode_pose(msg: Message) -> Pose:
         r = ((v[0], v[3], v[6]), (v[1], v[4], v[7]), (v[2], v[5], v[8]))
         p = (v[9], v[10], v[11])
         finite = all(math.isfinite(x) for x in v)
-        q = matrix_to_quat(r) if finite else (math.nan,) * 4
         ok = finite and _is_rotation(r)
+        q = _quat(r) if ok else (math.nan,) * 4
     elif msg.header.type == "POSITION":
         n = len(msg.content)
         if n not in POSITION_SIZES:
@@ -253,22 +254,6 @@ def _is_rotation(r: tuple[tuple[float, float, float], ...]) -> bool:
     return det > 0
 
 
-def matrix_to_quat(r: tuple[tuple[float, float, float], ...]) -> tuple[float, float, float, float]:
-    """Scalar-first unit quaternion of a rotation matrix (Shepperd's method: stable for any angle)."""
-    tr = r[0][0] + r[1][1] + r[2][2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s
-    elif r[0][0] > r[1][1] and r[0][0] > r[2][2]:
-        s = 2.0 * math.sqrt(max(1e-300, 1.0 + r[0][0] - r[1][1] - r[2][2]))
-        w, x, y, z = (r[2][1] - r[1][2]) / s, 0.25 * s, (r[0][1] + r[1][0]) / s, (r[0][2] + r[2][0]) / s
-    elif r[1][1] > r[2][2]:
-        s = 2.0 * math.sqrt(max(1e-300, 1.0 + r[1][1] - r[0][0] - r[2][2]))
-        w, x, y, z = (r[0][2] - r[2][0]) / s, (r[0][1] + r[1][0]) / s, 0.25 * s, (r[1][2] + r[2][1]) / s
-    else:
-        s = 2.0 * math.sqrt(max(1e-300, 1.0 + r[2][2] - r[0][0] - r[1][1]))
-        w, x, y, z = (r[1][0] - r[0][1]) / s, (r[0][2] + r[2][0]) / s, (r[1][2] + r[2][1]) / s, 0.25 * s
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if w < 0:  # one sign for a rotation, as NDI reports it
-        n = -n
-    return (w / n, x / n, y / n, z / n)
+def _quat(r: tuple[tuple[float, float, float], ...]) -> tuple[float, float, float, float]:
+    w, x, y, z = (float(v) for v in matrix_to_quat(r))
+    return (w, x, y, z)

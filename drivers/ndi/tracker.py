@@ -57,6 +57,7 @@ from seedloc.drivers.base import (
 from seedloc.drivers.clock import CounterUnwrapper, MinOffsetClock
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, make_rom
+from seedloc.estimator.geometry import relative_pose
 from seedloc.estimator.samples import PoseSample, PoseStatus
 
 log = logging.getLogger(__name__)
@@ -568,7 +569,7 @@ class NdiTracker(Device):
             elif ref is None or not ref.valid:
                 out.append(_invalid(s, PoseStatus.MISSING))
             elif s.valid:
-                q, t = _relative(ref.q_wxyz, ref.p_mm, s.q_wxyz, s.p_mm)
+                q, t = relative_pose(ref.q_wxyz, ref.p_mm, s.q_wxyz, s.p_mm)
                 out.append(
                     PoseSample(
                         s.host_ns, s.counter, q, t, s.status, s.tool, math.hypot(s.quality, ref.quality)
@@ -594,30 +595,6 @@ def _pose_sample(name: str, t: p.ToolTransform, host_ns: int) -> PoseSample:
 
 def _invalid(s: PoseSample, status: PoseStatus) -> PoseSample:
     return no_pose(s.host_ns, s.counter, status, s.tool)
-
-
-def _qmul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def _relative(
-    q_ref: tuple[float, ...], p_ref: tuple[float, ...], q: tuple[float, ...], t: tuple[float, ...]
-) -> tuple[tuple[float, float, float, float], tuple[float, float, float]]:
-    """Pose marker -> reference from marker -> tracker and reference -> tracker."""
-    conj = (q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3])
-    q_rel = _qmul(conj, q)
-    if q_rel[0] < 0:
-        q_rel = (-q_rel[0], -q_rel[1], -q_rel[2], -q_rel[3])
-    d = (0.0, t[0] - p_ref[0], t[1] - p_ref[1], t[2] - p_ref[2])
-    v = _qmul(_qmul(conj, d), q_ref)
-    return q_rel, (v[1], v[2], v[3])
 
 
 def from_url(url: str) -> Device:
