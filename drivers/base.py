@@ -19,11 +19,10 @@ import logging
 import math
 import threading
 import time
-import weakref
-from collections.abc import Callable, Collection, Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Literal, Self, TypeVar
+from typing import Literal, Self
 from urllib.parse import parse_qs, urlsplit
 
 from seedloc.estimator.samples import DistanceSample, Mat3, PoseSample, PoseStatus
@@ -304,28 +303,6 @@ class Reconnecting:
         if until_ns is None:
             return backoff_s
         return max(0.0, min(backoff_s, (until_ns - time.monotonic_ns()) * 1e-9))
-
-
-# ----- emulated devices --------------------------------------------------------------------------------
-E = TypeVar("E")
-_EMULATORS: weakref.WeakValueDictionary[str, object] = weakref.WeakValueDictionary()
-_EMULATORS_LOCK = threading.Lock()
-
-
-def emulator(url: str, build: Callable[[], E]) -> E:
-    """The emulated device a URL names: the one already there for that URL, else `build()`'s.
-
-    Like python-can's virtual channels, an emulated device belongs to its URL, not to one connection: a
-    re-open, or a second Device built from the same URL, meets the same emulated device, with its fault
-    schedule and its counters where they were. It lives as long as some Device built from the URL holds it
-    (the registry's values are weak), so nothing carries over from one daemon run or test to the next.
-    """
-    with _EMULATORS_LOCK:
-        emu = _EMULATORS.get(url)
-        if emu is None:
-            emu = build()
-            _EMULATORS[url] = emu
-        return emu  # type: ignore[return-value]
 
 
 # scheme -> (the config role it fills, "module:function"); the function takes the URL and returns an

@@ -203,6 +203,24 @@ def _endpoint(where: str, key: str, ep: str) -> str:
     return ep
 
 
+def _check_device_schemes(where: str, dev: DeviceSettings) -> None:
+    """Each device URL's scheme is one a backend for its role has (drivers/base.py)."""
+    for role, url in dev.named().items():
+        try:
+            scheme = urlsplit(url).scheme
+        except ValueError as exc:  # e.g. an unclosed IPv6 bracket
+            raise ConfigError(f"{where}: devices.{role} = {url!r} is not a URL: {exc}") from None
+        if scheme == "replay":  # design §5.0 lists it; a recording is replayed whole, not as one device
+            raise ConfigError(
+                f"{where}: devices.{role} = {url!r}: a recording is not played back as a live device; "
+                f"run `seedloc replay {urlsplit(url).path or 'SESSION.mcap'}` to re-run it"
+            )
+        if scheme not in schemes(role):
+            raise ConfigError(
+                f"{where}: devices.{role} = {url!r} has scheme {scheme!r}; use one of {', '.join(sorted(schemes(role)))}"
+            )
+
+
 def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     unknown = sorted(set(data) - _SECTIONS)
     if unknown:
@@ -238,20 +256,7 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
         tracker=d.get("tracker", str, ""), probe=d.get("probe", str, ""), camera=d.get("camera", str, "")
     )
     d.finish()
-    for role, url in dev.named().items():
-        try:
-            scheme = urlsplit(url).scheme
-        except ValueError as exc:  # e.g. an unclosed IPv6 bracket
-            raise ConfigError(f"{where}: devices.{role} = {url!r} is not a URL: {exc}") from None
-        if scheme == "replay":  # design §5.0 lists it; a recording is replayed whole, not as one device
-            raise ConfigError(
-                f"{where}: devices.{role} = {url!r}: a recording is not played back as a live device; "
-                f"run `seedloc replay {urlsplit(url).path or 'SESSION.mcap'}` to re-run it"
-            )
-        if scheme not in schemes(role):
-            raise ConfigError(
-                f"{where}: devices.{role} = {url!r} has scheme {scheme!r}; use one of {', '.join(sorted(schemes(role)))}"
-            )
+    _check_device_schemes(where, dev)
     if dev.tracker and dev.camera:
         raise ConfigError(f"{where}: set devices.tracker or devices.camera, not both (one pose source)")
 

@@ -42,7 +42,8 @@ LIVE_WINDOW_S = 20.0
 @dataclass(frozen=True)
 class DeviceEvent:
     """An outage boundary, in the sample stream: "device-fault" (the first error of an outage, and any
-    later one whose message differs) or "device-connected" (the outage is over; counters restart)."""
+    later one whose message differs) or "device-connected" (open; after an outage, the same device with
+    its counters going on)."""
 
     host_ns: int
     kind: str

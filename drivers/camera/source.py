@@ -47,7 +47,6 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     Sample,
     UrlOptions,
-    emulator,
     no_pose,
 )
 from seedloc.drivers.camera.marker import (
@@ -793,6 +792,5 @@ def _source(url: str, q: UrlOptions, probe: MarkerSpec, reference: MarkerSpec | 
             lost_s=parse_lost(q.text("fault")),
         )
         epoch = q.integer("epoch_ns", 0) if "epoch_ns" in q else None
-        camera = CameraModel.default(width, height)
-        return emulator(url, lambda: SyntheticSource(scene, camera, probe, reference, opts, epoch))
+        return SyntheticSource(scene, CameraModel.default(width, height), probe, reference, opts, epoch)
     raise DeviceConfigError(f"not a camera URL scheme: {scheme!r}")

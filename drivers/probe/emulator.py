@@ -16,8 +16,8 @@ at a new bus address after a replug, with its sequence number still following th
 
 Faults, from the URL (`fault=KIND@START[+DURATION]`, comma-separated, seconds of scene time: from
 `epoch_ns`, else from the emulator's start) or by method on the backend (see `EmulatedUsbBackend`). A
-`probe+emu://` backend belongs to its URL (`drivers.base.emulator`), not to one connection, so the host's
-re-open after a fault meets the same schedule, with the faults already over behind it.
+`probe+emu://` device builds its backend once and keeps it across re-opens, so the host's re-open after a
+fault meets the same schedule, with the faults already over behind it.
 
     unplug@2+0.5    gone for 0.5 s (ENODEV on every handle), then back at the next address
     timeout@2+1.5   no readings for 1.5 s (the sequence number jumps over them)

@@ -45,7 +45,6 @@ from seedloc.drivers.base import (
     ProtocolError,
     Sample,
     UrlOptions,
-    emulator,
 )
 from seedloc.drivers.probe.protocol import (
     DEFAULT_PID,
@@ -542,7 +541,7 @@ def from_url(url: str, *, backend: Any = None) -> ProbeDevice:
         if scheme == "probe+emu" and backend is None:
             from seedloc.drivers.probe.emulator import backend_from_params
 
-            backend = emulator(url, lambda: backend_from_params(params, codec, vid, pid))
+            backend = backend_from_params(params, codec, vid, pid)  # the device's own, for its life
         link = UsbLink(
             vid,
             pid,

@@ -1,5 +1,6 @@
-"""Emulated devices belong to their URL, not to one connection: a re-open meets the same emulated device,
-so a fault schedule is not replayed and counters go on where they were."""
+"""An emulated device lives as long as the Device built from its URL, not one connection: a re-open meets
+the same emulated probe or camera, so a fault schedule is not replayed and counters go on where they
+were; and no emulator state is shared between Devices, so nothing carries over from one to the next."""
 
 from __future__ import annotations
 
@@ -7,32 +8,44 @@ import itertools
 import threading
 import time
 
-from seedloc.drivers import base
-from seedloc.drivers.base import open_url
+import pytest
+
+from seedloc.drivers.base import DevicePermissionError, open_url
 from seedloc.drivers.camera.source import CameraDevice
 from seedloc.drivers.probe.usb import ProbeDevice, UsbLink
 from seedloc.estimator.samples import DistanceSample
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 
 
-def test_devices_built_from_one_url_share_one_emulated_probe_while_they_live() -> None:
-    url = "probe+emu://?scene=S1&seed=0&emu_serial=REG0001"
-    a, b = open_url(url), open_url(url)
-    assert isinstance(a, ProbeDevice) and isinstance(b, ProbeDevice)
-    assert isinstance(a.link, UsbLink) and isinstance(b.link, UsbLink)
-    assert a.link.backend is b.link.backend
-    other = open_url(url.replace("seed=0", "seed=1"))
-    assert isinstance(other, ProbeDevice) and isinstance(other.link, UsbLink)
-    assert other.link.backend is not a.link.backend  # another URL, another device
-    del a, b, other
-    assert url not in base._EMULATORS  # gone with the last device built from it: nothing carries over
+def _backend(dev: object) -> object:
+    assert isinstance(dev, ProbeDevice) and isinstance(dev.link, UsbLink)
+    return dev.link.backend
 
 
-def test_a_synthetic_camera_is_one_per_url() -> None:
-    url = "camera+synthetic://?scene=S2&width=320&height=240&fps=10"
-    a, b = open_url(url), open_url(url)
-    assert isinstance(a, CameraDevice) and isinstance(b, CameraDevice)
-    assert a.source is b.source
+def test_a_device_keeps_its_emulated_probe_across_reopens_and_shares_it_with_no_other() -> None:
+    url = "probe+emu://?scene=S1&seed=0&fault=eacces"
+    dev = open_url(url)
+    backend = _backend(dev)
+    with pytest.raises(DevicePermissionError):
+        dev.open()
+    backend.probe.deny_access = False  # type: ignore[attr-defined]  # the udev rule is fixed
+    for _ in range(2):
+        with dev:
+            assert dev.read(0.5) or dev.read(0.5)
+        assert _backend(dev) is backend
+    other = open_url(url)  # built from the same URL: its own probe, still refusing access
+    assert _backend(other) is not backend
+    with pytest.raises(DevicePermissionError):
+        other.open()
+
+
+def test_a_synthetic_camera_keeps_its_scene_clock_across_reopens() -> None:
+    dev = open_url("camera+synthetic://?scene=S2&width=320&height=240&fps=10")
+    assert isinstance(dev, CameraDevice)
+    with dev:
+        epoch = dev.source.epoch_ns  # type: ignore[attr-defined]
+    with dev:
+        assert dev.source.epoch_ns == epoch is not None  # type: ignore[attr-defined]
 
 
 def _run(url: str, settle_s: float) -> tuple[DeviceRunner, list[object]]:
