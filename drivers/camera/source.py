@@ -46,7 +46,8 @@ from seedloc.drivers.base import (
     DevicePermissionError,
     DeviceTimeout,
     Sample,
-    query_params,
+    UrlOptions,
+    no_pose,
 )
 from seedloc.drivers.camera.marker import (
     PROBE_IN_FACE,
@@ -61,6 +62,7 @@ from seedloc.drivers.camera.marker import (
 )
 from seedloc.drivers.camera.model import CalibrationFileError, CameraModel, load_extrinsic
 from seedloc.drivers.camera.render import Imaging, Renderer, marker_target
+from seedloc.drivers.faults import parse_faults
 from seedloc.drivers.scene import Scene, SceneClock, scene_from_query
 from seedloc.estimator.geometry import matrix_to_quat
 from seedloc.estimator.samples import PoseSample, PoseStatus
@@ -351,19 +353,10 @@ class SyntheticOptions:
 
 
 def parse_lost(spec: str) -> tuple[tuple[float, float], ...]:
-    """`lost@T+D,lost@T+D` -> ((T, T + D), ...); DeviceConfigError names the bad item."""
-    out = []
-    for item in filter(None, (x.strip() for x in spec.split(","))):
-        kind, _, when = item.partition("@")
-        at, _, dur = when.partition("+")
-        try:
-            start, length = float(at), float(dur)
-        except ValueError:
-            start = length = -1.0
-        if kind != "lost" or start < 0 or length <= 0:
-            raise DeviceConfigError(f"bad camera fault {item!r}: expected lost@START+DURATION (seconds)")
-        out.append((start, start + length))
-    return tuple(out)
+    """`lost@T+D,lost@T+D` (drivers/faults.py) -> ((T, T + D), ...); DeviceConfigError names the bad item."""
+    return tuple(
+        (f.at_s, f.at_s + (f.duration_s or 0.0)) for f in parse_faults(spec, ("lost",), "camera", ("lost",))
+    )
 
 
 class SyntheticSource(FrameSource):
@@ -409,7 +402,9 @@ class SyntheticSource(FrameSource):
     def open(self) -> None:
         if self._renderer is None:
             self._renderer = Renderer(self._cam, rng_seed=self.scene.rng_seed)
-        epoch = self.epoch_ns if self.epoch_ns is not None else time.monotonic_ns()
+        if self.epoch_ns is None:  # scene time 0 is the first open; a re-open after a fault goes on from it
+            self.epoch_ns = time.monotonic_ns()
+        epoch = self.epoch_ns
         self._check_lost(epoch, time.monotonic_ns())
         self._clock = SceneClock(epoch, self.scene.motion.duration_s)
         self._k = max(0, math.floor((time.monotonic_ns() - epoch) * 1e-9 * self.options.fps))
@@ -626,18 +621,9 @@ class CameraDevice(Device):
 
     @staticmethod
     def _missing(frame: Frame, tool: str) -> PoseSample:
-        # A missing pose carries no information; its covariance says so, rather than None ("use the
-        # spec"), so a track of camera samples keeps per-pose covariances throughout.
-        return PoseSample(
-            frame.capture_ns,
-            frame.index,
-            (1.0, 0.0, 0.0, 0.0),
-            (0.0, 0.0, 0.0),
-            PoseStatus.MISSING,
-            tool,
-            cov_p_mm2=_NO_INFO_P,
-            cov_r_rad2=_NO_INFO_R,
-        )
+        # Covariances that say "no information" rather than None ("use the spec"), so a track of camera
+        # samples keeps per-pose covariances throughout.
+        return no_pose(frame.capture_ns, frame.index, PoseStatus.MISSING, tool, _NO_INFO_P, _NO_INFO_R)
 
     def _sample(self, frame: Frame, tool: str, mp: MarkerPose, tf: Transform | None) -> PoseSample:
         if not mp.seen or tf is None:
@@ -715,34 +701,34 @@ def from_url(url: str) -> CameraDevice:
     allowed = _COMMON | {"camera+v4l2": _V4L2, "camera+file": _FILE, "camera+synthetic": _SYNTH}.get(
         scheme, set()
     )
-    q = query_params(url, allowed)
+    q = UrlOptions(url, allowed)
     try:
         probe = MarkerSpec(
-            _dictionary(q.get("dict", "DICT_4X4_50")), int(q.get("id", "0")), float(q.get("marker_mm", "60"))
+            _dictionary(q.text("dict", "DICT_4X4_50")), q.integer("id", 0), q.number("marker_mm", 60)
         )
         reference = None
         if "ref_id" in q:
             reference = MarkerSpec(
-                probe.dictionary, int(q["ref_id"]), float(q.get("ref_mm", q.get("marker_mm", "60")))
+                probe.dictionary, q.integer("ref_id", 0), q.number("ref_mm", q.number("marker_mm", 60))
             )
-        calib = CameraModel.load(q["calib"]) if "calib" in q else None
+        calib = CameraModel.load(q.raw["calib"]) if "calib" in q else None
         extrinsic = None
         if "extrinsic" in q:
-            r, t = load_extrinsic(q["extrinsic"])
+            r, t = load_extrinsic(q.raw["extrinsic"])
             extrinsic = Transform(r, t)
         d = QualityGates()
         gates = QualityGates(
-            max_rms_px=float(q.get("max_rms_px", d.max_rms_px)),
-            min_side_px=float(q.get("min_side_px", d.min_side_px)),
-            max_view_deg=float(q.get("max_view_deg", d.max_view_deg)),
-            min_border_px=float(q.get("min_border_px", d.min_border_px)),
-            corner_sigma_px=float(q.get("corner_px", d.corner_sigma_px)),
+            max_rms_px=q.number("max_rms_px", d.max_rms_px),
+            min_side_px=q.number("min_side_px", d.min_side_px),
+            max_view_deg=q.number("max_view_deg", d.max_view_deg),
+            min_border_px=q.number("min_border_px", d.min_border_px),
+            corner_sigma_px=q.number("corner_px", d.corner_sigma_px),
         )
-        refine = Refine(q.get("refine", "edges"))
-        frame = q.get("frame", "tracker")
+        refine = Refine(q.text("refine", "edges"))
+        frame = q.text("frame", "tracker")
         if frame not in ("tracker", "reference"):
             raise DeviceConfigError(f"frame must be 'tracker' or 'reference', got {frame!r}")
-        source = _source(scheme, parts.netloc, unquote(parts.path), q, probe, reference)
+        source = _source(url, q, probe, reference)
     except CalibrationFileError as exc:
         raise DeviceConfigError(f"{url!r}: {exc}") from exc
     except (ValueError, KeyError) as exc:
@@ -760,51 +746,51 @@ def _dictionary(name: str) -> int:
     return value
 
 
-def _source(
-    scheme: str, netloc: str, path: str, q: dict[str, str], probe: MarkerSpec, reference: MarkerSpec | None
-) -> FrameSource:
+def _source(url: str, q: UrlOptions, probe: MarkerSpec, reference: MarkerSpec | None) -> FrameSource:
+    parts = urlsplit(url)
+    scheme, netloc, path = parts.scheme, parts.netloc, unquote(parts.path)
     if scheme == "camera+v4l2":
         dev: str | int = path if path else int(netloc or "0")
         return V4L2Source(
             dev,
-            int(q.get("width", "1280")),
-            int(q.get("height", "720")),
-            float(q.get("fps", "30")),
-            fourcc=q.get("fourcc", "MJPG"),
-            buffers=int(q.get("buffers", "1")),
-            exposure=float(q["exposure"]) if "exposure" in q else None,
-            gain=float(q["gain"]) if "gain" in q else None,
-            focus=float(q["focus"]) if "focus" in q else None,
+            q.integer("width", 1280),
+            q.integer("height", 720),
+            q.number("fps", 30),
+            fourcc=q.text("fourcc", "MJPG"),
+            buffers=q.integer("buffers", 1),
+            exposure=q.number("exposure", math.nan) if "exposure" in q else None,
+            gain=q.number("gain", math.nan) if "gain" in q else None,
+            focus=q.number("focus", math.nan) if "focus" in q else None,
         )
     if scheme == "camera+file":
         if not path:
             raise DeviceConfigError("camera+file needs a path: camera+file:///path/video.avi")
         return FileSource(
             path,
-            q.get("pace", "realtime"),
-            float(q["fps"]) if "fps" in q else None,
-            q.get("loop", "0") == "1",
+            q.text("pace", "realtime"),
+            q.number("fps", math.nan) if "fps" in q else None,
+            q.text("loop", "0") == "1",
         )
     if scheme == "camera+synthetic":
-        scene_q: dict[str, str] = {k: q[k] for k in ("scene", "seed") if k in q}
+        scene_q: dict[str, str] = {k: q.raw[k] for k in ("scene", "seed") if k in q}
         scene_q.setdefault("scene", "S2")
         try:
             scene = scene_from_query(scene_q)
         except KeyError as exc:
             raise DeviceConfigError(str(exc.args[0])) from None
-        width, height = int(q.get("width", "1280")), int(q.get("height", "720"))
+        width, height = q.integer("width", 1280), q.integer("height", 720)
         d = SyntheticOptions()
         opts = SyntheticOptions(
-            fps=float(q.get("fps", d.fps)),
-            blur_px=float(q.get("blur", d.blur_px)),
-            noise_dn=float(q.get("noise", d.noise_dn)),
-            jpeg_quality=int(q.get("jpeg", d.jpeg_quality)),
-            lighting=float(q.get("lighting", d.lighting)),
-            occlusion=float(q.get("occlusion", d.occlusion)),
-            ss=int(q.get("ss", d.ss)),
-            pace=q.get("pace", d.pace),
-            lost_s=parse_lost(q.get("fault", "")),
+            fps=q.number("fps", d.fps),
+            blur_px=q.number("blur", d.blur_px),
+            noise_dn=q.number("noise", d.noise_dn),
+            jpeg_quality=q.integer("jpeg", d.jpeg_quality),
+            lighting=q.number("lighting", d.lighting),
+            occlusion=q.number("occlusion", d.occlusion),
+            ss=q.integer("ss", d.ss),
+            pace=q.text("pace", d.pace),
+            lost_s=parse_lost(q.text("fault")),
         )
-        epoch = int(q["epoch_ns"]) if "epoch_ns" in q else None
+        epoch = q.integer("epoch_ns", 0) if "epoch_ns" in q else None
         return SyntheticSource(scene, CameraModel.default(width, height), probe, reference, opts, epoch)
     raise DeviceConfigError(f"not a camera URL scheme: {scheme!r}")

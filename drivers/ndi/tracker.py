@@ -51,10 +51,13 @@ from seedloc.drivers.base import (
     DeviceTimeout,
     ProtocolError,
     Sample,
-    query_params,
+    UrlOptions,
+    no_pose,
 )
+from seedloc.drivers.clock import CounterUnwrapper, MinOffsetClock
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, make_rom
+from seedloc.estimator.geometry import relative_pose
 from seedloc.estimator.samples import PoseSample, PoseStatus
 
 log = logging.getLogger(__name__)
@@ -67,8 +70,6 @@ _POLL_S = 0.02  # pyserial read granularity; deadlines are kept by this module
 # What a dead port raises through pyserial (termios.error is not an OSError).
 _LINK_ERRORS = (serial.SerialException, OSError, termios.error)
 _PROBE_EVERY = 8  # frames between polls that probe for an earlier frame boundary
-_NAN3 = (math.nan, math.nan, math.nan)
-_NAN4 = (math.nan, math.nan, math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,7 @@ class TrackerOptions:
 def parse_url(url: str) -> TrackerOptions:
     """Validate a device URL into options; raises DeviceConfigError naming the bad part."""
     parts = urlsplit(url)
-    q = query_params(url, _OPTIONS)
+    q = UrlOptions(url, _OPTIONS)
     if parts.scheme == "ndi":
         if parts.netloc or not parts.path:
             raise DeviceConfigError(f"{url!r}: expected ndi:///dev/ttyUSB0 (a device path)")
@@ -109,42 +110,25 @@ def parse_url(url: str) -> TrackerOptions:
         link, is_serial = f"socket://{parts.hostname}:{parts.port}", False
     else:
         raise DeviceConfigError(f"{url!r}: not an ndi:// or ndi+socket:// URL")
-
-    def number(name: str, default: float, lo: float, hi: float) -> float:
-        try:
-            v = float(q.get(name, default))
-        except ValueError:
-            raise DeviceConfigError(f"{url!r}: {name} must be a number, got {q[name]!r}") from None
-        if not lo <= v <= hi:
-            raise DeviceConfigError(f"{url!r}: {name}={v:g} outside {lo:g}..{hi:g}")
-        return v
-
-    tools = _parse_tools(url, q.get("tools", "probe"))
-    frame = q.get("frame", "tracker")
+    tools = _parse_tools(url, q.text("tools", "probe"))
+    frame = q.text("frame", "tracker")
     if frame != "tracker" and frame not in {t.name for t in tools}:
         raise DeviceConfigError(f"{url!r}: frame={frame!r} names no tool in tools=")
-    baud = int(number("baud", 115200, 9600, 1228739))
+    baud = q.integer("baud", 115200)
     if baud not in p.BAUD_COMM:
-        raise DeviceConfigError(
-            f"{url!r}: baud={baud} is not a Polaris rate; use one of {sorted(p.BAUD_COMM)}"
-        )
-    bx2 = q.get("bx2", "auto")
-    if bx2 not in ("auto", "0", "1"):
-        raise DeviceConfigError(f"{url!r}: bx2 must be auto, 0 or 1")
-    rate = q.get("rate")
-    if rate is not None and rate not in ("20", "30", "60"):
-        raise DeviceConfigError(f"{url!r}: rate must be 20, 30 or 60 (Hz)")
+        raise q.bad("baud", f"a Polaris rate: one of {sorted(p.BAUD_COMM)}")
+    rate = q.choice("rate", "", ("20", "30", "60"))
     return TrackerOptions(
         link_url=link,
         serial=is_serial,
         tools=tools,
         frame=frame,
         baud=baud,
-        timeout_s=number("timeout", 0.5, 0.01, 60),
-        setup_timeout_s=number("setup_timeout", 6.0, 0.05, 60),
-        reset_wait_s=number("reset_wait", 7.0, 0.0, 30),
-        bx2=bx2,  # type: ignore[arg-type]
-        rate_hz=float(rate) if rate is not None else None,
+        timeout_s=q.number("timeout", 0.5, 0.01, 60),
+        setup_timeout_s=q.number("setup_timeout", 6.0, 0.05, 60),
+        reset_wait_s=q.number("reset_wait", 7.0, 0.0, 30),
+        bx2=q.choice("bx2", "auto", ("auto", "0", "1")),  # type: ignore[arg-type]
+        rate_hz=float(rate) if rate else None,
     )
 
 
@@ -171,7 +155,8 @@ def _parse_tools(url: str, text: str) -> tuple[ToolSpec, ...]:
 
 
 class _FrameClock:
-    """host_ns of frame f = min over recent frames of (poll send time − f·period): a one-sided fit.
+    """host_ns of frame f = min over recent frames of (poll send time − f·period): a one-sided fit
+    (drivers/clock.py).
 
     A poll that returns a new frame f was sent no earlier than (about) the instant frame f became
     available, so send − f·period bounds the clock offset from above; the minimum over a sliding
@@ -182,20 +167,13 @@ class _FrameClock:
 
     def __init__(self, period_ns: float, window: int = 256) -> None:
         self.period_ns = period_ns
-        self._window = window
-        self._q: collections.deque[tuple[int, float]] = collections.deque()
+        self._fit = MinOffsetClock(window - 1)  # keyed by update count: the last `window` updates
         self._n = 0
 
     def update(self, frame_rel: int, sent_ns: int) -> int:
-        offset = sent_ns - frame_rel * self.period_ns
-        q = self._q
-        while q and q[-1][1] >= offset:
-            q.pop()
-        q.append((self._n, offset))
-        while q[0][0] <= self._n - self._window:
-            q.popleft()
+        self._fit.observe(self._n, frame_rel * self.period_ns, sent_ns)
         self._n += 1
-        return round(q[0][1] + frame_rel * self.period_ns)
+        return round(self._fit.host(frame_rel * self.period_ns))
 
 
 class NdiTracker(Device):
@@ -212,8 +190,7 @@ class NdiTracker(Device):
         # The last exchanges, dumped at ERROR when tracking fails: the evidence without DEBUG logs.
         self._wire: collections.deque[tuple[int, str, bytes]] = collections.deque(maxlen=32)
         self._handles: dict[int, str] = {}  # handle -> tool name
-        self._last_frame: dict[str, int] = {}
-        self._unwrapped: dict[str, int] = {}
+        self._frames: dict[str, CounterUnwrapper] = {}  # per tool: frame numbers since the origin
         self._clock: _FrameClock | None = None
         self._frame_origin: int | None = None
         self._use_bx2 = False
@@ -413,8 +390,7 @@ class NdiTracker(Device):
             missing = [self._handles[h] for h in set(self._handles) - enabled]
             raise DeviceReplyError(f"{self.url}: tools not enabled after PENA: {', '.join(missing)}")
         self._okay("TSTART")
-        self._last_frame = {}
-        self._unwrapped = {}
+        self._frames = {}
         self._clock = _FrameClock(self._period_s * 1e9)
         self._frame_origin = None
         self._next_poll_ns = 0
@@ -518,7 +494,6 @@ class NdiTracker(Device):
             try:
                 reply, sent_ns = self._poll(self.options.timeout_s)
             except DeviceError as exc:
-                self.stats.errors += 1
                 self._dump_wire(exc)
                 raise
             samples = self._samples(reply, sent_ns)
@@ -561,28 +536,23 @@ class NdiTracker(Device):
             t = by_name.get(name)
             if t is None:
                 continue
-            last = self._last_frame.get(name)
-            if last is not None:
-                step = (t.frame - last) % p.UINT32
-                if step == 0:
-                    continue  # the same camera frame again: never reported twice
-                if step >= 1 << 31:
-                    # The counter went back (device reset or TSTART 80): restart the timing model.
-                    log.warning("%s: %s frame went back from %d to %d", self.url, name, last, t.frame)
-                    self._clock = _FrameClock(self._period_s * 1e9)
-                    self._frame_origin, self._unwrapped, self._last_frame = t.frame, {}, {}
-                    last = None
-            if last is not None:
-                if step > 1:
-                    lost = self.stats.extra.get("lost_frames", 0) + step - 1
-                    self.stats.extra["lost_frames"] = lost
-                self._unwrapped[name] = self._unwrapped[name] + step
-            else:
+            frames = self._frames.setdefault(name, CounterUnwrapper(p.UINT32))
+            last = frames.last
+            step = frames.update(t.frame)
+            if step == 0:
+                continue  # the same camera frame again: never reported twice
+            if step is None and last is not None:
+                # The counter went back (device reset or TSTART 80): restart the timing model.
+                log.warning("%s: %s frame went back from %d to %d", self.url, name, last, t.frame)
+                self._clock = _FrameClock(self._period_s * 1e9)
+                self._frame_origin, self._frames = t.frame, {name: frames}
+            if step is None:
                 if self._frame_origin is None:
                     self._frame_origin = t.frame
-                self._unwrapped[name] = (t.frame - self._frame_origin) % p.UINT32
-            self._last_frame[name] = t.frame
-            host_ns = self._clock.update(self._unwrapped[name], sent_ns)
+                frames.value = (t.frame - self._frame_origin) % p.UINT32
+            elif step > 1:
+                self.stats.extra["lost_frames"] = self.stats.extra.get("lost_frames", 0) + step - 1
+            host_ns = self._clock.update(frames.value, sent_ns)
             out.append(_pose_sample(name, t, host_ns))
         result: list[Sample] = [*self._to_frame(out)]
         return result
@@ -599,7 +569,7 @@ class NdiTracker(Device):
             elif ref is None or not ref.valid:
                 out.append(_invalid(s, PoseStatus.MISSING))
             elif s.valid:
-                q, t = _relative(ref.q_wxyz, ref.p_mm, s.q_wxyz, s.p_mm)
+                q, t = relative_pose(ref.q_wxyz, ref.p_mm, s.q_wxyz, s.p_mm)
                 out.append(
                     PoseSample(
                         s.host_ns, s.counter, q, t, s.status, s.tool, math.hypot(s.quality, ref.quality)
@@ -620,35 +590,11 @@ def _pose_sample(name: str, t: p.ToolTransform, host_ns: int) -> PoseSample:
                 qn = (-qn[0], -qn[1], -qn[2], -qn[3])
             return PoseSample(host_ns, t.frame, qn, t.t_mm, PoseStatus.OK, name, float(t.error_mm))
     status = PoseStatus.OUT_OF_VOLUME if t.port_status & p.PortStatus.OUT_OF_VOLUME else PoseStatus.MISSING
-    return PoseSample(host_ns, t.frame, _NAN4, _NAN3, status, name)
+    return no_pose(host_ns, t.frame, status, name)
 
 
 def _invalid(s: PoseSample, status: PoseStatus) -> PoseSample:
-    return PoseSample(s.host_ns, s.counter, _NAN4, _NAN3, status, s.tool)
-
-
-def _qmul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def _relative(
-    q_ref: tuple[float, ...], p_ref: tuple[float, ...], q: tuple[float, ...], t: tuple[float, ...]
-) -> tuple[tuple[float, float, float, float], tuple[float, float, float]]:
-    """Pose marker -> reference from marker -> tracker and reference -> tracker."""
-    conj = (q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3])
-    q_rel = _qmul(conj, q)
-    if q_rel[0] < 0:
-        q_rel = (-q_rel[0], -q_rel[1], -q_rel[2], -q_rel[3])
-    d = (0.0, t[0] - p_ref[0], t[1] - p_ref[1], t[2] - p_ref[2])
-    v = _qmul(_qmul(conj, d), q_ref)
-    return q_rel, (v[1], v[2], v[3])
+    return no_pose(s.host_ns, s.counter, status, s.tool)
 
 
 def from_url(url: str) -> Device:

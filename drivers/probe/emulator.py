@@ -14,10 +14,10 @@ claimed, keeps a FIFO of `fifo_frames` readings for a slow host (older ones are 
 carries STATUS_OVERRUN), sends whole frames, at most one 64-byte packet per transfer, and re-enumerates
 at a new bus address after a replug, with its sequence number still following the scene.
 
-Faults, from the URL (`fault=KIND@START[+DURATION]`, comma-separated, seconds from the scene epoch when
-the URL gives `epoch_ns`, else from the emulator's start) or by method on the backend (see
-`EmulatedUsbBackend`). With `epoch_ns` the schedule is a function of time, like the scene: the host's
-re-open after a fault builds a new backend, which must not replay the faults already over.
+Faults, from the URL (`fault=KIND@START[+DURATION]`, comma-separated, seconds of scene time: from
+`epoch_ns`, else from the emulator's start) or by method on the backend (see `EmulatedUsbBackend`). A
+`probe+emu://` device builds its backend once and keeps it across re-opens, so the host's re-open after a
+fault meets the same schedule, with the faults already over behind it.
 
     unplug@2+0.5    gone for 0.5 s (ENODEV on every handle), then back at the next address
     timeout@2+1.5   no readings for 1.5 s (the sequence number jumps over them)
@@ -39,13 +39,11 @@ import errno
 import logging
 import math
 import os
-import re
 import threading
 import time
 import tty
 from array import array
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
 
@@ -53,7 +51,9 @@ import numpy as np
 import usb.backend
 import usb.core
 
-from seedloc.drivers.base import DeviceConfigError
+from seedloc.drivers import faults
+from seedloc.drivers.base import DeviceConfigError, UrlOptions
+from seedloc.drivers.faults import Fault
 from seedloc.drivers.probe.protocol import (
     DEFAULT_PID,
     DEFAULT_VID,
@@ -79,31 +79,11 @@ Clock = Callable[[], int]
 
 # ----- faults ---------------------------------------------------------------------------------------
 FAULT_KINDS = ("unplug", "timeout", "stall", "corrupt", "truncate", "eacces", "busy")
-# "+" in a URL query decodes to a space (parse_qs), so both separate START and DURATION.
-_FAULT_RE = re.compile(r"([a-z]+)(?:@(\d+(?:\.\d*)?))?(?:[+ ](\d+(?:\.\d*)?))?")
-
-
-@dataclass(frozen=True)
-class Fault:
-    """One scheduled fault: `kind` at `at_s` seconds after the emulator's start, for `duration_s`."""
-
-    kind: str
-    at_s: float = 0.0
-    duration_s: float | None = None
 
 
 def parse_faults(spec: str) -> list[Fault]:
-    """Faults from a URL's `fault=` value; DeviceConfigError names the bad item."""
-    out = []
-    for item in filter(None, (s.strip() for s in spec.split(","))):
-        m = _FAULT_RE.fullmatch(item)
-        if m is None or m.group(1) not in FAULT_KINDS:
-            raise DeviceConfigError(
-                f"bad fault {item!r}: expected KIND@START[+DURATION] with KIND one of {', '.join(FAULT_KINDS)}"
-            )
-        kind, at, dur = m.groups()
-        out.append(Fault(kind, float(at or 0.0), None if dur is None else float(dur)))
-    return out
+    """Faults from a URL's `fault=` value (drivers/faults.py); DeviceConfigError names the bad item."""
+    return faults.parse_faults(spec, FAULT_KINDS)
 
 
 # ----- the device's firmware: which bytes, when ---------------------------------------------------------
@@ -409,19 +389,6 @@ class EmulatedUsbBackend(usb.backend.IBackend):
         self.transfers = 0
         for f in faults:
             self._schedule(f)
-        if start_ns is not None:
-            self._drop_past_faults(clock())
-
-    def _drop_past_faults(self, now: int) -> None:
-        """With a schedule that began before this backend (an epoch), the faults that are over happened to
-        an earlier backend of the same device (see the module docstring); one under way still applies."""
-        ends = {id(f): t for t, what, f in self._events if what == "end"}
-
-        def over(due: int, f: Fault) -> bool:
-            end = ends.get(id(f))
-            return end <= now if end is not None else (due < now and f.kind == "stall")
-
-        self._events = [(due, what, f) for due, what, f in self._events if not over(due, f)]
 
     @property
     def probe(self) -> VirtualProbe:
@@ -678,41 +645,27 @@ EMU_OPTIONS = {"scene", "seed", "epoch_ns", "fault", "address", "emu_serial", "c
 
 
 def backend_from_params(
-    params: dict[str, str], codec: FrameCodec, vid: int, pid: int, clock: Clock = time.monotonic_ns
+    params: UrlOptions, codec: FrameCodec, vid: int, pid: int, clock: Clock = time.monotonic_ns
 ) -> EmulatedUsbBackend:
     """The emulated backend a `probe+emu://` URL describes (options in EMU_OPTIONS)."""
     try:
-        scene = scene_from_query(params)
+        scene = scene_from_query(params.raw)
     except (KeyError, ValueError) as exc:
         raise DeviceConfigError(str(exc)) from None
     now = clock()
-    epoch_ns = _int_param(params, "epoch_ns", now)
-    address = _int_param(params, "address", 5)
-    if not 1 <= address <= MAX_ADDRESS:
-        raise DeviceConfigError(f"address must be 1..{MAX_ADDRESS}, got {address}")
-    configured = params.get("configured", "1") not in ("0", "false", "no")
+    epoch_ns = params.integer("epoch_ns", now)
+    address = params.integer("address", 5, 1, MAX_ADDRESS)
+    configured = params.text("configured", "1") not in ("0", "false", "no")
     firmware = ProbeFirmware(scene, SceneClock(epoch_ns, scene.motion.duration_s), codec, boot_ns=now)
     probe = VirtualProbe(
         firmware,
         vid=vid,
         pid=pid,
-        serial=params.get("emu_serial", "EMU0001"),
+        serial=params.text("emu_serial", "EMU0001"),
         address=address,
         configured=configured,
     )
-    faults = parse_faults(params.get("fault", ""))
-    start_ns = epoch_ns if "epoch_ns" in params else None
-    return EmulatedUsbBackend([probe], faults, clock=clock, start_ns=start_ns)
-
-
-def _int_param(params: dict[str, str], name: str, default: int) -> int:
-    raw = params.get(name)
-    if raw is None:
-        return default
-    try:
-        return int(raw, 0)
-    except ValueError:
-        raise DeviceConfigError(f"{name} must be an integer, got {raw!r}") from None
+    return EmulatedUsbBackend([probe], parse_faults(params.text("fault")), clock=clock, start_ns=epoch_ns)
 
 
 # ----- CDC-ACM over a pty -----------------------------------------------------------------------------
