@@ -1,4 +1,5 @@
-"""The honesty benchmark's own generator: its acquisitions are what its families say they are."""
+"""The honesty benchmark's generator (testkit/acquisition.py): its acquisitions are what its families say they
+are; and the benchmark's plain solver and bound, which check it."""
 
 from __future__ import annotations
 
@@ -6,16 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from benchmarks import honesty
+from benchmarks.honesty import correlated_bound, plain_solve
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service import interchange
+from testkit import acquisition
 
 DURATION_S = 20.0
 
 
-def _run(family: str, seed: int = 7) -> honesty.Run:
-    return honesty.generate(family, np.random.default_rng(seed), DURATION_S)
+def _run(family: str, seed: int = 7) -> acquisition.Run:
+    return acquisition.generate(family, np.random.default_rng(seed), DURATION_S)
 
 
 def test_geometry_is_a_probe_sweeping_over_the_seed() -> None:
@@ -27,23 +30,23 @@ def test_geometry_is_a_probe_sweeping_over_the_seed() -> None:
     assert np.percentile(run.speed_mm_s, 5) >= 15.0 and np.percentile(run.speed_mm_s, 95) <= 65.0
     assert 10.0 <= np.median(run.tilt_deg) <= 25.0
     # Beyond the probe's reach there is no reading, and only there.
-    far = run.dist_range_true_mm > honesty.MAX_RANGE_MM
+    far = run.dist_range_true_mm > acquisition.MAX_RANGE_MM
     assert np.array_equal(np.isnan(run.dist_d_mm), far)
-    assert np.allclose(np.diff(run.dist_t_s), 1.0 / honesty.DISTANCE_RATE_HZ)
-    assert np.allclose(np.diff(run.pose_t_s), 1.0 / honesty.FAMILIES["optical"].pose_rate_hz)
+    assert np.allclose(np.diff(run.dist_t_s), 1.0 / acquisition.DISTANCE_RATE_HZ)
+    assert np.allclose(np.diff(run.pose_t_s), 1.0 / acquisition.FAMILIES["optical"].pose_rate_hz)
 
 
 def test_a_distance_stamped_t_goes_with_the_pose_at_t_minus_tau() -> None:
     run = _run("tau", seed=3)
     assert 0.0 <= run.tau_s <= 0.1
     # Noise-free poses from the truth: pairing at the true τ reproduces the true ranges, at τ + 40 ms it does not.
-    q = np.array([honesty.Rotation.from_matrix(r).as_quat()[[3, 0, 1, 2]] for r in run.pose_R_true])
+    q = np.array([Rotation.from_matrix(r).as_quat()[[3, 0, 1, 2]] for r in run.pose_R_true])
     poses = PoseTrack.from_arrays(run.pose_t_s, q, run.pose_p_true_mm)
     ranges = DistanceTrack(run.dist_t_s, run.dist_range_true_mm)
     keep = np.ones(len(poses), dtype=bool)
 
     def rms_at(tau: float) -> float:
-        pr = honesty.pair_plain(poses, ranges, run.tip_mm, tau, keep)
+        pr = acquisition.pair_plain(poses, ranges, run.tip_mm, tau, keep)
         return float(np.sqrt(np.mean((np.linalg.norm(run.seed_mm - pr.tips, axis=1) - pr.d) ** 2)))
 
     assert rms_at(run.tau_s) < 0.02
@@ -52,7 +55,7 @@ def test_a_distance_stamped_t_goes_with_the_pose_at_t_minus_tau() -> None:
 
 def test_camera_noise_is_anisotropic_heavy_tailed_with_outliers() -> None:
     run = _run("camera")
-    n = honesty.realised_noise(run)
+    n = acquisition.realised_noise(run)
     lo, mid, hi = n["pose_sd_axes_mm"]
     assert 0.8 < lo < mid < 1.25 and 2.6 < hi < 3.4
     assert 0.7 < n["rot_sd_deg"] < 0.9
@@ -72,7 +75,7 @@ def test_drift_is_slow_and_bounded() -> None:
 def test_blank_rows_are_written_blank_and_read_back_as_invalid(tmp_path: Path) -> None:
     run = _run("blank-rows")
     assert 0.05 < np.mean(~run.pose_valid) < 0.15
-    pose_csv, dist_csv = honesty.write_csvs(run, tmp_path)
+    pose_csv, dist_csv = acquisition.write_csvs(run, tmp_path)
     lines = pose_csv.read_text().splitlines()
     assert lines[0] == "t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm,valid"
     blank = [ln for ln in lines[1:] if ln.endswith(",0")]
@@ -86,17 +89,17 @@ def test_blank_rows_are_written_blank_and_read_back_as_invalid(tmp_path: Path) -
 
 def test_bound_counts_shared_and_slow_errors() -> None:
     # Independent readings: the correlated bound is the white one.
-    b = honesty.correlated_bound(_run("optical"))
+    b = correlated_bound(_run("optical"))
     assert b["bound_mm"] == pytest.approx(b["bound_white_mm"], rel=0.1)
     # Three readings per pose error, or a slow offset: the readings carry less information than they seem to.
     for fam in ("shared-pose", "drift"):
-        b = honesty.correlated_bound(_run(fam))
+        b = correlated_bound(_run(fam))
         assert b["bound_mm"] > 1.15 * b["bound_white_mm"], fam
 
 
 def test_plain_solver_finds_seed_and_tau_and_gates_outliers() -> None:
     run = _run("outliers", seed=11)
-    res = honesty.plain_solve(run.pose_track(), run.distance_track(), run.tip_mm)
+    res = plain_solve(run.pose_track(), run.distance_track(), run.tip_mm)
     assert np.linalg.norm(res["seed_mm"] - run.seed_mm) < 0.3
     assert abs(res["tau_s"] - run.tau_s) < 0.005
     # Gross pose errors of 10 mm and more are gated, except a few that weigh on no reading at the fitted τ.

@@ -1,7 +1,7 @@
 """The uncertainty stays honest on data the estimator was not built from (issue: honest everywhere).
 
-The acquisitions come from benchmarks/honesty.py, a generator written without drivers/scene.py. Each test
-pins one property that, when broken, let the 95 % ellipsoid miss the truth there.
+The acquisitions come from testkit/acquisition.py (the honesty benchmark's generator), written without
+drivers/scene.py. Each test pins one property that, when broken, let the 95 % ellipsoid miss the truth there.
 """
 
 import dataclasses
@@ -9,11 +9,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from benchmarks import honesty
 from seedloc.estimator import live, solve
 from seedloc.estimator.live import LiveConfig
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service.livetrace import replay_live
+from testkit import acquisition
 
 
 def test_the_covariance_counts_errors_that_readings_share() -> None:
@@ -63,26 +63,26 @@ def test_the_covariance_never_narrows_below_the_model() -> None:
 def test_a_slow_pose_stream_does_not_bias_the_seed_through_interpolation() -> None:
     """15 Hz poses of a hand that turns: tips interpolated on straight lines between poses cut the turns,
     ranges come out short and the seed moves by tens of µm, a bias no covariance counts. Noise-free poses
-    and ranges isolate it: the seed stays well within what linear pairing costs (honesty.interpolation_floor)."""
+    and ranges isolate it: the seed stays well within what linear pairing costs (acquisition.interpolation_floor)."""
     run = _run("shared-pose", 5, 40.0, sigma_p_mm=(0.0, 0.0, 0.0), sigma_r_deg=0.0, sigma_d_mm=0.001)
     run.dist_d_mm = np.where(np.isfinite(run.dist_d_mm), run.dist_range_true_mm, np.nan)
     sol = solve.localize(
         run.pose_track(), run.distance_track(), run.tip_mm,
         solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s, robust=False, eiv=False),
     )  # fmt: skip
-    floor = honesty.interpolation_floor(run)
+    floor = acquisition.interpolation_floor(run)
     assert floor > 0.01  # the motion does bend between poses
     assert np.linalg.norm(sol.seed_mm - run.seed_mm) < 0.3 * floor
 
 
-def _run(family: str, seed: int, seconds: float = 40.0, **changes: object) -> honesty.Run:
-    fam = honesty.FAMILIES[family]
+def _run(family: str, seed: int, seconds: float = 40.0, **changes: object) -> acquisition.Run:
+    fam = acquisition.FAMILIES[family]
     if changes:
-        honesty.FAMILIES[family] = dataclasses.replace(fam, **changes)  # type: ignore[arg-type]
+        acquisition.FAMILIES[family] = dataclasses.replace(fam, **changes)  # type: ignore[arg-type]
     try:
-        return honesty.generate(family, np.random.default_rng(seed), seconds)
+        return acquisition.generate(family, np.random.default_rng(seed), seconds)
     finally:
-        honesty.FAMILIES[family] = fam
+        acquisition.FAMILIES[family] = fam
 
 
 def test_batch_covariance_carries_the_time_offset_uncertainty() -> None:
