@@ -1,4 +1,4 @@
-"""A quick run of the parser fuzzers in benchmarks/fuzz.py, and a regression test for each bug they found.
+"""A quick run of the parser fuzzers (testkit/fuzz.py), and a regression test for each bug they found.
 
 The benchmark runs every target with 10^5 random inputs (docs/fuzzing.md); here each target gets a few
 hundred, derandomised so the suite is reproducible. Besides "no undocumented exception", every target must
@@ -8,16 +8,20 @@ checksums rather than dying at the framing.
 
 from __future__ import annotations
 
+import copy
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import strategies as st
 
-from benchmarks import fuzz
 from seedloc.drivers.base import ProtocolError
 from seedloc.drivers.ndi import protocol as ndi
 from seedloc.service import config as config_mod
 from seedloc.service import interchange, pipeline
 from seedloc.service.errors import UserError
+from testkit import fuzz
 
 QUICK = 200
 QUICK_FOR = {"interchange": 500}  # three readers share the inputs; a valid tip file is the rarest
@@ -55,7 +59,7 @@ def test_the_harness_reports_an_undocumented_exception_with_its_minimal_input() 
             raise IndexError("planted")
         ctx.tally.ok("planted")
 
-    target = fuzz.Target("planted", lambda: fuzz.st.binary(max_size=20), check, "a parser with a planted bug")
+    target = fuzz.Target("planted", lambda: st.binary(max_size=20), check, "a parser with a planted bug")
     r = fuzz.run_target(target, 500, derandomize=True)
     assert set(r.failures) == {"IndexError"}
     assert r.failures["IndexError"][0] == repr(b"\x07")  # shrunk to the smallest input
@@ -68,16 +72,20 @@ def test_a_time_budget_ends_the_run_early_and_says_so() -> None:
 
 
 def test_the_harness_catches_a_refused_command_that_changes_state() -> None:
-    p = fuzz.copy.deepcopy(fuzz.pipelines()["localizing"])
+    p = copy.deepcopy(fuzz.pipelines()["localizing"])
     before = fuzz.pipeline_snapshot(p)
     p.n_distances += 1
     assert fuzz.pipeline_snapshot(p) != before
 
 
-def test_the_benchmark_cli_runs_one_target(capsys: pytest.CaptureFixture[str]) -> None:
-    assert fuzz.main(["--examples", "50", "--target", "ndi-command", "--derandomize"]) == 0
-    out = capsys.readouterr().out
-    assert "| ndi-command | " in out and "| ok |" in out
+def test_the_benchmark_cli_runs_one_target() -> None:
+    # As it is run: `python -m benchmarks.fuzz` from the repository root.
+    p = subprocess.run(
+        [sys.executable, "-m", "benchmarks.fuzz", "--examples", "50", "--target", "ndi-command", "--derandomize"],
+        cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "| ndi-command | " in p.stdout and "| ok |" in p.stdout
 
 
 # ----- regressions: one per bug the fuzzer found ---------------------------------------------------------
