@@ -20,11 +20,13 @@ $(VENV): $(STAMP)
 demo: $(VENV)
 	$(BIN)/seedloc demo
 
-# mypy sees the three folders under their installed names through a tree of symlinks.
+# mypy sees the three folders under their installed names through a tree of symlinks, and the test kit
+# (testkit/, shared by tests and benchmarks) beside them under its own name.
 typecheck: $(VENV)
 	mkdir -p build/mypy/seedloc
 	for d in drivers estimator service; do ln -sfn ../../../$$d build/mypy/seedloc/$$d; done
-	cd build/mypy && ../../$(BIN)/mypy --config-file ../../pyproject.toml seedloc
+	ln -sfn ../../testkit build/mypy/testkit
+	cd build/mypy && ../../$(BIN)/mypy --config-file ../../pyproject.toml seedloc testkit
 
 # The suite on xdist workers, two unless the machine has more cores (at most 8: tests/hil/support.py
 # gives each worker its own block of ports). Much of it waits on real-time emulators and daemons, so two
