@@ -31,6 +31,7 @@ import zenoh
 
 from seedloc.service.demo import free_port
 from seedloc.service.watch import client_config
+from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 
@@ -57,25 +58,21 @@ def main(argv: list[str] | None = None) -> int:
     epoch = time.monotonic_ns() + 2_000_000_000
     scene = "S2" if args.camera else "S1"
     if args.camera:
-        pose = f'camera = "camera+synthetic://?scene={scene}&seed=0&epoch_ns={epoch}&width=1280&height=720&fps=30"'
+        pose = {
+            "camera": f"camera+synthetic://?scene={scene}&seed=0&epoch_ns={epoch}&width=1280&height=720&fps=30"
+        }
         noise = "camera"
     else:
-        pose = f'tracker = "ndi+socket://127.0.0.1:{ndi_port}"'
+        pose = {"tracker": f"ndi+socket://127.0.0.1:{ndi_port}"}
         noise = "optical"
-    cfg = work / "bench.toml"
-    cfg.write_text(f"""[node]
-name = "bench"
-[zenoh]
-listen = ["tcp/127.0.0.1:{zport}"]
-[devices]
-{pose}
-probe = "probe+emu://?scene={scene}&seed=0&epoch_ns={epoch}"
-[estimator]
-tip_mm = [5.0, -8.0, 150.0]
-tracker_noise = "{noise}"
-[recording]
-dir = "{work}"
-""")
+    cfg = write_daemon_config(
+        work / "bench.toml",
+        node="bench",
+        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
+        devices={**pose, "probe": f"probe+emu://?scene={scene}&seed=0&epoch_ns={epoch}"},
+        estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": noise},
+        recording={"dir": work},
+    )
     procs = []
     try:
         if not args.camera:

@@ -57,9 +57,9 @@ from seedloc.drivers.scene import scenario
 from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
 from seedloc.service.watch import client_config
+from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
-TIP_MM = (5.0, -8.0, 150.0)
 SCENES = {"optical": "S1", "camera": "S2"}
 
 
@@ -226,29 +226,25 @@ class Campaign:
         scene = SCENES[node]
         if node == "optical":
             assert self.ndi is not None
-            devices = (f'tracker = "{self.ndi.tcp_url}"\n'
-                       f'probe = "probe+emu://?scene={scene}&seed=0&epoch_ns={self.epoch_ns}&fault={self._usb_faults}"')  # fmt: skip
+            probe = f"probe+emu://?scene={scene}&seed=0&epoch_ns={self.epoch_ns}&fault={self._usb_faults}"
+            devices = {"tracker": self.ndi.tcp_url, "probe": probe}
             noise = "optical"
         else:
             assert self.serial is not None and self._slave_fd is not None
-            devices = (f'camera = "camera+synthetic://?scene={scene}&seed=0&epoch_ns={self.epoch_ns}&width=640&height=480'
-                       f'&fps=30&fault={self._camera_faults}"\n'
-                       f'probe = "probe+serial://{os.ttyname(self._slave_fd)}"')  # fmt: skip
+            camera = (
+                f"camera+synthetic://?scene={scene}&seed=0&epoch_ns={self.epoch_ns}&width=640&height=480"
+                f"&fps=30&fault={self._camera_faults}"
+            )
+            devices = {"camera": camera, "probe": f"probe+serial://{os.ttyname(self._slave_fd)}"}
             noise = "camera"
-        cfg = n.folder / "seedloc.toml"
-        cfg.write_text(f"""[node]
-name = "{node}"
-[zenoh]
-listen = ["tcp/127.0.0.1:{n.zport}"]
-[devices]
-{devices}
-[estimator]
-tip_mm = [{", ".join(map(str, TIP_MM))}]
-tracker_noise = "{noise}"
-[recording]
-dir = "{n.folder}"
-""")
-        return cfg
+        return write_daemon_config(
+            n.folder / "seedloc.toml",
+            node=node,
+            zenoh={"listen": [f"tcp/127.0.0.1:{n.zport}"]},
+            devices=devices,
+            estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": noise},
+            recording={"dir": n.folder},
+        )
 
     def start(self) -> None:
         if "optical" in self.nodes:

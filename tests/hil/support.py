@@ -15,6 +15,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from testkit.config import TIP_IN_MARKER_MM, Table, write_daemon_config
+
 SCENE = "S1"
 
 # Test servers take their ports from a block below Linux's ephemeral range (32768–60999), where bind(0) and
@@ -61,25 +63,21 @@ def free_port() -> int:
 
 
 def write_config(
-    folder: Path, node: str, zenoh_lines: str, ndi_port: int, epoch_ns: int, recording_lines: str = ""
+    folder: Path, node: str, zenoh: Table, ndi_port: int, epoch_ns: int, recording: Table | None = None
 ) -> Path:
-    """A daemon config: the NDI emulator on TCP at ndi_port, the emulated USB probe, scene S1, a known tip."""
-    cfg = folder / f"{node}.toml"
-    cfg.write_text(f"""
-[node]
-name = "{node}"
-[zenoh]
-{zenoh_lines}
-[devices]
-tracker = "ndi+socket://127.0.0.1:{ndi_port}"
-probe = "probe+emu://?scene={SCENE}&seed=0&epoch_ns={epoch_ns}"
-[estimator]
-tip_mm = [5.0, -8.0, 150.0]
-[recording]
-dir = "{folder}"
-{recording_lines}
-""")
-    return cfg
+    """A daemon config: the NDI emulator on TCP at ndi_port, the emulated USB probe, scene S1, a known tip,
+    recordings in folder (with the other `recording` keys given)."""
+    return write_daemon_config(
+        folder / f"{node}.toml",
+        node=node,
+        zenoh=zenoh,
+        devices={
+            "tracker": f"ndi+socket://127.0.0.1:{ndi_port}",
+            "probe": f"probe+emu://?scene={SCENE}&seed=0&epoch_ns={epoch_ns}",
+        },
+        estimator={"tip_mm": TIP_IN_MARKER_MM},
+        recording={"dir": folder, **(recording or {})},
+    )
 
 
 def wait_port(port: int, timeout_s: float = 15.0) -> None:

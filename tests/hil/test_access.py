@@ -165,7 +165,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     zcfg = folder / "zenoh-tls-acl.json5"
     zcfg.write_text(daemon_zenoh_config(tls, endpoint))
     epoch_ns = time.monotonic_ns() + 1_000_000_000
-    cfg = write_config(folder, NODE, "", ndi_port, epoch_ns)
+    cfg = write_config(folder, NODE, {}, ndi_port, epoch_ns)
     procs: list[subprocess.Popen[bytes]] = []
     sessions: list[zenoh.Session] = []
     try:

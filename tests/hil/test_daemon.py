@@ -24,6 +24,7 @@ from seedloc.drivers.scene import scenario
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from seedloc.service.watch import client_config
+from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
 from tests.hil.support import SCENE, free_port, stop, wait_for, wait_port, write_config
 
 pytestmark = pytest.mark.slow  # daemons in real time
@@ -82,7 +83,7 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     epoch_ns = time.monotonic_ns() + 1_000_000_000
     emu = Emulator(ndi_port, epoch_ns, folder / "ndi.log")
     emu.start()
-    cfg = write_config(folder, "hil", f'listen = ["tcp/127.0.0.1:{zport}"]', ndi_port, epoch_ns)
+    cfg = write_config(folder, "hil", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns)
     daemon = start_daemon(cfg, folder, "daemon")
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
     try:
@@ -229,8 +230,7 @@ def test_sigterm_finalises_the_recording_and_replay_reproduces_it(system: dict[s
 
 
 def test_bad_config_exits_78_naming_the_field(tmp_path: Path) -> None:
-    cfg = tmp_path / "bad.toml"
-    cfg.write_text('[estimator]\nsigma_d_mm = "half a mm"\n')
+    cfg = write_daemon_config(tmp_path / "bad.toml", estimator={"sigma_d_mm": "half a mm"})
     p = subprocess.run(
         [*PY, "run", "--config", str(cfg)], check=False, capture_output=True, text=True, timeout=60
     )
@@ -240,8 +240,7 @@ def test_bad_config_exits_78_naming_the_field(tmp_path: Path) -> None:
 
 
 def test_bad_zenoh_config_file_exits_78_naming_it(tmp_path: Path) -> None:
-    cfg = tmp_path / "ok.toml"
-    cfg.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:0"]\n')
+    cfg = write_daemon_config(tmp_path / "ok.toml", zenoh={"listen": ["tcp/127.0.0.1:0"]})
     bad = tmp_path / "zenoh.json5"
     bad.write_text('{ mode: "peer", bogus_key: 3 }')
     for zfile, says in ((bad, "bogus_key"), (tmp_path / "missing.json5", "No such file")):
@@ -266,13 +265,8 @@ def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
     try:
         for node, emu in emus.items():  # one tracker per cart
             emu.start()
-            cfg = write_config(
-                tmp_path,
-                node,
-                f'mode = "client"\nlisten = []\nconnect = ["tcp/127.0.0.1:{rport}"]',
-                emu.port,
-                epoch_ns,
-            )
+            zenoh_table = {"mode": "client", "listen": [], "connect": [f"tcp/127.0.0.1:{rport}"]}
+            cfg = write_config(tmp_path, node, zenoh_table, emu.port, epoch_ns)
             procs.append(start_daemon(cfg, tmp_path, node))
         with zenoh.open(client_config([f"tcp/127.0.0.1:{rport}"], "client")) as client:
             sub = client.declare_subscriber("seedloc/*/seed", zenoh.handlers.FifoChannel(4096))
@@ -323,21 +317,17 @@ def test_camera_configuration_converges(tmp_path: Path) -> None:
     """The camera path: synthetic 1280×720 frames of the S2 scene, marker poses with per-frame covariance."""
     zport = free_port()
     epoch_ns = time.monotonic_ns() + 1_000_000_000
-    cfg = tmp_path / "cam.toml"
-    cfg.write_text(f"""
-[node]
-name = "cam"
-[zenoh]
-listen = ["tcp/127.0.0.1:{zport}"]
-[devices]
-camera = "camera+synthetic://?scene=S2&seed=0&epoch_ns={epoch_ns}&width=1280&height=720&fps=30"
-probe = "probe+emu://?scene=S2&seed=0&epoch_ns={epoch_ns}"
-[estimator]
-tip_mm = [5.0, -8.0, 150.0]
-tracker_noise = "camera"
-[recording]
-enabled = false
-""")
+    cfg = write_daemon_config(
+        tmp_path / "cam.toml",
+        node="cam",
+        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
+        devices={
+            "camera": f"camera+synthetic://?scene=S2&seed=0&epoch_ns={epoch_ns}&width=1280&height=720&fps=30",
+            "probe": f"probe+emu://?scene=S2&seed=0&epoch_ns={epoch_ns}",
+        },
+        estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": "camera"},
+        recording={"enabled": False},
+    )
     daemon = start_daemon(cfg, tmp_path, "cam")
     truth = scenario("S2", 0).seed_mm
     try:

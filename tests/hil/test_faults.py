@@ -84,15 +84,16 @@ def test_the_estimate_after_the_faults_is_as_good_as_it_says(
 
 @contextlib.contextmanager
 def running_daemon(
-    tmp_path: Path, extra_recording: str = ""
+    tmp_path: Path, recording: dict[str, Any] | None = None
 ) -> Iterator[tuple[subprocess.Popen[bytes], dict[str, Any]]]:
     """`seedloc run` against the NDI emulator (in this process) and the emulated USB probe."""
     from seedloc.drivers.ndi.emulator import Emulator, EmulatorConfig
 
     epoch = time.monotonic_ns()
     with Emulator(EmulatorConfig(scene="S1", epoch_ns=epoch)) as ndi:
-        cfg = write_config(tmp_path, "hard", 'listen = ["tcp/127.0.0.1:0"]', ndi.tcp.address[1], epoch,
-                           extra_recording)  # fmt: skip
+        cfg = write_config(
+            tmp_path, "hard", {"listen": ["tcp/127.0.0.1:0"]}, ndi.tcp.address[1], epoch, recording
+        )
         with open(tmp_path / "daemon.log", "wb") as log:
             proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
                                     stdout=subprocess.PIPE, stderr=log)  # fmt: skip
@@ -143,7 +144,7 @@ def test_sigkill_leaves_a_readable_recording_that_recover_finalises(tmp_path: Pa
 def test_a_long_session_rotates_its_recording_and_the_parts_replay_together(tmp_path: Path) -> None:
     from seedloc.service.errors import UserError
 
-    with running_daemon(tmp_path, "rotate_s = 2") as (proc, _ready):
+    with running_daemon(tmp_path, {"rotate_s": 2}) as (proc, _ready):
         # Two rotations, and the third part has its head on disk; the stop finalises the third.
         def three_parts() -> bool:
             parts = sorted((tmp_path / "recordings").glob("*.mcap"))

@@ -22,6 +22,7 @@ import pytest
 import zenoh
 
 from seedloc.service.demo import free_port
+from testkit.config import write_daemon_config
 from tests.hil.support import stop
 
 pytestmark = pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
@@ -206,18 +207,13 @@ def test_the_daemon_reports_a_file_that_ended_and_runs_on(tmp_path: Path) -> Non
         writer.write(np.full((240, 320), 60 + 10 * k, np.uint8))
     writer.release()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = tmp_path / "seedloc.toml"
-    cfg.write_text(f"""
-[node]
-name = "files"
-[zenoh]
-listen = ["{endpoint}"]
-[devices]
-camera = "camera+file://{video}?pace=fast"
-probe = "probe+emu://?scene=S1&seed=0"
-[recording]
-enabled = false
-""")
+    cfg = write_daemon_config(
+        tmp_path / "seedloc.toml",
+        node="files",
+        zenoh={"listen": [endpoint]},
+        devices={"camera": f"camera+file://{video}?pace=fast", "probe": "probe+emu://?scene=S1&seed=0"},
+        recording={"enabled": False},
+    )
     with open(tmp_path / "daemon.log", "wb") as log:
         proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
                                 stdout=subprocess.PIPE, stderr=log)  # fmt: skip

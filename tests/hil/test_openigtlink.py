@@ -17,12 +17,13 @@ import zenoh
 from seedloc.drivers.scene import scenario
 from seedloc.service.recording import read_recording
 from seedloc.service.watch import client_config
+from testkit.config import TIP_IN_MARKER_MM
 from tests.hil.support import SCENE, free_port, stop, wait_for, write_config
 from tests.hil.test_daemon import Emulator, get, start_daemon
 
 pytestmark = pytest.mark.slow  # daemons in real time
 
-TIP_MM = np.array([5.0, -8.0, 150.0])  # write_config's tip
+TIP_MM = np.array(TIP_IN_MARKER_MM)  # write_config's tip
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,7 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     epoch_ns = time.monotonic_ns() + 1_000_000_000
     emu = Emulator(ndi_port, epoch_ns, folder / "ndi.log")
     emu.start()
-    cfg = write_config(folder, "igtl", f'listen = ["tcp/127.0.0.1:{zport}"]', ndi_port, epoch_ns)
+    cfg = write_config(folder, "igtl", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns)
     text = cfg.read_text().replace(f':{ndi_port}"', f':{ndi_port}?tools=probe,pointer"')
     pointer_tip = list(scenario(SCENE, 0).pointer_tip_in_marker_mm)
     cfg.write_text(text + f'[openigtlink]\nlisten = "127.0.0.1:{igtl_port}"\n'

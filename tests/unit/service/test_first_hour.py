@@ -24,6 +24,7 @@ from seedloc.service.demo import pick_port
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
 from seedloc.service.watch import View, client_config, render
+from testkit.config import write_daemon_config
 
 
 def _video(path: Path, n_frames: int) -> Path:
@@ -170,9 +171,11 @@ def _free_port() -> int:
 
 
 def test_daemon_refuses_a_bad_device_option_at_start(tmp_path: Path) -> None:
-    cfg = tmp_path / "seedloc.toml"
-    cfg.write_text(
-        '[node]\nname = "n"\n[devices]\nprobe = "probe+emu://?scene=S1&bogus=1"\n[recording]\nenabled = false\n'
+    cfg = write_daemon_config(
+        tmp_path / "seedloc.toml",
+        node="n",
+        devices={"probe": "probe+emu://?scene=S1&bogus=1"},
+        recording={"enabled": False},
     )
     proc = subprocess.run(
         [sys.executable, "-m", "seedloc.service.cli", "run", "--config", str(cfg), "--state-dir", str(tmp_path)],

@@ -26,6 +26,7 @@ from pathlib import Path
 import pytest
 
 from seedloc.service.sdnotify import Notifier, Watchdog
+from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
 
 ROOT = Path(__file__).resolve().parents[3]
 SYSTEMD = ROOT / "systemd"
@@ -326,19 +327,14 @@ def test_without_watchdog_usec_tick_does_nothing(manager: FakeManager) -> None:
 def test_daemon_notifies_ready_pings_and_stops_on_sigterm(manager: FakeManager, tmp_path: Path) -> None:
     from tests.hil.support import free_port
 
-    cfg = tmp_path / "seedloc.toml"
-    cfg.write_text(f"""
-[node]
-name = "notifytest"
-[zenoh]
-listen = ["tcp/127.0.0.1:{free_port()}"]
-[devices]
-probe = "probe+emu://?scene=S1&seed=0"
-[estimator]
-tip_mm = [5.0, -8.0, 150.0]
-[recording]
-enabled = false
-""")
+    cfg = write_daemon_config(
+        tmp_path / "seedloc.toml",
+        node="notifytest",
+        zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+        devices={"probe": "probe+emu://?scene=S1&seed=0"},
+        estimator={"tip_mm": TIP_IN_MARKER_MM},
+        recording={"enabled": False},
+    )
     env = {**os.environ, **manager.env, "WATCHDOG_USEC": "1000000"}  # WatchdogSec=1s: ping every 0.5 s
     manager.sock.settimeout(30.0)  # interpreter, numpy, zenoh start-up on a loaded CI box
     cmd = [
@@ -378,8 +374,7 @@ def _stop_cleanly(manager: FakeManager, proc: subprocess.Popen[bytes]) -> None:
 
 def test_daemon_exits_78_on_a_bad_config_before_notifying(manager: FakeManager, tmp_path: Path) -> None:
     # The exit code RestartPreventExitStatus=78 relies on; and no READY for a daemon that never ran.
-    cfg = tmp_path / "seedloc.toml"
-    cfg.write_text("[estimator]\nsigma_d_mm = -1\n")
+    cfg = write_daemon_config(tmp_path / "seedloc.toml", estimator={"sigma_d_mm": -1})
     env = {**os.environ, **manager.env}
     cmd = [
         sys.executable,
@@ -678,8 +673,9 @@ def test_ui_unit_policy() -> None:
 def test_ui_notifies_ready_and_exits_78_on_a_bad_token_file(manager: FakeManager, tmp_path: Path) -> None:
     from tests.hil.support import free_port
 
-    cfg = tmp_path / "seedloc.toml"
-    cfg.write_text(f'[node]\nname = "uiunit"\n[ui]\nlisten = "127.0.0.1:{free_port()}"\n')
+    cfg = write_daemon_config(
+        tmp_path / "seedloc.toml", node="uiunit", ui={"listen": f"127.0.0.1:{free_port()}"}
+    )
     env = {**os.environ, **manager.env, "WATCHDOG_USEC": "1000000"}
     manager.sock.settimeout(30.0)
     cmd = [sys.executable, "-m", "seedloc.service.cli", "ui", "--config", str(cfg)]

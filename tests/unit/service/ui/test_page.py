@@ -63,8 +63,8 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                 [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", SCENE,
                  "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=f))  # fmt: skip
         wait_port(ndi_port)
-        cfg = write_config(folder, "uipage", f'listen = ["tcp/127.0.0.1:{zport}"]', ndi_port, epoch_ns,
-                           "enabled = false")  # fmt: skip
+        zenoh_table = {"listen": [f"tcp/127.0.0.1:{zport}"]}
+        cfg = write_config(folder, "uipage", zenoh_table, ndi_port, epoch_ns, {"enabled": False})
         with open(folder / "daemon.log", "wb") as f:
             daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
                                       stdout=subprocess.PIPE, stderr=f)  # fmt: skip

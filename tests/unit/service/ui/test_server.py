@@ -22,6 +22,7 @@ import zenoh
 from seedloc.service.config import ConfigError, parse_config
 from seedloc.service.ui import server as ui
 from seedloc.service.ui.server import UiOptions, UiServer
+from testkit.config import write_daemon_config
 from tests.hil.support import free_port
 
 NODE = "uitest"
@@ -345,9 +346,7 @@ def test_cli_options_read_the_token_file_and_refuse_a_short_token(tmp_path: Path
     cfg = tmp_path / "seedloc.toml"
     tok = tmp_path / "ui.token"
     tok.write_text(TOKEN + "\n")
-    cfg.write_text(
-        f'[node]\nname = "cart"\n[zenoh]\nlisten = ["tcp/127.0.0.1:7999"]\n[ui]\ntoken_file = "{tok}"\n'
-    )
+    write_daemon_config(cfg, node="cart", zenoh={"listen": ["tcp/127.0.0.1:7999"]}, ui={"token_file": tok})
     p = argparse.ArgumentParser()
     ui.add_ui_arguments(p)
     o = ui.options_from_args(p.parse_args(["--config", str(cfg), "--listen", "127.0.0.1:9001"]))
