@@ -320,7 +320,9 @@ def test_a_filter_left_localizing_without_pairs_stays_bounded_and_unchanged(
     ]
     err = np.abs(np.array([e.position_mm for e in est]) - np.array([e.position_mm for e in kept]))
     assert err.max() <= (0.0 if name == "S1" else 1e-3)
-    assert kept_rows[3][0] == (6 + 45 + 30) * rate  # without the drop: every pose kept
+    # Without the drop every valid pose is kept (invalid ones never are: readings pair across them).
+    assert kept_rows[3][0] == sum(isinstance(x, PoseSample) and x.valid for ph in phases[:4] for x in ph)
+    assert kept_rows[3][0] > 0.95 * (6 + 45 + 30) * rate
     assert rows[1][0] < kept_rows[1][0] and rows[1][1] < kept_rows[1][1]
     assert all(n_p < bound and n_d < bound for n_p, n_d in rows[1:4])
     assert np.linalg.norm(np.asarray(est[-1].position_mm) - scene.seed_mm) < tol_mm
@@ -341,12 +343,16 @@ def test_a_simulated_day_of_sessions_at_100_days_of_uptime() -> None:
         scene = scenario("S1", hour)
         t0 = UPTIME_NS + hour * HOUR_NS
         p.on_command(Command("start", {"mode": "localize"}, t0))
-        outs = feed(p, stream(scene, t0 + 10**9, 5.0))
+        session = stream(scene, t0 + 10**9, 5.0)
+        outs = feed(p, session)
         seeds = [o.payload for o in outs if o.key == "seed"]
         assert seeds and seeds[0]["seq"] == seq + 1
         seq = seeds[-1]["seq"]
-        assert live_rows(p) is not None
-        sizes.append(live_rows(p))
+        rows = live_rows(p)
+        assert rows is not None
+        # This session's valid poses and readings, nothing of an earlier one
+        assert rows[0] == sum(isinstance(s, PoseSample) and s.valid for s in session)
+        sizes.append(rows[1])
         reply, _ = p.on_command(Command("stop", {}, t0 + 7 * 10**9))
         est = reply["estimate"]
         assert np.linalg.norm(np.asarray(est["position_mm"]) - scene.seed_mm) < 1.0, hour
@@ -359,7 +365,7 @@ def test_a_simulated_day_of_sessions_at_100_days_of_uptime() -> None:
         feed(p, idle)
         assert p.status()["buffered"] == {"poses": 0, "distances": 0}
         assert p.n_out_of_order == 0
-    assert len(set(sizes)) == 1  # the same rows every session: nothing carried over
+    assert len(set(sizes)) == 1  # the same readings every session: nothing carried over
 
 
 def live_rows(p: Pipeline) -> tuple[int, int] | None:
