@@ -194,7 +194,10 @@ class Renderer:
             h, w = img.shape
             dy, dx = self._rng.integers(0, h), self._rng.integers(0, w)
             if imaging.noise_dn != self._noise_sigma:
-                cv2.randn(self._noise_bank, np.zeros(1), np.array([imaging.noise_dn]))
+                # From the renderer's own seeded generator: cv2.randn draws from OpenCV's process-wide RNG,
+                # so the frames (and a calibration from them) depended on what else had drawn from it.
+                bank = self._rng.normal(0.0, imaging.noise_dn, self._noise_bank.shape)
+                self._noise_bank[...] = np.clip(np.rint(bank), -32768, 32767)
                 self._noise_sigma = imaging.noise_dn
             noise = self._noise_bank[dy : dy + h, dx : dx + w]
             img = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
