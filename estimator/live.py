@@ -169,6 +169,15 @@ class _Grow:
         self._a[self.n] = row
         self.n += 1
 
+    def extend(self, rows: FloatArray) -> None:
+        need = self.n + len(rows)
+        if need > len(self._a):
+            grown = np.empty((max(need, 2 * len(self._a)), *self._a.shape[1:]))
+            grown[: self.n] = self._a[: self.n]
+            self._a = grown
+        self._a[self.n : need] = rows
+        self.n = need
+
     @property
     def view(self) -> FloatArray:
         return self._a[: self.n]
@@ -847,9 +856,8 @@ class LiveFilter:
         )
         self._pairs = [pairs]
         self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
-        for q, sg in zip(pairs.tips(self.tip), sigs, strict=True):
-            self._tips.append(q)
-            self._sigs.append(sg)
+        self._tips.extend(pairs.tips(self.tip))
+        self._sigs.extend(sigs)
         self._n_pairs = len(pairs)
         self._n_no_pose = st.n_no_pose
         self._next_dist = len(ready)  # readings past the newest pose wait for it, as before
