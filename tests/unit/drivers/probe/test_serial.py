@@ -144,9 +144,14 @@ def test_emulator_in_another_process() -> None:
         assert samples[-1].counter - samples[0].counter == len(samples) - 1
     finally:
         child.send_signal(signal.SIGINT)
-        assert child.wait(10) == 0
+        try:
+            code = child.wait(10)
+        except subprocess.TimeoutExpired:
+            child.kill()  # still fails below, without leaving a process and its pipe to the next test
+            code = child.wait()
         if child.stdout is not None:
             child.stdout.close()
+    assert code == 0
 
 
 def test_baud_option_is_applied(pty_probe: PtyProbe) -> None:
