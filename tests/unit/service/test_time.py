@@ -284,8 +284,8 @@ def test_a_filter_left_localizing_without_pairs_stays_bounded_and_unchanged(
 ) -> None:
     """Probe out of range for minutes, then the tracker alone, then the probe alone, then back at the seed.
     The raw buffers used to keep every sample (1.5 GB a day at 60 Hz); now the stretch that no pair uses
-    is dropped, and the estimates are exactly those of a filter that kept it. S1 pairs at reading times,
-    S2 (a 15 Hz camera) at pose times."""
+    is dropped, and the estimates are exactly those of a filter that kept it (S1 optical, S2 a 15 Hz
+    camera)."""
     scene = scenario(name, 5)
     rate = scene.tracker.rate_hz
     s = 10**9
@@ -313,8 +313,7 @@ def test_a_filter_left_localizing_without_pairs_stays_bounded_and_unchanged(
     est, rows = run()
     monkeypatch.setattr(live, "_UNPAIRED_DROP_ROWS", 10**12)
     kept, kept_rows = run()
-    # The same pairs and decisions; pairing at pose times sums readings cumulatively, so the positions
-    # agree to rounding there (bit for bit at reading times).
+    # The same pairs and decisions, and the same positions (S2's to rounding).
     assert [(e.n_pairs, e.n_used, e.state, e.anchored) for e in est] == [
         (e.n_pairs, e.n_used, e.state, e.anchored) for e in kept
     ]
