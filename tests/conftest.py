@@ -7,6 +7,12 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import settings
+
+# Hypothesis' per-example deadline is a wall-clock assert: on a loaded 2-core box a 4-ms example takes
+# 250 ms now and then (a slerp property failed so once). Speed belongs in benchmarks/, not in tests.
+settings.register_profile("seedloc", deadline=None)
+settings.load_profile("seedloc")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -47,7 +47,6 @@ def _expected(frame: Frame, lsb: float) -> Frame:
     return Frame(frame.seq, frame.device_us, frame.d_mm, frame.status & ~STATUS_NO_READING)
 
 
-@settings(deadline=None)  # no per-example deadline on a loaded CI box
 @given(frames)
 def test_sp16_round_trip(frame: Frame) -> None:
     codec = SP16Codec()
@@ -64,7 +63,6 @@ def test_sp16_round_trip(frame: Frame) -> None:
     assert codec.encode(got) == raw  # decoded frames re-encode to the same bytes
 
 
-@settings(deadline=None)  # no per-example deadline on a loaded CI box
 @given(ascii_frames)
 def test_ascii_round_trip(frame: Frame) -> None:
     codec = AsciiCodec()
@@ -128,7 +126,7 @@ def test_encode_refuses_what_the_format_cannot_carry() -> None:
 
 
 @pytest.mark.parametrize("name", sorted(CODECS))
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300)
 @given(data=st.binary(max_size=80))
 def test_decode_arbitrary_bytes_raises_only_frame_error(name: str, data: bytes) -> None:
     codec = codec_by_name(name)
@@ -141,7 +139,7 @@ def test_decode_arbitrary_bytes_raises_only_frame_error(name: str, data: bytes) 
 
 
 @pytest.mark.parametrize("name", sorted(CODECS))
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200)
 @given(junk=st.lists(st.binary(max_size=40), max_size=8))
 def test_reader_never_raises_on_arbitrary_chunks(name: str, junk: list[bytes]) -> None:
     reader = FrameReader(codec_by_name(name))
@@ -151,7 +149,7 @@ def test_reader_never_raises_on_arbitrary_chunks(name: str, junk: list[bytes]) -
 
 
 @pytest.mark.parametrize("name", sorted(CODECS))
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150)
 @given(
     seqs=st.lists(st.integers(0, 0xFFFF), min_size=1, max_size=12),
     cuts=st.lists(st.integers(0, 400), max_size=10),
@@ -170,7 +168,6 @@ def test_reader_is_independent_of_chunking(name: str, seqs: list[int], cuts: lis
 
 
 @pytest.mark.parametrize("name", sorted(CODECS))
-@settings(deadline=None)  # no per-example deadline on a loaded CI box
 @given(junk=st.binary(min_size=1, max_size=60))
 def test_reader_resynchronises_after_junk(name: str, junk: bytes) -> None:
     codec = codec_by_name(name)

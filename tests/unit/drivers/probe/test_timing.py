@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from seedloc.drivers.probe.timing import ArrivalStamper
@@ -55,7 +55,6 @@ def test_device_clock_wrap_and_restart() -> None:
     assert st_.restarts == 1
 
 
-@settings(deadline=None)  # no per-example deadline on a loaded CI box
 @given(
     delays_ms=st.lists(st.floats(min_value=0.0, max_value=300.0), min_size=1, max_size=60),
     device_us0=st.integers(0, 2**32 - 1),
