@@ -112,6 +112,16 @@ class UiSettings:
 
 
 @dataclass(frozen=True)
+class VideoSettings:
+    """Camera frames for viewers (the cart page's AR overlay, docs/zenoh.md `camera/frame`): published only
+    while someone subscribes, at most `fps` a second (0: never), downscaled to `width` px, JPEG quality."""
+
+    fps: float = 10.0
+    width: int = 640
+    jpeg_quality: int = 70
+
+
+@dataclass(frozen=True)
 class Config:
     node: str = field(default_factory=socket.gethostname)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
@@ -123,6 +133,7 @@ class Config:
     navigation: NavigationSettings = field(default_factory=NavigationSettings)
     foxglove: FoxgloveSettings = field(default_factory=FoxgloveSettings)
     ui: UiSettings = field(default_factory=UiSettings)
+    video: VideoSettings = field(default_factory=VideoSettings)
     source: str = "<defaults>"
 
     def as_dict(self) -> dict[str, Any]:
@@ -134,7 +145,7 @@ class Config:
 
 _SECTIONS = {
     "node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink", "navigation", "foxglove",
-    "ui",
+    "ui", "video",
 }  # fmt: skip
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
@@ -328,10 +339,30 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     )
     u.finish()
 
+    video = _video(where, data.get("video", {}))
+
     return Config(
         node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, openigtlink=igtl,
-        navigation=navigation, foxglove=fox, ui=ui, source=where,
+        navigation=navigation, foxglove=fox, ui=ui, video=video, source=where,
     )  # fmt: skip
+
+
+def _video(where: str, table: Any) -> VideoSettings:
+    v = _Section(where, "video", table)
+    d = VideoSettings()
+    out = VideoSettings(
+        fps=v.number("fps", d.fps, 0.0, 60.0),
+        width=v.get("width", int, d.width),
+        jpeg_quality=v.get("jpeg_quality", int, d.jpeg_quality),
+    )
+    v.finish()
+    if not 64 <= out.width <= 4096:
+        raise ConfigError(f"{where}: video.width = {out.width} is out of range; use a width in px in [64, 4096]")
+    if not 10 <= out.jpeg_quality <= 100:
+        raise ConfigError(
+            f"{where}: video.jpeg_quality = {out.jpeg_quality} is out of range; use a value in [10, 100]"
+        )
+    return out
 
 
 def _tip(where: str, key: str, tip_list: list[Any] | None) -> tuple[float, float, float] | None:

@@ -41,6 +41,7 @@ from seedloc.service.pipeline import (
 )
 
 if TYPE_CHECKING:
+    from seedloc.service.camera_frames import FramePublisher
     from seedloc.service.foxglove_live import FoxgloveLive
     from seedloc.service.openigtlink import IgtlAdapter
 
@@ -126,13 +127,32 @@ class Daemon:
             DeviceRunner(name, url, self._sink, self.bus.device_alive)
             for name, url in cfg.devices.named().items()
         ]
+        self.frames: FramePublisher | None = self._frame_publisher()
         self._pipeline_thread = threading.Thread(target=self._pipeline_loop, name="seedloc-pipeline")
         self._pipeline_beat = time.monotonic()
         self._pipeline_error: BaseException | None = None
         self.latency_ns: deque[int] = deque(maxlen=5000)  # sample read -> estimate published
 
+    def _frame_publisher(self) -> FramePublisher | None:
+        """Camera frames for viewers (the cart page's overlay) when the pose source is a camera."""
+        runner = next((r for r in self.runners if r.url.startswith("camera+")), None)
+        if runner is None or self.cfg.video.fps <= 0:
+            return None
+        from seedloc.drivers.camera.source import CameraDevice
+        from seedloc.service.camera_frames import FramePublisher
+
+        if not isinstance(runner.device, CameraDevice):
+            return None
+        frames = FramePublisher(self.bus.session, self.bus.prefix, self.cfg.node, self.cfg.video,
+                                self.wall_offset_s, self.pipeline.pose_latency_s, self.cfg.estimator.frame,
+                                runner.name)  # fmt: skip
+        runner.device.frame_tap = frames.offer
+        return frames
+
     # ----- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.frames is not None:
+            self.frames.start()
         if self.igtl is not None:
             self.igtl.start()
         if self.foxglove_live is not None:
@@ -151,6 +171,8 @@ class Daemon:
         self._pipeline_thread.join(5.0)
         if self._pipeline_thread.is_alive():
             log.error("pipeline thread did not stop in time")
+        if self.frames is not None and not self.frames.stop():
+            log.error("camera frame encoder did not stop in time")
         if self.igtl is not None and not self.igtl.stop():
             log.error("OpenIGTLink server did not stop in time")
         if self.foxglove_live is not None:
@@ -376,6 +398,8 @@ class Daemon:
             st["openigtlink"] = self.igtl.stats()
         if self.foxglove_live is not None:
             st["foxglove"] = self.foxglove_live.stats()
+        if self.frames is not None:
+            st["video"] = self.frames.stats()
         lat = sorted(self.latency_ns)
         st["latency_ms"] = None if not lat else {
             "p50": lat[len(lat) // 2] * 1e-6, "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e-6, "n": len(lat),

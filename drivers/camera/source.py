@@ -29,6 +29,7 @@ import math
 import os
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -493,8 +494,18 @@ class SyntheticSource(FrameSource):
 
 
 # ----- the pose device -----------------------------------------------------------------------------------
+# What a frame tap is handed for every processed frame: the frame, the camera model in use, and the
+# transform from the estimate's frame (tracker, world or reference marker) to the camera, or None when it
+# is unknown in this frame (frame=reference and the reference not accepted). Runs on the reader thread.
+FrameTap = Callable[[Frame, CameraModel, Transform | None], None]
+
+
 class CameraDevice(Device):
-    """Marker poses from a frame source. One reader thread owns it (not thread-safe)."""
+    """Marker poses from a frame source. One reader thread owns it (not thread-safe).
+
+    `frame_tap` (optional) sees every processed frame on the reader thread and must return at once
+    (service/camera_frames.py hands the frame to its own encoder thread).
+    """
 
     kind = "pose"
 
@@ -527,6 +538,8 @@ class CameraDevice(Device):
         self._detector: MarkerDetector | None = None
         self._trackers: dict[str, PoseTracker] = {}
         self.counts: Counter[str] = Counter()
+        self.frame_tap: FrameTap | None = None
+        self._world_to_camera = self.extrinsic.inverse()
 
     def _open(self) -> None:
         self.source.open()
@@ -602,11 +615,27 @@ class CameraDevice(Device):
                 self.counts["no_reference"] += 1
                 out.insert(0, self._missing(frame, "probe"))
                 self._publish_counts()
+                self._tap(frame, ref_pose)
                 return out
             probe_tf = ref_tf.inverse().compose(probe_tf)
         out.insert(0, self._sample(frame, "probe", probe_pose, probe_tf))
         self._publish_counts()
+        self._tap(frame, ref_pose)
         return out
+
+    def _tap(self, frame: Frame, ref_pose: MarkerPose | None) -> None:
+        if self.frame_tap is None or self.camera is None:
+            return
+        if self.in_reference:  # the estimate is in the reference marker's frame, which moves in the image
+            to_cam = None
+            if ref_pose is not None and ref_pose.accepted and ref_pose.R is not None and ref_pose.t_mm is not None:
+                to_cam = Transform(ref_pose.R, ref_pose.t_mm).compose(REFERENCE_IN_FACE)
+        else:  # the tracker frame: the camera frame, or the extrinsic's world frame
+            to_cam = self._world_to_camera
+        try:
+            self.frame_tap(frame, self.camera, to_cam)
+        except Exception:  # noqa: BLE001 — a viewer's video must never cost a pose
+            log.exception("%s: frame tap failed", self.url)
 
     def _publish_counts(self) -> None:
         self.stats.extra.update(self.counts)
