@@ -16,8 +16,10 @@ WebSocket protocol (JSON text frames; docs/ui.md):
                  {"type": "role", "role", "why"}
                  {"type": "reply", "id", "verb", "ok": bool, "result" | "error"}
                  {"type": "error", "error": str}          (a message the server could not use)
+                 binary: one camera frame (service/ui/video.py), to a page that asked for the video
   page → server  {"type": "auth", "token": str}
                  {"type": "cmd", "id": int, "verb": str, "args": {...}}
+                 {"type": "video", "on": bool}            (show the camera video, or stop it)
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ from urllib.parse import urlsplit
 
 import zenoh
 from aiohttp import WSMsgType, web
+
+from seedloc.service.ui.video import VideoRelay
 
 log = logging.getLogger(__name__)
 
@@ -108,11 +112,18 @@ class Page:
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     commands: set[asyncio.Task[None]] = field(default_factory=set)
     dropped: int = 0
+    # The camera video (service/ui/video.py): only the newest frame waits, apart from the text queue.
+    video: bool = False
+    frame: bytes | None = None
+    frames_dropped: int = 0
 
     def push(self, text: str) -> None:
         if len(self.queue) == self.queue.maxlen:
             self.dropped += 1
         self.queue.append(text)
+        self.wake.set()
+
+    def wake_writer(self) -> None:
         self.wake.set()
 
 
@@ -122,6 +133,7 @@ class UiServer:
         self.prefix = f"seedloc/{opts.node}"
         self.session: zenoh.Session | None = None
         self.subs: dict[str, Any] = {}
+        self.video: VideoRelay | None = None
         self.pages: set[Page] = set()
         self.latest: dict[str, dict[str, Any]] = {}  # seed, guidance, status, calibration, health/<d>
         self.latest_mono: dict[str, float] = {}  # when each arrived: a page that opens later is told its age
@@ -144,6 +156,7 @@ class UiServer:
             k: self.session.declare_subscriber(f"{self.prefix}/{k}", zenoh.handlers.RingChannel(256))
             for k in KEYS
         }
+        self.video = VideoRelay(self.session, self.prefix)
         app = web.Application(middlewares=[_headers])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
@@ -182,6 +195,8 @@ class UiServer:
         # The session first: closing it ends a command still waiting for the daemon (a solve may take a
         # minute), so the executor's threads are free to join at once.
         if self.session is not None and not self.session.is_closed():
+            if self.video is not None:
+                self.video.close()
             for s in self.subs.values():
                 s.undeclare()
             self.session.close()
@@ -219,6 +234,8 @@ class UiServer:
                     self.bad_messages += 1
                     continue
                 self._take(k, key, data)
+        if self.video is not None:
+            n += self.video.pump()
         return n
 
     def _take(self, sub: str, key: str, data: dict[str, Any]) -> None:
@@ -319,6 +336,8 @@ class UiServer:
             pass
         finally:
             self.pages.discard(page)
+            if self.video is not None and page.video:
+                self.video.want(page, False)
             for task in list(page.commands):
                 task.cancel()
             if writer is not None:
@@ -331,9 +350,14 @@ class UiServer:
         while not page.ws.closed:
             await page.wake.wait()
             page.wake.clear()
-            while page.queue and not page.ws.closed:
+            while (page.queue or page.frame is not None) and not page.ws.closed:
                 try:
-                    await page.ws.send_str(page.queue.popleft())
+                    if page.queue:
+                        await page.ws.send_str(page.queue.popleft())
+                    else:  # a frame after the messages that came before it; a newer one replaces it
+                        frame, page.frame = page.frame, None
+                        assert frame is not None
+                        await page.ws.send_bytes(frame)
                 except (ConnectionError, RuntimeError):
                     return
 
@@ -389,7 +413,14 @@ class UiServer:
             page.commands.add(task)
             task.add_done_callback(page.commands.discard)
             return None
-        return self._refuse(page, f"unknown message type {kind!r}; use auth or cmd")
+        if kind == "video":
+            on = msg.get("on")
+            if not isinstance(on, bool):
+                return self._refuse(page, 'video needs "on": true or false')
+            if self.video is not None:
+                self.video.want(page, on)
+            return None
+        return self._refuse(page, f"unknown message type {kind!r}; use auth, cmd or video")
 
     def _refuse(self, page: Page, error: str, msg_id: Any = None, verb: Any = None) -> None:
         if not isinstance(msg_id, int) or isinstance(msg_id, bool):

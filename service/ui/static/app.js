@@ -1,6 +1,7 @@
 // The cart's page: one WebSocket to `seedloc ui`, which relays the daemon's zenoh messages and commands.
 // Lengths are millimetres in the estimate's frame (tracker, or the reference marker's name).
 import * as THREE from "./vendor/three/three.module.min.js";
+import { makeVideo } from "./overlay.js";
 
 const $ = (id) => document.getElementById(id);
 const K95 = Math.sqrt(7.814727903251178); // chi-square, 3 degrees of freedom, 95 %: semi-axes are K95·√λ
@@ -21,7 +22,9 @@ const pending = new Map();
 
 function connect() {
   ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  ws.binaryType = "arraybuffer"; // binary messages are camera frames (overlay.js)
   ws.onmessage = (ev) => {
+    if (typeof ev.data !== "string") { video.frame(ev.data); return; }
     let m;
     try { m = JSON.parse(ev.data); } catch (e) { return; }
     handle(m);
@@ -45,6 +48,7 @@ function handle(m) {
       tokenAccepted = m.token_accepted;
       setRole(m.role, m.why);
       if (token && m.role !== "operator") send({ type: "auth", token });
+      video.hello();
       break;
     case "role":
       setRole(m.role, m.why);
@@ -132,7 +136,7 @@ function onMessage(key, d, ageS) {
   if (key === "seed") {
     latest.seed = d; latest.seedAt = performance.now() - 1e3 * ageS; // age: a page that opens late
     page.seeds += 1; page.lastSeq = d.seq;
-    scene3d.seed(d);
+    scene3d.seed(d); video.seed(d);
     panelSoon();
   } else if (key === "probe/tip") {
     page.tips += 1; scene3d.tip(d);
@@ -143,7 +147,7 @@ function onMessage(key, d, ageS) {
   } else if (key === "calibration") {
     latest.calibration = d; showCalibration();
   } else if (key.startsWith("health/")) {
-    health[key.slice(7)] = d; showHealth();
+    health[key.slice(7)] = d; showHealth(); video.health(key.slice(7), d);
   } else if (key === "event") {
     events.unshift(d); events.length = Math.min(events.length, 12); showEvents();
     if (d.kind === "start" || d.kind === "reset") scene3d.clearPath();
@@ -506,4 +510,5 @@ function eigSym3(A) {
 }
 window.seedlocEig = eigSym3; // checked against numpy by the tests
 
+const video = makeVideo(send); // the camera video and the AR overlay
 connect();
