@@ -96,7 +96,8 @@ class FramePublisher:
         self.published = 0
         self.dropped = 0  # replaced in the slot before the encoder took them (the encoder was busy)
         self.errors = 0
-        self.encode_s = 0.0  # resize + encode + put, summed
+        self.encode_s = 0.0  # resize + encode + put, summed, wall time
+        self.cpu_s = 0.0  # the same, CPU time of the encoder thread
 
     # ----- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -123,6 +124,7 @@ class FramePublisher:
         return {
             "watching": self.watching, "fps_max": self.settings.fps, "width_max": self.settings.width,
             "published": self.published, "dropped": self.dropped, "errors": self.errors,
+            "cpu_s": round(self.cpu_s, 3),
         }  # fmt: skip
 
     def wait_idle(self, timeout_s: float) -> bool:
@@ -215,9 +217,10 @@ class FramePublisher:
         return buf.tobytes(), out_w, out_h
 
     def _publish(self, frame: Frame, camera: CameraModel, to_camera: Transform | None) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         jpeg, w, h = self.encode(frame.gray)
         meta = self.metadata(frame, camera, to_camera, w, h)
         self._pub.put(jpeg, attachment=json.dumps(meta, allow_nan=False, separators=(",", ":")))
         self.published += 1
         self.encode_s += time.perf_counter() - t0
+        self.cpu_s += time.thread_time() - c0

@@ -40,6 +40,7 @@ def write_daemon_config(
     navigation: Table | None = None,
     foxglove: Table | None = None,
     ui: Table | None = None,
+    video: Table | None = None,
 ) -> Path:
     """Write a daemon config to `path` and return it: [node] name = node, then each section given."""
     sections: dict[str, Table | None] = {
@@ -53,6 +54,7 @@ def write_daemon_config(
         "navigation": navigation,
         "foxglove": foxglove,
         "ui": ui,
+        "video": video,
     }
     lines: list[str] = []
     for name, table in sections.items():

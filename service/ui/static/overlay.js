@@ -110,7 +110,7 @@ export function makeVideo(send) {
   const $ = (id) => document.getElementById(id);
   const section = $("video"), canvas = $("video-canvas"), label = $("video-label");
   const ctx = canvas.getContext("2d");
-  const state = { frames: 0, drawn: 0, decoding: false, pending: null, bitmap: null, meta: null, seed: null,
+  const state = { frames: 0, skipped: 0, drawn: 0, decoding: false, pending: null, bitmap: null, meta: null, seed: null,
                   seedAt: 0, camera: false, on: false, last: null, drawLog: [] };
   window.seedlocOverlay = { state, project, overlayGeometry }; // read by tests and benchmarks/overlay.py
 
@@ -138,6 +138,7 @@ export function makeVideo(send) {
     let f;
     try { f = parseFrame(buf); } catch (e) { return; }
     state.frames += 1;
+    if (state.pending) state.skipped += 1;
     state.pending = f; // a frame that arrives while the previous one decodes replaces the one waiting
     if (!state.decoding) decodeNext();
   }

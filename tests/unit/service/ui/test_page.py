@@ -148,6 +148,7 @@ def test_page_loads_only_from_loopback_and_weighs_under_1_mb(cart: dict[str, Any
     total = sum(sizes.values())
     assert total <= 1_000_000, sizes
     assert total > 700_000  # three.js is in it: the sum measures what the page really loads
+    assert page.locator("#video").is_hidden()  # the tracker is not a camera: no video panel
 
 
 def test_shows_a_converging_estimate_from_the_emulated_devices(cart: dict[str, Any], page: Any) -> None:

@@ -165,6 +165,7 @@ def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon
             "args are over 4096",
         ),
         ("[" * 8000, "message is not JSON: nested too deeply"),
+        ('{"type": "video", "on": "yes"}', 'video needs "on": true or false'),
     ],
 )
 def test_bad_messages_are_refused_clearly_and_the_connection_stays(message: str, expected: str) -> None:
