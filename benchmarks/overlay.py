@@ -67,7 +67,9 @@ def status(session: zenoh.Session) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=20.0, help="each window (nobody watching, page watching)")
+    ap.add_argument(
+        "--seconds", type=float, default=20.0, help="each window (nobody watching, page watching)"
+    )
     ap.add_argument("--fps", type=float, default=10.0, help="[video] fps, the rate cap")
     ap.add_argument("--width", type=int, default=640, help="[video] width")
     ap.add_argument("--chromium", default="/usr/bin/chromium")
@@ -89,14 +91,16 @@ def main(argv: list[str] | None = None) -> int:
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     })))  # fmt: skip
     try:
-        daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
-                                  stdout=subprocess.PIPE, stderr=open(folder / "daemon.log", "wb"))  # fmt: skip
+        with open(folder / "daemon.log", "wb") as log:
+            daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
+                                      stdout=subprocess.PIPE, stderr=log)  # fmt: skip
         procs.append(daemon)
         assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
-        ui = subprocess.Popen(
-            [*PY, "ui", "--node", NODE, "--connect", f"tcp/127.0.0.1:{zport}", "--listen", f"127.0.0.1:{ui_port}"],
-            stdout=subprocess.PIPE, stderr=open(folder / "ui.log", "wb"),
-        )  # fmt: skip
+        with open(folder / "ui.log", "wb") as log:
+            ui = subprocess.Popen(
+                [*PY, "ui", "--node", NODE, "--connect", f"tcp/127.0.0.1:{zport}", "--listen", f"127.0.0.1:{ui_port}"],
+                stdout=subprocess.PIPE, stderr=log,
+            )  # fmt: skip
         procs.append(ui)
         assert ui.stdout is not None
         url = json.loads(ui.stdout.readline())["ui"]
@@ -113,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
             browser = pw.chromium.launch(executable_path=args.chromium, args=["--no-sandbox"])
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(url)
-            page.wait_for_function("() => window.seedlocOverlay && window.seedlocOverlay.state.drawn > 5", timeout=30000)
+            page.wait_for_function(
+                "() => window.seedlocOverlay && window.seedlocOverlay.state.drawn > 5", timeout=30000
+            )
             page.wait_for_timeout(2000)
             st2 = status(session)
             c2, u2, t2 = cpu_s(daemon.pid), cpu_s(ui.pid), time.monotonic()

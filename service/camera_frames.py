@@ -83,7 +83,9 @@ class FramePublisher:
             priority=zenoh.Priority.DATA_LOW,  # below the estimates on a shared link
         )
         self._matching = self._pub.declare_matching_listener()
-        self.watching = bool(self._pub.matching_status.matching)
+        # The stubs say bool; zenoh 1.10 returns a MatchingStatus.
+        status = self._pub.matching_status
+        self.watching = bool(getattr(status, "matching", status))
         self._due_ns = 0  # capture time from which the next frame may go (the rate cap)
         self._lock = threading.Lock()
         self._slot: tuple[Frame, CameraModel, Transform | None] | None = None
@@ -151,7 +153,9 @@ class FramePublisher:
         # The n-th frame that goes is at least (n − 1) periods after the first: never over the cap. A
         # camera whose frames jitter around the period keeps the cap's rate (not half of it), because the
         # schedule advances by a period from the previous due time, not from the frame.
-        self._due_ns = c + self.period_ns if c - self._due_ns >= self.period_ns else self._due_ns + self.period_ns
+        self._due_ns = (
+            c + self.period_ns if c - self._due_ns >= self.period_ns else self._due_ns + self.period_ns
+        )
         with self._lock:
             if self._slot is not None:
                 self.dropped += 1
@@ -165,7 +169,9 @@ class FramePublisher:
         while (st := self._matching.try_recv()) is not None:
             self.watching, changed = bool(st.matching), True
         if changed:
-            log.info("camera frames: %s", "a viewer subscribed" if self.watching else "no viewer; not encoding")
+            log.info(
+                "camera frames: %s", "a viewer subscribed" if self.watching else "no viewer; not encoding"
+            )
             if self.watching:
                 self._due_ns = 0
 
@@ -184,7 +190,7 @@ class FramePublisher:
             try:
                 if self.watching:
                     self._publish(*item)
-            except Exception:  # noqa: BLE001 — a viewer's video must never stop the daemon
+            except Exception:  # a viewer's video must never stop the daemon
                 self.errors += 1
                 if self.errors <= 5 or self.errors % 100 == 0:
                     log.exception("camera frame not published (%d errors so far)", self.errors)
@@ -210,7 +216,11 @@ class FramePublisher:
     def encode(self, gray: np.ndarray) -> tuple[bytes, int, int]:
         h, w = gray.shape[:2]
         out_w, out_h = frame_size(w, h, self.settings.width)
-        small = gray if (out_w, out_h) == (w, h) else cv2.resize(gray, (out_w, out_h), interpolation=cv2.INTER_AREA)
+        small = (
+            gray
+            if (out_w, out_h) == (w, h)
+            else cv2.resize(gray, (out_w, out_h), interpolation=cv2.INTER_AREA)
+        )
         ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality])
         if not ok:
             raise ValueError("cv2.imencode refused the frame")

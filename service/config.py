@@ -357,7 +357,9 @@ def _video(where: str, table: Any) -> VideoSettings:
     )
     v.finish()
     if not 64 <= out.width <= 4096:
-        raise ConfigError(f"{where}: video.width = {out.width} is out of range; use a width in px in [64, 4096]")
+        raise ConfigError(
+            f"{where}: video.width = {out.width} is out of range; use a width in px in [64, 4096]"
+        )
     if not 10 <= out.jpeg_quality <= 100:
         raise ConfigError(
             f"{where}: video.jpeg_quality = {out.jpeg_quality} is out of range; use a value in [10, 100]"

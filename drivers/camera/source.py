@@ -628,13 +628,18 @@ class CameraDevice(Device):
             return
         if self.in_reference:  # the estimate is in the reference marker's frame, which moves in the image
             to_cam = None
-            if ref_pose is not None and ref_pose.accepted and ref_pose.R is not None and ref_pose.t_mm is not None:
+            if (
+                ref_pose is not None
+                and ref_pose.accepted
+                and ref_pose.R is not None
+                and ref_pose.t_mm is not None
+            ):
                 to_cam = Transform(ref_pose.R, ref_pose.t_mm).compose(REFERENCE_IN_FACE)
         else:  # the tracker frame: the camera frame, or the extrinsic's world frame
             to_cam = self._world_to_camera
         try:
             self.frame_tap(frame, self.camera, to_cam)
-        except Exception:  # noqa: BLE001 — a viewer's video must never cost a pose
+        except Exception:  # a viewer's video must never cost a pose
             log.exception("%s: frame tap failed", self.url)
 
     def _publish_counts(self) -> None:

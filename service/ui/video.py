@@ -8,6 +8,7 @@ To a page, a frame is one binary WebSocket message: a 4-byte big-endian length n
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import struct
@@ -96,8 +97,6 @@ class VideoRelay:
     def close(self) -> None:
         self.watchers.clear()
         if self.sub is not None:
-            try:
+            with contextlib.suppress(zenoh.ZError):  # the session is already closed
                 self.sub.undeclare()
-            except zenoh.ZError:
-                pass
             self.sub = None

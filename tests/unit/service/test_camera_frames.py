@@ -7,6 +7,7 @@ on loopback, and a second zenoh peer that subscribes as `seedloc ui` does. Count
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 import time
@@ -96,7 +97,7 @@ def test_frames_go_only_while_someone_subscribes_and_at_the_rate_cap(
         for m in metas:
             jsonschema.validate(m, SCHEMA)
         idx = [m["index"] for m in metas]
-        assert all(b - a == 3 for a, b in zip(idx, idx[1:], strict=False)), idx
+        assert all(b - a == 3 for a, b in itertools.pairwise(idx)), idx
         gaps = np.diff([m["t_mono_s"] for m in metas])
         assert np.all(gaps >= 0.1 - 1e-6), gaps  # never over the cap, on the frames' own capture times
         m, jpeg = got[-1]
@@ -171,7 +172,9 @@ def test_a_busy_encoder_drops_frames_instead_of_delaying_the_camera(
 
 def test_with_frame_reference_the_tap_gets_the_reference_to_camera_transform() -> None:
     # frame=reference: the estimate is in the reference marker's frame, which the camera sees in each frame.
-    dev = from_url("camera+synthetic://?scene=S2&width=640&height=360&pace=fast&ss=1&ref_id=1&frame=reference")
+    dev = from_url(
+        "camera+synthetic://?scene=S2&width=640&height=360&pace=fast&ss=1&ref_id=1&frame=reference"
+    )
     seen: list[Transform | None] = []
     dev.frame_tap = lambda f, c, t: seen.append(t)
     dev.open()
@@ -180,7 +183,7 @@ def test_with_frame_reference_the_tap_gets_the_reference_to_camera_transform() -
             samples = dev.read(0.5)
     finally:
         dev.close()
-    ref = [s for s in samples if s.tool == "reference"][0]
+    ref = next(s for s in samples if s.tool == "reference")
     last = seen[-1]
     assert last is not None
     # reference → camera is the reference sample's pose (the tracker frame is the camera frame).

@@ -606,6 +606,7 @@ def test_example_config_has_exactly_the_loader_keys() -> None:
         "openigtlink": {"listen": ""},
         "foxglove": {"listen": ""},
         "ui": {"listen": "127.0.0.1:8080", "token_file": "", "loopback_operator": True},
+        "video": {"fps": 10, "width": 640, "jpeg_quality": 70},
     }
 
 

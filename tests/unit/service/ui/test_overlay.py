@@ -35,9 +35,12 @@ from tests.hil.support import free_port, stop
 CHROMIUM = next(
     (p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and os.path.exists(p)), None
 )
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
-)
+pytestmark = [
+    pytest.mark.skipif(
+        CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
+    ),
+    pytest.mark.slow,  # a browser and a `seedloc ui` process: start them early on a worker
+]
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 NODE = "overlay"
@@ -50,6 +53,8 @@ def _shot(page: Any, name: str) -> None:
 
         Path(SHOTS).mkdir(parents=True, exist_ok=True)
         (Path(SHOTS) / f"{name}.png").write_bytes(page.screenshot(full_page=True))
+
+
 K95_2 = 7.814727903251178
 # A calibrated 1280×720 camera with real-looking distortion; the frames go out at 640×360.
 CAM = CameraModel(
@@ -115,7 +120,12 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             try:
-                yield {"browser": browser, "url": json.loads(line)["ui"], "frames": frames, "seed": pubs["seed"]}
+                yield {
+                    "browser": browser,
+                    "url": json.loads(line)["ui"],
+                    "frames": frames,
+                    "seed": pubs["seed"],
+                }
             finally:
                 browser.close()
     finally:
@@ -201,6 +211,8 @@ def test_the_page_draws_the_seed_where_the_projection_puts_it(cart: dict[str, An
     yy, xx = np.mgrid[0:720, 0:1280]
     gray = (100 + 40 * np.sin(xx / 37.0) * np.cos(yy / 23.0)).astype(np.uint8)  # a textured scene
     to_cam = Transform(R_EST_TO_CAM, T_EST_TO_CAM)
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     drawn = "(i) => { const s = window.seedlocOverlay.state; return s.last !== null && s.last.index === i && s.last.seq === 77; }"
     # The first frames can arrive before the ui's subscription is complete: offer until one is drawn.
     for index in range(1, 20):
@@ -210,22 +222,24 @@ def test_the_page_draws_the_seed_where_the_projection_puts_it(cart: dict[str, An
         try:
             page.wait_for_function(drawn, arg=index, timeout=1500)
             break
-        except Exception:  # noqa: BLE001 — Playwright's TimeoutError: offer the next one
-            continue
+        except PlaywrightTimeout:  # that frame did not make it: offer the next one
+            pass
     else:
         raise AssertionError(page.evaluate("document.getElementById('video-label').textContent"))
     _shot(page, "overlay-1280")
     k = scaled_intrinsics(CAM.K, 0.5, 0.5)
     uv, _ = cv2.projectPoints(SEED_MM, cv2.Rodrigues(R_EST_TO_CAM)[0], T_EST_TO_CAM, k, CAM.dist)
     u, v = uv.reshape(2)
-    size = page.evaluate("(() => { const c = document.getElementById('video-canvas'); return [c.width, c.height]; })()")
+    size = page.evaluate(
+        "(() => { const c = document.getElementById('video-canvas'); return [c.width, c.height]; })()"
+    )
     assert size == [640, 360]
     # The canvas's own pixels (lossless PNG of its backing store, as getImageData reads it).
     png = page.evaluate("document.getElementById('video-canvas').toDataURL('image/png')")
     bgr = cv2.imdecode(np.frombuffer(base64.b64decode(png.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
     rgba = bgr[..., ::-1]
     centre = np.array([255, 47, 160])
-    iu, iv = int(round(u)), int(round(v))
+    iu, iv = round(u), round(v)
     assert np.abs(rgba[iv, iu, :3].astype(int) - centre).max() <= 2, (u, v, rgba[iv, iu])
     magenta = np.all(np.abs(rgba[..., :3].astype(int) - centre) <= 2, axis=2)
     ys, xs = np.nonzero(magenta)
@@ -236,13 +250,20 @@ def test_the_page_draws_the_seed_where_the_projection_puts_it(cart: dict[str, An
     pink = np.all(np.abs(rgba[..., :3].astype(int) - np.array([0xFF, 0x6B, 0x9A])) <= 40, axis=2)
     assert pink.sum() > 100
     g = np.array(page.evaluate("window.seedlocOverlay.state.last.outline"))
-    assert pink[np.clip(np.round(g[:, 1]).astype(int), 0, 359), np.clip(np.round(g[:, 0]).astype(int), 0, 639)].mean() > 0.9
+    assert (
+        pink[
+            np.clip(np.round(g[:, 1]).astype(int), 0, 359), np.clip(np.round(g[:, 0]).astype(int), 0, 639)
+        ].mean()
+        > 0.9
+    )
     small = cv2.resize(gray, (640, 360), interpolation=cv2.INTER_AREA).astype(int)
     far = (30, 30)
     assert abs(int(rgba[far[1], far[0], 0]) - small[far[1], far[0]]) < 8  # the JPEG, drawn
 
 
-def test_the_subscription_ends_with_the_last_page_and_the_video_fits_a_768_px_tablet(cart: dict[str, Any]) -> None:
+def test_the_subscription_ends_with_the_last_page_and_the_video_fits_a_768_px_tablet(
+    cart: dict[str, Any],
+) -> None:
     frames: FramePublisher = cart["frames"]
     assert _wait(lambda: not frames.watching), "the ui kept camera/frame after its pages closed"
     ctx = cart["browser"].new_context(viewport={"width": 768, "height": 1024})
@@ -255,7 +276,9 @@ def test_the_subscription_ends_with_the_last_page_and_the_video_fits_a_768_px_ta
         _shot(p, "overlay-768")
         for sel in ("#video-canvas", "#scene", "#state", "button.cmd[data-verb=stop]"):
             box = p.locator(sel).bounding_box()
-            assert box is not None and box["width"] > 0 and box["x"] >= 0 and box["x"] + box["width"] <= 768, sel
+            assert (
+                box is not None and box["width"] > 0 and box["x"] >= 0 and box["x"] + box["width"] <= 768
+            ), sel
     finally:
         ctx.close()
     assert _wait(lambda: not frames.watching)
