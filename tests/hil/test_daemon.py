@@ -342,7 +342,29 @@ def test_camera_configuration_converges(tmp_path: Path) -> None:
 
             msg = wait_for(good, 60.0, "a camera-based estimate with r95 < 0.6 mm")
             sub.undeclare()
+
+            # Camera frames for viewers (docs/zenoh.md camera/frame): none until someone subscribes.
+            def video() -> dict[str, Any]:
+                r = next(iter(s.get("seedloc/cam/status", timeout=5.0)))
+                assert r.ok is not None
+                return dict(json.loads(r.ok.payload.to_bytes())["video"])
+
+            assert video()["published"] == 0 and not video()["watching"]
+            frames = s.declare_subscriber("seedloc/cam/camera/frame", zenoh.handlers.RingChannel(4))
+            frame = wait_for(frames.try_recv, 10.0, "a camera frame once subscribed")
+            frames.undeclare()
+            meta = json.loads(frame.attachment.to_bytes())
+            assert (meta["width"], meta["height"], meta["source_width"]) == (640, 360, 1280)
+            assert meta["estimate_to_camera"]["R"] == np.eye(3).tolist()  # the tracker frame is the camera's
+            assert frame.payload.to_bytes()[:2] == b"\xff\xd8"  # a JPEG
+            assert video()["published"] > 0
     finally:
         assert stop(daemon) == 0
     err = float(np.linalg.norm(np.asarray(msg["position_mm"]) - truth))
     assert err < 0.6, f"error {err:.3f} mm with r95 {msg['r95_mm']:.3f}"
+    # The frame's seed pixel: the published estimate through the frame's own calibration is in the image.
+    import cv2
+
+    uv, _ = cv2.projectPoints(np.asarray(msg["position_mm"]), np.zeros(3), np.zeros(3), np.array(meta["K"]),
+                              np.array(meta["dist"]))  # fmt: skip
+    assert 0 <= uv[0, 0, 0] < 640 and 0 <= uv[0, 0, 1] < 360, uv
