@@ -219,3 +219,29 @@ def test_scaled_intrinsics_match_a_resized_image() -> None:
     full, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.K, cam.dist)
     small, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), k2, cam.dist)
     assert np.allclose(small.reshape(-1, 2), (full.reshape(-1, 2) + 0.5) * 0.5 - 0.5)
+
+
+def test_with_an_extrinsic_the_tap_gets_world_to_camera(tmp_path: Path) -> None:
+    # Poses in a world frame (extrinsic=): the estimate is there too, and the camera sees it through the
+    # inverse of camera_to_world.
+    r = cv2.Rodrigues(np.array([0.3, -0.1, 0.2]))[0]
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = r, [100.0, -20.0, 5.0]
+    fs = cv2.FileStorage(str(tmp_path / "ext.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("camera_to_world", m)
+    fs.release()
+    dev = from_url(
+        f"camera+synthetic://?scene=S2&width=640&height=360&pace=fast&ss=1&extrinsic={tmp_path}/ext.yaml"
+    )
+    seen: list[Transform | None] = []
+    dev.frame_tap = lambda f, c, t: seen.append(t)
+    dev.open()
+    try:
+        dev.read(0.5)
+    finally:
+        dev.close()
+    t = seen[-1]
+    assert t is not None
+    x_cam = np.array([3.0, -4.0, 300.0])
+    x_world = r @ x_cam + m[:3, 3]
+    assert np.allclose(t.R @ x_world + t.t, x_cam)

@@ -8,8 +8,10 @@ touched" is checked where it matters. The page is aiohttp's own WebSocket client
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
+import struct
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -400,5 +402,52 @@ def test_stopping_ends_a_command_still_waiting_for_the_daemon(monkeypatch: pytes
         finally:
             await server.stop()
             daemon.close()
+
+    run(body)
+
+
+def test_camera_frames_go_only_to_pages_that_ask_and_a_slow_page_gets_the_newest() -> None:
+    async def body() -> None:
+        async with system() as (server, daemon, url), aiohttp.ClientSession() as http:
+            assert server.video is not None
+            pub = daemon.session.declare_publisher(
+                f"seedloc/{NODE}/camera/frame", encoding=zenoh.Encoding.IMAGE_JPEG
+            )
+            async with http.ws_connect(url + "ws") as watcher, http.ws_connect(url + "ws") as other:
+                await until(watcher, lambda m: m["type"] == "hello")
+                await until(other, lambda m: m["type"] == "hello")
+                await asyncio.sleep(0.3)
+                assert server.video.sub is None and not pub.matching_status.matching  # nobody asked
+                await watcher.send_json({"type": "video", "on": True})
+                async with asyncio.timeout(10):
+                    while not pub.matching_status.matching:  # the ui subscribed
+                        await asyncio.sleep(0.02)
+                # The watcher reads nothing while 60 frames of 300 kB go out: it must not collect them all.
+                n = 60
+                for i in range(n):
+                    meta = {"schema": "seedloc.camera-frame/1", "index": i}
+                    pub.put(b"\xff\xd8" + bytes(300_000), attachment=json.dumps(meta))
+                    await asyncio.sleep(0.01)
+                await asyncio.sleep(0.5)
+                got: list[int] = []
+                with contextlib.suppress(TimeoutError):
+                    while True:
+                        m = await asyncio.wait_for(watcher.receive(), 1.0)
+                        if m.type == aiohttp.WSMsgType.BINARY:
+                            (length,) = struct.unpack(">I", m.data[:4])
+                            got.append(json.loads(m.data[4 : 4 + length])["index"])
+                            assert m.data[4 + length : 4 + length + 2] == b"\xff\xd8"
+                assert got and got[-1] == n - 1 and len(got) < n, got  # the newest, not every one
+                assert got == sorted(got)
+                with contextlib.suppress(TimeoutError):  # the other page asked for nothing, got nothing
+                    while True:
+                        m = await asyncio.wait_for(other.receive(), 0.3)
+                        assert m.type == aiohttp.WSMsgType.TEXT
+                await watcher.send_json({"type": "video", "on": False})
+                async with asyncio.timeout(10):
+                    while pub.matching_status.matching:  # the last watcher left: unsubscribed
+                        await asyncio.sleep(0.02)
+                assert server.video.sub is None
+            pub.undeclare()
 
     run(body)
