@@ -416,7 +416,6 @@ def test_camera_frames_go_only_to_pages_that_ask_and_a_slow_page_gets_the_newest
             async with http.ws_connect(url + "ws") as watcher, http.ws_connect(url + "ws") as other:
                 await until(watcher, lambda m: m["type"] == "hello")
                 await until(other, lambda m: m["type"] == "hello")
-                await asyncio.sleep(0.3)
                 assert server.video.sub is None and not pub.matching_status.matching  # nobody asked
                 await watcher.send_json({"type": "video", "on": True})
                 async with asyncio.timeout(10):
@@ -428,11 +427,11 @@ def test_camera_frames_go_only_to_pages_that_ask_and_a_slow_page_gets_the_newest
                     meta = {"schema": "seedloc.camera-frame/1", "index": i}
                     pub.put(b"\xff\xd8" + bytes(300_000), attachment=json.dumps(meta))
                     await asyncio.sleep(0.01)
-                await asyncio.sleep(0.5)
+                await asyncio.sleep(0.3)
                 got: list[int] = []
                 with contextlib.suppress(TimeoutError):
                     while True:
-                        m = await asyncio.wait_for(watcher.receive(), 1.0)
+                        m = await asyncio.wait_for(watcher.receive(), 0.5)
                         if m.type == aiohttp.WSMsgType.BINARY:
                             (length,) = struct.unpack(">I", m.data[:4])
                             got.append(json.loads(m.data[4 : 4 + length])["index"])
