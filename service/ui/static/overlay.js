@@ -110,7 +110,7 @@ export function makeVideo(send) {
   const $ = (id) => document.getElementById(id);
   const section = $("video"), canvas = $("video-canvas"), label = $("video-label");
   const ctx = canvas.getContext("2d");
-  const state = { frames: 0, skipped: 0, drawn: 0, decoding: false, pending: null, bitmap: null, meta: null, seed: null,
+  const state = { frames: 0, frameAt: 0, skipped: 0, drawn: 0, decoding: false, pending: null, bitmap: null, meta: null, seed: null,
                   seedAt: 0, camera: false, on: false, last: null, drawLog: [] };
   window.seedlocOverlay = { state, project, overlayGeometry }; // read by tests and benchmarks/overlay.py
 
@@ -137,7 +137,7 @@ export function makeVideo(send) {
   function frame(buf) {
     let f;
     try { f = parseFrame(buf); } catch (e) { return; }
-    state.frames += 1;
+    state.frames += 1; state.frameAt = performance.now();
     if (state.pending) state.skipped += 1;
     state.pending = f; // a frame that arrives while the previous one decodes replaces the one waiting
     if (!state.decoding) decodeNext();
@@ -212,6 +212,13 @@ export function makeVideo(send) {
     state.drawLog.push([meta.index, performance.timeOrigin + performance.now(), 1e3 * meta.t_unix_s]);
     if (state.drawLog.length > 20000) state.drawLog.splice(0, 10000);
   }
+
+  setInterval(() => { // a camera that stops sending must not look live
+    if (!state.on) return;
+    const age = (performance.now() - state.frameAt) / 1e3;
+    if (age > 2) label.textContent = state.meta ? `no camera frame for ${age.toFixed(0)} s (last: frame ${state.meta.index})`
+      : "waiting for camera frames…";
+  }, 1000);
 
   return { health, hello, frame, seed };
 }
