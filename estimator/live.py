@@ -65,7 +65,7 @@ class LiveConfig:
     time_offset_sd_s: float = 0.1  # τ's prior around time_offset_s
     tau_period_s: float = 2.0  # τ is profiled at an anchor this often...
     tau_window_s: float = 30.0  # ...over the readings of this last span (bounded cost, conservative σ_τ)...
-    tau_step_s: float = 0.01  # ...at τ and τ ± this...
+    tau_step_s: float = 0.01  # ...moving at most 3× this at a time...
     tau_repair_s: float = (
         0.002  # ...and moved (every reading re-paired) when off by more than this and its sd
     )
@@ -683,11 +683,15 @@ class LiveFilter:
         return np.asarray(keys[med > self.cfg.gate_k * max(fit.scale, 1.0)], dtype=np.int64)
 
     def _profile_time_offset(self, t: float, fit: solve.Fit, bad: NDArray[np.int64]) -> FloatArray:
-        """Every tau_period_s, the robust cost at τ and τ ± tau_step_s over the readings of the last
-        tau_window_s (every one re-paired, so the residuals are exact), with τ's prior: the parabola's vertex is τ's estimate, its curvature τ's
-        information (Huber's E[ψ²]/E[ψ'] for the robust cost), and the seeds at τ ± step give ∂s/∂τ.
-        τ moves (and every reading is re-paired there) when the vertex is off by more than tau_repair_s
-        and its sd. Returns the seed at the τ now in use."""
+        """Every tau_period_s, τ from the readings of the last tau_window_s, every one re-paired at τ so the
+        residuals are exact: one Gauss–Newton step in (seed, τ) with τ's prior, its covariance the batch's
+        sandwich over time blocks (solve._covariance), and ∂s/∂τ from the same normal equations.
+
+        τ's sensitivity u·q̇ uses the motion's velocity (PoseTrack.rates). A profile of the cost at τ ± a
+        step instead moves each reading between noisy poses: the change in their noise adds curvature
+        (camera-grade poses made τ look 5–10× better known than it was) and pulls τ off.
+        τ moves (and every reading is re-paired there) when the step is more than tau_repair_s and its sd.
+        Returns the seed at the τ now in use."""
         x = fit.x[:3]
         if (
             self.cfg.tracking
@@ -701,42 +705,41 @@ class LiveFilter:
             valid = poses.valid.copy()
             valid[bad] = False
             object.__setattr__(poses, "valid", valid)
-        step = self.cfg.tau_step_s
         k = max(self._batch_scale, fit.scale, 1.0)
-        costs, seeds, factor, n_common = [], [], 1.0, 0
         recent = dists.t_s >= dists.t_s[-1] - self.cfg.tau_window_s
         dists = DistanceTrack(dists.t_s[recent], dists.d_mm[recent])
-        for dtau in (-step, 0.0, step):
-            tau = self.tau + dtau
-            pr, _ = pair_streams(poses, self._ready_distances(dists, poses, tau), tau, self.cfg.max_gap_s)
-            if len(pr) < self.cfg.min_tau_pairs:
-                return np.asarray(x)
-            f = solve.solve_pairs(
-                solve.PairModel(pr, self.tip, self.opts), x, max_iter=4, scale=k, eiv_steps=1
-            )
-            psi, dpsi = solve._psi(f.z, solve.CAUCHY_C * k, True)
-            if dtau == 0.0:
-                factor = float(np.mean(psi**2) / max(float(np.mean(dpsi)), 1e-12))
-                n_common = len(f.z)
-            cost = (
-                0.5 * (solve.CAUCHY_C * k) ** 2 * float(np.mean(np.log1p((f.z / (solve.CAUCHY_C * k)) ** 2)))
-            )
-            costs.append(cost)  # per reading: the pairs differ slightly with τ
-            seeds.append(f.x[:3])
-        costs = [c * n_common for c in costs]  # one count for all three, so they compare
-        prior = [
-            0.5 * ((self.tau + d - self.cfg.time_offset_s) / self.cfg.time_offset_sd_s) ** 2
-            for d in (-step, 0.0, step)
-        ]
-        c_m, c_0, c_p = (c / factor + q for c, q in zip(costs, prior, strict=True))
-        curv = (c_p - 2 * c_0 + c_m) / (step * step)  # d²cost/dτ²: τ's information
-        if not curv > 0:
+        pr, _ = pair_streams(
+            poses, self._ready_distances(dists, poses, self.tau), self.tau, self.cfg.max_gap_s
+        )
+        if len(pr) < self.cfg.min_tau_pairs:
             return np.asarray(x)
-        move = float(np.clip(-(c_p - c_m) / (2 * step) / curv, -3 * step, 3 * step))
-        self.tau_sd = float(1.0 / np.sqrt(curv))
+        model = solve.PairModel(pr, self.tip, self.opts)
+        f = solve.solve_pairs(model, x, max_iter=4, scale=k, eiv_steps=1)
+        if not np.all(np.isfinite(f.x)):
+            return np.asarray(x)
+        vel = poses.tip_velocity(pr.bracket, pr.t_s, self.tip)
+        sd_prior = self.cfg.time_offset_sd_s
+        z = np.r_[f.z, (self.tau - self.cfg.time_offset_s) / sd_prior]
+        jac = np.zeros((len(z), 4))
+        jac[:-1, :3] = f.u * model.last_inv_sd[:, None]
+        jac[:-1, 3] = np.einsum("ni,ni->n", f.u, vel) * model.last_inv_sd  # ∂r/∂τ = u·q̇
+        jac[-1, 3] = 1.0 / sd_prior
+        c = solve.CAUCHY_C * k
+        w = np.r_[1.0 / (1.0 + (f.z / c) ** 2), 1.0]
+        h = jac.T @ (w[:, None] * jac)
+        try:
+            step = -np.linalg.solve(h, jac.T @ (w * z))
+            gain = -np.linalg.solve(h[:3, :3], h[:3, 3])
+        except np.linalg.LinAlgError:
+            return np.asarray(x)
+        cov = solve._covariance(z, jac, k, len(f.z), True, pr.t_s)
+        if not cov[3, 3] > 0:
+            return np.asarray(x)
+        move = float(np.clip(step[3], -3 * self.cfg.tau_step_s, 3 * self.cfg.tau_step_s))
+        self.tau_sd = float(np.sqrt(cov[3, 3]))
         self._tau_identified = self.tau_sd < solve.TAU_IDENTIFIED_FRACTION * self.cfg.time_offset_sd_s
-        self._tau_gain = (seeds[2] - seeds[0]) / (2 * step)
-        # The window's seeds only measure how τ moves the seed: the anchor (all pairs) stays the estimate.
+        self._tau_gain = gain
+        # The window's fit only measures how τ moves the seed: the anchor (all pairs) stays the estimate.
         if abs(move) > max(self.cfg.tau_repair_s, self.tau_sd):
             self._repair(float(np.clip(self.tau + move, -1.0, 1.0)))
             return np.asarray(x + self._tau_gain * move)

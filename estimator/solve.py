@@ -37,6 +37,8 @@ CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian
 MAD_TO_SIGMA = 1.4826
 SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise level is averaged
 BLOCK_MIN_S, BLOCK_MAX_S, MAX_BLOCKS = 0.2, 1.0, 400  # sandwich time blocks (_blocks)
+SLOW_GATE_SD = 2.0  # _slow_meat: a lag-1 autocovariance this many sd above zero shows a slow component
+SLOW_PHI_GRID = np.linspace(0.0, 0.98, 50)  # _slow_meat: the slow component's block-to-block correlation
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
 TRIM_SD = 3.0  # noise_weights: residuals beyond this many robust sd teach the noise nothing...
 TRIM_VAR = 0.9733  # ...and the Gaussian's variance within ±3 sd is this fraction of its own
@@ -291,11 +293,7 @@ class _Model:
         if self.fit_tip:
             cols.append(-(np.swapaxes(pr.R, 1, 2) @ u[:, :, None])[:, :, 0])  # ∂r/∂t = −uᵀR
         if self.fit_tau:
-            i0 = pr.bracket
-            t0, t1 = self.poses.t_s[i0], self.poses.t_s[i0 + 1]
-            tips0 = self.poses.R[i0] @ t + self.poses.p_mm[i0]
-            tips1 = self.poses.R[i0 + 1] @ t + self.poses.p_mm[i0 + 1]
-            vel = (tips1 - tips0) / np.maximum(t1 - t0, 1e-6)[:, None]
+            vel = self.poses.tip_velocity(pr.bracket, pr.t_s, t)  # the motion's, not the noise's (rates)
             cols.append((u * vel).sum(axis=1)[:, None])  # q(t − τ): ∂r/∂τ = u·q̇
         jac = np.concatenate(cols, axis=1) * inv_sd[:, None]
         if self.fit_tau:  # τ's prior, one pseudo-measurement row after the data
@@ -502,12 +500,17 @@ def _slow_meat(
     """Score covariance between different blocks from a slow residual component (zero when none is seen).
 
     The blocks' robust mean residuals μ_b show a slow component as autocovariance at lags ≥ 1 (white
-    noise has none there). Its lag-1 value, when it stands out of the estimate's own noise (2 sd), and its
-    decay φ (from lags 1..L) give c(ℓ) = c₁ φ^(ℓ−1); the meat gains Σ_{b≠b'} s_b s_b'ᵀ c(|b−b'|), with s_b the
-    block's sensitivity Σψ'_i J_i.
+    noise has none there); it is used when its lag-1 value stands out of the estimate's own noise (2 sd).
+    The fit has absorbed the component's mean over the acquisition (a constant range offset is, to first
+    order, a seed shift along the mean line of sight), so every lag of μ's autocovariance is short by the
+    variance v̄ of that mean: c(ℓ) = c_s φ^ℓ is fitted to acov(ℓ) ≈ c_s (φ^ℓ − v̄(φ)), ℓ = 1..L. Fitted
+    without v̄, a drift with an 8 s correlation over 30 s of data was seen at half its size, and the
+    absorbed part, the one that moves the seed, not at all. The meat gains Σ_{b≠b'} s_b s_b'ᵀ c(|b−b'|),
+    with s_b the block's sensitivity Σψ'_i J_i.
     """
+    zero = np.zeros((jd.shape[1], jd.shape[1]))
     if g < 8:
-        return np.zeros((jd.shape[1], jd.shape[1]))
+        return zero
     sens = np.zeros((g, jd.shape[1]))
     np.add.at(sens, ids, dpsi[:, None] * jd)
     num = np.bincount(ids, weights=psi, minlength=g)
@@ -515,12 +518,28 @@ def _slow_meat(
     mu = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0)
     lags = min(g // 4, 30)
     acov = np.array([float(np.mean(mu[: g - ell] * mu[ell:])) for ell in range(lags + 1)])
-    c1 = acov[1]
-    if lags < 2 or not c1 > 2.0 * acov[0] / np.sqrt(g - 1):
-        return np.zeros((jd.shape[1], jd.shape[1]))
-    phi = float(np.clip(np.sum(acov[2:]) / max(float(np.sum(acov[1:-1])), 1e-12), 0.0, 0.98))
+    if lags < 2 or not acov[1] > SLOW_GATE_SD * acov[0] / np.sqrt(g - 1):
+        return zero
+    all_lags, fit_lags = np.arange(1, g), np.arange(1, lags + 1)
+    best: tuple[float, float, float] | None = None
+    for phi in SLOW_PHI_GRID:
+        vbar = (g + 2.0 * float(np.sum((g - all_lags) * phi**all_lags))) / (g * g)
+        basis = phi**fit_lags - vbar
+        bb = float(basis @ basis)
+        if bb <= 1e-12:
+            continue
+        # The slow part of μ's own variance, c_s (1 − v̄), cannot exceed all of it.
+        c_s = min(float(basis @ acov[1:]) / bb, acov[0] / max(1.0 - vbar, 1e-3))
+        if c_s <= 0:
+            continue
+        sse = float(np.sum((acov[1:] - c_s * basis) ** 2))
+        if best is None or sse < best[0]:
+            best = (sse, c_s, float(phi))
+    if best is None:
+        return zero
+    _, c_s, phi = best
     ell = np.abs(np.arange(g)[:, None] - np.arange(g)[None, :])
-    kernel = np.where(ell > 0, c1 * phi ** np.maximum(ell - 1, 0), 0.0)
+    kernel = np.where(ell > 0, c_s * phi**ell, 0.0)
     return np.asarray(sens.T @ kernel @ sens)
 
 

@@ -23,6 +23,7 @@ IntArray = NDArray[np.int64]
 
 DEFAULT_MAX_GAP_S = 0.1
 CUBIC_MAX_SPAN = 3.5  # the four poses of a cubic span at most this many times the bracket's interval
+RATE_HALF_WINDOW_S = 0.15  # PoseTrack.rates: the tip's velocity is the slope over the poses within ± this
 
 
 def cubic_weights(t4: FloatArray, tq: FloatArray) -> FloatArray:
@@ -128,6 +129,45 @@ class PoseTrack:
         if not hasattr(self, "_R_cache"):
             object.__setattr__(self, "_R_cache", quat_to_matrix(self.q_wxyz))
         return np.asarray(self.__dict__["_R_cache"])
+
+    def rates(self) -> tuple[FloatArray, FloatArray]:
+        """(Ṙ (N, 3, 3), ṗ (N, 3)) per pose: least-squares slopes over the poses within ±RATE_HALF_WINDOW_S,
+        so Ṙ t + ṗ is the tip's velocity.
+
+        τ's sensitivity ∂r/∂τ = u·q̇ needs the motion, not the noise: a difference of the two bracketing
+        poses carries their noise (at 30 Hz and 2 mm, 85 mm/s against a hand's 40 mm/s), which both
+        overstates τ's information (its sd came out 10× too small) and, correlated with the residual's own
+        pose error, biases τ's estimating equation (by −9 ms at 30 Hz). The slope's weights are odd about
+        the pose, so the pose itself and its bracket neighbour barely count.
+        """
+        if "_rates_cache" not in self.__dict__:
+            t, n = self.t_s, len(self.t_s)
+            rdot, pdot = np.zeros((n, 3, 3)), np.zeros((n, 3))
+            if n >= 2:
+                dt_med = float(np.median(np.diff(t)))
+                k = max(1, round(RATE_HALF_WINDOW_S / dt_med)) if dt_med > 0 else 1
+                x = np.concatenate([self.R.reshape(n, 9), self.p_mm], axis=1)
+                idx = np.arange(n)[:, None] + np.arange(-k, k + 1)[None, :]
+                ok = (idx >= 0) & (idx < n)
+                idx = np.clip(idx, 0, n - 1)
+                ok &= self.valid[idx]  # a gated-out pose (a gross error) spoils no neighbour's slope
+                dt = np.where(ok, t[idx] - t[:, None], 0.0)
+                m = ok.sum(axis=1)
+                dt_c = np.where(ok, dt - (dt.sum(axis=1) / m)[:, None], 0.0)
+                sxx = (dt_c * dt_c).sum(axis=1)
+                slope = np.einsum("nj,nji->ni", dt_c, x[idx]) / np.maximum(sxx, 1e-12)[:, None]
+                rdot, pdot = slope[:, :9].reshape(n, 3, 3), slope[:, 9:]
+            object.__setattr__(self, "_rates_cache", (rdot, pdot))
+        rdot, pdot = self.__dict__["_rates_cache"]
+        return np.asarray(rdot), np.asarray(pdot)
+
+    def tip_velocity(self, i0: IntArray, t_query: FloatArray, tip_in_marker_mm: FloatArray) -> FloatArray:
+        """The tip's velocity (M, 3) in mm/s at times t_query between the poses i0 and i0 + 1 (rates)."""
+        rdot, pdot = self.rates()
+        t0, t1 = self.t_s[i0], self.t_s[i0 + 1]
+        w1 = np.clip((np.asarray(t_query) - t0) / np.maximum(t1 - t0, 1e-9), 0.0, 1.0)[:, None]
+        tip = np.asarray(tip_in_marker_mm, dtype=float)
+        return np.asarray((1.0 - w1) * (rdot[i0] @ tip + pdot[i0]) + w1 * (rdot[i0 + 1] @ tip + pdot[i0 + 1]))
 
     def blend(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(A, b, gain): A t + b is the tip t (marker frame) interpolated at the brackets (i0, w), and gain

@@ -60,6 +60,49 @@ def test_the_covariance_never_narrows_below_the_model() -> None:
     assert np.trace(reported) > 5.0 * np.trace(model)
 
 
+def test_the_covariance_counts_a_slow_drift_that_the_fit_absorbs() -> None:
+    """A range offset drifting with an 8 s correlation over 30 s (±0.4 mm): its mean over the acquisition
+    is, to first order, a seed shift along the mean line of sight, so the fit absorbs it and the residuals
+    show only the rest. The covariance still counts it: on average it is as large as the actual scatter
+    (reading the residuals' autocovariance as it is gave 0.6 of it)."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(5)
+    n = 1350  # 30 s at 45 Hz
+    t_s = np.arange(n) / 45.0
+    # Lines of sight 7–34° off the depth axis, a new one every second (the hand's strokes).
+    tilt = np.radians(np.repeat(rng.uniform(7, 34, n // 45), 45))
+    az = np.repeat(rng.uniform(0, 2 * np.pi, n // 45), 45)
+    u = np.c_[np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)]
+    jac = u + 0.02 * rng.normal(size=(n, 3))
+    phi = np.exp(-1.0 / (45 * 8.0))
+    estimates, reported = [], []
+    for _ in range(100):
+        drift = lfilter(
+            [np.sqrt(1 - phi**2) * 0.2], [1.0, -phi], rng.normal(size=n), zi=[phi * 0.2 * rng.normal()]
+        )[0]
+        e = drift + 0.5 * rng.normal(size=n)
+        x = np.linalg.lstsq(jac, e, rcond=None)[0]
+        estimates.append(x)
+        reported.append(solve._covariance(e - jac @ x, jac, 1.0, n, False, t_s))
+    actual = np.cov(np.array(estimates).T)
+    assert np.trace(np.mean(reported, axis=0)) > 0.85 * np.trace(actual)
+
+
+def test_the_time_offset_from_noisy_poses_is_unbiased_and_its_sd_honest() -> None:
+    """HMD-grade poses (2 mm at 30 Hz) beside 45-Hz readings. τ's sensitivity from the difference of the
+    two bracketing poses carried their noise, correlated with the reading's own pose error: τ came out
+    9–11 ms off with an sd of 0.7 ms. With the motion's velocity (PoseTrack.rates) it is within its sd."""
+    for seed in (1, 2):
+        run = _run("drift", seed, 30.0, drift_sd_mm=0.0)
+        sol = solve.localize(
+            run.pose_track(), run.distance_track(), run.tip_mm,
+            solve.SolveOptions(spec=run.configured, time_offset_s=None),
+        )  # fmt: skip
+        assert sol.time_offset_sd_s is not None
+        assert abs(sol.time_offset_s - run.tau_s) < 3.0 * sol.time_offset_sd_s
+
+
 def test_a_slow_pose_stream_does_not_bias_the_seed_through_interpolation() -> None:
     """15 Hz poses of a hand that turns: tips interpolated on straight lines between poses cut the turns,
     ranges come out short and the seed moves by tens of µm, a bias no covariance counts. Noise-free poses

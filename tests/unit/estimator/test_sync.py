@@ -79,3 +79,43 @@ def test_next_to_a_missing_pose_the_tip_is_interpolated_on_a_straight_line() -> 
     assert np.allclose(pairs.tips(np.zeros(3))[:2], chord[:2])
     assert np.allclose(pairs.noise_gain[:2], (1 - w[:2]) ** 2 + w[:2] ** 2)
     assert np.abs(pairs.tips(np.zeros(3))[2] - _cubic_path([0.58])[0]).max() < 1e-9  # 11–12: cubic again
+
+
+def _circle_track(rate_hz: float, noise_mm: float, seed: int = 0) -> tuple[PoseTrack, np.ndarray]:
+    """A marker moving on a 40-mm circle at 2 rad/s (80 mm/s), no rotation; and its true velocity."""
+    t = np.arange(0.0, 4.0, 1.0 / rate_hz)
+    p = 40.0 * np.c_[np.cos(2 * t), np.sin(2 * t), np.zeros_like(t)]
+    v = 80.0 * np.c_[-np.sin(2 * t), np.cos(2 * t), np.zeros_like(t)]
+    p = p + noise_mm * np.random.default_rng(seed).normal(size=p.shape)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    return PoseTrack.from_arrays(t, q, p), v
+
+
+def test_the_tips_velocity_is_the_motions_not_the_noises() -> None:
+    """τ's sensitivity u·q̇ needs the hand's velocity. The two bracketing poses' difference carries their
+    noise (at 30 Hz and 2 mm: 85 mm/s, against a hand's 40): the smoothed slope follows the motion and
+    keeps a tenth of that noise."""
+    clean, v_true = _circle_track(30.0, 0.0)
+    tip = np.array([0.0, 0.0, 0.0])
+    i0 = np.arange(5, len(clean) - 6)
+    t_mid = 0.5 * (clean.t_s[i0] + clean.t_s[i0 + 1])
+    v_mid = 0.5 * (v_true[i0] + v_true[i0 + 1])
+    v = clean.tip_velocity(i0, t_mid, tip)
+    assert np.max(np.linalg.norm(v - v_mid, axis=1)) < 0.03 * 80.0  # a slope over ±0.15 s of a turn
+    noisy, _ = _circle_track(30.0, 2.0, seed=1)
+    smooth_err = np.linalg.norm(noisy.tip_velocity(i0, t_mid, tip) - v_mid, axis=1)
+    bracket = (noisy.p_mm[i0 + 1] - noisy.p_mm[i0]) * 30.0
+    bracket_err = np.linalg.norm(bracket - v_mid, axis=1)
+    assert np.sqrt(np.mean(smooth_err**2)) < 0.15 * np.sqrt(np.mean(bracket_err**2))
+
+
+def test_a_gated_out_pose_spoils_no_neighbours_velocity() -> None:
+    track, v_true = _circle_track(60.0, 0.0)
+    p = track.p_mm.copy()
+    p[100] += 30.0  # a gross pose error, gated out (invalid) by the solver
+    valid = np.ones(len(track), dtype=bool)
+    valid[100] = False
+    gated = PoseTrack(track.t_s, track.q_wxyz, p, valid)
+    _, pdot = gated.rates()
+    near = np.r_[94:100, 101:107]
+    assert np.max(np.linalg.norm(pdot[near] - v_true[near], axis=1)) < 0.03 * 80.0
