@@ -96,6 +96,48 @@ def _counts(n_used: int, n_rejected: int, pairing: PairingStats) -> dict[str, in
 
 
 @dataclass(frozen=True)
+class Diagnostics:
+    """What a person judges a solve by (the cart's calibration page): each paired reading's range residual
+    at the solution, whether the fit used or rejected it, and τ's profile when τ was solved.
+
+    Computed alongside the solve from values it already has; it changes none of its results.
+    """
+
+    t_s: FloatArray  # each reading's own time (the distance stream's clock), whatever τ came out
+    d_mm: FloatArray  # the measured range
+    resid_mm: FloatArray  # predicted − measured, at the solution
+    inlier: BoolArray  # False: rejected as an outlier (|z| > outlier_k · robust scale)
+    tau_grid_s: FloatArray  # the candidate τ of the profile; empty when τ was given
+    tau_cost: FloatArray  # what the profile minimised at each τ: robust cost plus τ prior's penalty
+    tau_rms_mm: FloatArray  # the inliers' range-residual RMS at each τ (mm)
+
+
+def _no_profile() -> tuple[FloatArray, FloatArray, FloatArray]:
+    return np.zeros(0), np.zeros(0), np.zeros(0)
+
+
+def _profile_rms(f: Fit, opts: SolveOptions) -> float:
+    """The inliers' range-residual RMS of one profile fit (NaN when it has none)."""
+    inl = np.abs(f.z) <= opts.outlier_k * f.scale
+    return float(np.sqrt(np.mean(f.resid_mm[inl] ** 2))) if inl.any() else float("nan")
+
+
+def _diagnostics(
+    model: _Model, fit: Fit, inl: BoolArray, profile: list[tuple[float, float, float]]
+) -> Diagnostics:
+    grid, cost, rms = (np.asarray(c, dtype=float) for c in zip(*profile, strict=True)) if profile else _no_profile()
+    return Diagnostics(
+        t_s=np.asarray(model.dist.t_s[model.pairs.index], dtype=float),
+        d_mm=np.asarray(model.pairs.d_mm, dtype=float),
+        resid_mm=np.asarray(fit.resid_mm, dtype=float),
+        inlier=np.asarray(inl, dtype=bool),
+        tau_grid_s=grid,
+        tau_cost=cost,
+        tau_rms_mm=rms,
+    )
+
+
+@dataclass(frozen=True)
 class SeedSolution:
     seed_mm: FloatArray
     covariance_mm2: FloatArray
@@ -115,6 +157,7 @@ class SeedSolution:
     iterations: int
     noise: NoiseSpec  # the noise components in use: learned from the residuals, the configured as prior
     time_offset_identified: bool | None = None  # None: τ was given, not solved
+    diagnostics: Diagnostics | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -150,6 +193,7 @@ class TipSolution:
     pairing: PairingStats
     tilt_spread_deg: float
     iterations: int
+    diagnostics: Diagnostics | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -614,7 +658,12 @@ def _irls(
 
 
 def _summarise_seed(
-    model: _Model, fit: Fit, opts: SolveOptions, tau: float, tau_sd: float | None
+    model: _Model,
+    fit: Fit,
+    opts: SolveOptions,
+    tau: float,
+    tau_sd: float | None,
+    profile: list[tuple[float, float, float]] | None = None,
 ) -> SeedSolution:
     # τ counts as identified when the data, not its prior, carry most of what is known of it.
     identified = None if tau_sd is None else bool(tau_sd < TAU_IDENTIFIED_FRACTION * opts.tau_prior_sd_s)
@@ -640,6 +689,7 @@ def _summarise_seed(
         iterations=fit.iterations,
         noise=model.opts.spec,
         time_offset_identified=identified,
+        diagnostics=_diagnostics(model, fit, inl, profile or []),
     )
 
 
@@ -694,12 +744,14 @@ def localize(
     best_tau, best_s, best_score = opts.tau_prior_s, x0, np.inf
     s_prev = x0
     k0 = _irls(base, x0, opts.robust, 5).scale
+    profile: list[tuple[float, float, float]] = []  # (τ, score, inlier RMS) for Diagnostics
     for tau in _tau_grid(opts):
         m = _Model(poses, distances, float(tau), opts, False, False, tip)
         if len(m.pairs) < opts.min_pairs:
             continue
         f = _irls(m, s_prev, opts.robust, 10, scale=k0)
         score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
+        profile.append((float(tau), score, _profile_rms(f, opts)))
         s_prev = f.x
         if score < best_score:
             best_tau, best_s, best_score = float(tau), f.x, score
@@ -711,7 +763,7 @@ def localize(
     _require_pairs(model, opts)
     fit = _final(model, np.r_[best_s, best_tau], opts)
     tau = float(fit.x[-1])
-    sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))))
+    sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))), profile)
     return sol
 
 
@@ -862,6 +914,7 @@ def calibrate_tip(
         starts.append(np.r_[s0, tip0])
     fits = [_irls(base, x, opts.robust, 12) for x in starts]
     x0 = min(fits, key=lambda f: f.cost if np.all(np.isfinite(f.x)) else np.inf).x
+    profile: list[tuple[float, float, float]] = []  # (τ, score, inlier RMS) for Diagnostics
     if tau_fixed is None:
         best_tau, best_x, best_score = opts.tau_prior_s, x0, np.inf
         x_prev = x0
@@ -873,6 +926,7 @@ def calibrate_tip(
             f = _irls(m, x_prev, opts.robust, 12, scale=k0)
             x_prev = f.x
             score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
+            profile.append((float(tau), score, _profile_rms(f, opts)))
             if score < best_score:
                 best_tau, best_x, best_score = float(tau), f.x, score
         model = _Model(poses, distances, best_tau, opts, True, True, None)
@@ -908,6 +962,7 @@ def calibrate_tip(
         pairing=model.stats,
         tilt_spread_deg=spread,
         iterations=fit.iterations,
+        diagnostics=_diagnostics(model, fit, inl, profile),
     )
 
 

@@ -2,8 +2,9 @@
 
 Key space under `seedloc/<node>/`: seed, probe/tip, probe/distance, guidance, status, health/<device>,
 event, calibration (publish); cmd/<verb>, status, seed (queryable: a late joiner asks `seed` for the
-latest estimate); alive and device/<name>/alive (liveliness tokens). Payloads are JSON with
-Encoding.APPLICATION_JSON and a `schema` field.
+latest estimate), calibration/detail (queryable: the last calibration's plot data); alive and
+device/<name>/alive (liveliness tokens). Payloads are JSON with Encoding.APPLICATION_JSON and a `schema`
+field.
 
 Queryables use zenoh's FIFO handler and are polled by the pipeline thread, so commands run on the one
 thread that owns the state and no zenoh callback thread is ever started.
@@ -51,7 +52,7 @@ def dumps(payload: dict[str, Any]) -> str:
 class Request:
     """One query taken from a queryable: which endpoint, the verb, its payload and parameters."""
 
-    endpoint: str  # "cmd", "status" or "seed"
+    endpoint: str  # "cmd", "status", "seed" or "calibration/detail"
     verb: str
     payload: bytes
     parameters: dict[str, str]
@@ -78,6 +79,7 @@ class Bus:
             "cmd": self.session.declare_queryable(f"{self.prefix}/cmd/*"),
             "status": self.session.declare_queryable(f"{self.prefix}/status"),
             "seed": self.session.declare_queryable(f"{self.prefix}/seed"),
+            "calibration/detail": self.session.declare_queryable(f"{self.prefix}/calibration/detail"),
         }
         self._alive = self.session.liveliness().declare_token(f"{self.prefix}/alive")
         self._device_tokens: dict[str, Any] = {}

@@ -327,6 +327,14 @@ class Daemon:
             else:
                 req.reply_error("no estimate yet")
             return
+        if req.endpoint == "calibration/detail":
+            if self.pipeline.calibration_detail is not None:
+                req.reply(self.pipeline.calibration_detail)
+            else:
+                req.reply_error(
+                    "no calibration solved since the daemon started: run calibrate-tip or calibrate-time"
+                )
+            return
         try:
             cmd = parse_command(req.verb, req.payload, req.parameters, now)
         except CommandError as exc:

@@ -24,6 +24,7 @@ from seedloc.estimator.geometry import quat_to_matrix_one
 from seedloc.estimator.live import LiveConfig, LiveEstimate, LiveFilter
 from seedloc.estimator.samples import DistanceSample, PoseSample
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.service.calibration_detail import detail_message
 from seedloc.service.config import Config
 
 log = logging.getLogger(__name__)
@@ -163,6 +164,8 @@ class Pipeline:
         self.seq = 0
         self.live: LiveFilter | None = None
         self.latest: dict[str, Any] | None = None
+        # The last calibration's plot data (service/calibration_detail.py), answered on `calibration/detail`.
+        self.calibration_detail: dict[str, Any] | None = None
         self.message = ""
         self._poses: deque[PoseSample] = deque(maxlen=CALIBRATION_MAX_POSES)
         self._dists: deque[DistanceSample] = deque(maxlen=CALIBRATION_MAX_DISTANCES)
@@ -366,8 +369,9 @@ class Pipeline:
 
     def _calibrate_tip(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
         poses, dists = self._tracks()
+        opts = solve.SolveOptions(spec=self.spec, time_offset_s=None)
         try:
-            sol = solve.calibrate_tip(poses, dists, solve.SolveOptions(spec=self.spec, time_offset_s=None))
+            sol = solve.calibrate_tip(poses, dists, opts)
         except (solve.SolveError, ValueError) as exc:
             raise CommandError(f"tip calibration failed: {exc}") from None
         detail = sol.as_dict()
@@ -375,19 +379,16 @@ class Pipeline:
         tip = (float(sol.tip_mm[0]), float(sol.tip_mm[1]), float(sol.tip_mm[2]))
         self.calibration = Calibration(tip, sol.time_offset_s, "tip-calibration", detail)
         result = self.calibration.as_dict()
+        self._keep_detail("tip-calibration", result, sol, poses, dists, detail["date_unix_s"], opts)
         return result, [Output("calibration", result, record="calibration"),
                                   self._event("tip-calibrated", {"residual_rms_mm": sol.residual_rms_mm}, host_ns)]  # fmt: skip
 
     def _calibrate_time(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
         assert self.calibration is not None
         poses, dists = self._tracks()
+        opts = solve.SolveOptions(spec=self.spec, time_offset_s=None)
         try:
-            sol = solve.localize(
-                poses,
-                dists,
-                np.asarray(self.calibration.tip_mm),
-                solve.SolveOptions(spec=self.spec, time_offset_s=None),
-            )
+            sol = solve.localize(poses, dists, np.asarray(self.calibration.tip_mm), opts)
         except (solve.SolveError, ValueError) as exc:
             raise CommandError(f"time calibration failed: {exc}") from None
         detail = dict(self.calibration.detail)
@@ -401,8 +402,29 @@ class Pipeline:
             self.calibration.tip_mm, sol.time_offset_s, self.calibration.source, detail
         )
         result = self.calibration.as_dict()
+        self._keep_detail("time-calibration", result, sol, poses, dists, detail["time_calibrated_unix_s"], opts)
         return result, [Output("calibration", result, record="calibration"),
                                   self._event("time-calibrated", {"time_offset_s": sol.time_offset_s}, host_ns)]  # fmt: skip
+
+    def _keep_detail(
+        self,
+        kind: str,
+        calibration: dict[str, Any],
+        sol: solve.TipSolution | solve.SeedSolution,
+        poses: PoseTrack,
+        dists: DistanceTrack,
+        date_unix_s: float,
+        opts: solve.SolveOptions,
+    ) -> None:
+        """Keep the plot data of the calibration just solved (never published: asked for on a queryable)."""
+        if sol.diagnostics is None:
+            return
+        firsts = [float(tr.t_s[0]) for tr in (poses, dists) if len(tr)]
+        self.calibration_detail = detail_message(
+            node=self.cfg.node, kind=kind, calibration=calibration, diagnostics=sol.diagnostics,
+            t0_s=min(firsts, default=0.0), date_unix_s=date_unix_s, time_offset_sd_s=sol.time_offset_sd_s,
+            residual_rms_mm=sol.residual_rms_mm, n_used=sol.n_used, n_rejected=sol.n_rejected, opts=opts,
+        )  # fmt: skip
 
     def device_event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:
         """An event the daemon raises about its devices (fault, reconnection, overflow): published and

@@ -61,6 +61,8 @@ KEEP_EVENTS = 30
 COMMAND_TIMEOUT_S = {"calibrate-tip": 120.0, "calibrate-time": 120.0, "stop": 120.0}
 AUTH_FAIL_DELAY_S = 1.0
 MAX_COMMANDS_IN_FLIGHT = 4
+CALIBRATION_DETAIL_KEY = "calibration/detail"  # queryable: the last calibration's plot data (docs/zenoh.md)
+CALIBRATION_DETAIL_TIMEOUT_S = 5.0
 
 
 @dataclass
@@ -147,6 +149,8 @@ class UiServer:
         app = web.Application(middlewares=[_headers])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
+        app.router.add_get("/calibration", self._calibration_page)  # the calibration result (docs/ui.md)
+        app.router.add_get("/calibration.json", self._calibration_detail)
         app.router.add_static("/static/", STATIC, follow_symlinks=False)
         self.runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=2.0)
         await self.runner.setup()
@@ -277,6 +281,21 @@ class UiServer:
     async def _index(self, request: web.Request) -> web.StreamResponse:
         return web.FileResponse(STATIC / "index.html")
 
+    # ----- the calibration result page (docs/ui.md): viewing only, so every role may see it --------------
+    async def _calibration_page(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(STATIC / "calibration.html")
+
+    async def _calibration_detail(self, request: web.Request) -> web.StreamResponse:
+        """The daemon's `calibration/detail` queryable, relayed: asked when a page wants it, never pushed
+        (it is tens of kB, and only this page draws it)."""
+        ok, data = await self._query(CALIBRATION_DETAIL_KEY, None, CALIBRATION_DETAIL_TIMEOUT_S)
+        if ok and isinstance(data, dict):
+            return web.json_response(data, dumps=_dumps)
+        # Nothing to draw: no calibration yet (the daemon's own words), or no daemon.
+        error = str(data) if not ok else "the daemon's calibration detail is not a JSON object"
+        return web.json_response({"error": error}, status=503, dumps=_dumps)
+
+    # -------------------------------------------------------------------------------------------------
     def _same_origin(self, request: web.Request) -> bool:
         """A page from another site must not drive the cart through the operator's browser."""
         origin = request.headers.get("Origin")

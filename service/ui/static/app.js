@@ -102,6 +102,11 @@ function onReply(m) {
       text += `; tip ${vec(c.tip_mm)} mm, τ ${fmt(1e3 * c.time_offset_s, 1)} ms`;
     }
     showReply(true, text);
+    if (r.calibration) { // a calibration just solved: offer its plots to judge it by (calibration.js)
+      const a = document.createElement("a");
+      a.href = "/calibration"; a.id = "reply-calibration"; a.textContent = " · check it: residuals and τ profile →";
+      $("reply").append(a);
+    }
   } else {
     showReply(false, `${label} refused: ${m.error}`);
   }
