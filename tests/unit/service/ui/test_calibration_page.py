@@ -1,0 +1,158 @@
+"""The calibration result page in headless Chromium, after a real time calibration on the emulated cart.
+
+As on the cart: the NDI emulator on TCP, `seedloc run` with the emulated probe and a known tip, one
+`seedloc ui`; the page's Time calibration and Solve τ buttons run the calibration, the reply links to
+/calibration, and that page must show the daemon's numbers and draw its three plots (checked on pixels).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import subprocess
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.hil.support import SCENE, free_port, stop, wait_port, write_config
+from tests.unit.service.ui.test_page import CHROMIUM, PY, SHOTS, _text, _wait_text
+
+pytestmark = [
+    pytest.mark.skipif(
+        CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
+    ),
+    pytest.mark.slow,  # the daemon in real time
+]
+
+ACQUISITION_S = 4.0  # of real time: ~180 readings, plenty for τ (the solver needs 20 pairs)
+
+
+@pytest.fixture(scope="module")
+def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    folder = tmp_path_factory.mktemp("calpage")
+    ndi_port, zport = free_port(), free_port()
+    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        with open(folder / "ndi.log", "wb") as f:
+            procs.append(subprocess.Popen(
+                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", SCENE,
+                 "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=f))  # fmt: skip
+        wait_port(ndi_port)
+        cfg = write_config(folder, "calpage", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns,
+                           {"enabled": False})  # fmt: skip
+        # The daemon, the ui and the browser start side by side: each takes seconds to import on a busy box.
+        with open(folder / "daemon.log", "wb") as f:
+            daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
+                                      stdout=subprocess.PIPE, stderr=f)  # fmt: skip
+        procs.append(daemon)
+        with open(folder / "ui.log", "wb") as f:
+            ui = subprocess.Popen([*PY, "ui", "--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}"],
+                                  stdout=subprocess.PIPE, stderr=f)  # fmt: skip
+        procs.append(ui)
+        from playwright.sync_api import sync_playwright
+
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            try:
+                assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
+                assert ui.stdout is not None
+                line = ui.stdout.readline()
+                assert line, (folder / "ui.log").read_text()
+                yield {"browser": browser, "url": json.loads(line)["ui"]}
+            finally:
+                browser.close()
+    finally:
+        for p in reversed(procs):
+            stop(p)
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+
+
+def _blue(img: np.ndarray) -> int:  # used readings and the τ cost curve
+    return int(((img[..., 2] > 150) & (img[..., 2] > img[..., 0] + 80)).sum())
+
+
+def _green(img: np.ndarray) -> int:  # the chosen τ
+    return int(((img[..., 1] > 150) & (img[..., 1] > img[..., 0] + 60) & (img[..., 1] > img[..., 2] + 30)).sum())
+
+
+def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dict[str, Any]) -> None:
+    errors: list[str] = []
+    ctx = cart["browser"].new_context(viewport={"width": 1280, "height": 800})
+    try:
+        page = ctx.new_page()
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(cart["url"])
+        _wait_text(page, "#role", "operator")
+        _wait_text(page, "#link", "daemon connected")
+        page.click("button.cmd[data-mode=time-calibration]")
+        _wait_text(page, "#reply", r"start time-calibration: done")
+        page.wait_for_timeout(1e3 * ACQUISITION_S)
+        page.click("button.cmd[data-verb=calibrate-time]")
+        reply = _wait_text(page, "#reply", r"calibrate-time: (done|refused)", 60)
+        assert "done" in reply, reply
+        tau_ms = re.search(r"τ (-?[0-9.]+) ms", reply)
+        assert tau_ms, reply
+        page.click("#reply-calibration")  # the reply offers the plots
+        page.wait_for_url(re.compile(r"/calibration$"))
+        page.wait_for_function("() => window.seedlocCalibration.draws > 0", timeout=15_000)
+
+        shown = page.evaluate("window.seedlocCalibration.detail")
+        detail = page.request.get(cart["url"] + "calibration.json").json()
+        assert shown == detail and detail["kind"] == "time-calibration"
+        r = detail["residuals"]
+        assert r["n"] == detail["n_used"] + detail["n_rejected"] == len(r["resid_mm"]) > 100
+        # The numbers on the page are the calibration's: the command's reply, then the detail.
+        assert f"{1e3 * detail['time_offset_s']:.1f}" == tau_ms.group(1)
+        assert _text(page, "#fig-tau").startswith(
+            f"{1e3 * detail['time_offset_s']:.1f} ± {1e3 * detail['time_offset_sd_s']:.1f} ms"
+        )
+        assert _text(page, "#fig-tip") == "[5.00, -8.00, 150.00]"
+        assert _text(page, "#fig-counts") == f"{detail['n_used']} used · {detail['n_rejected']} rejected"
+        assert _text(page, "#fig-rms").startswith(f"{detail['residual_rms_mm']:.2f} mm")
+        assert _text(page, "#fig-kind") == "time calibration"
+        verdict = _text(page, "#cal-verdict")
+        if detail["verdict"]["ok"]:
+            assert verdict.startswith("✓ Nothing looks wrong")
+        else:
+            assert all(p in verdict for p in detail["verdict"]["problems"]), verdict
+        # The plots are drawn: readings (blue) on both residual plots, the profile and the chosen τ.
+        for sel in ("#plot-time", "#plot-range"):
+            assert _blue(_pixels(page.locator(sel).screenshot())) > 300, sel
+        tau_img = _pixels(page.locator("#plot-tau").screenshot())
+        assert _blue(tau_img) > 200 and _green(tau_img) > 100
+        if SHOTS is not None:
+            SHOTS.mkdir(parents=True, exist_ok=True)
+            (SHOTS / "calibration-1280.png").write_bytes(page.screenshot(full_page=True))
+            (SHOTS / "calibration-detail.json").write_text(json.dumps(detail))
+        # The live page shows the same τ as the calibration in use, and links here.
+        page.click("a.back")
+        _wait_text(page, "#calibration", rf"τ {re.escape(tau_ms.group(1))} ms")
+        assert page.locator("#calibration-link").get_attribute("href") == "/calibration"
+    finally:
+        ctx.close()
+    tablet = cart["browser"].new_context(viewport={"width": 768, "height": 1024})
+    try:
+        page = tablet.new_page()
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(cart["url"] + "calibration")
+        page.wait_for_function("() => window.seedlocCalibration.draws > 0", timeout=15_000)
+        assert page.evaluate("document.documentElement.scrollWidth") <= 768
+        for sel in ("#cal-verdict", "#fig-tau", "#plot-time", "#plot-range", "#plot-tau"):
+            box = page.locator(sel).bounding_box()
+            assert box is not None and box["width"] > 200 and box["x"] >= 0 and box["x"] + box["width"] <= 768
+        assert _blue(_pixels(page.locator("#plot-time").screenshot())) > 300
+        if SHOTS is not None:
+            (SHOTS / "calibration-768.png").write_bytes(page.screenshot(full_page=True))
+    finally:
+        tablet.close()
+    assert errors == [], errors

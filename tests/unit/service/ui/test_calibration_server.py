@@ -1,0 +1,69 @@
+"""`seedloc ui`'s calibration result page: served with the same policy, and its data relayed from the
+daemon's `calibration/detail` queryable (or a clear error when there is none), to viewers too."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import aiohttp
+import zenoh
+
+from tests.unit.service.ui.test_server import NODE, run, system
+
+DETAIL = {"schema": "seedloc.calibration-detail/1", "node": NODE, "kind": "time-calibration", "time_offset_s": 0.04,
+          "residuals": {"n": 2, "shown": 2, "t_s": [0.0, 0.1], "d_mm": [20.0, 21.0], "resid_mm": [0.1, -0.2],
+                        "rejected": [1]}}  # fmt: skip
+
+
+def test_the_calibration_page_is_served_with_a_same_origin_policy() -> None:
+    async def body() -> None:
+        async with system() as (_, _, url), aiohttp.ClientSession() as http:
+            async with http.get(url + "calibration") as r:
+                assert r.status == 200 and "calibration.js" in await r.text()
+                assert r.headers["Content-Security-Policy"].startswith("default-src 'self'")
+            for asset in ("calibration.js", "calibration.css"):
+                async with http.get(url + "static/" + asset) as r:
+                    assert r.status == 200, asset
+            async with http.get(url) as r:  # the live page links to it
+                assert 'href="/calibration"' in await r.text()
+
+    run(body)
+
+
+def test_the_detail_is_relayed_from_the_daemons_queryable_even_to_a_viewer() -> None:
+    async def body() -> None:
+        # A viewer: loopback is not an operator here, and needs no token to look.
+        async with system(loopback_operator=False) as (_, daemon, url), aiohttp.ClientSession() as http:
+            async with http.get(url + "calibration.json") as r:  # the daemon has none yet: no reply at all
+                assert r.status == 503 and "no reply from the daemon" in (await r.json())["error"]
+            q = daemon.session.declare_queryable(f"seedloc/{NODE}/calibration/detail")
+            asked: list[str] = []
+
+            async def answer(reply: dict | None) -> None:
+                while (query := q.try_recv()) is None:
+                    await asyncio.sleep(0.005)
+                asked.append(str(query.key_expr))
+                with query:
+                    if reply is None:
+                        query.reply_err(json.dumps({"error": "no calibration solved since the daemon started"}))
+                    else:
+                        query.reply(str(query.key_expr), json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+            await asyncio.sleep(0.3)  # the queryable reaches the ui's session
+            for reply, status in ((None, 503), (DETAIL, 200)):
+                answering = asyncio.create_task(answer(reply))
+                async with http.get(url + "calibration.json") as r:
+                    got = await r.json()
+                    assert r.status == status and r.headers["Content-Type"].startswith("application/json")
+                    assert r.headers["Content-Security-Policy"].startswith("default-src 'self'")
+                await answering
+                if reply is None:
+                    assert got == {"error": "no calibration solved since the daemon started"}
+                else:
+                    assert got == DETAIL
+            assert asked == [f"seedloc/{NODE}/calibration/detail"] * 2
+            assert [v for v, _ in daemon.queries] == []  # no command was sent for it
+            q.undeclare()
+
+    run(body)
