@@ -125,7 +125,9 @@ def _profile_rms(f: Fit, opts: SolveOptions) -> float:
 def _diagnostics(
     model: _Model, fit: Fit, inl: BoolArray, profile: list[tuple[float, float, float]]
 ) -> Diagnostics:
-    grid, cost, rms = (np.asarray(c, dtype=float) for c in zip(*profile, strict=True)) if profile else _no_profile()
+    grid, cost, rms = (
+        (np.asarray(c, dtype=float) for c in zip(*profile, strict=True)) if profile else _no_profile()
+    )
     return Diagnostics(
         t_s=np.asarray(model.dist.t_s[model.pairs.index], dtype=float),
         d_mm=np.asarray(model.pairs.d_mm, dtype=float),

@@ -37,7 +37,9 @@ def decimate(inlier: np.ndarray, max_points: int = MAX_POINTS) -> np.ndarray:
         return np.arange(n)
     rejected, used = np.flatnonzero(~inlier), np.flatnonzero(inlier)
     n_rej = min(len(rejected), MAX_REJECTED_POINTS)
-    keep_rej = rejected[np.linspace(0, len(rejected) - 1, n_rej).round().astype(int)] if n_rej else rejected[:0]
+    keep_rej = (
+        rejected[np.linspace(0, len(rejected) - 1, n_rej).round().astype(int)] if n_rej else rejected[:0]
+    )
     n_used = min(len(used), max_points - n_rej)
     keep_used = used[np.linspace(0, len(used) - 1, n_used).round().astype(int)] if n_used else used[:0]
     return np.sort(np.unique(np.r_[keep_rej, keep_used]))

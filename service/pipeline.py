@@ -375,11 +375,12 @@ class Pipeline:
         except (solve.SolveError, ValueError) as exc:
             raise CommandError(f"tip calibration failed: {exc}") from None
         detail = sol.as_dict()
-        detail["date_unix_s"] = host_ns * 1e-9 + self.wall_offset_s
+        date_unix_s = host_ns * 1e-9 + self.wall_offset_s
+        detail["date_unix_s"] = date_unix_s
         tip = (float(sol.tip_mm[0]), float(sol.tip_mm[1]), float(sol.tip_mm[2]))
         self.calibration = Calibration(tip, sol.time_offset_s, "tip-calibration", detail)
         result = self.calibration.as_dict()
-        self._keep_detail("tip-calibration", result, sol, poses, dists, detail["date_unix_s"], opts)
+        self._keep_detail("tip-calibration", result, sol, poses, dists, date_unix_s, opts)
         return result, [Output("calibration", result, record="calibration"),
                                   self._event("tip-calibrated", {"residual_rms_mm": sol.residual_rms_mm}, host_ns)]  # fmt: skip
 
@@ -392,17 +393,13 @@ class Pipeline:
         except (solve.SolveError, ValueError) as exc:
             raise CommandError(f"time calibration failed: {exc}") from None
         detail = dict(self.calibration.detail)
-        detail.update(
-            {
-                "time_offset_sd_s": sol.time_offset_sd_s,
-                "time_calibrated_unix_s": host_ns * 1e-9 + self.wall_offset_s,
-            }
-        )
+        date_unix_s = host_ns * 1e-9 + self.wall_offset_s
+        detail.update({"time_offset_sd_s": sol.time_offset_sd_s, "time_calibrated_unix_s": date_unix_s})
         self.calibration = Calibration(
             self.calibration.tip_mm, sol.time_offset_s, self.calibration.source, detail
         )
         result = self.calibration.as_dict()
-        self._keep_detail("time-calibration", result, sol, poses, dists, detail["time_calibrated_unix_s"], opts)
+        self._keep_detail("time-calibration", result, sol, poses, dists, date_unix_s, opts)
         return result, [Output("calibration", result, record="calibration"),
                                   self._event("time-calibrated", {"time_offset_s": sol.time_offset_s}, host_ns)]  # fmt: skip
 

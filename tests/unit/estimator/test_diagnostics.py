@@ -14,7 +14,9 @@ TAU_S = 0.05
 SPEC = quality.NoiseSpec(sigma_d_mm=0.5, sigma_p_mm=(0.0, 0.0, 0.0), sigma_r_deg=0.0)
 
 
-def acquisition(name: str, duration_s: float, seed: int = 4) -> tuple[object, PoseTrack, DistanceTrack, np.ndarray]:
+def acquisition(
+    name: str, duration_s: float, seed: int = 4
+) -> tuple[object, PoseTrack, DistanceTrack, np.ndarray]:
     """Exact poses at 60 Hz; readings at 45 Hz stamped τ late, with 0.5 mm noise and 3 % readings 8–15 mm long."""
     scene = scenario(name, seed)
     scene = dataclasses.replace(scene, motion=dataclasses.replace(scene.motion, duration_s=duration_s))

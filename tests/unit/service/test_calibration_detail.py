@@ -42,7 +42,7 @@ def test_a_time_calibration_keeps_its_residuals_and_tau_profile() -> None:
     assert np.sqrt(np.mean(used**2)) == pytest.approx(d["residual_rms_mm"], abs=1e-3)
     # Time from the acquisition's start; the readings' own ranges.
     assert 0.0 <= min(r["t_s"]) < 0.5 and 14.0 < max(r["t_s"]) <= 15.1  # readings stamped 60 ms late
-    assert 0.0 < min(r["d_mm"]) and max(r["d_mm"]) <= 50.0 + 3.0
+    assert min(r["d_mm"]) > 0.0 and max(r["d_mm"]) <= 50.0 + 3.0
     # The profile's lowest grid point is the grid point nearest the solved τ. (How near the solved τ is to the
     # scene's latency is the estimator's business: tests/unit/estimator/test_diagnostics.py.)
     prof = d["tau_profile"]

@@ -59,7 +59,9 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             try:
-                assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
+                assert daemon.stdout is not None and daemon.stdout.readline(), (
+                    folder / "daemon.log"
+                ).read_text()
                 assert ui.stdout is not None
                 line = ui.stdout.readline()
                 assert line, (folder / "ui.log").read_text()
@@ -82,7 +84,9 @@ def _blue(img: np.ndarray) -> int:  # used readings and the τ cost curve
 
 
 def _green(img: np.ndarray) -> int:  # the chosen τ
-    return int(((img[..., 1] > 150) & (img[..., 1] > img[..., 0] + 60) & (img[..., 1] > img[..., 2] + 30)).sum())
+    return int(
+        ((img[..., 1] > 150) & (img[..., 1] > img[..., 0] + 60) & (img[..., 1] > img[..., 2] + 30)).sum()
+    )
 
 
 def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dict[str, Any]) -> None:

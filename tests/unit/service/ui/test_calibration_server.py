@@ -46,9 +46,13 @@ def test_the_detail_is_relayed_from_the_daemons_queryable_even_to_a_viewer() -> 
                 asked.append(str(query.key_expr))
                 with query:
                     if reply is None:
-                        query.reply_err(json.dumps({"error": "no calibration solved since the daemon started"}))
+                        query.reply_err(
+                            json.dumps({"error": "no calibration solved since the daemon started"})
+                        )
                     else:
-                        query.reply(str(query.key_expr), json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+                        query.reply(
+                            str(query.key_expr), json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON
+                        )
 
             await asyncio.sleep(0.3)  # the queryable reaches the ui's session
             for reply, status in ((None, 503), (DETAIL, 200)):
