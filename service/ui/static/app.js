@@ -104,8 +104,8 @@ function onReply(m) {
     showReply(true, text);
     if (r.calibration) { // a calibration just solved: offer its plots to judge it by (calibration.js)
       const a = document.createElement("a");
-      a.href = "/calibration"; a.id = "reply-calibration"; a.textContent = " · check it: residuals and τ profile →";
-      $("reply").append(a);
+      a.href = "/calibration"; a.id = "reply-calibration"; a.textContent = "check it: residuals and τ profile →";
+      $("reply").append(" · ", a);
     }
   } else {
     showReply(false, `${label} refused: ${m.error}`);

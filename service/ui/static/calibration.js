@@ -36,12 +36,10 @@ function showError(text) {
   state.detail = null;
   const v = $("cal-verdict");
   v.className = "verdict none";
-  v.textContent = `No calibration result to show: ${text}`;
+  v.textContent = `No calibration result to show: ${text}${/[.?!]$/.test(text) ? "" : "."} ` +
+    "After Solve tip or Solve τ on the live page, its plots appear here.";
   $("cal-figures").replaceChildren();
-  for (const id of ["plot-time", "plot-range", "plot-tau"]) {
-    const { ctx, w, h } = setup($(id));
-    ctx.fillStyle = COLOURS.bg; ctx.fillRect(0, 0, w, h);
-  }
+  document.querySelector("main.cal").classList.add("empty"); // no blank plots
 }
 
 // A new calibration arrives as a small `calibration` message on the WebSocket; its plots are fetched then.
@@ -52,6 +50,7 @@ function connect() {
     let m;
     try { m = JSON.parse(ev.data); } catch (e) { return; }
     if (m.type === "hello") $("node").textContent = `node ${m.node} · calibration result`;
+    if (m.type === "link" && m.up && !state.detail) load(); // the daemon is (back): ask again
     if (m.type === "msg" && m.key === "calibration" && m.data) {
       const shown = state.detail ? state.detail.date_unix_s : 0;
       if (newest(m.data) > shown + 1e-6) load();
@@ -63,6 +62,7 @@ function connect() {
 // ----- the numbers --------------------------------------------------------------------------------------
 function render() {
   const d = state.detail;
+  document.querySelector("main.cal").classList.remove("empty");
   const v = $("cal-verdict");
   if (d.verdict.ok) {
     v.className = "verdict ok";

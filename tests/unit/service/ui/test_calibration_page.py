@@ -95,6 +95,11 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
     try:
         page = ctx.new_page()
         page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(cart["url"] + "calibration")  # before any calibration: the daemon's own reason, no plots
+        _wait_text(
+            page, "#cal-verdict", "No calibration result to show: no calibration solved since the daemon"
+        )
+        assert not page.locator("#plot-time").is_visible()
         page.goto(cart["url"])
         _wait_text(page, "#role", "operator")
         _wait_text(page, "#link", "daemon connected")
@@ -106,6 +111,9 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
         assert "done" in reply, reply
         tau_ms = re.search(r"τ (-?[0-9.]+) ms", reply)
         assert tau_ms, reply
+        if SHOTS is not None:
+            SHOTS.mkdir(parents=True, exist_ok=True)
+            (SHOTS / "calibrated-1280.png").write_bytes(page.screenshot())
         page.click("#reply-calibration")  # the reply offers the plots
         page.wait_for_url(re.compile(r"/calibration$"))
         page.wait_for_function("() => window.seedlocCalibration.draws > 0", timeout=15_000)
@@ -135,7 +143,6 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
         tau_img = _pixels(page.locator("#plot-tau").screenshot())
         assert _blue(tau_img) > 200 and _green(tau_img) > 100
         if SHOTS is not None:
-            SHOTS.mkdir(parents=True, exist_ok=True)
             (SHOTS / "calibration-1280.png").write_bytes(page.screenshot(full_page=True))
             (SHOTS / "calibration-detail.json").write_text(json.dumps(detail))
         # The live page shows the same τ as the calibration in use, and links here.
