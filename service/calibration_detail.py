@@ -4,17 +4,23 @@ After `calibrate-tip` or `calibrate-time` the daemon keeps one `seedloc.calibrat
 answers it on the queryable `seedloc/<node>/calibration/detail`: every paired reading's range residual
 against its time and its measured range (used or rejected), τ's profile at its grid, the figures, and a
 verdict naming what looks wrong. The `calibration` message itself stays small; this one is bounded
-(MAX_POINTS readings) and asked for only by whoever draws it.
+(MAX_POINTS readings) and asked for only by whoever draws it. It is saved beside the tip file, so after
+a restart the calibration loaded from that file still has its plots.
 """
 
 from __future__ import annotations
 
+import json
+import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from seedloc.estimator import solve
 from seedloc.estimator.quality import NoiseSpec
+
+log = logging.getLogger(__name__)
 
 DETAIL_SCHEMA = "seedloc.calibration-detail/1"
 MAX_POINTS = 2000  # readings sent at most; a 5-minute acquisition has 13 500 (pipeline.CALIBRATION_MAX_*)
@@ -152,3 +158,43 @@ def detail_message(
         },
         "verdict": {"ok": not problems, "problems": problems},
     }
+
+
+def detail_path(tip_path: Path) -> Path:
+    """Where the plot data of the calibration saved in tip_path are kept: beside it (tip.json → tip.detail.json)."""
+    return tip_path.with_name(tip_path.stem + ".detail.json")
+
+
+def save_detail(detail: dict[str, Any], tip_path: Path) -> None:
+    """Write it beside the tip file (atomic rename). A failure is logged: the calibration itself is saved."""
+    path = detail_path(tip_path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    try:
+        tmp.write_text(json.dumps(detail, allow_nan=False, separators=(",", ":")) + "\n", encoding="utf-8")
+        tmp.replace(path)
+    except (OSError, ValueError) as exc:
+        log.error("cannot save the calibration's plot data to %s: %s", path, exc)
+
+
+def load_detail(
+    tip_path: Path, tip_mm: tuple[float, float, float], time_offset_s: float
+) -> dict[str, Any] | None:
+    """The plot data saved beside tip_path, if they are those of this tip and τ (else None: a tip file
+    replaced by hand, or written by `seedloc calibrate-tip`, has no plots of its own here)."""
+    path = detail_path(tip_path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        log.warning("calibration plot data %s unreadable (%s); the page will have none", path, exc)
+        return None
+    if (
+        isinstance(data, dict)
+        and data.get("schema") == DETAIL_SCHEMA
+        and data.get("tip_mm") == list(tip_mm)
+        and data.get("time_offset_s") == time_offset_s
+    ):
+        return data
+    log.info("calibration plot data %s belong to another calibration; not used", path)
+    return None

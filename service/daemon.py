@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 from seedloc.drivers.base import Sample
 from seedloc.estimator.samples import DistanceSample, PoseSample
 from seedloc.service.bus import Bus, Request, zenoh_config
+from seedloc.service.calibration_detail import load_detail, save_detail
 from seedloc.service.config import EX_CONFIG, Config, ConfigError, load_config
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.foxglove import FoxgloveScene
@@ -84,6 +85,10 @@ class Daemon:
         self._wall_offset_ns = round(self.wall_offset_s * 1e9)
         self.calibration = load_calibration(cfg)
         self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
+        if self.calibration is not None and self.calibration.source != "config":  # loaded from a tip file
+            self.pipeline.calibration_detail = load_detail(
+                Path(self.calibration.source), self.calibration.tip_mm, self.calibration.time_offset_s
+            )
         self.navigator = Navigator(cfg, self.wall_offset_s) if cfg.navigation.tools else None
         self.queue: queue.Queue[tuple[str, Sample | DeviceEvent, int]] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
@@ -318,6 +323,8 @@ class Daemon:
             if o.key == "calibration" and self.pipeline.calibration is not None:
                 save_calibration(self.pipeline.calibration, self.tip_path)
                 log.info("calibration saved to %s", self.tip_path)
+                if self.pipeline.calibration_detail is not None:  # its plots, for the page after a restart
+                    save_detail(self.pipeline.calibration_detail, self.tip_path)
 
     def _handle_request(self, req: Request) -> None:
         now = time.monotonic_ns()
@@ -330,9 +337,12 @@ class Daemon:
         if req.endpoint == "calibration/detail":
             if self.pipeline.calibration_detail is not None:
                 req.reply(self.pipeline.calibration_detail)
+            elif self.pipeline.calibration is None:
+                req.reply_error("no calibration yet: run a tip calibration (calibrate-tip)")
             else:
                 req.reply_error(
-                    "no calibration solved since the daemon started: run calibrate-tip or calibrate-time"
+                    f"the calibration in use (from {self.pipeline.calibration.source}) was not solved here and "
+                    "has no plots saved: run calibrate-tip or calibrate-time to see some"
                 )
             return
         try:

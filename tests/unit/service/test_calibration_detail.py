@@ -1,10 +1,11 @@
 """The last calibration's plot data (`calibration/detail`): built from the solve, bounded, schema-valid,
-and a verdict that names what looks wrong."""
+a verdict that names what looks wrong, and kept beside the tip file across a restart."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,9 @@ import pytest
 from seedloc.drivers.scene import scenario
 from seedloc.estimator import quality, solve
 from seedloc.service import calibration_detail as cd
-from seedloc.service.pipeline import Calibration, Command
+from seedloc.service.config import parse_config
+from seedloc.service.pipeline import Calibration, Command, save_calibration
+from tests.hil.support import free_port
 from tests.unit.service.test_pipeline import feed, pipeline, validator
 
 
@@ -108,3 +111,36 @@ def test_without_a_calibration_since_start_there_is_no_detail() -> None:
     p = pipeline((5.0, -8.0, 150.0))
     assert p.calibration == Calibration((5.0, -8.0, 150.0), 0.0, "test")
     assert p.calibration_detail is None
+
+
+def test_the_plots_are_saved_beside_the_tip_file_and_outlive_a_restart(tmp_path: Path) -> None:
+    from seedloc.service.daemon import Daemon
+
+    scene = scenario("S1", 3)
+    cfg = parse_config({"node": {"name": "restart"}, "recording": {"enabled": False},
+                        "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]}})  # fmt: skip
+    tip_file = tmp_path / "tip.json"
+    save_calibration(Calibration(scene.tip_in_marker_mm, 0.0, "tip-calibration"), tip_file)
+    first = Daemon(cfg, state_dir=tmp_path)
+    try:
+        assert first.calibration is not None and first.calibration.source == str(tip_file)
+        assert first.pipeline.calibration_detail is None  # a tip file without plots of its own
+        first.pipeline.on_command(Command("start", {"mode": "time-calibration"}, 0))
+        feed(first.pipeline, scene, 8.0)
+        _, outs = first.pipeline.on_command(Command("calibrate-time", {}, 1))
+        first._emit(outs, 1)  # as after a command: the calibration is saved, and now its plots too
+        detail = first.pipeline.calibration_detail
+    finally:
+        first.bus.close()
+    assert detail is not None and cd.detail_path(tip_file) == tmp_path / "tip.detail.json"
+    assert json.loads(cd.detail_path(tip_file).read_text()) == json.loads(json.dumps(detail))
+    second = Daemon(cfg, state_dir=tmp_path)
+    try:
+        assert second.pipeline.calibration_detail == json.loads(json.dumps(detail))
+    finally:
+        second.bus.close()
+    # A tip file replaced by another calibration: the saved plots are not its own, and are not shown.
+    save_calibration(Calibration((1.0, 2.0, 140.0), 0.0, "tip-calibration"), tip_file)
+    assert cd.load_detail(tip_file, (1.0, 2.0, 140.0), 0.0) is None
+    cd.detail_path(tip_file).write_text("{")
+    assert cd.load_detail(tip_file, (1.0, 2.0, 140.0), 0.0) is None

@@ -97,7 +97,9 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(cart["url"] + "calibration")  # before any calibration: the daemon's own reason, no plots
         _wait_text(
-            page, "#cal-verdict", "No calibration result to show: no calibration solved since the daemon"
+            page,
+            "#cal-verdict",
+            "No calibration result to show: the calibration in use .from config. was not solved here",
         )
         assert not page.locator("#plot-time").is_visible()
         page.goto(cart["url"])
