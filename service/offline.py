@@ -189,8 +189,9 @@ def cmd_solve(args: argparse.Namespace) -> int:
 def cmd_calibrate_tip(args: argparse.Namespace) -> int:
     poses, dists = _load(args)
     tau = _time_offset(args.time_offset)
+    opts = _options(args, tau)
     try:
-        sol = solve.calibrate_tip(poses, dists, _options(args, tau))
+        sol = solve.calibrate_tip(poses, dists, opts)
     except solve.SolveError as exc:
         raise UserError(str(exc)) from None
     out = sol.as_dict()
@@ -199,8 +200,34 @@ def cmd_calibrate_tip(args: argparse.Namespace) -> int:
     text = json.dumps(out, indent=2)
     if args.out:
         args.out.write_text(text + "\n", encoding="utf-8")
+        _save_plots(args.out, out, sol, poses, dists, opts)
     print(text)
     return 0
+
+
+def _save_plots(
+    tip_file: Path,
+    out: dict[str, Any],
+    sol: solve.TipSolution,
+    poses: PoseTrack,
+    dists: DistanceTrack,
+    opts: solve.SolveOptions,
+) -> None:
+    """The calibration's plot data beside the tip file, as the daemon saves its own: a daemon that loads
+    this tip file shows them on the cart's calibration page (docs/ui.md)."""
+    import socket
+    import time
+
+    from seedloc.service.calibration_detail import detail_message, save_detail
+
+    if sol.diagnostics is None:
+        return
+    firsts = [float(tr.t_s[0]) for tr in (poses, dists) if len(tr)]
+    save_detail(detail_message(
+        node=socket.gethostname(), kind="tip-calibration", calibration=out, diagnostics=sol.diagnostics,
+        t0_s=min(firsts, default=0.0), date_unix_s=time.time(), time_offset_sd_s=sol.time_offset_sd_s,
+        residual_rms_mm=sol.residual_rms_mm, n_used=sol.n_used, n_rejected=sol.n_rejected, opts=opts,
+    ), tip_file)  # fmt: skip
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

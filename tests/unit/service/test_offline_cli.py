@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from seedloc.service.calibration_detail import load_detail
 from seedloc.service.cli import main
 
 
@@ -59,6 +60,10 @@ def test_calibrate_tip_output_is_accepted_as_tip(tmp_path, capsys):
     )
     cal = json.loads(tip_file.read_text())
     assert np.linalg.norm(np.subtract(cal["tip_mm"], [5, -8, 150])) < 0.5
+    # Its plots beside it, for the cart's calibration page once a daemon loads this tip file.
+    detail = load_detail(tip_file, tuple(cal["tip_mm"]), cal["time_offset_s"])
+    assert detail is not None and detail["tau_profile"]["tau_s"] == []  # τ was given: no profile
+    assert detail["residuals"]["n"] == cal["n_used"] + cal["n_rejected"]
     capsys.readouterr()
     assert main(_solve(tmp_path, "--tip", str(tip_file), "--time-offset", "0")) == 0
     assert "seed_mm" in json.loads(capsys.readouterr().out)
