@@ -76,7 +76,8 @@ function render() {
   }
   const r = d.residuals;
   const tauSd = d.time_offset_sd_s === null ? "" : ` ± ${fmt(1e3 * d.time_offset_sd_s, 1)}`;
-  const ident = d.time_offset_identified === null ? "" : d.time_offset_identified ? " (identified)" : " (NOT identified)";
+  const ident = d.time_offset_sd_s === null ? " (given, not solved)" : d.time_offset_identified === false ?
+    " (NOT identified)" : " (identified)";
   const figures = [
     ["kind", "fig-kind", d.kind.replace("-", " ")],
     ["date", "fig-date", new Date(1e3 * d.date_unix_s).toLocaleString()],
@@ -222,7 +223,7 @@ function tauPlot(cv) {
     const { ctx, w, h } = setup(cv);
     ctx.fillStyle = COLOURS.bg; ctx.fillRect(0, 0, w, h);
     ctx.fillStyle = COLOURS.dim; ctx.font = "16px system-ui, sans-serif"; ctx.textAlign = "center";
-    ctx.fillText(`τ was not solved: ${fmt(tau, 1)} ms as configured`, w / 2, h / 2);
+    ctx.fillText(`τ was not solved here: ${fmt(tau, 1)} ms was given`, w / 2, h / 2);
     return;
   }
   const ts = pts.map(([t]) => 1e3 * t);
