@@ -137,6 +137,8 @@ class UiServer:
         self._pump_task: asyncio.Task[None] | None = None
         self.runner: web.AppRunner | None = None
         self.address = ""
+        # One calibration-detail query at a time: pages that reload it can never take both command threads.
+        self._detail_lock = asyncio.Lock()
 
     # ----- lifecycle ---------------------------------------------------------------------------------
     async def start(self) -> str:
@@ -288,7 +290,8 @@ class UiServer:
     async def _calibration_detail(self, request: web.Request) -> web.StreamResponse:
         """The daemon's `calibration/detail` queryable, relayed: asked when a page wants it, never pushed
         (it is tens of kB, and only this page draws it)."""
-        ok, data = await self._query(CALIBRATION_DETAIL_KEY, None, CALIBRATION_DETAIL_TIMEOUT_S)
+        async with self._detail_lock:
+            ok, data = await self._query(CALIBRATION_DETAIL_KEY, None, CALIBRATION_DETAIL_TIMEOUT_S)
         if ok and isinstance(data, dict):
             return web.json_response(data, dumps=_dumps)
         # Nothing to draw: no calibration yet (the daemon's own words), or no daemon.

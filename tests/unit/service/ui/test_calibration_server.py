@@ -71,3 +71,36 @@ def test_the_detail_is_relayed_from_the_daemons_queryable_even_to_a_viewer() -> 
             q.undeclare()
 
     run(body)
+
+
+def test_pages_reloading_the_detail_ask_the_daemon_one_at_a_time() -> None:
+    """Each query holds one of the ui's two command threads while it waits; one at a time keeps the other
+    free for a Stop whatever the pages do."""
+
+    async def body() -> None:
+        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
+            q = daemon.session.declare_queryable(f"seedloc/{NODE}/calibration/detail")
+            await asyncio.sleep(0.3)
+            overlapped = []
+
+            async def answer_slowly(n: int) -> None:
+                for _ in range(n):
+                    while (query := q.try_recv()) is None:
+                        await asyncio.sleep(0.005)
+                    await asyncio.sleep(0.3)  # a daemon busy solving
+                    overlapped.append(q.try_recv() is not None)
+                    with query:
+                        query.reply(str(query.key_expr), json.dumps(DETAIL))
+
+            answering = asyncio.create_task(answer_slowly(3))
+
+            async def get() -> int:
+                async with http.get(url + "calibration.json") as r:
+                    return r.status
+
+            assert await asyncio.gather(get(), get(), get()) == [200, 200, 200]
+            await answering
+            assert overlapped == [False, False, False]
+            q.undeclare()
+
+    run(body)
