@@ -251,11 +251,13 @@ function tauPlot(cv) {
   ctx.stroke();
   for (const [t, c] of pts) { ctx.beginPath(); ctx.arc(X(1e3 * t), Y(c), 3, 0, 2 * Math.PI); ctx.fill(); }
   ctx.restore();
-  ctx.font = "600 14px system-ui, 'DejaVu Sans', sans-serif"; ctx.fillStyle = COLOURS.tau;
+  // The label at the top centre, where a profile is lowest, on its own background over the τ line.
+  ctx.font = "600 14px system-ui, 'DejaVu Sans', sans-serif";
   const label = `τ = ${fmt(tau, 1)}${sd === null ? "" : ` ± ${fmt(sd, 1)}`} ms`;
-  const right = X(tau) > (box.x0 + box.x1) / 2;
-  ctx.textAlign = right ? "right" : "left"; ctx.textBaseline = "top";
-  ctx.fillText(label, X(tau) + (right ? -8 : 8), box.y0 + 6);
+  const tw = ctx.measureText(label).width, cx = (box.x0 + box.x1) / 2;
+  ctx.fillStyle = "rgba(27,32,39,0.85)"; ctx.fillRect(cx - tw / 2 - 5, box.y0 + 4, tw + 10, 20);
+  ctx.fillStyle = COLOURS.tau; ctx.textAlign = "center"; ctx.textBaseline = "top";
+  ctx.fillText(label, cx, box.y0 + 7);
 }
 
 function draw() {
