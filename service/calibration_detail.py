@@ -180,7 +180,7 @@ def load_detail(
     tip_path: Path, tip_mm: tuple[float, float, float], time_offset_s: float
 ) -> dict[str, Any] | None:
     """The plot data saved beside tip_path, if they are those of this tip and τ (else None: a tip file
-    replaced by hand, or written by `seedloc calibrate-tip`, has no plots of its own here)."""
+    replaced by hand, or written without its plots, has none of its own here)."""
     path = detail_path(tip_path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))

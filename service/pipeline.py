@@ -164,7 +164,8 @@ class Pipeline:
         self.seq = 0
         self.live: LiveFilter | None = None
         self.latest: dict[str, Any] | None = None
-        # The last calibration's plot data (service/calibration_detail.py), answered on `calibration/detail`.
+        # The plot data of the calibration in use (service/calibration_detail.py), answered on
+        # `calibration/detail`: this pipeline's last solve, or what the daemon loaded beside the tip file.
         self.calibration_detail: dict[str, Any] | None = None
         self.message = ""
         self._poses: deque[PoseSample] = deque(maxlen=CALIBRATION_MAX_POSES)
