@@ -74,7 +74,7 @@ def tip_covariance(
     return np.asarray(cp + k @ cr @ np.swapaxes(k, -1, -2))
 
 
-NOISE_PRIOR_REL_SD = 6.0  # each configured variance is known to within this many times itself...
+NOISE_PRIOR_REL_SD = 2.0  # each configured variance is known to within this many times itself...
 ROTATION_PRIOR_WEIGHT = 1.0  # ...and σ_r² at least as well as the data know it
 MIN_NOISE_READINGS = 30  # fewer inliers than this teach nothing: the prior is returned as it is
 
