@@ -474,14 +474,12 @@ class LiveFilter:
     def _range_model(
         self, x: FloatArray, pair: Pairs, q: FloatArray, sig: FloatArray
     ) -> tuple[float, FloatArray, float]:
-        v = x - q
-        r = max(float(np.sqrt(v @ v)), 1e-6)
-        u = v / r
-        along = float(u @ sig @ u)
-        var = self.spec.sigma_d_mm**2 * float(pair.d_gain[0]) + along
-        perp = max(float(np.trace(sig)) - along, 0.0)
-        h = float(np.sqrt(max(r * r - perp, 0.25 * r * r)))
-        return h, u, var
+        """The newest reading's predicted range, line of sight and variance (solve.range_model, as it comes)."""
+        rm = solve.range_model(
+            (x - q)[None, :], sig[None], np.array([np.trace(sig)]), self.spec.sigma_d_mm, pair.d_gain[:1],
+            1.0, self.opts.eiv, smooth_n=1,
+        )  # fmt: skip
+        return float(rm.pred[0]), rm.u[0], float(rm.var[0])
 
     def _update(self, pair: Pairs, q: FloatArray, sig: FloatArray) -> LiveEstimate | None:
         t = float(pair.t_s[0])

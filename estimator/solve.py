@@ -13,6 +13,7 @@ k = max(1, robust residual scale), so an optimistic noise spec is caught by the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -309,31 +310,21 @@ class _Model:
         """z (N,), J (N, P), resid_mm (N,), u (N, 3), ranges (N,)."""
         s, t, tau = self.split(x)
         pr = self._pairs_at(tau)
-        q = pr.R @ t + pr.p_mm
-        v = s - q
-        r = np.linalg.norm(v, axis=1)
-        u = v / np.maximum(r, 1e-9)[:, None]
         sig_tip, tr_sig = self._tip_covariance(t, pr)
-        # The tip noise seen along the line of sight, uᵀΣu, depends on the probe's tilt against the line
-        # of sight, and the measured tilt carries the same pose error as the residual: weighting by it
-        # biases the fit (by ~0.2 mm at 1° rotation noise). Its time average over neighbouring readings is
-        # nearly free of that error and keeps the geometry's slow variation.
-        su = (sig_tip @ u[:, :, None])[:, :, 0]  # Σu, one batched matmul (einsum is 5× slower here)
-        along_raw = (u * su).sum(axis=1)
-        along = uniform_filter1d(along_raw, size=min(SMOOTH_N, len(u)), mode="nearest")
-        var = self.opts.spec.sigma_d_mm**2 * pr.d_gain + self.m * along
-        if self.opts.eiv:
-            perp = np.maximum(tr_sig - along, 0.0)
-            pred, var = _eiv_range(r, perp, var)
-            # Second EIV term: the noisy line of sight ũ is correlated with the range error (−u·e), which
-            # biases the normal equations by P⊥Σu/r per reading: for anisotropic noise (a camera's depth
-            # axis) the largest bias of all, 0.5 mm at 1/1/3 mm. Kept for the final Gauss–Newton steps.
-            pu = su - u * along_raw[:, None]
-            self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
-        else:
-            pred = r
-        resid = pred - pr.d_mm
-        inv_sd = 1.0 / np.sqrt(var)
+        rm = range_model(
+            s - (pr.R @ t + pr.p_mm),
+            sig_tip,
+            tr_sig,
+            self.opts.spec.sigma_d_mm,
+            pr.d_gain,
+            self.m,
+            self.opts.eiv,
+        )
+        r, u = rm.r, rm.u
+        if rm.score_bias is not None:
+            self.last_score_bias = rm.score_bias
+        resid = rm.pred - pr.d_mm
+        inv_sd = 1.0 / np.sqrt(rm.var)
         z = resid * inv_sd
         cols = [u]
         if self.fit_tip:
@@ -355,6 +346,55 @@ def noise_weights(z: FloatArray, scale: float) -> FloatArray:
     rest not at all. A squared residual weighs an outlier's pull twice over (8 % gross pose errors inflated
     Σ, and so the EIV corrections, 2–3×); a soft robust weight instead would bias every variance low."""
     return np.asarray(np.abs(z) <= TRIM_SD * scale, dtype=float)
+
+
+class Ranges(NamedTuple):
+    """The range model at the current seed: what every solver and the live update share."""
+
+    r: FloatArray  # geometric range from the measured tip (mm)
+    u: FloatArray  # unit line of sight tip → seed
+    pred: FloatArray  # the range the probe should read (EIV-corrected when asked)
+    var: FloatArray  # the reading's variance about pred (mm²)
+    score_bias: FloatArray | None  # the second EIV term per reading (None without EIV)
+
+
+def range_model(
+    v: FloatArray,
+    sig_tip: FloatArray,
+    tr_sig: FloatArray,
+    sigma_d_mm: float,
+    d_gain: FloatArray,
+    shared: FloatArray | float,
+    eiv: bool,
+    smooth_n: int = SMOOTH_N,
+) -> Ranges:
+    """Range, its variance and the EIV corrections from v = seed − tip (N, 3) and the tips' covariances.
+
+    The variance is σ_d² (times the reading's gain) plus the tip noise along the line of sight, uᵀΣu, once
+    per reading that shares the pose (`shared`). uᵀΣu depends on the probe's tilt against the line of
+    sight, and the measured tilt carries the same pose error as the residual: weighting by it biases the
+    fit (by ~0.2 mm at 1° rotation noise). Its average over `smooth_n` neighbouring readings is nearly
+    free of that error and keeps the geometry's slow variation (1: a single reading, as it comes).
+    With `eiv`, the cross-track tip noise's lengthening of the range is undone (_eiv_range), and the
+    second term, the noisy line of sight ũ correlated with the range error (−u·e), which biases the normal
+    equations by P⊥Σu/r per reading, is returned for the final Gauss–Newton steps: for anisotropic noise
+    (a camera's depth axis) the largest bias of all, 0.5 mm at 1/1/3 mm.
+    """
+    r = np.linalg.norm(v, axis=1)
+    u = v / np.maximum(r, 1e-9)[:, None]
+    su = (sig_tip @ u[:, :, None])[:, :, 0]  # Σu, one batched matmul (einsum is 5× slower here)
+    along_raw = (u * su).sum(axis=1)
+    along = (
+        uniform_filter1d(along_raw, size=min(smooth_n, len(u)), mode="nearest")
+        if smooth_n > 1 and len(u) > 1
+        else along_raw
+    )
+    var = sigma_d_mm**2 * d_gain + shared * along
+    if not eiv:
+        return Ranges(r, u, r, var, None)
+    pred, var = _eiv_range(r, np.maximum(tr_sig - along, 0.0), var)
+    score_bias = (su - u * along_raw[:, None]) / (np.maximum(r, 1.0) * var)[:, None]
+    return Ranges(r, u, pred, var, score_bias)
 
 
 def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -418,21 +458,15 @@ class PairModel:
         return np.asarray(x[:3] + (self.pairs.t_s - self.t_ref)[:, None] * x[3:6])
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        v = self.seed_at_pairs(x) - self.q
-        r = np.linalg.norm(v, axis=1)
-        u = v / np.maximum(r, 1e-9)[:, None]
-        su = (self.sig_tip @ u[:, :, None])[:, :, 0]  # Σu, one batched matmul (einsum is 5× slower here)
-        along_raw = (u * su).sum(axis=1)
-        along = uniform_filter1d(along_raw, size=min(SMOOTH_N, max(len(u), 1)), mode="nearest")
-        var = self.opts.spec.sigma_d_mm**2 * self.pairs.d_gain + self.m * along
-        if self.opts.eiv:
-            pred, var = _eiv_range(r, np.maximum(self.tr_sig - along, 0.0), var)
-            pu = su - u * along_raw[:, None]
-            self.last_score_bias = pu / (np.maximum(r, 1.0) * var)[:, None]
-        else:
-            pred = r
-        resid = pred - self.pairs.d_mm
-        inv_sd = 1.0 / np.sqrt(var)
+        rm = range_model(
+            self.seed_at_pairs(x) - self.q, self.sig_tip, self.tr_sig, self.opts.spec.sigma_d_mm,
+            self.pairs.d_gain, self.m, self.opts.eiv,
+        )  # fmt: skip
+        r, u = rm.r, rm.u
+        if rm.score_bias is not None:
+            self.last_score_bias = rm.score_bias
+        resid = rm.pred - self.pairs.d_mm
+        inv_sd = 1.0 / np.sqrt(rm.var)
         self.last_inv_sd = inv_sd
         z = resid * inv_sd
         cols = [u] if self.t_ref is None else [u, u * (self.pairs.t_s - self.t_ref)[:, None]]
