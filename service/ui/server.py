@@ -11,7 +11,7 @@ compared in constant time, never logged and never part of a URL.
 
 WebSocket protocol (JSON text frames; docs/ui.md):
   server → page  {"type": "hello", "node", "role", "why", "token_accepted", "verbs", "limit_bytes"}
-                 {"type": "msg", "key": "seed" | "probe/tip" | ..., "data": {...}}
+                 {"type": "msg", "key": "seed" | "probe/tip" | "tool/<name>" | ..., "data": {...}}
                  {"type": "link", "up": bool, "why": str}
                  {"type": "role", "role", "why"}
                  {"type": "reply", "id", "verb", "ok": bool, "result" | "error"}
@@ -53,7 +53,9 @@ UI_HELP = "The cart's web page: a zenoh client of the daemon serving the live 3-
 STATIC = Path(__file__).resolve().parent / "static"
 # The daemon's verbs (docs/zenoh.md); anything else is refused here and never reaches the daemon.
 VERBS = ("start", "stop", "reset", "calibrate-time", "calibrate-tip", "estimate", "status")
-KEYS = ("seed", "probe/tip", "guidance", "status", "health/*", "event", "calibration")
+KEYS = ("seed", "probe/tip", "tool/*", "guidance", "status", "health/*", "event", "calibration")
+TOOLS = "tool/*"  # navigated tools (design §5.4), each at the pose rate: only the newest of each matters
+RING = 256  # zenoh ring channel per subscription: a flood loses its own oldest in zenoh, nobody else's
 MAX_COMMAND_BYTES = 4096  # the daemon's own limit on a command payload
 MAX_MESSAGE_BYTES = 8192  # a page message above this is refused, the connection kept
 MAX_FRAME_BYTES = 65536  # above this aiohttp closes the connection (1009, message too big)
@@ -114,6 +116,11 @@ class Page:
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     commands: set[asyncio.Task[None]] = field(default_factory=set)
     dropped: int = 0
+    sent: int = 0  # messages and frames handed to the WebSocket by the writer
+    # tool/<name> → its newest message not yet sent: a tool at the pose rate (or a flood of them) replaces
+    # its own waiting message instead of filling the queue ahead of a seed or a reply.
+    tools: dict[str, str] = field(default_factory=dict)
+    tools_replaced: int = 0
     # The camera video (service/ui/video.py): only the newest frame waits, apart from the text queue.
     video: bool = False
     frame: bytes | None = None
@@ -123,6 +130,12 @@ class Page:
         if len(self.queue) == self.queue.maxlen:
             self.dropped += 1
         self.queue.append(text)
+        self.wake.set()
+
+    def push_latest(self, key: str, text: str) -> None:
+        if key in self.tools:
+            self.tools_replaced += 1
+        self.tools[key] = text
         self.wake.set()
 
     def wake_writer(self) -> None:
@@ -137,7 +150,7 @@ class UiServer:
         self.subs: dict[str, Any] = {}
         self.video: VideoRelay | None = None
         self.pages: set[Page] = set()
-        self.latest: dict[str, dict[str, Any]] = {}  # seed, guidance, status, calibration, health/<d>
+        self.latest: dict[str, dict[str, Any]] = {}  # seed, guidance, status, calibration, health/<d>, tool/<n>
         self.latest_mono: dict[str, float] = {}  # when each arrived: a page that opens later is told its age
         self.tips: deque[dict[str, Any]] = deque(maxlen=KEEP_TIPS)
         self.events: deque[dict[str, Any]] = deque(maxlen=KEEP_EVENTS)
@@ -157,7 +170,7 @@ class UiServer:
         """Open zenoh, subscribe, bind the HTTP server; returns the page's URL."""
         self.session = zenoh.open(session_config(self.opts))
         self.subs = {
-            k: self.session.declare_subscriber(f"{self.prefix}/{k}", zenoh.handlers.RingChannel(256))
+            k: self.session.declare_subscriber(f"{self.prefix}/{k}", zenoh.handlers.RingChannel(RING))
             for k in KEYS
         }
         self.video = VideoRelay(self.session, self.prefix)
@@ -227,22 +240,35 @@ class UiServer:
     def pump_once(self) -> int:
         n = 0
         for k, sub in self.subs.items():
+            if k == TOOLS:  # only each tool's newest of this round is parsed and sent on
+                newest: dict[str, Any] = {}
+                # At most one ring's worth a round, so a flood cannot hold the loop: the rest next round.
+                for _ in range(RING):
+                    if (s := sub.try_recv()) is None:
+                        break
+                    n += 1
+                    newest[str(s.key_expr).removeprefix(self.prefix + "/")] = s
+                for key, s in newest.items():
+                    self._take_sample(k, key, s)
+                continue
             while (s := sub.try_recv()) is not None:
                 n += 1
-                key = str(s.key_expr).removeprefix(self.prefix + "/")
-                try:
-                    data = json.loads(s.payload.to_bytes())
-                except ValueError:
-                    self.bad_messages += 1
-                    log.warning("%s: a message that is not JSON; ignored (%d so far)", key, self.bad_messages)
-                    continue
-                if not isinstance(data, dict):
-                    self.bad_messages += 1
-                    continue
-                self._take(k, key, data)
+                self._take_sample(k, str(s.key_expr).removeprefix(self.prefix + "/"), s)
         if self.video is not None:
             n += self.video.pump()
         return n
+
+    def _take_sample(self, sub: str, key: str, s: Any) -> None:
+        try:
+            data = json.loads(s.payload.to_bytes())
+        except ValueError:
+            self.bad_messages += 1
+            log.warning("%s: a message that is not JSON; ignored (%d so far)", key, self.bad_messages)
+            return
+        if not isinstance(data, dict):
+            self.bad_messages += 1
+            return
+        self._take(sub, key, data)
 
     def _take(self, sub: str, key: str, data: dict[str, Any]) -> None:
         if sub == "probe/tip":
@@ -254,7 +280,13 @@ class UiServer:
             self.latest_mono[key] = time.monotonic()
             if sub == "status":
                 self.last_status_mono = time.monotonic()
-        self._broadcast({"type": "msg", "key": key, "data": data})
+        msg = {"type": "msg", "key": key, "data": data}
+        if sub == TOOLS:  # latest wins, per page and per tool (the path of tips needs every probe/tip)
+            text = _dumps(msg)
+            for p in self.pages:
+                p.push_latest(key, text)
+            return
+        self._broadcast(msg)
 
     def _link_why(self) -> str:
         if self.link_up:
@@ -372,14 +404,17 @@ class UiServer:
         while not page.ws.closed:
             await page.wake.wait()
             page.wake.clear()
-            while (page.queue or page.frame is not None) and not page.ws.closed:
+            while (page.queue or page.tools or page.frame is not None) and not page.ws.closed:
                 try:
                     if page.queue:
                         await page.ws.send_str(page.queue.popleft())
+                    elif page.tools:  # the queue first: a seed or a reply never waits behind a tool
+                        await page.ws.send_str(page.tools.pop(next(iter(page.tools))))
                     else:  # a frame after the messages that came before it; a newer one replaces it
                         frame, page.frame = page.frame, None
                         assert frame is not None
                         await page.ws.send_bytes(frame)
+                    page.sent += 1
                 except (ConnectionError, RuntimeError):
                     return
 

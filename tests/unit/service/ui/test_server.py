@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import socket
 import struct
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
@@ -448,5 +449,102 @@ def test_camera_frames_go_only_to_pages_that_ask_and_a_slow_page_gets_the_newest
                         await asyncio.sleep(0.02)
                 assert server.video.sub is None
             pub.undeclare()
+
+    run(body)
+
+
+def _tool(name: str, i: int) -> dict[str, Any]:
+    """A tool/<name> message as the daemon publishes it (service/navigation.py); `frame_counter` numbers it."""
+    return {
+        "schema": "seedloc.tool/1", "node": NODE, "tool": name, "t_unix_s": 1.0 + i / 60, "frame": "tracker",
+        "tip_mm": [1.0, 2.0, 3.0 + 20.0], "axis": [0.0, 0.0, 1.0], "frame_counter": i,
+        "distance_mm": 20.0 + i * 1e-3, "direction": [0.0, 0.0, -1.0], "distance_sd_mm": 0.3,
+        "ahead_deg": 180.0, "seed_seq": 7,
+    }  # fmt: skip
+
+
+def test_tool_messages_reach_the_page_and_a_new_page_gets_each_tools_latest_with_its_age() -> None:
+    async def body() -> None:
+        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
+            async with http.ws_connect(url + "ws") as ws:
+                await until(ws, lambda m: m["type"] == "hello")
+                await asyncio.sleep(0.3)  # the ui's subscriptions reach the daemon's session
+                daemon.publish("tool/pointer", _tool("pointer", 1))
+                daemon.publish("tool/pen", _tool("pen", 2))
+                got = {}
+                while len(got) < 2:
+                    m = await until(ws, lambda m: str(m.get("key", "")).startswith("tool/"))
+                    got[m["key"]] = m["data"]
+                assert got == {"tool/pointer": _tool("pointer", 1), "tool/pen": _tool("pen", 2)}
+            await asyncio.sleep(0.2)
+            async with http.ws_connect(url + "ws") as late:
+                snap = {}
+                while len(snap) < 2:
+                    m = await until(late, lambda m: str(m.get("key", "")).startswith("tool/"))
+                    snap[m["key"]] = m
+                assert snap["tool/pen"]["data"] == _tool("pen", 2) and 0.2 <= snap["tool/pen"]["age_s"] < 5
+
+    run(body)
+
+
+def _buffers(transport: Any, option: int, size: int) -> None:
+    transport.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, option, size)
+
+
+def test_a_flood_of_tool_messages_does_not_delay_or_push_out_a_seed() -> None:
+    """A slow page (it reads nothing for a while) and tools at any rate: each tool has one message waiting at
+    most, so the seed that came in the middle of the flood is neither pushed out of the page's bounded queue
+    nor kept behind the tools' backlog; when the page reads again it gets the seed and each tool's newest."""
+    names, n = ("pointer", "pen", "probe2"), 600
+
+    async def body() -> None:
+        async with system() as (server, daemon, url), aiohttp.ClientSession() as http:
+            async with http.ws_connect(url + "ws") as slow:
+                await until(slow, lambda m: m["type"] == "hello")
+                await asyncio.sleep(0.3)
+                page = next(iter(server.pages))
+                # A page that reads nothing, behind a link with small buffers (a tablet on a busy Wi-Fi):
+                # the ui's writer for it blocks after a few hundred messages instead of a few megabytes.
+                _buffers(page.ws._writer.transport, socket.SO_SNDBUF, 4096)  # type: ignore[union-attr]
+                _buffers(slow._writer.transport, socket.SO_RCVBUF, 4096)
+                slow._writer.transport.pause_reading()  # type: ignore[attr-defined]
+                for i in range(2 * n):  # n/3 of each tool before the seed, n/3 after
+                    if i == n:
+                        daemon.publish("seed", SEED)
+                    # Padded to 2 kB, so that the buffers on the way (some 100 kB) fill up soon.
+                    daemon.publish(f"tool/{names[i % 3]}", _tool(names[i % 3], i) | {"pad": "x" * 2000})
+                    if i % 3 == 2:
+                        await asyncio.sleep(0.001)  # the ui's pump runs meanwhile, as it would
+                async with asyncio.timeout(10):  # until the ui has taken the seed and each tool's last
+                    while not ("seed" in server.latest and all(
+                        server.latest.get(f"tool/{t}", {}).get("frame_counter") == 2 * n - 3 + k
+                        for k, t in enumerate(names)
+                    )):  # fmt: skip
+                        await asyncio.sleep(0.01)
+                # Nothing of the tools waits in the page's queue, and one message at most per tool beside it.
+                assert not any('"key":"tool/' in text for text in page.queue)
+                assert len(page.tools) <= len(names)
+                assert page.tools_replaced > 0  # the page was slow: some tool messages were replaced
+                on_the_wire = page.sent + 1  # and one more that the writer waits to finish
+                # It reads again, over a good link (tiny buffers make loopback TCP wait for delayed acks).
+                _buffers(page.ws._writer.transport, socket.SO_SNDBUF, 1 << 20)  # type: ignore[union-attr]
+                _buffers(slow._writer.transport, socket.SO_RCVBUF, 1 << 20)
+                slow._writer.transport.resume_reading()  # type: ignore[attr-defined]
+                received: list[dict[str, Any]] = []
+                with contextlib.suppress(TimeoutError):
+                    while True:
+                        received.append(await asyncio.wait_for(slow.receive_json(), 0.5))
+            keys = [m.get("key") for m in received]
+            assert keys.count("seed") == 1, keys[:20]
+            tools = [m for m in received if str(m.get("key", "")).startswith("tool/")]
+            # Ahead of the seed: only what was already on the way when the page stopped reading; no backlog.
+            ahead = [k for k in keys[: keys.index("seed")] if str(k).startswith("tool/")]
+            assert len(ahead) <= on_the_wire, (len(ahead), on_the_wire)
+            # The page got far fewer than were published, and each tool's newest came last.
+            assert len(tools) < 2 * n
+            for k, t in enumerate(names):
+                last = [m["data"] for m in tools if m["key"] == f"tool/{t}"][-1]
+                assert last["frame_counter"] == 2 * n - 3 + k and last["pad"] == "x" * 2000
+            assert page.dropped == 0  # the queue never overflowed: no seed, status or reply was lost
 
     run(body)
