@@ -150,7 +150,8 @@ class UiServer:
         self.subs: dict[str, Any] = {}
         self.video: VideoRelay | None = None
         self.pages: set[Page] = set()
-        self.latest: dict[str, dict[str, Any]] = {}  # seed, guidance, status, calibration, health/<d>, tool/<n>
+        # seed, guidance, status, calibration, health/<device>, tool/<name>
+        self.latest: dict[str, dict[str, Any]] = {}
         self.latest_mono: dict[str, float] = {}  # when each arrived: a page that opens later is told its age
         self.tips: deque[dict[str, Any]] = deque(maxlen=KEEP_TIPS)
         self.events: deque[dict[str, Any]] = deque(maxlen=KEEP_EVENTS)
