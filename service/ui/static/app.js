@@ -9,7 +9,8 @@ const PATH_MAX = 3000;
 const fmt = (x, d = 2) => (x === null || x === undefined || !Number.isFinite(x) ? "—" : x.toFixed(d));
 const vec = (v, d = 2) => (v ? `[${v.map((x) => fmt(x, d)).join(", ")}]` : "—");
 
-const page = { seeds: 0, lastSeq: null, lastSeedDrawnMs: null, tips: 0, drawLog: [] }; // read by tests and benchmarks
+// Read by tests and benchmarks: counts, the draw log, and what the tools' rows and 3-D markers show.
+const page = { seeds: 0, lastSeq: null, lastSeedDrawnMs: null, tips: 0, drawLog: [], tools: {}, toolsDrawn: {} };
 window.seedlocPage = page;
 
 // ----- connection ---------------------------------------------------------------------------------------
@@ -145,6 +146,8 @@ function onMessage(key, d, ageS) {
     panelSoon();
   } else if (key === "probe/tip") {
     page.tips += 1; scene3d.tip(d);
+  } else if (key.startsWith("tool/")) {
+    onTool(key.slice(5), d, ageS);
   } else if (key === "guidance") {
     latest.guidance = d; showGuidance(); scene3d.guidance(d);
   } else if (key === "status") {
@@ -266,6 +269,79 @@ function showEvents() {
   }));
 }
 
+// ----- navigated tools (tool/<name>, design §5.4) --------------------------------------------------------
+// Each message is one pose of the tool; the daemon sends one per valid pose, so silence means the tracker
+// has lost the tool (or the daemon is gone): after STALE_MS without one the tool is shown as stale.
+const STALE_MS = 1000;
+const Z95 = 1.959963984540054; // two-sided 95 % of a normal: distance ± Z95·sd
+const tools = {}; // name → { d, at, stale }
+const TOOL_BANDS = [[5, 0x7cff4f, "near"], [20, 0xff9e40, "mid"], [Infinity, 0xb388ff, "far"]]; // mm, colour
+const STALE_COLOUR = 0x6b7683;
+function toolColour(t) {
+  if (t.stale) return STALE_COLOUR;
+  const d = t.d.distance_mm;
+  if (d === null || d === undefined) return 0x9aa5b1;
+  return TOOL_BANDS.find(([mm]) => d <= mm)[1];
+}
+
+function onTool(name, d, ageS) {
+  const t = tools[name] || (tools[name] = { d, at: 0, stale: false });
+  t.d = d; t.at = performance.now() - 1e3 * ageS;
+  t.stale = performance.now() - t.at > STALE_MS;
+  scene3d.tool(name, d, toolColour(t));
+  toolsSoon();
+}
+
+let toolsTimer = null;
+function toolsSoon() { // 10 Hz, as the rest of the panel: a 60-Hz number cannot be read
+  if (toolsTimer === null) toolsTimer = setTimeout(() => { toolsTimer = null; showTools(); }, 100);
+}
+
+const pm = (sd) => { const x = Z95 * sd; return x < 1 ? x.toFixed(2) : x.toFixed(1); };
+
+function showTools() {
+  const el = $("tools");
+  const names = Object.keys(tools).sort();
+  el.hidden = names.length === 0;
+  $("legend-tools").hidden = names.length === 0;
+  if (el.children.length !== names.length || names.some((n, i) => el.children[i].dataset.tool !== n)) {
+    el.replaceChildren(...names.map((n) => {
+      const row = document.createElement("div");
+      row.className = "tool"; row.dataset.tool = n;
+      row.innerHTML = '<div class="tool-head"><span class="tool-name"></span><span class="tool-age"></span></div>' +
+        '<div class="tool-dist"><span class="value"><span class="d"></span> <span class="unit">mm</span></span>' +
+        '<span class="pm"></span></div><div class="tool-ahead small"></div>';
+      row.querySelector(".tool-name").textContent = n;
+      return row;
+    }));
+  }
+  names.forEach((n, i) => {
+    const t = tools[n], d = t.d, row = el.children[i];
+    const known = d.distance_mm !== null && d.distance_mm !== undefined;
+    row.classList.toggle("stale", t.stale);
+    row.querySelector(".tool-name").style.color = `#${toolColour(t).toString(16).padStart(6, "0")}`;
+    row.querySelector(".tool-age").textContent = t.stale
+      ? `STALE: no pose for ${fmt((performance.now() - t.at) / 1e3, 0)} s` : "";
+    row.querySelector(".d").textContent = known ? fmt(d.distance_mm, 1) : "—";
+    row.querySelector(".pm").textContent = known && d.distance_sd_mm !== null
+      ? `± ${pm(d.distance_sd_mm)} mm (95 %)` : known ? "" : "no estimate yet";
+    row.querySelector(".tool-ahead").textContent = known && d.ahead_deg !== null
+      ? `tip to seed centre · seed ${fmt(d.ahead_deg, 0)}° off the tool's axis` : "tip to seed centre";
+    page.tools[n] = { distance_mm: d.distance_mm, distance_sd_mm: d.distance_sd_mm, ahead_deg: d.ahead_deg,
+      frame_counter: d.frame_counter, stale: t.stale };
+  });
+}
+
+setInterval(() => { // a tool the tracker stopped seeing must not look live
+  let changed = false;
+  for (const [name, t] of Object.entries(tools)) {
+    const stale = performance.now() - t.at > STALE_MS;
+    if (stale !== t.stale || stale) { changed = true; }
+    if (stale !== t.stale) { t.stale = stale; scene3d.tool(name, t.d, toolColour(t)); }
+  }
+  if (changed) showTools();
+}, 250);
+
 setInterval(() => { // an estimate that stops arriving must not look live
   if (latest.seed && performance.now() - latest.seedAt > 3000) {
     $("estimate").textContent = `last estimate ${fmt((performance.now() - latest.seedAt) / 1e3, 0)} s ago · ` +
@@ -321,6 +397,52 @@ const scene3d = (() => {
   const arrow = new THREE.ArrowHelper(new THREE.Vector3(0, 0, 1), new THREE.Vector3(), 1, 0x37c871);
   arrow.visible = false;
   scene.add(arrow);
+
+  // Navigated tools: the tip as a ball, the shaft, and a line from the tip to the seed it was measured to,
+  // all in the tool's distance colour; the name and distance as a label beside the tip (projected per frame).
+  const toolObjs = {};
+  const labels = $("tool-labels");
+  function toolObj(name) {
+    if (toolObjs[name]) return toolObjs[name];
+    const dot = new THREE.Mesh(new THREE.SphereGeometry(1, 16, 10), new THREE.MeshBasicMaterial({ color: 0xffffff }));
+    dot.name = `tool:${name}`;
+    scene.add(dot);
+    const toSeed = line(0xffffff, 2), shaft = line(0x8a96a3, 2);
+    const label = document.createElement("div");
+    label.className = "tool-label";
+    labels.append(label);
+    return (toolObjs[name] = { dot, toSeed, shaft, label, text: "", colour: 0xffffff });
+  }
+
+  function tool(name, d, colour) {
+    const o = toolObj(name), t = d.tip_mm, a = d.axis;
+    o.colour = colour;
+    for (const m of [o.dot.material, o.toSeed.material]) m.color.setHex(colour);
+    o.dot.position.set(t[0], t[1], t[2]);
+    if (a) setLine(o.shaft, [t, [t[0] - 120 * a[0], t[1] - 120 * a[1], t[2] - 120 * a[2]]]);
+    const L = d.distance_mm, u = d.direction;
+    if (L !== null && L !== undefined && u) { // to the seed this distance was measured to
+      setLine(o.toSeed, [t, [t[0] + L * u[0], t[1] + L * u[1], t[2] + L * u[2]]]);
+    } else {
+      o.toSeed.geometry.setDrawRange(0, 0);
+    }
+    o.text = L !== null && L !== undefined ? `${name} · ${fmt(L, 1)} mm` : name;
+    grow(o.dot.position);
+    dirty = true;
+  }
+
+  function placeLabels(w, h) {
+    for (const [name, o] of Object.entries(toolObjs)) {
+      const v = o.dot.position.clone().project(camera);
+      const x = ((v.x + 1) / 2) * w, y = ((1 - v.y) / 2) * h;
+      const shown = v.z < 1 && x >= 0 && x <= w && y >= 0 && y <= h;
+      o.label.hidden = !shown;
+      o.label.textContent = o.text;
+      o.label.style.color = `#${o.colour.toString(16).padStart(6, "0")}`;
+      o.label.style.transform = `translate(${Math.round(x + 10)}px, ${Math.round(y - 10)}px)`;
+      page.toolsDrawn[name] = { visible: o.dot.visible, shown, x, y, colour: o.colour, in_scene: o.dot.parent === scene };
+    }
+  }
 
   let nPath = 0;
   let seedPos = null;
@@ -390,7 +512,12 @@ const scene3d = (() => {
     dirty = true;
   }
 
-  function clearPath() { nPath = 0; path.geometry.setDrawRange(0, 0); lo.set(Infinity, Infinity, Infinity); hi.set(-Infinity, -Infinity, -Infinity); if (seedPos) grow(seedPos); dirty = true; }
+  function clearPath() {
+    nPath = 0; path.geometry.setDrawRange(0, 0); lo.set(Infinity, Infinity, Infinity); hi.set(-Infinity, -Infinity, -Infinity);
+    if (seedPos) grow(seedPos);
+    for (const o of Object.values(toolObjs)) grow(o.dot.position);
+    dirty = true;
+  }
   function grow(v) { lo.min(v); hi.max(v); }
   function extent() { return Number.isFinite(lo.x) ? hi.clone().sub(lo).length() : 100; }
 
@@ -441,15 +568,18 @@ const scene3d = (() => {
       const radius = place();
       centre.scale.setScalar(radius * 0.012);
       tipDot.scale.setScalar(Math.max(radius * 0.015, 0.2));
+      for (const o of Object.values(toolObjs)) o.dot.scale.setScalar(Math.max(radius * 0.018, 0.25));
       renderer.setScissorTest(false);
       renderer.setViewport(0, 0, w, h);
       renderer.render(scene, camera);
+      placeLabels(w, h);
       // The 95 % ellipsoid is often under a millimetre in a view of the whole path: a close-up of the seed
       // in the corner shows it at a scale where its shape and the weak axis can be read.
       const s = Math.floor(Math.min(w, h) * 0.38);
       if (seedPos && s > 60) {
         const r = placeInset();
         centre.scale.setScalar(r * 0.03);
+        for (const o of Object.values(toolObjs)) o.dot.scale.setScalar(r * 0.04);
         renderer.setScissorTest(true);
         renderer.setScissor(w - s - 8, 8, s, s);
         renderer.setViewport(w - s - 8, 8, s, s);
@@ -491,7 +621,7 @@ const scene3d = (() => {
   $("frame-seed").addEventListener("click", () => { framing = "seed"; zoom = 1; dirty = true; });
   window.addEventListener("resize", () => { dirty = true; });
 
-  return { seed, tip, guidance, clearPath };
+  return { seed, tip, tool, guidance, clearPath };
 })();
 
 // Eigen-decomposition of a symmetric 3×3 matrix (cyclic Jacobi): values and the vectors as columns.

@@ -2,7 +2,9 @@
 
 Processes: the NDI emulator on TCP, `seedloc run` with the emulated USB probe (a known tip, so it starts
 localising), and two `seedloc ui`: one as on the cart (loopback pages are operators) and one as a LAN
-would see it (loopback is view-only, the operator token unlocks). The browser is Debian's chromium driven
+would see it (loopback is view-only, the operator token unlocks). The cart's ui also connects to a zenoh
+peer in this process that publishes navigated tools (`tool/<name>`) under the daemon's node, with
+distances the tests choose (the emulated tracker has no pointer here). The browser is Debian's chromium driven
 by Playwright; these tests skip only when no chromium is installed (.ci/run installs it).
 """
 
@@ -15,6 +17,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,6 +26,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 import pytest
+import zenoh
 
 from seedloc.drivers.scene import scenario
 from tests.hil.support import SCENE, free_port, stop, wait_port, write_config
@@ -57,6 +61,7 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     ndi_port, zport = free_port(), free_port()
     epoch_ns = time.monotonic_ns() + 1_000_000_000
     procs: list[subprocess.Popen[bytes]] = []
+    sessions: list[Any] = []
     try:
         with open(folder / "ndi.log", "wb") as f:
             procs.append(subprocess.Popen(
@@ -64,6 +69,12 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                  "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=f))  # fmt: skip
         wait_port(ndi_port)
         zenoh_table = {"listen": [f"tcp/127.0.0.1:{zport}"]}
+        tools_port = free_port()
+        tools = zenoh.open(zenoh.Config.from_json5(json.dumps({
+            "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{tools_port}"]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        })))  # fmt: skip
+        sessions.append(tools)
         cfg = write_config(folder, "uipage", zenoh_table, ndi_port, epoch_ns, {"enabled": False})
         with open(folder / "daemon.log", "wb") as f:
             daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
@@ -71,8 +82,8 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         procs.append(daemon)
         assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
         operator, op_url = _start_ui(
-            ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}"], folder / "ui.log"
-        )
+            ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{zport}",
+             "--connect", f"tcp/127.0.0.1:{tools_port}"], folder / "ui.log")  # fmt: skip
         procs.append(operator)
         (folder / "ui.token").write_text(TOKEN + "\n")
         lan, lan_url = _start_ui(
@@ -84,12 +95,14 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             try:
-                yield {"browser": browser, "url": op_url, "lan_url": lan_url, "folder": folder}
+                yield {"browser": browser, "url": op_url, "lan_url": lan_url, "folder": folder, "tools": tools}
             finally:
                 browser.close()
     finally:
         for p in reversed(procs):
             stop(p)
+        for z in sessions:
+            z.close()
     for name in ("ui.log", "ui-lan.log"):
         assert TOKEN not in (folder / name).read_text()
 
@@ -294,3 +307,96 @@ def test_eigen_decomposition_in_the_page_matches_numpy(cart: dict[str, Any], pag
         assert np.allclose(np.sort(vals), np.linalg.eigvalsh(c), rtol=1e-9, atol=1e-12 * np.abs(c).max())
         assert np.allclose(vecs @ np.diag(vals) @ vecs.T, c, atol=1e-9 * np.abs(c).max())
         assert np.allclose(vecs.T @ vecs, np.eye(3), atol=1e-9)
+
+
+def _tool_message(name: str, tip_mm: np.ndarray, seed_mm: np.ndarray, sd_mm: float, i: int) -> dict[str, Any]:
+    """A tool/<name> message as service/navigation.py makes it, against a seed at seed_mm."""
+    v = seed_mm - tip_mm
+    d = float(np.linalg.norm(v))
+    axis = np.array([0.0, 0.0, -1.0])
+    return {
+        "schema": "seedloc.tool/1", "node": "uipage", "tool": name, "t_unix_s": time.time(), "frame": "tracker",
+        "tip_mm": tip_mm.tolist(), "axis": axis.tolist(), "frame_counter": i, "distance_mm": d,
+        "direction": (v / d).tolist(), "distance_sd_mm": sd_mm,
+        "ahead_deg": float(np.degrees(np.arccos(np.clip(axis @ v / d, -1, 1)))), "seed_seq": 1,
+    }  # fmt: skip
+
+
+def test_navigated_tools_show_their_distance_and_are_drawn_then_go_stale(
+    cart: dict[str, Any], page: Any
+) -> None:
+    seed = scenario(SCENE, 0).seed_mm
+    tips = {"pointer": seed + [30.0, -20.0, 25.0], "pen": seed + [-3.0, 2.0, 1.5]}  # 44.2 mm (far), 3.9 (near)
+    sds = {"pointer": 0.42, "pen": 0.318}
+    page.goto(cart["url"])
+    _wait_text(page, "#link", "daemon connected")
+    assert page.locator("#tools").is_hidden()  # no tool yet: no tool panel
+    sent: dict[str, dict[str, Any]] = {}
+
+    def publish(i: int) -> None:
+        for name, tip in tips.items():
+            sent[name] = _tool_message(name, tip, seed, sds[name], i)
+            cart["tools"].put(f"seedloc/uipage/tool/{name}", json.dumps(sent[name]),
+                              encoding=zenoh.Encoding.APPLICATION_JSON)  # fmt: skip
+
+    def publishing() -> None:  # at 20 Hz, as a tracker that sees both tools, until told to stop
+        i = 0
+        while not stop_publishing.wait(0.05):
+            publish(i := i + 1)
+
+    stop_publishing = threading.Event()
+    publisher = threading.Thread(target=publishing, name="test-tools-publisher")
+    publisher.start()
+    try:
+        _check_tools_shown_and_drawn(cart, page, tips, sent)
+    finally:
+        stop_publishing.set()
+        publisher.join()
+    # No message for over a second: stale, said so, and greyed in the view.
+    _wait_text(page, '#tools .tool[data-tool="pointer"]', r"STALE: no pose for \d+ s", 5)
+    assert page.evaluate("window.seedlocPage.tools.pointer.stale")
+    page.wait_for_function("() => window.seedlocPage.toolsDrawn.pointer.colour === 0x6b7683")
+    _shot(page, "tools-stale-1280")
+
+
+def _check_tools_shown_and_drawn(
+    cart: dict[str, Any], page: Any, tips: dict[str, np.ndarray], sent: dict[str, dict[str, Any]]
+) -> None:
+    from PIL import Image
+
+    page.wait_for_function("(n) => Object.keys(window.seedlocPage.tools).length === n", arg=len(tips))
+    for name in tips:
+        row = page.locator(f'#tools .tool[data-tool="{name}"]')
+        text = row.inner_text()
+        d, sd = sent[name]["distance_mm"], sent[name]["distance_sd_mm"]
+        # The distance shown is the one published, with its 95 % interval and the angle off the axis.
+        assert row.locator(".d").inner_text() == f"{d:.1f}", text
+        assert f"± {1.959964 * sd:.2f} mm (95 %)" in text, text
+        assert f"seed {sent[name]['ahead_deg']:.0f}° off the tool's axis" in text, text
+        assert "STALE" not in text
+    # Drawn: the tool's colour on the canvas around its tip, where its label is. (Where the tip is drawn is
+    # read just after the picture: the view follows the daemon's path as it grows, a little at a time.)
+    img = np.asarray(Image.open(io.BytesIO(page.locator("#scene").screenshot())).convert("RGB")).astype(int)
+    drawn = page.evaluate("window.seedlocPage.toolsDrawn")
+    assert set(drawn) == set(tips) and all(t["in_scene"] and t["visible"] and t["shown"] for t in drawn.values())
+    assert drawn["pen"]["colour"] == 0x7CFF4F and drawn["pointer"]["colour"] == 0xB388FF  # near, far
+    for name, t in drawn.items():
+        colour = np.array([(t["colour"] >> 16) & 255, (t["colour"] >> 8) & 255, t["colour"] & 255])
+        x, y = round(t["x"]), round(t["y"])
+        near_tip = img[max(y - 20, 0) : y + 21, max(x - 20, 0) : x + 21]
+        assert (np.abs(near_tip - colour).sum(axis=2) < 60).sum() >= 10, f"{name} is not drawn at {x},{y}"
+        label = page.locator(".tool-label", has_text=name)
+        assert label.is_visible() and f"{sent[name]['distance_mm']:.1f} mm" in label.inner_text()
+    _shot(page, "tools-1280")
+    # On a tablet the rows fit too.
+    ctx = cart["browser"].new_context(viewport={"width": 768, "height": 1024})
+    try:
+        tablet = ctx.new_page()
+        tablet.goto(cart["url"])
+        tablet.wait_for_function("() => Object.keys(window.seedlocPage.tools).length === 2")
+        assert tablet.evaluate("document.documentElement.scrollWidth") <= 768
+        box = tablet.locator("#tools").bounding_box()
+        assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 768
+        _shot(tablet, "tools-768")
+    finally:
+        ctx.close()
