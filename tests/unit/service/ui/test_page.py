@@ -95,7 +95,8 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             try:
-                yield {"browser": browser, "url": op_url, "lan_url": lan_url, "folder": folder, "tools": tools}
+                yield {"browser": browser, "url": op_url, "lan_url": lan_url, "folder": folder,
+                       "tools": tools}  # fmt: skip
             finally:
                 browser.close()
     finally:
@@ -326,7 +327,8 @@ def test_navigated_tools_show_their_distance_and_are_drawn_then_go_stale(
     cart: dict[str, Any], page: Any
 ) -> None:
     seed = scenario(SCENE, 0).seed_mm
-    tips = {"pointer": seed + [30.0, -20.0, 25.0], "pen": seed + [-3.0, 2.0, 1.5]}  # 44.2 mm (far), 3.9 (near)
+    # 43.9 mm from the seed (far: violet) and 3.9 mm (near: green)
+    tips = {"pointer": seed + [30.0, -20.0, 25.0], "pen": seed + [-3.0, 2.0, 1.5]}
     sds = {"pointer": 0.42, "pen": 0.318}
     page.goto(cart["url"])
     _wait_text(page, "#link", "daemon connected")
@@ -378,7 +380,8 @@ def _check_tools_shown_and_drawn(
     # read just after the picture: the view follows the daemon's path as it grows, a little at a time.)
     img = np.asarray(Image.open(io.BytesIO(page.locator("#scene").screenshot())).convert("RGB")).astype(int)
     drawn = page.evaluate("window.seedlocPage.toolsDrawn")
-    assert set(drawn) == set(tips) and all(t["in_scene"] and t["visible"] and t["shown"] for t in drawn.values())
+    assert set(drawn) == set(tips)
+    assert all(t["in_scene"] and t["visible"] and t["shown"] for t in drawn.values()), drawn
     assert drawn["pen"]["colour"] == 0x7CFF4F and drawn["pointer"]["colour"] == 0xB388FF  # near, far
     for name, t in drawn.items():
         colour = np.array([(t["colour"] >> 16) & 255, (t["colour"] >> 8) & 255, t["colour"] & 255])
