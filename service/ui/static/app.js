@@ -285,6 +285,7 @@ function toolColour(t) {
 }
 
 function onTool(name, d, ageS) {
+  if (!Array.isArray(d.tip_mm) || d.tip_mm.length !== 3) return; // not a seedloc.tool/1 message
   const t = tools[name] || (tools[name] = { d, at: 0, stale: false });
   t.d = d; t.at = performance.now() - 1e3 * ageS;
   t.stale = performance.now() - t.at > STALE_MS;
