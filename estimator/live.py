@@ -63,7 +63,7 @@ class LiveConfig:
     step_sd_mm: float = 8.0  # prior widening across a detected step
     step_rms: float = 2.0  # ...when their normalised RMS exceeds this twice running (χ²₂₂ > 88: not noise)
     time_offset_sd_s: float = 0.1  # τ's prior around time_offset_s
-    tau_period_s: float = 2.0  # τ is profiled at an anchor this often...
+    tau_period_s: float = 2.0  # τ is re-estimated at an anchor this often...
     tau_window_s: float = 30.0  # ...over the readings of this last span (bounded cost, conservative σ_τ)...
     tau_step_s: float = 0.01  # ...moving at most 3× this at a time...
     tau_repair_s: float = (
@@ -278,8 +278,8 @@ class LiveFilter:
         self._noise_learned_t = -np.inf
         self.tau_sd = self.cfg.time_offset_sd_s
         self._tau_identified = False
-        self._tau_profiled_t = -np.inf
-        self._tau_gain = np.zeros(3)  # ∂seed/∂τ (mm/s) from the last profile
+        self._tau_stepped_t = -np.inf
+        self._tau_gain = np.zeros(3)  # ∂seed/∂τ (mm/s) from the last τ step
         self._eiv_shift = np.zeros(3)  # how far the EIV correction moved the seed at the last learning
         self._window_start_t = -np.inf
         self._step_suspect = False
@@ -363,7 +363,7 @@ class LiveFilter:
         if last is not None:
             a_p = int(max(last.bracket.max() + 2, last.nearest.max() + 1))
             a_d = int(last.index.max()) + 1
-            # The τ profile re-pairs at τ ± 3 steps: keep the samples just past the newest pair that it may use.
+            # A τ step re-pairs at up to τ ± 3 steps: keep the samples just past the newest pair it may use.
             reach = 3 * self.cfg.tau_step_s + self.cfg.max_gap_s
             a_p = max(a_p, int(np.searchsorted(self._pt.view, self._pt.view[a_p - 1] + reach, side="right")))
             a_d = max(a_d, int(np.searchsorted(self._dt.view, self._dt.view[a_d - 1] + reach, side="right")))
@@ -621,7 +621,7 @@ class LiveFilter:
             m0 = solve.PairModel(pairs, self.tip, dataclasses.replace(self.opts, eiv=False), prior=prior,
                                  tips_mm=tips, sig_tip=sigs)  # fmt: skip
             self._eiv_shift = fit.x[:3] - solve.solve_pairs(m0, fit.x, max_iter=4, scale=fit.scale).x[:3]
-        x_anchor = self._profile_time_offset(t, fit, bad)
+        x_anchor = self._step_time_offset(t, fit, bad)
         self._ekf.x = x_anchor.reshape(3, 1).copy()
         # Marginal over τ (the seed moves by ∂s/∂τ for every second τ is off) and over the EIV correction.
         cov = (
@@ -680,7 +680,7 @@ class LiveFilter:
         med = np.array([np.median(g) for g in np.split(absz, starts[1:])])
         return np.asarray(keys[med > self.cfg.gate_k * max(fit.scale, 1.0)], dtype=np.int64)
 
-    def _profile_time_offset(self, t: float, fit: solve.Fit, bad: NDArray[np.int64]) -> FloatArray:
+    def _step_time_offset(self, t: float, fit: solve.Fit, bad: NDArray[np.int64]) -> FloatArray:
         """Every tau_period_s, τ from the readings of the last tau_window_s, every one re-paired at τ so the
         residuals are exact: one Gauss–Newton step in (seed, τ) with τ's prior, its covariance the batch's
         sandwich over time blocks (solve._covariance), and ∂s/∂τ from the same normal equations.
@@ -694,10 +694,10 @@ class LiveFilter:
         if (
             self.cfg.tracking
             or self._n_pairs < self.cfg.min_tau_pairs
-            or t - self._tau_profiled_t < self.cfg.tau_period_s
+            or t - self._tau_stepped_t < self.cfg.tau_period_s
         ):
             return np.asarray(x)
-        self._tau_profiled_t = t
+        self._tau_stepped_t = t
         poses, dists = self._tracks()
         if len(bad):
             valid = poses.valid.copy()
