@@ -18,15 +18,18 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.hil.support import SCENE, free_port, stop, wait_port, write_config
-from tests.unit.service.ui.test_page import CHROMIUM, PY, SHOTS, _text, _wait_text
+from tests.hil.support import free_port, stop, write_config
+from tests.unit.service.ui.browser import (
+    CHROMIUM,
+    NEEDS_CHROMIUM,
+    PY,
+    SHOTS,
+    start_ndi_emulator,
+    text,
+    wait_text,
+)
 
-pytestmark = [
-    pytest.mark.skipif(
-        CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
-    ),
-    pytest.mark.slow,  # the daemon in real time
-]
+pytestmark = [NEEDS_CHROMIUM, pytest.mark.slow]  # the daemon in real time
 
 ACQUISITION_S = 4.0  # of real time: ~180 readings, plenty for τ (the solver needs 20 pairs)
 
@@ -38,11 +41,7 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     epoch_ns = time.monotonic_ns() + 1_000_000_000
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        with open(folder / "ndi.log", "wb") as f:
-            procs.append(subprocess.Popen(
-                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", SCENE,
-                 "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=f))  # fmt: skip
-        wait_port(ndi_port)
+        procs.append(start_ndi_emulator(ndi_port, epoch_ns, folder / "ndi.log"))
         cfg = write_config(folder, "calpage", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns,
                            {"enabled": False})  # fmt: skip
         # The daemon, the ui and the browser start side by side: each takes seconds to import on a busy box.
@@ -96,20 +95,20 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
         page = ctx.new_page()
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(cart["url"] + "calibration")  # before any calibration: the daemon's own reason, no plots
-        _wait_text(
+        wait_text(
             page,
             "#cal-verdict",
             "No calibration result to show: the calibration in use .from config. was not solved here",
         )
         assert not page.locator("#plot-time").is_visible()
         page.goto(cart["url"])
-        _wait_text(page, "#role", "operator")
-        _wait_text(page, "#link", "daemon connected")
+        wait_text(page, "#role", "operator")
+        wait_text(page, "#link", "daemon connected")
         page.click("button.cmd[data-mode=time-calibration]")
-        _wait_text(page, "#reply", r"start time-calibration: done")
+        wait_text(page, "#reply", r"start time-calibration: done")
         page.wait_for_timeout(1e3 * ACQUISITION_S)
         page.click("button.cmd[data-verb=calibrate-time]")
-        reply = _wait_text(page, "#reply", r"calibrate-time: (done|refused)", 60)
+        reply = wait_text(page, "#reply", r"calibrate-time: (done|refused)", 60)
         assert "done" in reply, reply
         tau_ms = re.search(r"τ (-?[0-9.]+) ms", reply)
         assert tau_ms, reply
@@ -127,14 +126,14 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
         assert r["n"] == detail["n_used"] + detail["n_rejected"] == len(r["resid_mm"]) > 100
         # The numbers on the page are the calibration's: the command's reply, then the detail.
         assert f"{1e3 * detail['time_offset_s']:.1f}" == tau_ms.group(1)
-        assert _text(page, "#fig-tau").startswith(
+        assert text(page, "#fig-tau").startswith(
             f"{1e3 * detail['time_offset_s']:.1f} ± {1e3 * detail['time_offset_sd_s']:.1f} ms"
         )
-        assert _text(page, "#fig-tip") == "[5.00, -8.00, 150.00]"
-        assert _text(page, "#fig-counts") == f"{detail['n_used']} used · {detail['n_rejected']} rejected"
-        assert _text(page, "#fig-rms").startswith(f"{detail['residual_rms_mm']:.2f} mm")
-        assert _text(page, "#fig-kind") == "time calibration"
-        verdict = _text(page, "#cal-verdict")
+        assert text(page, "#fig-tip") == "[5.00, -8.00, 150.00]"
+        assert text(page, "#fig-counts") == f"{detail['n_used']} used · {detail['n_rejected']} rejected"
+        assert text(page, "#fig-rms").startswith(f"{detail['residual_rms_mm']:.2f} mm")
+        assert text(page, "#fig-kind") == "time calibration"
+        verdict = text(page, "#cal-verdict")
         if detail["verdict"]["ok"]:
             assert verdict.startswith("✓ Nothing looks wrong")
         else:
@@ -149,7 +148,7 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
             (SHOTS / "calibration-detail.json").write_text(json.dumps(detail))
         # The live page shows the same τ as the calibration in use, and links here.
         page.click("a.back")
-        _wait_text(page, "#calibration", rf"τ {re.escape(tau_ms.group(1))} ms")
+        wait_text(page, "#calibration", rf"τ {re.escape(tau_ms.group(1))} ms")
         assert page.locator("#calibration-link").get_attribute("href") == "/calibration"
     finally:
         ctx.close()

@@ -12,7 +12,6 @@ from __future__ import annotations
 import base64
 import json
 import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -31,16 +30,9 @@ from seedloc.drivers.camera.source import Frame
 from seedloc.service.camera_frames import FramePublisher, scaled_intrinsics
 from seedloc.service.config import VideoSettings
 from tests.hil.support import free_port, stop
+from tests.unit.service.ui.browser import CHROMIUM, NEEDS_CHROMIUM
 
-CHROMIUM = next(
-    (p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and os.path.exists(p)), None
-)
-pytestmark = [
-    pytest.mark.skipif(
-        CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
-    ),
-    pytest.mark.slow,  # a browser and a `seedloc ui` process: start them early on a worker
-]
+pytestmark = [NEEDS_CHROMIUM, pytest.mark.slow]  # Chromium's start-up: begin early on a worker
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 NODE = "overlay"

@@ -12,15 +12,11 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
-import shutil
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -29,30 +25,22 @@ import pytest
 import zenoh
 
 from seedloc.drivers.scene import scenario
-from tests.hil.support import SCENE, free_port, stop, wait_port, write_config
-
-CHROMIUM = next(
-    (p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and os.path.exists(p)), None
+from tests.hil.support import SCENE, free_port, stop, write_config
+from tests.unit.service.ui.browser import (
+    CHROMIUM,
+    NEEDS_CHROMIUM,
+    PY,
+    SHOTS,
+    shot,
+    start_ndi_emulator,
+    start_ui,
+    text,
+    wait_text,
 )
-pytestmark = [
-    pytest.mark.skipif(
-        CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
-    ),
-    pytest.mark.slow,  # the daemon in real time
-]
 
-PY = [sys.executable, "-m", "seedloc.service.cli"]
+pytestmark = [NEEDS_CHROMIUM, pytest.mark.slow]  # the daemon in real time
+
 TOKEN = "cart-7-operator-token-for-tests"
-SHOTS = Path(os.environ.get("SEEDLOC_UI_SHOTS", "")) if os.environ.get("SEEDLOC_UI_SHOTS") else None
-
-
-def _start_ui(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
-    with open(log, "wb") as f:
-        proc = subprocess.Popen([*PY, "ui", *args], stdout=subprocess.PIPE, stderr=f)
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert line, f"seedloc ui did not start: {log.read_text()}"
-    return proc, json.loads(line)["ui"]
 
 
 @pytest.fixture(scope="module")
@@ -63,11 +51,7 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     procs: list[subprocess.Popen[bytes]] = []
     sessions: list[Any] = []
     try:
-        with open(folder / "ndi.log", "wb") as f:
-            procs.append(subprocess.Popen(
-                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", SCENE,
-                 "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL, stderr=f))  # fmt: skip
-        wait_port(ndi_port)
+        procs.append(start_ndi_emulator(ndi_port, epoch_ns, folder / "ndi.log"))
         zenoh_table = {"listen": [f"tcp/127.0.0.1:{zport}"]}
         tools_port = free_port()
         tools = zenoh.open(zenoh.Config.from_json5(json.dumps({
@@ -81,12 +65,12 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                                       stdout=subprocess.PIPE, stderr=f)  # fmt: skip
         procs.append(daemon)
         assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
-        operator, op_url = _start_ui(
+        operator, op_url = start_ui(
             ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{zport}",
              "--connect", f"tcp/127.0.0.1:{tools_port}"], folder / "ui.log")  # fmt: skip
         procs.append(operator)
         (folder / "ui.token").write_text(TOKEN + "\n")
-        lan, lan_url = _start_ui(
+        lan, lan_url = start_ui(
             ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}", "--no-loopback-operator",
              "--token-file", str(folder / "ui.token")], folder / "ui-lan.log")  # fmt: skip
         procs.append(lan)
@@ -119,28 +103,6 @@ def page(cart: dict[str, Any]) -> Iterator[Any]:
     assert errors == [], errors
 
 
-def _text(page: Any, sel: str) -> str:
-    return str(page.locator(sel).inner_text())
-
-
-def _shot(page: Any, name: str) -> None:
-    if SHOTS is not None:
-        SHOTS.mkdir(parents=True, exist_ok=True)
-        # Bytes, not path=: Playwright writes a path from a thread pool of its own loop.
-        (SHOTS / f"{name}.png").write_bytes(page.screenshot(full_page=True))
-
-
-def _wait_text(page: Any, sel: str, pattern: str, timeout_s: float = 30.0) -> str:
-    deadline = time.monotonic() + timeout_s
-    text = ""
-    while time.monotonic() < deadline:
-        text = _text(page, sel)
-        if re.search(pattern, text):
-            return text
-        page.wait_for_timeout(100)
-    raise AssertionError(f"{sel} never matched {pattern!r}; last {text!r}")
-
-
 def test_page_loads_only_from_loopback_and_weighs_under_1_mb(cart: dict[str, Any], page: Any) -> None:
     requests: list[str] = []
     sizes: dict[str, int] = {}
@@ -153,7 +115,7 @@ def test_page_loads_only_from_loopback_and_weighs_under_1_mb(cart: dict[str, Any
     page.on("websocket", lambda ws: requests.append(ws.url))
     page.on("response", on_response)
     page.goto(cart["url"])
-    _wait_text(page, "#link", "daemon connected")
+    wait_text(page, "#link", "daemon connected")
     page.wait_for_load_state("networkidle")
     hosts = {urlsplit(u).hostname for u in requests if not u.startswith("data:")}
     assert hosts == {"127.0.0.1"}, requests
@@ -167,84 +129,84 @@ def test_page_loads_only_from_loopback_and_weighs_under_1_mb(cart: dict[str, Any
 
 def test_shows_a_converging_estimate_from_the_emulated_devices(cart: dict[str, Any], page: Any) -> None:
     page.goto(cart["url"])
-    _wait_text(page, "#role", "operator")
-    _wait_text(page, "#estimate", r"\d+ used")
+    wait_text(page, "#role", "operator")
+    wait_text(page, "#estimate", r"\d+ used")
 
     def used() -> int:
-        m = re.search(r"(\d+) used", _text(page, "#estimate"))
+        m = re.search(r"(\d+) used", text(page, "#estimate"))
         return int(m.group(1)) if m else 0
 
     used_before = used()
     page.click("button.cmd[data-mode=localize]")  # a new acquisition: watch it converge from the start
-    _wait_text(page, "#reply", r"start localize: done, state localizing")
+    wait_text(page, "#reply", r"start localize: done, state localizing")
     r95: list[float] = []
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
-        m = re.match(r"([0-9.]+)", _text(page, "#r95"))
+        m = re.match(r"([0-9.]+)", text(page, "#r95"))
         if m and (r95 or used() < used_before):  # from the new acquisition's first estimate on
             r95.append(float(m.group(1)))
             # As tests/hil waits for: a fresh acquisition can be briefly overconfident in its first hundreds.
             if r95[-1] < 0.5 and used() > 600:
                 break
         page.wait_for_timeout(250)
-    _shot(page, "converged-1280")
-    assert _text(page, "#state") == "localizing"
+    shot(page, "converged-1280")
+    assert text(page, "#state") == "localizing"
     # From many millimetres down to under one: the page follows the estimate as it converges.
     assert r95[-1] < 0.5 and max(r95) > 4 * r95[-1], " ".join(f"{x:.2f}" for x in r95)
-    seed = re.search(r"seed \[([-0-9., ]+)\] mm \(tracker\)", _text(page, "#estimate"))
-    assert seed, _text(page, "#estimate")
+    seed = re.search(r"seed \[([-0-9., ]+)\] mm \(tracker\)", text(page, "#estimate"))
+    assert seed, text(page, "#estimate")
     pos = np.array([float(x) for x in seed.group(1).split(",")])
     assert np.linalg.norm(pos - scenario(SCENE, 0).seed_mm) < 1.0
-    assert re.search(r"probe\s+up", _text(page, "#devices")) and re.search(
-        r"tracker\s+up", _text(page, "#devices")
+    assert re.search(r"probe\s+up", text(page, "#devices")) and re.search(
+        r"tracker\s+up", text(page, "#devices")
     )
-    assert "tip [5.00, -8.00, 150.00] mm" in _text(page, "#calibration")
-    assert "start" in _text(page, "#events")
+    assert "tip [5.00, -8.00, 150.00] mm" in text(page, "#calibration")
+    assert "start" in text(page, "#events")
 
 
 def test_buttons_change_the_state_and_a_refusal_shows_the_daemons_text(
     cart: dict[str, Any], page: Any
 ) -> None:
     page.goto(cart["url"])
-    _wait_text(page, "#role", "operator")
+    wait_text(page, "#role", "operator")
     page.click("button.cmd[data-verb=stop]")
-    _wait_text(page, "#reply", r"stop: done, state idle")
-    _wait_text(page, "#state", r"^idle$")
+    wait_text(page, "#reply", r"stop: done, state idle")
+    wait_text(page, "#state", r"^idle$")
     page.click("button.cmd[data-verb=calibrate-tip]")
-    reply = _wait_text(page, "#reply", "refused")
+    reply = wait_text(page, "#reply", "refused")
     assert reply.startswith("calibrate-tip refused: calibrate-tip needs state tip-calibration (now idle)"), (
         reply
     )
     assert "bad" in (page.get_attribute("#reply", "class") or "")
-    _shot(page, "refused-1280")
+    shot(page, "refused-1280")
     page.click("button.cmd[data-mode=tracking]")
-    _wait_text(page, "#state", r"^tracking$")
+    wait_text(page, "#state", r"^tracking$")
     page.click("button.cmd[data-mode=localize]")
-    _wait_text(page, "#state", r"^localizing$")
+    wait_text(page, "#state", r"^localizing$")
 
 
 def test_a_view_only_page_cannot_command_until_unlocked(cart: dict[str, Any], page: Any) -> None:
     page.goto(cart["lan_url"])
-    _wait_text(page, "#link", "daemon connected")
-    assert _text(page, "#role") == "view only"
-    assert "enter the operator token" in _text(page, "#viewonly")
+    wait_text(page, "#link", "daemon connected")
+    assert text(page, "#role") == "view only"
+    assert "enter the operator token" in text(page, "#viewonly")
     assert page.locator("button.cmd").count() == 8
     assert all(b.is_disabled() for b in page.locator("button.cmd").all())
-    _shot(page, "view-only-1280")
-    state = _text(page, "#state")
+    shot(page, "view-only-1280")
+    state = text(page, "#state")
     # Enabled by hand in the page, the button still gets nowhere: the server refuses, the daemon is untouched.
     page.evaluate("document.querySelector('button.cmd[data-verb=stop]').disabled = false")
     page.click("button.cmd[data-verb=stop]")
-    assert "view only" in _wait_text(page, "#reply", "refused")
+    assert "view only" in wait_text(page, "#reply", "refused")
     page.wait_for_timeout(1500)  # a status message a second: long enough to see a change if one happened
-    assert _text(page, "#state") == state
+    assert text(page, "#state") == state
     page.fill("#token", "not-the-token-at-all")
     page.click("#auth button")
-    _wait_text(page, "#reply", "wrong operator token")
-    assert _text(page, "#role") == "view only"
+    wait_text(page, "#reply", "wrong operator token")
+    assert text(page, "#role") == "view only"
     page.fill("#token", TOKEN)
     page.click("#auth button")
-    _wait_text(page, "#role", "operator")
+    wait_text(page, "#role", "operator")
     assert page.input_value("#token") == ""  # not left in the form
     assert TOKEN not in page.url
     assert not any(b.is_disabled() for b in page.locator("button.cmd").all())
@@ -254,7 +216,7 @@ def test_the_3d_view_draws_the_seed_probe_and_path(cart: dict[str, Any], page: A
     from PIL import Image
 
     page.goto(cart["url"])
-    _wait_text(page, "#stop-ready", "STOP-READY", 60)
+    wait_text(page, "#stop-ready", "STOP-READY", 60)
     page.wait_for_function("() => window.seedlocPage.tips > 100")
     png = page.locator("#scene").screenshot()
     if SHOTS is not None:
@@ -280,7 +242,7 @@ def test_the_page_fits_a_768_px_tablet(cart: dict[str, Any]) -> None:
     try:
         p = ctx.new_page()
         p.goto(cart["url"])
-        _wait_text(p, "#link", "daemon connected")
+        wait_text(p, "#link", "daemon connected")
         p.wait_for_function("() => window.seedlocPage.seeds > 0")
         assert p.evaluate("document.documentElement.scrollWidth") <= 768
         for sel in ("#scene", "#state", "#r95", "#stop-ready", "button.cmd[data-verb=stop]", "#devices"):
@@ -288,7 +250,7 @@ def test_the_page_fits_a_768_px_tablet(cart: dict[str, Any]) -> None:
             assert (
                 box is not None and box["width"] > 0 and box["x"] >= 0 and box["x"] + box["width"] <= 768
             ), sel
-        _shot(p, "tablet-768")
+        shot(p, "tablet-768")
     finally:
         ctx.close()
 
@@ -331,7 +293,7 @@ def test_navigated_tools_show_their_distance_and_are_drawn_then_go_stale(
     tips = {"pointer": seed + [30.0, -20.0, 25.0], "pen": seed + [-3.0, 2.0, 1.5]}
     sds = {"pointer": 0.42, "pen": 0.318}
     page.goto(cart["url"])
-    _wait_text(page, "#link", "daemon connected")
+    wait_text(page, "#link", "daemon connected")
     assert page.locator("#tools").is_hidden()  # no tool yet: no tool panel
     sent: dict[str, dict[str, Any]] = {}
 
@@ -355,10 +317,10 @@ def test_navigated_tools_show_their_distance_and_are_drawn_then_go_stale(
         stop_publishing.set()
         publisher.join()
     # No message for over a second: stale, said so, and greyed in the view.
-    _wait_text(page, '#tools .tool[data-tool="pointer"]', r"STALE: no pose for \d+ s", 5)
+    wait_text(page, '#tools .tool[data-tool="pointer"]', r"STALE: no pose for \d+ s", 5)
     assert page.evaluate("window.seedlocPage.tools.pointer.stale")
     page.wait_for_function("() => window.seedlocPage.toolsDrawn.pointer.colour === 0x6b7683")
-    _shot(page, "tools-stale-1280")
+    shot(page, "tools-stale-1280")
 
 
 def _check_tools_shown_and_drawn(
@@ -369,13 +331,13 @@ def _check_tools_shown_and_drawn(
     page.wait_for_function("(n) => Object.keys(window.seedlocPage.tools).length === n", arg=len(tips))
     for name in tips:
         row = page.locator(f'#tools .tool[data-tool="{name}"]')
-        text = row.inner_text()
+        shown = row.inner_text()
         d, sd = sent[name]["distance_mm"], sent[name]["distance_sd_mm"]
         # The distance shown is the one published, with its 95 % interval and the angle off the axis.
-        assert row.locator(".d").inner_text() == f"{d:.1f}", text
-        assert f"± {1.959964 * sd:.2f} mm (95 %)" in text, text
-        assert f"seed {sent[name]['ahead_deg']:.0f}° off the tool's axis" in text, text
-        assert "STALE" not in text
+        assert row.locator(".d").inner_text() == f"{d:.1f}", shown
+        assert f"± {1.959964 * sd:.2f} mm (95 %)" in shown, shown
+        assert f"seed {sent[name]['ahead_deg']:.0f}° off the tool's axis" in shown, shown
+        assert "STALE" not in shown
     # Drawn: the tool's colour on the canvas around its tip, where its label is. (Where the tip is drawn is
     # read just after the picture: the view follows the daemon's path as it grows, a little at a time.)
     img = np.asarray(Image.open(io.BytesIO(page.locator("#scene").screenshot())).convert("RGB")).astype(int)
@@ -390,7 +352,7 @@ def _check_tools_shown_and_drawn(
         assert (np.abs(near_tip - colour).sum(axis=2) < 60).sum() >= 10, f"{name} is not drawn at {x},{y}"
         label = page.locator(".tool-label", has_text=name)
         assert label.is_visible() and f"{sent[name]['distance_mm']:.1f} mm" in label.inner_text()
-    _shot(page, "tools-1280")
+    shot(page, "tools-1280")
     # On a tablet the rows fit too.
     ctx = cart["browser"].new_context(viewport={"width": 768, "height": 1024})
     try:
@@ -400,6 +362,6 @@ def _check_tools_shown_and_drawn(
         assert tablet.evaluate("document.documentElement.scrollWidth") <= 768
         box = tablet.locator("#tools").bounding_box()
         assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 768
-        _shot(tablet, "tools-768")
+        shot(tablet, "tools-768")
     finally:
         ctx.close()
