@@ -193,9 +193,11 @@ def run_source(seconds: float) -> dict[str, Any]:
                     frames.append(round(s.p_mm[0]))
                 else:
                     missing += 1
-    except DeviceError:  # the child closing the link ends the run
-        if child.poll() is None:
-            raise
+    except DeviceError as exc:  # the child closing the link ends the run (it exits just after)
+        try:
+            child.wait(5)
+        except subprocess.TimeoutExpired:
+            raise exc from None
     cpu, wall = time.thread_time() - cpu0, time.monotonic() - t0
     dev.close()
     assert child.stdout is not None
