@@ -46,12 +46,14 @@ def test_a_time_calibration_keeps_its_residuals_and_tau_profile() -> None:
     # Time from the acquisition's start; the readings' own ranges.
     assert 0.0 <= min(r["t_s"]) < 0.5 and 14.0 < max(r["t_s"]) <= 15.1  # readings stamped 60 ms late
     assert min(r["d_mm"]) > 0.0 and max(r["d_mm"]) <= 50.0 + 3.0
-    # The profile's lowest grid point is the grid point nearest the solved τ. (How near the solved τ is to the
-    # scene's latency is the estimator's business: tests/unit/estimator/test_diagnostics.py.)
+    # The profile's lowest grid point is within a grid step of the solved τ: the profile is scored before the
+    # pose gate, and the joint refinement on the gated poses may move τ across half a step (here 80 → 62 ms,
+    # for a latency of 60). How near the solved τ is to the scene's latency is the estimator's business:
+    # tests/unit/estimator/test_diagnostics.py.
     prof = d["tau_profile"]
     assert min(prof["cost"]) == 0.0
     best = prof["tau_s"][int(np.argmin(prof["cost"]))]
-    assert abs(best - d["time_offset_s"]) <= 0.5 * solve.SolveOptions().tau_step_s + 1e-9
+    assert abs(best - d["time_offset_s"]) <= solve.SolveOptions().tau_step_s + 1e-9
     assert 0.03 < d["time_offset_s"] < 0.1 and d["time_offset_identified"] is True
     assert d["verdict"] == {"ok": True, "problems": []}, d["verdict"]
     assert len(json.dumps(d)) < 100_000
