@@ -1,19 +1,23 @@
-"""Helpers the end-to-end tests share: a free port, a daemon config, wait for a port or a condition, stop a
-process."""
+"""Helpers the end-to-end tests share: a free port, a daemon config, the NDI emulator and the daemon as
+processes, a query, wait for a port or a condition, stop a process."""
 
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import random
 import re
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import zenoh
 
 from testkit.config import TIP_IN_MARKER_MM, Table, write_daemon_config
 
@@ -112,3 +116,50 @@ def wait_for(pred: Any, timeout_s: float, what: str) -> Any:
             return v
         time.sleep(0.05)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+PY = [sys.executable, "-m", "seedloc.service.cli"]
+
+
+class Emulator:
+    def __init__(self, port: int, epoch_ns: int, log: Path) -> None:
+        self.port, self.epoch_ns, self.log = port, epoch_ns, log
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        with open(self.log, "ab") as f:
+            self.proc = subprocess.Popen(
+                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{self.port}", "--scene", SCENE, "--epoch-ns", str(self.epoch_ns)],
+                stdout=subprocess.DEVNULL, stderr=f,
+            )  # fmt: skip
+        wait_port(self.port)
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+def start_daemon(cfg: Path, folder: Path, name: str) -> subprocess.Popen[bytes]:
+    with open(folder / f"{name}.log", "wb") as log:
+        proc = subprocess.Popen(
+            [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)], stdout=subprocess.PIPE, stderr=log
+        )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line, f"daemon did not start: {(folder / f'{name}.log').read_text()}"
+    proc.ready = json.loads(line)  # type: ignore[attr-defined]
+    return proc
+
+
+def get(
+    session: zenoh.Session, key: str, payload: Any = None, timeout: float = 10.0
+) -> tuple[dict[str, Any] | None, str | None]:
+    body = payload if isinstance(payload, bytes | str) else json.dumps(payload or {})
+    replies = list(session.get(key, payload=body, timeout=timeout))
+    assert replies, f"no reply on {key}"
+    r = replies[0]
+    if r.ok is not None:
+        return json.loads(r.ok.payload.to_string()), None
+    assert r.err is not None
+    return None, json.loads(r.err.payload.to_string())["error"]

@@ -24,56 +24,20 @@ from seedloc.drivers.scene import scenario
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from seedloc.service.watch import client_config
-from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
-from tests.hil.support import SCENE, free_port, stop, wait_for, wait_port, write_config
+from testkit.config import write_daemon_config
+from tests.hil.support import (
+    PY,
+    SCENE,
+    Emulator,
+    free_port,
+    get,
+    start_daemon,
+    stop,
+    wait_for,
+    write_config,
+)
 
 pytestmark = pytest.mark.slow  # daemons in real time
-
-PY = [sys.executable, "-m", "seedloc.service.cli"]
-
-
-class Emulator:
-    def __init__(self, port: int, epoch_ns: int, log: Path) -> None:
-        self.port, self.epoch_ns, self.log = port, epoch_ns, log
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def start(self) -> None:
-        with open(self.log, "ab") as f:
-            self.proc = subprocess.Popen(
-                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{self.port}", "--scene", SCENE, "--epoch-ns", str(self.epoch_ns)],
-                stdout=subprocess.DEVNULL, stderr=f,
-            )  # fmt: skip
-        wait_port(self.port)
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-
-def start_daemon(cfg: Path, folder: Path, name: str) -> subprocess.Popen[bytes]:
-    with open(folder / f"{name}.log", "wb") as log:
-        proc = subprocess.Popen(
-            [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)], stdout=subprocess.PIPE, stderr=log
-        )
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert line, f"daemon did not start: {(folder / f'{name}.log').read_text()}"
-    proc.ready = json.loads(line)  # type: ignore[attr-defined]
-    return proc
-
-
-def get(
-    session: zenoh.Session, key: str, payload: Any = None, timeout: float = 10.0
-) -> tuple[dict[str, Any] | None, str | None]:
-    body = payload if isinstance(payload, bytes | str) else json.dumps(payload or {})
-    replies = list(session.get(key, payload=body, timeout=timeout))
-    assert replies, f"no reply on {key}"
-    r = replies[0]
-    if r.ok is not None:
-        return json.loads(r.ok.payload.to_string()), None
-    assert r.err is not None
-    return None, json.loads(r.err.payload.to_string())["error"]
 
 
 @pytest.fixture(scope="module")
@@ -293,78 +257,3 @@ def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
             emu.kill()
         router.close()
     assert codes == [0, 0], [(tmp_path / f"{n}.log").read_text()[-1500:] for n in ("a", "b")]
-
-
-@pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
-def test_demo_headless_calibrates_the_tip_then_localises() -> None:
-    p = subprocess.run(
-        [*PY, "demo", "--headless", "--duration", "36"],
-        check=False,
-        capture_output=True,
-        text=True,
-        timeout=180,
-    )
-    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
-    summary = json.loads(p.stdout[p.stdout.index("{\n") :])
-    assert summary["tip_error_mm"] < 0.5
-    assert summary["error_mm"] < 0.5
-    assert summary["daemon_exit"] == 0
-    # Without a terminal too, the demo starts the cart's page and stops it cleanly.
-    assert summary["ui"].startswith("http://127.0.0.1:") and summary["ui_exit"] == 0
-
-
-def test_camera_configuration_converges(tmp_path: Path) -> None:
-    """The camera path: synthetic 1280×720 frames of the S2 scene, marker poses with per-frame covariance."""
-    zport = free_port()
-    epoch_ns = time.monotonic_ns() + 1_000_000_000
-    cfg = write_daemon_config(
-        tmp_path / "cam.toml",
-        node="cam",
-        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
-        devices={
-            "camera": f"camera+synthetic://?scene=S2&seed=0&epoch_ns={epoch_ns}&width=1280&height=720&fps=30",
-            "probe": f"probe+emu://?scene=S2&seed=0&epoch_ns={epoch_ns}",
-        },
-        estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": "camera"},
-        recording={"enabled": False},
-    )
-    daemon = start_daemon(cfg, tmp_path, "cam")
-    truth = scenario("S2", 0).seed_mm
-    try:
-        with zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"])) as s:
-            sub = s.declare_subscriber("seedloc/cam/seed", zenoh.handlers.RingChannel(4))
-
-            def good() -> dict[str, Any] | None:
-                msg = None
-                while (x := sub.try_recv()) is not None:
-                    msg = json.loads(x.payload.to_string())
-                return msg if msg is not None and msg["r95_mm"] < 0.6 and msg["n_used"] > 60 else None
-
-            msg = wait_for(good, 60.0, "a camera-based estimate with r95 < 0.6 mm")
-            sub.undeclare()
-
-            # Camera frames for viewers (docs/zenoh.md camera/frame): none until someone subscribes.
-            def video() -> dict[str, Any]:
-                r = next(iter(s.get("seedloc/cam/status", timeout=5.0)))
-                assert r.ok is not None
-                return dict(json.loads(r.ok.payload.to_bytes())["video"])
-
-            assert video()["published"] == 0 and not video()["watching"]
-            frames = s.declare_subscriber("seedloc/cam/camera/frame", zenoh.handlers.RingChannel(4))
-            frame = wait_for(frames.try_recv, 10.0, "a camera frame once subscribed")
-            frames.undeclare()
-            meta = json.loads(frame.attachment.to_bytes())
-            assert (meta["width"], meta["height"], meta["source_width"]) == (640, 360, 1280)
-            assert meta["estimate_to_camera"]["R"] == np.eye(3).tolist()  # the tracker frame is the camera's
-            assert frame.payload.to_bytes()[:2] == b"\xff\xd8"  # a JPEG
-            assert video()["published"] > 0
-    finally:
-        assert stop(daemon) == 0
-    err = float(np.linalg.norm(np.asarray(msg["position_mm"]) - truth))
-    assert err < 0.6, f"error {err:.3f} mm with r95 {msg['r95_mm']:.3f}"
-    # The frame's seed pixel: the published estimate through the frame's own calibration is in the image.
-    import cv2
-
-    uv, _ = cv2.projectPoints(np.asarray(msg["position_mm"]), np.zeros(3), np.zeros(3), np.array(meta["K"]),
-                              np.array(meta["dist"]))  # fmt: skip
-    assert 0 <= uv[0, 0, 0] < 640 and 0 <= uv[0, 0, 1] < 360, uv

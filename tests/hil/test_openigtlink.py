@@ -18,8 +18,7 @@ from seedloc.drivers.scene import scenario
 from seedloc.service.recording import read_recording
 from seedloc.service.watch import client_config
 from testkit.config import TIP_IN_MARKER_MM
-from tests.hil.support import SCENE, free_port, stop, wait_for, write_config
-from tests.hil.test_daemon import Emulator, get, start_daemon
+from tests.hil.support import SCENE, Emulator, free_port, get, start_daemon, stop, wait_for, write_config
 
 pytestmark = pytest.mark.slow  # daemons in real time
 
