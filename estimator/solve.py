@@ -40,6 +40,7 @@ SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise lev
 BLOCK_MIN_S, BLOCK_MAX_S, MAX_BLOCKS = 0.2, 1.0, 400  # sandwich time blocks (_blocks)
 SLOW_GATE_SD = 2.0  # _slow_meat: a lag-1 autocovariance this many sd above zero shows a slow component
 SLOW_PHI_GRID = np.linspace(0.0, 0.98, 50)  # _slow_meat: the slow component's block-to-block correlation
+GATE_ROUNDS = 3  # gate gross pose errors, refit, gate again: at most this often (_gate_until_clean)
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
 TRIM_SD = 3.0  # noise_weights: residuals beyond this many robust sd teach the noise nothing...
 TRIM_VAR = 0.9733  # ...and the Gaussian's variance within ±3 sd is this fraction of its own
@@ -789,10 +790,7 @@ def localize(
         x0 = min(fits, key=lambda f: f.cost / max(f.scale, 1.0) ** 2 + 1e6 * (not np.all(np.isfinite(f.x)))).x
     if tau_fixed is not None:
         fit = _prefer_in_front(base, _irls(base, x0, opts.robust, opts.max_iter), tip, opts)
-        gated = _gate_poses(poses, base, fit, opts)
-        if gated is not None:
-            base = _Model(gated, distances, tau_fixed, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
-            _require_pairs(base, opts)
+        _, base, fit = _gate_until_clean(poses, distances, tau_fixed, opts, tip, base, fit)
         fit = _final(base, fit.x, opts)
         return _summarise_seed(base, fit, opts, tau_fixed, None)
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
@@ -812,8 +810,8 @@ def localize(
             best_tau, best_s, best_score = float(tau), f.x, score
     m = _Model(poses, distances, best_tau, opts, False, False, tip)
     f = _prefer_in_front(m, _irls(m, best_s, opts.robust, 20), tip, opts)
+    gated, m, f = _gate_until_clean(poses, distances, best_tau, opts, tip, m, f)
     best_s = f.x
-    gated = _gate_poses(poses, m, f, opts) or poses
     model = _Model(gated, distances, best_tau, opts, False, True, tip)
     _require_pairs(model, opts)
     fit = _final(model, np.r_[best_s, best_tau], opts)
@@ -864,6 +862,29 @@ def _prefer_in_front(model: _Model, fit: Fit, tip: FloatArray, opts: SolveOption
     if seed_in_front(alt.x[:3], pairs, tip) >= 0.5 and alt.cost <= 1.05 * fit.cost + 5.0:
         return alt
     return fit
+
+
+def _gate_until_clean(
+    poses: PoseTrack,
+    distances: DistanceTrack,
+    tau: float,
+    opts: SolveOptions,
+    tip: FloatArray,
+    model: _Model,
+    fit: Fit,
+) -> tuple[PoseTrack, _Model, Fit]:
+    """Gate poses (_gate_poses), refit on the rest at τ, and gate again, up to GATE_ROUNDS times: with a gross
+    pose gone its neighbours' readings pair cleanly, and an outlier its error hid stands out. One round left
+    the outlier family 7 % behind a plain solver that gates until nothing more goes."""
+    for _ in range(GATE_ROUNDS):
+        gated = _gate_poses(poses, model, fit, opts)
+        if gated is None:
+            break
+        poses = gated
+        model = _Model(poses, distances, tau, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
+        _require_pairs(model, opts)
+        fit = _irls(model, fit.x, opts.robust, 20)
+    return poses, model, fit
 
 
 def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -> PoseTrack | None:
