@@ -236,3 +236,22 @@ def test_readings_pair_across_dropped_frames_batch_and_live() -> None:
     tip = (float(run.tip_mm[0]), float(run.tip_mm[1]), float(run.tip_mm[2]))
     last = replay_live(poses, dists, LiveConfig(tip_mm=tip, spec=run.configured))[-1]
     assert last.n_pairs >= 0.97 * readings
+
+
+def test_gross_pose_errors_are_gated_until_none_is_left() -> None:
+    """5–10 % gross pose errors: gating the poses whose readings are outliers once leaves more of them
+    flagged on the refit (their error hid behind a worse neighbour's); the batch gates again until none is
+    (at most solve.GATE_ROUNDS times), as a plain solver that gates until nothing more goes."""
+    for seed in (0, 1):
+        run = _run("outliers", seed, 20.0)
+        poses, dists = run.pose_track().valid_only(), run.distance_track()
+        opts = solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s)
+        model = solve._Model(poses, dists, run.tau_s, opts, False, False, run.tip_mm)
+        fit = solve._irls(model, run.seed_mm + 1.0, True, 30)
+        once = solve._gate_poses(poses, model, fit, opts)
+        assert once is not None
+        m1 = solve._Model(once, dists, run.tau_s, opts, False, False, run.tip_mm)
+        assert solve._gate_poses(once, m1, solve._irls(m1, fit.x, True, 20), opts) is not None
+        gated, m, f = solve._gate_until_clean(poses, dists, run.tau_s, opts, run.tip_mm, model, fit)
+        assert len(gated) < len(once)
+        assert solve._gate_poses(gated, m, f, opts) is None
