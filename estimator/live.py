@@ -687,7 +687,7 @@ class LiveFilter:
 
         τ's sensitivity u·q̇ uses the motion's velocity (PoseTrack.rates). A profile of the cost at τ ± a
         step instead moves each reading between noisy poses: the change in their noise adds curvature
-        (camera-grade poses made τ look 5–10× better known than it was) and pulls τ off.
+        (on 2-mm, 30-Hz poses one 30-s run ended 35 ms off at an sd of 3.4 ms) and pulls τ off.
         τ moves (and every reading is re-paired there) when the step is more than tau_repair_s and its sd.
         Returns the seed at the τ now in use."""
         x = fit.x[:3]
@@ -706,6 +706,9 @@ class LiveFilter:
         k = max(self._batch_scale, fit.scale, 1.0)
         recent = dists.t_s >= dists.t_s[-1] - self.cfg.tau_window_s
         dists = DistanceTrack(dists.t_s[recent], dists.d_mm[recent])
+        # Only the poses the window's readings can use (with a second to spare): the smoothed velocity costs
+        # 50 ms over a 7-minute session's 25 000 poses, on the pipeline thread.
+        poses = poses.since(max(int(np.searchsorted(poses.t_s, dists.t_s[0] - self.tau - 1.0)) - 2, 0))
         pr, _ = pair_streams(
             poses, self._ready_distances(dists, poses, self.tau), self.tau, self.cfg.max_gap_s
         )

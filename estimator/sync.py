@@ -124,6 +124,17 @@ class PoseTrack:
             None if self.cov_r_rad2 is None else self.cov_r_rad2[v],
         )  # fmt: skip
 
+    def since(self, k: int) -> PoseTrack:
+        """The poses from index k on, rotations kept: work on a recent window then costs the window."""
+        out = PoseTrack(
+            self.t_s[k:], self.q_wxyz[k:], self.p_mm[k:], self.valid[k:],
+            None if self.cov_p_mm2 is None else self.cov_p_mm2[k:],
+            None if self.cov_r_rad2 is None else self.cov_r_rad2[k:],
+        )  # fmt: skip
+        if "_R_cache" in self.__dict__:
+            object.__setattr__(out, "_R_cache", self.__dict__["_R_cache"][k:])
+        return out
+
     @property
     def R(self) -> FloatArray:
         if not hasattr(self, "_R_cache"):

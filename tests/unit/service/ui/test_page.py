@@ -338,18 +338,32 @@ def _check_tools_shown_and_drawn(
         assert f"± {1.959964 * sd:.2f} mm (95 %)" in shown, shown
         assert f"seed {sent[name]['ahead_deg']:.0f}° off the tool's axis" in shown, shown
         assert "STALE" not in shown
+
     # Drawn: the tool's colour on the canvas around its tip, where its label is. (Where the tip is drawn is
-    # read just after the picture: the view follows the daemon's path as it grows, a little at a time.)
-    img = np.asarray(Image.open(io.BytesIO(page.locator("#scene").screenshot())).convert("RGB")).astype(int)
-    drawn = page.evaluate("window.seedlocPage.toolsDrawn")
+    # read just after the picture: the view follows the daemon's path as it grows, a little at a time, so a
+    # picture taken while it moved is taken again, a few times at most.)
+    def tips_drawn() -> tuple[dict[str, Any], dict[str, int]]:
+        img = np.asarray(Image.open(io.BytesIO(page.locator("#scene").screenshot())).convert("RGB")).astype(
+            int
+        )
+        drawn = page.evaluate("window.seedlocPage.toolsDrawn")
+        hits = {}
+        for name, t in drawn.items():
+            colour = np.array([(t["colour"] >> 16) & 255, (t["colour"] >> 8) & 255, t["colour"] & 255])
+            x, y = round(t["x"]), round(t["y"])
+            near_tip = img[max(y - 20, 0) : y + 21, max(x - 20, 0) : x + 21]
+            hits[name] = int((np.abs(near_tip - colour).sum(axis=2) < 60).sum())
+        return drawn, hits
+
+    for _ in range(5):
+        drawn, hits = tips_drawn()
+        if all(h >= 10 for h in hits.values()):
+            break
     assert set(drawn) == set(tips)
     assert all(t["in_scene"] and t["visible"] and t["shown"] for t in drawn.values()), drawn
     assert drawn["pen"]["colour"] == 0x7CFF4F and drawn["pointer"]["colour"] == 0xB388FF  # near, far
     for name, t in drawn.items():
-        colour = np.array([(t["colour"] >> 16) & 255, (t["colour"] >> 8) & 255, t["colour"] & 255])
-        x, y = round(t["x"]), round(t["y"])
-        near_tip = img[max(y - 20, 0) : y + 21, max(x - 20, 0) : x + 21]
-        assert (np.abs(near_tip - colour).sum(axis=2) < 60).sum() >= 10, f"{name} is not drawn at {x},{y}"
+        assert hits[name] >= 10, f"{name} is not drawn at {round(t['x'])},{round(t['y'])}"
         label = page.locator(".tool-label", has_text=name)
         assert label.is_visible() and f"{sent[name]['distance_mm']:.1f} mm" in label.inner_text()
     shot(page, "tools-1280")
