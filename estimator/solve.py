@@ -324,6 +324,7 @@ class _Model:
         r, u = rm.r, rm.u
         if rm.score_bias is not None:
             self.last_score_bias = rm.score_bias
+        self.last_info_bias = rm.info_bias
         resid = rm.pred - pr.d_mm
         inv_sd = 1.0 / np.sqrt(rm.var)
         z = resid * inv_sd
@@ -357,6 +358,7 @@ class Ranges(NamedTuple):
     pred: FloatArray  # the range the probe should read (EIV-corrected when asked)
     var: FloatArray  # the reading's variance about pred (mm²)
     score_bias: FloatArray | None  # the second EIV term per reading (None without EIV)
+    info_bias: FloatArray | None  # what the noisy line of sight adds to each reading's information (N, 3, 3)
 
 
 def range_model(
@@ -392,10 +394,18 @@ def range_model(
     )
     var = sigma_d_mm**2 * d_gain + shared * along
     if not eiv:
-        return Ranges(r, u, r, var, None)
+        return Ranges(r, u, r, var, None, None)
     pred, var = _eiv_range(r, np.maximum(tr_sig - along, 0.0), var)
-    score_bias = (su - u * along_raw[:, None]) / (np.maximum(r, 1.0) * var)[:, None]
-    return Ranges(r, u, pred, var, score_bias)
+    rr = np.maximum(r, 1.0)
+    score_bias = (su - u * along_raw[:, None]) / (rr * var)[:, None]
+    # The line of sight from a noisy tip scatters by δu ≈ −P⊥e/r: uuᵀ/var, the information a reading seems
+    # to give, is E[ũũᵀ] = uuᵀ + P⊥ΣP⊥/r², more spread, and so more lateral information, than the seed's
+    # true lines of sight give. P⊥ΣP⊥ = Σ − u(Σu)ᵀ − (Σu)uᵀ + (uᵀΣu) uuᵀ.
+    usu = u[:, :, None] * su[:, None, :]
+    uu = u[:, :, None] * u[:, None, :]
+    perp = sig_tip - usu - np.swapaxes(usu, 1, 2) + along_raw[:, None, None] * uu
+    info_bias = perp / (rr * rr * var)[:, None, None]
+    return Ranges(r, u, pred, var, score_bias, info_bias)
 
 
 def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -466,6 +476,7 @@ class PairModel:
         r, u = rm.r, rm.u
         if rm.score_bias is not None:
             self.last_score_bias = rm.score_bias
+        self.last_info_bias = rm.info_bias
         resid = rm.pred - self.pairs.d_mm
         inv_sd = 1.0 / np.sqrt(rm.var)
         self.last_inv_sd = inv_sd
@@ -521,7 +532,13 @@ def _blocks(t_s: FloatArray) -> tuple[NDArray[np.int64], int]:
 
 
 def _covariance(
-    z: FloatArray, jac: FloatArray, k: float, nd: int, robust: bool, t_s: FloatArray | None = None
+    z: FloatArray,
+    jac: FloatArray,
+    k: float,
+    nd: int,
+    robust: bool,
+    t_s: FloatArray | None = None,
+    info_bias: FloatArray | None = None,
 ) -> FloatArray:
     """Covariance of the estimate: the sandwich H⁻¹ B H⁻¹ of the (Cauchy) M-estimator.
 
@@ -535,6 +552,9 @@ def _covariance(
     The measured meat (both parts) never lies below the model-based one (Huber's E[ψ²]/E[ψ'] · H) in any
     direction (_floor_meat): a sum over ~60 blocks is noisy (its smallest eigenvalue ~40 % low by chance,
     Marchenko–Pastur), and a narrowing the data only seem to show is the one error a surgeon cannot see.
+    With `info_bias` (the EIV model's, per reading), the bread loses what the tip noise's scatter of the
+    measured lines of sight adds to it (_less_noise_spread): 2-mm tip noise at 20 mm looks like lateral
+    information the readings do not have.
     Prior rows (beyond nd) add their information as it is.
     Without times (t_s None) it is Huber's asymptotic form, as for independent readings.
     """
@@ -552,6 +572,8 @@ def _covariance(
             np.add.at(scores, ids, psi[:, None] * jd)
             cluster = scores.T @ scores * (g / (g - 1.0))
             meat = _floor_meat(cluster + _slow_meat(ids, g, psi, dpsi, jd), model_meat)
+    if info_bias is not None and nd:
+        h = _less_noise_spread(h, np.einsum("n,nij->ij", dpsi, info_bias[:nd]))
     if len(z) > nd:
         prior_info = jac[nd:].T @ jac[nd:]
         h = h + prior_info
@@ -559,6 +581,26 @@ def _covariance(
     hinv = np.linalg.pinv(h)
     cov = hinv @ meat @ hinv
     return np.asarray(0.5 * (cov + cov.T), dtype=float)
+
+
+def _less_noise_spread(h: FloatArray, spread: FloatArray) -> FloatArray:
+    """The bread without what the tip noise's scatter of the lines of sight adds to the seed's block (EIV).
+
+    The corrected estimating equations (_irls) have this derivative: the EIV score correction moves with the
+    seed as P⊥ΣP⊥/r² per reading. Bounded so it takes at most half the information in any direction, where
+    the first-order picture (noise well below the range) no longer holds.
+    """
+    hs = h[:3, :3]
+    w, v = np.linalg.eigh(hs)
+    if not (len(w) and float(w.min()) > 0):
+        return h
+    inv_root = v / np.sqrt(w)
+    m = inv_root.T @ spread @ inv_root
+    lam, q = np.linalg.eigh(0.5 * (m + m.T))
+    root = v * np.sqrt(w)
+    out = h.copy()
+    out[:3, :3] = hs - root @ ((q * np.clip(lam, 0.0, 0.5)) @ q.T) @ root.T
+    return out
 
 
 def _floor_meat(measured: FloatArray, model_meat: FloatArray) -> FloatArray:
@@ -708,7 +750,7 @@ def _irls(
             x = x + step
             z, jac, resid, u, r = model.evaluate(x)
     w = weights(z, k)
-    cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s)
+    cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s, model.last_info_bias)
     z, w = z[:nd], w[:nd]
     return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)
 

@@ -11,7 +11,8 @@ import pytest
 
 from seedloc.estimator import live, solve
 from seedloc.estimator.live import LiveConfig
-from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.estimator.quality import NoiseSpec
+from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack
 from seedloc.service.livetrace import replay_live
 from testkit import acquisition
 
@@ -87,6 +88,31 @@ def test_the_covariance_counts_a_slow_drift_that_the_fit_absorbs() -> None:
         reported.append(solve._covariance(e - jac @ x, jac, 1.0, n, False, t_s))
     actual = np.cov(np.array(estimates).T)
     assert np.trace(np.mean(reported, axis=0)) > 0.85 * np.trace(actual)
+
+
+def test_the_covariance_counts_the_noise_in_the_lines_of_sight() -> None:
+    """2-mm tip noise at 8–30 mm: each measured line of sight scatters by ~0.1 rad, which looks like extra
+    spread of directions, and so like lateral information the readings do not have. Without taking it out of
+    the bread the truth fell outside the 95 % ellipsoid in 14 % of runs (mean Mahalanobis² 4.3)."""
+    rng = np.random.default_rng(7)
+    n, runs = 400, 60
+    opts = solve.SolveOptions(spec=NoiseSpec(sigma_d_mm=0.3, sigma_p_mm=(2.0, 2.0, 2.0), sigma_r_deg=0.0))
+    m2 = []
+    for _ in range(runs):
+        tilt, az = np.radians(rng.uniform(0, 25, n)), rng.uniform(0, 2 * np.pi, n)
+        u = np.c_[np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)]
+        r = rng.uniform(8, 30, n)
+        tips = -u * r[:, None] + 2.0 * rng.normal(size=(n, 3))  # around a seed at the origin
+        i = np.arange(n)
+        pairs = Pairs(np.arange(n) / 45.0, r + 0.3 * rng.normal(size=n), np.repeat(np.eye(3)[None], n, 0), tips,
+                      i, i, i, None, None, np.ones(n), np.ones(n), np.zeros(n))  # fmt: skip
+        model = solve.PairModel(
+            pairs, np.zeros(3), opts, tips_mm=tips, sig_tip=np.repeat(4.0 * np.eye(3)[None], n, 0)
+        )
+        fit = solve.solve_pairs(model, np.full(3, 0.5), max_iter=20)
+        m2.append(float(fit.x[:3] @ np.linalg.solve(fit.cov[:3, :3], fit.x[:3])))
+    assert np.mean(np.asarray(m2) <= 7.815) >= 0.92
+    assert np.mean(m2) < 3.5
 
 
 def test_the_time_offset_from_noisy_poses_is_unbiased_and_its_sd_honest() -> None:
