@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -32,20 +31,9 @@ import zenoh
 from seedloc.service.demo import free_port
 from seedloc.service.watch import client_config
 from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
+from testkit.procstat import cpu_s, rss_mb
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,7 @@
-"""Fault campaign (issue 8 §1): daemons at full rates against the emulators while faults are injected.
+"""The fault campaign (issue 8 §1): daemons at full rates against the emulators while faults are injected.
 
-    .venv/bin/python -m benchmarks.soak                     # the campaign behind docs/benchmarks.md (19 min)
-    .venv/bin/python -m benchmarks.soak --control           # the same run without faults, for comparison
-    .venv/bin/python -m benchmarks.soak --warmup-min 0 --minutes 2 --only optical
-
+The campaign itself, used by `python -m benchmarks.soak` (the 19-minute run behind docs/benchmarks.md, whose
+--help tells the options) and, at a faster pace, by tests/hil/test_faults.py.
 Two daemons (`seedloc run`, each its own process, with the allocator settings of systemd/seedloc.service)
 run side by side, so every transport takes faults:
 
@@ -29,15 +27,12 @@ longest silence; the final error against the truth and the estimate's own r95.
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import os
 import random
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import tty
@@ -50,7 +45,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from benchmarks.daemon import rss_mb
 from seedloc.drivers.ndi.emulator import Emulator, EmulatorConfig
 from seedloc.drivers.probe.emulator import SerialProbeEmulator
 from seedloc.drivers.scene import scenario
@@ -58,6 +52,7 @@ from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
 from seedloc.service.watch import client_config
 from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
+from testkit.procstat import rss_mb
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
 SCENES = {"optical": "S1", "camera": "S2"}
@@ -90,7 +85,8 @@ def _schedule(
     rng: random.Random, t0_s: float, t1_s: float, period_s: float, kinds: list[tuple[str, float, float]]
 ) -> list[tuple[float, str, float]]:
     """(start s, kind, duration s) every period_s ± 30 %, cycling through kinds (name, min, max duration)."""
-    out, t, i = [], t0_s, 0
+    out: list[tuple[float, str, float]] = []
+    t, i = t0_s, 0
     while True:
         t += period_s * rng.uniform(0.7, 1.3)
         if t >= t1_s:  # also the end of an infinite period (--control)
@@ -281,7 +277,7 @@ class Campaign:
         # callback that sleeps here would also silence the healthy subscriber above.
         windows = ",".join(f"{a}:{b}" for a, b in self._stalls[n.name])
         self._viewers.append(subprocess.Popen(
-            [sys.executable, "-m", "benchmarks.soak", "--as-stalled-viewer", endpoint, f"seedloc/{n.name}/**", windows],
+            [sys.executable, "-m", "testkit.soak", "--as-stalled-viewer", endpoint, f"seedloc/{n.name}/**", windows],
             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL))  # fmt: skip
 
     def run(self, progress: Callable[[str], None] = lambda _m: None) -> None:
@@ -380,7 +376,7 @@ def account(recording: Path) -> Accounting:
         if m.channel == "config":
             offset_ns = round(p["wall_offset_s"] * 1e9)
         elif m.channel == "event":
-            kind, dev = p.get("kind"), p.get("device")
+            kind, dev = p.get("kind"), str(p.get("device"))
             t_ns = m.log_time_ns - offset_ns
             if kind == "gap":
                 gap_events.add((dev, p["stream"], p["after"]))
@@ -551,32 +547,7 @@ def stalled_viewer(endpoint: str, key: str, windows: str) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    if argv is None and len(sys.argv) == 5 and sys.argv[1] == "--as-stalled-viewer":
-        return stalled_viewer(*sys.argv[2:])
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--minutes", type=float, default=10.0, help="length of the faults' run (default 10)")
-    ap.add_argument("--warmup-min", type=float, default=8.0,
-                    help="fault-free minutes first, while the live filter's window fills (default 8)")  # fmt: skip
-    ap.add_argument("--quiet-s", type=float, default=60.0, help="fault-free seconds at the end (default 60)")
-    ap.add_argument("--only", choices=sorted(SCENES), action="append", help="run one daemon (repeatable)")
-    ap.add_argument("--pace", type=float, default=1.0, help="scale the time between faults (0.3: 3x as many)")
-    ap.add_argument("--control", action="store_true", help="the same run without any fault, for comparison")
-    ap.add_argument(
-        "--keep", type=Path, default=None, help="folder for logs and recordings (default: a temp dir)"
-    )
-    args = ap.parse_args(argv)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="seedloc-soak-"))
-    work.mkdir(parents=True, exist_ok=True)
-    print(f"logs and recordings in {work}", file=sys.stderr, flush=True)
-    res = campaign(args.minutes * 60.0, args.quiet_s, args.only or sorted(SCENES), work,
-                   lambda m: print(m, file=sys.stderr, flush=True), math.inf if args.control else args.pace, args.warmup_min * 60.0)  # fmt: skip
-    print(json.dumps(res, indent=2))
-    ok = all(r["exited_during_run"] is None and r["recovery_s"]["unrecovered"] == 0 and r["exit_code_at_sigterm"] == 0 and r["repeats"] == 0
-             and r["counter_jumps"] == r["jumps_with_gap_event"] and r["outages"] == r["outages_with_fault_event"]
-             for r in res.values())  # fmt: skip
-    return 0 if ok else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the stalled viewer, started by Campaign as a process of its own
+    if len(sys.argv) != 5 or sys.argv[1] != "--as-stalled-viewer":
+        sys.exit("usage: python -m testkit.soak --as-stalled-viewer ENDPOINT KEY WINDOWS")
+    sys.exit(stalled_viewer(*sys.argv[2:]))

@@ -19,9 +19,9 @@ from typing import Any
 
 import pytest
 
-from benchmarks.soak import campaign
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
+from testkit.soak import campaign
 from tests.hil.support import wait_for, write_config
 
 pytestmark = pytest.mark.slow  # daemons in real time

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from benchmarks.honesty import correlated_bound, plain_solve
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service import interchange
 from testkit import acquisition
+from testkit.baselines import correlated_bound, plain_solve
 
 DURATION_S = 20.0
 
