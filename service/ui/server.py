@@ -1,9 +1,10 @@
 """`seedloc ui`: the cart's page, served by its own process that is a zenoh client of the daemon.
 
-One asyncio loop does everything: aiohttp serves the static page and a WebSocket at /ws; a task polls the
-zenoh subscriptions (ring channels, so no zenoh callback thread ever runs Python) and pushes each message
-to every page; commands from a page become zenoh queries on seedloc/<node>/cmd/<verb>, exactly as any
-other client sends them (docs/zenoh.md), run on a small executor of our own because `get` blocks.
+One asyncio loop does everything: aiohttp serves the static page and a WebSocket at /ws; zenoh's callback
+threads only queue each sample (bounded, per subscription) and wake the loop, which takes everything
+pending in one go and pushes each message to every page (`Inbox`); commands from a page become zenoh
+queries on seedloc/<node>/cmd/<verb>, exactly as any other client sends them (docs/zenoh.md), run on a
+small executor of our own because `get` blocks.
 
 Roles: a page is an operator if it comes from loopback (unless `loopback_operator = false`) or once it has
 sent the configured token in an `auth` message; otherwise it is view-only and told so. The token is
@@ -32,9 +33,10 @@ import ipaddress
 import json
 import logging
 import signal
+import threading
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,12 +57,11 @@ STATIC = Path(__file__).resolve().parent / "static"
 VERBS = ("start", "stop", "reset", "calibrate-time", "calibrate-tip", "estimate", "status")
 KEYS = ("seed", "probe/tip", "tool/*", "guidance", "status", "health/*", "event", "calibration")
 TOOLS = "tool/*"  # navigated tools (design §5.4), each at the pose rate: only the newest of each matters
-RING = 256  # zenoh ring channel per subscription: a flood loses its own oldest in zenoh, nobody else's
+RING = 256  # samples waiting per subscription: a flood loses its own oldest, nobody else's
 MAX_COMMAND_BYTES = 4096  # the daemon's own limit on a command payload
 MAX_MESSAGE_BYTES = 8192  # a page message above this is refused, the connection kept
 MAX_FRAME_BYTES = 65536  # above this aiohttp closes the connection (1009, message too big)
 CLIENT_QUEUE = 512  # messages waiting for one slow page; it loses its own oldest, nobody else's
-POLL_S = 0.005
 LINK_LOST_S = 3.0  # the daemon publishes status every second
 KEEP_TIPS = 600  # the tip path a newly opened page starts with (10 s at 60 Hz)
 KEEP_EVENTS = 30
@@ -142,12 +143,57 @@ class Page:
         self.wake.set()
 
 
+class Inbox:
+    """Hands zenoh samples from its callback threads to the asyncio loop, with one wake-up per batch.
+
+    A callback thread appends its sample to its subscription's bounded queue and calls `notify`, which
+    schedules `take` on the loop only if it is not scheduled already; so a burst of samples costs one
+    wake-up, and nothing at all runs while nothing arrives. `take` clears the flag before it takes, so a
+    sample queued while it runs schedules the next round.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, take: Callable[[], object]) -> None:
+        self._loop, self._take = loop, take
+        self._lock = threading.Lock()
+        self._scheduled = False
+        self.closed = False
+        self.wakeups = 0  # rounds run on the loop
+
+    def queue(self, maxlen: int) -> tuple[deque[Any], Callable[[Any], None]]:
+        """A bounded queue and the zenoh callback that fills it (the oldest goes when it is full)."""
+        q: deque[Any] = deque(maxlen=maxlen)
+
+        def on_sample(sample: Any) -> None:
+            q.append(sample)
+            self.notify()
+
+        return q, on_sample
+
+    def notify(self) -> None:
+        """Any thread: make sure one round runs on the loop soon."""
+        with self._lock:
+            if self._scheduled or self.closed:
+                return
+            self._scheduled = True
+        with contextlib.suppress(RuntimeError):  # the loop has closed: the ui is stopping
+            self._loop.call_soon_threadsafe(self._round)
+
+    def _round(self) -> None:
+        with self._lock:
+            self._scheduled = False
+        self.wakeups += 1
+        if not self.closed:
+            self._take()
+
+
 class UiServer:
     def __init__(self, opts: UiOptions) -> None:
         self.opts = opts
         self.prefix = f"seedloc/{opts.node}"
         self.session: zenoh.Session | None = None
         self.subs: dict[str, Any] = {}
+        self.pending: dict[str, deque[Any]] = {}  # per subscription: samples not taken yet
+        self.inbox: Inbox | None = None
         self.video: VideoRelay | None = None
         self.pages: set[Page] = set()
         # seed, guidance, status, calibration, health/<device>, tool/<name>
@@ -160,7 +206,8 @@ class UiServer:
         self.bad_messages = 0
         self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="seedloc-ui-cmd")
         self._tasks: list[asyncio.Task[None]] = []
-        self._pump_task: asyncio.Task[None] | None = None
+        self._link_timer: asyncio.TimerHandle | None = None
+        self.failed: BaseException | None = None  # a round that raised: nothing is delivered after it
         self.runner: web.AppRunner | None = None
         self.address = ""
         # One calibration-detail query at a time: pages that reload it can never take both command threads.
@@ -170,11 +217,11 @@ class UiServer:
     async def start(self) -> str:
         """Open zenoh, subscribe, bind the HTTP server; returns the page's URL."""
         self.session = zenoh.open(session_config(self.opts))
-        self.subs = {
-            k: self.session.declare_subscriber(f"{self.prefix}/{k}", zenoh.handlers.RingChannel(RING))
-            for k in KEYS
-        }
-        self.video = VideoRelay(self.session, self.prefix)
+        self.inbox = Inbox(asyncio.get_running_loop(), self.deliver)
+        for k in KEYS:
+            self.pending[k], on_sample = self.inbox.queue(RING)
+            self.subs[k] = self.session.declare_subscriber(f"{self.prefix}/{k}", on_sample)
+        self.video = VideoRelay(self.session, self.prefix, self.inbox.notify)
         app = web.Application(middlewares=[_headers])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
@@ -194,9 +241,7 @@ class UiServer:
         bound = site._server.sockets[0].getsockname()  # type: ignore[union-attr]
         shown = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
         self.address = f"http://{shown}:{bound[1]}/"
-        self._pump_task = asyncio.create_task(self._pump(), name="seedloc-ui-pump")
-        self._tasks = [self._pump_task]
-        self._tasks.append(asyncio.create_task(self._ask_latest(), name="seedloc-ui-late-join"))
+        self._tasks = [asyncio.create_task(self._ask_latest(), name="seedloc-ui-late-join")]
         return self.address
 
     async def stop(self) -> None:
@@ -206,7 +251,11 @@ class UiServer:
             with contextlib.suppress(asyncio.CancelledError):
                 await t
         self._tasks = []
-        self._pump_task = None
+        if self.inbox is not None:
+            self.inbox.closed = True
+        if self._link_timer is not None:
+            self._link_timer.cancel()
+            self._link_timer = None
         for p in list(self.pages):
             await p.ws.close(code=1001, message=b"seedloc ui is stopping")
         if self.runner is not None:
@@ -223,41 +272,68 @@ class UiServer:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
     # ----- zenoh → pages -----------------------------------------------------------------------------
-    def pumping(self) -> bool:
-        return self._pump_task is not None and not self._pump_task.done()
+    def delivering(self) -> bool:
+        """zenoh's samples reach the pages: the subscriptions are declared and no round has failed."""
+        return (
+            self.inbox is not None and not self.inbox.closed and self.failed is None
+            and self.session is not None and not self.session.is_closed()
+        )  # fmt: skip
 
-    async def _pump(self) -> None:
-        while True:
-            n = self.pump_once()
-            up = time.monotonic() - self.last_status_mono < LINK_LOST_S
-            if up != self.link_up:
-                self.link_up = up
-                self._broadcast({"type": "link", "up": up, "why": self._link_why()})
-                if up:  # (re)joined: ask for the estimate the daemon already has
-                    self._tasks = [t for t in self._tasks if not t.done()]
-                    self._tasks.append(asyncio.create_task(self._ask_latest(), name="seedloc-ui-late-join"))
-            await asyncio.sleep(0 if n else POLL_S)
+    def deliver(self) -> int:
+        """One round on the loop: everything pending, then the link's state. Returns the samples taken."""
+        try:
+            n = self.take_pending()
+            self._check_link()
+        except Exception as exc:
+            # As a pump task that died: nothing more is delivered and the watchdog is no longer pinged, so
+            # systemd restarts the ui.
+            log.exception("delivering zenoh's messages failed; the ui stops delivering them")
+            self.failed = exc
+            if self.inbox is not None:
+                self.inbox.closed = True
+            return 0
+        return n
 
-    def pump_once(self) -> int:
+    def take_pending(self) -> int:
         n = 0
-        for k, sub in self.subs.items():
+        for k, q in self.pending.items():
+            # What is pending now, and no more: a flood cannot hold the loop, the rest is the next round's.
+            count = len(q)
             if k == TOOLS:  # only each tool's newest of this round is parsed and sent on
                 newest: dict[str, Any] = {}
-                # At most one ring's worth a round, so a flood cannot hold the loop: the rest next round.
-                for _ in range(RING):
-                    if (s := sub.try_recv()) is None:
-                        break
-                    n += 1
+                for _ in range(count):
+                    s = q.popleft()
                     newest[str(s.key_expr).removeprefix(self.prefix + "/")] = s
                 for key, s in newest.items():
                     self._take_sample(k, key, s)
-                continue
-            while (s := sub.try_recv()) is not None:
-                n += 1
-                self._take_sample(k, str(s.key_expr).removeprefix(self.prefix + "/"), s)
+            else:
+                for _ in range(count):
+                    s = q.popleft()
+                    self._take_sample(k, str(s.key_expr).removeprefix(self.prefix + "/"), s)
+            n += count
         if self.video is not None:
             n += self.video.pump()
         return n
+
+    def _check_link(self) -> None:
+        now = time.monotonic()
+        up = now - self.last_status_mono < LINK_LOST_S
+        if up != self.link_up:
+            self.link_up = up
+            self._broadcast({"type": "link", "up": up, "why": self._link_why()})
+            if up:  # (re)joined: ask for the estimate the daemon already has
+                self._tasks = [t for t in self._tasks if not t.done()]
+                self._tasks.append(asyncio.create_task(self._ask_latest(), name="seedloc-ui-late-join"))
+        # While the link is up, one timer at the time it would be lost; a status in between moves it on when
+        # it fires. No status, no round: only the timer can tell the link is gone.
+        if up and self._link_timer is None and self.failed is None:
+            delay = self.last_status_mono + LINK_LOST_S - now
+            self._link_timer = asyncio.get_running_loop().call_later(delay, self._link_deadline)
+
+    def _link_deadline(self) -> None:
+        self._link_timer = None
+        if self.inbox is not None and not self.inbox.closed:
+            self._check_link()
 
     def _take_sample(self, sub: str, key: str, s: Any) -> None:
         try:
@@ -626,8 +702,9 @@ async def serve(opts: UiOptions, ready: Any = None) -> None:
         notifier.ready(f"serving {address} for seedloc/{opts.node}")
         period = notifier.watchdog_interval_s()
         while not stop.is_set():
-            # The watchdog is pinged from the loop that serves the pages, and only while zenoh is pumped.
-            if period is not None and server.pumping():
+            # The watchdog is pinged from the loop that serves the pages, and only while zenoh's messages
+            # are delivered.
+            if period is not None and server.delivering():
                 notifier.watchdog()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), timeout=(period or 2.0) / 2)

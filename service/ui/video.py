@@ -12,6 +12,8 @@ import contextlib
 import json
 import logging
 import struct
+from collections import deque
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import zenoh
@@ -36,11 +38,16 @@ def pack(header: bytes, jpeg: bytes) -> bytes:
 
 
 class VideoRelay:
-    """Subscribes while someone watches; `pump` forwards the newest frame to every watching page."""
+    """Subscribes while someone watches; `pump` forwards the newest frame to every watching page.
 
-    def __init__(self, session: zenoh.Session, prefix: str) -> None:
-        self.session, self.prefix = session, prefix
+    zenoh's callback thread keeps only the newest frame and calls `notify` (thread-safe), which makes the
+    asyncio loop call `pump` soon; nothing runs for the video while nobody watches.
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str, notify: Callable[[], None]) -> None:
+        self.session, self.prefix, self.notify = session, prefix, notify
         self.sub: Any = None
+        self.newest: deque[Any] = deque(maxlen=1)  # a newer frame replaces the one not taken yet
         self.watchers: set[VideoPage] = set()
         self.frames = 0
         self.bad_frames = 0
@@ -56,24 +63,27 @@ class VideoRelay:
 
     def _update(self) -> None:
         if self.watchers and self.sub is None:
-            # Ring of 2: between two polls only the newest frames are kept; older ones are dropped here.
-            self.sub = self.session.declare_subscriber(f"{self.prefix}/{KEY}", zenoh.handlers.RingChannel(2))
+            self.sub = self.session.declare_subscriber(f"{self.prefix}/{KEY}", self._on_frame)
             log.info("a page shows the camera video: subscribed to %s/%s", self.prefix, KEY)
         elif not self.watchers and self.sub is not None:
             self.sub.undeclare()
             self.sub = None
+            self.newest.clear()
             log.info("no page shows the camera video: unsubscribed")
 
+    def _on_frame(self, sample: Any) -> None:  # zenoh's callback thread
+        self.newest.append(sample)
+        self.notify()
+
     def pump(self) -> int:
-        if self.sub is None:
+        """On the loop: the newest frame to every watching page. Returns the frames taken (0 or 1)."""
+        try:
+            newest = self.newest.popleft()
+        except IndexError:
             return 0
-        newest = None
-        n = 0
-        while (s := self.sub.try_recv()) is not None:
-            newest = s
-            n += 1
-        if newest is None:
+        if self.sub is None:  # it came in while the last watcher left
             return 0
+        n = 1
         att = newest.attachment
         header = att.to_bytes() if att is not None else b""
         try:
@@ -100,3 +110,4 @@ class VideoRelay:
             with contextlib.suppress(zenoh.ZError):  # the session is already closed
                 self.sub.undeclare()
             self.sub = None
+        self.newest.clear()

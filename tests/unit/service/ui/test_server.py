@@ -13,6 +13,7 @@ import json
 import logging
 import socket
 import struct
+import threading
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -306,6 +307,69 @@ def test_no_daemon_gives_a_clear_reply_and_link_down() -> None:
     run(body)
 
 
+def test_link_is_lost_after_the_status_stops_and_comes_back_with_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Nothing arrives once the daemon is gone, so no message can tell the ui: its timer must.
+    monkeypatch.setattr(ui, "LINK_LOST_S", 0.5)
+    status = {"schema": "seedloc.status/1", "node": NODE, "state": "idle", "message": "", "calibration": None,
+              "devices": {}, "recording": None}  # fmt: skip
+
+    async def body() -> None:
+        async with (
+            system() as (server, daemon, url),
+            aiohttp.ClientSession() as http,
+            http.ws_connect(url + "ws") as ws,
+        ):
+            assert not (await until(ws, lambda m: m["type"] == "link"))["up"]
+            await asyncio.sleep(0.3)  # the ui's subscriptions reach the daemon's session
+            for _ in range(3):  # a status every 0.2 s keeps the link up past LINK_LOST_S
+                daemon.publish("status", status)
+                await asyncio.sleep(0.2)
+            assert (await until(ws, lambda m: m["type"] == "link"))["up"]
+            assert server.link_up
+            lost = await until(ws, lambda m: m["type"] == "link")  # the status stopped
+            assert not lost["up"] and "no status from seedloc/uitest" in lost["why"]
+            assert server.delivering()
+            daemon.publish("status", status)
+            assert (await until(ws, lambda m: m["type"] == "link"))["up"]
+
+    run(body)
+
+
+def test_a_burst_of_samples_is_taken_in_one_round_and_nothing_runs_without_one() -> None:
+    async def body() -> None:
+        taken: list[list[int]] = []
+        inbox: ui.Inbox
+
+        def take() -> None:
+            taken.append([q.popleft() for _ in range(len(q))])
+
+        inbox = ui.Inbox(asyncio.get_running_loop(), take)
+        q, on_sample = inbox.queue(maxlen=ui.RING)
+        threads = [
+            threading.Thread(target=lambda k=k: [on_sample(100 * k + i) for i in range(100)])
+            for k in range(3)
+        ]
+        for t in threads:  # zenoh's callback threads, while the loop is busy
+            t.start()
+        for t in threads:
+            t.join()
+        assert taken == [] and inbox.wakeups == 0
+        await asyncio.sleep(0.05)
+        assert len(taken) == 1 and inbox.wakeups == 1  # one wake-up for the burst
+        assert len(taken[0]) == ui.RING and taken[0][-1] in (99, 199, 299)  # bounded: the oldest went
+        await asyncio.sleep(0.2)
+        assert inbox.wakeups == 1  # and none while nothing arrives
+        on_sample(7)
+        await asyncio.sleep(0.05)
+        assert taken[1:] == [[7]] and inbox.wakeups == 2
+        inbox.closed = True  # stopping: no more rounds
+        on_sample(8)
+        await asyncio.sleep(0.05)
+        assert inbox.wakeups == 2 and list(q) == [8]
+
+    run(body)
+
+
 def test_page_and_assets_are_served_with_a_same_origin_policy() -> None:
     async def body() -> None:
         async with system() as (_, _d, url), aiohttp.ClientSession() as http:
@@ -399,7 +463,7 @@ def test_stopping_ends_a_command_still_waiting_for_the_daemon(monkeypatch: pytes
                 await ws.send_json({"type": "cmd", "id": 1, "verb": "calibrate-tip"})
                 await asyncio.sleep(0.5)
                 await server.stop()
-                assert not server.pumping() and server.session is not None and server.session.is_closed()
+                assert not server.delivering() and server.session is not None and server.session.is_closed()
         finally:
             await server.stop()
             daemon.close()
@@ -514,7 +578,7 @@ def test_a_flood_of_tool_messages_does_not_delay_or_push_out_a_seed() -> None:
                     # Padded to 2 kB, so that the buffers on the way (some 100 kB) fill up soon.
                     daemon.publish(f"tool/{names[i % 3]}", _tool(names[i % 3], i) | {"pad": "x" * 2000})
                     if i % 3 == 2:
-                        await asyncio.sleep(0.001)  # the ui's pump runs meanwhile, as it would
+                        await asyncio.sleep(0.001)  # the ui's loop takes them meanwhile, as it would
                 async with asyncio.timeout(10):  # until the ui has taken the seed and each tool's last
                     while not ("seed" in server.latest and all(
                         server.latest.get(f"tool/{t}", {}).get("frame_counter") == 2 * n - 3 + k
