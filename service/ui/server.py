@@ -441,7 +441,7 @@ class UiServer:
                 "refused a WebSocket from origin %r (host %s)", request.headers.get("Origin"), request.host
             )
             return web.Response(status=403, text="cross-origin WebSocket refused\n")
-        ws = web.WebSocketResponse(max_msg_size=MAX_FRAME_BYTES, heartbeat=20.0)
+        ws = web.WebSocketResponse(max_msg_size=MAX_FRAME_BYTES, heartbeat=20.0, compress=False)
         await ws.prepare(request)
         remote = request.remote or "?"
         page = Page(ws, remote, operator=self.opts.loopback_operator and is_loopback(request.remote))
