@@ -402,6 +402,7 @@ const scene3d = (() => {
   // Navigated tools: the tip as a ball, the shaft, and a line from the tip to the seed it was measured to,
   // all in the tool's distance colour; the name and distance as a label beside the tip (projected per frame).
   const toolObjs = {};
+  const toolList = []; // their names, in the order they came
   const labels = $("tool-labels");
   function toolObj(name) {
     if (toolObjs[name]) return toolObjs[name];
@@ -412,7 +413,9 @@ const scene3d = (() => {
     const label = document.createElement("div");
     label.className = "tool-label";
     labels.append(label);
-    return (toolObjs[name] = { dot, toSeed, shaft, label, text: "", colour: 0xffffff });
+    toolList.push(name);
+    // shown: what the label shows now, so that a frame writes to the DOM only what changed.
+    return (toolObjs[name] = { dot, toSeed, shaft, label, text: "", colour: 0xffffff, shown: { text: null, colour: null, xy: null, hidden: null } });
   }
 
   function tool(name, d, colour) {
@@ -429,19 +432,24 @@ const scene3d = (() => {
     }
     o.text = L !== null && L !== undefined ? `${name} · ${fmt(L, 1)} mm` : name;
     grow(o.dot.position);
-    dirty = true;
+    redraw();
   }
 
+  const projected = new THREE.Vector3();
   function placeLabels(w, h) {
-    for (const [name, o] of Object.entries(toolObjs)) {
-      const v = o.dot.position.clone().project(camera);
+    for (const name of toolList) {
+      const o = toolObjs[name], was = o.shown;
+      const v = projected.copy(o.dot.position).project(camera);
       const x = ((v.x + 1) / 2) * w, y = ((1 - v.y) / 2) * h;
       const shown = v.z < 1 && x >= 0 && x <= w && y >= 0 && y <= h;
-      o.label.hidden = !shown;
-      o.label.textContent = o.text;
-      o.label.style.color = `#${o.colour.toString(16).padStart(6, "0")}`;
-      o.label.style.transform = `translate(${Math.round(x + 10)}px, ${Math.round(y - 10)}px)`;
-      page.toolsDrawn[name] = { visible: o.dot.visible, shown, x, y, colour: o.colour, in_scene: o.dot.parent === scene };
+      if (was.hidden !== !shown) o.label.hidden = was.hidden = !shown;
+      if (was.text !== o.text) o.label.textContent = was.text = o.text;
+      if (was.colour !== o.colour) { o.label.style.color = `#${o.colour.toString(16).padStart(6, "0")}`; was.colour = o.colour; }
+      const xy = `translate(${Math.round(x + 10)}px, ${Math.round(y - 10)}px)`;
+      if (was.xy !== xy) o.label.style.transform = was.xy = xy;
+      const drawn = page.toolsDrawn[name] || (page.toolsDrawn[name] = {});
+      drawn.visible = o.dot.visible; drawn.shown = shown; drawn.x = x; drawn.y = y; drawn.colour = o.colour;
+      drawn.in_scene = o.dot.parent === scene;
     }
   }
 
@@ -481,7 +489,7 @@ const scene3d = (() => {
     setLine(weak, [[p[0] - L * w[0], p[1] - L * w[1], p[2] - L * w[2]], [p[0] + L * w[0], p[1] + L * w[1], p[2] + L * w[2]]]);
     centre.position.copy(seedPos); centre.visible = true;
     grow(seedPos);
-    dirty = true;
+    redraw();
     page.lastSeedDrawnMs = null;
     page.pendingSeq = d.seq;
     page.pendingAt = performance.now();
@@ -501,35 +509,37 @@ const scene3d = (() => {
     tipDot.position.set(t[0], t[1], t[2]); tipDot.visible = true;
     setLine(probe, [t, [t[0] - 120 * a[0], t[1] - 120 * a[1], t[2] - 120 * a[2]]]);
     grow(tipDot.position);
-    dirty = true;
+    redraw();
   }
 
   function guidance(g) {
-    if (!seedPos || g.stop_ready) { arrow.visible = false; dirty = true; return; }
+    if (!seedPos || g.stop_ready) { arrow.visible = false; redraw(); return; }
     const v = new THREE.Vector3(...g.move_toward).normalize();
     const L = Math.max(0.25 * extent(), 10);
     arrow.position.copy(seedPos); arrow.setDirection(v); arrow.setLength(L, 0.2 * L, 0.1 * L);
     arrow.visible = true;
-    dirty = true;
+    redraw();
   }
 
   function clearPath() {
     nPath = 0; path.geometry.setDrawRange(0, 0); lo.set(Infinity, Infinity, Infinity); hi.set(-Infinity, -Infinity, -Infinity);
     if (seedPos) grow(seedPos);
-    for (const o of Object.values(toolObjs)) grow(o.dot.position);
-    dirty = true;
+    for (const name of toolList) grow(toolObjs[name].dot.position);
+    redraw();
   }
   function grow(v) { lo.min(v); hi.max(v); }
-  function extent() { return Number.isFinite(lo.x) ? hi.clone().sub(lo).length() : 100; }
+  function extent() { return Number.isFinite(lo.x) ? lo.distanceTo(hi) : 100; }
 
+  const dir = new THREE.Vector3();
+  let scaleText = "";
   function place() {
-    let target, radius;
-    if (framing === "seed" && seedPos) { target = seedPos; radius = Math.max(4 * r95, 2); }
-    else if (Number.isFinite(lo.x)) { target = lo.clone().add(hi).multiplyScalar(0.5); radius = Math.max(extent() / 2, 10); }
-    else { target = new THREE.Vector3(); radius = 100; }
+    let radius;
+    if (framing === "seed" && seedPos) { camTarget.copy(seedPos); radius = Math.max(4 * r95, 2); }
+    else if (Number.isFinite(lo.x)) { camTarget.copy(lo).add(hi).multiplyScalar(0.5); radius = Math.max(extent() / 2, 10); }
+    else { camTarget.set(0, 0, 0); radius = 100; }
+    const target = camTarget;
     const dist = (zoom * radius) / Math.sin(THREE.MathUtils.degToRad(camera.fov / 2));
-    const dir = new THREE.Vector3(Math.cos(el) * Math.cos(az), Math.cos(el) * Math.sin(az), Math.sin(el));
-    camTarget.copy(target);
+    dir.set(Math.cos(el) * Math.cos(az), Math.cos(el) * Math.sin(az), Math.sin(el));
     camera.position.copy(target).addScaledVector(dir, dist);
     camera.up.set(0, 0, 1);
     camera.lookAt(target);
@@ -537,13 +547,14 @@ const scene3d = (() => {
     camera.updateProjectionMatrix();
     sun.position.copy(camera.position);
     const mm = radius * 2;
-    $("scale").textContent = `view ≈ ${mm >= 10 ? mm.toFixed(0) : mm.toFixed(1)} mm across · drag to turn, wheel to zoom`;
+    const text = `view ≈ ${mm >= 10 ? mm.toFixed(0) : mm.toFixed(1)} mm across · drag to turn, wheel to zoom`;
+    if (text !== scaleText) $("scale").textContent = scaleText = text; // a DOM write only when it changed
     return radius;
   }
 
   function placeInset() { // same direction as the main view, framed on the ellipsoid
     const r = Math.max(1.2 * r95, 0.05);
-    const dir = camera.position.clone().sub(camTarget).normalize();
+    dir.copy(camera.position).sub(camTarget).normalize();
     const dist = r / Math.sin(THREE.MathUtils.degToRad(inset.fov / 2));
     inset.position.copy(seedPos).addScaledVector(dir, dist);
     inset.up.set(0, 0, 1);
@@ -562,14 +573,24 @@ const scene3d = (() => {
     }
   }
 
+  // Drawn on demand: a change asks for one animation frame, which draws everything changed since. Nothing
+  // runs while nothing changes, and 45 estimates and 60 tips a second still cost at most one draw a frame.
+  let frameAsked = false;
+  function redraw() {
+    dirty = true;
+    if (!frameAsked) { frameAsked = true; requestAnimationFrame(frame); }
+  }
+  let insetText = "", insetSize = -1;
+
   function frame() {
+    frameAsked = false;
     resize();
     if (dirty) {
       const w = canvas.clientWidth, h = canvas.clientHeight;
       const radius = place();
       centre.scale.setScalar(radius * 0.012);
       tipDot.scale.setScalar(Math.max(radius * 0.015, 0.2));
-      for (const o of Object.values(toolObjs)) o.dot.scale.setScalar(Math.max(radius * 0.018, 0.25));
+      for (const name of toolList) toolObjs[name].dot.scale.setScalar(Math.max(radius * 0.018, 0.25));
       renderer.setScissorTest(false);
       renderer.setViewport(0, 0, w, h);
       renderer.render(scene, camera);
@@ -580,7 +601,7 @@ const scene3d = (() => {
       if (seedPos && s > 60) {
         const r = placeInset();
         centre.scale.setScalar(r * 0.03);
-        for (const o of Object.values(toolObjs)) o.dot.scale.setScalar(r * 0.04);
+        for (const name of toolList) toolObjs[name].dot.scale.setScalar(r * 0.04);
         renderer.setScissorTest(true);
         renderer.setScissor(w - s - 8, 8, s, s);
         renderer.setViewport(w - s - 8, 8, s, s);
@@ -590,9 +611,11 @@ const scene3d = (() => {
         renderer.setClearColor(0x111418);
         renderer.setScissorTest(false);
         const mm = 2 * r;
-        label.textContent = `seed close-up · ${mm >= 10 ? mm.toFixed(0) : mm.toFixed(2)} mm across`;
-        label.style.bottom = `${s + 12}px`; label.style.width = `${s}px`; label.hidden = false;
-      } else {
+        const text = `seed close-up · ${mm >= 10 ? mm.toFixed(0) : mm.toFixed(2)} mm across`;
+        if (text !== insetText) label.textContent = insetText = text;
+        if (s !== insetSize) { label.style.bottom = `${s + 12}px`; label.style.width = `${s}px`; insetSize = s; }
+        if (label.hidden) label.hidden = false;
+      } else if (!label.hidden) {
         label.hidden = true;
       }
       dirty = false;
@@ -604,9 +627,10 @@ const scene3d = (() => {
         if (page.drawLog.length > 20000) page.drawLog.splice(0, 10000);
       }
     }
-    requestAnimationFrame(frame);
   }
-  requestAnimationFrame(frame);
+  redraw();
+  // The view's size can change without a window resize (the video panel appears, the panel's width).
+  new ResizeObserver(() => redraw()).observe(canvas);
 
   let drag = null;
   canvas.addEventListener("pointerdown", (e) => { drag = [e.clientX, e.clientY]; canvas.setPointerCapture(e.pointerId); });
@@ -615,12 +639,12 @@ const scene3d = (() => {
     if (!drag) return;
     az -= (e.clientX - drag[0]) * 0.01;
     el = Math.min(1.5, Math.max(-1.5, el + (e.clientY - drag[1]) * 0.01));
-    drag = [e.clientX, e.clientY]; dirty = true;
+    drag = [e.clientX, e.clientY]; redraw();
   });
-  canvas.addEventListener("wheel", (e) => { e.preventDefault(); zoom = Math.min(20, Math.max(0.05, zoom * Math.exp(e.deltaY * 0.001))); dirty = true; }, { passive: false });
-  $("frame-all").addEventListener("click", () => { framing = "all"; zoom = 1; dirty = true; });
-  $("frame-seed").addEventListener("click", () => { framing = "seed"; zoom = 1; dirty = true; });
-  window.addEventListener("resize", () => { dirty = true; });
+  canvas.addEventListener("wheel", (e) => { e.preventDefault(); zoom = Math.min(20, Math.max(0.05, zoom * Math.exp(e.deltaY * 0.001))); redraw(); }, { passive: false });
+  $("frame-all").addEventListener("click", () => { framing = "all"; zoom = 1; redraw(); });
+  $("frame-seed").addEventListener("click", () => { framing = "seed"; zoom = 1; redraw(); });
+  window.addEventListener("resize", redraw);
 
   return { seed, tip, tool, guidance, clearPath };
 })();
