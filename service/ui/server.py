@@ -102,8 +102,13 @@ def session_config(opts: UiOptions) -> zenoh.Config:
     }))  # fmt: skip
 
 
-def _dumps(obj: dict[str, Any]) -> str:
+def _dumps(obj: Any) -> str:
     return json.dumps(obj, allow_nan=False, separators=(",", ":"))
+
+
+def _not_json(constant: str) -> Any:
+    """json.loads takes NaN and Infinity, which JSON (and the page's JSON.parse) does not."""
+    raise ValueError(f"{constant} is not JSON")
 
 
 @dataclass(eq=False)  # identity: each connection is its own page
@@ -337,7 +342,8 @@ class UiServer:
 
     def _take_sample(self, sub: str, key: str, s: Any) -> None:
         try:
-            data = json.loads(s.payload.to_bytes())
+            text = s.payload.to_bytes().decode()
+            data = json.loads(text, parse_constant=_not_json)
         except ValueError:
             self.bad_messages += 1
             log.warning("%s: a message that is not JSON; ignored (%d so far)", key, self.bad_messages)
@@ -345,9 +351,10 @@ class UiServer:
         if not isinstance(data, dict):
             self.bad_messages += 1
             return
-        self._take(sub, key, data)
+        self._take(sub, key, data, text)
 
-    def _take(self, sub: str, key: str, data: dict[str, Any]) -> None:
+    def _take(self, sub: str, key: str, data: dict[str, Any], text: str | None = None) -> None:
+        """`text`: the message as published, strict JSON; the pages get it as it is, not encoded again."""
         if sub == "probe/tip":
             self.tips.append(data)
         elif sub == "event":
@@ -357,13 +364,16 @@ class UiServer:
             self.latest_mono[key] = time.monotonic()
             if sub == "status":
                 self.last_status_mono = time.monotonic()
-        msg = {"type": "msg", "key": key, "data": data}
+        if text is None:
+            out = _dumps({"type": "msg", "key": key, "data": data})
+        else:
+            out = f'{{"type":"msg","key":{_dumps(key)},"data":{text}}}'
         if sub == TOOLS:  # latest wins, per page and per tool (the path of tips needs every probe/tip)
-            text = _dumps(msg)
             for p in self.pages:
-                p.push_latest(key, text)
+                p.push_latest(key, out)
             return
-        self._broadcast(msg)
+        for p in self.pages:
+            p.push(out)
 
     def _link_why(self) -> str:
         if self.link_up:

@@ -307,6 +307,25 @@ def test_no_daemon_gives_a_clear_reply_and_link_down() -> None:
     run(body)
 
 
+def test_a_message_that_is_not_strict_json_is_ignored_and_the_next_one_delivered() -> None:
+    # Python's json takes NaN; the page's JSON.parse does not, so it never reaches a page.
+    async def body() -> None:
+        async with (
+            system() as (server, daemon, url),
+            aiohttp.ClientSession() as http,
+            http.ws_connect(url + "ws") as ws,
+        ):
+            await until(ws, lambda m: m["type"] == "hello")
+            await asyncio.sleep(0.3)  # the ui's subscriptions reach the daemon's session
+            daemon.publish("seed", SEED | {"seq": 6, "r95_mm": float("nan")})
+            daemon.session.put(f"seedloc/{NODE}/seed", b"\xff not utf-8")
+            daemon.publish("seed", SEED)
+            m = await until(ws, lambda m: m.get("key") == "seed")
+            assert m["data"] == SEED and server.bad_messages == 2 and server.delivering()
+
+    run(body)
+
+
 def test_link_is_lost_after_the_status_stops_and_comes_back_with_it(monkeypatch: pytest.MonkeyPatch) -> None:
     # Nothing arrives once the daemon is gone, so no message can tell the ui: its timer must.
     monkeypatch.setattr(ui, "LINK_LOST_S", 0.5)
