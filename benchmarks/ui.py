@@ -8,7 +8,8 @@ This process is the daemon's side of zenoh: a peer on loopback that publishes `s
 Playwright) at 1280×800. The page logs the wall-clock time at which each estimate was first rendered
 (performance.timeOrigin + performance.now(), after renderer.render in the animation frame); the latency is
 that minus the publish time, on one host and one clock. An estimate superseded before the next frame is
-never drawn and not counted (its count is printed). CPU is utime+stime of the ui process over the measured
+never drawn and not counted (its count is printed); so that dropping more of them cannot flatter the figure,
+`every_seed_ms` counts every published estimate until it or a newer one was first drawn. CPU is utime+stime of the ui process over the measured
 window as % of one core, RSS at the end. WebGL runs on SwiftShader here (no GPU), on the same 2 cores.
 """
 
@@ -121,10 +122,20 @@ def main(argv: list[str] | None = None) -> int:
         session.close()
     lat = np.array([t_ms - 1e3 * published[seq] for seq, t_ms, _ in log if seq in published])
     recv = np.array([r_ms - 1e3 * published[seq] for seq, _, r_ms in log if seq in published])
+    # Every published estimate: until the first frame that showed it or a newer one.
+    firsts = sorted((seq, t_ms) for seq, t_ms, _ in log if seq in published)
+    every: list[float] = []
+    j = 0
+    for seq in sorted(published):
+        while j < len(firsts) and firsts[j][0] < seq:
+            j += 1
+        if j < len(firsts):
+            every.append(firsts[j][1] - 1e3 * published[seq])
     out = {
         "seconds": args.seconds, "seeds_published": len(published), "seeds_drawn": int(lat.size),
         "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                        "max": float(lat.max())},
+        "every_seed_ms": {"p50": float(np.percentile(every, 50)), "p99": float(np.percentile(every, 99))},
         "publish_to_page_message_ms": {"p50": float(np.percentile(recv, 50)), "p99": float(np.percentile(recv, 99))},
         "ui_cpu_pct_of_one_core": cpu_pct, "ui_rss_mb": rss,
     }  # fmt: skip

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import hmac
 import ipaddress
 import json
@@ -109,6 +110,15 @@ def _dumps(obj: Any) -> str:
 def _not_json(constant: str) -> Any:
     """json.loads takes NaN and Infinity, which JSON (and the page's JSON.parse) does not."""
     raise ValueError(f"{constant} is not JSON")
+
+
+# One decoder for all: json.loads with a keyword argument builds a new one at every call.
+_STRICT_JSON = json.JSONDecoder(parse_constant=_not_json)
+
+
+@functools.lru_cache(maxsize=256)  # a few keys (seed, probe/tip, a tool's, a device's) at the pose rate
+def _msg_head(key: str) -> str:
+    return f'{{"type":"msg","key":{_dumps(key)},"data":'
 
 
 @dataclass(eq=False)  # identity: each connection is its own page
@@ -304,6 +314,8 @@ class UiServer:
         for k, q in self.pending.items():
             # What is pending now, and no more: a flood cannot hold the loop, the rest is the next round's.
             count = len(q)
+            if not count:
+                continue
             if k == TOOLS:  # only each tool's newest of this round is parsed and sent on
                 newest: dict[str, Any] = {}
                 for _ in range(count):
@@ -343,7 +355,7 @@ class UiServer:
     def _take_sample(self, sub: str, key: str, s: Any) -> None:
         try:
             text = s.payload.to_bytes().decode()
-            data = json.loads(text, parse_constant=_not_json)
+            data = _STRICT_JSON.decode(text)
         except ValueError:
             self.bad_messages += 1
             log.warning("%s: a message that is not JSON; ignored (%d so far)", key, self.bad_messages)
@@ -367,7 +379,7 @@ class UiServer:
         if text is None:
             out = _dumps({"type": "msg", "key": key, "data": data})
         else:
-            out = f'{{"type":"msg","key":{_dumps(key)},"data":{text}}}'
+            out = _msg_head(key) + text + "}"
         if sub == TOOLS:  # latest wins, per page and per tool (the path of tips needs every probe/tip)
             for p in self.pages:
                 p.push_latest(key, out)
