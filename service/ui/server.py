@@ -162,9 +162,9 @@ class Inbox:
     """Hands zenoh samples from its callback threads to the asyncio loop, with one wake-up per batch.
 
     A callback thread appends its sample to its subscription's bounded queue and calls `notify`, which
-    schedules `take` on the loop only if it is not scheduled already; so a burst of samples costs one
-    wake-up, and nothing at all runs while nothing arrives. `take` clears the flag before it takes, so a
-    sample queued while it runs schedules the next round.
+    schedules a round (`take`, on the loop) only if none is scheduled already; so a burst of samples costs
+    one wake-up, and nothing at all runs while nothing arrives. A round clears the flag before `take`, so a
+    sample queued while it runs schedules the next one.
     """
 
     def __init__(self, loop: asyncio.AbstractEventLoop, take: Callable[[], object]) -> None:
@@ -300,8 +300,8 @@ class UiServer:
             n = self.take_pending()
             self._check_link()
         except Exception as exc:
-            # As a pump task that died: nothing more is delivered and the watchdog is no longer pinged, so
-            # systemd restarts the ui.
+            # A page that silently stops moving is worse than a restart: nothing more is delivered, serve()
+            # stops pinging the watchdog, and systemd restarts the ui.
             log.exception("delivering zenoh's messages failed; the ui stops delivering them")
             self.failed = exc
             if self.inbox is not None:

@@ -354,6 +354,29 @@ def test_link_is_lost_after_the_status_stops_and_comes_back_with_it(monkeypatch:
     run(body)
 
 
+def test_a_round_that_fails_stops_the_delivery_so_the_watchdog_stops(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    async def body() -> None:
+        async with system() as (server, daemon, _url):
+            await asyncio.sleep(0.3)  # the ui's subscriptions reach the daemon's session
+            assert server.delivering()
+
+            def broken(*_args: Any) -> None:
+                raise RuntimeError("a bug in the ui")
+
+            monkeypatch.setattr(server, "_take_sample", broken)
+            daemon.publish("seed", SEED)
+            async with asyncio.timeout(10):
+                while server.delivering():
+                    await asyncio.sleep(0.02)
+            assert isinstance(server.failed, RuntimeError)
+
+    with caplog.at_level(logging.ERROR):
+        run(body)
+    assert "delivering zenoh's messages failed" in caplog.text
+
+
 def test_a_burst_of_samples_is_taken_in_one_round_and_nothing_runs_without_one() -> None:
     async def body() -> None:
         taken: list[list[int]] = []
