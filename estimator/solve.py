@@ -312,6 +312,7 @@ class _Model:
         s, t, tau = self.split(x)
         pr = self._pairs_at(tau)
         sig_tip, tr_sig = self._tip_covariance(t, pr)
+        self.last_sig_tip = sig_tip
         rm = range_model(
             s - (pr.R @ t + pr.p_mm),
             sig_tip,
@@ -324,7 +325,7 @@ class _Model:
         r, u = rm.r, rm.u
         if rm.score_bias is not None:
             self.last_score_bias = rm.score_bias
-        self.last_info_bias = rm.info_bias
+        self.last_ranges = rm
         resid = rm.pred - pr.d_mm
         inv_sd = 1.0 / np.sqrt(rm.var)
         z = resid * inv_sd
@@ -358,7 +359,6 @@ class Ranges(NamedTuple):
     pred: FloatArray  # the range the probe should read (EIV-corrected when asked)
     var: FloatArray  # the reading's variance about pred (mm²)
     score_bias: FloatArray | None  # the second EIV term per reading (None without EIV)
-    info_bias: FloatArray | None  # what the noisy line of sight adds to each reading's information (N, 3, 3)
 
 
 def range_model(
@@ -394,18 +394,27 @@ def range_model(
     )
     var = sigma_d_mm**2 * d_gain + shared * along
     if not eiv:
-        return Ranges(r, u, r, var, None, None)
+        return Ranges(r, u, r, var, None)
     pred, var = _eiv_range(r, np.maximum(tr_sig - along, 0.0), var)
-    rr = np.maximum(r, 1.0)
-    score_bias = (su - u * along_raw[:, None]) / (rr * var)[:, None]
-    # The line of sight from a noisy tip scatters by δu ≈ −P⊥e/r: uuᵀ/var, the information a reading seems
-    # to give, is E[ũũᵀ] = uuᵀ + P⊥ΣP⊥/r², more spread, and so more lateral information, than the seed's
-    # true lines of sight give. P⊥ΣP⊥ = Σ − u(Σu)ᵀ − (Σu)uᵀ + (uᵀΣu) uuᵀ.
+    score_bias = (su - u * along_raw[:, None]) / (np.maximum(r, 1.0) * var)[:, None]
+    return Ranges(r, u, pred, var, score_bias)
+
+
+def line_of_sight_spread(rm: Ranges, sig_tip: FloatArray) -> FloatArray:
+    """What the tip noise adds to each reading's apparent information, P⊥ΣP⊥/(r² var) (N, 3, 3).
+
+    The line of sight from a noisy tip scatters by δu ≈ −P⊥e/r: uuᵀ/var, the information a reading seems
+    to give, is E[ũũᵀ] = uuᵀ + P⊥ΣP⊥/r², more spread, and so more lateral information, than the seed's
+    true lines of sight give. P⊥ΣP⊥ = Σ − u(Σu)ᵀ − (Σu)uᵀ + (uᵀΣu) uuᵀ. Computed for the covariance only:
+    it costs a third as much again as range_model.
+    """
+    u = rm.u
+    su = (sig_tip @ u[:, :, None])[:, :, 0]
     usu = u[:, :, None] * su[:, None, :]
-    uu = u[:, :, None] * u[:, None, :]
-    perp = sig_tip - usu - np.swapaxes(usu, 1, 2) + along_raw[:, None, None] * uu
-    info_bias = perp / (rr * rr * var)[:, None, None]
-    return Ranges(r, u, pred, var, score_bias, info_bias)
+    along = (u * su).sum(axis=1)
+    perp = sig_tip - usu - np.swapaxes(usu, 1, 2) + along[:, None, None] * (u[:, :, None] * u[:, None, :])
+    rr = np.maximum(rm.r, 1.0)
+    return np.asarray(perp / (rr * rr * rm.var)[:, None, None])
 
 
 def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -447,6 +456,7 @@ class PairModel:
             sig = quality.tip_covariance(pairs.R, self.tip, opts.spec, pairs.cov_p_mm2, pairs.cov_r_rad2)
             sig_tip = sig * pairs.noise_gain[:, None, None]
         self.sig_tip = sig_tip
+        self.last_sig_tip = sig_tip  # as _Model's: the tip covariances of the last evaluation
         self.tr_sig = np.trace(self.sig_tip, axis1=-2, axis2=-1)
         self.m = quality.shared_pose_counts(pairs.nearest)
         self.prior = prior
@@ -476,7 +486,7 @@ class PairModel:
         r, u = rm.r, rm.u
         if rm.score_bias is not None:
             self.last_score_bias = rm.score_bias
-        self.last_info_bias = rm.info_bias
+        self.last_ranges = rm
         resid = rm.pred - self.pairs.d_mm
         inv_sd = 1.0 / np.sqrt(rm.var)
         self.last_inv_sd = inv_sd
@@ -750,7 +760,8 @@ def _irls(
             x = x + step
             z, jac, resid, u, r = model.evaluate(x)
     w = weights(z, k)
-    cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s, model.last_info_bias)
+    spread = line_of_sight_spread(model.last_ranges, model.last_sig_tip) if model.opts.eiv else None
+    cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s, spread)
     z, w = z[:nd], w[:nd]
     return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)
 
