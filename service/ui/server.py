@@ -37,7 +37,7 @@ import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Coroutine, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -735,6 +735,19 @@ async def serve(opts: UiOptions, ready: Any = None) -> None:
         await server.stop()
 
 
+def run_loop(main: Coroutine[Any, Any, None]) -> None:
+    """Run `main` on uvloop, or on asyncio's own loop where uvloop is not installed.
+
+    Only the ui's own process does this: tests that build a UiServer keep whatever loop they run."""
+    try:
+        import uvloop
+    except ImportError:
+        log.info("uvloop is not installed: asyncio's own event loop")
+        asyncio.run(main)
+        return
+    uvloop.run(main)
+
+
 def run_ui(args: argparse.Namespace) -> int:
     import sys
 
@@ -753,7 +766,7 @@ def run_ui(args: argparse.Namespace) -> int:
         print(json.dumps({"ui": address, "node": opts.node, "connect": list(opts.connect)}), flush=True)
 
     try:
-        asyncio.run(serve(opts, ready))
+        run_loop(serve(opts, ready))
     except zenoh.ZError as exc:
         raise UserError(f"zenoh: {str(exc).split(' at /', 1)[0]}") from None
     return 0

@@ -470,6 +470,24 @@ def test_cli_options_read_the_token_file_and_refuse_a_short_token(tmp_path: Path
         ui.options_from_args(p.parse_args(["--listen", "nowhere"]))
 
 
+def test_the_ui_runs_on_uvloop_and_on_asyncios_loop_where_uvloop_is_missing(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import sys
+
+    loops: list[str] = []
+
+    async def main() -> None:
+        loops.append(type(asyncio.get_running_loop()).__module__)
+
+    ui.run_loop(main())
+    monkeypatch.setitem(sys.modules, "uvloop", None)  # `import uvloop` raises ImportError
+    with caplog.at_level(logging.INFO):
+        ui.run_loop(main())
+    assert loops == ["uvloop", "asyncio.unix_events"]
+    assert "uvloop is not installed" in caplog.text
+
+
 def test_three_js_is_the_pinned_release_with_its_licence() -> None:
     import hashlib
 
