@@ -1,28 +1,10 @@
 """The fault campaign (issue 8 §1): daemons at full rates against the emulators while faults are injected.
 
-The campaign itself, used by `python -m benchmarks.soak` (the 19-minute run behind docs/benchmarks.md, whose
---help tells the options) and, at a faster pace, by tests/hil/test_faults.py.
-Two daemons (`seedloc run`, each its own process, with the allocator settings of systemd/seedloc.service)
-run side by side, so every transport takes faults:
-
-  optical  NDI tracker over TCP (the emulator runs in this process; faults set while it runs: a TCP
-           reset, a stalled reply, corrupted, truncated and bad-CRC replies, a lost reply) and the probe on
-           emulated USB inside the daemon (faults from its URL schedule, on the scene clock: unplug and
-           replug, a wedged endpoint, silence, corrupted and truncated frames).
-  camera   the synthetic camera (lost, as an unplugged USB camera) and the probe over a serial pty that
-           this process writes (line stalls, corrupted and truncated frames).
-
-Each daemon also has a zenoh subscriber that stalls (its callback sleeps for a while) and a healthy one
-that counts estimates. The first `--warmup-min` minutes carry no fault (the live filter's window fills to
-its bound), then `--minutes` of faults of which the last `--quiet-s` seconds are quiet again; the estimate
-at the end is compared with the truth, and every minute's with the same minute of a `--control` run.
-After SIGTERM the recording is checked sample by sample.
-
-Figures per daemon: exits (must be none); faults injected; recovery time of each fault (the fault over,
-or the device's fault event if later, to the device's next recorded sample); the recording's accounting
-(samples whose counter repeats, counter jumps with and without a gap event, outages with and without a
-fault event); RSS growth from the first to the last minute after the warm-up; the healthy subscriber's
-longest silence; the final error against the truth and the estimate's own r95.
+The campaign itself: `campaign()` runs both daemons (optical: NDI over TCP and the probe on emulated USB;
+camera: the synthetic camera and the probe over a serial pty) with faults on every transport, a stalled
+and a healthy zenoh viewer each, and returns the figures per daemon. `python -m benchmarks.soak` runs it
+for the 19 minutes behind docs/benchmarks.md (its --help says what is measured and how);
+tests/hil/test_faults.py runs it at a faster pace.
 """
 
 from __future__ import annotations
