@@ -674,10 +674,7 @@ class LiveFilter:
         """Poses whose readings' median |z| exceeds gate_k robust sd: gross pose errors."""
         if len(fit.z) < self.cfg.min_tau_pairs:
             return np.zeros(0, dtype=np.int64)
-        order = np.argsort(pairs.nearest, kind="stable")
-        keys, starts = np.unique(pairs.nearest[order], return_index=True)
-        absz = np.abs(fit.z)[order]
-        med = np.array([np.median(g) for g in np.split(absz, starts[1:])])
+        keys, med = solve.median_by_key(pairs.nearest, np.abs(fit.z))
         return np.asarray(keys[med > self.cfg.gate_k * max(fit.scale, 1.0)], dtype=np.int64)
 
     def _step_time_offset(self, t: float, fit: solve.Fit, bad: NDArray[np.int64]) -> FloatArray:

@@ -940,6 +940,20 @@ def _gate_until_clean(
     return poses, model, fit
 
 
+def median_by_key(keys: NDArray[np.int64], values: FloatArray) -> tuple[NDArray[np.int64], FloatArray]:
+    """The distinct keys (sorted) and the median of the values of each, in one sort.
+
+    What np.median per group gives (the mean of the two middle values for an even count), without a Python
+    loop over groups: per pose, that loop was half of the live filter's time.
+    """
+    order = np.lexsort((values, keys))
+    k, v = keys[order], values[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]]) if len(k) else np.zeros(0, dtype=np.int64)
+    counts = np.diff(np.r_[starts, len(k)])
+    lo, hi = starts + (counts - 1) // 2, starts + counts // 2
+    return np.asarray(k[starts], dtype=np.int64), np.asarray((v[lo] + v[hi]) / 2.0, dtype=float)
+
+
 def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -> PoseTrack | None:
     """The track without the poses whose own readings are outliers (median |z| > k·scale).
 
@@ -950,11 +964,7 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
     """
     if not opts.robust or len(fit.z) == 0:
         return None
-    nearest = model.pairs.nearest
-    absz = np.abs(fit.z)
-    order = np.argsort(nearest, kind="stable")
-    keys, starts = np.unique(nearest[order], return_index=True)
-    med = np.array([np.median(g) for g in np.split(absz[order], starts[1:])])
+    keys, med = median_by_key(model.pairs.nearest, np.abs(fit.z))
     bad = keys[med > opts.outlier_k * fit.scale]
     if len(bad) == 0:
         return None

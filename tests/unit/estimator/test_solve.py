@@ -109,3 +109,14 @@ def test_crlb_of_a_hemisphere_matches_the_study():
     tip = np.asarray(scene.tip_in_marker_mm)
     crlb = quality.crlb_seed(scene.seed_mm, r @ tip + p, r, tip, quality.OPTICAL_SPEC)
     assert 0.025 < quality.rms_of(crlb) < 0.042
+
+
+def test_median_by_key_is_numpys_median_of_each_group() -> None:
+    rng = np.random.default_rng(1)
+    for n in (0, 1, 2, 7, 60):
+        keys = rng.integers(0, 15, n)
+        values = np.round(rng.normal(size=n), 1)  # ties as well
+        got_keys, got = solve.median_by_key(keys, values)
+        want_keys = np.unique(keys)
+        assert np.array_equal(got_keys, want_keys)
+        assert np.array_equal(got, [np.median(values[keys == k]) for k in want_keys])
