@@ -133,9 +133,9 @@ def _first_seconds(folder: Path, out: Path, seconds: float) -> Path:
 
 @pytest.mark.slow  # two replays through the live filter
 def test_solve_live_writes_a_trace_and_is_deterministic(s1, tmp_path, capsys):
-    # The first 45 s of the 120 s: stop-ready comes within 5 s, and the live filter's cost grows faster
+    # The first 30 s of the 120 s: stop-ready comes within 5 s, and the live filter's cost grows faster
     # than the acquisition's length (the whole of it takes minutes for the two runs).
-    s1 = _first_seconds(s1, tmp_path / "s1-45s", 45.0)
+    s1 = _first_seconds(s1, tmp_path / "s1-30s", 30.0)
     traces = []
     for i in range(2):
         trace = tmp_path / f"trace{i}.csv"
