@@ -35,9 +35,15 @@ typecheck: $(VENV)
 # (one stops the daemon at the end). TEST_WORKERS=0 runs it in this process.
 TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( n < 2 ? 2 : (n > 8 ? 8 : n) )))
 
-test: $(VENV) typecheck
+# mypy runs beside the tests (a cold cache takes a core for ~10 s while the first tests wait on real
+# time); its report follows theirs, and either failing fails the target.
+test: $(VENV)
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
+	@mkdir -p build
+	@$(MAKE) --no-print-directory typecheck > build/typecheck.log 2>&1 & tc=$$!; \
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile; rc=$$?; \
+	wait $$tc; trc=$$?; echo "--- make typecheck:"; cat build/typecheck.log; \
+	[ $$rc -eq 0 ] && [ $$trc -eq 0 ]
 
 lint: $(VENV) typecheck
 	$(BIN)/ruff check .
