@@ -655,6 +655,19 @@ def test_a_flood_of_tool_messages_does_not_delay_or_push_out_a_seed() -> None:
                 _buffers(slow._writer.transport, socket.SO_RCVBUF, 1 << 20)
                 slow._writer.transport.resume_reading()  # type: ignore[attr-defined]
                 received: list[dict[str, Any]] = []
+
+                def newest_of_each(m: dict[str, Any]) -> bool:
+                    return any(
+                        m.get("key") == f"tool/{t}" and m["data"]["frame_counter"] == 2 * n - 3 + k
+                        for k, t in enumerate(names)
+                    )
+
+                # Until the seed and each tool's newest are in (a loaded box may pause the link for longer
+                # than any fixed silence), then whatever else comes: nothing more should.
+                async with asyncio.timeout(10):
+                    while not ("seed" in [m.get("key") for m in received]
+                               and sum(newest_of_each(m) for m in received) == len(names)):  # fmt: skip
+                        received.append(await slow.receive_json())
                 with contextlib.suppress(TimeoutError):
                     while True:
                         received.append(await asyncio.wait_for(slow.receive_json(), 0.5))
