@@ -548,7 +548,7 @@ def _covariance(
     nd: int,
     robust: bool,
     t_s: FloatArray | None = None,
-    info_bias: FloatArray | None = None,
+    sight_spread: FloatArray | None = None,
 ) -> FloatArray:
     """Covariance of the estimate: the sandwich H⁻¹ B H⁻¹ of the (Cauchy) M-estimator.
 
@@ -562,8 +562,8 @@ def _covariance(
     The measured meat (both parts) never lies below the model-based one (Huber's E[ψ²]/E[ψ'] · H) in any
     direction (_floor_meat): a sum over ~60 blocks is noisy (its smallest eigenvalue ~40 % low by chance,
     Marchenko–Pastur), and a narrowing the data only seem to show is the one error a surgeon cannot see.
-    With `info_bias` (the EIV model's, per reading), the bread loses what the tip noise's scatter of the
-    measured lines of sight adds to it (_less_noise_spread): 2-mm tip noise at 20 mm looks like lateral
+    With `sight_spread` (line_of_sight_spread, per reading), the bread loses what the tip noise's scatter of
+    the measured lines of sight adds to it (_less_noise_spread): 2-mm tip noise at 20 mm looks like lateral
     information the readings do not have.
     Prior rows (beyond nd) add their information as it is.
     Without times (t_s None) it is Huber's asymptotic form, as for independent readings.
@@ -582,8 +582,8 @@ def _covariance(
             np.add.at(scores, ids, psi[:, None] * jd)
             cluster = scores.T @ scores * (g / (g - 1.0))
             meat = _floor_meat(cluster + _slow_meat(ids, g, psi, dpsi, jd), model_meat)
-    if info_bias is not None and nd:
-        h = _less_noise_spread(h, np.einsum("n,nij->ij", dpsi, info_bias[:nd]))
+    if sight_spread is not None and nd:
+        h = _less_noise_spread(h, np.einsum("n,nij->ij", dpsi, sight_spread[:nd]))
     if len(z) > nd:
         prior_info = jac[nd:].T @ jac[nd:]
         h = h + prior_info
