@@ -730,7 +730,7 @@ class LiveFilter:
             gain = -np.linalg.solve(h[:3, :3], h[:3, 3])
         except np.linalg.LinAlgError:
             return np.asarray(x)
-        spread = solve.line_of_sight_spread(model.last_ranges, model.last_sig_tip) if self.opts.eiv else None
+        spread = solve.line_of_sight_spread(model.last_ranges) if self.opts.eiv else None
         cov = solve._covariance(z, jac, k, len(f.z), True, pr.t_s, spread)
         if not cov[3, 3] > 0:
             return np.asarray(x)

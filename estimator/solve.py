@@ -312,7 +312,6 @@ class _Model:
         s, t, tau = self.split(x)
         pr = self._pairs_at(tau)
         sig_tip, tr_sig = self._tip_covariance(t, pr)
-        self.last_sig_tip = sig_tip
         rm = range_model(
             s - (pr.R @ t + pr.p_mm),
             sig_tip,
@@ -359,6 +358,7 @@ class Ranges(NamedTuple):
     pred: FloatArray  # the range the probe should read (EIV-corrected when asked)
     var: FloatArray  # the reading's variance about pred (mm²)
     score_bias: FloatArray | None  # the second EIV term per reading (None without EIV)
+    sig_tip: FloatArray  # the tips' covariances it was computed with (N, 3, 3)
 
 
 def range_model(
@@ -394,13 +394,13 @@ def range_model(
     )
     var = sigma_d_mm**2 * d_gain + shared * along
     if not eiv:
-        return Ranges(r, u, r, var, None)
+        return Ranges(r, u, r, var, None, sig_tip)
     pred, var = _eiv_range(r, np.maximum(tr_sig - along, 0.0), var)
     score_bias = (su - u * along_raw[:, None]) / (np.maximum(r, 1.0) * var)[:, None]
-    return Ranges(r, u, pred, var, score_bias)
+    return Ranges(r, u, pred, var, score_bias, sig_tip)
 
 
-def line_of_sight_spread(rm: Ranges, sig_tip: FloatArray) -> FloatArray:
+def line_of_sight_spread(rm: Ranges) -> FloatArray:
     """What the tip noise adds to each reading's apparent information, P⊥ΣP⊥/(r² var) (N, 3, 3).
 
     The line of sight from a noisy tip scatters by δu ≈ −P⊥e/r: uuᵀ/var, the information a reading seems
@@ -408,7 +408,7 @@ def line_of_sight_spread(rm: Ranges, sig_tip: FloatArray) -> FloatArray:
     true lines of sight give. P⊥ΣP⊥ = Σ − u(Σu)ᵀ − (Σu)uᵀ + (uᵀΣu) uuᵀ. Computed for the covariance only:
     it costs a third as much again as range_model.
     """
-    u = rm.u
+    u, sig_tip = rm.u, rm.sig_tip
     su = (sig_tip @ u[:, :, None])[:, :, 0]
     usu = u[:, :, None] * su[:, None, :]
     along = (u * su).sum(axis=1)
@@ -456,7 +456,6 @@ class PairModel:
             sig = quality.tip_covariance(pairs.R, self.tip, opts.spec, pairs.cov_p_mm2, pairs.cov_r_rad2)
             sig_tip = sig * pairs.noise_gain[:, None, None]
         self.sig_tip = sig_tip
-        self.last_sig_tip = sig_tip  # as _Model's: the tip covariances of the last evaluation
         self.tr_sig = np.trace(self.sig_tip, axis1=-2, axis2=-1)
         self.m = quality.shared_pose_counts(pairs.nearest)
         self.prior = prior
@@ -760,7 +759,7 @@ def _irls(
             x = x + step
             z, jac, resid, u, r = model.evaluate(x)
     w = weights(z, k)
-    spread = line_of_sight_spread(model.last_ranges, model.last_sig_tip) if model.opts.eiv else None
+    spread = line_of_sight_spread(model.last_ranges) if model.opts.eiv else None
     cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s, spread)
     z, w = z[:nd], w[:nd]
     return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)

@@ -10,7 +10,6 @@ import contextlib
 import json
 import signal
 import subprocess
-import sys
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -22,11 +21,9 @@ import pytest
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from testkit.soak import campaign
-from tests.hil.support import wait_for, write_config
+from tests.hil.support import PY, wait_for, write_config
 
 pytestmark = pytest.mark.slow  # daemons in real time
-
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 
 
 @pytest.fixture(scope="module")

@@ -92,8 +92,9 @@ def test_the_covariance_counts_a_slow_drift_that_the_fit_absorbs() -> None:
 
 def test_the_covariance_counts_the_noise_in_the_lines_of_sight() -> None:
     """2-mm tip noise at 8–30 mm: each measured line of sight scatters by ~0.1 rad, which looks like extra
-    spread of directions, and so like lateral information the readings do not have. Without taking it out of
-    the bread the truth fell outside the 95 % ellipsoid in 14 % of runs (mean Mahalanobis² 4.3)."""
+    spread of directions, and so like lateral information the readings do not have. On these 60 runs, without
+    taking it out of the bread the truth fell outside the 95 % ellipsoid in 28 % (mean Mahalanobis² 5.9);
+    with it, in 3 % (3.2)."""
     rng = np.random.default_rng(7)
     n, runs = 400, 60
     opts = solve.SolveOptions(spec=NoiseSpec(sigma_d_mm=0.3, sigma_p_mm=(2.0, 2.0, 2.0), sigma_r_deg=0.0))
