@@ -20,7 +20,6 @@ the same estimates.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -29,19 +28,15 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
 
-from seedloc.estimator import quality, solve
+from seedloc.estimator import anchor, quality, solve
+from seedloc.estimator.anchor import AnchorResult, AnchorView, Guidance, LiveState, TauState, Tracking
 from seedloc.estimator.geometry import quat_to_matrix_one
 from seedloc.estimator.quality import NoiseSpec, StopRule
 from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_streams
 
+__all__ = ["Guidance", "LiveConfig", "LiveEstimate", "LiveFilter", "LiveState"]
+
 FloatArray = NDArray[np.float64]
-
-
-class LiveState(enum.Enum):
-    INITIALISING = "initialising"
-    CONVERGING = "converging"
-    CONVERGED = "converged"
-    DIVERGED = "diverged"
 
 
 @dataclass(frozen=True)
@@ -86,15 +81,6 @@ class LiveConfig:
             raise ValueError("time_offset_s must be within ±1 s")
         if not self.time_offset_sd_s > 0:
             raise ValueError("time_offset_sd_s must be > 0")
-
-
-@dataclass(frozen=True)
-class Guidance:
-    """Where to move the probe next: seed -> probe direction to visit, the weak axis, uncovered cells."""
-
-    move_toward: tuple[float, float, float]
-    weak_axis: tuple[float, float, float]
-    uncovered_cells: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -207,9 +193,6 @@ _UNPAIRED_CHECK_EVERY = 512
 _UNPAIRED_DROP_ROWS = 4096
 
 
-NOISE_MAX_R95_MM = 2.0  # the noise is learned from anchors at most this uncertain (LiveFilter._learn_noise)
-
-
 def _moved(i: int, a: int, b: int) -> int:
     """Where row index i is once rows a..b-1 are gone."""
     return i if i < a else (a if i < b else i - (b - a))
@@ -217,30 +200,6 @@ def _moved(i: int, a: int, b: int) -> int:
 
 def _vec(a: FloatArray) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
-
-
-def guidance_for(cov: FloatArray, cells: NDArray[np.int64], u: FloatArray) -> Guidance:
-    """Suggest visiting the uncovered cell whose direction best crosses the weak axis."""
-    weak = quality.weak_axis(cov)
-    d = -u
-    m = np.abs(d).mean(axis=0) * np.sign(d.sum(axis=0) + 1e-12)
-    up = m / max(float(np.linalg.norm(m)), 1e-12)
-    uncovered = [i for i in range(quality.N_CELLS) if cells[i] < 5]
-    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(up, ref)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
-    best, best_score = up, -1.0
-    for i in uncovered or range(quality.N_CELLS):
-        ring, sector = divmod(i, 5)
-        c = 1.0 - (ring + 0.5) / 4.0
-        az = (sector + 0.5) / 5.0 * 2 * np.pi
-        s = np.sqrt(max(1.0 - c * c, 0.0))
-        direction = c * up + s * (np.cos(az) * e1 + np.sin(az) * e2)
-        score = abs(float(direction @ weak))
-        if score > best_score:
-            best, best_score = direction, score
-    return Guidance(_vec(best), _vec(weak), tuple(uncovered))
 
 
 class LiveFilter:
@@ -257,7 +216,6 @@ class LiveFilter:
     # ----- public ------------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget everything (new acquisition), keep the configuration."""
-        self.tau = self.cfg.time_offset_s
         self._pt, self._pq, self._pp, self._pR = _Grow(()), _Grow((4,)), _Grow((3,)), _Grow((3, 3))
         self._pcp, self._pcr = _Grow((3, 3)), _Grow((3, 3))
         self._dt, self._dd = _Grow(()), _Grow(())
@@ -269,29 +227,24 @@ class LiveFilter:
         self._n_no_pose = 0
         self._ekf: ExtendedKalmanFilter | None = None
         self._prior: tuple[FloatArray, FloatArray | float] | None = None
-        self._batch_cov: FloatArray | None = None
-        self._batch_scale = 1.0
+        self._solved: anchor.Solved | None = None  # the last anchor's seed, covariance, scale and view
         self._since_anchor = 0
         self._anchors = 0
         self._last_anchor_t = -np.inf
         self.spec = self.cfg.spec  # the noise in use: configured, then learned from the anchors
         self._noise_learned_t = -np.inf
-        self.tau_sd = self.cfg.time_offset_sd_s
-        self._tau_identified = False
-        self._tau_stepped_t = -np.inf
-        self._tau_gain = np.zeros(3)  # ∂seed/∂τ (mm/s) from the last τ step
+        self._tau = TauState(self.cfg.time_offset_s, self.cfg.time_offset_sd_s, False, -np.inf, np.zeros(3))
         self._eiv_shift = np.zeros(3)  # how far the EIV correction moved the seed at the last learning
-        self._window_start_t = -np.inf
-        self._step_suspect = False
-        self._anchor_x: tuple[FloatArray, FloatArray, float] | None = None
-        self._history: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
-        self._step_at: float | None = None
-        self._velocity = np.zeros(3)
+        self._tracking = Tracking(-np.inf, False, None, np.zeros(3), None, ())
         self._consecutive_rejects = 0
         self._n_gated = 0
         self._last_t = -np.inf
         self._last: LiveEstimate | None = None
-        self._anchor_view: _AnchorView | None = None
+
+    @property
+    def tau(self) -> float:
+        """The time offset in use (s): readings pair with the pose at their time minus this."""
+        return self._tau.tau
 
     @property
     def estimate(self) -> LiveEstimate | None:
@@ -501,7 +454,7 @@ class LiveFilter:
         ekf = self._ekf
         if self.cfg.tracking:
             dt = max(t - self._last_t, 0.0)
-            ekf.x = ekf.x + (self._velocity * dt).reshape(3, 1)
+            ekf.x = ekf.x + (self._tracking.velocity * dt).reshape(3, 1)
             ekf.Q = np.eye(3) * self.cfg.process_noise_mm_per_sqrt_s**2 * dt
             ekf.predict()
         self._last_t = t
@@ -509,8 +462,8 @@ class LiveFilter:
         h, u, var = self._range_model(x, pair, q, sig)
         y = d - h
         gated = False
-        if self._batch_cov is not None:
-            s_batch = float(u @ self._batch_cov @ u) + var * self._batch_scale**2
+        if self._solved is not None:
+            s_batch = float(u @ self._solved.cov_mm2 @ u) + var * self._solved.scale**2
             gated = y * y > (self.cfg.gate_k**2) * s_batch
         if gated:
             self._n_gated += 1
@@ -567,308 +520,54 @@ class LiveFilter:
         self._pairs = [pairs]
 
     def _reanchor(self, t: float) -> None:
+        self._adopt(anchor.solve_anchor(self._snapshot(t)))
+
+    def _snapshot(self, t: float) -> anchor.AnchorInput:
+        """What the anchor due at t solves: views of the buffers (trimmed first), and copies of the state."""
         assert self._ekf is not None
-        assert self._prior is not None
         self._trim()
-        pairs = self._all_pairs()
-        tips, sigs = self._tips.view, self._sigs.view
-        prior: tuple[FloatArray, FloatArray | float] | None = self._prior
-        t_ref = None
-        if self.cfg.tracking:
-            self._detect_step(pairs, t)
-            start = max(self._window_start_t, t - self.cfg.tracking_window_s)
-            keep = pairs.t_s >= start
-            pairs, tips, sigs = pairs.subset(keep), tips[keep], sigs[keep]
-            t_ref = t
-            prior = self._window_prior(start, t)
-        model = solve.PairModel(
-            pairs, self.tip, self.opts, prior=prior, velocity_t_ref=t_ref,
-            velocity_sd_mm_s=self.cfg.velocity_sd_mm_s, tips_mm=tips, sig_tip=sigs,
+        x0 = self._ekf.x[:, 0].copy()
+        poses, dists = self._tracks()
+        s = self._solved
+        return anchor.AnchorInput(
+            cfg=self.cfg, tip=self.tip, opts=self.opts, t=t, pairs=self._all_pairs(), tips=self._tips.view,
+            sigs=self._sigs.view, poses=poses, dists=dists, x0=x0, prior=self._prior, n_pairs=self._n_pairs,
+            batch_cov=None if s is None else s.cov_mm2, batch_scale=1.0 if s is None else s.scale,
+            spec=self.spec, noise_learned_t=self._noise_learned_t, eiv_shift=self._eiv_shift, tau=self._tau,
+            tracking=self._tracking,
         )  # fmt: skip
-        x0 = self._ekf.x[:, 0]
-        if t_ref is not None:
-            x0 = np.r_[x0, self._velocity]
-        if len(pairs) < self.cfg.min_pairs:
+
+    def _adopt(self, res: AnchorResult) -> None:
+        """Take over what an anchor decided: the noise, τ and the pairs re-paired at it, and the seed."""
+        assert self._ekf is not None
+        self._anchors += res.ran
+        self._tracking = res.tracking
+        self._eiv_shift = res.eiv_shift
+        self._tau = res.tau
+        if res.learned_sigs is not None:
+            self.spec = res.spec
+            self.opts = dataclasses.replace(self.opts, spec=res.spec)
+            self._noise_learned_t = res.noise_learned_t
+            self._sigs = _Grow((3, 3))
+            self._sigs.extend(res.learned_sigs)
+        if res.repaired is not None:
+            rep = res.repaired
+            self._pairs = [rep.pairs]
+            self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
+            self._tips.extend(rep.tips)
+            self._sigs.extend(rep.sigs)
+            self._n_pairs = len(rep.pairs)
+            self._n_no_pose = rep.n_no_pose
+            self._next_dist = rep.next_dist  # readings past the newest pose wait for it, as before
+        solved = res.solved
+        if solved is None:
             return
-        # Warm start: the robust scale of the last anchor is held for the solve and re-estimated after.
-        warm = self._batch_cov is not None and self._n_pairs >= self.cfg.young_pairs
-        fit = solve.solve_pairs(model, x0, max_iter=1 if warm else 12, scale=self._batch_scale if warm else None,
-                                eiv_steps=1 if warm else 3)  # fmt: skip
-        self._anchors += 1
-        # While young, every anchor also tries fresh starts (two more solves, on few pairs): skipping some
-        # let a wrong early basin through as stop-ready (S1 seed 13: 20 mm off at r95 0.7 mm, 1.8 s in).
-        if not warm or not self._in_front(fit.x[:3], pairs, tips):
-            fit = self._best_start(model, pairs, tips, fit, t_ref)
-        if not np.all(np.isfinite(fit.x)):
-            return
-        bad = self._bad_poses(pairs, fit) if t_ref is None else np.zeros(0, dtype=np.int64)
-        n_gated_out = 0
-        if len(bad):
-            # A gross pose error spoils every reading interpolated from it, some by little enough to pass
-            # as inliers and all biased the same way: leave them out, as the batch does (solve._gate_poses).
-            uses = pairs.bracket[:, None] + np.arange(-1, 3)  # the poses a tip may be interpolated from
-            keep = np.asarray(~np.isin(uses, bad).any(axis=1))
-            if keep.sum() < self.cfg.min_tau_pairs:  # most of it "bad": the fit is what is wrong
-                return
-            n_gated_out = int((~keep).sum())
-            pairs, tips, sigs = pairs.subset(keep), tips[keep], sigs[keep]
-            model = solve.PairModel(pairs, self.tip, self.opts, prior=prior, tips_mm=tips, sig_tip=sigs)
-            fit = solve.solve_pairs(model, fit.x, max_iter=2 if warm else 12, scale=fit.scale)
-            if not np.all(np.isfinite(fit.x)):
-                return
-        if self._learn_noise(t, fit, pairs) and self.opts.eiv:
-            # As the batch (solve._final): the EIV correction is known to within EIV_REL_SD of its shift.
-            m0 = solve.PairModel(pairs, self.tip, dataclasses.replace(self.opts, eiv=False), prior=prior,
-                                 tips_mm=tips, sig_tip=sigs)  # fmt: skip
-            self._eiv_shift = fit.x[:3] - solve.solve_pairs(m0, fit.x, max_iter=4, scale=fit.scale).x[:3]
-        x_anchor = self._step_time_offset(t, fit, bad)
-        self._ekf.x = x_anchor.reshape(3, 1).copy()
-        # Marginal over τ (the seed moves by ∂s/∂τ for every second τ is off) and over the EIV correction.
-        cov = (
-            fit.cov[:3, :3]
-            + np.outer(self._tau_gain, self._tau_gain) * self.tau_sd**2
-            + solve.EIV_REL_SD**2 * np.outer(self._eiv_shift, self._eiv_shift)
-        )
-        cov = 0.5 * (cov + cov.T)
-        self._ekf.P = cov.copy()
-        self._batch_cov = cov
-        self._batch_r95 = quality.r95(cov)
-        self._batch_weak = _vec(quality.weak_axis(cov))
-        self._batch_scale = solve._robust_scale(fit.z) if warm else fit.scale
-        if t_ref is not None:
-            self._velocity = fit.x[3:6].copy()
-            self._anchor_x = (fit.x[:3].copy(), self._velocity.copy(), t)
-            self._history.append((t, fit.x[:3].copy(), self._velocity.copy(), cov.copy()))
+        self._ekf.x = solved.x_mm.reshape(3, 1).copy()
+        self._ekf.P = solved.cov_mm2.copy()
+        self._solved = solved
         self._since_anchor = 0
-        self._last_anchor_t = t
+        self._last_anchor_t = res.input.t
         self._consecutive_rejects = 0
-        inl = np.abs(fit.z) <= self.cfg.gate_k * fit.scale
-        u_in = fit.u[inl] if inl.any() else fit.u
-        cells = quality.coverage_cells(u_in)
-        resid = fit.resid_mm[inl] if inl.any() else fit.resid_mm
-        z_in = fit.z[inl] if inl.any() else fit.z
-        ratio = float(np.sqrt(np.mean(z_in**2)))
-        gdop = quality.gdop(u_in)
-        covered = quality.covered(cells)
-        r95 = self._batch_r95
-        cond = quality.condition(u_in)
-        # Stop-ready also needs enough data, and τ known from the data: an early basin can look tight,
-        # and a τ still at its prior biases the seed by more than r95 says.
-        ready = (
-            self.cfg.stop_rule.ready(r95, gdop, covered, ratio, cond)
-            and ratio <= 3.0
-            and len(pairs) >= self.cfg.stop_min_pairs
-            and (self._tau_identified or self.cfg.tracking)
-        )
-        state = (
-            LiveState.DIVERGED if ratio > 3.0 else (LiveState.CONVERGED if ready else LiveState.CONVERGING)
-        )
-        self._anchor_view = _AnchorView(
-            covariance=tuple(_vec(r) for r in cov), r95=r95, weak=self._batch_weak, state=state, ready=ready,
-            n_used=int(inl.sum()), n_rejected=int((~inl).sum()) + n_gated_out, residual_rms=float(np.sqrt(np.mean(resid**2))),
-            ratio=ratio, gdop=gdop, cond=cond, coverage=covered,
-            cells=tuple(int(c) for c in cells), guidance=guidance_for(cov, cells, u_in),
-        )  # fmt: skip
-
-    def _bad_poses(self, pairs: Pairs, fit: solve.Fit) -> NDArray[np.int64]:
-        """Poses whose readings' median |z| exceeds gate_k robust sd: gross pose errors."""
-        if len(fit.z) < self.cfg.min_tau_pairs:
-            return np.zeros(0, dtype=np.int64)
-        keys, med = solve.median_by_key(pairs.nearest, np.abs(fit.z))
-        return np.asarray(keys[med > self.cfg.gate_k * max(fit.scale, 1.0)], dtype=np.int64)
-
-    def _step_time_offset(self, t: float, fit: solve.Fit, bad: NDArray[np.int64]) -> FloatArray:
-        """Every tau_period_s, τ from the readings of the last tau_window_s, every one re-paired at τ so the
-        residuals are exact: one Gauss–Newton step in (seed, τ) with τ's prior, its covariance the batch's
-        sandwich over time blocks (solve._covariance), and ∂s/∂τ from the same normal equations.
-
-        τ's sensitivity u·q̇ uses the motion's velocity (PoseTrack.rates). A profile of the cost at τ ± a
-        step instead moves each reading between noisy poses: the change in their noise adds curvature
-        (on 2-mm, 30-Hz poses one 30-s run ended 35 ms off at an sd of 3.4 ms) and pulls τ off.
-        τ moves (and every reading is re-paired there) when the step is more than tau_repair_s and its sd.
-        Returns the seed at the τ now in use."""
-        x = fit.x[:3]
-        if (
-            self.cfg.tracking
-            or self._n_pairs < self.cfg.min_tau_pairs
-            or t - self._tau_stepped_t < self.cfg.tau_period_s
-        ):
-            return np.asarray(x)
-        self._tau_stepped_t = t
-        poses, dists = self._tracks()
-        if len(bad):
-            valid = poses.valid.copy()
-            valid[bad] = False
-            object.__setattr__(poses, "valid", valid)
-        k = max(self._batch_scale, fit.scale, 1.0)
-        recent = dists.t_s >= dists.t_s[-1] - self.cfg.tau_window_s
-        dists = DistanceTrack(dists.t_s[recent], dists.d_mm[recent])
-        # Only the poses the window's readings can use (with a second to spare): the smoothed velocity costs
-        # 50 ms over a 7-minute session's 25 000 poses, on the pipeline thread.
-        poses = poses.since(max(int(np.searchsorted(poses.t_s, dists.t_s[0] - self.tau - 1.0)) - 2, 0))
-        pr, _ = pair_streams(
-            poses, self._ready_distances(dists, poses, self.tau), self.tau, self.cfg.max_gap_s
-        )
-        if len(pr) < self.cfg.min_tau_pairs:
-            return np.asarray(x)
-        model = solve.PairModel(pr, self.tip, self.opts)
-        f = solve.solve_pairs(model, x, max_iter=4, scale=k, eiv_steps=1)
-        if not np.all(np.isfinite(f.x)):
-            return np.asarray(x)
-        vel = poses.tip_velocity(pr.bracket, pr.t_s, self.tip)
-        sd_prior = self.cfg.time_offset_sd_s
-        z = np.r_[f.z, (self.tau - self.cfg.time_offset_s) / sd_prior]
-        jac = np.zeros((len(z), 4))
-        jac[:-1, :3] = f.u * model.last_inv_sd[:, None]
-        jac[:-1, 3] = np.einsum("ni,ni->n", f.u, vel) * model.last_inv_sd  # ∂r/∂τ = u·q̇
-        jac[-1, 3] = 1.0 / sd_prior
-        c = solve.CAUCHY_C * k
-        w = np.r_[1.0 / (1.0 + (f.z / c) ** 2), 1.0]
-        h = jac.T @ (w[:, None] * jac)
-        try:
-            step = -np.linalg.solve(h, jac.T @ (w * z))
-            gain = -np.linalg.solve(h[:3, :3], h[:3, 3])
-        except np.linalg.LinAlgError:
-            return np.asarray(x)
-        spread = solve.line_of_sight_spread(model.last_ranges) if self.opts.eiv else None
-        cov = solve._covariance(z, jac, k, len(f.z), True, pr.t_s, spread)
-        if not cov[3, 3] > 0:
-            return np.asarray(x)
-        move = float(np.clip(step[3], -3 * self.cfg.tau_step_s, 3 * self.cfg.tau_step_s))
-        self.tau_sd = float(np.sqrt(cov[3, 3]))
-        self._tau_identified = self.tau_sd < solve.TAU_IDENTIFIED_FRACTION * self.cfg.time_offset_sd_s
-        self._tau_gain = gain
-        # The window's fit only measures how τ moves the seed: the anchor (all pairs) stays the estimate.
-        if abs(move) > max(self.cfg.tau_repair_s, self.tau_sd):
-            self._repair(float(np.clip(self.tau + move, -1.0, 1.0)))
-            return np.asarray(x + self._tau_gain * move)
-        # Re-pair at the same τ all the same: readings paired linearly while they were the newest now have
-        # the poses after them, and their tips are interpolated as the batch does (PoseTrack.tip_weights).
-        self._repair(self.tau)
-        return np.asarray(x)
-
-    def _learn_noise(self, t: float, fit: solve.Fit, pairs: Pairs) -> bool:
-        """Every noise_period_s, the variance components from the anchor's residuals over `pairs` (as the
-        batch does), and every pair's tip covariance with them."""
-        if self._n_pairs < self.cfg.young_pairs or t - self._noise_learned_t < self.cfg.noise_period_s:
-            return False
-        # Residuals teach the noise only about a seed that is already known well: an early basin's
-        # residuals would teach a huge Σ, and the EIV corrections built on it would push the seed further.
-        if self.cfg.tracking or quality.r95(fit.cov[:3, :3]) > NOISE_MAX_R95_MM:
-            return False
-        w = solve.noise_weights(fit.z, max(fit.scale, 1.0))
-        self.spec = quality.learn_noise(
-            fit.resid_mm, fit.u, pairs.R, self.tip, pairs.d_gain, pairs.noise_gain, w, self.cfg.spec,
-            pairs.cov_p_mm2, pairs.cov_r_rad2, solve.TRIM_VAR,
-        )  # fmt: skip
-        self.opts = dataclasses.replace(self.opts, spec=self.spec)
-        self._noise_learned_t = t
-        every = self._all_pairs()
-        sigs = (
-            quality.tip_covariance(every.R, self.tip, self.spec, None, None) * every.noise_gain[:, None, None]
-        )
-        self._sigs = _Grow((3, 3))
-        for sg in sigs:
-            self._sigs.append(sg)
-        return True
-
-    def _window_prior(self, start: float, t: float) -> tuple[FloatArray, FloatArray | float] | None:
-        """Tracking: what the readings before the window said, as a prior on the seed now.
-
-        The newest anchor solved before the window opened used none of the window's readings, so its
-        estimate, moved by its velocity and widened by the random walk, summarises the past without
-        counting any reading twice. Across a detected step, the prior is widened by the step's size (a false
-        alarm then costs little, a real step is not held back).
-        """
-        hist = self._history
-        while len(hist) > 1 and hist[1][0] <= start:
-            hist.pop(0)
-        if not hist or hist[0][0] > start:
-            return self._prior
-        t_a, s_a, v_a, cov_a = hist[0]
-        dt = t - t_a
-        cov = cov_a + np.eye(3) * self.cfg.process_noise_mm_per_sqrt_s**2 * dt
-        if self._step_at is not None and t_a < self._step_at:
-            cov = cov + np.eye(3) * self.cfg.step_sd_mm**2
-        return s_a + v_a * dt, cov
-
-    def _in_front(self, x: FloatArray, pairs: Pairs, tips: FloatArray) -> bool:
-        """The probe points at the seed: most lines of sight must lie ahead of the probe axis."""
-        axis = pairs.R @ (self.tip / np.linalg.norm(self.tip))
-        ahead = np.einsum("ni,ni->n", axis, x - tips) > 0
-        return bool(np.mean(ahead) > 0.5)
-
-    def _best_start(
-        self, model: solve.PairModel, pairs: Pairs, tips: FloatArray, fit: solve.Fit, t_ref: float | None
-    ) -> solve.Fit:
-        """Young or implausible solutions: also try the closest reading pushed along the probe axis and the
-        closed-form start, and keep the lowest-cost solution that has the seed in front of the probe (a
-        narrow early patch of readings also fits the seed's mirror image behind the tips)."""
-        extra = np.zeros(model.n_params - 3)  # velocity (tracking) and Δτ start at zero
-        fits = [fit]
-        for s0 in (solve.init_seed_closest(pairs, self.tip), solve.init_seed_linear(tips, pairs.d_mm)):
-            if np.all(np.isfinite(s0)):
-                f = solve.solve_pairs(model, np.r_[s0, extra], max_iter=12)
-                if np.all(np.isfinite(f.x)):
-                    fits.append(f)
-        fits.sort(key=lambda f: f.cost)
-        best = fits[0]
-        # The mirror image fits about as well: among near-equal costs, prefer the seed in front of the probe.
-        for f in fits:
-            if f.cost <= 1.05 * best.cost + 5.0 and self._in_front(f.x[:3], pairs, tips):
-                return f
-        return best
-
-    def _detect_step(self, pairs: Pairs, t: float) -> None:
-        """Tracking: if the recent readings disagree with the estimate, the seed has jumped."""
-        if self._batch_cov is None or len(pairs) < 2 * self.cfg.min_pairs:
-            return
-        recent = pairs.t_s >= t - self.cfg.step_window_s
-        if recent.sum() < self.cfg.min_pairs:
-            return
-        if self._anchor_x is None:
-            return
-        # Judge against the last anchor (the EKF already leans towards the new readings).
-        s_then, v_then, t_then = self._anchor_x
-        model = solve.PairModel(pairs.subset(recent), self.tip, self.opts, velocity_t_ref=t_then)
-        z, *_ = model.evaluate(np.r_[s_then, v_then])
-        z = z[: model.n_data]
-        bad = float(np.sqrt(np.mean(np.clip(z, -20, 20) ** 2))) > self.cfg.step_rms * max(
-            self._batch_scale, 1.0
-        )
-        if bad and self._step_suspect:
-            self._window_start_t = t - 2 * self.cfg.step_window_s
-            self._velocity = np.zeros(3)
-            self._step_at = t
-            self._step_suspect = False
-        else:
-            self._step_suspect = bad
-
-    def _repair(self, tau: float) -> None:
-        """Re-pair every reading at a new τ, with the tip covariances and velocities that go with it."""
-        poses, dists = self._tracks()
-        self.tau = tau
-        ready = self._ready_distances(dists, poses, tau)
-        pairs, st = pair_streams(poses, ready, tau, self.cfg.max_gap_s)
-        learned = self._noise_learned_t > -np.inf
-        cov_p, cov_r = (None, None) if learned else (pairs.cov_p_mm2, pairs.cov_r_rad2)
-        sigs = (
-            quality.tip_covariance(pairs.R, self.tip, self.spec, cov_p, cov_r)
-            * pairs.noise_gain[:, None, None]
-        )
-        self._pairs = [pairs]
-        self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
-        self._tips.extend(pairs.tips(self.tip))
-        self._sigs.extend(sigs)
-        self._n_pairs = len(pairs)
-        self._n_no_pose = st.n_no_pose
-        self._next_dist = len(ready)  # readings past the newest pose wait for it, as before
-
-    @staticmethod
-    def _ready_distances(dists: DistanceTrack, poses: PoseTrack, tau: float) -> DistanceTrack:
-        """The readings whose corrected time a pose has already passed."""
-        last = int(np.searchsorted(dists.t_s, poses.t_s[-1] + tau, side="right"))
-        return DistanceTrack(dists.t_s[:last], dists.d_mm[:last])
 
     # ----- output ------------------------------------------------------------------------------------
     def _publish(self, t: float, anchored: bool) -> LiveEstimate:
@@ -876,10 +575,10 @@ class LiveFilter:
         changes only at anchors (so this costs a tuple, not an eigen-decomposition)."""
         assert self._ekf is not None
         x = self._ekf.x[:, 0]
-        a = self._anchor_view
+        a = None if self._solved is None else self._solved.view
         if a is None:
             cov = np.asarray(self._ekf.P)
-            a = _AnchorView(
+            a = AnchorView(
                 covariance=tuple(_vec(r) for r in cov), r95=quality.r95(cov), weak=_vec(quality.weak_axis(cov)),
                 state=LiveState.INITIALISING, ready=False, n_used=self._n_pairs, n_rejected=0,
                 residual_rms=float("nan"), ratio=float("nan"), gdop=float("inf"), cond=float("inf"),
@@ -891,31 +590,11 @@ class LiveFilter:
             state=a.state if finite else LiveState.DIVERGED, stop_ready=a.ready and finite, n_pairs=self._n_pairs,
             n_used=a.n_used, n_rejected=a.n_rejected, n_gated=self._n_gated, residual_rms_mm=a.residual_rms,
             residual_ratio=a.ratio, gdop=a.gdop, cond=a.cond, coverage=a.coverage, cells=a.cells,
-            time_offset_s=self.tau, anchored=anchored, guidance=a.guidance, time_offset_sd_s=self.tau_sd,
-            time_offset_identified=self._tau_identified,
+            time_offset_s=self.tau, anchored=anchored, guidance=a.guidance, time_offset_sd_s=self._tau.sd,
+            time_offset_identified=self._tau.identified,
         )  # fmt: skip
         self._last = est
         return est
-
-
-@dataclass(frozen=True)
-class _AnchorView:
-    """What the last anchor says, ready to publish."""
-
-    covariance: tuple[tuple[float, float, float], ...]
-    r95: float
-    weak: tuple[float, float, float]
-    state: LiveState
-    ready: bool
-    n_used: int
-    n_rejected: int
-    residual_rms: float
-    ratio: float
-    gdop: float
-    cond: float
-    coverage: int
-    cells: tuple[int, ...]
-    guidance: Guidance | None
 
 
 def _empty_pairs() -> Pairs:
