@@ -2,19 +2,25 @@
 
 A range-only EKF on its own is biased and overconfident, and a χ² gate on its own covariance locks out
 good data (reference/estimation.md §2). So the EKF (filterpy, 3 states, tip fixed) only carries the
-estimate between re-anchors: every `reanchor_every` pairs or `reanchor_period_s`, a warm-started robust
-MAP batch over all pairs (prior: the first reading's guess) resets its state and covariance. Gating uses
-that batch covariance and the batch's robust scale, and a long run of rejections forces a re-anchor, so
-good data is never locked out. What is published (position from the filter, covariance from the last
-anchor) is what the batch can defend.
+estimate between re-anchors: every `reanchor_every` pairs or `reanchor_period_s` (or, once the batch is
+large, every `reanchor_fraction` of it), a warm-started robust MAP batch over all pairs (prior: the first
+reading's guess) resets its state and covariance. Gating uses that batch covariance and the batch's robust
+scale, and a long run of rejections forces a re-anchor, so good data is never locked out. What is
+published (position from the filter, covariance from the last anchor) is what the batch can defend.
+
+An anchor is solved from a snapshot (estimator/anchor.py) taken at one anchor point and adopted at the
+next, then caught up with the pairs that came in between. So the batch may run on another thread (the
+daemon's worker) while samples are paired, filtered and published, and the estimates do not depend on
+where or how fast it ran: adoption happens at a point fixed by the data, waiting for the solve only if it
+took longer than a whole period.
 
 Tracking mode follows a seed that moves with tissue: random-walk process noise in the EKF, and the batch
 runs over a sliding window with a constant-velocity seed; a step (tissue pushed) is detected from the
 recent residuals and restarts the window.
 
-The filter is pure: no clock, no threads. It consumes samples in arrival order (`add_pose`,
-`add_distance`) and returns the estimates those samples produced, so a replay of the same samples gives
-the same estimates.
+The filter is pure: no clock, and no threads of its own. It consumes samples in arrival order
+(`add_pose`, `add_distance`) and returns the estimates those samples produced, so a replay of the same
+samples gives the same estimates.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +54,9 @@ class LiveConfig:
     tracking: bool = False
     reanchor_every: int = 10
     reanchor_period_s: float = 0.25
+    # ...or, once the batch is large, every this fraction of its pairs (and its period scaled alike): an
+    # anchor costs in proportion to the batch, so its cost per reading stays bounded as the batch grows.
+    reanchor_fraction: float = 0.02
     init_sd_mm: float = 15.0
     gate_k: float = 3.0
     max_consecutive_rejects: int = 30
@@ -75,8 +85,10 @@ class LiveConfig:
     def __post_init__(self) -> None:
         if len(self.tip_mm) != 3 or not all(np.isfinite(self.tip_mm)):
             raise ValueError("tip_mm must be three finite numbers")
-        if self.reanchor_every < 1 or self.reanchor_period_s <= 0:
-            raise ValueError("reanchor_every must be >= 1 and reanchor_period_s > 0")
+        if self.reanchor_every < 1 or self.reanchor_period_s <= 0 or not 0 <= self.reanchor_fraction < 1:
+            raise ValueError(
+                "reanchor_every must be >= 1, reanchor_period_s > 0, reanchor_fraction in [0, 1)"
+            )
         if abs(self.time_offset_s) > 1.0:
             raise ValueError("time_offset_s must be within ±1 s")
         if not self.time_offset_sd_s > 0:
@@ -205,8 +217,11 @@ def _vec(a: FloatArray) -> tuple[float, float, float]:
 class LiveFilter:
     """See the module docstring. Not thread-safe: one pipeline thread owns it."""
 
-    def __init__(self, config: LiveConfig) -> None:
+    def __init__(self, config: LiveConfig, executor: Executor | None = None) -> None:
+        """executor: where anchors are solved (the daemon's worker thread); None solves them in place.
+        Either way an anchor is adopted at the next anchor point, so the estimates are the same."""
         self.cfg = config
+        self._executor = executor
         self.tip = np.asarray(config.tip_mm, dtype=float)
         self.opts = solve.SolveOptions(
             spec=config.spec, time_offset_s=config.time_offset_s, max_gap_s=config.max_gap_s
@@ -228,6 +243,8 @@ class LiveFilter:
         self._ekf: ExtendedKalmanFilter | None = None
         self._prior: tuple[FloatArray, FloatArray | float] | None = None
         self._solved: anchor.Solved | None = None  # the last anchor's seed, covariance, scale and view
+        # The anchor being solved, and the raw rows its snapshot sees (_drop_unpaired leaves them be).
+        self._inflight: tuple[Future[AnchorResult], int, int] | None = None
         self._since_anchor = 0
         self._anchors = 0
         self._last_anchor_t = -np.inf
@@ -320,6 +337,8 @@ class LiveFilter:
             reach = 3 * self.cfg.tau_step_s + self.cfg.max_gap_s
             a_p = max(a_p, int(np.searchsorted(self._pt.view, self._pt.view[a_p - 1] + reach, side="right")))
             a_d = max(a_d, int(np.searchsorted(self._dt.view, self._dt.view[a_d - 1] + reach, side="right")))
+        if self._inflight is not None:  # rows the anchor being solved sees stay where they are
+            a_p, a_d = max(a_p, self._inflight[1]), max(a_d, self._inflight[2])
         b_p = min(int(np.searchsorted(self._pt.view, cut, side="left")), n_p - 32)
         b_d = min(int(np.searchsorted(self._dt.view, cut, side="left")), n_d - 32)
         if b_p - a_p < _UNPAIRED_DROP_ROWS and b_d - a_d < _UNPAIRED_DROP_ROWS:
@@ -473,15 +492,28 @@ class LiveFilter:
             hj = u.reshape(1, 3)
             ekf.update(np.array([[d]]), lambda _x: hj, lambda _x: np.array([[h]]), R=var)
         self._since_anchor += 1
-        due = (
-            self._since_anchor >= self.cfg.reanchor_every
-            or t - self._last_anchor_t >= self.cfg.reanchor_period_s
+        if not self._due(t):
+            return self._publish(t, anchored=False)
+        # The anchor solved since the last anchor point is adopted now (waiting only if its solve took
+        # longer than a whole period), and the next one starts from there.
+        anchored = self._inflight is not None
+        if self._inflight is not None:
+            self._adopt(self._inflight[0].result())
+            self._inflight = None
+        if self._n_pairs >= self.cfg.min_pairs:
+            self._dispatch(t)
+        return self._publish(t, anchored)
+
+    def _due(self, t: float) -> bool:
+        every = max(self.cfg.reanchor_every, int(self.cfg.reanchor_fraction * self._batch_n()))
+        return (
+            self._since_anchor >= every
+            or t - self._last_anchor_t >= self.cfg.reanchor_period_s * every / self.cfg.reanchor_every
             or self._consecutive_rejects >= self.cfg.max_consecutive_rejects
         )
-        if due and self._n_pairs >= self.cfg.min_pairs:
-            self._reanchor(t)
-            return self._publish(t, anchored=True)
-        return self._publish(t, anchored=False)
+
+    def _batch_n(self) -> int:
+        return 0 if self._solved is None else self._solved.n_batch
 
     def _all_pairs(self) -> Pairs:
         if len(self._pairs) > 1:
@@ -519,8 +551,16 @@ class LiveFilter:
         self._next_dist -= j
         self._pairs = [pairs]
 
-    def _reanchor(self, t: float) -> None:
-        self._adopt(anchor.solve_anchor(self._snapshot(t)))
+    def _dispatch(self, t: float) -> None:
+        inp = self._snapshot(t)
+        if self._executor is None:
+            future: Future[AnchorResult] = Future()
+            future.set_result(anchor.solve_anchor(inp))
+        else:
+            future = self._executor.submit(anchor.solve_anchor, inp)
+        self._inflight = (future, self._pt.n, self._dt.n)
+        self._since_anchor = 0
+        self._last_anchor_t = t
 
     def _snapshot(self, t: float) -> anchor.AnchorInput:
         """What the anchor due at t solves: views of the buffers (trimmed first), and copies of the state."""
@@ -538,8 +578,10 @@ class LiveFilter:
         )  # fmt: skip
 
     def _adopt(self, res: AnchorResult) -> None:
-        """Take over what an anchor decided: the noise, τ and the pairs re-paired at it, and the seed."""
+        """Take over what an anchor decided: the noise, τ and the pairs re-paired at it, and the seed,
+        caught up with the pairs that came while it was solved."""
         assert self._ekf is not None
+        n_snapshot = len(res.input.pairs)
         self._anchors += res.ran
         self._tracking = res.tracking
         self._eiv_shift = res.eiv_shift
@@ -548,26 +590,78 @@ class LiveFilter:
             self.spec = res.spec
             self.opts = dataclasses.replace(self.opts, spec=res.spec)
             self._noise_learned_t = res.noise_learned_t
+            every = self._all_pairs()
+            since = every.subset(np.arange(n_snapshot, len(every)))
             self._sigs = _Grow((3, 3))
             self._sigs.extend(res.learned_sigs)
+            self._sigs.extend(self._tip_sigs(since))
         if res.repaired is not None:
-            rep = res.repaired
-            self._pairs = [rep.pairs]
-            self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
-            self._tips.extend(rep.tips)
-            self._sigs.extend(rep.sigs)
-            self._n_pairs = len(rep.pairs)
-            self._n_no_pose = rep.n_no_pose
-            self._next_dist = rep.next_dist  # readings past the newest pose wait for it, as before
+            self._take_repaired(res.repaired)
+            n_snapshot = len(res.repaired.pairs)
         solved = res.solved
         if solved is None:
             return
         self._ekf.x = solved.x_mm.reshape(3, 1).copy()
         self._ekf.P = solved.cov_mm2.copy()
         self._solved = solved
-        self._since_anchor = 0
-        self._last_anchor_t = res.input.t
         self._consecutive_rejects = 0
+        self._catch_up(n_snapshot, res.input.t)
+
+    def _tip_sigs(self, pairs: Pairs) -> FloatArray:
+        """The pairs' tip covariances (learned noise replaces the per-pose covariances)."""
+        learned = self._noise_learned_t > -np.inf
+        cov_p, cov_r = (None, None) if learned else (pairs.cov_p_mm2, pairs.cov_r_rad2)
+        sigs = quality.tip_covariance(pairs.R, self.tip, self.spec, cov_p, cov_r)
+        return np.asarray(sigs * pairs.noise_gain[:, None, None])
+
+    def _take_repaired(self, rep: anchor.Repaired) -> None:
+        """The snapshot's readings re-paired at the anchor's τ, and the readings since paired there too."""
+        poses, dists = self._tracks()
+        ready = anchor.ready_distances(dists, poses, rep.tau)
+        parts, n_no_pose = [rep.pairs], rep.n_no_pose
+        if len(ready) > rep.next_dist:
+            sub = DistanceTrack(ready.t_s[rep.next_dist :], ready.d_mm[rep.next_dist :])
+            since, st = pair_streams(poses, sub, rep.tau, self.cfg.max_gap_s)
+            parts.append(dataclasses.replace(since, index=since.index + rep.next_dist))
+            n_no_pose += st.n_no_pose
+        self._pairs = parts
+        self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
+        self._tips.extend(rep.tips)
+        self._sigs.extend(rep.sigs)
+        for p in parts[1:]:
+            self._tips.extend(p.tips(self.tip))
+            self._sigs.extend(self._tip_sigs(p))
+        self._n_pairs = sum(len(p) for p in parts)
+        self._n_no_pose = n_no_pose
+        self._next_dist = len(ready)  # readings past the newest pose wait for it, as before
+
+    def _catch_up(self, first: int, t_anchor: float) -> None:
+        """The EKF from the anchor's state through the pairs from `first` on, which came while it was
+        solved: one information update, each reading gated as _update gates it."""
+        assert self._ekf is not None and self._solved is not None
+        every = self._all_pairs()
+        if len(every) <= first:
+            return
+        pairs = every.subset(np.arange(first, len(every)))
+        tips, sigs = self._tips.view[first:], self._sigs.view[first:]
+        x, p_mm2 = self._ekf.x[:, 0], np.asarray(self._ekf.P)
+        if self.cfg.tracking:  # the seed drifts on from the anchor's time, and its random walk with it
+            dt = max(self._last_t - t_anchor, 0.0)
+            x = x + self._tracking.velocity * dt
+            p_mm2 = p_mm2 + np.eye(3) * self.cfg.process_noise_mm_per_sqrt_s**2 * dt
+        rm = solve.range_model(
+            x[None, :] - tips, sigs, np.trace(sigs, axis1=1, axis2=2), self.spec.sigma_d_mm, pairs.d_gain,
+            1.0, self.opts.eiv, smooth_n=1,
+        )  # fmt: skip
+        y = pairs.d_mm - rm.pred
+        s_batch = np.einsum("ni,ij,nj->n", rm.u, self._solved.cov_mm2, rm.u) + rm.var * self._solved.scale**2
+        ok = y * y <= self.cfg.gate_k**2 * s_batch
+        u, w = rm.u[ok], 1.0 / rm.var[ok]
+        info = np.linalg.inv(p_mm2) + (u * w[:, None]).T @ u
+        p_new = np.linalg.inv(info)
+        x_new = x + p_new @ (u.T @ (w * y[ok]))
+        self._ekf.x = x_new.reshape(3, 1)
+        self._ekf.P = 0.5 * (p_new + p_new.T)
 
     # ----- output ------------------------------------------------------------------------------------
     def _publish(self, t: float, anchored: bool) -> LiveEstimate:

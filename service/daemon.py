@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -85,7 +86,12 @@ class Daemon:
         self.wall_offset_s = wall_offset_now()
         self._wall_offset_ns = round(self.wall_offset_s * 1e9)
         self.calibration = load_calibration(cfg)
-        self.pipeline = Pipeline(cfg, self.calibration, self.wall_offset_s, self.state_dir)
+        # The live filter's anchors are solved here, off the pipeline thread: a sample is paired, filtered
+        # and published without waiting for one (estimator/anchor.py).
+        self.anchor_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="seedloc-anchor")
+        self.pipeline = Pipeline(
+            cfg, self.calibration, self.wall_offset_s, self.state_dir, self.anchor_worker
+        )
         if self.calibration is not None and self.calibration.source != "config":  # loaded from a tip file
             self.pipeline.calibration_detail = load_detail(
                 Path(self.calibration.source), self.calibration.tip_mm, self.calibration.time_offset_s
@@ -176,6 +182,8 @@ class Daemon:
         self._pipeline_thread.join(5.0)
         if self._pipeline_thread.is_alive():
             log.error("pipeline thread did not stop in time")
+        # At most one solve to wait for, a fraction of a second.
+        self.anchor_worker.shutdown(wait=True, cancel_futures=True)
         if self.frames is not None and not self.frames.stop():
             log.error("camera frame encoder did not stop in time")
         if self.igtl is not None and not self.igtl.stop():

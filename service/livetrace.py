@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any
 
@@ -13,9 +14,11 @@ from seedloc.estimator.solve import SolveOptions
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 
 
-def replay_live(poses: PoseTrack, dists: DistanceTrack, cfg: LiveConfig) -> list[LiveEstimate]:
+def replay_live(
+    poses: PoseTrack, dists: DistanceTrack, cfg: LiveConfig, anchor_executor: Executor | None = None
+) -> list[LiveEstimate]:
     """Feed both streams to a LiveFilter merged by time (poses first on ties); return every estimate."""
-    live = LiveFilter(cfg)
+    live = LiveFilter(cfg, anchor_executor)
     out: list[LiveEstimate] = []
     i = j = 0
     n, m = len(poses), len(dists)

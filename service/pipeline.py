@@ -13,6 +13,7 @@ import json
 import logging
 import time
 from collections import deque
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -143,9 +144,17 @@ class Pipeline:
     """One acquisition at a time; owned by one thread."""
 
     def __init__(
-        self, cfg: Config, calibration: Calibration | None, wall_offset_s: float, state_dir: Path | None
+        self,
+        cfg: Config,
+        calibration: Calibration | None,
+        wall_offset_s: float,
+        state_dir: Path | None,
+        anchor_executor: Executor | None = None,
     ) -> None:
+        """anchor_executor: where the live filter solves its anchors (the daemon's worker thread, so the
+        samples never wait for them); None solves them in this thread. The estimates are the same."""
         self.cfg = cfg
+        self.anchor_executor = anchor_executor
         self.calibration = calibration
         self.wall_offset_s = wall_offset_s
         self.state_dir = state_dir
@@ -341,7 +350,7 @@ class Pipeline:
             self.live = LiveFilter(LiveConfig(
                 tip_mm=self.calibration.tip_mm, spec=self.spec, time_offset_s=self.calibration.time_offset_s,
                 tracking=state == "tracking", stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
-            ))  # fmt: skip
+            ), self.anchor_executor)  # fmt: skip
         self.message = {
             "idle": "idle", "localizing": "localizing: move the probe around the seed, from above",
             "tracking": "tracking: live localisation following the seed",
