@@ -243,8 +243,9 @@ class LiveFilter:
         self._ekf: ExtendedKalmanFilter | None = None
         self._prior: tuple[FloatArray, FloatArray | float] | None = None
         self._solved: anchor.Solved | None = None  # the last anchor's seed, covariance, scale and view
-        # The anchor being solved, and the raw rows its snapshot sees (_drop_unpaired leaves them be).
-        self._inflight: tuple[Future[AnchorResult], int, int] | None = None
+        # The anchor being solved (or, solved in place, its result), and the raw rows its snapshot sees
+        # (_drop_unpaired leaves them be).
+        self._inflight: tuple[Future[AnchorResult] | AnchorResult, int, int] | None = None
         self._since_anchor = 0
         self._anchors = 0
         self._last_anchor_t = -np.inf
@@ -498,7 +499,8 @@ class LiveFilter:
         # longer than a whole period), and the next one starts from there.
         anchored = self._inflight is not None
         if self._inflight is not None:
-            self._adopt(self._inflight[0].result())
+            res = self._inflight[0]
+            self._adopt(res.result() if isinstance(res, Future) else res)
             self._inflight = None
         if self._n_pairs >= self.cfg.min_pairs:
             self._dispatch(t)
@@ -554,11 +556,10 @@ class LiveFilter:
     def _dispatch(self, t: float) -> None:
         inp = self._snapshot(t)
         if self._executor is None:
-            future: Future[AnchorResult] = Future()
-            future.set_result(anchor.solve_anchor(inp))
+            res: Future[AnchorResult] | AnchorResult = anchor.solve_anchor(inp)
         else:
-            future = self._executor.submit(anchor.solve_anchor, inp)
-        self._inflight = (future, self._pt.n, self._dt.n)
+            res = self._executor.submit(anchor.solve_anchor, inp)
+        self._inflight = (res, self._pt.n, self._dt.n)
         self._since_anchor = 0
         self._last_anchor_t = t
 
