@@ -9,6 +9,7 @@ clock: wall time is the monotonic sample time plus an offset fixed at start (and
 
 from __future__ import annotations
 
+import enum
 import json
 import logging
 import time
@@ -36,9 +37,33 @@ CALIBRATION_MAX_POSES = 18_000
 CALIBRATION_MAX_DISTANCES = 13_500
 
 SEED_SCHEMA = "seedloc.seed/1"
-STATES = ("idle", "localizing", "tracking", "tip-calibration", "time-calibration")
-START_MODES = {"localize": "localizing", "tracking": "tracking", "tip-calibration": "tip-calibration",
-               "time-calibration": "time-calibration"}  # fmt: skip
+
+
+class State(enum.StrEnum):
+    """The pipeline's state (design §5); its value is what status and command replies say."""
+
+    IDLE = "idle"
+    LOCALIZING = "localizing"
+    TRACKING = "tracking"
+    TIP_CALIBRATION = "tip-calibration"
+    TIME_CALIBRATION = "time-calibration"
+
+
+STATES = tuple(s.value for s in State)
+START_MODES = {
+    "localize": State.LOCALIZING,
+    "tracking": State.TRACKING,
+    "tip-calibration": State.TIP_CALIBRATION,
+    "time-calibration": State.TIME_CALIBRATION,
+}
+CALIBRATING = (State.TIP_CALIBRATION, State.TIME_CALIBRATION)  # samples are kept for a batch solve
+MESSAGES = {
+    State.IDLE: "idle",
+    State.LOCALIZING: "localizing: move the probe around the seed, from above",
+    State.TRACKING: "tracking: live localisation following the seed",
+    State.TIP_CALIBRATION: "tip calibration: circle the seed above, then flipped below, tilting the probe 15–20°",
+    State.TIME_CALIBRATION: "time calibration: move the probe towards and away from the seed",
+}
 VERBS = ("start", "stop", "reset", "calibrate-time", "calibrate-tip", "estimate", "status")
 MAX_COMMAND_BYTES = 4096
 
@@ -169,7 +194,7 @@ class Pipeline:
         )
         self.pose_latency_s = cfg.latency.camera_s if cfg.devices.camera else cfg.latency.tracker_s
         self.probe_latency_s = cfg.latency.probe_s
-        self.state = "idle"
+        self.state = State.IDLE
         self.seq = 0
         self.live: LiveFilter | None = None
         self.latest: dict[str, Any] | None = None
@@ -216,7 +241,7 @@ class Pipeline:
         if t < self._last_pose_t:
             return out + [self._out_of_order("pose", device, t, self._last_pose_t, s.host_ns)]
         self._last_pose_t = t
-        if self.state in ("tip-calibration", "time-calibration"):
+        if self.state in CALIBRATING:
             out += self._window_full(self._poses, "poses", s.host_ns)
             self._poses.append(s)
         elif self.live is not None:
@@ -249,7 +274,7 @@ class Pipeline:
         self._last_distance_t = t
         if bad:  # a driver bug, not a reading: reported, never fed to the estimator
             return out + [self._event("bad-distance", {"device": device}, s.host_ns)]
-        if self.state in ("tip-calibration", "time-calibration"):
+        if self.state in CALIBRATING:
             out += self._window_full(self._dists, "distances", s.host_ns)
             self._dists.append(s)
         elif self.live is not None:
@@ -276,7 +301,7 @@ class Pipeline:
         self.seq += 1
         return {
             "schema": SEED_SCHEMA, "node": self.cfg.node, "seq": self.seq, "t_unix_s": e.t_s + self.wall_offset_s,
-            "t_mono_s": e.t_s, "frame": self.cfg.estimator.frame, "mode": "tracking" if self.state == "tracking" else "localize",
+            "t_mono_s": e.t_s, "frame": self.cfg.estimator.frame, "mode": "tracking" if self.state is State.TRACKING else "localize",
             "position_mm": d["position_mm"], "covariance_mm2": d["covariance_mm2"], "r95_mm": d["r95_mm"],
             "weak_axis": d["weak_axis"], "state": d["state"], "stop_ready": d["stop_ready"], "n_pairs": d["n_pairs"],
             "n_used": d["n_used"], "n_rejected": d["n_rejected"], "residual_rms_mm": d["residual_rms_mm"],
@@ -289,74 +314,83 @@ class Pipeline:
     # ----- commands ----------------------------------------------------------------------------------
     def on_command(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
         """Carry out a command; CommandError leaves the state as it was."""
-        v = cmd.verb
-        if v == "status":
-            return self.status(), []
-        if v == "estimate":
-            if self.latest is None:
-                raise CommandError(f"no estimate yet (state {self.state}); start localize and move the probe")
-            return self.latest, []
-        if v == "start":
-            target = START_MODES[cmd.args["mode"]]
-            if target in ("localizing", "tracking", "time-calibration") and self.calibration is None:
-                raise CommandError(
-                    f"cannot start {cmd.args['mode']}: no tip calibration; start mode=tip-calibration first"
-                )
-            self._start(target)
-            return {"ok": True, "state": self.state}, [
-                self._event("start", {"mode": cmd.args["mode"]}, cmd.host_ns)
-            ]
-        if v == "reset":
-            self._start(self.state)
-            return {"ok": True, "state": self.state}, [self._event("reset", {}, cmd.host_ns)]
-        if v == "stop":
-            result: dict[str, Any] = {"ok": True, "previous": self.state}
-            outs: list[Output] = []
-            if self.state == "tip-calibration":
-                result["calibration"], outs = self._calibrate_tip(cmd.host_ns)
-            elif self.state == "time-calibration":
-                result["calibration"], outs = self._calibrate_time(cmd.host_ns)
-            elif self.latest is not None:
-                result["estimate"] = self.latest
-            self._start("idle")
-            result["state"] = self.state
-            return result, [*outs, self._event("stop", {"previous": result["previous"]}, cmd.host_ns)]
-        if v == "calibrate-tip":
-            if self.state != "tip-calibration":
-                raise CommandError(
-                    f"calibrate-tip needs state tip-calibration (now {self.state}); send start mode=tip-calibration and move the probe first"
-                )
-            res, outs = self._calibrate_tip(cmd.host_ns)
-            self._start("idle")
-            return {"ok": True, "calibration": res, "state": self.state}, outs
-        if v == "calibrate-time":
-            if self.state != "time-calibration":
-                raise CommandError(
-                    f"calibrate-time needs state time-calibration (now {self.state}); send start mode=time-calibration first"
-                )
-            res, outs = self._calibrate_time(cmd.host_ns)
-            self._start("idle")
-            return {"ok": True, "calibration": res, "state": self.state}, outs
-        raise CommandError(f"unknown command {v!r}")
+        handlers = {
+            "status": self._cmd_status, "estimate": self._cmd_estimate, "start": self._cmd_start,
+            "reset": self._cmd_reset, "stop": self._cmd_stop, "calibrate-tip": self._cmd_calibrate_tip,
+            "calibrate-time": self._cmd_calibrate_time,
+        }  # fmt: skip
+        handler = handlers.get(cmd.verb)
+        if handler is None:
+            raise CommandError(f"unknown command {cmd.verb!r}; commands: {', '.join(VERBS)}")
+        return handler(cmd)
 
-    def _start(self, state: str) -> None:
+    def _cmd_status(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        return self.status(), []
+
+    def _cmd_estimate(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        if self.latest is None:
+            raise CommandError(f"no estimate yet (state {self.state}); start localize and move the probe")
+        return self.latest, []
+
+    def _cmd_start(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        target = START_MODES[cmd.args["mode"]]
+        if target is not State.TIP_CALIBRATION and self.calibration is None:
+            raise CommandError(
+                f"cannot start {cmd.args['mode']}: no tip calibration; start mode=tip-calibration first"
+            )
+        self._start(target)
+        return {"ok": True, "state": self.state}, [
+            self._event("start", {"mode": cmd.args["mode"]}, cmd.host_ns)
+        ]
+
+    def _cmd_reset(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        self._start(self.state)
+        return {"ok": True, "state": self.state}, [self._event("reset", {}, cmd.host_ns)]
+
+    def _cmd_stop(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        result: dict[str, Any] = {"ok": True, "previous": self.state}
+        outs: list[Output] = []
+        if self.state is State.TIP_CALIBRATION:
+            result["calibration"], outs = self._calibrate_tip(cmd.host_ns)
+        elif self.state is State.TIME_CALIBRATION:
+            result["calibration"], outs = self._calibrate_time(cmd.host_ns)
+        elif self.latest is not None:
+            result["estimate"] = self.latest
+        self._start(State.IDLE)
+        result["state"] = self.state
+        return result, [*outs, self._event("stop", {"previous": result["previous"]}, cmd.host_ns)]
+
+    def _cmd_calibrate_tip(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        if self.state is not State.TIP_CALIBRATION:
+            raise CommandError(
+                f"calibrate-tip needs state tip-calibration (now {self.state}); send start mode=tip-calibration and move the probe first"
+            )
+        res, outs = self._calibrate_tip(cmd.host_ns)
+        self._start(State.IDLE)
+        return {"ok": True, "calibration": res, "state": self.state}, outs
+
+    def _cmd_calibrate_time(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
+        if self.state is not State.TIME_CALIBRATION:
+            raise CommandError(
+                f"calibrate-time needs state time-calibration (now {self.state}); send start mode=time-calibration first"
+            )
+        res, outs = self._calibrate_time(cmd.host_ns)
+        self._start(State.IDLE)
+        return {"ok": True, "calibration": res, "state": self.state}, outs
+
+    def _start(self, state: State) -> None:
         self.state = state
         self._poses.clear()
         self._dists.clear()
         self._window_warned = False
         self.live = None
-        self.latest = None if state != "idle" else self.latest
-        if state in ("localizing", "tracking") and self.calibration is not None:
+        self.latest = None if state is not State.IDLE else self.latest
+        if state in (State.LOCALIZING, State.TRACKING) and self.calibration is not None:
             self.live = LiveFilter(LiveConfig(
                 tip_mm=self.calibration.tip_mm, spec=self.spec, time_offset_s=self.calibration.time_offset_s,
-                tracking=state == "tracking", stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
+                tracking=state is State.TRACKING, stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
             ), self.anchor_executor)  # fmt: skip
-        self.message = {
-            "idle": "idle", "localizing": "localizing: move the probe around the seed, from above",
-            "tracking": "tracking: live localisation following the seed",
-            "tip-calibration": "tip calibration: circle the seed above, then flipped below, tilting the probe 15–20°",
-            "time-calibration": "time calibration: move the probe towards and away from the seed",
-        }[state]  # fmt: skip
+        self.message = MESSAGES[state]
 
     def _window_full(self, buf: deque[Any], what: str, host_ns: int) -> list[Output]:
         """The one event that says a calibration acquisition left running now keeps only its newest samples."""

@@ -159,3 +159,29 @@ def test_a_calibration_left_running_keeps_its_newest_samples_and_says_so(
     assert p.status()["buffered"] == {"poses": 50, "distances": 40}
     newest = scene.pose_sample(int(3.0 * scene.tracker.rate_hz) - 1).host_ns
     assert p._poses[-1].host_ns == newest
+
+
+def test_every_verb_is_carried_out_and_every_state_is_reachable_and_reported() -> None:
+    """The command table and the state enum agree with the wire: each verb of parse_command has a
+    handler, and each state a start mode (or is idle), a message, and its name in status and replies."""
+    from seedloc.service.pipeline import START_MODES, STATES, VERBS, State
+
+    assert set(STATES) == {s.value for s in State} == {*(m.value for m in START_MODES.values()), "idle"}
+    refusals = []
+    for verb in VERBS:
+        p = pipeline((0.0, 0.0, 120.0))
+        args = {"mode": "localize"} if verb == "start" else {}
+        try:
+            p.on_command(Command(verb, args, 0))
+        except CommandError as exc:  # refused for the state it is in (no estimate yet, not calibrating)
+            refusals.append(str(exc))
+    assert len(refusals) == 3 and not any("unknown command" in r for r in refusals)
+    for mode, state in START_MODES.items():
+        p = pipeline((0.0, 0.0, 120.0))
+        reply, _ = p.on_command(Command("start", {"mode": mode}, 0))
+        assert p.state is state and p.message and p.message != "idle"
+        assert (
+            json.loads(json.dumps(reply))["state"]
+            == json.loads(json.dumps(p.status()))["state"]
+            == state.value
+        )
