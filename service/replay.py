@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -119,6 +120,7 @@ def replay_file(path: Path, *more: Path) -> dict[str, Any]:
     n = min(len(recorded), len(replayed))
     same = sum(1 for a, b in zip(recorded[:n], replayed[:n], strict=True) if a == b)
     first_diff = next((i for i in range(n) if recorded[i] != replayed[i]), None)
+    moved = _position_differences(recorded[:n], replayed[:n])
     return {
         "file": str(path),
         "complete_file": report.complete,
@@ -130,9 +132,27 @@ def replay_file(path: Path, *more: Path) -> dict[str, Any]:
         "identical": same,
         "reproduced": same == len(recorded) == len(replayed) if report.complete else same == n,
         "first_difference": first_diff,
+        # When the estimator changed: how far the replayed seeds are from the recorded ones.
+        "position_difference": moved,
         "commands_refused": refused,
         "final": replayed[-1] if replayed else None,
     }
+
+
+def _position_differences(
+    recorded: list[dict[str, Any]], replayed: list[dict[str, Any]]
+) -> dict[str, Any] | None:
+    """How far each replayed seed is from the recorded one: in mm, and in units of the recorded r95."""
+    d = [
+        (math.dist(a["position_mm"], b["position_mm"]), a.get("r95_mm"))
+        for a, b in zip(recorded, replayed, strict=True)
+        if a.get("position_mm") is not None and b.get("position_mm") is not None
+    ]
+    if not d:
+        return None
+    mm = sorted(x for x, _ in d)
+    rel = [x / r for x, r in d if r]
+    return {"median_mm": mm[len(mm) // 2], "max_mm": mm[-1], "max_over_r95": max(rel) if rel else None}
 
 
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:

@@ -190,7 +190,8 @@ def test_sigterm_finalises_the_recording_and_replay_reproduces_it(system: dict[s
     assert {"config", "pose", "distance", "estimate", "command", "event"} <= kinds
     res = replay_file(recording)
     assert res["estimates_recorded"] > 100
-    assert res["reproduced"], res
+    assert res["reproduced"], res  # its anchors were solved on the daemon's worker thread, these in place
+    assert res["position_difference"]["max_mm"] == 0.0
 
 
 def test_bad_config_exits_78_naming_the_field(tmp_path: Path) -> None:

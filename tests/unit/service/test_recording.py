@@ -724,3 +724,17 @@ def test_default_state_dir_prefers_systemd_then_xdg_then_home(
     assert rec.default_state_dir() == tmp_path / "home" / ".local" / "state" / "seedloc"
     assert (tmp_path / "home" / ".local" / "state" / "seedloc").is_dir()
     assert not (tmp_path / "relative").exists()  # nothing was created relative to the working directory
+
+
+def test_replay_says_how_far_a_changed_estimator_moved_the_seed() -> None:
+    from seedloc.service.replay import _position_differences
+
+    rec = [{"position_mm": [0.0, 0.0, 0.0], "r95_mm": 2.0}, {"position_mm": [1.0, 0.0, 0.0], "r95_mm": 0.5},
+           {"position_mm": None, "r95_mm": None}, {"position_mm": [5.0, 5.0, 5.0], "r95_mm": 0.1}]  # fmt: skip
+    rep = [{"position_mm": [0.0, 0.3, 0.4], "r95_mm": 2.0}, {"position_mm": [1.0, 0.0, 0.1], "r95_mm": 0.5},
+           {"position_mm": [9.0, 9.0, 9.0], "r95_mm": 1.0}, {"position_mm": [5.0, 5.0, 5.0], "r95_mm": 0.1}]  # fmt: skip
+    d = _position_differences(rec, rep)
+    assert d is not None
+    assert d["max_mm"] == pytest.approx(0.5) and d["median_mm"] == pytest.approx(0.1)
+    assert d["max_over_r95"] == pytest.approx(0.25)  # 0.5 mm at r95 2 mm; the unpublished one is skipped
+    assert _position_differences(rec[2:3], rep[2:3]) is None
