@@ -3,6 +3,7 @@ marker-pose pipeline, exposed as one pose `Device` per URL (design §5.0).
 
     camera+v4l2:///dev/video0?width=1280&height=720&fps=30&exposure=80&calib=cam.yaml
     camera+file:///data/run.avi?calib=cam.yaml&pace=fast
+    camera+file:///data/frames?fps=30&calib=cam.yaml&loop=1&epoch_ns=…   (a folder of images)
     camera+synthetic://?scene=S2&seed=0&width=1280&height=720&fps=30&fault=lost@20%2B1.5
 
 Options common to all: dict (DICT_4X4_50), id (0), marker_mm (60), calib (OpenCV YAML/JSON or ROS
@@ -232,10 +233,20 @@ class FileSource(FrameSource):
     clock; "fast": as fast as they decode. Either way capture_ns = start + frame time, so the samples carry
     the recording's time line. At the end: loop again (loop=1), or raise DeviceEnded ("end of file after N
     frames"), on every later grab too, so a reader stops instead of re-opening and repeating the file.
+
+    epoch_ns (optional): the start is that CLOCK_MONOTONIC instant instead of the open, so a pre-rendered
+    scene keeps time with emulators on the same epoch; with real-time pacing an open after it starts at the
+    frame due then (with loop=1, at its place in the lap), as a live camera or the synthetic source would,
+    a re-open after a fault included.
     """
 
     def __init__(
-        self, path: str, pace: str = "realtime", fps: float | None = None, loop: bool = False
+        self,
+        path: str,
+        pace: str = "realtime",
+        fps: float | None = None,
+        loop: bool = False,
+        epoch_ns: int | None = None,
     ) -> None:
         if pace not in ("realtime", "fast"):
             raise DeviceConfigError(f"pace must be 'realtime' or 'fast', got {pace!r}")
@@ -243,6 +254,7 @@ class FileSource(FrameSource):
         self.pace = pace
         self.fps = fps
         self.loop = loop
+        self.epoch_ns = epoch_ns
         self._cap: cv2.VideoCapture | None = None
         self._images: list[Path] = []
         self._k = 0
@@ -273,9 +285,33 @@ class FileSource(FrameSource):
             self.fps = 30.0
         self._k = 0
         self._index = 0
-        self._start_ns = time.monotonic_ns()
+        self._start_ns = time.monotonic_ns() if self.epoch_ns is None else self.epoch_ns
         self._lap_offset_s = 0.0
+        self._last_t_s = 0.0
         self._pending = None
+        if self.epoch_ns is not None and self.pace == "realtime":
+            self._skip_to(math.floor((time.monotonic_ns() - self.epoch_ns) * 1e-9 * self.fps))
+
+    def _skip_to(self, k: int) -> None:
+        """Start at frame k of the time line (k // frames laps in) instead of frame 0."""
+        assert self.fps is not None
+        if self._images:
+            n = len(self._images)
+        else:
+            n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT)) if self._cap is not None else 0
+        if k <= 0 or n <= 0:  # not due yet, or a container that does not say its length: from the start
+            return
+        if k >= n and not self.loop:
+            self.close()
+            raise DeviceEnded(
+                f"{self.path}: file ended after {n} frames (end of file, before the reader came)"
+            )
+        lap, k = divmod(k, n)
+        self._lap_offset_s = lap * n / self.fps
+        self._index = lap * n + k
+        self._k = k
+        if self._cap is not None:
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, k)
 
     def _next(self) -> tuple[float, U8Array] | None:
         """(frame time s, grey) of the next frame of this lap, or None at the end."""
@@ -709,7 +745,7 @@ _COMMON = {
     "corner_px",
 }
 _V4L2 = {"width", "height", "fps", "fourcc", "buffers", "exposure", "gain", "focus"}
-_FILE = {"pace", "fps", "loop"}
+_FILE = {"pace", "fps", "loop", "epoch_ns"}
 _SYNTH = {
     "fault",
     "scene",
@@ -804,6 +840,7 @@ def _source(url: str, q: UrlOptions, probe: MarkerSpec, reference: MarkerSpec | 
             q.text("pace", "realtime"),
             q.number("fps", math.nan) if "fps" in q else None,
             q.text("loop", "0") == "1",
+            q.integer("epoch_ns", 0) if "epoch_ns" in q else None,
         )
     if scheme == "camera+synthetic":
         scene_q: dict[str, str] = {k: q.raw[k] for k in ("scene", "seed") if k in q}

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from seedloc.drivers.base import DeviceConfigError, DeviceDisconnected, open_url
+from seedloc.drivers.base import DeviceConfigError, DeviceDisconnected, DeviceEnded, open_url
 from seedloc.drivers.camera.marker import Transform
 from seedloc.drivers.camera.model import CameraModel
-from seedloc.drivers.camera.source import CameraDevice, SyntheticSource
+from seedloc.drivers.camera.source import CameraDevice, FileSource, SyntheticSource
 from seedloc.drivers.scene import scenario
 from seedloc.estimator.geometry import quat_to_matrix, rotation_angle
 from seedloc.estimator.samples import PoseSample, PoseStatus
@@ -189,6 +189,32 @@ def test_image_folder_and_loop(tmp_path: Path) -> None:
     # 20 fps; the second lap continues the time line instead of jumping back.
     np.testing.assert_allclose(np.diff(stamps), 50e6, atol=1e3)
     assert sum(s.valid for s in samples) >= 6
+
+
+def test_a_file_on_an_epoch_starts_at_the_frame_due_then(tmp_path: Path) -> None:
+    """epoch_ns puts a pre-rendered scene on the emulators' time line: a late open starts at the frame due
+    (in its lap with loop=1), stamped epoch + frame time; past the end without loop it has ended."""
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    for k in range(10):
+        cv2.imwrite(str(folder / f"frame_{k:04d}.pgm"), np.full((36, 64), 10 * k, np.uint8))
+    epoch = time.monotonic_ns() - round(0.26e9)  # frame 5 of 20 fps is due, frame 6 not yet
+    src = FileSource(str(folder), fps=20.0, epoch_ns=epoch)
+    src.open()
+    frames = [f for f in (src.grab(0.5) for _ in range(3)) if f is not None]
+    src.close()
+    assert [f.index for f in frames[:2]] == [5, 6]
+    assert frames[0].capture_ns == epoch + 250_000_000
+    assert int(frames[0].gray[0, 0]) == 50  # the picture of frame 5, not of frame 0
+    epoch = time.monotonic_ns() - round(0.61e9)  # 0.61 s into a 0.5-s file: lap 2, frame 2
+    src = FileSource(str(folder), fps=20.0, loop=True, epoch_ns=epoch)
+    src.open()
+    f = src.grab(0.5)
+    src.close()
+    assert f is not None and f.index == 12 and int(f.gray[0, 0]) == 20
+    assert f.capture_ns == epoch + 600_000_000
+    with pytest.raises(DeviceEnded, match="end of file"):
+        FileSource(str(folder), fps=20.0, epoch_ns=epoch).open()
 
 
 def test_calibration_size_must_match_the_frames(tmp_path: Path) -> None:
