@@ -1,23 +1,40 @@
-"""Daemon benchmark (issue 7 §7): sample read → estimate published latency, CPU and RSS over a run.
+"""Daemon benchmark (issue 7 §7, issue 16): sample read → estimate published latency, CPU and RSS over a run.
 
-    .venv/bin/python -m benchmarks.daemon --seconds 60                 # optical: NDI 60 Hz + probe 45 Hz
-    .venv/bin/python -m benchmarks.daemon --seconds 60 --camera        # camera 1280×720 @ 30 fps + probe
+    .venv/bin/python -m benchmarks.daemon --seconds 60                   # optical: NDI 60 Hz + probe 45 Hz
+    .venv/bin/python -m benchmarks.daemon --seconds 60 --camera file     # camera 1280×720 @ 30 fps from a file
+    .venv/bin/python -m benchmarks.daemon --seconds 60 --camera synthetic  # … rendered live (plain `--camera`)
 
 The daemon runs as `seedloc run` in its own process against the emulators (the NDI emulator in another
-process; the probe and the synthetic camera are in-process backends, so their emulation cost is counted
-in the daemon's CPU — the figure is an upper bound for the daemon alone). Latency, two ways: inside the
-daemon, from the instant the driver handed over the sample that completed an estimate to the publish call
-(status.latency_ms); and at a zenoh subscriber on the same box, from that sample's own timestamp
-(`read_mono_s`: the NDI frame clock, the probe's arrival stamp) to receipt, which adds the driver's
-polling and the zenoh hop (CLOCK_MONOTONIC is shared by processes); and that subscriber p99 again from 10 s
-into the measured window on, past the young filter's fresh starts.
-CPU is utime+stime of the daemon process over the measured window, as % of one core; RSS at the end.
+process; the probe is an in-process backend, so its emulation cost is counted in the daemon's CPU).
+The camera comes two ways:
+- `file`: scenario S2 (seed 0, 1280×720, 30 fps) is first rendered once, by the same SyntheticSource that
+  `camera+synthetic://` uses, into a folder of lossless PGM frames with the camera's calibration beside
+  them (`--frames DIR` keeps and re-uses it: the frames of a folder written by an earlier run are not
+  rendered again). The daemon reads them as `camera+file://DIR?fps=30&calib=…&epoch_ns=…`, paced in real
+  time, on the probe emulator's epoch, so the frames and the distances show the same instant of the
+  scene. Rendering is not counted: this is the daemon with a 720p30 camera (decoding a PGM is a read).
+- `synthetic`: `camera+synthetic://` renders every frame in the daemon, so the CPU includes rendering.
+Latency, two ways: inside the daemon, from the instant the driver handed over the sample that completed an
+estimate to the publish call (status.latency_ms); and at a zenoh subscriber on the same box, from that
+sample's own timestamp (`read_mono_s`: the NDI frame clock, the camera's capture instant, the probe's
+arrival stamp) to receipt, which adds the driver's polling and the zenoh hop (CLOCK_MONOTONIC is shared
+by processes); and that subscriber p99 again from 10 s into the measured window on, past the young
+filter's fresh starts.
+CPU is utime+stime of the daemon process and every process under it (a camera worker, if any) over the
+measured window, as % of one core; RSS summed over them at the end (PSS too: shared library pages counted
+once). The last estimate's distance to the scene's true seed is printed: figures of a daemon whose
+estimate did not converge would mean nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
+import os
+import platform
+import shutil
 import signal
 import subprocess
 import sys
@@ -34,20 +51,116 @@ from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
 from testkit.procstat import cpu_s, rss_mb
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
+SCENE_SEED = 0
+WIDTH, HEIGHT, FPS = 1280, 720, 30.0
+WARMUP_S = 5.0
+START_S = 3.0  # from the epoch's choice to scene time 0: the daemon is up and its devices are open by then
+
+
+def machine() -> str:
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    return f"{platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs, load average {load}"
+
+
+def family(pid: int) -> list[int]:
+    """pid and every process under it (a camera worker, its own helpers)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            with contextlib.suppress(OSError):  # the process ended meanwhile
+                todo.extend(int(c) for c in task.read_text().split())
+    return out
+
+
+def pss_mb(pid: int) -> float:
+    """Proportional set size in MiB (shared pages divided among their users; NaN if /proc does not say)."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def render_frames(folder: Path, seconds: float) -> tuple[Path, int, bool]:
+    """Render S2 into folder/frame_NNNNN.pgm (lossless) with folder/cam.yaml, unless a complete earlier
+    rendering is there. Returns (calibration, frames, whether the file covers the whole scene: then it
+    loops with the scene, as the emulators do)."""
+    import cv2
+
+    from seedloc.drivers.base import open_url
+    from seedloc.drivers.camera.source import CameraDevice, SyntheticSource
+
+    url = (
+        f"camera+synthetic://?scene=S2&seed={SCENE_SEED}&width={WIDTH}&height={HEIGHT}&fps={FPS:g}&pace=fast"
+    )
+    dev = open_url(url)
+    assert isinstance(dev, CameraDevice) and isinstance(dev.source, SyntheticSource)
+    src = dev.source
+    scene_frames = round(src.scene.motion.duration_s * FPS)
+    n = min(scene_frames, math.ceil((seconds + WARMUP_S + START_S + 10.0) * FPS))
+    calib, stamp = folder / "cam.yaml", folder / "rendered.json"
+    want = {"url": url, "frames": n}
+    if stamp.exists() and json.loads(stamp.read_text()) == want:
+        print(f"frames: {n} in {folder}, rendered earlier", file=sys.stderr)
+        return calib, n, n == scene_frames
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("frame_*.pgm"):
+        old.unlink()
+    assert src.camera is not None
+    src.camera.save_opencv(calib)
+    t0 = time.perf_counter()
+    src.open()
+    try:
+        for k in range(n):
+            frame = src.grab(0.0)
+            assert frame is not None and frame.index == k
+            if not cv2.imwrite(str(folder / f"frame_{k:05d}.pgm"), frame.gray):
+                raise SystemExit(f"could not write {folder}")
+    finally:
+        src.close()
+    stamp.write_text(json.dumps(want))
+    print(f"frames: rendered {n} ({n / FPS:.0f} s of S2) into {folder} in {time.perf_counter() - t0:.0f} s",
+          file=sys.stderr)  # fmt: skip
+    return calib, n, n == scene_frames
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--camera", action="store_true", help="camera configuration instead of the NDI tracker")
+    ap.add_argument(
+        "--seconds", type=float, default=60.0, help=f"measured window, after {WARMUP_S:g} s of warm-up"
+    )
+    ap.add_argument(
+        "--camera", nargs="?", const="synthetic", choices=("file", "synthetic"),
+        help="camera configuration instead of the NDI tracker: 'file' reads pre-rendered frames (rendering "
+        "not counted), 'synthetic' (the default of a bare --camera) renders them in the daemon",
+    )  # fmt: skip
+    ap.add_argument("--frames", type=Path, help="with --camera file: the folder for the rendered frames, kept "
+                    "and re-used by later runs (default: a temporary folder, removed at the end)")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.frames is not None and args.camera != "file":
+        ap.error("--frames goes with --camera file")
+    print(f"machine: {machine()}", file=sys.stderr)
     work = Path(tempfile.mkdtemp(prefix="seedloc-bench-"))
     zport, ndi_port = free_port(), free_port()
-    epoch = time.monotonic_ns() + 2_000_000_000
     scene = "S2" if args.camera else "S1"
-    if args.camera:
+    frames_dir = None
+    if args.camera == "file":
+        frames_dir = args.frames if args.frames is not None else work / "frames"
+        calib, _n, whole = render_frames(frames_dir, args.seconds)
+    epoch = time.monotonic_ns() + round(START_S * 1e9)
+    if args.camera == "file":
+        assert frames_dir is not None
+        pose = {"camera": f"camera+file://{frames_dir.resolve()}?fps={FPS:g}&calib={calib.resolve()}"
+                          f"&epoch_ns={epoch}&loop={int(whole)}"}  # fmt: skip
+        noise = "camera"
+    elif args.camera == "synthetic":
         pose = {
-            "camera": f"camera+synthetic://?scene={scene}&seed=0&epoch_ns={epoch}&width=1280&height=720&fps=30"
+            "camera": f"camera+synthetic://?scene={scene}&seed={SCENE_SEED}&epoch_ns={epoch}&width={WIDTH}"
+            f"&height={HEIGHT}&fps={FPS:g}"
         }
         noise = "camera"
     else:
@@ -57,11 +170,13 @@ def main(argv: list[str] | None = None) -> int:
         work / "bench.toml",
         node="bench",
         zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
-        devices={**pose, "probe": f"probe+emu://?scene={scene}&seed=0&epoch_ns={epoch}"},
+        devices={**pose, "probe": f"probe+emu://?scene={scene}&seed={SCENE_SEED}&epoch_ns={epoch}"},
         estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": noise},
         recording={"dir": work},
     )
     procs = []
+    load0 = os.getloadavg()[0]
+    last: dict[str, object] = {}
     try:
         if not args.camera:
             procs.append(subprocess.Popen([*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", scene,
@@ -79,20 +194,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"daemon pid {d.pid}", file=sys.stderr, flush=True)
         with zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"])) as s:
             sub = s.declare_subscriber("seedloc/bench/seed", zenoh.handlers.FifoChannel(100_000))
-            time.sleep(5.0)  # warm-up: connect, first anchors
+            time.sleep(max(0.0, (epoch - time.monotonic_ns()) * 1e-9) + WARMUP_S)  # connect, first anchors
             while sub.try_recv() is not None:
                 pass
-            c0, t0 = cpu_s(d.pid), time.monotonic()
+            pids = family(d.pid)
+            c0, t0 = sum(cpu_s(p) for p in pids), time.monotonic()
             lat, steady = [], []
             while time.monotonic() - t0 < args.seconds:
                 x = sub.recv()
                 now = time.monotonic()
-                lat.append(now - json.loads(x.payload.to_string())["read_mono_s"])
+                last = json.loads(x.payload.to_string())
+                lat.append(now - float(last["read_mono_s"]))  # type: ignore[arg-type]
                 if now - t0 > 10.0:  # past the first anchors' fresh starts (the first ~300 pairs)
                     steady.append(lat[-1])
-            c1, t1 = cpu_s(d.pid), time.monotonic()
+            c1, t1 = sum(cpu_s(p) for p in pids), time.monotonic()
             st = json.loads(next(iter(s.get("seedloc/bench/cmd/status", timeout=5))).ok.payload.to_string())
-            rss = rss_mb(d.pid)
+            rss = sum(rss_mb(p) for p in family(d.pid))
+            pss = sum(pss_mb(p) for p in family(d.pid))
+            n_procs = len(family(d.pid))
     finally:
         for p in reversed(procs):
             p.send_signal(signal.SIGTERM)
@@ -108,8 +227,19 @@ def main(argv: list[str] | None = None) -> int:
     r0 = time.perf_counter()
     replay_file(rec)
     print(f"pipeline alone (replay of {rec.name}, reading the file included): {time.perf_counter() - r0:.2f} s "
-          f"for a session of about {args.seconds + 5:.0f} s", file=sys.stderr)  # fmt: skip
-    print(f"| {'camera 1280×720 @ 30 fps' if args.camera else 'optical (NDI 60 Hz)'} + probe 45 Hz | {args.seconds:.0f} s | "
+          f"for a session of about {args.seconds + WARMUP_S:.0f} s", file=sys.stderr)  # fmt: skip
+    from seedloc.drivers.scene import scenario
+
+    truth = np.asarray(scenario(scene, SCENE_SEED).seed_mm)
+    est = np.asarray(last.get("position_mm", [math.nan] * 3), dtype=float)
+    print(f"last estimate: {last.get('state')}, r95 {float(last.get('r95_mm', math.nan)):.3f} mm, "  # type: ignore[arg-type]
+          f"{np.linalg.norm(est - truth):.3f} mm from the true seed; "
+          f"{n_procs} process(es), PSS {pss:.0f} MB; load average {load0:.2f} at the start, "
+          f"{os.getloadavg()[0]:.2f} at the end", file=sys.stderr)  # fmt: skip
+    if frames_dir is not None and args.frames is None:
+        shutil.rmtree(frames_dir, ignore_errors=True)
+    label = {"file": "camera 1280×720 @ 30 fps, file", "synthetic": "camera 1280×720 @ 30 fps, rendered live"}
+    print(f"| {label.get(args.camera or '', 'optical (NDI 60 Hz)')} + probe 45 Hz | {args.seconds:.0f} s | "
           f"{st['latency_ms']['p50']:.2f} / {st['latency_ms']['p99']:.2f} | {np.percentile(lat_ms, 50):.2f} / "
           f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(steady) * 1e3, 99):.2f} | {len(lat) / (t1 - t0):.1f} | {100 * (c1 - c0) / (t1 - t0):.1f} % | {rss:.0f} MB | "
           f"{st['dropped_samples']} |")  # fmt: skip
