@@ -74,6 +74,44 @@ def family(pid: int) -> list[int]:
     return out
 
 
+def unit_env() -> dict[str, str]:
+    """The MALLOC_* settings of the daemon's systemd unit."""
+    unit = Path(__file__).resolve().parent.parent / "systemd" / "seedloc.service"
+    out = {}
+    for line in unit.read_text().splitlines():
+        if line.startswith("Environment="):
+            for item in line.removeprefix("Environment=").split():
+                key, _, value = item.partition("=")
+                if key.startswith("MALLOC_"):
+                    out[key] = value
+    return out
+
+
+def cpus(pids: list[int]) -> dict[int, float]:
+    """CPU seconds of each process that is still there."""
+    out = {}
+    for p in pids:
+        with contextlib.suppress(OSError):
+            out[p] = cpu_s(p)
+    return out
+
+
+def role(pid: int, daemon: int) -> str:
+    """What a process under the daemon is, for the breakdown."""
+    if pid == daemon:
+        return "daemon"
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        ppid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError):
+        return "?"
+    if "resource_tracker" in cmd:
+        return "resource tracker"
+    if "forkserver" in cmd:
+        return "fork server" if ppid == daemon else "camera worker"
+    return cmd[:60]
+
+
 def pss_mb(pid: int) -> float:
     """Proportional set size in MiB (shared pages divided among their users; NaN if /proc does not say)."""
     try:
@@ -140,10 +178,14 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     ap.add_argument("--frames", type=Path, help="with --camera file: the folder for the rendered frames, kept "
                     "and re-used by later runs (default: a temporary folder, removed at the end)")  # fmt: skip
+    ap.add_argument("--unit-env", action="store_true", help="run the daemon with the systemd unit's allocator "
+                    "settings (the MALLOC_* of systemd/seedloc.service), as deployed; without it, glibc's defaults")  # fmt: skip
     args = ap.parse_args(argv)
     if args.frames is not None and args.camera != "file":
         ap.error("--frames goes with --camera file")
     print(f"machine: {machine()}", file=sys.stderr)
+    if args.unit_env:
+        print(f"daemon environment: {' '.join(f'{k}={v}' for k, v in unit_env().items())}", file=sys.stderr)
     work = Path(tempfile.mkdtemp(prefix="seedloc-bench-"))
     zport, ndi_port = free_port(), free_port()
     scene = "S2" if args.camera else "S1"
@@ -187,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                 [*PY, "run", "--config", str(cfg), "--state-dir", str(work)],
                 stdout=subprocess.PIPE,
                 stderr=log,
+                env={**os.environ, **(unit_env() if args.unit_env else {})},
             )
         procs.append(d)
         assert d.stdout is not None
@@ -198,20 +241,19 @@ def main(argv: list[str] | None = None) -> int:
             while sub.try_recv() is not None:
                 pass
             pids = family(d.pid)
-            c0, t0 = sum(cpu_s(p) for p in pids), time.monotonic()
-            lat, steady = [], []
+            cpu0, t0 = cpus(pids), time.monotonic()
+            lat, steady, read_s = [], [], []
             while time.monotonic() - t0 < args.seconds:
                 x = sub.recv()
                 now = time.monotonic()
                 last = json.loads(x.payload.to_string())
-                lat.append(now - float(last["read_mono_s"]))  # type: ignore[arg-type]
+                read_s.append(float(last["read_mono_s"]))  # type: ignore[arg-type]
+                lat.append(now - read_s[-1])
                 if now - t0 > 10.0:  # past the first anchors' fresh starts (the first ~300 pairs)
                     steady.append(lat[-1])
-            c1, t1 = sum(cpu_s(p) for p in pids), time.monotonic()
+            cpu1, t1 = cpus(pids), time.monotonic()
             st = json.loads(next(iter(s.get("seedloc/bench/cmd/status", timeout=5))).ok.payload.to_string())
-            rss = sum(rss_mb(p) for p in family(d.pid))
-            pss = sum(pss_mb(p) for p in family(d.pid))
-            n_procs = len(family(d.pid))
+            procs_end = {p: (role(p, d.pid), rss_mb(p), pss_mb(p)) for p in family(d.pid)}
     finally:
         for p in reversed(procs):
             p.send_signal(signal.SIGTERM)
@@ -220,6 +262,14 @@ def main(argv: list[str] | None = None) -> int:
             if p.stdout is not None:
                 p.stdout.close()
     lat_ms = np.asarray(lat) * 1e3
+    both = cpu0.keys() & cpu1.keys()  # a process that ended inside the window is not counted
+    c0, c1 = sum(cpu0[p] for p in both), sum(cpu1[p] for p in both)
+    rss = sum(r for _, r, _ in procs_end.values())
+    for p, (name, r, ps) in procs_end.items():
+        busy = 100 * (cpu1[p] - cpu0[p]) / (t1 - t0) if p in cpu0 and p in cpu1 else math.nan
+        print(f"  pid {p} {name}: CPU {busy:.1f} %, RSS {r:.0f} MB, PSS {ps:.0f} MB", file=sys.stderr)
+    print(f"  all {len(procs_end)}: CPU {100 * (c1 - c0) / (t1 - t0):.1f} %, RSS {rss:.0f} MB, "
+          f"PSS {sum(ps for _, _, ps in procs_end.values()):.0f} MB", file=sys.stderr)  # fmt: skip
     # The pipeline alone: replay the session's recording (the same Pipeline, no devices, no zenoh).
     from seedloc.service.replay import replay_file
 
@@ -228,13 +278,23 @@ def main(argv: list[str] | None = None) -> int:
     replay_file(rec)
     print(f"pipeline alone (replay of {rec.name}, reading the file included): {time.perf_counter() - r0:.2f} s "
           f"for a session of about {args.seconds + WARMUP_S:.0f} s", file=sys.stderr)  # fmt: skip
+    if args.camera:
+        # Which sample completed each estimate: a frame's capture instant lies on the camera's grid
+        # (epoch + k / fps, to the nanosecond), a distance's arrival stamp does not.
+        phase_ns = np.mod(np.round(np.asarray(read_s) * 1e9) - epoch, 1e9 / FPS)
+        by_frame = np.minimum(phase_ns, 1e9 / FPS - phase_ns) < 2_000.0
+        for what, sel in (("a camera frame", by_frame), ("a distance", ~by_frame)):
+            if sel.any():
+                p50, p99 = np.percentile(lat_ms[sel], [50, 99])
+                print(f"  estimates completed by {what}: {sel.sum()}, sample → subscriber p50 {p50:.2f} / "
+                      f"p99 {p99:.2f} ms", file=sys.stderr)  # fmt: skip
     from seedloc.drivers.scene import scenario
 
     truth = np.asarray(scenario(scene, SCENE_SEED).seed_mm)
     est = np.asarray(last.get("position_mm", [math.nan] * 3), dtype=float)
     print(f"last estimate: {last.get('state')}, r95 {float(last.get('r95_mm', math.nan)):.3f} mm, "  # type: ignore[arg-type]
           f"{np.linalg.norm(est - truth):.3f} mm from the true seed; "
-          f"{n_procs} process(es), PSS {pss:.0f} MB; load average {load0:.2f} at the start, "
+          f"load average {load0:.2f} at the start, "
           f"{os.getloadavg()[0]:.2f} at the end", file=sys.stderr)  # fmt: skip
     if frames_dir is not None and args.frames is None:
         shutil.rmtree(frames_dir, ignore_errors=True)
