@@ -55,7 +55,8 @@ bench: $(VENV)
 	$(BIN)/python -m benchmarks.honesty --runs 50 --families all --jobs 2 --duration 60 --live-seconds 30
 	$(BIN)/python -m benchmarks.live --runs 20 --moving-runs 10 --plot docs/live-s1-s2.png
 	$(BIN)/python -m benchmarks.daemon --seconds 60
-	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera
+	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera file
+	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera synthetic
 	$(BIN)/python -m benchmarks.ndi_driver --seconds 60
 	$(BIN)/python -m benchmarks.probe_driver
 	$(BIN)/python -m benchmarks.camera --frames 20
