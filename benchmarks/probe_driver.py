@@ -5,7 +5,7 @@
 Three paths:
 - USB: `probe+emu://` — the real pyusb driver over the in-process emulated backend. The emulator runs in
   the reader's thread (inside bulk_read), so its own CPU is measured separately and subtracted.
-- serial: `probe+serial://` over a pty, the emulator in a child process (`run_emulator`), so the CPU
+- serial: `probe+serial://` over a pty, the emulator in a child process (`service.emulate.run_probe`), so the CPU
   figure is the driver's alone.
 - recovery: `fault=unplug@T+D` on the emulated USB probe, the owner re-opening every `--poll-s` like the
   service does: time from unplug to DeviceDisconnected, and from replug to the first new sample.
@@ -100,8 +100,8 @@ def bench_usb(seconds: float) -> dict[str, str]:
 def bench_serial(seconds: float) -> dict[str, str]:
     epoch = time.monotonic_ns()
     code = (
-        "import argparse; from seedloc.drivers.probe.emulator import run_emulator; "
-        f"run_emulator(argparse.Namespace(scene='S1', seed=0, epoch_ns={epoch}, codec='sp16', "
+        "import argparse; from seedloc.service.emulate import run_probe; "
+        f"run_probe(argparse.Namespace(scene='S1', seed=0, epoch_ns={epoch}, codec='sp16', "
         f"seconds={seconds + 10}))"
     )
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)

@@ -164,7 +164,8 @@ class PoseTrack:
                 ok &= self.valid[idx]  # a gated-out pose (a gross error) spoils no neighbour's slope
                 dt = np.where(ok, t[idx] - t[:, None], 0.0)
                 m = ok.sum(axis=1)
-                dt_c = np.where(ok, dt - (dt.sum(axis=1) / np.maximum(m, 1))[:, None], 0.0)  # m = 0: all gated
+                m = np.maximum(m, 1)  # a pose whose whole window is gated out gets a zero slope
+                dt_c = np.where(ok, dt - (dt.sum(axis=1) / m)[:, None], 0.0)
                 sxx = (dt_c * dt_c).sum(axis=1)
                 slope = np.einsum("nj,nji->ni", dt_c, x[idx]) / np.maximum(sxx, 1e-12)[:, None]
                 rdot, pdot = slope[:, :9].reshape(n, 3, 3), slope[:, 9:]

@@ -14,12 +14,6 @@ from collections.abc import Callable
 
 from seedloc.service.errors import UserError
 
-# family -> module offering add_emulate_arguments(parser) and run_emulator(args) -> int
-EMULATORS = {
-    "ndi": "seedloc.drivers.ndi.emulator",
-    "probe": "seedloc.drivers.probe.emulator",
-}
-
 # verb -> (module, add-arguments function, run function, help)
 VERBS = {
     "run": ("seedloc.service.daemon", "add_run_arguments", "run",
@@ -34,7 +28,7 @@ VERBS = {
                "re-run a session recording and check that it reproduces the recorded estimates"),
     "recover": ("seedloc.service.recording", "add_recover_arguments", "run_recover",
                 "rewrite a damaged or unfinished recording as a complete MCAP file, reporting what was cut"),
-    "camera-calibrate": ("seedloc.drivers.camera.calibrate", "add_calibrate_arguments", "run_calibrate",
+    "camera-calibrate": ("seedloc.service.camera_calibrate", "add_calibrate_arguments", "run_calibrate",
                          "calibrate a camera with a ChArUco board (folder of images or live camera)"),
 }  # fmt: skip
 
@@ -98,14 +92,12 @@ def _build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("emulate", help="serve device emulators for a daemon or any other client")
     esub = e.add_subparsers(dest="family", metavar="FAMILY", required=True)
-    for family, module in EMULATORS.items():
-        try:
-            mod = importlib.import_module(module)
-        except ImportError:
-            continue
-        ep = esub.add_parser(family, help=(mod.__doc__ or "").strip().splitlines()[0])
-        mod.add_emulate_arguments(ep)
-        ep.set_defaults(func=mod.run_emulator)
+    from seedloc.service.emulate import EMULATORS
+
+    for family, (add_arguments, run_emulator, text) in EMULATORS.items():
+        ep = esub.add_parser(family, help=text, description=text[0].upper() + text[1:] + ".")
+        add_arguments(ep)
+        ep.set_defaults(func=run_emulator)
     return p
 
 

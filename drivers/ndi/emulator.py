@@ -22,14 +22,12 @@ active and wired tools, strays, alerts, volumes, STREAM, device-side command tim
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import errno
 import logging
 import math
 import os
 import selectors
-import signal
 import socket
 import struct
 import termios
@@ -38,13 +36,11 @@ import time
 import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from types import FrameType
 from typing import Self
 
 import numpy as np
 
 from seedloc.drivers import faults
-from seedloc.drivers.base import DeviceConfigError
 from seedloc.drivers.faults import Fault
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, rom_tool_name
@@ -919,79 +915,3 @@ class Emulator:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-# ----- CLI --------------------------------------------------------------------------------------------
-def add_emulate_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of `seedloc emulate ndi`."""
-    parser.add_argument(
-        "--listen", default=None, help="TCP address to serve, e.g. 127.0.0.1:8765 (loopback only)"
-    )
-    parser.add_argument(
-        "--pty", default=None, metavar="PATH", help="also serve a pseudo-terminal, linked at PATH"
-    )
-    parser.add_argument("--tools", type=int, default=2, help="emulated tools in view (probe, reference, ...)")
-    parser.add_argument(
-        "--rate", type=float, default=60.0, choices=(20.0, 30.0, 60.0), help="tracking rate, Hz"
-    )
-    parser.add_argument("--scene", default="S1", help="scenario name (drivers/scene.py), default S1")
-    parser.add_argument("--seed", type=int, default=0, help="scene RNG seed")
-    parser.add_argument("--epoch-ns", type=int, default=None, help="scene time 0 on CLOCK_MONOTONIC")
-    parser.add_argument("--apirev", default="G.001.005", help="APIREV reply; G.003.xxx offers BX2 (Vega)")
-    parser.add_argument("--freeze-tag", default="Polaris Vicra Rev 007.000", help="VER 0 Freeze Tag")
-    parser.add_argument(
-        "--faults",
-        default="",
-        help="KIND@T[+D] in scene seconds, e.g. drop@2,corrupt@3+0.5,stall@4+1.5,disconnect@10+0.5,oov@12+2",
-    )
-
-
-def run_emulator(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM; prints where it listens. Bad options raise DeviceConfigError (the CLI
-    prints it as one line): drivers depend on nothing in the service."""
-
-    if args.listen is None and args.pty is None:
-        raise DeviceConfigError("give --listen HOST:PORT and/or --pty PATH")
-    tcp = None
-    if args.listen is not None:
-        host, _, port_text = args.listen.rpartition(":")
-        if not port_text.isdigit():
-            raise DeviceConfigError(f"--listen {args.listen!r}: expected HOST:PORT, e.g. 127.0.0.1:8765")
-        tcp = (host or "127.0.0.1", int(port_text))
-    try:
-        config = EmulatorConfig(
-            tools=args.tools,
-            rate_hz=args.rate,
-            scene=args.scene,
-            seed=args.seed,
-            epoch_ns=args.epoch_ns,
-            apirev=args.apirev,
-            freeze_tag=args.freeze_tag,
-        )
-        faults = parse_faults(args.faults)
-        scenario(args.scene, args.seed)
-    except (ValueError, KeyError, p.ProtocolError) as exc:
-        raise DeviceConfigError(str(exc)) from None
-    done = threading.Event()
-
-    def _stop(signum: int, frame: FrameType | None) -> None:
-        done.set()
-
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        try:
-            emu = Emulator(config, tcp=tcp, pty_link=args.pty)
-        except (OSError, ValueError) as exc:
-            raise DeviceConfigError(f"cannot serve the NDI emulator: {exc}") from None
-        with emu:
-            emu.faults.set(**{k: v for k, v in vars(faults).items() if not k.startswith("_")})
-            if emu.tcp is not None:
-                print(f"ndi emulator listening on {emu.tcp_url}", flush=True)
-            if emu.pty is not None:
-                print(f"ndi emulator serial port {emu.pty.path} (ndi://{args.pty})", flush=True)
-            while not done.wait(0.2):
-                pass
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-    return 0

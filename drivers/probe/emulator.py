@@ -33,7 +33,6 @@ Not modelled: USB bus timing, short-packet semantics beyond "one packet per tran
 
 from __future__ import annotations
 
-import argparse
 import collections
 import errno
 import logging
@@ -63,7 +62,6 @@ from seedloc.drivers.probe.protocol import (
     Frame,
     FrameCodec,
     SP16Codec,
-    codec_by_name,
 )
 from seedloc.drivers.scene import Scene, SceneClock, scene_from_query
 
@@ -732,38 +730,3 @@ class SerialProbeEmulator:
                 self._stop.wait(max(wait_ns, 0) * 1e-9)
         finally:
             self._close_fd()
-
-
-# ----- `seedloc emulate probe` ----------------------------------------------------------------------------
-def add_emulate_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of `seedloc emulate probe` (a CDC-ACM probe on a pty)."""
-    parser.add_argument("--scene", default="S1", help="scenario name (default S1)")
-    parser.add_argument("--seed", type=int, default=0, help="scene RNG seed")
-    parser.add_argument("--epoch-ns", type=int, default=None, help="scene epoch on CLOCK_MONOTONIC")
-    parser.add_argument("--codec", default="sp16", help="frame codec (sp16, ascii)")
-    parser.add_argument("--seconds", type=float, default=None, help="stop after this long")
-
-
-def run_emulator(args: argparse.Namespace) -> int:
-    """Serve the emulated probe on a pty and print the port to open with probe+serial://."""
-    import sys
-
-    try:
-        scene = scene_from_query({"scene": args.scene, "seed": str(args.seed)})
-    except (KeyError, ValueError) as exc:
-        raise DeviceConfigError(str(exc)) from None
-    master, slave = os.openpty()
-    tty.setraw(slave)  # clean bytes even for a client that opens the port after the first frames
-    emu = SerialProbeEmulator.from_scene(master, scene, codec_by_name(args.codec), args.epoch_ns)
-    print(f"probe+serial://{os.ttyname(slave)}?codec={args.codec}", file=sys.stdout, flush=True)
-    emu.start()
-    try:
-        deadline = None if args.seconds is None else time.monotonic() + args.seconds
-        while deadline is None or time.monotonic() < deadline:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        emu.stop()
-        os.close(slave)
-    return 0

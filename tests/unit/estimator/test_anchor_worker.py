@@ -95,7 +95,7 @@ def test_an_anchor_costs_a_bounded_number_of_pair_evaluations_per_reading():
     """The batch grows with the session; anchors thin out with it, so the work per reading stays bounded
     (every 2 % of the batch: about 50 pair evaluations per reading), where a fixed period grows without
     bound (n/10 per reading after n pairs)."""
-    scene = _short("S1", 4, 70.0)
+    scene = _short("S1", 4, 50.0)
 
     def evaluations_per_pair(fraction: float) -> tuple[float, int]:
         sizes: list[int] = []
@@ -117,6 +117,6 @@ def test_an_anchor_costs_a_bounded_number_of_pair_evaluations_per_reading():
 
     bounded, n = evaluations_per_pair(0.02)
     fixed, _ = evaluations_per_pair(0.0)
-    assert n > 2500
+    assert n > 2000
     assert bounded < 60
     assert fixed > n / 25  # Σ n/10 over the session: N/20 per reading

@@ -12,9 +12,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from seedloc.drivers.base import DeviceConfigError
-from seedloc.drivers.camera.calibrate import BoardSpec, add_calibrate_arguments, run_calibrate
+from seedloc.drivers.camera.calibrate import BoardSpec
 from seedloc.drivers.camera.model import CameraModel
 from seedloc.drivers.camera.render import Imaging, Renderer, charuco_target
+from seedloc.service.camera_calibrate import add_calibrate_arguments, run_calibrate
 
 TRUE_CAMERA = CameraModel(
     640,

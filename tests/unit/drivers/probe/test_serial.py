@@ -129,8 +129,8 @@ def test_emulator_in_another_process() -> None:
     import sys
 
     code = (
-        "import argparse; from seedloc.drivers.probe.emulator import run_emulator; "
-        "run_emulator(argparse.Namespace(scene='S1', seed=0, epoch_ns=None, codec='ascii', seconds=20))"
+        "import argparse; from seedloc.service.emulate import run_probe; "
+        "run_probe(argparse.Namespace(scene='S1', seed=0, epoch_ns=None, codec='ascii', seconds=20))"
     )
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
