@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from seedloc.estimator import anchor, quality, solve
 from seedloc.estimator.anchor import AnchorResult, AnchorView, Guidance, LiveState, TauState, Tracking
-from seedloc.estimator.geometry import quat_to_matrix_one
+from seedloc.estimator.buffers import Grow, RawSamples
 from seedloc.estimator.quality import NoiseSpec, StopRule
 from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_streams
 
@@ -154,49 +154,6 @@ def _finite_or_none(v: object) -> object:
     return v
 
 
-class _Grow:
-    """A growable float array (amortised O(1) append, views without copies)."""
-
-    def __init__(self, width: tuple[int, ...]) -> None:
-        self._a = np.empty((64, *width))
-        self.n = 0
-
-    def append(self, row: FloatArray | float) -> None:
-        if self.n == len(self._a):
-            self._a = np.concatenate([self._a, np.empty_like(self._a)])
-        self._a[self.n] = row
-        self.n += 1
-
-    def extend(self, rows: FloatArray) -> None:
-        need = self.n + len(rows)
-        if need > len(self._a):
-            grown = np.empty((max(need, 2 * len(self._a)), *self._a.shape[1:]))
-            grown[: self.n] = self._a[: self.n]
-            self._a = grown
-        self._a[self.n : need] = rows
-        self.n = need
-
-    @property
-    def view(self) -> FloatArray:
-        return self._a[: self.n]
-
-    def drop_first(self, k: int) -> None:
-        """Forget the oldest k rows (bounded memory for an always-on filter)."""
-        if k <= 0:
-            return
-        keep = self._a[k : self.n].copy()
-        self._a = np.empty((max(64, 2 * len(keep)), *self._a.shape[1:]))
-        self._a[: len(keep)] = keep
-        self.n = len(keep)
-
-    def drop_range(self, a: int, b: int) -> None:
-        """Forget rows a..b-1, keeping the order of the rest."""
-        if b <= a:
-            return
-        self._a[a : self.n - (b - a)] = self._a[b : self.n].copy()
-        self.n -= b - a
-
-
 # Raw samples older than this (newest sample's time minus it) that no pair uses can never pair: one stream
 # would have stalled for longer than τ (≤ 1 s) plus the pairing gap. Checked every so many samples and
 # dropped in stretches of at least _UNPAIRED_DROP_ROWS (a copy of the buffers is the cost).
@@ -231,13 +188,11 @@ class LiveFilter:
     # ----- public ------------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget everything (new acquisition), keep the configuration."""
-        self._pt, self._pq, self._pp, self._pR = _Grow(()), _Grow((4,)), _Grow((3,)), _Grow((3, 3))
-        self._pcp, self._pcr = _Grow((3, 3)), _Grow((3, 3))
-        self._dt, self._dd = _Grow(()), _Grow(())
+        self._raw = RawSamples()
         self._next_dist = 0  # first distance not yet paired (distance-time pairing)
         self._since_unpaired_check = 0
         self._pairs: list[Pairs] = []
-        self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
+        self._tips, self._sigs = Grow((3,)), Grow((3, 3))
         self._n_pairs = 0
         self._n_no_pose = 0
         self._ekf: ExtendedKalmanFilter | None = None
@@ -282,33 +237,22 @@ class LiveFilter:
         cov_p_mm2 / cov_r_rad2: the pose's own covariance (a camera measures it per frame); None means the
         configured tracker spec.
         """
-        if self._pt.n and t_s < self._pt.view[-1]:
-            raise ValueError(f"pose time {t_s} is earlier than the previous pose {self._pt.view[-1]}")
+        self._raw.check_pose_time(t_s)
         q = np.asarray(q_wxyz, dtype=float)
         if not (valid and float(np.linalg.norm(q)) > 1e-9):
             # Not kept: a reading pairs across a dropped frame, between the valid poses either side within
             # max_gap_s, as the batch does (PoseTrack.valid_only).
             return []
-        self._pt.append(t_s)
-        qn = q / np.linalg.norm(q)
-        self._pq.append(qn)
-        self._pR.append(quat_to_matrix_one(qn))
-        self._pp.append(np.asarray(p_mm, dtype=float))
-        self._pcp.append(self.cfg.spec.cov_p_mm2 if cov_p_mm2 is None else np.asarray(cov_p_mm2, dtype=float))
-        self._pcr.append(
-            self.cfg.spec.cov_r_rad2 if cov_r_rad2 is None else np.asarray(cov_r_rad2, dtype=float)
-        )
+        self._raw.add_pose(
+            t_s, q, p_mm, self.cfg.spec.cov_p_mm2 if cov_p_mm2 is None else cov_p_mm2,
+            self.cfg.spec.cov_r_rad2 if cov_r_rad2 is None else cov_r_rad2,
+        )  # fmt: skip
         self._check_unpaired()
         return self._advance()
 
     def add_distance(self, t_s: float, d_mm: float | None) -> list[LiveEstimate]:
         """A probe reading at its host time (None: no reading); returns the estimates it completed."""
-        if self._dt.n and t_s < self._dt.view[-1]:
-            raise ValueError(f"distance time {t_s} is earlier than the previous reading {self._dt.view[-1]}")
-        if d_mm is not None and not (np.isfinite(d_mm) and d_mm >= 0):
-            raise ValueError(f"distance must be finite and >= 0, got {d_mm}")
-        self._dt.append(t_s)
-        self._dd.append(np.nan if d_mm is None else float(d_mm))
+        self._raw.add_distance(t_s, d_mm)
         self._check_unpaired()
         return self._advance()
 
@@ -326,8 +270,9 @@ class LiveFilter:
         keep every pose and reading, ~1.5 GB a day at 60 Hz. Pairs index the raw rows before the
         dropped stretch only, so no index moves but the next-to-pair cursors.
         """
-        n_p, n_d = self._pt.n, self._dt.n
-        newest = max(self._pt.view[-1] if n_p else -np.inf, self._dt.view[-1] if n_d else -np.inf)
+        raw = self._raw
+        n_p, n_d = raw.n_poses, raw.n_distances
+        newest = max(raw.pose_t[-1] if n_p else -np.inf, raw.distance_t[-1] if n_d else -np.inf)
         cut = newest - _UNPAIRED_KEEP_S
         a_p = a_d = 0
         last = next((p for p in reversed(self._pairs) if len(p)), None)
@@ -336,38 +281,29 @@ class LiveFilter:
             a_d = int(last.index.max()) + 1
             # A τ step re-pairs at up to τ ± 3 steps: keep the samples just past the newest pair it may use.
             reach = 3 * self.cfg.tau_step_s + self.cfg.max_gap_s
-            a_p = max(a_p, int(np.searchsorted(self._pt.view, self._pt.view[a_p - 1] + reach, side="right")))
-            a_d = max(a_d, int(np.searchsorted(self._dt.view, self._dt.view[a_d - 1] + reach, side="right")))
+            a_p = max(a_p, int(np.searchsorted(raw.pose_t, raw.pose_t[a_p - 1] + reach, side="right")))
+            a_d = max(
+                a_d, int(np.searchsorted(raw.distance_t, raw.distance_t[a_d - 1] + reach, side="right"))
+            )
         if self._inflight is not None:  # rows the anchor being solved sees stay where they are
             a_p, a_d = max(a_p, self._inflight[1]), max(a_d, self._inflight[2])
-        b_p = min(int(np.searchsorted(self._pt.view, cut, side="left")), n_p - 32)
-        b_d = min(int(np.searchsorted(self._dt.view, cut, side="left")), n_d - 32)
+        b_p = min(int(np.searchsorted(raw.pose_t, cut, side="left")), n_p - 32)
+        b_d = min(int(np.searchsorted(raw.distance_t, cut, side="left")), n_d - 32)
         if b_p - a_p < _UNPAIRED_DROP_ROWS and b_d - a_d < _UNPAIRED_DROP_ROWS:
             return
-        if b_p > a_p:
-            for g in (self._pt, self._pq, self._pp, self._pR, self._pcp, self._pcr):
-                g.drop_range(a_p, b_p)
+        raw.drop_ranges((a_p, b_p), (a_d, b_d))
         if b_d > a_d:
-            self._dt.drop_range(a_d, b_d)
-            self._dd.drop_range(a_d, b_d)
             self._next_dist = _moved(self._next_dist, a_d, b_d)
 
     # ----- pairing -----------------------------------------------------------------------------------
     def _tracks(self) -> tuple[PoseTrack, DistanceTrack]:
-        # Times were checked on arrival, so the tracks are built without re-validating them.
-        poses = object.__new__(PoseTrack)
-        for name, value in (
-            ("t_s", self._pt.view), ("q_wxyz", self._pq.view), ("p_mm", self._pp.view),
-            ("valid", np.ones(self._pt.n, dtype=bool)), ("cov_p_mm2", self._pcp.view), ("cov_r_rad2", self._pcr.view),
-            ("_R_cache", self._pR.view),  # rotations are kept as they arrive
-        ):  # fmt: skip
-            object.__setattr__(poses, name, value)
-        return poses, DistanceTrack(self._dt.view, self._dd.view)
+        return self._raw.tracks()
 
     def _advance(self) -> list[LiveEstimate]:
-        if self._pt.n < 2 or self._dt.n < 2:
+        raw = self._raw
+        if raw.n_poses < 2 or raw.n_distances < 2:
             return []
-        if self._next_dist >= self._dt.n or self._dt.view[self._next_dist] > self._pt.view[-1] + self.tau:
+        if self._next_dist >= raw.n_distances or raw.distance_t[self._next_dist] > raw.pose_t[-1] + self.tau:
             return []  # nothing new can be paired yet: skip building the tracks
         poses, dists = self._tracks()
         new = self._pairs_ready(poses, dists)
@@ -535,8 +471,8 @@ class LiveFilter:
         drop = len(pairs) - int(0.9 * self.cfg.max_pairs)
         pairs = pairs.subset(np.arange(drop, len(pairs)))
         k = int(pairs.bracket.min())  # the oldest pose a kept pair (or a later reading) uses
-        t_from = self._pt.view[k] + self.tau - 1.0
-        j = int(np.searchsorted(self._dt.view, t_from, side="left"))
+        t_from = self._raw.pose_t[k] + self.tau - 1.0
+        j = int(np.searchsorted(self._raw.distance_t, t_from, side="left"))
         j = min(j, self._next_dist, int(pairs.index.min()))
         pairs = dataclasses.replace(
             pairs,
@@ -544,10 +480,7 @@ class LiveFilter:
             bracket=pairs.bracket - k,
             nearest=pairs.nearest - k,
         )
-        for g in (self._pt, self._pq, self._pp, self._pR, self._pcp, self._pcr):
-            g.drop_first(k)
-        self._dt.drop_first(j)
-        self._dd.drop_first(j)
+        self._raw.drop_first(k, j)
         self._tips.drop_first(drop)
         self._sigs.drop_first(drop)
         self._next_dist -= j
@@ -559,7 +492,7 @@ class LiveFilter:
             res: Future[AnchorResult] | AnchorResult = anchor.solve_anchor(inp)
         else:
             res = self._executor.submit(anchor.solve_anchor, inp)
-        self._inflight = (res, self._pt.n, self._dt.n)
+        self._inflight = (res, self._raw.n_poses, self._raw.n_distances)
         self._since_anchor = 0
         self._last_anchor_t = t
 
@@ -593,7 +526,7 @@ class LiveFilter:
             self._noise_learned_t = res.noise_learned_t
             every = self._all_pairs()
             since = every.subset(np.arange(n_snapshot, len(every)))
-            self._sigs = _Grow((3, 3))
+            self._sigs = Grow((3, 3))
             self._sigs.extend(res.learned_sigs)
             self._sigs.extend(self._tip_sigs(since))
         if res.repaired is not None:
@@ -626,7 +559,7 @@ class LiveFilter:
             parts.append(dataclasses.replace(since, index=since.index + rep.next_dist))
             n_no_pose += st.n_no_pose
         self._pairs = parts
-        self._tips, self._sigs = _Grow((3,)), _Grow((3, 3))
+        self._tips, self._sigs = Grow((3,)), Grow((3, 3))
         self._tips.extend(rep.tips)
         self._sigs.extend(rep.sigs)
         for p in parts[1:]:

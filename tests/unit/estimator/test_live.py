@@ -130,7 +130,7 @@ def test_an_always_on_filter_keeps_bounded_buffers_and_stays_right():
             j += 1
         if out:
             last = out[-1]
-        sizes.append(live._pt.n)
+        sizes.append(live._raw.n_poses)
     assert max(sizes[len(sizes) // 2 :]) < 1200  # 60 s of 60 Hz poses would be 3600
     assert last is not None
     assert np.linalg.norm(np.asarray(last.position_mm) - scene.seed_mm) < 0.2

@@ -129,7 +129,7 @@ def _estimates(lf: LiveFilter, samples: Sequence[Sample], t0_ns: int) -> list[Li
 
 
 def _rows(lf: LiveFilter) -> tuple[int, int]:
-    return lf._pt.n, lf._dt.n
+    return lf._raw.n_poses, lf._raw.n_distances
 
 
 # ----- wall-clock jumps ----------------------------------------------------------------------------
