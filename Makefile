@@ -39,6 +39,7 @@ TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( n < 2 ? 2 :
 # time); its report follows theirs, and either failing fails the target.
 test: $(VENV)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	@mkdir -p build
 	@$(MAKE) --no-print-directory typecheck > build/typecheck.log 2>&1 & tc=$$!; \
 	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile; rc=$$?; \

@@ -161,8 +161,10 @@ def render_frames(folder: Path, seconds: float) -> tuple[Path, int, bool]:
     finally:
         src.close()
     stamp.write_text(json.dumps(want))
-    print(f"frames: rendered {n} ({n / FPS:.0f} s of S2) into {folder} in {time.perf_counter() - t0:.0f} s",
-          file=sys.stderr)  # fmt: skip
+    print(
+        f"frames: rendered {n} ({n / FPS:.0f} s of S2) into {folder} in {time.perf_counter() - t0:.0f} s",
+        file=sys.stderr,
+    )
     return calib, n, n == scene_frames
 
 
@@ -172,14 +174,25 @@ def main(argv: list[str] | None = None) -> int:
         "--seconds", type=float, default=60.0, help=f"measured window, after {WARMUP_S:g} s of warm-up"
     )
     ap.add_argument(
-        "--camera", nargs="?", const="synthetic", choices=("file", "synthetic"),
+        "--camera",
+        nargs="?",
+        const="synthetic",
+        choices=("file", "synthetic"),
         help="camera configuration instead of the NDI tracker: 'file' reads pre-rendered frames (rendering "
         "not counted), 'synthetic' (the default of a bare --camera) renders them in the daemon",
-    )  # fmt: skip
-    ap.add_argument("--frames", type=Path, help="with --camera file: the folder for the rendered frames, kept "
-                    "and re-used by later runs (default: a temporary folder, removed at the end)")  # fmt: skip
-    ap.add_argument("--unit-env", action="store_true", help="run the daemon with the systemd unit's allocator "
-                    "settings (the MALLOC_* of systemd/seedloc.service), as deployed; without it, glibc's defaults")  # fmt: skip
+    )
+    ap.add_argument(
+        "--frames",
+        type=Path,
+        help="with --camera file: the folder for the rendered frames, kept "
+        "and re-used by later runs (default: a temporary folder, removed at the end)",
+    )
+    ap.add_argument(
+        "--unit-env",
+        action="store_true",
+        help="run the daemon with the systemd unit's allocator "
+        "settings (the MALLOC_* of systemd/seedloc.service), as deployed; without it, glibc's defaults",
+    )
     args = ap.parse_args(argv)
     if args.frames is not None and args.camera != "file":
         ap.error("--frames goes with --camera file")
@@ -196,8 +209,10 @@ def main(argv: list[str] | None = None) -> int:
     epoch = time.monotonic_ns() + round(START_S * 1e9)
     if args.camera == "file":
         assert frames_dir is not None
-        pose = {"camera": f"camera+file://{frames_dir.resolve()}?fps={FPS:g}&calib={calib.resolve()}"
-                          f"&epoch_ns={epoch}&loop={int(whole)}"}  # fmt: skip
+        pose = {
+            "camera": f"camera+file://{frames_dir.resolve()}?fps={FPS:g}&calib={calib.resolve()}"
+            f"&epoch_ns={epoch}&loop={int(whole)}"
+        }
         noise = "camera"
     elif args.camera == "synthetic":
         pose = {
@@ -221,8 +236,23 @@ def main(argv: list[str] | None = None) -> int:
     last: dict[str, object] = {}
     try:
         if not args.camera:
-            procs.append(subprocess.Popen([*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", scene,
-                                           "--epoch-ns", str(epoch)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))  # fmt: skip
+            procs.append(
+                subprocess.Popen(
+                    [
+                        *PY,
+                        "emulate",
+                        "ndi",
+                        "--listen",
+                        f"127.0.0.1:{ndi_port}",
+                        "--scene",
+                        scene,
+                        "--epoch-ns",
+                        str(epoch),
+                    ],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
             time.sleep(1.0)
         with open(work / "daemon.log", "wb") as log:
             d = subprocess.Popen(
@@ -268,16 +298,22 @@ def main(argv: list[str] | None = None) -> int:
     for p, (name, r, ps) in procs_end.items():
         busy = 100 * (cpu1[p] - cpu0[p]) / (t1 - t0) if p in cpu0 and p in cpu1 else math.nan
         print(f"  pid {p} {name}: CPU {busy:.1f} %, RSS {r:.0f} MB, PSS {ps:.0f} MB", file=sys.stderr)
-    print(f"  all {len(procs_end)}: CPU {100 * (c1 - c0) / (t1 - t0):.1f} %, RSS {rss:.0f} MB, "
-          f"PSS {sum(ps for _, _, ps in procs_end.values()):.0f} MB", file=sys.stderr)  # fmt: skip
+    print(
+        f"  all {len(procs_end)}: CPU {100 * (c1 - c0) / (t1 - t0):.1f} %, RSS {rss:.0f} MB, "
+        f"PSS {sum(ps for _, _, ps in procs_end.values()):.0f} MB",
+        file=sys.stderr,
+    )
     # The pipeline alone: replay the session's recording (the same Pipeline, no devices, no zenoh).
     from seedloc.service.replay import replay_file
 
     rec = next((work / "recordings").glob("*.mcap"))
     r0 = time.perf_counter()
     replay_file(rec)
-    print(f"pipeline alone (replay of {rec.name}, reading the file included): {time.perf_counter() - r0:.2f} s "
-          f"for a session of about {args.seconds + WARMUP_S:.0f} s", file=sys.stderr)  # fmt: skip
+    print(
+        f"pipeline alone (replay of {rec.name}, reading the file included): {time.perf_counter() - r0:.2f} s "
+        f"for a session of about {args.seconds + WARMUP_S:.0f} s",
+        file=sys.stderr,
+    )
     if args.camera:
         # Which sample completed each estimate: a frame's capture instant lies on the camera's grid
         # (epoch + k / fps, to the nanosecond), a distance's arrival stamp does not.
@@ -286,23 +322,31 @@ def main(argv: list[str] | None = None) -> int:
         for what, sel in (("a camera frame", by_frame), ("a distance", ~by_frame)):
             if sel.any():
                 p50, p99 = np.percentile(lat_ms[sel], [50, 99])
-                print(f"  estimates completed by {what}: {sel.sum()}, sample → subscriber p50 {p50:.2f} / "
-                      f"p99 {p99:.2f} ms", file=sys.stderr)  # fmt: skip
+                print(
+                    f"  estimates completed by {what}: {sel.sum()}, sample → subscriber p50 {p50:.2f} / "
+                    f"p99 {p99:.2f} ms",
+                    file=sys.stderr,
+                )
     from seedloc.drivers.scene import scenario
 
     truth = np.asarray(scenario(scene, SCENE_SEED).seed_mm)
     est = np.asarray(last.get("position_mm", [math.nan] * 3), dtype=float)
-    print(f"last estimate: {last.get('state')}, r95 {float(last.get('r95_mm', math.nan)):.3f} mm, "  # type: ignore[arg-type]
-          f"{np.linalg.norm(est - truth):.3f} mm from the true seed; "
-          f"load average {load0:.2f} at the start, "
-          f"{os.getloadavg()[0]:.2f} at the end", file=sys.stderr)  # fmt: skip
+    print(
+        f"last estimate: {last.get('state')}, r95 {float(last.get('r95_mm', math.nan)):.3f} mm, "  # type: ignore[arg-type]
+        f"{np.linalg.norm(est - truth):.3f} mm from the true seed; "
+        f"load average {load0:.2f} at the start, "
+        f"{os.getloadavg()[0]:.2f} at the end",
+        file=sys.stderr,
+    )
     if frames_dir is not None and args.frames is None:
         shutil.rmtree(frames_dir, ignore_errors=True)
     label = {"file": "camera 1280×720 @ 30 fps, file", "synthetic": "camera 1280×720 @ 30 fps, rendered live"}
-    print(f"| {label.get(args.camera or '', 'optical (NDI 60 Hz)')} + probe 45 Hz | {args.seconds:.0f} s | "
-          f"{st['latency_ms']['p50']:.2f} / {st['latency_ms']['p99']:.2f} | {np.percentile(lat_ms, 50):.2f} / "
-          f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(steady) * 1e3, 99):.2f} | {len(lat) / (t1 - t0):.1f} | {100 * (c1 - c0) / (t1 - t0):.1f} % | {rss:.0f} MB | "
-          f"{st['dropped_samples']} |")  # fmt: skip
+    print(
+        f"| {label.get(args.camera or '', 'optical (NDI 60 Hz)')} + probe 45 Hz | {args.seconds:.0f} s | "
+        f"{st['latency_ms']['p50']:.2f} / {st['latency_ms']['p99']:.2f} | {np.percentile(lat_ms, 50):.2f} / "
+        f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(steady) * 1e3, 99):.2f} | {len(lat) / (t1 - t0):.1f} | {100 * (c1 - c0) / (t1 - t0):.1f} % | {rss:.0f} MB | "
+        f"{st['dropped_samples']} |"
+    )
     return 0
 
 

@@ -71,8 +71,13 @@ def stream(scene: Scene, t0_ns: int, seconds: float, busy: bool) -> list[Sample]
     for i in range(len(kp)):
         ok = busy and bool(valid[i])
         qi, pi = q[i], p[i]
-        pose = PoseSample(int(tp_ns[i]), int(kp[i]), (float(qi[0]), float(qi[1]), float(qi[2]), float(qi[3])),
-                          (float(pi[0]), float(pi[1]), float(pi[2])), PoseStatus.OK if ok else PoseStatus.MISSING)  # fmt: skip
+        pose = PoseSample(
+            int(tp_ns[i]),
+            int(kp[i]),
+            (float(qi[0]), float(qi[1]), float(qi[2]), float(qi[3])),
+            (float(pi[0]), float(pi[1]), float(pi[2])),
+            PoseStatus.OK if ok else PoseStatus.MISSING,
+        )
         items.append((pose.host_ns, 0, pose))
     for j in range(len(kd)):
         reading = float(d[j]) if busy and np.isfinite(d[j]) else None
@@ -202,11 +207,23 @@ def run_day(args: argparse.Namespace) -> tuple[list[Hour], Recording, float]:
             r95 = float(est["r95_mm"]) if est["r95_mm"] is not None else float("nan")
             ready = bool(est["stop_ready"])
         b = p.status()["buffered"]
-        hours.append(Hour(
-            h + 1, rss_mb(), rows_session, rows_idle, b["poses"] + b["distances"],
-            (pct(lat[0], 50), pct(lat[0], 99)), (pct(lat[1], 50), pct(lat[1], 99)), pct(lat[2], 99),
-            pct(idle_lat[0] + idle_lat[1], 99), err, r95, ready, rec.size_mb(),
-        ))  # fmt: skip
+        hours.append(
+            Hour(
+                h + 1,
+                rss_mb(),
+                rows_session,
+                rows_idle,
+                b["poses"] + b["distances"],
+                (pct(lat[0], 50), pct(lat[0], 99)),
+                (pct(lat[1], 50), pct(lat[1], 99)),
+                pct(lat[2], 99),
+                pct(idle_lat[0] + idle_lat[1], 99),
+                err,
+                r95,
+                ready,
+                rec.size_mb(),
+            )
+        )
         print(row(hours[-1]), flush=True)
     return hours, rec, idle_rate
 
@@ -256,8 +273,10 @@ def recorder_chunks(n: int) -> int:
                         f"{c + 1:>8} {rss_mb() - base:>8.1f} {path.stat().st_size / 2**20:>8.1f}", flush=True
                     )
         grown = rss_mb() - base
-        print(f"# {(grown * 2**20) / max(n, 1):.0f} B of RSS per chunk while the file is open; closed: "
-              f"{path.stat().st_size / 2**20:.1f} MB")  # fmt: skip
+        print(
+            f"# {(grown * 2**20) / max(n, 1):.0f} B of RSS per chunk while the file is open; closed: "
+            f"{path.stat().st_size / 2**20:.1f} MB"
+        )
     return 0
 
 
@@ -269,16 +288,39 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--hours", type=int, default=24, help="simulated hours, one session each (default 24)")
     ap.add_argument("--session-s", type=float, default=90.0, help="scan length per session, s (default 90)")
-    ap.add_argument("--idle-s", type=float, default=60.0,
-                    help="idle streaming after each session at the real rates, s (default 60); the rest of the hour is skipped")  # fmt: skip
-    ap.add_argument("--idle-state", choices=("idle", "localizing"), default="idle",
-                    help="idle: stop after the scan (default); localizing: keep the filter running through the idle stream")  # fmt: skip
+    ap.add_argument(
+        "--idle-s",
+        type=float,
+        default=60.0,
+        help="idle streaming after each session at the real rates, s (default 60); the rest of the hour is skipped",
+    )
+    ap.add_argument(
+        "--idle-state",
+        choices=("idle", "localizing"),
+        default="idle",
+        help="idle: stop after the scan (default); localizing: keep the filter running through the idle stream",
+    )
     ap.add_argument("--scene", default="S1", help="scenario (default S1: NDI 60 Hz, probe 45 Hz)")
-    ap.add_argument("--uptime-days", type=float, default=100.0, help="host monotonic clock at the start (default 100 days)")  # fmt: skip
-    ap.add_argument("--record", type=Path, nargs="?", const=Path(tempfile.gettempdir()) / "seedloc-day", default=None,
-                    help="also record to an MCAP file in this folder (default folder: $TMPDIR/seedloc-day)")  # fmt: skip
-    ap.add_argument("--recorder-chunks", type=int, metavar="N",
-                    help="instead of the day: RSS of N flushed recorder chunks (86400: a day of 1 s flushes)")  # fmt: skip
+    ap.add_argument(
+        "--uptime-days",
+        type=float,
+        default=100.0,
+        help="host monotonic clock at the start (default 100 days)",
+    )
+    ap.add_argument(
+        "--record",
+        type=Path,
+        nargs="?",
+        const=Path(tempfile.gettempdir()) / "seedloc-day",
+        default=None,
+        help="also record to an MCAP file in this folder (default folder: $TMPDIR/seedloc-day)",
+    )
+    ap.add_argument(
+        "--recorder-chunks",
+        type=int,
+        metavar="N",
+        help="instead of the day: RSS of N flushed recorder chunks (86400: a day of 1 s flushes)",
+    )
     args = ap.parse_args(argv)
     if args.recorder_chunks is not None:
         return recorder_chunks(args.recorder_chunks)
@@ -288,8 +330,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"# {' '.join([sys.executable.rsplit('/', 1)[-1], '-m', 'benchmarks.day', *(argv or sys.argv[1:])])}"
     )
-    print(f"# start host_ns {args.uptime_ns} ({args.uptime_days:g} days of uptime); scene {args.scene}; "
-          f"session {args.session_s:g} s + idle {args.idle_s:g} s per hour ({args.idle_state})")  # fmt: skip
+    print(
+        f"# start host_ns {args.uptime_ns} ({args.uptime_days:g} days of uptime); scene {args.scene}; "
+        f"session {args.session_s:g} s + idle {args.idle_s:g} s per hour ({args.idle_state})"
+    )
     print(HEADER)
     t_start = time.perf_counter()
     hours, rec, idle_rate = run_day(args)
@@ -303,18 +347,26 @@ def main(argv: list[str] | None = None) -> int:
     p99_dist = slope_per_hour(hours, [h.dist_us[1] for h in hours])
     p99_wall = slope_per_hour(hours, [h.wall_p99_us for h in hours])
     err = np.array([h.err_mm for h in hours])
-    print(f"# RSS: hour 1 {hours[0].rss_mb:.1f} MB, hour 2 {hours[min(1, len(hours) - 1)].rss_mb:.1f} MB, "
-          f"last {hours[-1].rss_mb:.1f} MB; slope over hours 2..N {rss_slope:+.3f} MB/h, "
-          f"over hours {half}..N {rss_late:+.3f} MB/h")  # fmt: skip
-    print(f"# p99 slope over hours 2..N (CPU): on_pose {p99_pose:+.1f} µs/h, on_distance {p99_dist:+.1f} µs/h; "
-          f"wall clock, every call: {p99_wall:+.1f} µs/h")  # fmt: skip
-    print(f"# error at stop: median {np.nanmedian(err):.3f} mm, max {np.nanmax(err):.3f} mm; "
-          f"stop-ready {sum(h.ready for h in hours)}/{len(hours)} sessions")  # fmt: skip
+    print(
+        f"# RSS: hour 1 {hours[0].rss_mb:.1f} MB, hour 2 {hours[min(1, len(hours) - 1)].rss_mb:.1f} MB, "
+        f"last {hours[-1].rss_mb:.1f} MB; slope over hours 2..N {rss_slope:+.3f} MB/h, "
+        f"over hours {half}..N {rss_late:+.3f} MB/h"
+    )
+    print(
+        f"# p99 slope over hours 2..N (CPU): on_pose {p99_pose:+.1f} µs/h, on_distance {p99_dist:+.1f} µs/h; "
+        f"wall clock, every call: {p99_wall:+.1f} µs/h"
+    )
+    print(
+        f"# error at stop: median {np.nanmedian(err):.3f} mm, max {np.nanmax(err):.3f} mm; "
+        f"stop-ready {sum(h.ready for h in hours)}/{len(hours)} sessions"
+    )
     if rec.rec is not None:
         busy_s = args.session_s + args.idle_s
         per_day = (rec_mb / len(hours)) * 24 + idle_rate * (86400 - 24 * busy_s)
-        print(f"# recording {rec.path}: {rec_mb:.1f} MB for {len(hours)} h as simulated; idle streaming "
-              f"{idle_rate * 3600:.0f} MB/h, so ~{per_day / 1024:.2f} GB per day if the devices stream around the clock")  # fmt: skip
+        print(
+            f"# recording {rec.path}: {rec_mb:.1f} MB for {len(hours)} h as simulated; idle streaming "
+            f"{idle_rate * 3600:.0f} MB/h, so ~{per_day / 1024:.2f} GB per day if the devices stream around the clock"
+        )
     print(f"# {wall:.0f} s on this box ({os.cpu_count()} cores)")
     return 0
 

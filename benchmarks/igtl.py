@@ -43,19 +43,43 @@ NODE = "igtlbench"
 
 def seed_payload(seq: int) -> dict[str, Any]:
     return {
-        "schema": "seedloc.seed/1", "node": NODE, "seq": seq, "t_unix_s": time.time(), "t_mono_s": time.monotonic(),
-        "frame": "tracker", "mode": "localize", "position_mm": [60.0, -110.0, -1450.0],
-        "covariance_mm2": [[0.004, 0.001, 0.0], [0.001, 0.003, 0.0005], [0.0, 0.0005, 0.009]], "r95_mm": 0.27,
-        "weak_axis": [0.0, 0.0, 1.0], "state": "converged", "stop_ready": True, "n_pairs": 900, "n_used": 880,
-        "n_rejected": 20, "residual_rms_mm": 0.45, "residual_ratio": 0.9, "gdop": 2.1, "coverage": 12,
-        "time_offset_s": 0.0004, "read_mono_s": time.monotonic(),
-    }  # fmt: skip
+        "schema": "seedloc.seed/1",
+        "node": NODE,
+        "seq": seq,
+        "t_unix_s": time.time(),
+        "t_mono_s": time.monotonic(),
+        "frame": "tracker",
+        "mode": "localize",
+        "position_mm": [60.0, -110.0, -1450.0],
+        "covariance_mm2": [[0.004, 0.001, 0.0], [0.001, 0.003, 0.0005], [0.0, 0.0005, 0.009]],
+        "r95_mm": 0.27,
+        "weak_axis": [0.0, 0.0, 1.0],
+        "state": "converged",
+        "stop_ready": True,
+        "n_pairs": 900,
+        "n_used": 880,
+        "n_rejected": 20,
+        "residual_rms_mm": 0.45,
+        "residual_ratio": 0.9,
+        "gdop": 2.1,
+        "coverage": 12,
+        "time_offset_s": 0.0004,
+        "read_mono_s": time.monotonic(),
+    }
 
 
 def tip_payload(k: int) -> dict[str, Any]:
-    return {"schema": "seedloc.tip/1", "node": NODE, "t_unix_s": time.time(), "frame": "tracker",
-            "tip_mm": [60.0, -110.0 + 0.01 * k, -1420.0], "axis": [0.0, 0.0, -1.0], "frame_counter": k,
-            "marker_q_wxyz": [1.0, 0.0, 0.0, 0.0], "marker_p_mm": [55.0, -102.0, -1570.0]}  # fmt: skip
+    return {
+        "schema": "seedloc.tip/1",
+        "node": NODE,
+        "t_unix_s": time.time(),
+        "frame": "tracker",
+        "tip_mm": [60.0, -110.0 + 0.01 * k, -1420.0],
+        "axis": [0.0, 0.0, -1.0],
+        "frame_counter": k,
+        "marker_q_wxyz": [1.0, 0.0, 0.0, 0.0],
+        "marker_p_mm": [55.0, -102.0, -1570.0],
+    }
 
 
 class TimingClient:
@@ -133,11 +157,14 @@ def run(seconds: float, stalled: bool) -> dict[str, Any]:
     lat_ms = np.array([(client.arrivals[s] - t) * 1e-6 for s, t in sent.items() if s in client.arrivals])
     stalled_stats = [c for c in stats["clients"] if c["sent"] != max(x["sent"] for x in stats["clients"])]
     return {
-        "stalled_client": stalled, "estimates": len(sent), "received": len(lat_ms),
-        "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
+        "stalled_client": stalled,
+        "estimates": len(sent),
+        "received": len(lat_ms),
+        "p50_ms": float(np.percentile(lat_ms, 50)),
+        "p99_ms": float(np.percentile(lat_ms, 99)),
         "max_ms": float(lat_ms.max()),
         "stalled_dropped": stalled_stats[0]["dropped"] if stalled and stalled_stats else None,
-    }  # fmt: skip
+    }
 
 
 _PLUS_CHILD = """
@@ -204,9 +231,16 @@ def run_source(seconds: float) -> dict[str, Any]:
     sent = int(child.stdout.read().strip() or 0)
     child.wait(10)
     got = sorted(set(frames))
-    return {"sent": sent, "received": len(frames), "distinct": len(got), "lost": sent - len(got),
-            "out_of_order": sum(1 for a, b in itertools.pairwise(frames) if b <= a),
-            "missing_samples": missing, "cpu_percent": 100 * cpu / wall, "seconds": wall}  # fmt: skip
+    return {
+        "sent": sent,
+        "received": len(frames),
+        "distinct": len(got),
+        "lost": sent - len(got),
+        "out_of_order": sum(1 for a, b in itertools.pairwise(frames) if b <= a),
+        "missing_samples": missing,
+        "cpu_percent": 100 * cpu / wall,
+        "seconds": wall,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -222,9 +256,11 @@ def main(argv: list[str] | None = None) -> int:
     print("| run | estimates | received | p50 | p99 | max | stalled client's dropped messages |")
     print("|---|---|---|---|---|---|---|")
     for r in results:
-        print(f"| {'one client + a stalled one' if r['stalled_client'] else 'one client'} | {r['estimates']} | "
-              f"{r['received']} | {r['p50_ms']:.3f} ms | {r['p99_ms']:.3f} ms | {r['max_ms']:.3f} ms | "
-              f"{r['stalled_dropped'] if r['stalled_dropped'] is not None else '-'} |")  # fmt: skip
+        print(
+            f"| {'one client + a stalled one' if r['stalled_client'] else 'one client'} | {r['estimates']} | "
+            f"{r['received']} | {r['p50_ms']:.3f} ms | {r['p99_ms']:.3f} ms | {r['max_ms']:.3f} ms | "
+            f"{r['stalled_dropped'] if r['stalled_dropped'] is not None else '-'} |"
+        )
     a, b = results
     ratio = b["p99_ms"] / a["p99_ms"]
     print(f"\nlive client's p99 with a stalled client: {ratio:.2f} × without")

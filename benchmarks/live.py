@@ -210,8 +210,10 @@ def first_stop_ready(names: list[str], runs: int) -> None:
             errs = [float(np.linalg.norm(np.asarray(e.position_mm) - scene.seed_mm)) for e in ready]
             worst, bad = max(worst, errs[0]), bad + (max(errs) > 1.0)
             times.append(ready[0].t_s)
-        print(f"{name}: first stop-ready error worst {worst:.3f} mm, median time {np.median(times):.1f} s; "
-              f"runs with a stop-ready estimate > 1 mm off: {bad} of {runs}; never ready: {never}")  # fmt: skip
+        print(
+            f"{name}: first stop-ready error worst {worst:.3f} mm, median time {np.median(times):.1f} s; "
+            f"runs with a stop-ready estimate > 1 mm off: {bad} of {runs}; never ready: {never}"
+        )
 
 
 def long_session(seconds: float) -> None:
@@ -223,8 +225,10 @@ def long_session(seconds: float) -> None:
     est, _, _ = timed_replay(poses, dists, LiveConfig(tip_mm=scene.tip_in_marker_mm))
     dt = time.perf_counter() - t0
     err = float(np.linalg.norm(np.asarray(est[-1].position_mm) - scene.seed_mm))
-    print(f"{seconds:.0f} s S1 session: {len(est)} updates, {1e3 * dt / len(est):.2f} ms per update on average "
-          f"(re-anchors included), final error {err:.4f} mm, {est[-1].n_used} pairs in the batch")  # fmt: skip
+    print(
+        f"{seconds:.0f} s S1 session: {len(est)} updates, {1e3 * dt / len(est):.2f} ms per update on average "
+        f"(re-anchors included), final error {err:.4f} mm, {est[-1].n_used} pairs in the batch"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -232,8 +236,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--moving-runs", type=int, default=10)
     ap.add_argument("--plot", default=None, help="write the error/r95-against-time picture here (PNG)")
-    ap.add_argument("--stop-ready", default=None, metavar="S1,S5,...",
-                    help="only the first-stop-ready sweep over these scenarios (--runs seeds each)")  # fmt: skip
+    ap.add_argument(
+        "--stop-ready",
+        default=None,
+        metavar="S1,S5,...",
+        help="only the first-stop-ready sweep over these scenarios (--runs seeds each)",
+    )
     ap.add_argument("--long", type=float, default=None, metavar="SECONDS", help="only one long S1 session")
     args = ap.parse_args(argv)
     if args.stop_ready or args.long:

@@ -29,14 +29,21 @@ from seedloc.service.pipeline import Calibration, Pipeline
 
 def run(rng_seed: int, seconds: float) -> dict[str, float]:
     scene = scenario("S1", rng_seed)
-    cfg = parse_config({"node": {"name": "bench"}, "recording": {"enabled": False}, "navigation": {
-        "tools": ["pointer"], "pointer": {"tip_mm": list(scene.pointer_tip_in_marker_mm)}}})  # fmt: skip
+    cfg = parse_config(
+        {
+            "node": {"name": "bench"},
+            "recording": {"enabled": False},
+            "navigation": {"tools": ["pointer"], "pointer": {"tip_mm": list(scene.pointer_tip_in_marker_mm)}},
+        }
+    )
     p = Pipeline(cfg, Calibration(scene.tip_in_marker_mm, 0.0, "bench"), 0.0, None)
     nav = Navigator(cfg, 0.0)
     kp = np.arange(int(seconds * scene.tracker.rate_hz))
     kd = np.arange(int(seconds * scene.distance.rate_hz))
-    items = sorted([(scene.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp]
-                   + [(scene.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd])  # fmt: skip
+    items = sorted(
+        [(scene.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp]
+        + [(scene.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd]
+    )
     excess, z, tip_along = [], [], []
     nav_s = 0.0
     n_nav = 0
@@ -63,10 +70,17 @@ def run(rng_seed: int, seconds: float) -> dict[str, float]:
         excess.append(abs(m["distance_mm"] - true_d) - seed_err)
         z.append((m["distance_mm"] - true_d) / m["distance_sd_mm"])
     ex = np.asarray(excess)
-    return {"rng_seed": rng_seed, "compared": len(ex), "within_target": float(np.mean(ex <= 0.1)),
-            "tip_noise_along_rms_mm": float(np.sqrt(np.mean(np.square(tip_along)))),
-            "excess_p50_mm": float(np.percentile(ex, 50)), "excess_p99_mm": float(np.percentile(ex, 99)),
-            "excess_max_mm": float(ex.max()), "z_sd": float(np.std(z)), "us_per_pose": 1e6 * nav_s / n_nav}  # fmt: skip
+    return {
+        "rng_seed": rng_seed,
+        "compared": len(ex),
+        "within_target": float(np.mean(ex <= 0.1)),
+        "tip_noise_along_rms_mm": float(np.sqrt(np.mean(np.square(tip_along)))),
+        "excess_p50_mm": float(np.percentile(ex, 50)),
+        "excess_p99_mm": float(np.percentile(ex, 99)),
+        "excess_max_mm": float(ex.max()),
+        "z_sd": float(np.std(z)),
+        "us_per_pose": 1e6 * nav_s / n_nav,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,8 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---|---|---|---|---|---|")
     for r in results:
-        print(f"| {r['rng_seed']} | {r['compared']} | {100 * r['within_target']:.1f} % | {r['excess_p50_mm']:.3f} / "
-              f"{r['excess_p99_mm']:.3f} / {r['excess_max_mm']:.3f} mm | {r['tip_noise_along_rms_mm']:.3f} mm | {r['z_sd']:.2f} | {r['us_per_pose']:.0f} µs |")  # fmt: skip
+        print(
+            f"| {r['rng_seed']} | {r['compared']} | {100 * r['within_target']:.1f} % | {r['excess_p50_mm']:.3f} / "
+            f"{r['excess_p99_mm']:.3f} / {r['excess_max_mm']:.3f} mm | {r['tip_noise_along_rms_mm']:.3f} mm | {r['z_sd']:.2f} | {r['us_per_pose']:.0f} µs |"
+        )
     print(json.dumps(results))
     return 0 if all(r["within_target"] == 1.0 for r in results) else 1
 

@@ -21,9 +21,15 @@ def main() -> int:
     if ids is None or ids.ravel().tolist() != [7]:
         raise SystemExit(f"marker 7 not detected (ids {ids})")
     with open("/proc/self/status", encoding="ascii") as f:
-        mib = {k: int(v.split()[0]) / 1024 for k, v in (line.split(":", 1) for line in f) if k.startswith(("VmRSS", "RssAnon", "RssFile"))}  # fmt: skip
-    print(f"cv2 {cv2.__version__}: VmRSS {mib['VmRSS']:.1f} MiB "
-          f"(anonymous {mib['RssAnon']:.1f}, file-backed {mib['RssFile']:.1f})")  # fmt: skip
+        mib = {
+            k: int(v.split()[0]) / 1024
+            for k, v in (line.split(":", 1) for line in f)
+            if k.startswith(("VmRSS", "RssAnon", "RssFile"))
+        }
+    print(
+        f"cv2 {cv2.__version__}: VmRSS {mib['VmRSS']:.1f} MiB "
+        f"(anonymous {mib['RssAnon']:.1f}, file-backed {mib['RssFile']:.1f})"
+    )
     return 0
 
 

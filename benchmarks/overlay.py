@@ -81,26 +81,50 @@ def main(argv: list[str] | None = None) -> int:
     CameraModel.default(1280, 720).save_opencv(calib)
     zport, ui_port = free_port(), free_port()
     cfg = write_daemon_config(
-        folder / "seedloc.toml", node=NODE, zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
-        devices={"camera": f"camera+file://{video}?calib={calib}&loop=1"}, recording={"enabled": False},
+        folder / "seedloc.toml",
+        node=NODE,
+        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
+        devices={"camera": f"camera+file://{video}?calib={calib}&loop=1"},
+        recording={"enabled": False},
         video={"fps": args.fps, "width": args.width},
-    )  # fmt: skip
+    )
     procs: list[subprocess.Popen[bytes]] = []
-    session = zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{zport}"]}, "listen": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    })))  # fmt: skip
+    session = zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "peer",
+                    "connect": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
+                    "listen": {"endpoints": []},
+                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                }
+            )
+        )
+    )
     try:
         with open(folder / "daemon.log", "wb") as log:
-            daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
-                                      stdout=subprocess.PIPE, stderr=log)  # fmt: skip
+            daemon = subprocess.Popen(
+                [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
+                stdout=subprocess.PIPE,
+                stderr=log,
+            )
         procs.append(daemon)
         assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
         with open(folder / "ui.log", "wb") as log:
             ui = subprocess.Popen(
-                [*PY, "ui", "--node", NODE, "--connect", f"tcp/127.0.0.1:{zport}", "--listen", f"127.0.0.1:{ui_port}"],
-                stdout=subprocess.PIPE, stderr=log,
-            )  # fmt: skip
+                [
+                    *PY,
+                    "ui",
+                    "--node",
+                    NODE,
+                    "--connect",
+                    f"tcp/127.0.0.1:{zport}",
+                    "--listen",
+                    f"127.0.0.1:{ui_port}",
+                ],
+                stdout=subprocess.PIPE,
+                stderr=log,
+            )
         procs.append(ui)
         assert ui.stdout is not None
         url = json.loads(ui.stdout.readline())["ui"]
@@ -145,22 +169,33 @@ def main(argv: list[str] | None = None) -> int:
     lat = np.array([drawn_ms - capture_ms for _, drawn_ms, capture_ms in log])
     window = t3 - t2
     out = {
-        "seconds": args.seconds, "video_fps_cap": args.fps, "video_width": args.width,
+        "seconds": args.seconds,
+        "video_fps_cap": args.fps,
+        "video_width": args.width,
         "camera": f"{n_frames} frames 1280x720 at 30 fps, MJPG AVI, looped in real time",
-        "nobody_watching": {"daemon_cpu_pct": idle_pct, "daemon_rss_mb": idle_rss,
-                            "frames_published": v1.get("published", 0) - st0.get("video", {}).get("published", 0)},
+        "nobody_watching": {
+            "daemon_cpu_pct": idle_pct,
+            "daemon_rss_mb": idle_rss,
+            "frames_published": v1.get("published", 0) - st0.get("video", {}).get("published", 0),
+        },
         "page_watching": {
-            "daemon_cpu_pct": watch_pct, "frames_published_per_s": (v3["published"] - v2["published"]) / window,
+            "daemon_cpu_pct": watch_pct,
+            "frames_published_per_s": (v3["published"] - v2["published"]) / window,
             "frames_dropped_busy": v3["dropped"] - v2["dropped"],
             "encoder_thread_cpu_pct": 100 * (v3["cpu_s"] - v2["cpu_s"]) / window,
-            "page_frames_received_per_s": (r3[0] - r2[0]) / window, "page_frames_drawn_per_s": len(log) / window,
+            "page_frames_received_per_s": (r3[0] - r2[0]) / window,
+            "page_frames_drawn_per_s": len(log) / window,
             "page_frames_skipped_while_decoding": r3[1] - r2[1],
-            "capture_to_drawn_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99))},
+            "capture_to_drawn_ms": {
+                "p50": float(np.percentile(lat, 50)),
+                "p99": float(np.percentile(lat, 99)),
+            },
             "ui_cpu_pct": ui_pct,
         },
         "frame_publishing_cpu_pct_of_one_core": watch_pct - idle_pct,
-        "daemon_rss_mb": daemon_rss, "ui_rss_mb": ui_rss,
-    }  # fmt: skip
+        "daemon_rss_mb": daemon_rss,
+        "ui_rss_mb": ui_rss,
+    }
     print(json.dumps(out, indent=2))
     return 0
 

@@ -42,8 +42,12 @@ from testkit.soak import SCENES, campaign
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the faults' run (default 10)")
-    ap.add_argument("--warmup-min", type=float, default=8.0,
-                    help="fault-free minutes first, while the live filter's window fills (default 8)")  # fmt: skip
+    ap.add_argument(
+        "--warmup-min",
+        type=float,
+        default=8.0,
+        help="fault-free minutes first, while the live filter's window fills (default 8)",
+    )
     ap.add_argument("--quiet-s", type=float, default=60.0, help="fault-free seconds at the end (default 60)")
     ap.add_argument("--only", choices=sorted(SCENES), action="append", help="run one daemon (repeatable)")
     ap.add_argument("--pace", type=float, default=1.0, help="scale the time between faults (0.3: 3x as many)")
@@ -55,12 +59,25 @@ def main(argv: list[str] | None = None) -> int:
     work = args.keep or Path(tempfile.mkdtemp(prefix="seedloc-soak-"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"logs and recordings in {work}", file=sys.stderr, flush=True)
-    res = campaign(args.minutes * 60.0, args.quiet_s, args.only or sorted(SCENES), work,
-                   lambda m: print(m, file=sys.stderr, flush=True), math.inf if args.control else args.pace, args.warmup_min * 60.0)  # fmt: skip
+    res = campaign(
+        args.minutes * 60.0,
+        args.quiet_s,
+        args.only or sorted(SCENES),
+        work,
+        lambda m: print(m, file=sys.stderr, flush=True),
+        math.inf if args.control else args.pace,
+        args.warmup_min * 60.0,
+    )
     print(json.dumps(res, indent=2))
-    ok = all(r["exited_during_run"] is None and r["recovery_s"]["unrecovered"] == 0 and r["exit_code_at_sigterm"] == 0 and r["repeats"] == 0
-             and r["counter_jumps"] == r["jumps_with_gap_event"] and r["outages"] == r["outages_with_fault_event"]
-             for r in res.values())  # fmt: skip
+    ok = all(
+        r["exited_during_run"] is None
+        and r["recovery_s"]["unrecovered"] == 0
+        and r["exit_code_at_sigterm"] == 0
+        and r["repeats"] == 0
+        and r["counter_jumps"] == r["jumps_with_gap_event"]
+        and r["outages"] == r["outages_with_fault_event"]
+        for r in res.values()
+    )
     return 0 if ok else 1
 
 

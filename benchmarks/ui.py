@@ -36,19 +36,37 @@ def _seed(seq: int, t: float, rng: np.random.Generator) -> dict[str, object]:
     a = rng.normal(size=(3, 3)) * 0.05
     cov = (np.diag([r**2 / 7.8, (r / 2) ** 2 / 7.8, (r / 3) ** 2 / 7.8]) + a @ a.T * 0.01).tolist()
     return {
-        "schema": "seedloc.seed/1", "node": NODE, "seq": seq, "t_unix_s": t, "frame": "tracker",
+        "schema": "seedloc.seed/1",
+        "node": NODE,
+        "seq": seq,
+        "t_unix_s": t,
+        "frame": "tracker",
         "position_mm": (np.array([60.0, -110.0, -1450.0]) + rng.normal(size=3) * 0.05).tolist(),
-        "covariance_mm2": cov, "r95_mm": r, "weak_axis": [1.0, 0.0, 0.0], "state": "converging",
-        "stop_ready": False, "n_used": seq, "n_rejected": 0, "residual_rms_mm": 0.5, "gdop": 3.0,
-        "coverage": 10, "time_offset_s": 0.0,
-    }  # fmt: skip
+        "covariance_mm2": cov,
+        "r95_mm": r,
+        "weak_axis": [1.0, 0.0, 0.0],
+        "state": "converging",
+        "stop_ready": False,
+        "n_used": seq,
+        "n_rejected": 0,
+        "residual_rms_mm": 0.5,
+        "gdop": 3.0,
+        "coverage": 10,
+        "time_offset_s": 0.0,
+    }
 
 
 def _tip(k: int, t: float) -> dict[str, object]:
     phase = k / 60
     tip = [60 + 30 * np.cos(phase), -110 + 30 * np.sin(phase), -1450 + 20 + 5 * np.sin(3 * phase)]
-    return {"schema": "seedloc.tip/1", "node": NODE, "t_unix_s": t, "frame": "tracker", "tip_mm": tip,
-            "axis": [0.0, 0.0, -1.0]}  # fmt: skip
+    return {
+        "schema": "seedloc.tip/1",
+        "node": NODE,
+        "t_unix_s": t,
+        "frame": "tracker",
+        "tip_mm": tip,
+        "axis": [0.0, 0.0, -1.0],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,18 +76,35 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hide-canvas", action="store_true", help="no 3-D view: what the rendering costs")
     args = ap.parse_args(argv)
     zport, ui_port = free_port(), free_port()
-    session = zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    })))  # fmt: skip
+    session = zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "peer",
+                    "listen": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
+                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                }
+            )
+        )
+    )
     pubs = {
         k: session.declare_publisher(f"seedloc/{NODE}/{k}", encoding=zenoh.Encoding.APPLICATION_JSON)
         for k in ("seed", "probe/tip", "status")
     }
     ui = subprocess.Popen(
-        [*PY, "ui", "--node", NODE, "--connect", f"tcp/127.0.0.1:{zport}", "--listen", f"127.0.0.1:{ui_port}"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            *PY,
+            "ui",
+            "--node",
+            NODE,
+            "--connect",
+            f"tcp/127.0.0.1:{zport}",
+            "--listen",
+            f"127.0.0.1:{ui_port}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
     assert ui.stdout is not None
     url = json.loads(ui.stdout.readline())["ui"]
     from playwright.sync_api import sync_playwright
@@ -93,9 +128,19 @@ def main(argv: list[str] | None = None) -> int:
                 if cpu0 is None and now >= t0 + warm_s:
                     cpu0, t_cpu0 = cpu_s(ui.pid), now
                 if now >= next_status:
-                    pubs["status"].put(json.dumps({"schema": "seedloc.status/1", "node": NODE, "state": "localizing",
-                                                   "message": "benchmark", "calibration": None, "devices": {},
-                                                   "recording": None}))  # fmt: skip
+                    pubs["status"].put(
+                        json.dumps(
+                            {
+                                "schema": "seedloc.status/1",
+                                "node": NODE,
+                                "state": "localizing",
+                                "message": "benchmark",
+                                "calibration": None,
+                                "devices": {},
+                                "recording": None,
+                            }
+                        )
+                    )
                     next_status += 1.0
                 if now >= next_tip:
                     pubs["probe/tip"].put(json.dumps(_tip(n_tip, time.time())))
@@ -132,13 +177,22 @@ def main(argv: list[str] | None = None) -> int:
         if j < len(firsts):
             every.append(firsts[j][1] - 1e3 * published[seq])
     out = {
-        "seconds": args.seconds, "seeds_published": len(published), "seeds_drawn": int(lat.size),
-        "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                       "max": float(lat.max())},
+        "seconds": args.seconds,
+        "seeds_published": len(published),
+        "seeds_drawn": int(lat.size),
+        "latency_ms": {
+            "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99)),
+            "max": float(lat.max()),
+        },
         "every_seed_ms": {"p50": float(np.percentile(every, 50)), "p99": float(np.percentile(every, 99))},
-        "publish_to_page_message_ms": {"p50": float(np.percentile(recv, 50)), "p99": float(np.percentile(recv, 99))},
-        "ui_cpu_pct_of_one_core": cpu_pct, "ui_rss_mb": rss,
-    }  # fmt: skip
+        "publish_to_page_message_ms": {
+            "p50": float(np.percentile(recv, 50)),
+            "p99": float(np.percentile(recv, 99)),
+        },
+        "ui_cpu_pct_of_one_core": cpu_pct,
+        "ui_rss_mb": rss,
+    }
     print(json.dumps(out, indent=2))
     return 0
 

@@ -174,8 +174,9 @@ class Scene:
         e2 = np.cross(los, e1)
         off = np.deg2rad(8.0 + 3.0 * np.sin(2 * np.pi * t / 13.0))
         turn = 2 * np.pi * t / 11.0
-        axis = (np.cos(off)[..., None] * los
-                + np.sin(off)[..., None] * (np.cos(turn)[..., None] * e1 + np.sin(turn)[..., None] * e2))  # fmt: skip
+        axis = np.cos(off)[..., None] * los + np.sin(off)[..., None] * (
+            np.cos(turn)[..., None] * e1 + np.sin(turn)[..., None] * e2
+        )
         x0 = _unit(np.cross(np.where(np.abs(axis[..., 2:3]) < 0.9, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]), axis))
         r = np.stack([x0, np.cross(axis, x0), axis], axis=-1)
         p = tip - r @ np.asarray(self.pointer_tip_in_marker_mm)

@@ -178,13 +178,24 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
         return nothing
     x0 = a.x0 if t_ref is None else np.r_[a.x0, tracking.velocity]
     model = solve.PairModel(
-        pairs, a.tip, a.opts, prior=prior, velocity_t_ref=t_ref,
-        velocity_sd_mm_s=cfg.velocity_sd_mm_s, tips_mm=tips, sig_tip=sigs,
-    )  # fmt: skip
+        pairs,
+        a.tip,
+        a.opts,
+        prior=prior,
+        velocity_t_ref=t_ref,
+        velocity_sd_mm_s=cfg.velocity_sd_mm_s,
+        tips_mm=tips,
+        sig_tip=sigs,
+    )
     # Warm start: the robust scale of the last anchor is held for the solve and re-estimated after.
     warm = a.batch_cov is not None and a.n_pairs >= cfg.young_pairs
-    fit = solve.solve_pairs(model, x0, max_iter=1 if warm else 12, scale=a.batch_scale if warm else None,
-                            eiv_steps=1 if warm else 3)  # fmt: skip
+    fit = solve.solve_pairs(
+        model,
+        x0,
+        max_iter=1 if warm else 12,
+        scale=a.batch_scale if warm else None,
+        eiv_steps=1 if warm else 3,
+    )
     nothing = dataclasses.replace(nothing, ran=True)
     # While young, every anchor also tries fresh starts (two more solves, on few pairs): skipping some
     # let a wrong early basin through as stop-ready (S1 seed 13: 20 mm off at r95 0.7 mm, 1.8 s in).
@@ -215,8 +226,9 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
         opts, learned_t = dataclasses.replace(a.opts, spec=spec), a.t
         if opts.eiv:
             # As the batch (solve._final): the EIV correction is known to within EIV_REL_SD of its shift.
-            m0 = solve.PairModel(pairs, a.tip, dataclasses.replace(opts, eiv=False), prior=prior,
-                                 tips_mm=tips, sig_tip=sigs)  # fmt: skip
+            m0 = solve.PairModel(
+                pairs, a.tip, dataclasses.replace(opts, eiv=False), prior=prior, tips_mm=tips, sig_tip=sigs
+            )
             eiv_shift = fit.x[:3] - solve.solve_pairs(m0, fit.x, max_iter=4, scale=fit.scale).x[:3]
     x_anchor, tau, repaired = _step_time_offset(a, opts, spec, learned_t, fit, bad)
     # Marginal over τ (the seed moves by ∂s/∂τ for every second τ is off) and over the EIV correction.
@@ -230,14 +242,24 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
     if t_ref is not None:
         velocity = fit.x[3:6].copy()
         tracking = dataclasses.replace(
-            tracking, velocity=velocity, anchor_x=(fit.x[:3].copy(), velocity.copy(), a.t),
+            tracking,
+            velocity=velocity,
+            anchor_x=(fit.x[:3].copy(), velocity.copy(), a.t),
             history=(*tracking.history, (a.t, fit.x[:3].copy(), velocity.copy(), cov.copy())),
-        )  # fmt: skip
+        )
     view = _view(cfg, fit, pairs, cov, n_gated_out, tau.identified)
     return AnchorResult(
-        a, tracking, True, spec, learned_t, learned_sigs, eiv_shift, tau, repaired,
+        a,
+        tracking,
+        True,
+        spec,
+        learned_t,
+        learned_sigs,
+        eiv_shift,
+        tau,
+        repaired,
         Solved(np.asarray(x_anchor, dtype=float), cov, scale, len(pairs), view),
-    )  # fmt: skip
+    )
 
 
 def _view(
@@ -263,11 +285,21 @@ def _view(
     )
     state = LiveState.DIVERGED if ratio > 3.0 else (LiveState.CONVERGED if ready else LiveState.CONVERGING)
     return AnchorView(
-        covariance=tuple(_vec(r) for r in cov), r95=r95, weak=_vec(quality.weak_axis(cov)), state=state, ready=ready,
-        n_used=int(inl.sum()), n_rejected=int((~inl).sum()) + n_gated_out, residual_rms=float(np.sqrt(np.mean(resid**2))),
-        ratio=ratio, gdop=gdop, cond=cond, coverage=covered,
-        cells=tuple(int(c) for c in cells), guidance=guidance_for(cov, cells, u_in),
-    )  # fmt: skip
+        covariance=tuple(_vec(r) for r in cov),
+        r95=r95,
+        weak=_vec(quality.weak_axis(cov)),
+        state=state,
+        ready=ready,
+        n_used=int(inl.sum()),
+        n_rejected=int((~inl).sum()) + n_gated_out,
+        residual_rms=float(np.sqrt(np.mean(resid**2))),
+        ratio=ratio,
+        gdop=gdop,
+        cond=cond,
+        coverage=covered,
+        cells=tuple(int(c) for c in cells),
+        guidance=guidance_for(cov, cells, u_in),
+    )
 
 
 def _bad_poses(cfg: LiveConfig, pairs: Pairs, fit: solve.Fit) -> NDArray[np.int64]:
@@ -279,9 +311,13 @@ def _bad_poses(cfg: LiveConfig, pairs: Pairs, fit: solve.Fit) -> NDArray[np.int6
 
 
 def _step_time_offset(
-    a: AnchorInput, opts: solve.SolveOptions, spec: NoiseSpec, learned_t: float, fit: solve.Fit,
+    a: AnchorInput,
+    opts: solve.SolveOptions,
+    spec: NoiseSpec,
+    learned_t: float,
+    fit: solve.Fit,
     bad: NDArray[np.int64],
-) -> tuple[FloatArray, TauState, Repaired | None]:  # fmt: skip
+) -> tuple[FloatArray, TauState, Repaired | None]:
     """Every tau_period_s, τ from the readings of the last tau_window_s, every one re-paired at τ so the
     residuals are exact: one Gauss–Newton step in (seed, τ) with τ's prior, its covariance the batch's
     sandwich over time blocks (solve._covariance), and ∂s/∂τ from the same normal equations.
@@ -357,9 +393,14 @@ def _with_valid(poses: PoseTrack, valid: NDArray[np.bool_]) -> PoseTrack:
 
 
 def repair(
-    poses: PoseTrack, dists: DistanceTrack, tau: float, tip: FloatArray, spec: NoiseSpec, learned: bool,
+    poses: PoseTrack,
+    dists: DistanceTrack,
+    tau: float,
+    tip: FloatArray,
+    spec: NoiseSpec,
+    learned: bool,
     max_gap_s: float,
-) -> Repaired:  # fmt: skip
+) -> Repaired:
     """Every reading re-paired at τ, with the tips and tip covariances that go with it."""
     ready = ready_distances(dists, poses, tau)
     pairs, st = pair_streams(poses, ready, tau, max_gap_s)
@@ -386,9 +427,18 @@ def _learn_noise(a: AnchorInput, fit: solve.Fit, pairs: Pairs) -> tuple[NoiseSpe
         return None
     w = solve.noise_weights(fit.z, max(fit.scale, 1.0))
     spec = quality.learn_noise(
-        fit.resid_mm, fit.u, pairs.R, a.tip, pairs.d_gain, pairs.noise_gain, w, cfg.spec,
-        pairs.cov_p_mm2, pairs.cov_r_rad2, solve.TRIM_VAR,
-    )  # fmt: skip
+        fit.resid_mm,
+        fit.u,
+        pairs.R,
+        a.tip,
+        pairs.d_gain,
+        pairs.noise_gain,
+        w,
+        cfg.spec,
+        pairs.cov_p_mm2,
+        pairs.cov_r_rad2,
+        solve.TRIM_VAR,
+    )
     every = a.pairs
     sigs = quality.tip_covariance(every.R, a.tip, spec, None, None) * every.noise_gain[:, None, None]
     return spec, sigs
@@ -465,9 +515,12 @@ def _detect_step(a: AnchorInput, pairs: Pairs) -> Tracking:
     bad = float(np.sqrt(np.mean(np.clip(z, -20, 20) ** 2))) > cfg.step_rms * max(a.batch_scale, 1.0)
     if bad and tr.step_suspect:
         return dataclasses.replace(
-            tr, window_start_t=a.t - 2 * cfg.step_window_s, velocity=np.zeros(3), step_at=a.t,
+            tr,
+            window_start_t=a.t - 2 * cfg.step_window_s,
+            velocity=np.zeros(3),
+            step_at=a.t,
             step_suspect=False,
-        )  # fmt: skip
+        )
     return dataclasses.replace(tr, step_suspect=bad)
 
 

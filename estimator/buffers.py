@@ -120,10 +120,14 @@ class RawSamples:
         re-validating them, and the rotations are the ones kept as the poses came."""
         poses = object.__new__(PoseTrack)
         for name, value in (
-            ("t_s", self._t.view), ("q_wxyz", self._q.view), ("p_mm", self._p.view),
-            ("valid", np.ones(self._t.n, dtype=bool)), ("cov_p_mm2", self._cov_p.view),
-            ("cov_r_rad2", self._cov_r.view), ("_R_cache", self._r.view),
-        ):  # fmt: skip
+            ("t_s", self._t.view),
+            ("q_wxyz", self._q.view),
+            ("p_mm", self._p.view),
+            ("valid", np.ones(self._t.n, dtype=bool)),
+            ("cov_p_mm2", self._cov_p.view),
+            ("cov_r_rad2", self._cov_r.view),
+            ("_R_cache", self._r.view),
+        ):
             object.__setattr__(poses, name, value)
         return poses, DistanceTrack(self._dt.view, self._dd.view)
 

@@ -244,9 +244,12 @@ class LiveFilter:
             # max_gap_s, as the batch does (PoseTrack.valid_only).
             return []
         self._raw.add_pose(
-            t_s, q, p_mm, self.cfg.spec.cov_p_mm2 if cov_p_mm2 is None else cov_p_mm2,
+            t_s,
+            q,
+            p_mm,
+            self.cfg.spec.cov_p_mm2 if cov_p_mm2 is None else cov_p_mm2,
             self.cfg.spec.cov_r_rad2 if cov_r_rad2 is None else cov_r_rad2,
-        )  # fmt: skip
+        )
         self._check_unpaired()
         return self._advance()
 
@@ -345,9 +348,19 @@ class LiveFilter:
         sub = DistanceTrack(dists.t_s[self._next_dist : last], dists.d_mm[self._next_dist : last])
         pairs, stats = pair_streams(poses, sub, self.tau, self.cfg.max_gap_s)
         pairs = Pairs(
-            pairs.t_s, pairs.d_mm, pairs.R, pairs.p_mm, pairs.index + self._next_dist, pairs.bracket,
-            pairs.nearest, pairs.cov_p_mm2, pairs.cov_r_rad2, pairs.noise_gain, pairs.d_gain, pairs.d_slope,
-        )  # fmt: skip
+            pairs.t_s,
+            pairs.d_mm,
+            pairs.R,
+            pairs.p_mm,
+            pairs.index + self._next_dist,
+            pairs.bracket,
+            pairs.nearest,
+            pairs.cov_p_mm2,
+            pairs.cov_r_rad2,
+            pairs.noise_gain,
+            pairs.d_gain,
+            pairs.d_slope,
+        )
         self._n_no_pose += stats.n_no_pose
         self._next_dist = last
         return pairs
@@ -376,8 +389,20 @@ class LiveFilter:
         idx = np.array([k], dtype=np.int64)
         cp = None if poses.cov_p_mm2 is None else poses.cov_p_mm2[near][None]
         cr = None if poses.cov_r_rad2 is None else poses.cov_r_rad2[near][None]
-        return Pairs(np.array([tq]), np.array([d]), r, p, idx, np.array([i0], dtype=np.int64),
-                     np.array([near], dtype=np.int64), cp, cr, gain, one, 0.0 * one)  # fmt: skip
+        return Pairs(
+            np.array([tq]),
+            np.array([d]),
+            r,
+            p,
+            idx,
+            np.array([i0], dtype=np.int64),
+            np.array([near], dtype=np.int64),
+            cp,
+            cr,
+            gain,
+            one,
+            0.0 * one,
+        )
 
     # ----- filtering ---------------------------------------------------------------------------------
     def _range_model(
@@ -385,9 +410,15 @@ class LiveFilter:
     ) -> tuple[float, FloatArray, float]:
         """The newest reading's predicted range, line of sight and variance (solve.range_model, as it comes)."""
         rm = solve.range_model(
-            (x - q)[None, :], sig[None], np.array([np.trace(sig)]), self.spec.sigma_d_mm, pair.d_gain[:1],
-            1.0, self.opts.eiv, smooth_n=1,
-        )  # fmt: skip
+            (x - q)[None, :],
+            sig[None],
+            np.array([np.trace(sig)]),
+            self.spec.sigma_d_mm,
+            pair.d_gain[:1],
+            1.0,
+            self.opts.eiv,
+            smooth_n=1,
+        )
         return float(rm.pred[0]), rm.u[0], float(rm.var[0])
 
     def _update(self, pair: Pairs, q: FloatArray, sig: FloatArray) -> LiveEstimate | None:
@@ -504,12 +535,26 @@ class LiveFilter:
         poses, dists = self._tracks()
         s = self._solved
         return anchor.AnchorInput(
-            cfg=self.cfg, tip=self.tip, opts=self.opts, t=t, pairs=self._all_pairs(), tips=self._tips.view,
-            sigs=self._sigs.view, poses=poses, dists=dists, x0=x0, prior=self._prior, n_pairs=self._n_pairs,
-            batch_cov=None if s is None else s.cov_mm2, batch_scale=1.0 if s is None else s.scale,
-            spec=self.spec, noise_learned_t=self._noise_learned_t, eiv_shift=self._eiv_shift, tau=self._tau,
+            cfg=self.cfg,
+            tip=self.tip,
+            opts=self.opts,
+            t=t,
+            pairs=self._all_pairs(),
+            tips=self._tips.view,
+            sigs=self._sigs.view,
+            poses=poses,
+            dists=dists,
+            x0=x0,
+            prior=self._prior,
+            n_pairs=self._n_pairs,
+            batch_cov=None if s is None else s.cov_mm2,
+            batch_scale=1.0 if s is None else s.scale,
+            spec=self.spec,
+            noise_learned_t=self._noise_learned_t,
+            eiv_shift=self._eiv_shift,
+            tau=self._tau,
             tracking=self._tracking,
-        )  # fmt: skip
+        )
 
     def _adopt(self, res: AnchorResult) -> None:
         """Take over what an anchor decided: the noise, τ and the pairs re-paired at it, and the seed,
@@ -584,9 +629,15 @@ class LiveFilter:
             x = x + self._tracking.velocity * dt
             p_mm2 = p_mm2 + np.eye(3) * self.cfg.process_noise_mm_per_sqrt_s**2 * dt
         rm = solve.range_model(
-            x[None, :] - tips, sigs, np.trace(sigs, axis1=1, axis2=2), self.spec.sigma_d_mm, pairs.d_gain,
-            1.0, self.opts.eiv, smooth_n=1,
-        )  # fmt: skip
+            x[None, :] - tips,
+            sigs,
+            np.trace(sigs, axis1=1, axis2=2),
+            self.spec.sigma_d_mm,
+            pairs.d_gain,
+            1.0,
+            self.opts.eiv,
+            smooth_n=1,
+        )
         y = pairs.d_mm - rm.pred
         s_batch = np.einsum("ni,ij,nj->n", rm.u, self._solved.cov_mm2, rm.u) + rm.var * self._solved.scale**2
         ok = y * y <= self.cfg.gate_k**2 * s_batch
@@ -607,20 +658,46 @@ class LiveFilter:
         if a is None:
             cov = np.asarray(self._ekf.P)
             a = AnchorView(
-                covariance=tuple(_vec(r) for r in cov), r95=quality.r95(cov), weak=_vec(quality.weak_axis(cov)),
-                state=LiveState.INITIALISING, ready=False, n_used=self._n_pairs, n_rejected=0,
-                residual_rms=float("nan"), ratio=float("nan"), gdop=float("inf"), cond=float("inf"),
-                coverage=0, cells=(0,) * quality.N_CELLS, guidance=None,
-            )  # fmt: skip
+                covariance=tuple(_vec(r) for r in cov),
+                r95=quality.r95(cov),
+                weak=_vec(quality.weak_axis(cov)),
+                state=LiveState.INITIALISING,
+                ready=False,
+                n_used=self._n_pairs,
+                n_rejected=0,
+                residual_rms=float("nan"),
+                ratio=float("nan"),
+                gdop=float("inf"),
+                cond=float("inf"),
+                coverage=0,
+                cells=(0,) * quality.N_CELLS,
+                guidance=None,
+            )
         finite = bool(np.all(np.isfinite(x)))
         est = LiveEstimate(
-            t_s=t, position_mm=_vec(x), covariance_mm2=a.covariance, r95_mm=a.r95, weak_axis=a.weak,
-            state=a.state if finite else LiveState.DIVERGED, stop_ready=a.ready and finite, n_pairs=self._n_pairs,
-            n_used=a.n_used, n_rejected=a.n_rejected, n_gated=self._n_gated, residual_rms_mm=a.residual_rms,
-            residual_ratio=a.ratio, gdop=a.gdop, cond=a.cond, coverage=a.coverage, cells=a.cells,
-            time_offset_s=self.tau, anchored=anchored, guidance=a.guidance, time_offset_sd_s=self._tau.sd,
+            t_s=t,
+            position_mm=_vec(x),
+            covariance_mm2=a.covariance,
+            r95_mm=a.r95,
+            weak_axis=a.weak,
+            state=a.state if finite else LiveState.DIVERGED,
+            stop_ready=a.ready and finite,
+            n_pairs=self._n_pairs,
+            n_used=a.n_used,
+            n_rejected=a.n_rejected,
+            n_gated=self._n_gated,
+            residual_rms_mm=a.residual_rms,
+            residual_ratio=a.ratio,
+            gdop=a.gdop,
+            cond=a.cond,
+            coverage=a.coverage,
+            cells=a.cells,
+            time_offset_s=self.tau,
+            anchored=anchored,
+            guidance=a.guidance,
+            time_offset_sd_s=self._tau.sd,
             time_offset_identified=self._tau.identified,
-        )  # fmt: skip
+        )
         self._last = est
         return est
 

@@ -301,9 +301,18 @@ class _Model:
         z = z[: self.n_data]
         w = noise_weights(z, _robust_scale(z) if scale is None else scale)
         learned = quality.learn_noise(
-            resid, u, pr.R, t, pr.d_gain, pr.noise_gain, w, self.opts.spec, pr.cov_p_mm2, pr.cov_r_rad2,
+            resid,
+            u,
+            pr.R,
+            t,
+            pr.d_gain,
+            pr.noise_gain,
+            w,
+            self.opts.spec,
+            pr.cov_p_mm2,
+            pr.cov_r_rad2,
             TRIM_VAR,
-        )  # fmt: skip
+        )
         self.opts = replace(self.opts, spec=learned)
         self.pairs = replace(self.pairs, cov_p_mm2=None, cov_r_rad2=None)
 
@@ -479,9 +488,14 @@ class PairModel:
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
         rm = range_model(
-            self.seed_at_pairs(x) - self.q, self.sig_tip, self.tr_sig, self.opts.spec.sigma_d_mm,
-            self.pairs.d_gain, self.m, self.opts.eiv,
-        )  # fmt: skip
+            self.seed_at_pairs(x) - self.q,
+            self.sig_tip,
+            self.tr_sig,
+            self.opts.spec.sigma_d_mm,
+            self.pairs.d_gain,
+            self.m,
+            self.opts.eiv,
+        )
         r, u = rm.r, rm.u
         if rm.score_bias is not None:
             self.last_score_bias = rm.score_bias

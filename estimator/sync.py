@@ -119,18 +119,24 @@ class PoseTrack:
             return self
         v = self.valid
         return PoseTrack(
-            self.t_s[v], self.q_wxyz[v], self.p_mm[v], self.valid[v],
+            self.t_s[v],
+            self.q_wxyz[v],
+            self.p_mm[v],
+            self.valid[v],
             None if self.cov_p_mm2 is None else self.cov_p_mm2[v],
             None if self.cov_r_rad2 is None else self.cov_r_rad2[v],
-        )  # fmt: skip
+        )
 
     def since(self, k: int) -> PoseTrack:
         """The poses from index k on, rotations kept: work on a recent window then costs the window."""
         out = PoseTrack(
-            self.t_s[k:], self.q_wxyz[k:], self.p_mm[k:], self.valid[k:],
+            self.t_s[k:],
+            self.q_wxyz[k:],
+            self.p_mm[k:],
+            self.valid[k:],
             None if self.cov_p_mm2 is None else self.cov_p_mm2[k:],
             None if self.cov_r_rad2 is None else self.cov_r_rad2[k:],
-        )  # fmt: skip
+        )
         if "_R_cache" in self.__dict__:
             object.__setattr__(out, "_R_cache", self.__dict__["_R_cache"][k:])
         return out

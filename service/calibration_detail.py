@@ -122,9 +122,13 @@ def detail_message(
     if time_offset_sd_s is not None:
         identified = bool(time_offset_sd_s < solve.TAU_IDENTIFIED_FRACTION * opts.tau_prior_sd_s)
     problems = verdict(
-        residual_rms_mm=residual_rms_mm, n_used=n_used, n_rejected=n_rejected,
-        time_offset_s=tau, time_offset_sd_s=time_offset_sd_s, opts=opts,
-    )  # fmt: skip
+        residual_rms_mm=residual_rms_mm,
+        n_used=n_used,
+        n_rejected=n_rejected,
+        time_offset_s=tau,
+        time_offset_sd_s=time_offset_sd_s,
+        opts=opts,
+    )
     cost = d.tau_cost - (np.min(d.tau_cost) if len(d.tau_cost) else 0.0)
     return {
         "schema": DETAIL_SCHEMA,

@@ -124,10 +124,14 @@ class FramePublisher:
 
     def stats(self) -> dict[str, Any]:
         return {
-            "watching": self.watching, "fps_max": self.settings.fps, "width_max": self.settings.width,
-            "published": self.published, "dropped": self.dropped, "errors": self.errors,
+            "watching": self.watching,
+            "fps_max": self.settings.fps,
+            "width_max": self.settings.width,
+            "published": self.published,
+            "dropped": self.dropped,
+            "errors": self.errors,
             "cpu_s": round(self.cpu_s, 3),
-        }  # fmt: skip
+        }
 
     def wait_idle(self, timeout_s: float) -> bool:
         """True once the slot is empty and no frame is being encoded (tests and benchmarks)."""
@@ -204,14 +208,27 @@ class FramePublisher:
         k = scaled_intrinsics(camera.K, width / src_w, height / src_h)
         t_s = frame.capture_ns * 1e-9 - self.latency_s
         return {
-            "schema": SCHEMA, "node": self.node, "device": self.device, "index": frame.index,
-            "t_unix_s": t_s + self.wall_offset_s, "t_mono_s": t_s, "width": width, "height": height,
-            "source_width": src_w, "source_height": src_h, "K": k.tolist(),
-            "dist": [float(x) for x in np.asarray(camera.dist).reshape(-1)], "camera": camera.name,
+            "schema": SCHEMA,
+            "node": self.node,
+            "device": self.device,
+            "index": frame.index,
+            "t_unix_s": t_s + self.wall_offset_s,
+            "t_mono_s": t_s,
+            "width": width,
+            "height": height,
+            "source_width": src_w,
+            "source_height": src_h,
+            "K": k.tolist(),
+            "dist": [float(x) for x in np.asarray(camera.dist).reshape(-1)],
+            "camera": camera.name,
             "frame": self.frame_name,
-            "estimate_to_camera": None if to_camera is None else {
-                "R": np.asarray(to_camera.R, float).tolist(), "t_mm": np.asarray(to_camera.t, float).tolist()},
-        }  # fmt: skip
+            "estimate_to_camera": None
+            if to_camera is None
+            else {
+                "R": np.asarray(to_camera.R, float).tolist(),
+                "t_mm": np.asarray(to_camera.t, float).tolist(),
+            },
+        }
 
     def encode(self, gray: np.ndarray) -> tuple[bytes, int, int]:
         h, w = gray.shape[:2]

@@ -16,21 +16,49 @@ from seedloc.service.errors import UserError
 
 # verb -> (module, add-arguments function, run function, help)
 VERBS = {
-    "run": ("seedloc.service.daemon", "add_run_arguments", "run",
-            "the daemon: devices -> live estimate -> zenoh, with recording"),
-    "demo": ("seedloc.service.demo", "add_demo_arguments", "run_demo",
-             "emulators + daemon + live view: tip calibration, then localisation, against the emulated truth"),
-    "watch": ("seedloc.service.watch", "add_watch_arguments", "run_watch",
-              "a zenoh client showing the live estimate, r95, coverage, guidance and device health"),
-    "ui": ("seedloc.service.ui.server", "add_ui_arguments", "run_ui",
-           "the cart's web page: a zenoh client of the daemon serving live 3-D view, status and commands"),
-    "replay": ("seedloc.service.replay", "add_replay_arguments", "run_replay",
-               "re-run a session recording and check that it reproduces the recorded estimates"),
-    "recover": ("seedloc.service.recording", "add_recover_arguments", "run_recover",
-                "rewrite a damaged or unfinished recording as a complete MCAP file, reporting what was cut"),
-    "camera-calibrate": ("seedloc.service.camera_calibrate", "add_calibrate_arguments", "run_calibrate",
-                         "calibrate a camera with a ChArUco board (folder of images or live camera)"),
-}  # fmt: skip
+    "run": (
+        "seedloc.service.daemon",
+        "add_run_arguments",
+        "run",
+        "the daemon: devices -> live estimate -> zenoh, with recording",
+    ),
+    "demo": (
+        "seedloc.service.demo",
+        "add_demo_arguments",
+        "run_demo",
+        "emulators + daemon + live view: tip calibration, then localisation, against the emulated truth",
+    ),
+    "watch": (
+        "seedloc.service.watch",
+        "add_watch_arguments",
+        "run_watch",
+        "a zenoh client showing the live estimate, r95, coverage, guidance and device health",
+    ),
+    "ui": (
+        "seedloc.service.ui.server",
+        "add_ui_arguments",
+        "run_ui",
+        "the cart's web page: a zenoh client of the daemon serving live 3-D view, status and commands",
+    ),
+    "replay": (
+        "seedloc.service.replay",
+        "add_replay_arguments",
+        "run_replay",
+        "re-run a session recording and check that it reproduces the recorded estimates",
+    ),
+    "recover": (
+        "seedloc.service.recording",
+        "add_recover_arguments",
+        "run_recover",
+        "rewrite a damaged or unfinished recording as a complete MCAP file, reporting what was cut",
+    ),
+    "camera-calibrate": (
+        "seedloc.service.camera_calibrate",
+        "add_calibrate_arguments",
+        "run_calibrate",
+        "calibrate a camera with a ChArUco board (folder of images or live camera)",
+    ),
+}
 
 
 # Options whose value is a list of coordinates: a negative first one ("-112.5,38,-1437") looks like an

@@ -144,9 +144,18 @@ class Config:
 
 
 _SECTIONS = {
-    "node", "zenoh", "devices", "estimator", "latency", "recording", "openigtlink", "navigation", "foxglove",
-    "ui", "video",
-}  # fmt: skip
+    "node",
+    "zenoh",
+    "devices",
+    "estimator",
+    "latency",
+    "recording",
+    "openigtlink",
+    "navigation",
+    "foxglove",
+    "ui",
+    "video",
+}
 _MODES = {"localize", "tracking"}
 _NOISES = {"optical", "camera"}
 
@@ -342,9 +351,19 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
     video = _video(where, data.get("video", {}))
 
     return Config(
-        node=name, zenoh=zen, devices=dev, estimator=est, latency=latency, recording=rec, openigtlink=igtl,
-        navigation=navigation, foxglove=fox, ui=ui, video=video, source=where,
-    )  # fmt: skip
+        node=name,
+        zenoh=zen,
+        devices=dev,
+        estimator=est,
+        latency=latency,
+        recording=rec,
+        openigtlink=igtl,
+        navigation=navigation,
+        foxglove=fox,
+        ui=ui,
+        video=video,
+        source=where,
+    )
 
 
 def _video(where: str, table: Any) -> VideoSettings:

@@ -154,9 +154,16 @@ class Daemon:
 
         if not isinstance(runner.device, CameraDevice):
             return None
-        frames = FramePublisher(self.bus.session, self.bus.prefix, self.cfg.node, self.cfg.video,
-                                self.wall_offset_s, self.pipeline.pose_latency_s, self.cfg.estimator.frame,
-                                runner.name)  # fmt: skip
+        frames = FramePublisher(
+            self.bus.session,
+            self.bus.prefix,
+            self.cfg.node,
+            self.cfg.video,
+            self.wall_offset_s,
+            self.pipeline.pose_latency_s,
+            self.cfg.estimator.frame,
+            runner.name,
+        )
         runner.device.frame_tap = frames.offer
         return frames
 
@@ -171,8 +178,13 @@ class Daemon:
         self._pipeline_thread.start()
         for r in self.runners:
             r.start()
-        log.info("seedloc %s up: prefix %s, devices %s, state %s", self.cfg.node, self.bus.prefix,
-                 ", ".join(f"{r.name}={r.url}" for r in self.runners) or "none", self.pipeline.state)  # fmt: skip
+        log.info(
+            "seedloc %s up: prefix %s, devices %s, state %s",
+            self.cfg.node,
+            self.bus.prefix,
+            ", ".join(f"{r.name}={r.url}" for r in self.runners) or "none",
+            self.pipeline.state,
+        )
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -316,13 +328,33 @@ class Daemon:
         key = (device, s.tool if isinstance(s, PoseSample) else "distance")
         last = self._last_counter.get(key)
         if last is not None and s.counter <= last:
-            self._record("event", {"schema": "seedloc.event/1", "kind": "duplicate", "device": device,
-                                   "stream": key[1], "counter": s.counter, "last": last}, s.host_ns)  # fmt: skip
+            self._record(
+                "event",
+                {
+                    "schema": "seedloc.event/1",
+                    "kind": "duplicate",
+                    "device": device,
+                    "stream": key[1],
+                    "counter": s.counter,
+                    "last": last,
+                },
+                s.host_ns,
+            )
             return False
         if last is not None and s.counter > last + 1:
             self.gaps[device] = self.gaps.get(device, 0) + 1
-            self._record("event", {"schema": "seedloc.event/1", "kind": "gap", "device": device, "stream": key[1],
-                                   "after": last, "missed": s.counter - last - 1}, s.host_ns)  # fmt: skip
+            self._record(
+                "event",
+                {
+                    "schema": "seedloc.event/1",
+                    "kind": "gap",
+                    "device": device,
+                    "stream": key[1],
+                    "after": last,
+                    "missed": s.counter - last - 1,
+                },
+                s.host_ns,
+            )
         self._last_counter[key] = s.counter
         return True
 
@@ -332,8 +364,16 @@ class Daemon:
             log.exception(
                 "internal error while handling a %s (%d so far); continuing", where, self.internal_errors
             )
-        self._record("event", {"schema": "seedloc.event/1", "kind": "internal-error", "where": where,
-                               "error": f"{type(exc).__name__}: {exc}"}, t_ns)  # fmt: skip
+        self._record(
+            "event",
+            {
+                "schema": "seedloc.event/1",
+                "kind": "internal-error",
+                "where": where,
+                "error": f"{type(exc).__name__}: {exc}",
+            },
+            t_ns,
+        )
 
     def _emit(self, outs: list[Output], t_ns: int, read_ns: int | None = None) -> None:
         for o in outs:
@@ -427,17 +467,29 @@ class Daemon:
         if self.frames is not None:
             st["video"] = self.frames.stats()
         lat = sorted(self.latency_ns)
-        st["latency_ms"] = None if not lat else {
-            "p50": lat[len(lat) // 2] * 1e-6, "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e-6, "n": len(lat),
-        }  # fmt: skip
+        st["latency_ms"] = (
+            None
+            if not lat
+            else {
+                "p50": lat[len(lat) // 2] * 1e-6,
+                "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e-6,
+                "n": len(lat),
+            }
+        )
         return st
 
     def _periodic(self) -> None:
         dropped = self.dropped
         if dropped != self._dropped_reported:  # samples the full queue refused: say so in the recording
             t = time.monotonic_ns()
-            self._emit([self.pipeline.device_event("queue-overflow", {"dropped": dropped - self._dropped_reported,
-                                                                      "total": dropped}, t)], t)  # fmt: skip
+            self._emit(
+                [
+                    self.pipeline.device_event(
+                        "queue-overflow", {"dropped": dropped - self._dropped_reported, "total": dropped}, t
+                    )
+                ],
+                t,
+            )
             self._dropped_reported = dropped
         if self.recorder is not None:
             if time.monotonic() - self._recording_since >= self.cfg.recording.rotate_s:
@@ -515,8 +567,17 @@ def run(args: argparse.Namespace) -> int:
     daemon.start()
     watchdog = Watchdog(notifier, daemon.checks)
     notifier.ready(f"{daemon.pipeline.state}; devices: {', '.join(r.name for r in daemon.runners) or 'none'}")
-    print(json.dumps({"event": "ready", "node": cfg.node, "prefix": daemon.bus.prefix,
-                      "recording": None if daemon.recorder is None else str(daemon.recorder.path)}), flush=True)  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "event": "ready",
+                "node": cfg.node,
+                "prefix": daemon.bus.prefix,
+                "recording": None if daemon.recorder is None else str(daemon.recorder.path),
+            }
+        ),
+        flush=True,
+    )
     while not stop.wait(0.2):
         watchdog.tick(time.monotonic())
         if daemon._pipeline_error is not None:

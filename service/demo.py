@@ -235,26 +235,55 @@ def _start(
     zenoh_at = f"tcp/127.0.0.1:{ports['zenoh']}"
     with open(work / "ndi.log", "wb") as ndi_log, open(work / "daemon.log", "wb") as daemon_log:
         # The children hold their own copies of the log descriptors.
-        procs.append(subprocess.Popen([*py, "emulate", "ndi", "--listen", f"127.0.0.1:{ports['ndi']}", "--scene",
-                                       scene_name, "--epoch-ns", str(epoch_ns)], stdout=subprocess.DEVNULL,
-                                      stderr=ndi_log, **kw))  # fmt: skip
+        procs.append(
+            subprocess.Popen(
+                [
+                    *py,
+                    "emulate",
+                    "ndi",
+                    "--listen",
+                    f"127.0.0.1:{ports['ndi']}",
+                    "--scene",
+                    scene_name,
+                    "--epoch-ns",
+                    str(epoch_ns),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=ndi_log,
+                **kw,
+            )
+        )
         _wait_listening(ports["ndi"], procs[0])
-        procs.append(subprocess.Popen([*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
-                                      stdout=subprocess.PIPE, stderr=daemon_log, **kw))  # fmt: skip
+        procs.append(
+            subprocess.Popen(
+                [*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
+                stdout=subprocess.PIPE,
+                stderr=daemon_log,
+                **kw,
+            )
+        )
     assert procs[1].stdout is not None
     ready = procs[1].stdout.readline()
     if not ready:
         raise UserError(f"the daemon did not start; see {work / 'daemon.log'}")
     summary.update(recording=json.loads(ready).get("recording"), zenoh=zenoh_at, seed_key="seedloc/demo/seed")
     say(f"daemon up (NDI emulator on 127.0.0.1:{ports['ndi']}); folder {work}")
-    say(f"zenoh: connect to {zenoh_at}; the estimate is published on seedloc/demo/seed (the README's client "
-        f"subscribes to seedloc/*/seed; or: seedloc watch --node demo --connect {zenoh_at})")  # fmt: skip
+    say(
+        f"zenoh: connect to {zenoh_at}; the estimate is published on seedloc/demo/seed (the README's client "
+        f"subscribes to seedloc/*/seed; or: seedloc watch --node demo --connect {zenoh_at})"
+    )
     say(f"OpenIGTLink for 3D Slicer on 127.0.0.1:{ports['igtl']} (docs/slicer.md)")
     summary["openigtlink"] = f"127.0.0.1:{ports['igtl']}"
     ui_port = UI_PORT if _port_free(UI_PORT) else free_port()
     with open(work / "ui.log", "wb") as ui_log:
-        procs.append(subprocess.Popen([*py, "ui", "--node", "demo", "--connect", zenoh_at, "--listen",
-                                       f"127.0.0.1:{ui_port}"], stdout=subprocess.PIPE, stderr=ui_log, **kw))  # fmt: skip
+        procs.append(
+            subprocess.Popen(
+                [*py, "ui", "--node", "demo", "--connect", zenoh_at, "--listen", f"127.0.0.1:{ui_port}"],
+                stdout=subprocess.PIPE,
+                stderr=ui_log,
+                **kw,
+            )
+        )
     assert procs[2].stdout is not None
     ui_ready = procs[2].stdout.readline()
     if ui_ready:
@@ -297,14 +326,23 @@ def _operate(
     first_ready = _show(view, t2, truth, "localising" + page, args.headless, t_start)
     est = command(session, "demo", "estimate")
     err = float(np.linalg.norm(np.asarray(est["position_mm"]) - truth))
-    summary.update(seed_mm=est["position_mm"], error_mm=err, r95_mm=est["r95_mm"], state=est["state"],
-                   stop_ready=est["stop_ready"], stop_ready_after_s=first_ready, n_used=est["n_used"])  # fmt: skip
+    summary.update(
+        seed_mm=est["position_mm"],
+        error_mm=err,
+        r95_mm=est["r95_mm"],
+        state=est["state"],
+        stop_ready=est["stop_ready"],
+        stop_ready_after_s=first_ready,
+        n_used=est["n_used"],
+    )
     view.pump()
     pointer = view.tools.get("pointer")
     if pointer is not None and pointer["distance_mm"] is not None:
         summary.update(_pointer_check(scene, pointer, epoch_ns))
-        say(f"pointer: {pointer['distance_mm']:.1f} ± {pointer['distance_sd_mm']:.2f} mm to the seed "
-            f"(truth {summary['pointer_true_distance_mm']:.1f} mm), {pointer['ahead_deg']:.1f}° off its axis")  # fmt: skip
+        say(
+            f"pointer: {pointer['distance_mm']:.1f} ± {pointer['distance_sd_mm']:.2f} mm to the seed "
+            f"(truth {summary['pointer_true_distance_mm']:.1f} mm), {pointer['ahead_deg']:.1f}° off its axis"
+        )
     command(session, "demo", "stop")
     ready_text = "" if first_ready is None else f", stop-ready after {first_ready:.1f} s"
     say(f"final: error {err:.3f} mm, r95 {est['r95_mm']:.3f} mm, {est['state']}{ready_text}")
@@ -352,8 +390,12 @@ def _pointer_check(scene: Any, pointer: dict[str, Any], epoch_ns: int) -> dict[s
     mono_ns = round((pointer["t_unix_s"] - (time.time() - time.monotonic())) * 1e9)
     t = SceneClock(epoch_ns, scene.motion.duration_s).scene_time_s(mono_ns)
     true_d = float(np.linalg.norm(scene.seed_at(t) - scene.pointer_tip_at(t)))
-    return {"pointer_distance_mm": pointer["distance_mm"], "pointer_distance_sd_mm": pointer["distance_sd_mm"],
-            "pointer_true_distance_mm": true_d, "pointer_error_mm": pointer["distance_mm"] - true_d}  # fmt: skip
+    return {
+        "pointer_distance_mm": pointer["distance_mm"],
+        "pointer_distance_sd_mm": pointer["distance_sd_mm"],
+        "pointer_true_distance_mm": true_d,
+        "pointer_error_mm": pointer["distance_mm"] - true_d,
+    }
 
 
 def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> None:

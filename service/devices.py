@@ -138,8 +138,19 @@ class DeviceRunner(ReaderListener):
         new = self.last_error != self._outage_error  # a retry that fails the same way adds nothing
         if new:
             self._outage_error = self.last_error
-            self._sink(self.name, DeviceEvent(now, "device-fault", {
-                "device": self.name, "error": self.last_error, "opening": opening, "errors": self.errors}))  # fmt: skip
+            self._sink(
+                self.name,
+                DeviceEvent(
+                    now,
+                    "device-fault",
+                    {
+                        "device": self.name,
+                        "error": self.last_error,
+                        "opening": opening,
+                        "errors": self.errors,
+                    },
+                ),
+            )
         hint = " (fix the permissions; retrying)" if isinstance(exc, DevicePermissionError) else ""
         level = logging.ERROR if new or self.errors <= 3 or self.errors % 50 == 0 else logging.DEBUG
         log.log(level, "%s %s: %s%s", self.name, "cannot open" if opening else "fault", exc, hint)
@@ -148,14 +159,28 @@ class DeviceRunner(ReaderListener):
         """Report the end of the reader: a configuration error or the end of the source."""
         ended = isinstance(exc, DeviceEnded)
         self.stopped = f"{'ended' if ended else 'configuration error'}: {exc}"
-        self._sink(self.name, DeviceEvent(time.monotonic_ns(), "device-stopped", {
-            "device": self.name, "reason": "ended" if ended else "config", "error": f"{type(exc).__name__}: {exc}",
-            "opening": opening}))  # fmt: skip
+        self._sink(
+            self.name,
+            DeviceEvent(
+                time.monotonic_ns(),
+                "device-stopped",
+                {
+                    "device": self.name,
+                    "reason": "ended" if ended else "config",
+                    "error": f"{type(exc).__name__}: {exc}",
+                    "opening": opening,
+                },
+            ),
+        )
         if ended:
             log.info("%s: %s; not re-opened (loop=1 repeats a file)", self.name, exc)
         else:
-            log.error("%s: configuration error, not retried: %s (fix devices.%s and restart)", self.name, exc,
-                      self.name)  # fmt: skip
+            log.error(
+                "%s: configuration error, not retried: %s (fix devices.%s and restart)",
+                self.name,
+                exc,
+                self.name,
+            )
 
     def _set_connected(self, c: bool) -> None:
         if c != self.connected:
@@ -172,8 +197,16 @@ class DeviceRunner(ReaderListener):
             age = (now - self._last_sample) if self._last_sample else None
         stats = self.device.stats.as_dict()
         return {
-            "schema": "seedloc.health/1", "node": node, "device": self.name, "url": self.url,
-            "connected": self.connected, "rate_hz": float(recent), "errors": self.errors, "reconnects": self.reconnects,
-            "last_error": self.last_error or None, "last_sample_age_s": None if age is None else round(age, 3),
-            "stopped": self.stopped or None, "driver": stats,
-        }  # fmt: skip
+            "schema": "seedloc.health/1",
+            "node": node,
+            "device": self.name,
+            "url": self.url,
+            "connected": self.connected,
+            "rate_hz": float(recent),
+            "errors": self.errors,
+            "reconnects": self.reconnects,
+            "last_error": self.last_error or None,
+            "last_sample_age_s": None if age is None else round(age, 3),
+            "stopped": self.stopped or None,
+            "driver": stats,
+        }

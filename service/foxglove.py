@@ -57,9 +57,22 @@ def _xyz_m(v_mm: Any) -> dict[str, float]:
 
 
 def _entity(t: dict[str, int], frame: str, entity_id: str, frame_locked: bool = False) -> dict[str, Any]:
-    return {"timestamp": t, "frame_id": frame, "id": entity_id, "lifetime": {"sec": 0, "nsec": 0},
-            "frame_locked": frame_locked, "metadata": [], "arrows": [], "cubes": [], "spheres": [],
-            "cylinders": [], "lines": [], "triangles": [], "texts": [], "models": []}  # fmt: skip
+    return {
+        "timestamp": t,
+        "frame_id": frame,
+        "id": entity_id,
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": frame_locked,
+        "metadata": [],
+        "arrows": [],
+        "cubes": [],
+        "spheres": [],
+        "cylinders": [],
+        "lines": [],
+        "triangles": [],
+        "texts": [],
+        "models": [],
+    }
 
 
 def _quat_xyzw(r: np.ndarray) -> dict[str, float]:
@@ -79,11 +92,21 @@ def seed_entity(seed: dict[str, Any]) -> dict[str, Any]:
         if np.linalg.det(vec) < 0:  # a rotation, so that it has a quaternion
             vec[:, 0] = -vec[:, 0]
         d = 2.0 * np.sqrt(CHI2_3_95 * np.clip(lam, 0.0, None)) * MM
-        e["spheres"].append({"pose": {"position": pos, "orientation": _quat_xyzw(vec)},
-                             "size": {"x": float(d[0]), "y": float(d[1]), "z": float(d[2])}, "color": _SEED_COLOR})  # fmt: skip
+        e["spheres"].append(
+            {
+                "pose": {"position": pos, "orientation": _quat_xyzw(vec)},
+                "size": {"x": float(d[0]), "y": float(d[1]), "z": float(d[2])},
+                "color": _SEED_COLOR,
+            }
+        )
     centre = 1.0 * MM
-    e["spheres"].append({"pose": {"position": pos, "orientation": _IDENTITY},
-                         "size": {"x": centre, "y": centre, "z": centre}, "color": _CENTRE_COLOR})  # fmt: skip
+    e["spheres"].append(
+        {
+            "pose": {"position": pos, "orientation": _IDENTITY},
+            "size": {"x": centre, "y": centre, "z": centre},
+            "color": _CENTRE_COLOR,
+        }
+    )
     return e
 
 
@@ -94,18 +117,40 @@ def tool_entity(tool: dict[str, Any]) -> dict[str, Any]:
     e = _entity(t, str(tool["frame"]), f"tool-{tool['tool']}")
     tip = _xyz_m(tool["tip_mm"])
     size = 3.0 * MM
-    e["spheres"].append({"pose": {"position": tip, "orientation": _IDENTITY},
-                         "size": {"x": size, "y": size, "z": size}, "color": _TOOL_COLOR})  # fmt: skip
+    e["spheres"].append(
+        {
+            "pose": {"position": tip, "orientation": _IDENTITY},
+            "size": {"x": size, "y": size, "z": size},
+            "color": _TOOL_COLOR,
+        }
+    )
     d = tool.get("distance_mm")
     if d is not None and tool.get("direction") is not None:
         seed_mm = np.asarray(tool["tip_mm"], dtype=float) + d * np.asarray(tool["direction"], dtype=float)
-        e["lines"].append({"type": 0, "pose": {"position": _xyz_m((0, 0, 0)), "orientation": _IDENTITY},
-                           "thickness": 1.5, "scale_invariant": True, "points": [tip, _xyz_m(seed_mm)],
-                           "color": _TOOL_COLOR, "colors": [], "indices": []})  # fmt: skip
+        e["lines"].append(
+            {
+                "type": 0,
+                "pose": {"position": _xyz_m((0, 0, 0)), "orientation": _IDENTITY},
+                "thickness": 1.5,
+                "scale_invariant": True,
+                "points": [tip, _xyz_m(seed_mm)],
+                "color": _TOOL_COLOR,
+                "colors": [],
+                "indices": [],
+            }
+        )
         sd = tool.get("distance_sd_mm")
         label = f"{tool['tool']} {d:.1f} mm" + (f" ± {sd:.1f}" if sd is not None else "")
-        e["texts"].append({"pose": {"position": tip, "orientation": _IDENTITY}, "billboard": True,
-                           "font_size": 14.0, "scale_invariant": True, "color": _TOOL_COLOR, "text": label})  # fmt: skip
+        e["texts"].append(
+            {
+                "pose": {"position": tip, "orientation": _IDENTITY},
+                "billboard": True,
+                "font_size": 14.0,
+                "scale_invariant": True,
+                "color": _TOOL_COLOR,
+                "text": label,
+            }
+        )
     return e
 
 
@@ -152,10 +197,27 @@ class FoxgloveScene:
         q, p = tip.get("marker_q_wxyz"), tip.get("marker_p_mm")
         if q is not None and p is not None and self._due_every("tf", t_s, TF_EVERY_S):
             r = quat_to_matrix_one(q)
-            out.append(("foxglove/tf", {"transforms": [{
-                "timestamp": t, "parent_frame_id": frame, "child_frame_id": PROBE_FRAME,
-                "translation": _xyz_m(p), "rotation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
-            }]}))  # fmt: skip
+            out.append(
+                (
+                    "foxglove/tf",
+                    {
+                        "transforms": [
+                            {
+                                "timestamp": t,
+                                "parent_frame_id": frame,
+                                "child_frame_id": PROBE_FRAME,
+                                "translation": _xyz_m(p),
+                                "rotation": {
+                                    "x": float(q[1]),
+                                    "y": float(q[2]),
+                                    "z": float(q[3]),
+                                    "w": float(q[0]),
+                                },
+                            }
+                        ]
+                    },
+                )
+            )
             tip_in_marker = r.T @ (np.asarray(tip["tip_mm"], dtype=float) - np.asarray(p, dtype=float))
             moved = (
                 self._tip_in_marker_mm is None
@@ -170,9 +232,18 @@ class FoxgloveScene:
         if t_s - self._last_path_sent_s >= PATH_EVERY_S and len(self._path) >= 2:
             self._last_path_sent_s = t_s
             e = _entity(t, frame, "tip-path")
-            e["lines"].append({"type": 0, "pose": {"position": _xyz_m((0, 0, 0)), "orientation": _IDENTITY},
-                               "thickness": 2.0, "scale_invariant": True, "points": [pt for _, pt in self._path],
-                               "color": _PATH_COLOR, "colors": [], "indices": []})  # fmt: skip
+            e["lines"].append(
+                {
+                    "type": 0,
+                    "pose": {"position": _xyz_m((0, 0, 0)), "orientation": _IDENTITY},
+                    "thickness": 2.0,
+                    "scale_invariant": True,
+                    "points": [pt for _, pt in self._path],
+                    "color": _PATH_COLOR,
+                    "colors": [],
+                    "indices": [],
+                }
+            )
             entities.append(e)
         if entities:
             out.append(("foxglove/scene", {"deletions": [], "entities": entities}))
@@ -193,7 +264,14 @@ class FoxgloveScene:
             orientation = {"x": float(k[0]), "y": float(k[1]), "z": float(k[2]), "w": math.cos(half)}
         e = _entity(t, PROBE_FRAME, "probe", frame_locked=True)
         head = min(10.0, 0.2 * length) * MM
-        e["arrows"].append({"pose": {"position": _xyz_m((0, 0, 0)), "orientation": orientation},
-                            "shaft_length": length * MM - head, "shaft_diameter": 3.0 * MM,
-                            "head_length": head, "head_diameter": 6.0 * MM, "color": _PROBE_COLOR})  # fmt: skip
+        e["arrows"].append(
+            {
+                "pose": {"position": _xyz_m((0, 0, 0)), "orientation": orientation},
+                "shaft_length": length * MM - head,
+                "shaft_diameter": 3.0 * MM,
+                "head_length": head,
+                "head_diameter": 6.0 * MM,
+                "color": _PROBE_COLOR,
+            }
+        )
         return e

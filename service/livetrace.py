@@ -36,8 +36,11 @@ def replay_live(
 def run_live(
     poses: PoseTrack, dists: DistanceTrack, tip: np.ndarray, opts: SolveOptions, trace: Path | None
 ) -> dict[str, Any]:
-    cfg = LiveConfig(tip_mm=(float(tip[0]), float(tip[1]), float(tip[2])), spec=opts.spec,
-                     time_offset_s=opts.time_offset_s or 0.0)  # fmt: skip
+    cfg = LiveConfig(
+        tip_mm=(float(tip[0]), float(tip[1]), float(tip[2])),
+        spec=opts.spec,
+        time_offset_s=opts.time_offset_s or 0.0,
+    )
     estimates = replay_live(poses, dists, cfg)
     if trace is not None:
         with open(trace, "w", newline="", encoding="utf-8") as f:

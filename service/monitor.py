@@ -76,8 +76,14 @@ class _Tally:
         """Close a run of identical faults: one more line with the count, if it repeated."""
         if self.repeat_n > 1:
             error, message = self.repeat_text.split(": ", 1)
-            self.line({"kind": "fault", "error": error, "message": f"{message} (×{self.repeat_n})",
-                       "count": self.repeat_n})  # fmt: skip
+            self.line(
+                {
+                    "kind": "fault",
+                    "error": error,
+                    "message": f"{message} (×{self.repeat_n})",
+                    "count": self.repeat_n,
+                }
+            )
         self.repeat_text, self.repeat_n = "", 0
 
 

@@ -53,11 +53,20 @@ class Navigator:
         tip = lever + np.asarray(s.p_mm)
         axis = lever / np.linalg.norm(lever)
         msg: dict[str, Any] = {
-            "schema": TOOL_SCHEMA, "node": self.cfg.node, "tool": s.tool,
-            "t_unix_s": s.host_ns * 1e-9 - self.latency_s + self.wall_offset_s, "frame": self.cfg.estimator.frame,
-            "tip_mm": tip.tolist(), "axis": axis.tolist(), "frame_counter": s.counter,
-            "distance_mm": None, "direction": None, "distance_sd_mm": None, "ahead_deg": None, "seed_seq": None,
-        }  # fmt: skip
+            "schema": TOOL_SCHEMA,
+            "node": self.cfg.node,
+            "tool": s.tool,
+            "t_unix_s": s.host_ns * 1e-9 - self.latency_s + self.wall_offset_s,
+            "frame": self.cfg.estimator.frame,
+            "tip_mm": tip.tolist(),
+            "axis": axis.tolist(),
+            "frame_counter": s.counter,
+            "distance_mm": None,
+            "direction": None,
+            "distance_sd_mm": None,
+            "ahead_deg": None,
+            "seed_seq": None,
+        }
         if seed is not None:
             v = np.asarray(seed["position_mm"], dtype=float) - tip
             d = float(np.linalg.norm(v))
@@ -70,8 +79,10 @@ class Navigator:
                 cov = np.asarray(seed["covariance_mm2"], dtype=float) + cov_tip
                 var = float(u @ cov @ u)
                 msg.update(
-                    distance_mm=d, direction=u.tolist(),
+                    distance_mm=d,
+                    direction=u.tolist(),
                     distance_sd_mm=math.sqrt(var) if var >= 0 and math.isfinite(var) else None,
-                    ahead_deg=math.degrees(math.acos(max(-1.0, min(1.0, float(axis @ u))))), seed_seq=seed.get("seq"),
-                )  # fmt: skip
+                    ahead_deg=math.degrees(math.acos(max(-1.0, min(1.0, float(axis @ u))))),
+                    seed_seq=seed.get("seq"),
+                )
         return [Output(f"tool/{s.tool}", msg)]

@@ -223,11 +223,22 @@ def _save_plots(
     if sol.diagnostics is None:
         return
     firsts = [float(tr.t_s[0]) for tr in (poses, dists) if len(tr)]
-    save_detail(detail_message(
-        node=socket.gethostname(), kind="tip-calibration", calibration=out, diagnostics=sol.diagnostics,
-        t0_s=min(firsts, default=0.0), date_unix_s=time.time(), time_offset_sd_s=sol.time_offset_sd_s,
-        residual_rms_mm=sol.residual_rms_mm, n_used=sol.n_used, n_rejected=sol.n_rejected, opts=opts,
-    ), tip_file)  # fmt: skip
+    save_detail(
+        detail_message(
+            node=socket.gethostname(),
+            kind="tip-calibration",
+            calibration=out,
+            diagnostics=sol.diagnostics,
+            t0_s=min(firsts, default=0.0),
+            date_unix_s=time.time(),
+            time_offset_sd_s=sol.time_offset_sd_s,
+            residual_rms_mm=sol.residual_rms_mm,
+            n_used=sol.n_used,
+            n_rejected=sol.n_rejected,
+            opts=opts,
+        ),
+        tip_file,
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

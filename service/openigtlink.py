@@ -95,9 +95,14 @@ def seed_messages(seed: dict[str, Any], raw_json: str | None = None) -> list[pyi
     r95 = seed.get("r95_mm")
     diameter = 2.0 * float(r95) if isinstance(r95, int | float) and np.isfinite(r95) else 0.0
     point = pyigtl.PointMessage(
-        positions=pos, names="Seed", groups="seedloc", rgba_colors=[0, 200, 80, 255],
-        diameters=diameter, timestamp=t, device_name="Seed",
-    )  # fmt: skip
+        positions=pos,
+        names="Seed",
+        groups="seedloc",
+        rgba_colors=[0, 200, 80, 255],
+        diameters=diameter,
+        timestamp=t,
+        device_name="Seed",
+    )
     point.header_version = HEADER_VERSION
     out.append(point)
     text = raw_json if raw_json is not None and raw_json.isascii() else None
@@ -262,11 +267,22 @@ class IgtlServer:
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
-            clients = [{"peer": c.peer, "queued": len(c.queue), "sent": c.sent_messages,
-                        "dropped": c.dropped_messages, "received": c.received_messages}
-                       for c in self._clients.values()]  # fmt: skip
-        return {"listen": f"{self.address[0]}:{self.address[1]}", "clients": clients, "accepted": self.accepted,
-                "dropped_clients": dict(self.dropped_clients)}  # fmt: skip
+            clients = [
+                {
+                    "peer": c.peer,
+                    "queued": len(c.queue),
+                    "sent": c.sent_messages,
+                    "dropped": c.dropped_messages,
+                    "received": c.received_messages,
+                }
+                for c in self._clients.values()
+            ]
+        return {
+            "listen": f"{self.address[0]}:{self.address[1]}",
+            "clients": clients,
+            "accepted": self.accepted,
+            "dropped_clients": dict(self.dropped_clients),
+        }
 
     # ----- the thread --------------------------------------------------------------------------------
     def _wake(self) -> None:
@@ -330,8 +346,12 @@ class IgtlServer:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # a pose is a small message: send it now
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF_BYTES)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
-        for opt, value in (("TCP_KEEPIDLE", KEEPALIVE_IDLE_S), ("TCP_KEEPINTVL", KEEPALIVE_INTERVAL_S),
-                           ("TCP_KEEPCNT", KEEPALIVE_COUNT), ("TCP_USER_TIMEOUT", int(1000 * self.send_timeout_s))):  # fmt: skip
+        for opt, value in (
+            ("TCP_KEEPIDLE", KEEPALIVE_IDLE_S),
+            ("TCP_KEEPINTVL", KEEPALIVE_INTERVAL_S),
+            ("TCP_KEEPCNT", KEEPALIVE_COUNT),
+            ("TCP_USER_TIMEOUT", int(1000 * self.send_timeout_s)),
+        ):
             if hasattr(socket, opt):  # Linux; elsewhere the send timeout below still applies
                 sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, opt), value)
 
@@ -382,8 +402,14 @@ class IgtlServer:
         self.dropped_clients[reason] = self.dropped_clients.get(reason, 0) + 1
 
     def _drop(self, c: _Client, reason: str, detail: str, level: int = logging.WARNING) -> None:
-        log.log(level, "OpenIGTLink client %s %s; dropped (%d messages sent, %d lost to its full queue)",
-                c.peer, detail, c.sent_messages, c.dropped_messages)  # fmt: skip
+        log.log(
+            level,
+            "OpenIGTLink client %s %s; dropped (%d messages sent, %d lost to its full queue)",
+            c.peer,
+            detail,
+            c.sent_messages,
+            c.dropped_messages,
+        )
         self._count_drop(reason)
         with self._lock:
             self._close(c, reason)

@@ -147,12 +147,17 @@ def parse_command(
 def pose_json(device: str, s: PoseSample) -> dict[str, Any]:
     finite = s.valid and all(np.isfinite(s.q_wxyz)) and all(np.isfinite(s.p_mm))
     return {
-        "host_ns": s.host_ns, "device": device, "tool": s.tool, "counter": s.counter, "status": s.status.value,
-        "q_wxyz": list(s.q_wxyz) if finite else None, "p_mm": list(s.p_mm) if finite else None,
+        "host_ns": s.host_ns,
+        "device": device,
+        "tool": s.tool,
+        "counter": s.counter,
+        "status": s.status.value,
+        "q_wxyz": list(s.q_wxyz) if finite else None,
+        "p_mm": list(s.p_mm) if finite else None,
         "quality": None if not np.isfinite(s.quality) else s.quality,
         "cov_p_mm2": None if s.cov_p_mm2 is None else [list(r) for r in s.cov_p_mm2],
         "cov_r_rad2": None if s.cov_r_rad2 is None else [list(r) for r in s.cov_r_rad2],
-    }  # fmt: skip
+    }
 
 
 def distance_json(device: str, s: DistanceSample) -> dict[str, Any]:
@@ -233,11 +238,22 @@ class Pipeline:
             tip = np.asarray(self.calibration.tip_mm)
             pos = r @ tip + np.asarray(s.p_mm)
             axis = r @ (tip / np.linalg.norm(tip))
-            out.append(Output("probe/tip", {
-                "schema": "seedloc.tip/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
-                "frame": self.cfg.estimator.frame, "tip_mm": pos.tolist(), "axis": axis.tolist(), "frame_counter": s.counter,
-                "marker_q_wxyz": list(s.q_wxyz), "marker_p_mm": list(s.p_mm),
-            }))  # fmt: skip
+            out.append(
+                Output(
+                    "probe/tip",
+                    {
+                        "schema": "seedloc.tip/1",
+                        "node": self.cfg.node,
+                        "t_unix_s": t + self.wall_offset_s,
+                        "frame": self.cfg.estimator.frame,
+                        "tip_mm": pos.tolist(),
+                        "axis": axis.tolist(),
+                        "frame_counter": s.counter,
+                        "marker_q_wxyz": list(s.q_wxyz),
+                        "marker_p_mm": list(s.p_mm),
+                    },
+                )
+            )
         if t < self._last_pose_t:
             return out + [self._out_of_order("pose", device, t, self._last_pose_t, s.host_ns)]
         self._last_pose_t = t
@@ -265,10 +281,19 @@ class Pipeline:
         self.n_distances += 1
         t = s.host_ns * 1e-9 - self.probe_latency_s
         bad = s.d_mm is not None and not (np.isfinite(s.d_mm) and s.d_mm >= 0)
-        out = [Output("probe/distance", {
-            "schema": "seedloc.distance/1", "node": self.cfg.node, "t_unix_s": t + self.wall_offset_s,
-            "d_mm": None if bad else s.d_mm, "in_range": s.d_mm is not None and not bad, "seq": s.counter,
-        })]  # fmt: skip
+        out = [
+            Output(
+                "probe/distance",
+                {
+                    "schema": "seedloc.distance/1",
+                    "node": self.cfg.node,
+                    "t_unix_s": t + self.wall_offset_s,
+                    "d_mm": None if bad else s.d_mm,
+                    "in_range": s.d_mm is not None and not bad,
+                    "seq": s.counter,
+                },
+            )
+        ]
         if t < self._last_distance_t:
             return out + [self._out_of_order("distance", device, t, self._last_distance_t, s.host_ns)]
         self._last_distance_t = t
@@ -289,36 +314,66 @@ class Pipeline:
         out = [Output("seed", msg, record="estimate")]
         if e.anchored and e.guidance is not None:
             g = e.guidance
-            out.append(Output("guidance", {
-                "schema": "seedloc.guidance/1", "node": self.cfg.node, "t_unix_s": msg["t_unix_s"],
-                "frame": self.cfg.estimator.frame, "move_toward": list(g.move_toward), "weak_axis": list(g.weak_axis),
-                "uncovered_cells": list(g.uncovered_cells), "cells": list(e.cells), "stop_ready": e.stop_ready,
-            }))  # fmt: skip
+            out.append(
+                Output(
+                    "guidance",
+                    {
+                        "schema": "seedloc.guidance/1",
+                        "node": self.cfg.node,
+                        "t_unix_s": msg["t_unix_s"],
+                        "frame": self.cfg.estimator.frame,
+                        "move_toward": list(g.move_toward),
+                        "weak_axis": list(g.weak_axis),
+                        "uncovered_cells": list(g.uncovered_cells),
+                        "cells": list(e.cells),
+                        "stop_ready": e.stop_ready,
+                    },
+                )
+            )
         return out
 
     def seed_message(self, e: LiveEstimate) -> dict[str, Any]:
         d = e.as_dict()
         self.seq += 1
         return {
-            "schema": SEED_SCHEMA, "node": self.cfg.node, "seq": self.seq, "t_unix_s": e.t_s + self.wall_offset_s,
-            "t_mono_s": e.t_s, "frame": self.cfg.estimator.frame, "mode": "tracking" if self.state is State.TRACKING else "localize",
-            "position_mm": d["position_mm"], "covariance_mm2": d["covariance_mm2"], "r95_mm": d["r95_mm"],
-            "weak_axis": d["weak_axis"], "state": d["state"], "stop_ready": d["stop_ready"], "n_pairs": d["n_pairs"],
-            "n_used": d["n_used"], "n_rejected": d["n_rejected"], "residual_rms_mm": d["residual_rms_mm"],
-            "residual_ratio": d["residual_ratio"], "gdop": d["gdop"], "coverage": d["coverage"],
-            "time_offset_s": d["time_offset_s"], "time_offset_sd_s": d["time_offset_sd_s"],
+            "schema": SEED_SCHEMA,
+            "node": self.cfg.node,
+            "seq": self.seq,
+            "t_unix_s": e.t_s + self.wall_offset_s,
+            "t_mono_s": e.t_s,
+            "frame": self.cfg.estimator.frame,
+            "mode": "tracking" if self.state is State.TRACKING else "localize",
+            "position_mm": d["position_mm"],
+            "covariance_mm2": d["covariance_mm2"],
+            "r95_mm": d["r95_mm"],
+            "weak_axis": d["weak_axis"],
+            "state": d["state"],
+            "stop_ready": d["stop_ready"],
+            "n_pairs": d["n_pairs"],
+            "n_used": d["n_used"],
+            "n_rejected": d["n_rejected"],
+            "residual_rms_mm": d["residual_rms_mm"],
+            "residual_ratio": d["residual_ratio"],
+            "gdop": d["gdop"],
+            "coverage": d["coverage"],
+            "time_offset_s": d["time_offset_s"],
+            "time_offset_sd_s": d["time_offset_sd_s"],
             "time_offset_identified": d["time_offset_identified"],
             "noise": None if self.live is None else self.live.spec.as_dict(),
-        }  # fmt: skip
+        }
 
     # ----- commands ----------------------------------------------------------------------------------
     def on_command(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
         """Carry out a command; CommandError leaves the state as it was."""
         handlers = {
-            "status": self._cmd_status, "estimate": self._cmd_estimate, "start": self._cmd_start,
-            "reset": self._cmd_reset, "stop": self._cmd_stop, "calibrate-tip": self._cmd_calibrate_tip,
+            "status": self._cmd_status,
+            "estimate": self._cmd_estimate,
+            "start": self._cmd_start,
+            "reset": self._cmd_reset,
+            "stop": self._cmd_stop,
+            "calibrate-tip": self._cmd_calibrate_tip,
             "calibrate-time": self._cmd_calibrate_time,
-        }  # fmt: skip
+        }
         handler = handlers.get(cmd.verb)
         if handler is None:
             raise CommandError(f"unknown command {cmd.verb!r}; commands: {', '.join(VERBS)}")
@@ -386,10 +441,16 @@ class Pipeline:
         self.live = None
         self.latest = None if state is not State.IDLE else self.latest
         if state in (State.LOCALIZING, State.TRACKING) and self.calibration is not None:
-            self.live = LiveFilter(LiveConfig(
-                tip_mm=self.calibration.tip_mm, spec=self.spec, time_offset_s=self.calibration.time_offset_s,
-                tracking=state is State.TRACKING, stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
-            ), self.anchor_executor)  # fmt: skip
+            self.live = LiveFilter(
+                LiveConfig(
+                    tip_mm=self.calibration.tip_mm,
+                    spec=self.spec,
+                    time_offset_s=self.calibration.time_offset_s,
+                    tracking=state is State.TRACKING,
+                    stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
+                ),
+                self.anchor_executor,
+            )
         self.message = MESSAGES[state]
 
     def _window_full(self, buf: deque[Any], what: str, host_ns: int) -> list[Output]:
@@ -425,8 +486,10 @@ class Pipeline:
         self.calibration = Calibration(tip, sol.time_offset_s, "tip-calibration", detail)
         result = self.calibration.as_dict()
         self._keep_detail("tip-calibration", result, sol, poses, dists, date_unix_s, opts)
-        return result, [Output("calibration", result, record="calibration"),
-                                  self._event("tip-calibrated", {"residual_rms_mm": sol.residual_rms_mm}, host_ns)]  # fmt: skip
+        return result, [
+            Output("calibration", result, record="calibration"),
+            self._event("tip-calibrated", {"residual_rms_mm": sol.residual_rms_mm}, host_ns),
+        ]
 
     def _calibrate_time(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
         assert self.calibration is not None
@@ -444,8 +507,10 @@ class Pipeline:
         )
         result = self.calibration.as_dict()
         self._keep_detail("time-calibration", result, sol, poses, dists, date_unix_s, opts)
-        return result, [Output("calibration", result, record="calibration"),
-                                  self._event("time-calibrated", {"time_offset_s": sol.time_offset_s}, host_ns)]  # fmt: skip
+        return result, [
+            Output("calibration", result, record="calibration"),
+            self._event("time-calibrated", {"time_offset_s": sol.time_offset_s}, host_ns),
+        ]
 
     def _keep_detail(
         self,
@@ -462,10 +527,18 @@ class Pipeline:
             return
         firsts = [float(tr.t_s[0]) for tr in (poses, dists) if len(tr)]
         self.calibration_detail = detail_message(
-            node=self.cfg.node, kind=kind, calibration=calibration, diagnostics=sol.diagnostics,
-            t0_s=min(firsts, default=0.0), date_unix_s=date_unix_s, time_offset_sd_s=sol.time_offset_sd_s,
-            residual_rms_mm=sol.residual_rms_mm, n_used=sol.n_used, n_rejected=sol.n_rejected, opts=opts,
-        )  # fmt: skip
+            node=self.cfg.node,
+            kind=kind,
+            calibration=calibration,
+            diagnostics=sol.diagnostics,
+            t0_s=min(firsts, default=0.0),
+            date_unix_s=date_unix_s,
+            time_offset_sd_s=sol.time_offset_sd_s,
+            residual_rms_mm=sol.residual_rms_mm,
+            n_used=sol.n_used,
+            n_rejected=sol.n_rejected,
+            opts=opts,
+        )
 
     def device_event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:
         """An event the daemon raises about its devices (fault, reconnection, overflow): published and
@@ -473,17 +546,38 @@ class Pipeline:
         return self._event(kind, detail, host_ns)
 
     def _event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:
-        return Output("event", {"schema": "seedloc.event/1", "node": self.cfg.node, "kind": kind,
-                                "t_unix_s": host_ns * 1e-9 + self.wall_offset_s, **detail}, record="event")  # fmt: skip
+        return Output(
+            "event",
+            {
+                "schema": "seedloc.event/1",
+                "node": self.cfg.node,
+                "kind": kind,
+                "t_unix_s": host_ns * 1e-9 + self.wall_offset_s,
+                **detail,
+            },
+            record="event",
+        )
 
     def status(self) -> dict[str, Any]:
         return {
-            "schema": "seedloc.status/1", "node": self.cfg.node, "state": self.state, "message": self.message,
+            "schema": "seedloc.status/1",
+            "node": self.cfg.node,
+            "state": self.state,
+            "message": self.message,
             "calibration": None if self.calibration is None else self.calibration.as_dict(),
             "buffered": {"poses": len(self._poses), "distances": len(self._dists)},
-            "samples": {"poses": self.n_poses, "distances": self.n_distances, "out_of_order": self.n_out_of_order},
-            "latest": None if self.latest is None else {k: self.latest[k] for k in ("position_mm", "r95_mm", "state", "stop_ready", "time_offset_identified")},
-        }  # fmt: skip
+            "samples": {
+                "poses": self.n_poses,
+                "distances": self.n_distances,
+                "out_of_order": self.n_out_of_order,
+            },
+            "latest": None
+            if self.latest is None
+            else {
+                k: self.latest[k]
+                for k in ("position_mm", "r95_mm", "state", "stop_ready", "time_offset_identified")
+            },
+        }
 
 
 def load_calibration(cfg: Config) -> Calibration | None:

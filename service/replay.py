@@ -52,10 +52,16 @@ def _pose(p: dict[str, Any]) -> PoseSample:
     q = p["q_wxyz"] or [1.0, 0.0, 0.0, 0.0]
     x = p["p_mm"] or [0.0, 0.0, 0.0]
     return PoseSample(
-        host_ns=int(p["host_ns"]), counter=int(p["counter"]), q_wxyz=(q[0], q[1], q[2], q[3]), p_mm=(x[0], x[1], x[2]),
-        status=PoseStatus(p["status"]), tool=p["tool"], quality=float("nan") if p["quality"] is None else p["quality"],
-        cov_p_mm2=_mat(p.get("cov_p_mm2")), cov_r_rad2=_mat(p.get("cov_r_rad2")),
-    )  # fmt: skip
+        host_ns=int(p["host_ns"]),
+        counter=int(p["counter"]),
+        q_wxyz=(q[0], q[1], q[2], q[3]),
+        p_mm=(x[0], x[1], x[2]),
+        status=PoseStatus(p["status"]),
+        tool=p["tool"],
+        quality=float("nan") if p["quality"] is None else p["quality"],
+        cov_p_mm2=_mat(p.get("cov_p_mm2")),
+        cov_r_rad2=_mat(p.get("cov_r_rad2")),
+    )
 
 
 Row = tuple[float, float, float]
@@ -79,8 +85,10 @@ def replay_file(path: Path, *more: Path) -> dict[str, Any]:
             f"{path}: no config message; this is not a seedloc session recording ({report.detail})"
         )
     if "continues" in configs[0].payload:
-        raise UserError(f"{path} continues {configs[0].payload['continues']}: replay the parts together, in order "
-                        f"(seedloc replay {configs[0].payload['continues']} ... {path.name})")  # fmt: skip
+        raise UserError(
+            f"{path} continues {configs[0].payload['continues']}: replay the parts together, in order "
+            f"(seedloc replay {configs[0].payload['continues']} ... {path.name})"
+        )
     previous = path
     for part in more:
         part_messages, part_report = read_recording(part)
@@ -166,7 +174,10 @@ def run_replay(args: argparse.Namespace) -> int:
     res = replay_file(args.file, *args.more)
     print(json.dumps(res, indent=2))
     if not res["reproduced"]:
-        print(f"seedloc replay: {res['estimates_recorded'] - res['identical']} estimates differ from the recording "
-              f"(first at index {res['first_difference']})", file=sys.stderr)  # fmt: skip
+        print(
+            f"seedloc replay: {res['estimates_recorded'] - res['identical']} estimates differ from the recording "
+            f"(first at index {res['first_difference']})",
+            file=sys.stderr,
+        )
         return 1
     return 0

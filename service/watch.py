@@ -28,10 +28,16 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # zenoh's usual port; `seedloc demo` li
 
 def client_config(connect: list[str], mode: str = "peer") -> zenoh.Config:
     """A session that talks only to the given endpoints: the daemon itself (peer) or a router (client)."""
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": mode, "connect": {"endpoints": connect}, "listen": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    }))  # fmt: skip
+    return zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": mode,
+                "connect": {"endpoints": connect},
+                "listen": {"endpoints": []},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
 
 
 class View:
@@ -85,17 +91,21 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
         p = seed["position_mm"]
         r95 = seed["r95_mm"] if seed["r95_mm"] is not None else float("inf")
         bar_n = int(max(0, min(30, 30 * (1 - np.log10(max(r95, 1e-3) / stop_r95_mm) / 2))))
-        lines.append(f"seed    [{p[0]:9.2f} {p[1]:9.2f} {p[2]:9.2f}] mm ({seed['frame']})   {seed['state']}"
-                     f"{'  STOP-READY' if seed['stop_ready'] else ''}")  # fmt: skip
+        lines.append(
+            f"seed    [{p[0]:9.2f} {p[1]:9.2f} {p[2]:9.2f}] mm ({seed['frame']})   {seed['state']}"
+            f"{'  STOP-READY' if seed['stop_ready'] else ''}"
+        )
         lines.append(f"r95     {r95:8.3f} mm  [{'#' * bar_n}{'.' * (30 - bar_n)}]  target < {stop_r95_mm} mm")
         if truth_mm is not None:
             err = float(np.linalg.norm(np.asarray(p) - truth_mm))
             lines.append(f"error   {err:8.3f} mm against the emulated truth")
         ratio = seed.get("residual_ratio")
-        lines.append(f"fit     {seed['n_used']} readings used, {seed['n_rejected']} rejected, residual "
-                     f"{seed['residual_rms_mm'] if seed['residual_rms_mm'] is not None else float('nan'):.2f} mm "
-                     f"({ratio if ratio is not None else float('nan'):.2f}× spec), GDOP "
-                     f"{seed['gdop'] if seed['gdop'] is not None else float('inf'):.1f}, τ {1e3 * seed['time_offset_s']:.1f} ms")  # fmt: skip
+        lines.append(
+            f"fit     {seed['n_used']} readings used, {seed['n_rejected']} rejected, residual "
+            f"{seed['residual_rms_mm'] if seed['residual_rms_mm'] is not None else float('nan'):.2f} mm "
+            f"({ratio if ratio is not None else float('nan'):.2f}× spec), GDOP "
+            f"{seed['gdop'] if seed['gdop'] is not None else float('inf'):.1f}, τ {1e3 * seed['time_offset_s']:.1f} ms"
+        )
     g = view.latest.get("guidance")
     if g is not None:
         cells = g["cells"]
@@ -104,8 +114,10 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
             row = "".join(CELL[min(3, (c + 4) // 5)] * 2 + " " for c in cells[ring * 5 : ring * 5 + 5])
             lines.append(f"        {row}")
         mt = g["move_toward"]
-        lines.append(f"next    move the probe towards [{mt[0]:+.2f} {mt[1]:+.2f} {mt[2]:+.2f}] (from the seed); "
-                     f"{len(g['uncovered_cells'])} cells still empty")  # fmt: skip
+        lines.append(
+            f"next    move the probe towards [{mt[0]:+.2f} {mt[1]:+.2f} {mt[2]:+.2f}] (from the seed); "
+            f"{len(g['uncovered_cells'])} cells still empty"
+        )
     cal = view.latest.get("calibration") or (st.get("calibration") if st else None)
     if cal:
         t = cal["tip_mm"]
@@ -118,15 +130,19 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
                 f"tool    {name:8s} tip [{t['tip_mm'][0]:.1f} {t['tip_mm'][1]:.1f} {t['tip_mm'][2]:.1f}] mm, no estimate yet"
             )
         else:
-            lines.append(f"tool    {name:8s} {t['distance_mm']:7.1f} ± {t.get('distance_sd_mm') or float('nan'):.2f} mm to the seed, "
-                         f"{t['ahead_deg']:5.1f}° off its axis")  # fmt: skip
+            lines.append(
+                f"tool    {name:8s} {t['distance_mm']:7.1f} ± {t.get('distance_sd_mm') or float('nan'):.2f} mm to the seed, "
+                f"{t['ahead_deg']:5.1f}° off its axis"
+            )
     for name, h in sorted(view.health.items()):
         if h.get("stopped"):  # for good: a configuration error or a file at its end, not retried
             lines.append(f"device  {name:8s} STOPPED  {h['stopped']}")
             continue
-        lines.append(f"device  {name:8s} {'up  ' if h['connected'] else 'DOWN'} {h['rate_hz']:5.0f} Hz  "
-                     f"errors {h['errors']}  reconnects {h['reconnects']}"
-                     f"{'  last: ' + h['last_error'] if h.get('last_error') else ''}")  # fmt: skip
+        lines.append(
+            f"device  {name:8s} {'up  ' if h['connected'] else 'DOWN'} {h['rate_hz']:5.0f} Hz  "
+            f"errors {h['errors']}  reconnects {h['reconnects']}"
+            f"{'  last: ' + h['last_error'] if h.get('last_error') else ''}"
+        )
     if view.events:
         lines.append(f"events  {' · '.join(view.events)}")
     if view.notice and not view.n_messages:
@@ -169,8 +185,10 @@ def watch_loop(
                     if truth is None
                     else f" err {np.linalg.norm(np.asarray(seed['position_mm']) - truth):.3f} mm"
                 )
-                out.write(f"{title}: {st.get('state', '?')} r95 {seed['r95_mm']:.3f} mm{err} used {seed['n_used']} "
-                          f"{seed['state']}{' stop-ready' if seed['stop_ready'] else ''}\n")  # fmt: skip
+                out.write(
+                    f"{title}: {st.get('state', '?')} r95 {seed['r95_mm']:.3f} mm{err} used {seed['n_used']} "
+                    f"{seed['state']}{' stop-ready' if seed['stop_ready'] else ''}\n"
+                )
             else:
                 out.write(f"{title}: {st.get('state', '?')} (no estimate yet)\n")
             out.flush()
@@ -203,10 +221,14 @@ def silence_note(session: zenoh.Session, node: str, endpoints: list[str]) -> str
     replies = session.liveliness().get("seedloc/*/alive", timeout=1.0)
     nodes = sorted({str(r.ok.key_expr).split("/")[1] for r in replies if r.ok is not None})
     if nodes:
-        return (f"no node {node!r} answers on {where}; nodes there: {', '.join(nodes)} (pick one with --node); "
-                "still waiting")  # fmt: skip
-    return (f"nothing answers on {where}: is the daemon running? Point watch at its endpoint with "
-            "--connect ENDPOINT (`seedloc demo` prints it; --router for a zenoh router); still waiting")  # fmt: skip
+        return (
+            f"no node {node!r} answers on {where}; nodes there: {', '.join(nodes)} (pick one with --node); "
+            "still waiting"
+        )
+    return (
+        f"nothing answers on {where}: is the daemon running? Point watch at its endpoint with "
+        "--connect ENDPOINT (`seedloc demo` prints it; --router for a zenoh router); still waiting"
+    )
 
 
 def run_watch(args: argparse.Namespace) -> int:

@@ -269,8 +269,26 @@ def check_ndi_binary(raw: bytes, ctx: Ctx) -> None:
 
 
 # ----- NDI host commands (the emulator's side) ---------------------------------------------------------
-WORDS = ("INIT", "TSTART", "TSTOP", "BX", "BX2", "TX", "PHSR", "PHRQ", "PHINF", "PINIT", "PENA", "COMM",
-         "VER", "APIREV", "GET", "SET", "BEEP", "RESET")  # fmt: skip
+WORDS = (
+    "INIT",
+    "TSTART",
+    "TSTOP",
+    "BX",
+    "BX2",
+    "TX",
+    "PHSR",
+    "PHRQ",
+    "PHINF",
+    "PINIT",
+    "PENA",
+    "COMM",
+    "VER",
+    "APIREV",
+    "GET",
+    "SET",
+    "BEEP",
+    "RESET",
+)
 
 
 @st.composite
@@ -634,15 +652,45 @@ SECTION_KEYS = {
     "node": ("name",),
     "zenoh": ("mode", "listen", "connect", "config_file"),
     "devices": ("tracker", "probe", "camera"),
-    "estimator": ("tracker_noise", "sigma_d_mm", "tip_file", "tip_mm", "time_offset_s", "mode",
-                  "stop_r95_mm", "frame"),
+    "estimator": (
+        "tracker_noise",
+        "sigma_d_mm",
+        "tip_file",
+        "tip_mm",
+        "time_offset_s",
+        "mode",
+        "stop_r95_mm",
+        "frame",
+    ),
     "latency": ("tracker_s", "probe_s", "camera_s"),
     "recording": ("enabled", "dir"),
-}  # fmt: skip
-CONFIG_STRINGS = ("", "peer", "client", "router", "localize", "tracking", "optical", "camera", "tracker", "a b",
-                  "n/1", "tcp/127.0.0.1:7447", "tcp/", "udp/[::1]:7447", "ndi:///dev/ttyUSB0", "ndi+socket://127.0.0.1:8765",
-                  "ndi://[", "probe+usb://", "probe+emu://?scenario=S1", "probe+serial://[::1", "camera+file:///x.mp4",
-                  "replay:///r.mcap", "http://x", "/nonexistent/tip.json")  # fmt: skip
+}
+CONFIG_STRINGS = (
+    "",
+    "peer",
+    "client",
+    "router",
+    "localize",
+    "tracking",
+    "optical",
+    "camera",
+    "tracker",
+    "a b",
+    "n/1",
+    "tcp/127.0.0.1:7447",
+    "tcp/",
+    "udp/[::1]:7447",
+    "ndi:///dev/ttyUSB0",
+    "ndi+socket://127.0.0.1:8765",
+    "ndi://[",
+    "probe+usb://",
+    "probe+emu://?scenario=S1",
+    "probe+serial://[::1",
+    "camera+file:///x.mp4",
+    "replay:///r.mcap",
+    "http://x",
+    "/nonexistent/tip.json",
+)
 TOML_SCALARS = st.one_of(
     st.text(max_size=12),
     st.sampled_from(CONFIG_STRINGS),

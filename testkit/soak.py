@@ -128,12 +128,29 @@ class Campaign:
         return self.epoch_ns + round(t_s * 1e9)
 
     def _plan_optical(self, t0: float, t1: float) -> None:
-        kinds = [("reset", 0, 0), ("stall", 0.3, 1.5), ("corrupt", 0, 0), ("truncate", 0, 0), ("bad_crc", 0, 0),
-                 ("drop", 0, 0)]  # fmt: skip
+        kinds = [
+            ("reset", 0, 0),
+            ("stall", 0.3, 1.5),
+            ("corrupt", 0, 0),
+            ("truncate", 0, 0),
+            ("bad_crc", 0, 0),
+            ("drop", 0, 0),
+        ]
         for t, kind, dur in _schedule(self.rng, t0, t1, 10.0 * self.pace, kinds):
             self._runtime.append((t, self._ndi_fault(kind, dur)))
-        usb = _schedule(self.rng, t0 + 3.0, t1, 15.0 * self.pace, [("unplug", 0.3, 2.0), ("stall", 0.2, 1.0),
-                        ("timeout", 0.3, 1.5), ("corrupt", 0, 0), ("truncate", 0, 0)])  # fmt: skip
+        usb = _schedule(
+            self.rng,
+            t0 + 3.0,
+            t1,
+            15.0 * self.pace,
+            [
+                ("unplug", 0.3, 2.0),
+                ("stall", 0.2, 1.0),
+                ("timeout", 0.3, 1.5),
+                ("corrupt", 0, 0),
+                ("truncate", 0, 0),
+            ],
+        )
         spec = []
         for t, kind, dur in usb:
             spec.append(f"{kind}@{t:.3f}" + (f"%2B{dur:.3f}" if dur > 0 else ""))
@@ -237,8 +254,12 @@ class Campaign:
         for node, n in self.nodes.items():
             cfg = self._config(node)
             with open(n.folder / "daemon.log", "wb") as log:
-                n.proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(n.folder)],
-                                          stdout=subprocess.PIPE, stderr=log, env=self._unit_environment())  # fmt: skip
+                n.proc = subprocess.Popen(
+                    [*PY, "run", "--config", str(cfg), "--state-dir", str(n.folder)],
+                    stdout=subprocess.PIPE,
+                    stderr=log,
+                    env=self._unit_environment(),
+                )
             assert n.proc.stdout is not None
             if not n.proc.stdout.readline():
                 raise RuntimeError(
@@ -258,9 +279,21 @@ class Campaign:
         # The stalled viewer is its own process: zenoh runs one process's callbacks on shared threads, so a
         # callback that sleeps here would also silence the healthy subscriber above.
         windows = ",".join(f"{a}:{b}" for a, b in self._stalls[n.name])
-        self._viewers.append(subprocess.Popen(
-            [sys.executable, "-m", "testkit.soak", "--as-stalled-viewer", endpoint, f"seedloc/{n.name}/**", windows],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL))  # fmt: skip
+        self._viewers.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "testkit.soak",
+                    "--as-stalled-viewer",
+                    endpoint,
+                    f"seedloc/{n.name}/**",
+                    windows,
+                ],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+            )
+        )
 
     def run(self, progress: Callable[[str], None] = lambda _m: None) -> None:
         t_end = self.epoch_ns * 1e-9 + self.total_s
@@ -280,8 +313,10 @@ class Campaign:
                     n.rss_mb.append((t_scene, rss_mb(n.proc.pid)))
             if now >= next_report:
                 done = sum(1 for f in self.faults if f.start_ns <= time.monotonic_ns())
-                progress(f"{t_scene:6.0f} s of {self.total_s:.0f}: {done} faults so far; RSS "
-                         + ", ".join(f"{n.name} {n.rss_mb[-1][1]:.1f} MB" for n in self.nodes.values() if n.rss_mb))  # fmt: skip
+                progress(
+                    f"{t_scene:6.0f} s of {self.total_s:.0f}: {done} faults so far; RSS "
+                    + ", ".join(f"{n.name} {n.rss_mb[-1][1]:.1f} MB" for n in self.nodes.values() if n.rss_mb)
+                )
                 next_report = now + 5.0
             time.sleep(0.02)
 
@@ -459,23 +494,46 @@ def summarise(
             zip(rec_s, device_faults, strict=True), key=lambda x: -1 if x[0] is None else x[0], default=None
         )
         out[name] = {
-            "exited_during_run": n.exited, "exit_code_at_sigterm": codes.get(name),
-            "faults": len(faults), "by_kind": dict(Counter(f.kind for f in faults)),
-            "recovery_s": {"n": len(measured), "unrecovered": len(rec_s) - len(measured),
-                           "p50": _pct(measured, 50), "p95": _pct(measured, 95), "max": max(measured, default=None),
-                           "worst": None if worst is None else worst[1].kind},
-            "recording_complete": acc.complete, "samples": acc.samples, "repeats": acc.repeats,
-            "counter_jumps": acc.jumps, "jumps_with_gap_event": acc.jumps_with_event, "samples_in_jumps": acc.missed,
-            "outages": acc.outages, "outages_with_fault_event": acc.outages_with_fault_event,
-            "duplicate_events": acc.duplicate_events, "queue_overflow_events": acc.overflow_events,
-            "rss_mb": {"from_s": t_from, "first_minute": _median(first), "last_minute": _median(last),
-                       "growth": float(np.median(last) - np.median(first)) if first and last else None,
-                       "max": max((mb for _t, mb in n.rss_mb), default=None)},
-            "healthy_subscriber": {"estimates": len(seeds), "published_meanwhile": len(est),
-                                   "longest_silence_s": silence, "longest_publish_gap_s": published_gap},
+            "exited_during_run": n.exited,
+            "exit_code_at_sigterm": codes.get(name),
+            "faults": len(faults),
+            "by_kind": dict(Counter(f.kind for f in faults)),
+            "recovery_s": {
+                "n": len(measured),
+                "unrecovered": len(rec_s) - len(measured),
+                "p50": _pct(measured, 50),
+                "p95": _pct(measured, 95),
+                "max": max(measured, default=None),
+                "worst": None if worst is None else worst[1].kind,
+            },
+            "recording_complete": acc.complete,
+            "samples": acc.samples,
+            "repeats": acc.repeats,
+            "counter_jumps": acc.jumps,
+            "jumps_with_gap_event": acc.jumps_with_event,
+            "samples_in_jumps": acc.missed,
+            "outages": acc.outages,
+            "outages_with_fault_event": acc.outages_with_fault_event,
+            "duplicate_events": acc.duplicate_events,
+            "queue_overflow_events": acc.overflow_events,
+            "rss_mb": {
+                "from_s": t_from,
+                "first_minute": _median(first),
+                "last_minute": _median(last),
+                "growth": float(np.median(last) - np.median(first)) if first and last else None,
+                "max": max((mb for _t, mb in n.rss_mb), default=None),
+            },
+            "healthy_subscriber": {
+                "estimates": len(seeds),
+                "published_meanwhile": len(est),
+                "longest_silence_s": silence,
+                "longest_publish_gap_s": published_gap,
+            },
             "stalled_subscriber_received": n.stalled_received,
-            "final_error_mm": err, "final_r95_mm": r95, "error_each_minute_mm": track,
-        }  # fmt: skip
+            "final_error_mm": err,
+            "final_r95_mm": r95,
+            "error_each_minute_mm": track,
+        }
     return out
 
 

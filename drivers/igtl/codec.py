@@ -33,11 +33,32 @@ DEVICE_NAME_BYTES = 20
 
 # The message types of OpenIGTLink v3 (and their query/stream-control forms), so that a header whose
 # type field is garbage is told from a type we merely do not use.
-BASE_TYPES = frozenset({
-    "TRANSFORM", "POSITION", "QTRANS", "IMAGE", "IMGMETA", "LBMETA", "COLORT", "STATUS", "CAPABILITY",
-    "POINT", "TRAJ", "TDATA", "QTDATA", "SENSOR", "STRING", "NDARRAY", "POLYDATA", "BIND", "COMMAND",
-    "VIDEO", "VIDEOMETA", "SENSORDATA",
-})  # fmt: skip
+BASE_TYPES = frozenset(
+    {
+        "TRANSFORM",
+        "POSITION",
+        "QTRANS",
+        "IMAGE",
+        "IMGMETA",
+        "LBMETA",
+        "COLORT",
+        "STATUS",
+        "CAPABILITY",
+        "POINT",
+        "TRAJ",
+        "TDATA",
+        "QTDATA",
+        "SENSOR",
+        "STRING",
+        "NDARRAY",
+        "POLYDATA",
+        "BIND",
+        "COMMAND",
+        "VIDEO",
+        "VIDEOMETA",
+        "SENSORDATA",
+    }
+)
 CONTROL_PREFIXES = ("GET_", "STT_", "STP_", "RTS_")
 
 

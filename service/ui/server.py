@@ -97,10 +97,16 @@ def session_config(opts: UiOptions) -> zenoh.Config:
     """A client of the daemon: it connects, listens nowhere, scouts for nobody (like `seedloc watch`)."""
     if opts.zenoh_config_file:
         return zenoh.Config.from_file(opts.zenoh_config_file)
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": opts.zenoh_mode, "connect": {"endpoints": list(opts.connect)}, "listen": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    }))  # fmt: skip
+    return zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": opts.zenoh_mode,
+                "connect": {"endpoints": list(opts.connect)},
+                "listen": {"endpoints": []},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
 
 
 def _dumps(obj: Any) -> str:
@@ -290,9 +296,12 @@ class UiServer:
     def delivering(self) -> bool:
         """zenoh's samples reach the pages: the subscriptions are declared and no round has failed."""
         return (
-            self.inbox is not None and not self.inbox.closed and self.failed is None
-            and self.session is not None and not self.session.is_closed()
-        )  # fmt: skip
+            self.inbox is not None
+            and not self.inbox.closed
+            and self.failed is None
+            and self.session is not None
+            and not self.session.is_closed()
+        )
 
     def deliver(self) -> int:
         """One round on the loop: everything pending, then the link's state. Returns the samples taken."""
@@ -519,9 +528,14 @@ class UiServer:
 
     def _hello(self, page: Page) -> dict[str, Any]:
         return {
-            "type": "hello", "node": self.opts.node, "role": self._role(page), "why": self._why(page),
-            "token_accepted": bool(self.opts.token), "verbs": list(VERBS), "limit_bytes": MAX_MESSAGE_BYTES,
-        }  # fmt: skip
+            "type": "hello",
+            "node": self.opts.node,
+            "role": self._role(page),
+            "why": self._why(page),
+            "token_accepted": bool(self.opts.token),
+            "verbs": list(VERBS),
+            "limit_bytes": MAX_MESSAGE_BYTES,
+        }
 
     def _role(self, page: Page) -> str:
         return "operator" if page.operator else "viewer"
@@ -563,8 +577,12 @@ class UiServer:
             # A command waits for the daemon (a tip solve can take a minute); the page's other messages,
             # a Stop among them, are read meanwhile.
             if len(page.commands) >= MAX_COMMANDS_IN_FLIGHT:
-                return self._refuse(page, f"{MAX_COMMANDS_IN_FLIGHT} commands are still waiting for the daemon",
-                                    msg.get("id"), msg.get("verb"))  # fmt: skip
+                return self._refuse(
+                    page,
+                    f"{MAX_COMMANDS_IN_FLIGHT} commands are still waiting for the daemon",
+                    msg.get("id"),
+                    msg.get("verb"),
+                )
             task = asyncio.create_task(self._command(page, msg), name="seedloc-ui-command")
             page.commands.add(task)
             task.add_done_callback(page.commands.discard)
@@ -661,8 +679,11 @@ def add_ui_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="file holding the operator token for pages from the LAN (default [ui] token_file)",
     )
-    p.add_argument("--no-loopback-operator", action="store_true",
-                   help="pages from loopback are view-only too, unless they send the token")  # fmt: skip
+    p.add_argument(
+        "--no-loopback-operator",
+        action="store_true",
+        help="pages from loopback are view-only too, unless they send the token",
+    )
 
 
 def options_from_args(args: argparse.Namespace) -> UiOptions:
@@ -701,10 +722,14 @@ def options_from_args(args: argparse.Namespace) -> UiOptions:
     if zcfg and not Path(zcfg).is_file():
         raise UserError(f"--zenoh-config {zcfg}: no such file")
     return UiOptions(
-        node=args.node or (cfg.node if args.config else socket.gethostname()), listen=listen,
-        connect=connect, zenoh_mode=mode, zenoh_config_file=zcfg, token=token,
+        node=args.node or (cfg.node if args.config else socket.gethostname()),
+        listen=listen,
+        connect=connect,
+        zenoh_mode=mode,
+        zenoh_config_file=zcfg,
+        token=token,
         loopback_operator=cfg.ui.loopback_operator and not args.no_loopback_operator,
-    )  # fmt: skip
+    )
 
 
 async def serve(opts: UiOptions, ready: Any = None) -> None:

@@ -129,9 +129,20 @@ class Emulator:
     def start(self) -> None:
         with open(self.log, "ab") as f:
             self.proc = subprocess.Popen(
-                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{self.port}", "--scene", SCENE, "--epoch-ns", str(self.epoch_ns)],
-                stdout=subprocess.DEVNULL, stderr=f,
-            )  # fmt: skip
+                [
+                    *PY,
+                    "emulate",
+                    "ndi",
+                    "--listen",
+                    f"127.0.0.1:{self.port}",
+                    "--scene",
+                    SCENE,
+                    "--epoch-ns",
+                    str(self.epoch_ns),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=f,
+            )
         wait_port(self.port)
 
     def kill(self) -> None:

@@ -49,8 +49,17 @@ class Authority:
     def __init__(self, cn: str) -> None:
         self.key = ec.generate_private_key(ec.SECP256R1())
         self.name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-        signs = dict.fromkeys(("content_commitment", "key_encipherment", "data_encipherment", "key_agreement",
-                               "encipher_only", "decipher_only"), False)  # fmt: skip
+        signs = dict.fromkeys(
+            (
+                "content_commitment",
+                "key_encipherment",
+                "data_encipherment",
+                "key_agreement",
+                "encipher_only",
+                "decipher_only",
+            ),
+            False,
+        )
         usage = x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, **signs)
         self.cert = (
             self._builder(self.name, self.key.public_key())
@@ -107,8 +116,12 @@ def daemon_zenoh_config(tls_dir: Path, endpoint: str) -> str:
 
 
 def client_config(endpoint: str, tls: dict[str, Any] | None) -> zenoh.Config:
-    d: dict[str, Any] = {"mode": "peer", "connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []},
-                         "scouting": SCOUTING}  # fmt: skip
+    d: dict[str, Any] = {
+        "mode": "peer",
+        "connect": {"endpoints": [endpoint]},
+        "listen": {"endpoints": []},
+        "scouting": SCOUTING,
+    }
     if tls is not None:
         d["transport"] = {"link": {"tls": tls}}
     return zenoh.Config.from_json5(json.dumps(d))
@@ -170,16 +183,30 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     sessions: list[zenoh.Session] = []
     try:
         with open(folder / "ndi.log", "wb") as f:
-            procs.append(subprocess.Popen(
-                [*PY, "emulate", "ndi", "--listen", f"127.0.0.1:{ndi_port}", "--scene", SCENE, "--epoch-ns", str(epoch_ns)],
-                stdout=subprocess.DEVNULL, stderr=f,
-            ))  # fmt: skip
+            procs.append(
+                subprocess.Popen(
+                    [
+                        *PY,
+                        "emulate",
+                        "ndi",
+                        "--listen",
+                        f"127.0.0.1:{ndi_port}",
+                        "--scene",
+                        SCENE,
+                        "--epoch-ns",
+                        str(epoch_ns),
+                    ],
+                    stdout=subprocess.DEVNULL,
+                    stderr=f,
+                )
+            )
         wait_port(ndi_port)
         with open(folder / "daemon.log", "wb") as log:
             daemon = subprocess.Popen(
                 [*PY, "run", "--config", str(cfg), "--zenoh-config", str(zcfg), "--state-dir", str(folder)],
-                stdout=subprocess.PIPE, stderr=log,
-            )  # fmt: skip
+                stdout=subprocess.PIPE,
+                stderr=log,
+            )
         procs.append(daemon)
         assert daemon.stdout is not None
         line = daemon.stdout.readline()
@@ -197,9 +224,19 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             q = session.declare_querier(f"{PREFIX}/{key}")
             wait_for(lambda q=q: q.matching_status.matching, 10.0, f"{key} announced")
             q.undeclare()
-        yield {"daemon": daemon, "ready": ready, "folder": folder, "tls": tls, "certs": certs,
-               "endpoint": endpoint, "port": zport, "operator": operator, "viewer": viewer,
-               "connect": connect, "acl_text": zcfg.read_text()}  # fmt: skip
+        yield {
+            "daemon": daemon,
+            "ready": ready,
+            "folder": folder,
+            "tls": tls,
+            "certs": certs,
+            "endpoint": endpoint,
+            "port": zport,
+            "operator": operator,
+            "viewer": viewer,
+            "connect": connect,
+            "acl_text": zcfg.read_text(),
+        }
     finally:
         for s in sessions:
             s.close()
@@ -219,7 +256,10 @@ def test_the_shipped_example_parses_and_is_what_the_daemon_runs(site: dict[str, 
     tls = json.loads(example.get_json("transport/link/tls"))
     assert tls["enable_mtls"] is True
     assert {tls[k] for k in ("root_ca_certificate", "listen_certificate", "listen_private_key")} == {
-        "/etc/seedloc/tls/ca.pem", "/etc/seedloc/tls/seedloc.pem", "/etc/seedloc/tls/seedloc.key"}  # fmt: skip
+        "/etc/seedloc/tls/ca.pem",
+        "/etc/seedloc/tls/seedloc.pem",
+        "/etc/seedloc/tls/seedloc.key",
+    }
     assert json.loads(tested.get_json("transport/link/tls"))["listen_private_key"] == str(
         site["tls"] / "seedloc.key"
     )
@@ -227,9 +267,10 @@ def test_the_shipped_example_parses_and_is_what_the_daemon_runs(site: dict[str, 
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     rules = {r["id"]: r for r in acl["rules"]}
     cmd_in = {
-        rid for rid, r in rules.items()
+        rid
+        for rid, r in rules.items()
         if "query" in r["messages"] and "ingress" in r["flows"] and any("/cmd/" in k for k in r["key_exprs"])
-    }  # fmt: skip
+    }
     assert cmd_in == {"commands"}
     holders = {
         cn for p in acl["policies"] if cmd_in & set(p["rules"]) for s in p["subjects"] for cn in subjects[s]
@@ -259,8 +300,10 @@ def test_the_operator_commands_and_commands_are_validated(site: dict[str, Any]) 
 
 def test_the_viewer_watches_but_its_commands_get_no_reply(site: dict[str, Any]) -> None:
     op, viewer = site["operator"], site["viewer"]
-    subs = {k: viewer.declare_subscriber(f"{PREFIX}/{k}", zenoh.handlers.FifoChannel(1024))
-            for k in ("seed", "status", "event")}  # fmt: skip
+    subs = {
+        k: viewer.declare_subscriber(f"{PREFIX}/{k}", zenoh.handlers.FifoChannel(1024))
+        for k in ("seed", "status", "event")
+    }
     seen: dict[str, list[dict[str, Any]]] = {k: [] for k in subs}
 
     def pump() -> dict[str, list[dict[str, Any]]]:
@@ -319,8 +362,10 @@ def test_unlisted_foreign_missing_certificates_and_plaintext_see_nothing(site: d
         # Plain TCP on the TLS port: not a TLS handshake, refused.
         "plain-tcp": (connect(None, f"tcp/127.0.0.1:{site['port']}"), False),
     }
-    subs = {name: s.declare_subscriber("seedloc/**", zenoh.handlers.FifoChannel(1024))
-            for name, (s, _) in intruders.items()}  # fmt: skip
+    subs = {
+        name: s.declare_subscriber("seedloc/**", zenoh.handlers.FifoChannel(1024))
+        for name, (s, _) in intruders.items()
+    }
     control = site["viewer"].declare_subscriber(f"{PREFIX}/status", zenoh.handlers.FifoChannel(64))
     try:
         # Long enough for the daemon to publish status twice to the (listed) viewer.

@@ -71,6 +71,7 @@ def test_camera_configuration_converges(tmp_path: Path) -> None:
     # The frame's seed pixel: the published estimate through the frame's own calibration is in the image.
     import cv2
 
-    uv, _ = cv2.projectPoints(np.asarray(msg["position_mm"]), np.zeros(3), np.zeros(3), np.array(meta["K"]),
-                              np.array(meta["dist"]))  # fmt: skip
+    uv, _ = cv2.projectPoints(
+        np.asarray(msg["position_mm"]), np.zeros(3), np.zeros(3), np.array(meta["K"]), np.array(meta["dist"])
+    )
     assert 0 <= uv[0, 0, 0] < 640 and 0 <= uv[0, 0, 1] < 360, uv

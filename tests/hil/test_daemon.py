@@ -51,8 +51,14 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     daemon = start_daemon(cfg, folder, "daemon")
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
     try:
-        yield {"session": session, "daemon": daemon, "emu": emu, "folder": folder, "prefix": "seedloc/hil",
-               "endpoint": f"tcp/127.0.0.1:{zport}"}  # fmt: skip
+        yield {
+            "session": session,
+            "daemon": daemon,
+            "emu": emu,
+            "folder": folder,
+            "prefix": "seedloc/hil",
+            "endpoint": f"tcp/127.0.0.1:{zport}",
+        }
     finally:
         session.close()
         stop(daemon)
@@ -75,8 +81,24 @@ def test_estimate_converges_to_the_truth(system: dict[str, Any]) -> None:
     msg = wait_for(converged, 60.0, "a stop-ready estimate")
     sub.undeclare()
     assert msg["schema"] == "seedloc.seed/1"
-    for key in ("node", "seq", "t_unix_s", "frame", "position_mm", "covariance_mm2", "r95_mm", "weak_axis", "state",
-                "stop_ready", "n_used", "n_rejected", "residual_rms_mm", "gdop", "coverage", "time_offset_s"):  # fmt: skip
+    for key in (
+        "node",
+        "seq",
+        "t_unix_s",
+        "frame",
+        "position_mm",
+        "covariance_mm2",
+        "r95_mm",
+        "weak_axis",
+        "state",
+        "stop_ready",
+        "n_used",
+        "n_rejected",
+        "residual_rms_mm",
+        "gdop",
+        "coverage",
+        "time_offset_s",
+    ):
         assert key in msg
     err = float(np.linalg.norm(np.asarray(msg["position_mm"]) - truth))
     assert err < 0.5, f"error {err:.3f} mm"
@@ -209,8 +231,13 @@ def test_bad_zenoh_config_file_exits_78_naming_it(tmp_path: Path) -> None:
     bad = tmp_path / "zenoh.json5"
     bad.write_text('{ mode: "peer", bogus_key: 3 }')
     for zfile, says in ((bad, "bogus_key"), (tmp_path / "missing.json5", "No such file")):
-        p = subprocess.run([*PY, "run", "--config", str(cfg), "--zenoh-config", str(zfile)],
-                           check=False, capture_output=True, text=True, timeout=60)  # fmt: skip
+        p = subprocess.run(
+            [*PY, "run", "--config", str(cfg), "--zenoh-config", str(zfile)],
+            check=False,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert p.returncode == 78, p.stderr
         assert f"zenoh config {zfile}" in p.stderr and says in p.stderr
         assert "Traceback" not in p.stderr
@@ -221,10 +248,17 @@ def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
     zenohd); a client on the router's endpoint sees both estimates on their own keys."""
     rport = free_port()
     epoch_ns = time.monotonic_ns() + 1_000_000_000
-    router = zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{rport}"]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    })))  # fmt: skip
+    router = zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "router",
+                    "listen": {"endpoints": [f"tcp/127.0.0.1:{rport}"]},
+                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                }
+            )
+        )
+    )
     emus = {node: Emulator(free_port(), epoch_ns, tmp_path / f"ndi-{node}.log") for node in ("a", "b")}
     procs = []
     try:

@@ -92,8 +92,11 @@ def running_daemon(
             tmp_path, "hard", {"listen": ["tcp/127.0.0.1:0"]}, ndi.tcp.address[1], epoch, recording
         )
         with open(tmp_path / "daemon.log", "wb") as log:
-            proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
-                                    stdout=subprocess.PIPE, stderr=log)  # fmt: skip
+            proc = subprocess.Popen(
+                [*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
+                stdout=subprocess.PIPE,
+                stderr=log,
+            )
         try:
             assert proc.stdout is not None
             yield proc, json.loads(proc.stdout.readline())
@@ -113,8 +116,16 @@ def _channels_flushed(path: Path) -> Counter[str]:
 def test_sigkill_leaves_a_readable_recording_that_recover_finalises(tmp_path: Path) -> None:
     with running_daemon(tmp_path) as (proc, ready):
         # Killed mid-session, once the file holds every kind of sample and estimates for replay to check.
-        wait_for(lambda: (c := _channels_flushed(Path(ready["recording"])))["estimate"] >= 20
-                 and c["config"] and c["pose"] and c["distance"], 30.0, "20 estimates in the recording")  # fmt: skip
+        wait_for(
+            lambda: (
+                (c := _channels_flushed(Path(ready["recording"])))["estimate"] >= 20
+                and c["config"]
+                and c["pose"]
+                and c["distance"]
+            ),
+            30.0,
+            "20 estimates in the recording",
+        )
         killed_unix_s = time.time()
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(10) == -signal.SIGKILL
@@ -127,8 +138,13 @@ def test_sigkill_leaves_a_readable_recording_that_recover_finalises(tmp_path: Pa
     assert lost_s < 2.0, f"the file ends {lost_s:.2f} s before the kill (flush period 1 s)"
 
     out = tmp_path / "recovered.mcap"
-    res = subprocess.run([*PY, "recover", str(path), "--out", str(out)], check=False, capture_output=True,
-                         text=True, timeout=60)  # fmt: skip
+    res = subprocess.run(
+        [*PY, "recover", str(path), "--out", str(out)],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stderr
     assert "summary" in res.stdout.lower() or "cut" in res.stdout.lower(), res.stdout
     assert f"Wrote {report.messages} messages" in res.stdout

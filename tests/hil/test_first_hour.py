@@ -34,8 +34,9 @@ class Demo:
 
     def __init__(self, tmp: Path, *args: str) -> None:
         env = dict(os.environ, TMPDIR=str(tmp))  # the demo's folder goes under the test's own
-        self.proc = subprocess.Popen([*PY, "demo", "--headless", *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, env=env)  # fmt: skip
+        self.proc = subprocess.Popen(
+            [*PY, "demo", "--headless", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+        )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, name="demo-stdout")
         self._reader.start()
@@ -124,9 +125,15 @@ def held_port() -> Iterator[int]:
 
 def readme_client_gets_a_seed(endpoint: str, timeout_s: float) -> dict[str, object]:
     """The README's ten-line client, connected where the demo said."""
-    cfg = zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "connect": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))  # fmt: skip
+    cfg = zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "peer",
+                "connect": {"endpoints": [endpoint]},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
     with zenoh.open(cfg) as session:
         sub = session.declare_subscriber("seedloc/*/seed", zenoh.handlers.RingChannel(16))
         deadline = time.monotonic() + timeout_s
@@ -214,13 +221,24 @@ def test_the_daemon_reports_a_file_that_ended_and_runs_on(tmp_path: Path) -> Non
         recording={"enabled": False},
     )
     with open(tmp_path / "daemon.log", "wb") as log:
-        proc = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
-                                stdout=subprocess.PIPE, stderr=log)  # fmt: skip
+        proc = subprocess.Popen(
+            [*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
+            stdout=subprocess.PIPE,
+            stderr=log,
+        )
     try:
         assert proc.stdout is not None and proc.stdout.readline(), (tmp_path / "daemon.log").read_text()
-        with zenoh.open(zenoh.Config.from_json5(json.dumps({
-            "mode": "peer", "connect": {"endpoints": [endpoint]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))) as session:  # fmt: skip
+        with zenoh.open(
+            zenoh.Config.from_json5(
+                json.dumps(
+                    {
+                        "mode": "peer",
+                        "connect": {"endpoints": [endpoint]},
+                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                    }
+                )
+            )
+        ) as session:
 
             def camera_status() -> dict[str, object] | None:
                 replies = [r.ok for r in session.get("seedloc/files/status", timeout=2.0) if r.ok is not None]

@@ -35,15 +35,21 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     cfg = write_config(folder, "igtl", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns)
     text = cfg.read_text().replace(f':{ndi_port}"', f':{ndi_port}?tools=probe,pointer"')
     pointer_tip = list(scenario(SCENE, 0).pointer_tip_in_marker_mm)
-    cfg.write_text(text + f'[openigtlink]\nlisten = "127.0.0.1:{igtl_port}"\n'
-                   f'[navigation]\ntools = ["pointer"]\n[navigation.pointer]\ntip_mm = {pointer_tip}\n'
-                   f'[foxglove]\nlisten = "127.0.0.1:{fox_port}"\n')  # fmt: skip
+    cfg.write_text(
+        text + f'[openigtlink]\nlisten = "127.0.0.1:{igtl_port}"\n'
+        f'[navigation]\ntools = ["pointer"]\n[navigation.pointer]\ntip_mm = {pointer_tip}\n'
+        f'[foxglove]\nlisten = "127.0.0.1:{fox_port}"\n'
+    )
     daemon = start_daemon(cfg, folder, "daemon")
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_port)
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
     try:
-        yield {"client": client, "session": session, "recording": Path(daemon.ready["recording"]),  # type: ignore[attr-defined]
-               "foxglove_port": fox_port}  # fmt: skip
+        yield {
+            "client": client,
+            "session": session,
+            "recording": Path(daemon.ready["recording"]),  # type: ignore[attr-defined]
+            "foxglove_port": fox_port,
+        }
     finally:
         client.stop()
         client._client_thread.join(5)
@@ -95,8 +101,10 @@ def test_the_recording_carries_foxglove_channels_foxglove_accepts(system: dict[s
     from jsonschema import Draft202012Validator
 
     data = Path(__file__).resolve().parents[1] / "data" / "foxglove"
-    theirs = {topic: Draft202012Validator(json.loads((data / f"{name}.json").read_text()))
-              for topic, name in (("/foxglove/tf", "FrameTransforms"), ("/foxglove/scene", "SceneUpdate"))}  # fmt: skip
+    theirs = {
+        topic: Draft202012Validator(json.loads((data / f"{name}.json").read_text()))
+        for topic, name in (("/foxglove/tf", "FrameTransforms"), ("/foxglove/scene", "SceneUpdate"))
+    }
 
     def foxglove_messages() -> list[Any] | None:
         messages, _ = read_recording(system["recording"])  # flushed every second while the daemon runs

@@ -81,9 +81,22 @@ def test_the_harness_catches_a_refused_command_that_changes_state() -> None:
 def test_the_benchmark_cli_runs_one_target() -> None:
     # As it is run: `python -m benchmarks.fuzz` from the repository root.
     p = subprocess.run(
-        [sys.executable, "-m", "benchmarks.fuzz", "--examples", "50", "--target", "ndi-command", "--derandomize"],
-        cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=120, check=False,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.fuzz",
+            "--examples",
+            "50",
+            "--target",
+            "ndi-command",
+            "--derandomize",
+        ],
+        cwd=Path(__file__).resolve().parents[2],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     assert "| ndi-command | " in p.stdout and "| ok |" in p.stdout
 

@@ -27,3 +27,15 @@ def test_drivers_and_the_estimator_import_no_service_and_parse_no_command_line()
         assert "argparse" not in names, f"{path}: command lines belong in service/"
     for path, names in estimator.items():
         assert not any(n.startswith("seedloc.drivers") for n in names), path
+
+
+def test_ruff_format_owns_the_layout() -> None:
+    """No hand-kept layout: `ruff format` decides every line (make lint checks the files are formatted)."""
+    markers = ("fmt: " + "skip", "fmt: " + "off")  # spelled apart so that this file holds neither
+    held = [
+        str(p.relative_to(ROOT))
+        for folder in ("drivers", "estimator", "service", "testkit", "benchmarks", "tests")
+        for p in (ROOT / folder).rglob("*.py")
+        if any(m in p.read_text(encoding="utf-8") for m in markers)
+    ]
+    assert not held

@@ -83,8 +83,17 @@ def test_the_same_device_is_reopened_and_its_stats_count_both_kinds_of_fault() -
     log = Log()
     final = _fast(dev).run(log)
     assert isinstance(final, DeviceEnded)
-    assert log.calls == ["open-fault", "open", "sample", "read-fault", "close", "open-fault", "open", "sample",
-                         "close"]  # fmt: skip
+    assert log.calls == [
+        "open-fault",
+        "open",
+        "sample",
+        "read-fault",
+        "close",
+        "open-fault",
+        "open",
+        "sample",
+        "close",
+    ]
     assert dev.opens == 4  # one object, opened again after each fault
     assert (dev.stats.errors, dev.stats.reconnects, dev.stats.samples) == (3, 1, 2)  # the end is no error
     assert not dev.is_open

@@ -33,8 +33,9 @@ def acquisition(
     return scene, poses, DistanceTrack(td + TAU_S, np.where(true > 50, np.nan, d)), gross
 
 
-def plain_residuals(poses: PoseTrack, seed_mm: np.ndarray, tip: np.ndarray, t_s: np.ndarray, tau: float,
-                    d_mm: np.ndarray) -> np.ndarray:  # fmt: skip
+def plain_residuals(
+    poses: PoseTrack, seed_mm: np.ndarray, tip: np.ndarray, t_s: np.ndarray, tau: float, d_mm: np.ndarray
+) -> np.ndarray:
     """||s − q(t − τ)|| − d, with the tip q = R t + p of each pose interpolated linearly at each reading's time."""
     tips = poses.R @ tip + poses.p_mm
     q = np.stack([np.interp(t_s - tau, poses.t_s, tips[:, k]) for k in range(3)], axis=1)
@@ -69,7 +70,8 @@ def test_localize_with_tau_keeps_every_residual_and_a_profile_whose_minimum_is_t
 
 def test_with_tau_given_there_is_no_profile() -> None:
     scene, poses, dists, _ = acquisition("S1", 10.0)
-    sol = solve.localize(poses, dists, np.asarray(scene.tip_in_marker_mm),
-                         solve.SolveOptions(spec=SPEC, time_offset_s=TAU_S))  # fmt: skip
+    sol = solve.localize(
+        poses, dists, np.asarray(scene.tip_in_marker_mm), solve.SolveOptions(spec=SPEC, time_offset_s=TAU_S)
+    )
     d = sol.diagnostics
     assert d is not None and len(d.tau_grid_s) == 0 and len(d.resid_mm) == sol.n_used + sol.n_rejected

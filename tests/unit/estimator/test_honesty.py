@@ -105,8 +105,20 @@ def test_the_covariance_counts_the_noise_in_the_lines_of_sight() -> None:
         r = rng.uniform(8, 30, n)
         tips = -u * r[:, None] + 2.0 * rng.normal(size=(n, 3))  # around a seed at the origin
         i = np.arange(n)
-        pairs = Pairs(np.arange(n) / 45.0, r + 0.3 * rng.normal(size=n), np.repeat(np.eye(3)[None], n, 0), tips,
-                      i, i, i, None, None, np.ones(n), np.ones(n), np.zeros(n))  # fmt: skip
+        pairs = Pairs(
+            np.arange(n) / 45.0,
+            r + 0.3 * rng.normal(size=n),
+            np.repeat(np.eye(3)[None], n, 0),
+            tips,
+            i,
+            i,
+            i,
+            None,
+            None,
+            np.ones(n),
+            np.ones(n),
+            np.zeros(n),
+        )
         model = solve.PairModel(
             pairs, np.zeros(3), opts, tips_mm=tips, sig_tip=np.repeat(4.0 * np.eye(3)[None], n, 0)
         )
@@ -123,9 +135,11 @@ def test_the_time_offset_from_noisy_poses_is_unbiased_and_its_sd_honest() -> Non
     for seed in (1, 2):
         run = _run("drift", seed, 30.0, drift_sd_mm=0.0)
         sol = solve.localize(
-            run.pose_track(), run.distance_track(), run.tip_mm,
+            run.pose_track(),
+            run.distance_track(),
+            run.tip_mm,
             solve.SolveOptions(spec=run.configured, time_offset_s=None),
-        )  # fmt: skip
+        )
         assert sol.time_offset_sd_s is not None
         assert abs(sol.time_offset_s - run.tau_s) < 3.0 * sol.time_offset_sd_s
 
@@ -137,9 +151,11 @@ def test_a_slow_pose_stream_does_not_bias_the_seed_through_interpolation() -> No
     run = _run("shared-pose", 5, 40.0, sigma_p_mm=(0.0, 0.0, 0.0), sigma_r_deg=0.0, sigma_d_mm=0.001)
     run.dist_d_mm = np.where(np.isfinite(run.dist_d_mm), run.dist_range_true_mm, np.nan)
     sol = solve.localize(
-        run.pose_track(), run.distance_track(), run.tip_mm,
+        run.pose_track(),
+        run.distance_track(),
+        run.tip_mm,
         solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s, robust=False, eiv=False),
-    )  # fmt: skip
+    )
     floor = acquisition.interpolation_floor(run)
     assert floor > 0.01  # the motion does bend between poses
     assert np.linalg.norm(sol.seed_mm - run.seed_mm) < 0.3 * floor
@@ -208,9 +224,11 @@ def test_noise_components_are_learned_from_the_residuals() -> None:
     axis nobody configured. The solver reports what it learned, and finds the camera's depth axis."""
     under = _run("underconfigured", 4)
     sol = solve.localize(
-        under.pose_track(), under.distance_track(), under.tip_mm,
+        under.pose_track(),
+        under.distance_track(),
+        under.tip_mm,
         solve.SolveOptions(spec=under.configured, time_offset_s=0.0),
-    )  # fmt: skip
+    )
     # What the ranges tell is the total along each line of sight (range noise and pose noise seen along
     # it add up); how much of an isotropic part is which, the prior decides. True: 1.5² + 0.3² mm².
     pr = solve._Model(
@@ -223,9 +241,11 @@ def test_noise_components_are_learned_from_the_residuals() -> None:
     assert sol.noise.sigma_d_mm > 1.0  # far from the configured 0.5
     cam = _run("camera", 5, 60.0, sigma_r_deg=0.0, outlier_frac=(0.0, 0.0), distance_nu=None)
     sol = solve.localize(
-        cam.pose_track(), cam.distance_track(), cam.tip_mm,
+        cam.pose_track(),
+        cam.distance_track(),
+        cam.tip_mm,
         solve.SolveOptions(spec=cam.configured, time_offset_s=cam.tau_s),
-    )  # fmt: skip
+    )
     true_axis = np.linalg.eigh(cam.pose_cov_tip_mm2[0])[1][:, -1]
     learned_axis = np.linalg.eigh(sol.noise.cov_p_mm2)[1][:, -1]
     assert abs(float(true_axis @ learned_axis)) > np.cos(np.radians(25))

@@ -96,12 +96,18 @@ def test_readings_beyond_the_bound_are_decimated_keeping_the_rejected() -> None:
 
 def test_the_verdict_names_what_looks_wrong() -> None:
     opts = solve.SolveOptions(spec=quality.OPTICAL_SPEC)
-    good = {"residual_rms_mm": 0.5, "n_used": 1000, "n_rejected": 10, "time_offset_s": 0.03,
-            "time_offset_sd_s": 0.002}  # fmt: skip
+    good = {
+        "residual_rms_mm": 0.5,
+        "n_used": 1000,
+        "n_rejected": 10,
+        "time_offset_s": 0.03,
+        "time_offset_sd_s": 0.002,
+    }
     assert cd.verdict(**good, opts=opts) == []
     assert cd.verdict(**{**good, "time_offset_sd_s": None}, opts=opts) == []  # τ given: nothing to judge
-    problems = cd.verdict(residual_rms_mm=2.4, n_used=800, n_rejected=200, time_offset_s=0.2,
-                          time_offset_sd_s=0.08, opts=opts)  # fmt: skip
+    problems = cd.verdict(
+        residual_rms_mm=2.4, n_used=800, n_rejected=200, time_offset_s=0.2, time_offset_sd_s=0.08, opts=opts
+    )
     text = " | ".join(problems)
     assert len(problems) == 4, text
     assert "τ not identified" in text and "edge of the searched ±200 ms" in text
@@ -119,8 +125,13 @@ def test_the_plots_are_saved_beside_the_tip_file_and_outlive_a_restart(tmp_path:
     from seedloc.service.daemon import Daemon
 
     scene = scenario("S1", 3)
-    cfg = parse_config({"node": {"name": "restart"}, "recording": {"enabled": False},
-                        "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]}})  # fmt: skip
+    cfg = parse_config(
+        {
+            "node": {"name": "restart"},
+            "recording": {"enabled": False},
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+        }
+    )
     tip_file = tmp_path / "tip.json"
     save_calibration(Calibration(scene.tip_in_marker_mm, 0.0, "tip-calibration"), tip_file)
     first = Daemon(cfg, state_dir=tmp_path)

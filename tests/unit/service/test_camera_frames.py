@@ -32,10 +32,18 @@ SCHEMA = json.loads((Path(__file__).resolve().parents[3] / "service/schemas/came
 
 
 def _peer(listen: list[str], connect: list[str]) -> zenoh.Session:
-    return zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "listen": {"endpoints": listen}, "connect": {"endpoints": connect},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    })))  # fmt: skip
+    return zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "peer",
+                    "listen": {"endpoints": listen},
+                    "connect": {"endpoints": connect},
+                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                }
+            )
+        )
+    )
 
 
 @pytest.fixture

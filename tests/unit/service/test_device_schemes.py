@@ -16,8 +16,18 @@ def test_replay_urls_are_refused_at_validation_naming_seedloc_replay(role: str) 
     assert f"devices.{role}" in str(err.value)
 
 
-DESIGN_SCHEMES = ["ndi", "ndi+socket", "igtl", "probe+usb", "probe+serial", "probe+emu", "camera+v4l2",
-                  "camera+file", "camera+synthetic", "replay"]  # fmt: skip
+DESIGN_SCHEMES = [
+    "ndi",
+    "ndi+socket",
+    "igtl",
+    "probe+usb",
+    "probe+serial",
+    "probe+emu",
+    "camera+v4l2",
+    "camera+file",
+    "camera+synthetic",
+    "replay",
+]
 
 
 @pytest.mark.parametrize("role", ["tracker", "probe", "camera"])

@@ -173,9 +173,21 @@ def test_daemon_refuses_a_bad_device_option_at_start(tmp_path: Path) -> None:
         recording={"enabled": False},
     )
     proc = subprocess.run(
-        [sys.executable, "-m", "seedloc.service.cli", "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "seedloc.service.cli",
+            "run",
+            "--config",
+            str(cfg),
+            "--state-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 78, proc.stderr  # EX_CONFIG: systemd does not restart into the same error
     assert "devices.probe" in proc.stderr and "bogus" in proc.stderr
 
@@ -186,8 +198,9 @@ def test_a_negative_coordinate_is_taken_as_written(capsys: pytest.CaptureFixture
         join_coordinates(["demo", "--seed-at", "-112.5,38,-1437", "--headless"])
     )
     assert args.seed_at == "-112.5,38,-1437" and args.headless
-    args = _build_parser().parse_args(join_coordinates(["solve", "--poses", "p.csv", "--distances", "d.csv",
-                                                        "--tip-mm", "-5,8,-150"]))  # fmt: skip
+    args = _build_parser().parse_args(
+        join_coordinates(["solve", "--poses", "p.csv", "--distances", "d.csv", "--tip-mm", "-5,8,-150"])
+    )
     assert args.tip_mm == "-5,8,-150"
     # Through the console script: the value reaches the demo, which checks --duration first.
     assert main(["demo", "--seed-at", "-112.5,38,-1437", "--duration", "1"]) == 2
@@ -216,10 +229,16 @@ def test_watch_says_when_nothing_answers(capsys: pytest.CaptureFixture[str]) -> 
 
 def test_watch_names_the_nodes_that_are_there(capsys: pytest.CaptureFixture[str]) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "listen": {"endpoints": [endpoint]}, "connect": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    }))  # fmt: skip
+    cfg = zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "peer",
+                "listen": {"endpoints": [endpoint]},
+                "connect": {"endpoints": []},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
     with zenoh.open(cfg) as session:
         token = session.liveliness().declare_token("seedloc/or1/alive")
         try:
@@ -286,7 +305,13 @@ def test_an_unknown_device_option_is_one_line(capsys: pytest.CaptureFixture[str]
 def test_watch_shows_a_device_stopped_for_good() -> None:
     with zenoh.open(client_config([])) as session:
         view = View(session, "n")
-        view.health["camera"] = {"connected": False, "rate_hz": 0.0, "errors": 0, "reconnects": 0,
-                                 "last_error": None, "stopped": "ended: run.avi: file ended after 3 frames"}  # fmt: skip
+        view.health["camera"] = {
+            "connected": False,
+            "rate_hz": 0.0,
+            "errors": 0,
+            "reconnects": 0,
+            "last_error": None,
+            "stopped": "ended: run.avi: file ended after 3 frames",
+        }
         text = render(view, None, "t")
     assert "device  camera   STOPPED  ended: run.avi: file ended after 3 frames" in text

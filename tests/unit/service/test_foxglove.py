@@ -87,11 +87,13 @@ def test_the_seed_sphere_is_the_95_percent_ellipsoid(session: Any) -> None:
     sphere = entity["spheres"][0]
     o = sphere["pose"]["orientation"]
     w, x, y, z = o["w"], o["x"], o["y"], o["z"]
-    r = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     semi_mm = np.array([sphere["size"][k] for k in "xyz"]) * 1e3 / 2
     # R diag(a²) Rᵀ = k² Σ: the sphere's axes are the ellipsoid's, its radii k·√λ.
     np.testing.assert_allclose(

@@ -45,8 +45,16 @@ def test_foxglove_sees_the_scene_and_the_estimate_live(live: tuple[zenoh.Session
         assert channels["/foxglove/scene"]["schemaName"] == "foxglove.SceneUpdate"
         assert channels["/foxglove/tf"]["schemaEncoding"] == "jsonschema"
         topics = {1: "/foxglove/tf", 2: "/foxglove/scene", 3: "/seedloc/estimate"}
-        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": sid, "channelId": channels[t]["id"]} for sid, t in topics.items()]}))  # fmt: skip
+        ws.send(
+            json.dumps(
+                {
+                    "op": "subscribe",
+                    "subscriptions": [
+                        {"id": sid, "channelId": channels[t]["id"]} for sid, t in topics.items()
+                    ],
+                }
+            )
+        )
         got: dict[str, list[dict[str, Any]]] = {t: [] for t in topics.values()}
         deadline = time.monotonic() + 20
         k = 0

@@ -19,8 +19,13 @@ from seedloc.service.pipeline import Calibration, Pipeline
 from tests.unit.service.test_foxglove import THEIRS
 
 SCENE = scenario("S1", 3)
-CFG = parse_config({"node": {"name": "t"}, "recording": {"enabled": False}, "navigation": {"tools": ["pointer"],
-                    "pointer": {"tip_mm": list(SCENE.pointer_tip_in_marker_mm)}}})  # fmt: skip
+CFG = parse_config(
+    {
+        "node": {"name": "t"},
+        "recording": {"enabled": False},
+        "navigation": {"tools": ["pointer"], "pointer": {"tip_mm": list(SCENE.pointer_tip_in_marker_mm)}},
+    }
+)
 
 
 def schema() -> Draft202012Validator:
@@ -35,8 +40,10 @@ def run() -> tuple[list[dict[str, Any]], list[float]]:
     nav = Navigator(CFG, 0.0)
     kp = np.arange(int(8 * SCENE.tracker.rate_hz))
     kd = np.arange(int(8 * SCENE.distance.rate_hz))
-    items = sorted([(SCENE.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp]
-                   + [(SCENE.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd])  # fmt: skip
+    items = sorted(
+        [(SCENE.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp]
+        + [(SCENE.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd]
+    )
     msgs, times = [], []
     for _, kind, k in items:
         if kind == 1:

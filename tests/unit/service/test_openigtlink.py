@@ -34,20 +34,39 @@ COV = [[0.30, 0.05, 0.0], [0.05, 0.20, 0.02], [0.0, 0.02, 0.90]]
 
 def seed_msg(seq: int, pos: tuple[float, float, float] = (10.0, -20.0, -150.0)) -> dict[str, Any]:
     return {
-        "schema": "seedloc.seed/1", "node": NODE, "seq": seq, "t_unix_s": 1.8e9 + seq, "frame": "tracker",
-        "position_mm": list(pos), "covariance_mm2": COV, "r95_mm": float(np.sqrt(CHI2_3_95 * 0.9006)),
-        "weak_axis": [0.0, 0.0, 1.0], "state": "converging", "stop_ready": False, "n_used": 100 + seq,
-        "n_rejected": 0, "residual_rms_mm": 0.4, "gdop": 3.0, "coverage": 7, "time_offset_s": 0.0,
-    }  # fmt: skip
+        "schema": "seedloc.seed/1",
+        "node": NODE,
+        "seq": seq,
+        "t_unix_s": 1.8e9 + seq,
+        "frame": "tracker",
+        "position_mm": list(pos),
+        "covariance_mm2": COV,
+        "r95_mm": float(np.sqrt(CHI2_3_95 * 0.9006)),
+        "weak_axis": [0.0, 0.0, 1.0],
+        "state": "converging",
+        "stop_ready": False,
+        "n_used": 100 + seq,
+        "n_rejected": 0,
+        "residual_rms_mm": 0.4,
+        "gdop": 3.0,
+        "coverage": 7,
+        "time_offset_s": 0.0,
+    }
 
 
 def tip_msg(k: int) -> dict[str, Any]:
     half = 0.5 * np.deg2rad(30.0)
     return {
-        "schema": "seedloc.tip/1", "node": NODE, "t_unix_s": 1.8e9 + k / 60, "frame": "tracker",
-        "tip_mm": [1.0, 2.0, 3.0 + k], "axis": [0.0, 0.0, 1.0], "frame_counter": k,
-        "marker_q_wxyz": [float(np.cos(half)), 0.0, 0.0, float(np.sin(half))], "marker_p_mm": [5.0, 6.0, 7.0],
-    }  # fmt: skip
+        "schema": "seedloc.tip/1",
+        "node": NODE,
+        "t_unix_s": 1.8e9 + k / 60,
+        "frame": "tracker",
+        "tip_mm": [1.0, 2.0, 3.0 + k],
+        "axis": [0.0, 0.0, 1.0],
+        "frame_counter": k,
+        "marker_q_wxyz": [float(np.cos(half)), 0.0, 0.0, float(np.sin(half))],
+        "marker_p_mm": [5.0, 6.0, 7.0],
+    }
 
 
 # ----- conversions -----------------------------------------------------------------------------------

@@ -26,9 +26,20 @@ from seedloc.service.errors import UserError
 # ----- a JSON Schema checker for the keywords our schemas use (jsonschema is not a dependency) -------
 
 KNOWN_KEYWORDS = {
-    "$schema", "$id", "title", "description", "type", "required", "properties", "items",
-    "minItems", "maxItems", "const", "enum", "minimum",
-}  # fmt: skip
+    "$schema",
+    "$id",
+    "title",
+    "description",
+    "type",
+    "required",
+    "properties",
+    "items",
+    "minItems",
+    "maxItems",
+    "const",
+    "enum",
+    "minimum",
+}
 TYPES: dict[str, Any] = {
     "object": dict,
     "array": list,
@@ -91,26 +102,68 @@ def test_checker_catches_what_it_claims() -> None:
 EYE = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 SAMPLES: dict[str, dict[str, Any]] = {
     "pose": {
-        "host_ns": 1_000_000_000, "device": "tracker", "tool": "probe", "counter": 17, "status": "ok",
-        "q_wxyz": [0.5, 0.5, -0.5, 0.5], "p_mm": [10.0, -20.5, -1500.25], "quality": 0.12,
+        "host_ns": 1_000_000_000,
+        "device": "tracker",
+        "tool": "probe",
+        "counter": 17,
+        "status": "ok",
+        "q_wxyz": [0.5, 0.5, -0.5, 0.5],
+        "p_mm": [10.0, -20.5, -1500.25],
+        "quality": 0.12,
     },
     "distance": {"host_ns": 1_000_100_000, "device": "probe", "counter": 9, "d_mm": 23.4, "status_bits": 0},
-    "pair": {"t_s": 1.0001, "d_mm": 23.4, "R": EYE, "p_mm": [10.0, -20.5, -1500.25], "bracket": 16,
-             "cov_p_mm2": None, "cov_r_rad2": None},
+    "pair": {
+        "t_s": 1.0001,
+        "d_mm": 23.4,
+        "R": EYE,
+        "p_mm": [10.0, -20.5, -1500.25],
+        "bracket": 16,
+        "cov_p_mm2": None,
+        "cov_r_rad2": None,
+    },
     "command": {"verb": "start", "args": {"mode": "localize"}, "host_ns": 999_000_000},
     "estimate": {
-        "schema": "seedloc.seed/1", "node": "cart1", "seq": 3, "t_unix_s": 1797126301.5, "frame": "tracker",
-        "position_mm": [1.0, 2.0, -1490.0], "covariance_mm2": EYE, "r95_mm": 0.8, "weak_axis": [0.0, 0.0, 1.0],
-        "state": "converging", "stop_ready": False, "n_used": 120, "n_rejected": 2, "residual_rms_mm": None,
-        "gdop": 2.5, "coverage": 7, "time_offset_s": 0.012,
+        "schema": "seedloc.seed/1",
+        "node": "cart1",
+        "seq": 3,
+        "t_unix_s": 1797126301.5,
+        "frame": "tracker",
+        "position_mm": [1.0, 2.0, -1490.0],
+        "covariance_mm2": EYE,
+        "r95_mm": 0.8,
+        "weak_axis": [0.0, 0.0, 1.0],
+        "state": "converging",
+        "stop_ready": False,
+        "n_used": 120,
+        "n_rejected": 2,
+        "residual_rms_mm": None,
+        "gdop": 2.5,
+        "coverage": 7,
+        "time_offset_s": 0.012,
     },
-    "event": {"schema": "seedloc.event/1", "node": "cart1", "kind": "tip-calibrated", "t_unix_s": 1797126302.0,
-              "residual_rms_mm": 0.3},
-    "config": {"schema": "seedloc.config/1", "config": {"node": "cart1", "devices": {"probe": "probe+emu://"}},
-               "calibration": None, "wall_offset_s": 1797120000.25},
-    "calibration": {"tip_mm": [0.1, -0.2, 150.3], "time_offset_s": 0.011, "source": "tip-calibration",
-                    "tip_covariance_mm2": EYE, "seed_mm": [1.0, 2.0, -1490.0], "n_used": 3000, "n_rejected": 12},
-}  # fmt: skip
+    "event": {
+        "schema": "seedloc.event/1",
+        "node": "cart1",
+        "kind": "tip-calibrated",
+        "t_unix_s": 1797126302.0,
+        "residual_rms_mm": 0.3,
+    },
+    "config": {
+        "schema": "seedloc.config/1",
+        "config": {"node": "cart1", "devices": {"probe": "probe+emu://"}},
+        "calibration": None,
+        "wall_offset_s": 1797120000.25,
+    },
+    "calibration": {
+        "tip_mm": [0.1, -0.2, 150.3],
+        "time_offset_s": 0.011,
+        "source": "tip-calibration",
+        "tip_covariance_mm2": EYE,
+        "seed_mm": [1.0, 2.0, -1490.0],
+        "n_used": 3000,
+        "n_rejected": 12,
+    },
+}
 
 
 def _distance(i: int, d_mm: float | None = 20.0) -> dict[str, Any]:
@@ -277,11 +330,14 @@ def test_recording_reader_streams_in_file_order_then_reports(tmp_path: Path) -> 
     ("payload", "field"),
     [
         ({**SAMPLES["estimate"], "r95_mm": math.nan}, "r95_mm"),
-        ({**SAMPLES["estimate"], "covariance_mm2": [[1.0, 0, 0], [0, 1.0, math.inf], [0, 0, 1.0]]}, "covariance_mm2[1][2]"),
+        (
+            {**SAMPLES["estimate"], "covariance_mm2": [[1.0, 0, 0], [0, 1.0, math.inf], [0, 0, 1.0]]},
+            "covariance_mm2[1][2]",
+        ),
         ({**SAMPLES["estimate"], "position_mm": np.array([1.0, np.nan, 3.0])}, "position_mm[1]"),
         ({**SAMPLES["estimate"], "extra": {"deep": [0.0, -math.inf]}}, "extra.deep[1]"),
     ],
-)  # fmt: skip
+)
 def test_non_finite_values_are_refused_naming_the_field(
     tmp_path: Path, payload: dict[str, Any], field: str
 ) -> None:
@@ -529,9 +585,7 @@ def test_a_file_cut_at_any_byte_reads_every_whole_chunk_before_the_cut(tmp_path:
         cut_path.write_bytes(data[:cut])
         messages, report = rec.read_recording(cut_path)
         # log time is 1 ms * (i + 1), so the chunks wholly before the cut hold exactly these messages
-        expected = sum(
-            (last - first) // 1_000_000 + 1 for start, end, first, last in spans if end <= cut
-        )  # fmt: skip
+        expected = sum((last - first) // 1_000_000 + 1 for start, end, first, last in spans if end <= cut)
         assert len(messages) == expected, (cut, report.detail)
         assert [m.payload for m in messages] == sent[:expected], cut
         assert not report.complete, cut
@@ -729,10 +783,18 @@ def test_default_state_dir_prefers_systemd_then_xdg_then_home(
 def test_replay_says_how_far_a_changed_estimator_moved_the_seed() -> None:
     from seedloc.service.replay import _position_differences
 
-    rec = [{"position_mm": [0.0, 0.0, 0.0], "r95_mm": 2.0}, {"position_mm": [1.0, 0.0, 0.0], "r95_mm": 0.5},
-           {"position_mm": None, "r95_mm": None}, {"position_mm": [5.0, 5.0, 5.0], "r95_mm": 0.1}]  # fmt: skip
-    rep = [{"position_mm": [0.0, 0.3, 0.4], "r95_mm": 2.0}, {"position_mm": [1.0, 0.0, 0.1], "r95_mm": 0.5},
-           {"position_mm": [9.0, 9.0, 9.0], "r95_mm": 1.0}, {"position_mm": [5.0, 5.0, 5.0], "r95_mm": 0.1}]  # fmt: skip
+    rec = [
+        {"position_mm": [0.0, 0.0, 0.0], "r95_mm": 2.0},
+        {"position_mm": [1.0, 0.0, 0.0], "r95_mm": 0.5},
+        {"position_mm": None, "r95_mm": None},
+        {"position_mm": [5.0, 5.0, 5.0], "r95_mm": 0.1},
+    ]
+    rep = [
+        {"position_mm": [0.0, 0.3, 0.4], "r95_mm": 2.0},
+        {"position_mm": [1.0, 0.0, 0.1], "r95_mm": 0.5},
+        {"position_mm": [9.0, 9.0, 9.0], "r95_mm": 1.0},
+        {"position_mm": [5.0, 5.0, 5.0], "r95_mm": 0.1},
+    ]
     d = _position_differences(rec, rep)
     assert d is not None
     assert d["max_mm"] == pytest.approx(0.5) and d["median_mm"] == pytest.approx(0.1)

@@ -690,7 +690,13 @@ def test_ui_notifies_ready_and_exits_78_on_a_bad_token_file(manager: FakeManager
         if proc.poll() is None:
             proc.kill()
             proc.communicate(timeout=10)
-    bad = subprocess.run([*cmd, "--token-file", str(tmp_path / "missing.token")], env=env, capture_output=True,
-                         text=True, timeout=60, check=False)  # fmt: skip
+    bad = subprocess.run(
+        [*cmd, "--token-file", str(tmp_path / "missing.token")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert bad.returncode == 78
     assert "missing.token: cannot read" in bad.stderr

@@ -64,7 +64,7 @@ def stream(scene: Scene, t0_ns: int, seconds: float, in_range: bool = True) -> l
             (t0_ns + round(td[j] * 1e9), 1, DistanceSample(t0_ns + round(td[j] * 1e9), int(kd[j]), reading))
         )
     out.sort(key=lambda x: (x[0], x[1]))
-    return [s for _, _, s in out]  # fmt: skip
+    return [s for _, _, s in out]
 
 
 def feed(p: Pipeline, samples: Sequence[Sample]) -> list[Output]:
@@ -359,8 +359,11 @@ def test_a_simulated_day_of_sessions_at_100_days_of_uptime() -> None:
         assert est["t_unix_s"] - est["t_mono_s"] == pytest.approx(1.7e9, abs=1e-5)
         assert p.state == "idle"
         # Idle: the tracker keeps streaming with the probe out of view; nothing is kept.
-        idle = [dataclasses.replace(s, status=PoseStatus.MISSING) for s in stream(scene, t0 + 10 * 10**9, 3.0)
-                if isinstance(s, PoseSample)]  # fmt: skip
+        idle = [
+            dataclasses.replace(s, status=PoseStatus.MISSING)
+            for s in stream(scene, t0 + 10 * 10**9, 3.0)
+            if isinstance(s, PoseSample)
+        ]
         feed(p, idle)
         assert p.status()["buffered"] == {"poses": 0, "distances": 0}
         assert p.n_out_of_order == 0

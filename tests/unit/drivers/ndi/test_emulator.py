@@ -201,7 +201,11 @@ def test_roms_and_fault_parsing() -> None:
     assert rom_tool_name(b"NDI\x00" + bytes(748)) is None
     f = parse_faults("drop@2,stall@1+1.5,disconnect@10,oov@3+2")
     assert [(x.kind, x.at_s, x.duration_s) for x in f.schedule] == [
-        ("drop", 2.0, None), ("stall", 1.0, 1.5), ("disconnect", 10.0, None), ("oov", 3.0, 2.0)]  # fmt: skip
+        ("drop", 2.0, None),
+        ("stall", 1.0, 1.5),
+        ("disconnect", 10.0, None),
+        ("oov", 3.0, 2.0),
+    ]
     with pytest.raises(ValueError, match="bad NDI fault"):
         parse_faults("explode@1")
     with pytest.raises(ValueError, match="rate must be"):

@@ -42,16 +42,23 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     procs: list[subprocess.Popen[bytes]] = []
     try:
         procs.append(start_ndi_emulator(ndi_port, epoch_ns, folder / "ndi.log"))
-        cfg = write_config(folder, "calpage", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns,
-                           {"enabled": False})  # fmt: skip
+        cfg = write_config(
+            folder, "calpage", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns, {"enabled": False}
+        )
         # The daemon, the ui and the browser start side by side: each takes seconds to import on a busy box.
         with open(folder / "daemon.log", "wb") as f:
-            daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
-                                      stdout=subprocess.PIPE, stderr=f)  # fmt: skip
+            daemon = subprocess.Popen(
+                [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
+                stdout=subprocess.PIPE,
+                stderr=f,
+            )
         procs.append(daemon)
         with open(folder / "ui.log", "wb") as f:
-            ui = subprocess.Popen([*PY, "ui", "--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}"],
-                                  stdout=subprocess.PIPE, stderr=f)  # fmt: skip
+            ui = subprocess.Popen(
+                [*PY, "ui", "--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}"],
+                stdout=subprocess.PIPE,
+                stderr=f,
+            )
         procs.append(ui)
         from playwright.sync_api import sync_playwright
 

@@ -11,9 +11,20 @@ import zenoh
 
 from tests.unit.service.ui.test_server import NODE, run, system
 
-DETAIL = {"schema": "seedloc.calibration-detail/1", "node": NODE, "kind": "time-calibration", "time_offset_s": 0.04,
-          "residuals": {"n": 2, "shown": 2, "t_s": [0.0, 0.1], "d_mm": [20.0, 21.0], "resid_mm": [0.1, -0.2],
-                        "rejected": [1]}}  # fmt: skip
+DETAIL = {
+    "schema": "seedloc.calibration-detail/1",
+    "node": NODE,
+    "kind": "time-calibration",
+    "time_offset_s": 0.04,
+    "residuals": {
+        "n": 2,
+        "shown": 2,
+        "t_s": [0.0, 0.1],
+        "d_mm": [20.0, 21.0],
+        "resid_mm": [0.1, -0.2],
+        "rejected": [1],
+    },
+}
 
 
 def test_the_calibration_page_is_served_with_a_same_origin_policy() -> None:

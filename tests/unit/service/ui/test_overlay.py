@@ -50,9 +50,12 @@ def _shot(page: Any, name: str) -> None:
 K95_2 = 7.814727903251178
 # A calibrated 1280×720 camera with real-looking distortion; the frames go out at 640×360.
 CAM = CameraModel(
-    1280, 720, np.array([[905.0, 0.0, 641.3], [0.0, 903.0, 355.2], [0.0, 0.0, 1.0]]),
-    np.array([-0.11, 0.07, 0.0012, -0.0007, -0.02]), name="bench-cam",
-)  # fmt: skip
+    1280,
+    720,
+    np.array([[905.0, 0.0, 641.3], [0.0, 903.0, 355.2], [0.0, 0.0, 1.0]]),
+    np.array([-0.11, 0.07, 0.0012, -0.0007, -0.02]),
+    name="bench-cam",
+)
 R_EST_TO_CAM = cv2.Rodrigues(np.array([0.12, -0.2, 0.05]))[0]
 T_EST_TO_CAM = np.array([15.0, -8.0, 40.0])
 SEED_CAM_MM = np.array([62.0, -41.0, 310.0])  # where the camera sees the seed
@@ -61,10 +64,18 @@ COV_MM2 = np.array([[9.0, 2.0, -1.0], [2.0, 4.0, 0.5], [-1.0, 0.5, 16.0]])
 
 
 def _peer(listen: list[str]) -> zenoh.Session:
-    return zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "listen": {"endpoints": listen}, "connect": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    })))  # fmt: skip
+    return zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "peer",
+                    "listen": {"endpoints": listen},
+                    "connect": {"endpoints": []},
+                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                }
+            )
+        )
+    )
 
 
 def _wait(cond: Any, timeout_s: float = 15.0) -> bool:
@@ -83,26 +94,65 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     session = _peer([f"tcp/127.0.0.1:{zport}"])
     frames = FramePublisher(session, f"seedloc/{NODE}", NODE, VideoSettings(fps=10, width=640), 0.0)
     frames.start()
-    pubs = {k: session.declare_publisher(f"seedloc/{NODE}/{k}", encoding=zenoh.Encoding.APPLICATION_JSON)
-            for k in ("status", "health/camera", "seed")}  # fmt: skip
+    pubs = {
+        k: session.declare_publisher(f"seedloc/{NODE}/{k}", encoding=zenoh.Encoding.APPLICATION_JSON)
+        for k in ("status", "health/camera", "seed")
+    }
     done = threading.Event()
 
     def beat() -> None:  # the daemon's 1 s status and health, so the page sees a live camera
         while not done.wait(0.5):
-            pubs["status"].put(json.dumps({"schema": "seedloc.status/1", "node": NODE, "state": "localizing",
-                                           "message": "", "calibration": None, "devices": {}, "recording": None}))  # fmt: skip
-            pubs["health/camera"].put(json.dumps({
-                "schema": "seedloc.health/1", "node": NODE, "device": "camera", "connected": True,
-                "url": "camera+file:///data/run.avi?calib=cam.yaml", "rate_hz": 30.0, "errors": 0, "reconnects": 0,
-                "last_error": None, "last_sample_age_s": 0.01, "stopped": None, "driver": {}}))  # fmt: skip
+            pubs["status"].put(
+                json.dumps(
+                    {
+                        "schema": "seedloc.status/1",
+                        "node": NODE,
+                        "state": "localizing",
+                        "message": "",
+                        "calibration": None,
+                        "devices": {},
+                        "recording": None,
+                    }
+                )
+            )
+            pubs["health/camera"].put(
+                json.dumps(
+                    {
+                        "schema": "seedloc.health/1",
+                        "node": NODE,
+                        "device": "camera",
+                        "connected": True,
+                        "url": "camera+file:///data/run.avi?calib=cam.yaml",
+                        "rate_hz": 30.0,
+                        "errors": 0,
+                        "reconnects": 0,
+                        "last_error": None,
+                        "last_sample_age_s": 0.01,
+                        "stopped": None,
+                        "driver": {},
+                    }
+                )
+            )
 
     beater = threading.Thread(target=beat, name="test-overlay-beat")
     beater.start()
     procs: list[subprocess.Popen[bytes]] = []
     try:
         with open(folder / "ui.log", "wb") as f:
-            ui = subprocess.Popen([*PY, "ui", "--node", NODE, "--connect", f"tcp/127.0.0.1:{zport}",
-                                   "--listen", f"127.0.0.1:{free_port()}"], stdout=subprocess.PIPE, stderr=f)  # fmt: skip
+            ui = subprocess.Popen(
+                [
+                    *PY,
+                    "ui",
+                    "--node",
+                    NODE,
+                    "--connect",
+                    f"tcp/127.0.0.1:{zport}",
+                    "--listen",
+                    f"127.0.0.1:{free_port()}",
+                ],
+                stdout=subprocess.PIPE,
+                stderr=f,
+            )
         procs.append(ui)
         assert ui.stdout is not None
         line = ui.stdout.readline()
@@ -194,12 +244,27 @@ def test_the_page_draws_the_seed_where_the_projection_puts_it(cart: dict[str, An
     frames: FramePublisher = cart["frames"]
     page.wait_for_selector("#video", state="visible")  # a camera's health: the video panel is shown
     assert _wait(lambda: frames.watching), "seedloc ui did not subscribe to camera/frame for the page"
-    seed = json.dumps({
-        "schema": "seedloc.seed/1", "node": NODE, "seq": 77, "t_unix_s": time.time(), "frame": "tracker",
-        "position_mm": SEED_MM.tolist(), "covariance_mm2": COV_MM2.tolist(), "r95_mm": 11.2,
-        "weak_axis": [0.0, 0.0, 1.0], "state": "converging", "stop_ready": False, "n_used": 100, "n_rejected": 0,
-        "residual_rms_mm": 0.5, "gdop": 3.0, "coverage": 10, "time_offset_s": 0.0,
-    })  # fmt: skip
+    seed = json.dumps(
+        {
+            "schema": "seedloc.seed/1",
+            "node": NODE,
+            "seq": 77,
+            "t_unix_s": time.time(),
+            "frame": "tracker",
+            "position_mm": SEED_MM.tolist(),
+            "covariance_mm2": COV_MM2.tolist(),
+            "r95_mm": 11.2,
+            "weak_axis": [0.0, 0.0, 1.0],
+            "state": "converging",
+            "stop_ready": False,
+            "n_used": 100,
+            "n_rejected": 0,
+            "residual_rms_mm": 0.5,
+            "gdop": 3.0,
+            "coverage": 10,
+            "time_offset_s": 0.0,
+        }
+    )
     yy, xx = np.mgrid[0:720, 0:1280]
     gray = (100 + 40 * np.sin(xx / 37.0) * np.cos(yy / 23.0)).astype(np.uint8)  # a textured scene
     to_cam = Transform(R_EST_TO_CAM, T_EST_TO_CAM)

@@ -54,33 +54,67 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         procs.append(start_ndi_emulator(ndi_port, epoch_ns, folder / "ndi.log"))
         zenoh_table = {"listen": [f"tcp/127.0.0.1:{zport}"]}
         tools_port = free_port()
-        tools = zenoh.open(zenoh.Config.from_json5(json.dumps({
-            "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{tools_port}"]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        })))  # fmt: skip
+        tools = zenoh.open(
+            zenoh.Config.from_json5(
+                json.dumps(
+                    {
+                        "mode": "peer",
+                        "listen": {"endpoints": [f"tcp/127.0.0.1:{tools_port}"]},
+                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                    }
+                )
+            )
+        )
         sessions.append(tools)
         cfg = write_config(folder, "uipage", zenoh_table, ndi_port, epoch_ns, {"enabled": False})
         with open(folder / "daemon.log", "wb") as f:
-            daemon = subprocess.Popen([*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
-                                      stdout=subprocess.PIPE, stderr=f)  # fmt: skip
+            daemon = subprocess.Popen(
+                [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
+                stdout=subprocess.PIPE,
+                stderr=f,
+            )
         procs.append(daemon)
         assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
         operator, op_url = start_ui(
-            ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{zport}",
-             "--connect", f"tcp/127.0.0.1:{tools_port}"], folder / "ui.log")  # fmt: skip
+            [
+                "--config",
+                str(cfg),
+                "--listen",
+                f"127.0.0.1:{free_port()}",
+                "--connect",
+                f"tcp/127.0.0.1:{zport}",
+                "--connect",
+                f"tcp/127.0.0.1:{tools_port}",
+            ],
+            folder / "ui.log",
+        )
         procs.append(operator)
         (folder / "ui.token").write_text(TOKEN + "\n")
         lan, lan_url = start_ui(
-            ["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}", "--no-loopback-operator",
-             "--token-file", str(folder / "ui.token")], folder / "ui-lan.log")  # fmt: skip
+            [
+                "--config",
+                str(cfg),
+                "--listen",
+                f"127.0.0.1:{free_port()}",
+                "--no-loopback-operator",
+                "--token-file",
+                str(folder / "ui.token"),
+            ],
+            folder / "ui-lan.log",
+        )
         procs.append(lan)
         from playwright.sync_api import sync_playwright
 
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             try:
-                yield {"browser": browser, "url": op_url, "lan_url": lan_url, "folder": folder,
-                       "tools": tools}  # fmt: skip
+                yield {
+                    "browser": browser,
+                    "url": op_url,
+                    "lan_url": lan_url,
+                    "folder": folder,
+                    "tools": tools,
+                }
             finally:
                 browser.close()
     finally:
@@ -278,11 +312,20 @@ def _tool_message(name: str, tip_mm: np.ndarray, seed_mm: np.ndarray, sd_mm: flo
     d = float(np.linalg.norm(v))
     axis = np.array([0.0, 0.0, -1.0])
     return {
-        "schema": "seedloc.tool/1", "node": "uipage", "tool": name, "t_unix_s": time.time(), "frame": "tracker",
-        "tip_mm": tip_mm.tolist(), "axis": axis.tolist(), "frame_counter": i, "distance_mm": d,
-        "direction": (v / d).tolist(), "distance_sd_mm": sd_mm,
-        "ahead_deg": float(np.degrees(np.arccos(np.clip(axis @ v / d, -1, 1)))), "seed_seq": 1,
-    }  # fmt: skip
+        "schema": "seedloc.tool/1",
+        "node": "uipage",
+        "tool": name,
+        "t_unix_s": time.time(),
+        "frame": "tracker",
+        "tip_mm": tip_mm.tolist(),
+        "axis": axis.tolist(),
+        "frame_counter": i,
+        "distance_mm": d,
+        "direction": (v / d).tolist(),
+        "distance_sd_mm": sd_mm,
+        "ahead_deg": float(np.degrees(np.arccos(np.clip(axis @ v / d, -1, 1)))),
+        "seed_seq": 1,
+    }
 
 
 def test_navigated_tools_show_their_distance_and_are_drawn_then_go_stale(
@@ -300,8 +343,11 @@ def test_navigated_tools_show_their_distance_and_are_drawn_then_go_stale(
     def publish(i: int) -> None:
         for name, tip in tips.items():
             sent[name] = _tool_message(name, tip, seed, sds[name], i)
-            cart["tools"].put(f"seedloc/uipage/tool/{name}", json.dumps(sent[name]),
-                              encoding=zenoh.Encoding.APPLICATION_JSON)  # fmt: skip
+            cart["tools"].put(
+                f"seedloc/uipage/tool/{name}",
+                json.dumps(sent[name]),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
 
     def publishing() -> None:  # at 20 Hz, as a tracker that sees both tools, until told to stop
         i = 0

@@ -37,10 +37,17 @@ class FakeDaemon:
     """The daemon's side of the zenoh contract, enough for the ui: publish, answer cmd/*, keep queries."""
 
     def __init__(self, port: int) -> None:
-        self.session = zenoh.open(zenoh.Config.from_json5(json.dumps({
-            "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        })))  # fmt: skip
+        self.session = zenoh.open(
+            zenoh.Config.from_json5(
+                json.dumps(
+                    {
+                        "mode": "peer",
+                        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                    }
+                )
+            )
+        )
         self.queryable = self.session.declare_queryable(f"seedloc/{NODE}/cmd/*")
         self.queries: list[tuple[str, str]] = []
         self.state = "localizing"
@@ -108,11 +115,24 @@ def run(test: Callable[[], Awaitable[None]]) -> None:
 
 
 SEED = {
-    "schema": "seedloc.seed/1", "node": NODE, "seq": 7, "t_unix_s": 1.0, "frame": "tracker",
-    "position_mm": [1.0, 2.0, 3.0], "covariance_mm2": [[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
-    "r95_mm": 0.56, "weak_axis": [1.0, 0.0, 0.0], "state": "converging", "stop_ready": False, "n_used": 40,
-    "n_rejected": 1, "residual_rms_mm": 0.5, "gdop": 3.0, "coverage": 5, "time_offset_s": 0.0,
-}  # fmt: skip
+    "schema": "seedloc.seed/1",
+    "node": NODE,
+    "seq": 7,
+    "t_unix_s": 1.0,
+    "frame": "tracker",
+    "position_mm": [1.0, 2.0, 3.0],
+    "covariance_mm2": [[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
+    "r95_mm": 0.56,
+    "weak_axis": [1.0, 0.0, 0.0],
+    "state": "converging",
+    "stop_ready": False,
+    "n_used": 40,
+    "n_rejected": 1,
+    "residual_rms_mm": 0.5,
+    "gdop": 3.0,
+    "coverage": 5,
+    "time_offset_s": 0.0,
+}
 
 
 def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon() -> None:
@@ -145,8 +165,13 @@ def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon
                 # A refusal comes back with the daemon's own text.
                 await ws.send_json({"type": "cmd", "id": 3, "verb": "calibrate-tip"})
                 r = await until(ws, lambda m: m["type"] == "reply")
-                assert r == {"type": "reply", "id": 3, "verb": "calibrate-tip", "ok": False,
-                             "error": "calibrate-tip needs state tip-calibration (now localizing)"}  # fmt: skip
+                assert r == {
+                    "type": "reply",
+                    "id": 3,
+                    "verb": "calibrate-tip",
+                    "ok": False,
+                    "error": "calibrate-tip needs state tip-calibration (now localizing)",
+                }
             assert daemon.queries == [("stop", ""), ("start", '{"mode":"localize"}'), ("calibrate-tip", "")]
 
     run(body)
@@ -329,8 +354,15 @@ def test_a_message_that_is_not_strict_json_is_ignored_and_the_next_one_delivered
 def test_link_is_lost_after_the_status_stops_and_comes_back_with_it(monkeypatch: pytest.MonkeyPatch) -> None:
     # Nothing arrives once the daemon is gone, so no message can tell the ui: its timer must.
     monkeypatch.setattr(ui, "LINK_LOST_S", 0.5)
-    status = {"schema": "seedloc.status/1", "node": NODE, "state": "idle", "message": "", "calibration": None,
-              "devices": {}, "recording": None}  # fmt: skip
+    status = {
+        "schema": "seedloc.status/1",
+        "node": NODE,
+        "state": "idle",
+        "message": "",
+        "calibration": None,
+        "devices": {},
+        "recording": None,
+    }
 
     async def body() -> None:
         async with (
@@ -461,8 +493,12 @@ def test_cli_options_read_the_token_file_and_refuse_a_short_token(tmp_path: Path
     ui.add_ui_arguments(p)
     o = ui.options_from_args(p.parse_args(["--config", str(cfg), "--listen", "127.0.0.1:9001"]))
     assert (o.node, o.listen, o.connect, o.token, o.loopback_operator) == (
-        "cart", "127.0.0.1:9001", ("tcp/127.0.0.1:7999",), TOKEN, True,
-    )  # fmt: skip
+        "cart",
+        "127.0.0.1:9001",
+        ("tcp/127.0.0.1:7999",),
+        TOKEN,
+        True,
+    )
     tok.write_text("short")
     with pytest.raises(UserError, match="at least 16 characters"):
         ui.options_from_args(p.parse_args(["--config", str(cfg)]))
@@ -580,11 +616,20 @@ def test_camera_frames_go_only_to_pages_that_ask_and_a_slow_page_gets_the_newest
 def _tool(name: str, i: int) -> dict[str, Any]:
     """A tool/<name> message as the daemon publishes it (service/navigation.py); `frame_counter` numbers it."""
     return {
-        "schema": "seedloc.tool/1", "node": NODE, "tool": name, "t_unix_s": 1.0 + i / 60, "frame": "tracker",
-        "tip_mm": [1.0, 2.0, 3.0 + 20.0], "axis": [0.0, 0.0, 1.0], "frame_counter": i,
-        "distance_mm": 20.0 + i * 1e-3, "direction": [0.0, 0.0, -1.0], "distance_sd_mm": 0.3,
-        "ahead_deg": 180.0, "seed_seq": 7,
-    }  # fmt: skip
+        "schema": "seedloc.tool/1",
+        "node": NODE,
+        "tool": name,
+        "t_unix_s": 1.0 + i / 60,
+        "frame": "tracker",
+        "tip_mm": [1.0, 2.0, 3.0 + 20.0],
+        "axis": [0.0, 0.0, 1.0],
+        "frame_counter": i,
+        "distance_mm": 20.0 + i * 1e-3,
+        "direction": [0.0, 0.0, -1.0],
+        "distance_sd_mm": 0.3,
+        "ahead_deg": 180.0,
+        "seed_seq": 7,
+    }
 
 
 def test_tool_messages_reach_the_page_and_a_new_page_gets_each_tools_latest_with_its_age() -> None:
@@ -640,10 +685,13 @@ def test_a_flood_of_tool_messages_does_not_delay_or_push_out_a_seed() -> None:
                     if i % 3 == 2:
                         await asyncio.sleep(0.001)  # the ui's loop takes them meanwhile, as it would
                 async with asyncio.timeout(10):  # until the ui has taken the seed and each tool's last
-                    while not ("seed" in server.latest and all(
-                        server.latest.get(f"tool/{t}", {}).get("frame_counter") == 2 * n - 3 + k
-                        for k, t in enumerate(names)
-                    )):  # fmt: skip
+                    while not (
+                        "seed" in server.latest
+                        and all(
+                            server.latest.get(f"tool/{t}", {}).get("frame_counter") == 2 * n - 3 + k
+                            for k, t in enumerate(names)
+                        )
+                    ):
                         await asyncio.sleep(0.01)
                 # Nothing of the tools waits in the page's queue, and one message at most per tool beside it.
                 assert not any('"key":"tool/' in text for text in page.queue)
@@ -665,8 +713,10 @@ def test_a_flood_of_tool_messages_does_not_delay_or_push_out_a_seed() -> None:
                 # Until the seed and each tool's newest are in (a loaded box may pause the link for longer
                 # than any fixed silence), then whatever else comes: nothing more should.
                 async with asyncio.timeout(10):
-                    while not ("seed" in [m.get("key") for m in received]
-                               and sum(newest_of_each(m) for m in received) == len(names)):  # fmt: skip
+                    while not (
+                        "seed" in [m.get("key") for m in received]
+                        and sum(newest_of_each(m) for m in received) == len(names)
+                    ):
                         received.append(await slow.receive_json())
                 with contextlib.suppress(TimeoutError):
                     while True:
