@@ -156,80 +156,50 @@ class AnchorResult:
     solved: Solved | None
 
 
+@dataclass(frozen=True)
+class _Batch:
+    """The pairs an anchor solves over, with their tips and tip covariances, the prior on the seed, and
+    (tracking) the time the seed's velocity is referred to."""
+
+    pairs: Pairs
+    tips: FloatArray
+    sigs: FloatArray
+    prior: Prior | None
+    t_ref: float | None = None
+
+    def model(self, a: AnchorInput, opts: solve.SolveOptions | None = None) -> solve.PairModel:
+        return solve.PairModel(
+            self.pairs,
+            a.tip,
+            a.opts if opts is None else opts,
+            prior=self.prior,
+            velocity_t_ref=self.t_ref,
+            velocity_sd_mm_s=a.cfg.velocity_sd_mm_s,
+            tips_mm=self.tips,
+            sig_tip=self.sigs,
+        )
+
+    def subset(self, keep: NDArray[np.bool_]) -> _Batch:
+        return _Batch(self.pairs.subset(keep), self.tips[keep], self.sigs[keep], self.prior, self.t_ref)
+
+
 def solve_anchor(a: AnchorInput) -> AnchorResult:
     """The warm-started robust batch over the snapshot's pairs (see live.py's module docstring)."""
-    cfg = a.cfg
-    pairs, tips, sigs = a.pairs, a.tips, a.sigs
-    prior = a.prior
-    tracking = a.tracking
+    tracking, batch = _window(a)
     nothing = AnchorResult(
         a, tracking, False, a.spec, a.noise_learned_t, None, a.eiv_shift, a.tau, None, None
     )
-    t_ref = None
-    if cfg.tracking:
-        tracking = _detect_step(a, pairs)
-        start = max(tracking.window_start_t, a.t - cfg.tracking_window_s)
-        keep = pairs.t_s >= start
-        pairs, tips, sigs = pairs.subset(keep), tips[keep], sigs[keep]
-        t_ref = a.t
-        tracking, prior = _window_prior(cfg, tracking, a.prior, start, a.t)
-        nothing = dataclasses.replace(nothing, tracking=tracking)
-    if len(pairs) < cfg.min_pairs:
+    if len(batch.pairs) < a.cfg.min_pairs:
         return nothing
-    x0 = a.x0 if t_ref is None else np.r_[a.x0, tracking.velocity]
-    model = solve.PairModel(
-        pairs,
-        a.tip,
-        a.opts,
-        prior=prior,
-        velocity_t_ref=t_ref,
-        velocity_sd_mm_s=cfg.velocity_sd_mm_s,
-        tips_mm=tips,
-        sig_tip=sigs,
-    )
     # Warm start: the robust scale of the last anchor is held for the solve and re-estimated after.
-    warm = a.batch_cov is not None and a.n_pairs >= cfg.young_pairs
-    fit = solve.solve_pairs(
-        model,
-        x0,
-        max_iter=1 if warm else 12,
-        scale=a.batch_scale if warm else None,
-        eiv_steps=1 if warm else 3,
-    )
+    warm = a.batch_cov is not None and a.n_pairs >= a.cfg.young_pairs
+    fit = _fit(a, batch, tracking, warm)
     nothing = dataclasses.replace(nothing, ran=True)
-    # While young, every anchor also tries fresh starts (two more solves, on few pairs): skipping some
-    # let a wrong early basin through as stop-ready (S1 seed 13: 20 mm off at r95 0.7 mm, 1.8 s in).
-    if not warm or not _in_front(a.tip, fit.x[:3], pairs, tips):
-        fit = _best_start(a.tip, model, pairs, tips, fit)
-    if not np.all(np.isfinite(fit.x)):
+    gated = None if fit is None else _without_bad_poses(a, batch, fit, warm)
+    if gated is None:
         return nothing
-    bad = _bad_poses(cfg, pairs, fit) if t_ref is None else np.zeros(0, dtype=np.int64)
-    n_gated_out = 0
-    if len(bad):
-        # A gross pose error spoils every reading interpolated from it, some by little enough to pass
-        # as inliers and all biased the same way: leave them out, as the batch does (solve._gate_poses).
-        uses = pairs.bracket[:, None] + np.arange(-1, 3)  # the poses a tip may be interpolated from
-        keep = np.asarray(~np.isin(uses, bad).any(axis=1))
-        if keep.sum() < cfg.min_tau_pairs:  # most of it "bad": the fit is what is wrong
-            return nothing
-        n_gated_out = int((~keep).sum())
-        pairs, tips, sigs = pairs.subset(keep), tips[keep], sigs[keep]
-        model = solve.PairModel(pairs, a.tip, a.opts, prior=prior, tips_mm=tips, sig_tip=sigs)
-        fit = solve.solve_pairs(model, fit.x, max_iter=2 if warm else 12, scale=fit.scale)
-        if not np.all(np.isfinite(fit.x)):
-            return nothing
-    opts, spec, learned_t, learned_sigs = a.opts, a.spec, a.noise_learned_t, None
-    eiv_shift = a.eiv_shift
-    learned = _learn_noise(a, fit, pairs)
-    if learned is not None:
-        spec, learned_sigs = learned
-        opts, learned_t = dataclasses.replace(a.opts, spec=spec), a.t
-        if opts.eiv:
-            # As the batch (solve._final): the EIV correction is known to within EIV_REL_SD of its shift.
-            m0 = solve.PairModel(
-                pairs, a.tip, dataclasses.replace(opts, eiv=False), prior=prior, tips_mm=tips, sig_tip=sigs
-            )
-            eiv_shift = fit.x[:3] - solve.solve_pairs(m0, fit.x, max_iter=4, scale=fit.scale).x[:3]
+    batch, fit, bad, n_gated_out = gated
+    opts, spec, learned_t, learned_sigs, eiv_shift = _noise(a, batch, fit)
     x_anchor, tau, repaired = _step_time_offset(a, opts, spec, learned_t, fit, bad)
     # Marginal over τ (the seed moves by ∂s/∂τ for every second τ is off) and over the EIV correction.
     cov = (
@@ -238,8 +208,7 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
         + solve.EIV_REL_SD**2 * np.outer(eiv_shift, eiv_shift)
     )
     cov = 0.5 * (cov + cov.T)
-    scale = solve._robust_scale(fit.z) if warm else fit.scale
-    if t_ref is not None:
+    if batch.t_ref is not None:
         velocity = fit.x[3:6].copy()
         tracking = dataclasses.replace(
             tracking,
@@ -247,19 +216,76 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
             anchor_x=(fit.x[:3].copy(), velocity.copy(), a.t),
             history=(*tracking.history, (a.t, fit.x[:3].copy(), velocity.copy(), cov.copy())),
         )
-    view = _view(cfg, fit, pairs, cov, n_gated_out, tau.identified)
-    return AnchorResult(
-        a,
-        tracking,
-        True,
-        spec,
-        learned_t,
-        learned_sigs,
-        eiv_shift,
-        tau,
-        repaired,
-        Solved(np.asarray(x_anchor, dtype=float), cov, scale, len(pairs), view),
+    scale = solve._robust_scale(fit.z) if warm else fit.scale
+    view = _view(a.cfg, fit, batch.pairs, cov, n_gated_out, tau.identified)
+    solved = Solved(np.asarray(x_anchor, dtype=float), cov, scale, len(batch.pairs), view)
+    return AnchorResult(a, tracking, True, spec, learned_t, learned_sigs, eiv_shift, tau, repaired, solved)
+
+
+def _window(a: AnchorInput) -> tuple[Tracking, _Batch]:
+    """Every pair, or in tracking mode the window's (after a step check) with its prior from before it."""
+    batch = _Batch(a.pairs, a.tips, a.sigs, a.prior)
+    if not a.cfg.tracking:
+        return a.tracking, batch
+    tracking = _detect_step(a, a.pairs)
+    start = max(tracking.window_start_t, a.t - a.cfg.tracking_window_s)
+    tracking, prior = _window_prior(a.cfg, tracking, a.prior, start, a.t)
+    window = batch.subset(a.pairs.t_s >= start)
+    return tracking, dataclasses.replace(window, prior=prior, t_ref=a.t)
+
+
+def _fit(a: AnchorInput, batch: _Batch, tracking: Tracking, warm: bool) -> solve.Fit | None:
+    """One Gauss–Newton step from the EKF's seed when warm; more, and fresh starts, when young."""
+    x0 = a.x0 if batch.t_ref is None else np.r_[a.x0, tracking.velocity]
+    model = batch.model(a)
+    fit = solve.solve_pairs(
+        model,
+        x0,
+        max_iter=1 if warm else 12,
+        scale=a.batch_scale if warm else None,
+        eiv_steps=1 if warm else 3,
     )
+    # While young, every anchor also tries fresh starts (two more solves, on few pairs): skipping some
+    # let a wrong early basin through as stop-ready (S1 seed 13: 20 mm off at r95 0.7 mm, 1.8 s in).
+    if not warm or not _in_front(a.tip, fit.x[:3], batch.pairs, batch.tips):
+        fit = _best_start(a.tip, model, batch.pairs, batch.tips, fit)
+    return fit if np.all(np.isfinite(fit.x)) else None
+
+
+def _without_bad_poses(
+    a: AnchorInput, batch: _Batch, fit: solve.Fit, warm: bool
+) -> tuple[_Batch, solve.Fit, NDArray[np.int64], int] | None:
+    """The batch and fit without the readings of poses with gross errors; None if most are "bad"."""
+    bad = _bad_poses(a.cfg, batch.pairs, fit) if batch.t_ref is None else np.zeros(0, dtype=np.int64)
+    if not len(bad):
+        return batch, fit, bad, 0
+    # A gross pose error spoils every reading interpolated from it, some by little enough to pass
+    # as inliers and all biased the same way: leave them out, as the batch does (solve._gate_poses).
+    uses = batch.pairs.bracket[:, None] + np.arange(-1, 3)  # the poses a tip may be interpolated from
+    keep = np.asarray(~np.isin(uses, bad).any(axis=1))
+    if keep.sum() < a.cfg.min_tau_pairs:  # most of it "bad": the fit is what is wrong
+        return None
+    batch = batch.subset(keep)
+    fit = solve.solve_pairs(batch.model(a), fit.x, max_iter=2 if warm else 12, scale=fit.scale)
+    return (batch, fit, bad, int((~keep).sum())) if np.all(np.isfinite(fit.x)) else None
+
+
+def _noise(
+    a: AnchorInput, batch: _Batch, fit: solve.Fit
+) -> tuple[solve.SolveOptions, NoiseSpec, float, FloatArray | None, FloatArray]:
+    """The options and noise in use after this anchor (learned here every noise_period_s), when they
+    were learned, the snapshot's tip covariances if learned here, and the EIV correction's shift."""
+    learned = _learn_noise(a, fit, batch.pairs)
+    if learned is None:
+        return a.opts, a.spec, a.noise_learned_t, None, a.eiv_shift
+    spec, sigs = learned
+    opts = dataclasses.replace(a.opts, spec=spec)
+    eiv_shift = a.eiv_shift
+    if opts.eiv:
+        # As the batch (solve._final): the EIV correction is known to within EIV_REL_SD of its shift.
+        m0 = batch.model(a, dataclasses.replace(opts, eiv=False))
+        eiv_shift = fit.x[:3] - solve.solve_pairs(m0, fit.x, max_iter=4, scale=fit.scale).x[:3]
+    return opts, spec, a.t, sigs, eiv_shift
 
 
 def _view(
@@ -318,58 +344,16 @@ def _step_time_offset(
     fit: solve.Fit,
     bad: NDArray[np.int64],
 ) -> tuple[FloatArray, TauState, Repaired | None]:
-    """Every tau_period_s, τ from the readings of the last tau_window_s, every one re-paired at τ so the
-    residuals are exact: one Gauss–Newton step in (seed, τ) with τ's prior, its covariance the batch's
-    sandwich over time blocks (solve._covariance), and ∂s/∂τ from the same normal equations.
-
-    τ's sensitivity u·q̇ uses the motion's velocity (PoseTrack.rates). A profile of the cost at τ ± a
-    step instead moves each reading between noisy poses: the change in their noise adds curvature
-    (on 2-mm, 30-Hz poses one 30-s run ended 35 ms off at an sd of 3.4 ms) and pulls τ off.
-    τ moves (and every reading is re-paired there) when the step is more than tau_repair_s and its sd.
-    Returns the seed at the τ now in use, τ's state, and the re-pairing."""
+    """Every tau_period_s, a step of τ (_tau_step). τ moves, and every reading is re-paired there, when
+    the step is more than tau_repair_s and its sd. Returns the seed at the τ now in use, τ's state, and
+    the re-pairing."""
     cfg, x, old = a.cfg, fit.x[:3], a.tau
     if cfg.tracking or a.n_pairs < cfg.min_tau_pairs or a.t - old.stepped_t < cfg.tau_period_s:
         return np.asarray(x), old, None
-    stepped = dataclasses.replace(old, stepped_t=a.t)
-    poses, dists = a.poses, a.dists
-    if len(bad):
-        valid = poses.valid.copy()
-        valid[bad] = False
-        poses = _with_valid(poses, valid)
-    k = max(a.batch_scale, fit.scale, 1.0)
-    recent = dists.t_s >= dists.t_s[-1] - cfg.tau_window_s
-    window = DistanceTrack(dists.t_s[recent], dists.d_mm[recent])
-    # Only the poses the window's readings can use (with a second to spare): the smoothed velocity costs
-    # 50 ms over a 7-minute session's 25 000 poses.
-    poses = poses.since(max(int(np.searchsorted(poses.t_s, window.t_s[0] - old.tau - 1.0)) - 2, 0))
-    pr, _ = pair_streams(poses, ready_distances(window, poses, old.tau), old.tau, cfg.max_gap_s)
-    if len(pr) < cfg.min_tau_pairs:
-        return np.asarray(x), stepped, None
-    model = solve.PairModel(pr, a.tip, opts)
-    f = solve.solve_pairs(model, x, max_iter=4, scale=k, eiv_steps=1)
-    if not np.all(np.isfinite(f.x)):
-        return np.asarray(x), stepped, None
-    vel = poses.tip_velocity(pr.bracket, pr.t_s, a.tip)
-    sd_prior = cfg.time_offset_sd_s
-    z = np.r_[f.z, (old.tau - cfg.time_offset_s) / sd_prior]
-    jac = np.zeros((len(z), 4))
-    jac[:-1, :3] = f.u * model.last_inv_sd[:, None]
-    jac[:-1, 3] = np.einsum("ni,ni->n", f.u, vel) * model.last_inv_sd  # ∂r/∂τ = u·q̇
-    jac[-1, 3] = 1.0 / sd_prior
-    c = solve.CAUCHY_C * k
-    w = np.r_[1.0 / (1.0 + (f.z / c) ** 2), 1.0]
-    h = jac.T @ (w[:, None] * jac)
-    try:
-        step = -np.linalg.solve(h, jac.T @ (w * z))
-        gain = -np.linalg.solve(h[:3, :3], h[:3, 3])
-    except np.linalg.LinAlgError:
-        return np.asarray(x), stepped, None
-    spread = solve.line_of_sight_spread(model.last_ranges) if opts.eiv else None
-    cov = solve._covariance(z, jac, k, len(f.z), True, pr.t_s, spread)
-    if not cov[3, 3] > 0:
-        return np.asarray(x), stepped, None
-    move = float(np.clip(step[3], -3 * cfg.tau_step_s, 3 * cfg.tau_step_s))
-    sd = float(np.sqrt(cov[3, 3]))
+    step = _tau_step(a, opts, fit, bad)
+    if step is None:
+        return np.asarray(x), dataclasses.replace(old, stepped_t=a.t), None
+    move, sd, gain = step
     tau = TauState(old.tau, sd, sd < solve.TAU_IDENTIFIED_FRACTION * cfg.time_offset_sd_s, a.t, gain)
     # The window's fit only measures how τ moves the seed: the anchor (all pairs) stays the estimate.
     learned = learned_t > -np.inf
@@ -380,6 +364,58 @@ def _step_time_offset(
     # Re-pair at the same τ all the same: readings paired linearly while they were the newest now have
     # the poses after them, and their tips are interpolated as the batch does (PoseTrack.tip_weights).
     return np.asarray(x), tau, repair(a.poses, a.dists, old.tau, a.tip, spec, learned, cfg.max_gap_s)
+
+
+def _tau_step(
+    a: AnchorInput, opts: solve.SolveOptions, fit: solve.Fit, bad: NDArray[np.int64]
+) -> tuple[float, float, FloatArray] | None:
+    """τ from the readings of the last tau_window_s, every one re-paired at τ so the residuals are exact:
+    one Gauss–Newton step in (seed, τ) with τ's prior, its covariance the batch's sandwich over time blocks
+    (solve._covariance), and ∂s/∂τ from the same normal equations. Returns τ's move (at most three
+    tau_step_s), its sd and ∂s/∂τ (mm/s); None when the window cannot say.
+
+    τ's sensitivity u·q̇ uses the motion's velocity (PoseTrack.rates). A profile of the cost at τ ± a
+    step instead moves each reading between noisy poses: the change in their noise adds curvature
+    (on 2-mm, 30-Hz poses one 30-s run ended 35 ms off at an sd of 3.4 ms) and pulls τ off."""
+    cfg, tau = a.cfg, a.tau.tau
+    poses, dists = a.poses, a.dists
+    if len(bad):
+        valid = poses.valid.copy()
+        valid[bad] = False
+        poses = _with_valid(poses, valid)
+    k = max(a.batch_scale, fit.scale, 1.0)
+    recent = dists.t_s >= dists.t_s[-1] - cfg.tau_window_s
+    window = DistanceTrack(dists.t_s[recent], dists.d_mm[recent])
+    # Only the poses the window's readings can use (with a second to spare): the smoothed velocity costs
+    # 50 ms over a 7-minute session's 25 000 poses.
+    poses = poses.since(max(int(np.searchsorted(poses.t_s, window.t_s[0] - tau - 1.0)) - 2, 0))
+    pr, _ = pair_streams(poses, ready_distances(window, poses, tau), tau, cfg.max_gap_s)
+    if len(pr) < cfg.min_tau_pairs:
+        return None
+    model = solve.PairModel(pr, a.tip, opts)
+    f = solve.solve_pairs(model, fit.x[:3], max_iter=4, scale=k, eiv_steps=1)
+    if not np.all(np.isfinite(f.x)):
+        return None
+    vel = poses.tip_velocity(pr.bracket, pr.t_s, a.tip)
+    sd_prior = cfg.time_offset_sd_s
+    z = np.r_[f.z, (tau - cfg.time_offset_s) / sd_prior]
+    jac = np.zeros((len(z), 4))
+    jac[:-1, :3] = f.u * model.last_inv_sd[:, None]
+    jac[:-1, 3] = np.einsum("ni,ni->n", f.u, vel) * model.last_inv_sd  # ∂r/∂τ = u·q̇
+    jac[-1, 3] = 1.0 / sd_prior
+    w = np.r_[1.0 / (1.0 + (f.z / (solve.CAUCHY_C * k)) ** 2), 1.0]
+    h = jac.T @ (w[:, None] * jac)
+    try:
+        step = -np.linalg.solve(h, jac.T @ (w * z))
+        gain = -np.linalg.solve(h[:3, :3], h[:3, 3])
+    except np.linalg.LinAlgError:
+        return None
+    spread = solve.line_of_sight_spread(model.last_ranges) if opts.eiv else None
+    cov = solve._covariance(z, jac, k, len(f.z), True, pr.t_s, spread)
+    if not cov[3, 3] > 0:
+        return None
+    move = float(np.clip(step[3], -3 * cfg.tau_step_s, 3 * cfg.tau_step_s))
+    return move, float(np.sqrt(cov[3, 3])), gain
 
 
 def _with_valid(poses: PoseTrack, valid: NDArray[np.bool_]) -> PoseTrack:
