@@ -16,12 +16,15 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from seedloc.estimator.samples import DistanceSample, PoseSample, PoseStatus
 from seedloc.service.config import parse_config
 from seedloc.service.errors import UserError
 from seedloc.service.pipeline import Calibration, Command, CommandError, Pipeline
+
+if TYPE_CHECKING:
+    from seedloc.service.recording import ReadReport, RecordedMessage
 
 
 def _config_from_record(rec: dict[str, Any]) -> tuple[Pipeline, dict[str, Any]]:
@@ -76,6 +79,36 @@ def _mat(m: list[list[float]] | None) -> tuple[Row, Row, Row] | None:
 
 def replay_file(path: Path, *more: Path) -> dict[str, Any]:
     """Replay one recording, or the parts of a rotated session in order (path, then more)."""
+    messages, report = _read_session(path, more)
+    config = next(m.payload for m in messages if m.channel == "config")
+    pipeline, _ = _config_from_record(config)
+    recorded = [m.payload for m in messages if m.channel == "estimate"]
+    replayed, refused = _feed(pipeline, messages)
+    n = min(len(recorded), len(replayed))
+    same = sum(1 for a, b in zip(recorded[:n], replayed[:n], strict=True) if a == b)
+    first_diff = next((i for i in range(n) if recorded[i] != replayed[i]), None)
+    moved = _position_differences(recorded[:n], replayed[:n])
+    return {
+        "file": str(path),
+        "complete_file": report.complete,
+        "read_report": report.detail,
+        "messages": len(messages),
+        "parts": 1 + len(more),
+        "estimates_recorded": len(recorded),
+        "estimates_replayed": len(replayed),
+        "identical": same,
+        "reproduced": same == len(recorded) == len(replayed) if report.complete else same == n,
+        "first_difference": first_diff,
+        # When the estimator changed: how far the replayed seeds are from the recorded ones.
+        "position_difference": moved,
+        "commands_refused": refused,
+        "final": replayed[-1] if replayed else None,
+    }
+
+
+def _read_session(path: Path, more: tuple[Path, ...]) -> tuple[list[RecordedMessage], ReadReport]:
+    """The messages of a session's parts in order, and the read report of the last part; UserError when
+    a file is no session recording, or the parts do not follow one another."""
     from seedloc.service.recording import read_recording
 
     messages, report = read_recording(path)
@@ -101,8 +134,12 @@ def replay_file(path: Path, *more: Path) -> dict[str, Any]:
             raise UserError(f"{previous} is cut short ({report.detail}); a later part cannot follow it")
         messages += part_messages
         report, previous = part_report, part
-    pipeline, _ = _config_from_record(configs[0].payload)
-    recorded = [m.payload for m in messages if m.channel == "estimate"]
+    return messages, report
+
+
+def _feed(pipeline: Pipeline, messages: list[RecordedMessage]) -> tuple[list[dict[str, Any]], int]:
+    """The recorded inputs through the pipeline in their order: the estimates (as JSON would carry them)
+    and how many commands it refused."""
     replayed: list[dict[str, Any]] = []
     refused = 0
     for m in messages:
@@ -125,26 +162,7 @@ def replay_file(path: Path, *more: Path) -> dict[str, Any]:
         else:
             continue
         replayed += [json.loads(json.dumps(o.payload)) for o in outs if o.record == "estimate"]
-    n = min(len(recorded), len(replayed))
-    same = sum(1 for a, b in zip(recorded[:n], replayed[:n], strict=True) if a == b)
-    first_diff = next((i for i in range(n) if recorded[i] != replayed[i]), None)
-    moved = _position_differences(recorded[:n], replayed[:n])
-    return {
-        "file": str(path),
-        "complete_file": report.complete,
-        "read_report": report.detail,
-        "messages": len(messages),
-        "parts": 1 + len(more),
-        "estimates_recorded": len(recorded),
-        "estimates_replayed": len(replayed),
-        "identical": same,
-        "reproduced": same == len(recorded) == len(replayed) if report.complete else same == n,
-        "first_difference": first_diff,
-        # When the estimator changed: how far the replayed seeds are from the recorded ones.
-        "position_difference": moved,
-        "commands_refused": refused,
-        "final": replayed[-1] if replayed else None,
-    }
+    return replayed, refused
 
 
 def _position_differences(
