@@ -247,109 +247,18 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
         raise ConfigError(
             f"{where}: unknown section(s) {', '.join(unknown)}; known: {', '.join(sorted(_SECTIONS))}"
         )
-
-    node = _Section(where, "node", data.get("node", {}))
-    name = node.get("name", str, socket.gethostname())
-    if not name or any(c in name for c in "/*?#$ "):
-        raise ConfigError(
-            f"{where}: node.name {name!r} must be non-empty without / * ? # $ or spaces (it is a zenoh key chunk)"
-        )
-    node.finish()
-
-    z = _Section(where, "zenoh", data.get("zenoh", {}))
-    zen = ZenohSettings(
-        mode=z.choice("mode", "peer", {"peer", "client", "router"}),
-        listen=tuple(_endpoint(where, "listen", e) for e in z.strings("listen", ZenohSettings.listen)),
-        connect=tuple(_endpoint(where, "connect", e) for e in z.strings("connect", ())),
-        config_file=z.get("config_file", str, ""),
-    )
-    z.finish()
-    if zen.config_file and not Path(zen.config_file).is_file():
-        raise ConfigError(f"{where}: zenoh.config_file {zen.config_file!r} does not exist")
-    if zen.mode == "client" and not zen.connect and not zen.config_file:
-        raise ConfigError(
-            f"{where}: zenoh.mode = 'client' needs zenoh.connect endpoints (a router to connect to)"
-        )
-
-    d = _Section(where, "devices", data.get("devices", {}))
-    dev = DeviceSettings(
-        tracker=d.get("tracker", str, ""), probe=d.get("probe", str, ""), camera=d.get("camera", str, "")
-    )
-    d.finish()
-    _check_device_schemes(where, dev)
-    if dev.tracker and dev.camera:
-        raise ConfigError(f"{where}: set devices.tracker or devices.camera, not both (one pose source)")
-
-    e = _Section(where, "estimator", data.get("estimator", {}))
-    tip = _tip(where, "estimator.tip_mm", e.get("tip_mm", list, None))
-    est = EstimatorSettings(
-        tracker_noise=e.choice("tracker_noise", "optical", _NOISES),
-        sigma_d_mm=e.number("sigma_d_mm", 0.5, 0.01, 20.0),
-        tip_file=e.get("tip_file", str, ""),
-        tip_mm=tip,
-        time_offset_s=e.number("time_offset_s", 0.0, -1.0, 1.0),
-        mode=e.choice("mode", "localize", _MODES),
-        stop_r95_mm=e.number("stop_r95_mm", 1.0, 0.01, 50.0),
-        frame=e.get("frame", str, "tracker"),
-    )
-    e.finish()
-
-    lat = _Section(where, "latency", data.get("latency", {}))
-    latency = LatencySettings(
-        tracker_s=lat.number("tracker_s", 0.0, -1.0, 1.0),
-        probe_s=lat.number("probe_s", 0.0, -1.0, 1.0),
-        camera_s=lat.number("camera_s", 0.0, -1.0, 1.0),
-    )
-    lat.finish()
-
-    r = _Section(where, "recording", data.get("recording", {}))
-    rec = RecordingSettings(
-        enabled=r.get("enabled", bool, True),
-        dir=r.get("dir", str, ""),
-        rotate_s=r.number("rotate_s", 3600.0, 1.0, 86400.0),
-    )
-    r.finish()
-
-    o = _Section(where, "openigtlink", data.get("openigtlink", {}))
-    igtl = OpenIGTLinkSettings(
-        listen=_host_port(where, "openigtlink.listen", o.get("listen", str, "")),
-        queue=o.get("queue", int, 256),
-        send_timeout_s=o.number("send_timeout_s", 5.0, 0.1, 600.0),
-    )
-    o.finish()
-    if not 1 <= igtl.queue <= 100_000:
-        raise ConfigError(
-            f"{where}: openigtlink.queue = {igtl.queue} is out of range; use a value in [1, 100000]"
-        )
-    # The longest OpenIGTLink device name is ProbeTipTo<Frame>; the protocol allows 20 ASCII bytes.
-    if igtl.listen and (not est.frame.isascii() or len("ProbeTipTo" + est.frame) > 20):
-        raise ConfigError(
-            f"{where}: estimator.frame = {est.frame!r} cannot name OpenIGTLink devices (ProbeTipTo<frame> must "
-            "fit in 20 ASCII bytes); use a frame name of at most 10 ASCII characters"
-        )
-
+    # In the order of the file's sections, so that the first error reported is the first in the file.
+    name = _node(where, data.get("node", {}))
+    zen = _zenoh(where, data.get("zenoh", {}))
+    dev = _devices(where, data.get("devices", {}))
+    est = _estimator(where, data.get("estimator", {}))
+    latency = _latency(where, data.get("latency", {}))
+    rec = _recording(where, data.get("recording", {}))
+    igtl = _openigtlink(where, data.get("openigtlink", {}), est.frame)
     navigation = _navigation(where, data.get("navigation", {}), est.frame if igtl.listen else None)
-
-    fx = _Section(where, "foxglove", data.get("foxglove", {}))
-    fox = FoxgloveSettings(listen=_host_port(where, "foxglove.listen", fx.get("listen", str, "")))
-    fx.finish()
-    if fox.listen.endswith(":8765"):
-        raise ConfigError(
-            f"{where}: foxglove.listen = {fox.listen!r}: 8765 is the Polaris Vega's port; use another, e.g. 8766"
-        )
-    if fox.listen and igtl.listen and fox.listen == igtl.listen:
-        raise ConfigError(f"{where}: foxglove.listen and openigtlink.listen are both {fox.listen!r}")
-
-    u = _Section(where, "ui", data.get("ui", {}))
-    ui = UiSettings(
-        listen=listen_address(u.get("listen", str, UiSettings.listen), f"{where}: ui.listen"),
-        token_file=u.get("token_file", str, ""),
-        loopback_operator=u.get("loopback_operator", bool, True),
-    )
-    u.finish()
-
+    fox = _foxglove(where, data.get("foxglove", {}), igtl.listen)
+    ui = _ui(where, data.get("ui", {}))
     video = _video(where, data.get("video", {}))
-
     return Config(
         node=name,
         zenoh=zen,
@@ -364,6 +273,131 @@ def parse_config(data: dict[str, Any], where: str = "<config>") -> Config:
         video=video,
         source=where,
     )
+
+
+def _node(where: str, table: Any) -> str:
+    node = _Section(where, "node", table)
+    name = node.get("name", str, socket.gethostname())
+    if not name or any(c in name for c in "/*?#$ "):
+        raise ConfigError(
+            f"{where}: node.name {name!r} must be non-empty without / * ? # $ or spaces (it is a zenoh key chunk)"
+        )
+    node.finish()
+    return name
+
+
+def _zenoh(where: str, table: Any) -> ZenohSettings:
+    z = _Section(where, "zenoh", table)
+    zen = ZenohSettings(
+        mode=z.choice("mode", "peer", {"peer", "client", "router"}),
+        listen=tuple(_endpoint(where, "listen", e) for e in z.strings("listen", ZenohSettings.listen)),
+        connect=tuple(_endpoint(where, "connect", e) for e in z.strings("connect", ())),
+        config_file=z.get("config_file", str, ""),
+    )
+    z.finish()
+    if zen.config_file and not Path(zen.config_file).is_file():
+        raise ConfigError(f"{where}: zenoh.config_file {zen.config_file!r} does not exist")
+    if zen.mode == "client" and not zen.connect and not zen.config_file:
+        raise ConfigError(
+            f"{where}: zenoh.mode = 'client' needs zenoh.connect endpoints (a router to connect to)"
+        )
+    return zen
+
+
+def _devices(where: str, table: Any) -> DeviceSettings:
+    d = _Section(where, "devices", table)
+    dev = DeviceSettings(
+        tracker=d.get("tracker", str, ""), probe=d.get("probe", str, ""), camera=d.get("camera", str, "")
+    )
+    d.finish()
+    _check_device_schemes(where, dev)
+    if dev.tracker and dev.camera:
+        raise ConfigError(f"{where}: set devices.tracker or devices.camera, not both (one pose source)")
+    return dev
+
+
+def _estimator(where: str, table: Any) -> EstimatorSettings:
+    e = _Section(where, "estimator", table)
+    tip = _tip(where, "estimator.tip_mm", e.get("tip_mm", list, None))
+    est = EstimatorSettings(
+        tracker_noise=e.choice("tracker_noise", "optical", _NOISES),
+        sigma_d_mm=e.number("sigma_d_mm", 0.5, 0.01, 20.0),
+        tip_file=e.get("tip_file", str, ""),
+        tip_mm=tip,
+        time_offset_s=e.number("time_offset_s", 0.0, -1.0, 1.0),
+        mode=e.choice("mode", "localize", _MODES),
+        stop_r95_mm=e.number("stop_r95_mm", 1.0, 0.01, 50.0),
+        frame=e.get("frame", str, "tracker"),
+    )
+    e.finish()
+    return est
+
+
+def _latency(where: str, table: Any) -> LatencySettings:
+    lat = _Section(where, "latency", table)
+    latency = LatencySettings(
+        tracker_s=lat.number("tracker_s", 0.0, -1.0, 1.0),
+        probe_s=lat.number("probe_s", 0.0, -1.0, 1.0),
+        camera_s=lat.number("camera_s", 0.0, -1.0, 1.0),
+    )
+    lat.finish()
+    return latency
+
+
+def _recording(where: str, table: Any) -> RecordingSettings:
+    r = _Section(where, "recording", table)
+    rec = RecordingSettings(
+        enabled=r.get("enabled", bool, True),
+        dir=r.get("dir", str, ""),
+        rotate_s=r.number("rotate_s", 3600.0, 1.0, 86400.0),
+    )
+    r.finish()
+    return rec
+
+
+def _openigtlink(where: str, table: Any, frame: str) -> OpenIGTLinkSettings:
+    o = _Section(where, "openigtlink", table)
+    igtl = OpenIGTLinkSettings(
+        listen=_host_port(where, "openigtlink.listen", o.get("listen", str, "")),
+        queue=o.get("queue", int, 256),
+        send_timeout_s=o.number("send_timeout_s", 5.0, 0.1, 600.0),
+    )
+    o.finish()
+    if not 1 <= igtl.queue <= 100_000:
+        raise ConfigError(
+            f"{where}: openigtlink.queue = {igtl.queue} is out of range; use a value in [1, 100000]"
+        )
+    # The longest OpenIGTLink device name is ProbeTipTo<Frame>; the protocol allows 20 ASCII bytes.
+    if igtl.listen and (not frame.isascii() or len("ProbeTipTo" + frame) > 20):
+        raise ConfigError(
+            f"{where}: estimator.frame = {frame!r} cannot name OpenIGTLink devices (ProbeTipTo<frame> must "
+            "fit in 20 ASCII bytes); use a frame name of at most 10 ASCII characters"
+        )
+    return igtl
+
+
+def _foxglove(where: str, table: Any, igtl_listen: str) -> FoxgloveSettings:
+    fx = _Section(where, "foxglove", table)
+    fox = FoxgloveSettings(listen=_host_port(where, "foxglove.listen", fx.get("listen", str, "")))
+    fx.finish()
+    if fox.listen.endswith(":8765"):
+        raise ConfigError(
+            f"{where}: foxglove.listen = {fox.listen!r}: 8765 is the Polaris Vega's port; use another, e.g. 8766"
+        )
+    if fox.listen and igtl_listen and fox.listen == igtl_listen:
+        raise ConfigError(f"{where}: foxglove.listen and openigtlink.listen are both {fox.listen!r}")
+    return fox
+
+
+def _ui(where: str, table: Any) -> UiSettings:
+    u = _Section(where, "ui", table)
+    ui = UiSettings(
+        listen=listen_address(u.get("listen", str, UiSettings.listen), f"{where}: ui.listen"),
+        token_file=u.get("token_file", str, ""),
+        loopback_operator=u.get("loopback_operator", bool, True),
+    )
+    u.finish()
+    return ui
 
 
 def _video(where: str, table: Any) -> VideoSettings:
