@@ -107,28 +107,7 @@ class Daemon:
         self.internal_errors = 0
         self.stop_event = threading.Event()
         self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
-        self.igtl: IgtlAdapter | None = None
-        self.foxglove_live: FoxgloveLive | None = None
-        if cfg.openigtlink.listen:  # an address in use raises here, before any thread runs: "cannot start"
-            from seedloc.service.openigtlink import IgtlAdapter
-
-            try:
-                self.igtl = IgtlAdapter(self.bus.session, self.bus.prefix, cfg.openigtlink)
-            except OSError as exc:
-                self.bus.close()
-                raise OSError(
-                    f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}"
-                ) from exc
-        if cfg.foxglove.listen:
-            from seedloc.service.foxglove_live import FoxgloveLive
-
-            try:
-                self.foxglove_live = FoxgloveLive(self.bus.session, self.bus.prefix, cfg.foxglove.listen)
-            except OSError:
-                if self.igtl is not None:
-                    self.igtl.stop()
-                self.bus.close()
-                raise
+        self.igtl, self.foxglove_live = self._adapters()
         self.recorder: recording.Recorder | None = None
         self.foxglove = FoxgloveScene()  # Foxglove's 3-D view, recorded alongside
         self._recording_since = time.monotonic()
@@ -143,6 +122,33 @@ class Daemon:
         self._pipeline_beat = time.monotonic()
         self._pipeline_error: BaseException | None = None
         self.latency_ns: deque[int] = deque(maxlen=5000)  # sample read -> estimate published
+
+    def _adapters(self) -> tuple[IgtlAdapter | None, FoxgloveLive | None]:
+        """The OpenIGTLink and Foxglove servers that are configured. An address in use raises here, before
+        any thread runs ("cannot start"), with the bus closed."""
+        cfg = self.cfg
+        igtl: IgtlAdapter | None = None
+        if cfg.openigtlink.listen:
+            from seedloc.service.openigtlink import IgtlAdapter
+
+            try:
+                igtl = IgtlAdapter(self.bus.session, self.bus.prefix, cfg.openigtlink)
+            except OSError as exc:
+                self.bus.close()
+                raise OSError(
+                    f"OpenIGTLink server on {cfg.openigtlink.listen}: {exc.strerror or exc}"
+                ) from exc
+        if not cfg.foxglove.listen:
+            return igtl, None
+        from seedloc.service.foxglove_live import FoxgloveLive
+
+        try:
+            return igtl, FoxgloveLive(self.bus.session, self.bus.prefix, cfg.foxglove.listen)
+        except OSError:
+            if igtl is not None:
+                igtl.stop()
+            self.bus.close()
+            raise
 
     def _frame_publisher(self) -> FramePublisher | None:
         """Camera frames for viewers (the cart page's overlay) when the pose source is a camera."""
