@@ -416,20 +416,19 @@ class Pipeline:
         return result, [*outs, self._event("stop", {"previous": result["previous"]}, cmd.host_ns)]
 
     def _cmd_calibrate_tip(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
-        if self.state is not State.TIP_CALIBRATION:
-            raise CommandError(
-                f"calibrate-tip needs state tip-calibration (now {self.state}); send start mode=tip-calibration and move the probe first"
-            )
-        res, outs = self._calibrate_tip(cmd.host_ns)
-        self._start(State.IDLE)
-        return {"ok": True, "calibration": res, "state": self.state}, outs
+        return self._cmd_calibrate(cmd, State.TIP_CALIBRATION, "and move the probe first")
 
     def _cmd_calibrate_time(self, cmd: Command) -> tuple[dict[str, Any], list[Output]]:
-        if self.state is not State.TIME_CALIBRATION:
+        return self._cmd_calibrate(cmd, State.TIME_CALIBRATION, "first")
+
+    def _cmd_calibrate(self, cmd: Command, needs: State, then: str) -> tuple[dict[str, Any], list[Output]]:
+        """calibrate-tip / calibrate-time: solve what the calibration state acquired, then go idle."""
+        if self.state is not needs:
             raise CommandError(
-                f"calibrate-time needs state time-calibration (now {self.state}); send start mode=time-calibration first"
+                f"{cmd.verb} needs state {needs} (now {self.state}); send start mode={needs} {then}"
             )
-        res, outs = self._calibrate_time(cmd.host_ns)
+        solve_it = self._calibrate_tip if needs is State.TIP_CALIBRATION else self._calibrate_time
+        res, outs = solve_it(cmd.host_ns)
         self._start(State.IDLE)
         return {"ok": True, "calibration": res, "state": self.state}, outs
 
