@@ -26,7 +26,6 @@ samples gives the same estimates.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
@@ -39,7 +38,7 @@ from seedloc.estimator import anchor, quality, solve
 from seedloc.estimator.anchor import AnchorResult, AnchorView, Guidance, LiveState, TauState, Tracking
 from seedloc.estimator.buffers import Grow, RawSamples
 from seedloc.estimator.quality import NoiseSpec, StopRule
-from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_streams
+from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_one, pair_streams
 
 __all__ = ["Guidance", "LiveConfig", "LiveEstimate", "LiveFilter", "LiveState"]
 
@@ -340,9 +339,10 @@ class LiveFilter:
         horizon = poses.t_s[-1] + self.tau
         last = int(np.searchsorted(dists.t_s, horizon, side="right"))
         if last <= self._next_dist:
-            return _empty_pairs()
+            return Pairs.empty()
         if last == self._next_dist + 1:  # the usual case: one reading at a time, without array set-up
-            pair = self._pair_one(poses, dists, self._next_dist)
+            pair, no_pose = pair_one(poses, dists, self._next_dist, self.tau, self.cfg.max_gap_s)
+            self._n_no_pose += no_pose
             self._next_dist = last
             return pair
         sub = DistanceTrack(dists.t_s[self._next_dist : last], dists.d_mm[self._next_dist : last])
@@ -364,45 +364,6 @@ class LiveFilter:
         self._n_no_pose += stats.n_no_pose
         self._next_dist = last
         return pairs
-
-    def _pair_one(self, poses: PoseTrack, dists: DistanceTrack, k: int) -> Pairs:
-        """sync.pair_streams for the single reading k (same rule: slerp-free tip blend, gap, validity)."""
-        d = float(dists.d_mm[k])
-        if math.isnan(d):  # no reading
-            return _empty_pairs()
-        tq = float(dists.t_s[k]) - self.tau
-        t = poses.t_s
-        i0 = min(max(int(np.searchsorted(t, tq, side="right")) - 1, 0), len(t) - 2)
-        dt = float(t[i0 + 1] - t[i0])
-        w = (tq - float(t[i0])) / dt if dt > 0 else 0.0
-        if not (0.0 <= w <= 1.0 and dt <= self.cfg.max_gap_s and poses.valid[i0] and poses.valid[i0 + 1]):
-            self._n_no_pose += 1
-            return _empty_pairs()
-        if i0 >= 1 and i0 + 2 < len(t):  # the poses a cubic needs have come (after a re-pairing, mostly)
-            r, p, gain = poses.blend(np.array([i0]), np.array([w]))
-        else:  # the usual case, the newest reading: linear, as PoseTrack.tip_weights does at the track's end
-            r = ((1.0 - w) * poses.R[i0] + w * poses.R[i0 + 1])[None]
-            p = ((1.0 - w) * poses.p_mm[i0] + w * poses.p_mm[i0 + 1])[None]
-            gain = np.array([(1.0 - w) ** 2 + w * w])
-        near = i0 if w < 0.5 else i0 + 1
-        one = np.ones(1)
-        idx = np.array([k], dtype=np.int64)
-        cp = None if poses.cov_p_mm2 is None else poses.cov_p_mm2[near][None]
-        cr = None if poses.cov_r_rad2 is None else poses.cov_r_rad2[near][None]
-        return Pairs(
-            np.array([tq]),
-            np.array([d]),
-            r,
-            p,
-            idx,
-            np.array([i0], dtype=np.int64),
-            np.array([near], dtype=np.int64),
-            cp,
-            cr,
-            gain,
-            one,
-            0.0 * one,
-        )
 
     # ----- filtering ---------------------------------------------------------------------------------
     def _range_model(
@@ -486,7 +447,7 @@ class LiveFilter:
 
     def _all_pairs(self) -> Pairs:
         if len(self._pairs) > 1:
-            merged = _concat(self._pairs)
+            merged = Pairs.concat(self._pairs)
             self._pairs = [merged]
         return self._pairs[0]
 
@@ -700,33 +661,3 @@ class LiveFilter:
         )
         self._last = est
         return est
-
-
-def _empty_pairs() -> Pairs:
-    z3 = np.zeros((0, 3))
-    z0 = np.zeros(0)
-    zi = np.zeros(0, dtype=np.int64)
-    return Pairs(z0, z0, np.zeros((0, 3, 3)), z3, zi, zi, zi, None, None, z0, z0, z0)
-
-
-def _concat(parts: list[Pairs]) -> Pairs:
-    def cat(name: str) -> FloatArray | None:
-        vals = [getattr(p, name) for p in parts]
-        if any(v is None for v in vals):
-            return None
-        return np.concatenate(vals)
-
-    return Pairs(
-        np.concatenate([p.t_s for p in parts]),
-        np.concatenate([p.d_mm for p in parts]),
-        np.concatenate([p.R for p in parts]),
-        np.concatenate([p.p_mm for p in parts]),
-        np.concatenate([p.index for p in parts]),
-        np.concatenate([p.bracket for p in parts]),
-        np.concatenate([p.nearest for p in parts]),
-        cat("cov_p_mm2"),
-        cat("cov_r_rad2"),
-        np.concatenate([p.noise_gain for p in parts]),
-        np.concatenate([p.d_gain for p in parts]),
-        np.concatenate([p.d_slope for p in parts]),
-    )

@@ -8,8 +8,10 @@ poses are more than `max_gap_s` apart, when either is invalid (tool missing), or
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -304,6 +306,36 @@ class Pairs:
             self.d_slope[mask],
         )
 
+    @staticmethod
+    def empty() -> Pairs:
+        z3, z0, zi = np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64)
+        return Pairs(z0, z0, np.zeros((0, 3, 3)), z3, zi, zi, zi, None, None, z0, z0, z0)
+
+    @staticmethod
+    def concat(parts: Sequence[Pairs]) -> Pairs:
+        """The pairs of every part in order (per-pose covariances only if every part has them)."""
+
+        def cat(name: str) -> Any:
+            return np.concatenate([getattr(p, name) for p in parts])
+
+        def opt(name: str) -> Any:
+            return None if any(getattr(p, name) is None for p in parts) else cat(name)
+
+        return Pairs(
+            cat("t_s"),
+            cat("d_mm"),
+            cat("R"),
+            cat("p_mm"),
+            cat("index"),
+            cat("bracket"),
+            cat("nearest"),
+            opt("cov_p_mm2"),
+            opt("cov_r_rad2"),
+            cat("noise_gain"),
+            cat("d_gain"),
+            cat("d_slope"),
+        )
+
 
 @dataclass(frozen=True)
 class PairingStats:
@@ -395,3 +427,34 @@ def pair_at_poses(
     n_no_pose = int(np.count_nonzero(has)) - int(n[use].sum())
     stats = PairingStats(len(distances), int((~has).sum()), max(n_no_pose, 0), len(k))
     return pairs, stats
+
+
+def pair_one(
+    poses: PoseTrack, dists: DistanceTrack, k: int, tau: float, max_gap_s: float
+) -> tuple[Pairs, int]:
+    """pair_streams for the single reading k (the same rule: tip blend, gap, validity), without its array
+    set-up: the live filter's usual case, one new reading. Returns its pair (none for no reading) and 1
+    if it had no usable pose, else 0."""
+    d = float(dists.d_mm[k])
+    if math.isnan(d):  # no reading
+        return Pairs.empty(), 0
+    tq = float(dists.t_s[k]) - tau
+    t = poses.t_s
+    i0 = min(max(int(np.searchsorted(t, tq, side="right")) - 1, 0), len(t) - 2)
+    dt = float(t[i0 + 1] - t[i0])
+    w = (tq - float(t[i0])) / dt if dt > 0 else 0.0
+    if not (0.0 <= w <= 1.0 and dt <= max_gap_s and poses.valid[i0] and poses.valid[i0 + 1]):
+        return Pairs.empty(), 1
+    if i0 >= 1 and i0 + 2 < len(t):  # the poses a cubic needs have come (after a re-pairing, mostly)
+        r, p, gain = poses.blend(np.array([i0]), np.array([w]))
+    else:  # the usual case, the newest reading: linear, as PoseTrack.tip_weights does at the track's end
+        r = ((1.0 - w) * poses.R[i0] + w * poses.R[i0 + 1])[None]
+        p = ((1.0 - w) * poses.p_mm[i0] + w * poses.p_mm[i0 + 1])[None]
+        gain = np.array([(1.0 - w) ** 2 + w * w])
+    near = i0 if w < 0.5 else i0 + 1
+    one = np.ones(1)
+    idx = np.array([k], dtype=np.int64)
+    cp = None if poses.cov_p_mm2 is None else poses.cov_p_mm2[near][None]
+    cr = None if poses.cov_r_rad2 is None else poses.cov_r_rad2[near][None]
+    i0s, nears = np.array([i0], dtype=np.int64), np.array([near], dtype=np.int64)
+    return Pairs(np.array([tq]), np.array([d]), r, p, idx, i0s, nears, cp, cr, gain, one, 0.0 * one), 0
