@@ -133,10 +133,12 @@ class Repaired:
 @dataclass(frozen=True)
 class Solved:
     """A finished anchor: the seed to reset the EKF to, its covariance (marginal over τ and the EIV
-    correction), the robust scale for the gate, and what to publish."""
+    correction: published, and the gate's), the covariance the EKF carries on from (the fit's alone), the
+    robust scale for the gate, and what to publish."""
 
     x_mm: FloatArray
     cov_mm2: FloatArray
+    ekf_cov_mm2: FloatArray
     scale: float
     n_batch: int
     view: AnchorView
@@ -218,7 +220,11 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
         )
     scale = solve._robust_scale(fit.z) if warm else fit.scale
     view = _view(a.cfg, fit, batch.pairs, cov, n_gated_out, tau.identified)
-    solved = Solved(np.asarray(x_anchor, dtype=float), cov, scale, len(batch.pairs), view)
+    # The EKF weighs each new reading against what the batch's readings say, not against the marginal over
+    # τ and the EIV correction: new readings do not resolve those, and an EKF that took them as resolvable
+    # moved the seed along them between anchors (S2, 12 seeds: error at 120 s 0.39 → 0.29 mm).
+    ekf_cov = 0.5 * (fit.cov[:3, :3] + fit.cov[:3, :3].T)
+    solved = Solved(np.asarray(x_anchor, dtype=float), cov, ekf_cov, scale, len(batch.pairs), view)
     return AnchorResult(a, tracking, True, spec, learned_t, learned_sigs, eiv_shift, tau, repaired, solved)
 
 

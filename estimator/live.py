@@ -542,7 +542,7 @@ class LiveFilter:
         if solved is None:
             return
         self._ekf.x = solved.x_mm.reshape(3, 1).copy()
-        self._ekf.P = solved.cov_mm2.copy()
+        self._ekf.P = solved.ekf_cov_mm2.copy()
         self._solved = solved
         self._consecutive_rejects = 0
         self._catch_up(n_snapshot, res.input.t)
