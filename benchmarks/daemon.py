@@ -47,7 +47,7 @@ import zenoh
 
 from seedloc.service.demo import free_port
 from seedloc.service.watch import client_config
-from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
+from testkit.config import TIP_IN_MARKER_MM, unit_allocator_env, write_daemon_config
 from testkit.procstat import cpu_s, rss_mb
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
@@ -71,19 +71,6 @@ def family(pid: int) -> list[int]:
         for task in Path(f"/proc/{p}/task").glob("*/children"):
             with contextlib.suppress(OSError):  # the process ended meanwhile
                 todo.extend(int(c) for c in task.read_text().split())
-    return out
-
-
-def unit_env() -> dict[str, str]:
-    """The MALLOC_* settings of the daemon's systemd unit."""
-    unit = Path(__file__).resolve().parent.parent / "systemd" / "seedloc.service"
-    out = {}
-    for line in unit.read_text().splitlines():
-        if line.startswith("Environment="):
-            for item in line.removeprefix("Environment=").split():
-                key, _, value = item.partition("=")
-                if key.startswith("MALLOC_"):
-                    out[key] = value
     return out
 
 
@@ -198,7 +185,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--frames goes with --camera file")
     print(f"machine: {machine()}", file=sys.stderr)
     if args.unit_env:
-        print(f"daemon environment: {' '.join(f'{k}={v}' for k, v in unit_env().items())}", file=sys.stderr)
+        print(
+            f"daemon environment: {' '.join(f'{k}={v}' for k, v in unit_allocator_env().items())}",
+            file=sys.stderr,
+        )
     work = Path(tempfile.mkdtemp(prefix="seedloc-bench-"))
     zport, ndi_port = free_port(), free_port()
     scene = "S2" if args.camera else "S1"
@@ -259,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
                 [*PY, "run", "--config", str(cfg), "--state-dir", str(work)],
                 stdout=subprocess.PIPE,
                 stderr=log,
-                env={**os.environ, **(unit_env() if args.unit_env else {})},
+                env={**os.environ, **(unit_allocator_env() if args.unit_env else {})},
             )
         procs.append(d)
         assert d.stdout is not None

@@ -64,6 +64,19 @@ def write_daemon_config(
     return path
 
 
+def unit_allocator_env() -> dict[str, str]:
+    """The MALLOC_* settings of the shipped systemd unit, so a daemon started here runs as deployed."""
+    unit = Path(__file__).resolve().parents[1] / "systemd" / "seedloc.service"
+    out = {}
+    for line in unit.read_text(encoding="utf-8").splitlines():
+        if line.startswith("Environment="):
+            for item in line.removeprefix("Environment=").split():
+                key, _, value = item.partition("=")
+                if key.startswith("MALLOC_"):
+                    out[key] = value
+    return out
+
+
 def _table(name: str, table: Table) -> list[str]:
     """[name] with its values, then its sub-tables as [name.key]."""
     lines = [f"[{name}]"]

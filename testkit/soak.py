@@ -33,7 +33,7 @@ from seedloc.drivers.scene import scenario
 from seedloc.service.demo import free_port
 from seedloc.service.recording import read_recording
 from seedloc.service.watch import client_config
-from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
+from testkit.config import TIP_IN_MARKER_MM, unit_allocator_env, write_daemon_config
 from testkit.procstat import rss_mb
 
 PY = [sys.executable, "-m", "seedloc.service.cli"]
@@ -203,19 +203,6 @@ class Campaign:
         return inject
 
     # ----- running ---------------------------------------------------------------------------------
-    @staticmethod
-    def _unit_environment() -> dict[str, str]:
-        """The daemons run with the allocator settings of the shipped unit, as they are deployed."""
-        env = dict(os.environ)
-        unit = Path(__file__).resolve().parents[1] / "systemd" / "seedloc.service"
-        for line in unit.read_text().splitlines():
-            if line.startswith("Environment="):
-                for item in line.removeprefix("Environment=").split():
-                    key, _, value = item.partition("=")
-                    if key.startswith("MALLOC_"):
-                        env[key] = value
-        return env
-
     def _config(self, node: str) -> Path:
         n = self.nodes[node]
         scene = SCENES[node]
@@ -258,7 +245,7 @@ class Campaign:
                     [*PY, "run", "--config", str(cfg), "--state-dir", str(n.folder)],
                     stdout=subprocess.PIPE,
                     stderr=log,
-                    env=self._unit_environment(),
+                    env={**os.environ, **unit_allocator_env()},  # the allocator settings of the shipped unit
                 )
             assert n.proc.stdout is not None
             if not n.proc.stdout.readline():

@@ -203,3 +203,11 @@ def test_strings_and_keys_that_need_escaping_read_back_as_written(tmp_path: Path
 def test_a_value_with_no_toml_form_is_refused_by_name(tmp_path: Path) -> None:
     with pytest.raises(TypeError, match=r"estimator\.tip_mm\[1\] = None: a NoneType has no TOML form"):
         write_daemon_config(tmp_path / "x.toml", estimator={"tip_mm": [1.0, None, 3.0]})
+
+
+def test_the_unit_allocator_settings_are_read_from_the_shipped_unit() -> None:
+    from testkit.config import unit_allocator_env
+
+    env = unit_allocator_env()
+    assert env and all(k.startswith("MALLOC_") for k in env)
+    assert env.get("MALLOC_ARENA_MAX") == "2"
