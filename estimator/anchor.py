@@ -120,7 +120,7 @@ class AnchorInput:
 
 @dataclass(frozen=True)
 class Repaired:
-    """Every reading of the snapshot re-paired at τ (AnchorInput.poses/dists), as _repair does."""
+    """Every reading of the snapshot (AnchorInput.poses/dists) re-paired at τ: what `repair` returns."""
 
     tau: float
     pairs: Pairs
