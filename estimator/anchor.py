@@ -446,9 +446,17 @@ def repair(
     """Every reading re-paired at τ, with the tips and tip covariances that go with it."""
     ready = ready_distances(dists, poses, tau)
     pairs, st = pair_streams(poses, ready, tau, max_gap_s)
+    return Repaired(
+        tau, pairs, pairs.tips(tip), tip_sigs(pairs, tip, spec, learned), st.n_no_pose, len(ready)
+    )
+
+
+def tip_sigs(pairs: Pairs, tip: FloatArray, spec: NoiseSpec, learned: bool) -> FloatArray:
+    """The pairs' tip covariances, with their interpolation gain (learned noise replaces the per-pose
+    covariances)."""
     cov_p, cov_r = (None, None) if learned else (pairs.cov_p_mm2, pairs.cov_r_rad2)
-    sigs = quality.tip_covariance(pairs.R, tip, spec, cov_p, cov_r) * pairs.noise_gain[:, None, None]
-    return Repaired(tau, pairs, pairs.tips(tip), sigs, st.n_no_pose, len(ready))
+    sigs = quality.tip_covariance(pairs.R, tip, spec, cov_p, cov_r)
+    return np.asarray(sigs * pairs.noise_gain[:, None, None])
 
 
 def ready_distances(dists: DistanceTrack, poses: PoseTrack, tau: float) -> DistanceTrack:
@@ -481,9 +489,7 @@ def _learn_noise(a: AnchorInput, fit: solve.Fit, pairs: Pairs) -> tuple[NoiseSpe
         pairs.cov_r_rad2,
         solve.TRIM_VAR,
     )
-    every = a.pairs
-    sigs = quality.tip_covariance(every.R, a.tip, spec, None, None) * every.noise_gain[:, None, None]
-    return spec, sigs
+    return spec, tip_sigs(a.pairs, a.tip, spec, learned=True)
 
 
 def _window_prior(

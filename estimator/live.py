@@ -322,8 +322,7 @@ class LiveFilter:
             cr = self.spec.cov_r_rad2 if cov_r is None else cov_r[0]
             sigs = ((cp + k @ cr @ k.T) * new.noise_gain[0])[None]
         else:
-            sigs = quality.tip_covariance(new.R, self.tip, self.spec, cov_p, cov_r)
-            sigs = sigs * new.noise_gain[:, None, None]
+            sigs = self._tip_sigs(new)
         out = []
         for i in range(len(new)):
             self._tips.append(tips[i])
@@ -548,11 +547,7 @@ class LiveFilter:
         self._catch_up(n_snapshot, res.input.t)
 
     def _tip_sigs(self, pairs: Pairs) -> FloatArray:
-        """The pairs' tip covariances (learned noise replaces the per-pose covariances)."""
-        learned = self._noise_learned_t > -np.inf
-        cov_p, cov_r = (None, None) if learned else (pairs.cov_p_mm2, pairs.cov_r_rad2)
-        sigs = quality.tip_covariance(pairs.R, self.tip, self.spec, cov_p, cov_r)
-        return np.asarray(sigs * pairs.noise_gain[:, None, None])
+        return anchor.tip_sigs(pairs, self.tip, self.spec, self._noise_learned_t > -np.inf)
 
     def _take_repaired(self, rep: anchor.Repaired) -> None:
         """The snapshot's readings re-paired at the anchor's τ, and the readings since paired there too."""
