@@ -209,6 +209,8 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
         + np.outer(tau.gain, tau.gain) * tau.sd**2
         + solve.EIV_REL_SD**2 * np.outer(eiv_shift, eiv_shift)
     )
+    if a.opts.tip_cov_mm2 is not None:  # and over the tip's own uncertainty, as the batch (solve.tip_term)
+        cov = cov + solve.tip_term(batch.model(a), fit, a.opts.tip_cov_mm2)[:3, :3]
     cov = 0.5 * (cov + cov.T)
     if batch.t_ref is not None:
         velocity = fit.x[3:6].copy()

@@ -49,6 +49,9 @@ FloatArray = NDArray[np.float64]
 class LiveConfig:
     tip_mm: tuple[float, float, float]
     spec: NoiseSpec = field(default_factory=NoiseSpec)
+    tip_cov_mm2: tuple[tuple[float, float, float], ...] | None = (
+        None  # the tip's uncertainty (solve.SolveOptions)
+    )
     time_offset_s: float = 0.0
     tracking: bool = False
     reanchor_every: int = 10
@@ -92,6 +95,8 @@ class LiveConfig:
             raise ValueError("time_offset_s must be within ±1 s")
         if not self.time_offset_sd_s > 0:
             raise ValueError("time_offset_sd_s must be > 0")
+        if self.tip_cov_mm2 is not None:
+            solve.check_tip_covariance(self.tip_cov_mm2)
 
 
 @dataclass(frozen=True)
@@ -180,7 +185,10 @@ class LiveFilter:
         self._executor = executor
         self.tip = np.asarray(config.tip_mm, dtype=float)
         self.opts = solve.SolveOptions(
-            spec=config.spec, time_offset_s=config.time_offset_s, max_gap_s=config.max_gap_s
+            spec=config.spec,
+            time_offset_s=config.time_offset_s,
+            max_gap_s=config.max_gap_s,
+            tip_cov_mm2=config.tip_cov_mm2,
         )
         self.reset()
 

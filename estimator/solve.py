@@ -69,6 +69,29 @@ class SolveOptions:
     max_iter: int = 60
     max_tip_sd_mm: float = 0.5  # tip calibration refuses above this (largest tip std)
     min_tilt_spread_deg: float = 5.0
+    # The tip's own uncertainty (marker frame, mm², 3×3 rows; `calibrate-tip`'s tip_covariance_mm2), carried
+    # into the seed's covariance: one error shared by every reading, which no amount of data averages out.
+    tip_cov_mm2: tuple[tuple[float, float, float], ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.tip_cov_mm2 is not None:
+            check_tip_covariance(self.tip_cov_mm2)
+
+
+def check_tip_covariance(c: object) -> FloatArray:
+    """A tip covariance as a 3×3 array, or ValueError naming what is wrong with it."""
+    try:
+        a = np.asarray(c, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("tip covariance must be a 3×3 matrix of numbers (mm²)") from None
+    if a.shape != (3, 3) or not np.all(np.isfinite(a)):
+        raise ValueError("tip covariance must be a 3×3 matrix of finite numbers (mm²)")
+    if (
+        not np.allclose(a, a.T, rtol=1e-6, atol=1e-12)
+        or float(np.linalg.eigvalsh(0.5 * (a + a.T))[0]) < -1e-9
+    ):
+        raise ValueError("tip covariance must be symmetric and positive semi-definite")
+    return a
 
 
 @dataclass(frozen=True)
@@ -595,15 +618,47 @@ def _covariance(
             np.add.at(scores, ids, psi[:, None] * jd)
             cluster = scores.T @ scores * (g / (g - 1.0))
             meat = _floor_meat(cluster + _slow_meat(ids, g, psi, dpsi, jd), model_meat)
-    if sight_spread is not None and nd:
-        h = _less_noise_spread(h, np.einsum("n,nij->ij", dpsi, sight_spread[:nd]))
+    h = _bread(h, dpsi, jac, nd, sight_spread)
     if len(z) > nd:
-        prior_info = jac[nd:].T @ jac[nd:]
-        h = h + prior_info
-        meat = meat + prior_info
+        meat = meat + jac[nd:].T @ jac[nd:]
     hinv = np.linalg.pinv(h)
     cov = hinv @ meat @ hinv
     return np.asarray(0.5 * (cov + cov.T), dtype=float)
+
+
+def _bread(
+    h: FloatArray, dpsi: FloatArray, jac: FloatArray, nd: int, sight_spread: FloatArray | None
+) -> FloatArray:
+    """The sandwich's bread from the data's robust information h = Jᵀ diag(ψ') J: without the lines of
+    sight's noise spread (EIV), plus the prior rows' information (beyond nd)."""
+    if sight_spread is not None and nd:
+        h = _less_noise_spread(h, np.einsum("n,nij->ij", dpsi, sight_spread[:nd]))
+    if len(jac) > nd:
+        h = h + jac[nd:].T @ jac[nd:]
+    return h
+
+
+def tip_sensitivity(model: _Model | PairModel, fit: Fit) -> FloatArray:
+    """∂x/∂t (P×3): how the parameters move per mm the (fixed) tip is off, at the fit.
+
+    From the estimating equations Σ ψ(z_i) ∂z_i/∂x = 0 (implicit function theorem) with the covariance's
+    own bread. The tip enters only through the measured tip q_i = R_i t + p_i, so ∂z_i/∂t = −R_iᵀ ∂z_i/∂s.
+    """
+    z, jac, _, _, _ = model.evaluate(fit.x)
+    nd = model.n_data
+    _, dpsi = _psi(z[:nd], CAUCHY_C * fit.scale, model.opts.robust)
+    jd = jac[:nd]
+    spread = line_of_sight_spread(model.last_ranges) if model.opts.eiv else None
+    h = _bread(jd.T @ (dpsi[:, None] * jd), dpsi, jac, nd, spread)
+    jt = -np.einsum("nji,nj->ni", model.pairs.R, jd[:, :3])
+    return np.asarray(-np.linalg.pinv(h) @ (jd.T @ (dpsi[:, None] * jt)), dtype=float)
+
+
+def tip_term(model: _Model | PairModel, fit: Fit, tip_cov_mm2: object) -> FloatArray:
+    """The parameters' covariance (P×P) from the tip's uncertainty: A Σ_t Aᵀ, A = tip_sensitivity."""
+    a = tip_sensitivity(model, fit)
+    out = a @ np.asarray(tip_cov_mm2, dtype=float) @ a.T
+    return np.asarray(0.5 * (out + out.T), dtype=float)
 
 
 def _less_noise_spread(h: FloatArray, spread: FloatArray) -> FloatArray:
@@ -857,7 +912,7 @@ def localize(
     if tau_fixed is not None:
         fit = _prefer_in_front(base, _irls(base, x0, opts.robust, opts.max_iter), tip, opts)
         _, base, fit = _gate_until_clean(poses, distances, tau_fixed, opts, tip, base, fit)
-        fit = _final(base, fit.x, opts)
+        fit = _with_tip_term(base, _final(base, fit.x, opts), opts)
         return _summarise_seed(base, fit, opts, tau_fixed, None)
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
     best_tau, best_s, best_score = opts.tau_prior_s, x0, np.inf
@@ -880,7 +935,7 @@ def localize(
     best_s = f.x
     model = _Model(gated, distances, best_tau, opts, False, True, tip)
     _require_pairs(model, opts)
-    fit = _final(model, np.r_[best_s, best_tau], opts)
+    fit = _with_tip_term(model, _final(model, np.r_[best_s, best_tau], opts), opts)
     tau = float(fit.x[-1])
     sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))), profile)
     return sol
@@ -905,6 +960,13 @@ def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:
     model.opts = learned
     shift = fit.x - plain.x
     return replace(fit, cov=fit.cov + EIV_REL_SD**2 * np.outer(shift, shift))
+
+
+def _with_tip_term(model: _Model, fit: Fit, opts: SolveOptions) -> Fit:
+    """The fit's covariance marginal over the tip's own uncertainty, when one is configured."""
+    if opts.tip_cov_mm2 is None or model.fit_tip:
+        return fit
+    return replace(fit, cov=fit.cov + tip_term(model, fit, opts.tip_cov_mm2))
 
 
 def seed_in_front(seed_mm: FloatArray, pairs: Pairs, tip_mm: FloatArray) -> float:

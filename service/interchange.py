@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seedloc.estimator.solve import check_tip_covariance
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service.errors import UserError
 
@@ -167,8 +168,9 @@ def _finite_number(v: object) -> bool:
         return False
 
 
-def read_tip(path: str | Path) -> tuple[np.ndarray, float | None]:
-    """Tip (marker frame, mm) and the calibrated time offset from a `calibrate-tip` output file."""
+def read_tip(path: str | Path) -> tuple[np.ndarray, float | None, np.ndarray | None]:
+    """Tip (marker frame, mm), the calibrated time offset and the tip's covariance (mm²) from a
+    `calibrate-tip` output file; the last two may be absent (None)."""
     p = Path(path)
     try:
         obj = json.loads(p.read_text(encoding="utf-8"))
@@ -184,4 +186,10 @@ def read_tip(path: str | Path) -> tuple[np.ndarray, float | None]:
     tau = obj.get("time_offset_s")
     if tau is not None and not _finite_number(tau):
         raise UserError(f"{p}: time_offset_s must be a number of seconds or absent")
-    return np.asarray(tip, dtype=float), (None if tau is None else float(tau))
+    cov = obj.get("tip_covariance_mm2")
+    if cov is not None:
+        try:
+            cov = check_tip_covariance(cov)
+        except ValueError as exc:
+            raise UserError(f"{p}: tip_covariance_mm2: {exc}, or absent") from None
+    return np.asarray(tip, dtype=float), (None if tau is None else float(tau)), cov

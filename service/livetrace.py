@@ -40,6 +40,7 @@ def run_live(
         tip_mm=(float(tip[0]), float(tip[1]), float(tip[2])),
         spec=opts.spec,
         time_offset_s=opts.time_offset_s or 0.0,
+        tip_cov_mm2=opts.tip_cov_mm2,
     )
     estimates = replay_live(poses, dists, cfg)
     if trace is not None:

@@ -146,10 +146,23 @@ def add_parsers(sub: Any) -> None:
     m.set_defaults(func=cmd_simulate)
 
 
-def _options(args: argparse.Namespace, tau: float | None, tau_prior_s: float = 0.0) -> solve.SolveOptions:
+def _options(
+    args: argparse.Namespace,
+    tau: float | None,
+    tau_prior_s: float = 0.0,
+    tip_cov_mm2: np.ndarray | None = None,
+) -> solve.SolveOptions:
     return solve.SolveOptions(
-        spec=_spec(args), robust=not args.no_robust, time_offset_s=tau, tau_prior_s=tau_prior_s
+        spec=_spec(args),
+        robust=not args.no_robust,
+        time_offset_s=tau,
+        tau_prior_s=tau_prior_s,
+        tip_cov_mm2=None if tip_cov_mm2 is None else _rows(tip_cov_mm2),
     )
+
+
+def _rows(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+    return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
 
 
 def _load(args: argparse.Namespace) -> tuple[PoseTrack, DistanceTrack]:
@@ -161,13 +174,14 @@ def cmd_solve(args: argparse.Namespace) -> int:
         raise UserError("--trace needs --live")
     poses, dists = _load(args)
     tip_tau: float | None = None
+    tip_cov = None  # --tip-mm: a tip taken as exact
     if args.tip is not None:
-        tip, tip_tau = interchange.read_tip(args.tip)
+        tip, tip_tau, tip_cov = interchange.read_tip(args.tip)
     else:
         tip = _parse_vec3(args.tip_mm, "--tip-mm")
     tau = _time_offset(args.time_offset)
     try:
-        sol = solve.localize(poses, dists, tip, _options(args, tau, tip_tau or 0.0))
+        sol = solve.localize(poses, dists, tip, _options(args, tau, tip_tau or 0.0, tip_cov))
     except solve.SolveError as exc:
         raise UserError(str(exc)) from None
     out: dict[str, Any] = sol.as_dict()
@@ -181,7 +195,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if args.live:
         from seedloc.service.livetrace import run_live
 
-        out["live"] = run_live(poses, dists, tip, _options(args, sol.time_offset_s), args.trace)
+        out["live"] = run_live(poses, dists, tip, _options(args, sol.time_offset_s, 0.0, tip_cov), args.trace)
     print(json.dumps(out, indent=2))
     return 0
 

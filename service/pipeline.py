@@ -100,6 +100,12 @@ class Calibration:
     source: str
     detail: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def tip_cov_mm2(self) -> tuple[tuple[float, float, float], ...] | None:
+        """The tip's covariance from its calibration (detail's tip_covariance_mm2), None if not known."""
+        c = self.detail.get("tip_covariance_mm2")
+        return None if c is None else tuple((float(r[0]), float(r[1]), float(r[2])) for r in c)
+
     def as_dict(self) -> dict[str, Any]:
         return {
             "tip_mm": list(self.tip_mm),
@@ -445,6 +451,7 @@ class Pipeline:
                     tip_mm=self.calibration.tip_mm,
                     spec=self.spec,
                     time_offset_s=self.calibration.time_offset_s,
+                    tip_cov_mm2=self.calibration.tip_cov_mm2,
                     tracking=state is State.TRACKING,
                     stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
                 ),
@@ -493,7 +500,9 @@ class Pipeline:
     def _calibrate_time(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
         assert self.calibration is not None
         poses, dists = self._tracks()
-        opts = solve.SolveOptions(spec=self.spec, time_offset_s=None)
+        opts = solve.SolveOptions(
+            spec=self.spec, time_offset_s=None, tip_cov_mm2=self.calibration.tip_cov_mm2
+        )
         try:
             sol = solve.localize(poses, dists, np.asarray(self.calibration.tip_mm), opts)
         except (solve.SolveError, ValueError) as exc:
@@ -591,9 +600,12 @@ def load_calibration(cfg: Config) -> Calibration | None:
             return None
         from seedloc.service.interchange import read_tip
 
-        tip, tau = read_tip(p)
+        tip, tau, cov = read_tip(p)
         return Calibration(
-            (float(tip[0]), float(tip[1]), float(tip[2])), e.time_offset_s if tau is None else tau, str(p)
+            (float(tip[0]), float(tip[1]), float(tip[2])),
+            e.time_offset_s if tau is None else tau,
+            str(p),
+            {} if cov is None else {"tip_covariance_mm2": cov.tolist()},
         )
     return None
 

@@ -185,3 +185,15 @@ def test_every_verb_is_carried_out_and_every_state_is_reachable_and_reported() -
             == json.loads(json.dumps(p.status()))["state"]
             == state.value
         )
+
+
+def test_the_calibrated_tip_s_covariance_goes_to_the_live_filter() -> None:
+    """After calibrate-tip the seed's covariance counts the tip's own uncertainty (solve.tip_term)."""
+    cov = ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.04))
+    cfg = parse_config({"node": {"name": "t"}, "recording": {"enabled": False}})
+    cal = Calibration(
+        (5.0, -8.0, 150.0), 0.0, "tip-calibration", {"tip_covariance_mm2": [list(r) for r in cov]}
+    )
+    p = Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
+    assert p.live is not None and p.live.cfg.tip_cov_mm2 == cov
+    assert pipeline((5.0, -8.0, 150.0)).live.cfg.tip_cov_mm2 is None  # a configured tip: taken as exact
