@@ -48,66 +48,88 @@ def _median_by_pose(a: FloatArray, pr: Paired, n_poses: int) -> FloatArray:
     return med
 
 
-def plain_solve(poses: PoseTrack, dists: DistanceTrack, tip: FloatArray) -> dict[str, Any]:
-    """Cauchy range fit (scale 2.385·σ̂, σ̂ from the MAD), τ profiled over ±0.2 s at 5 ms and refined,
-    poses whose readings' median |residual| exceeds 3·σ̂ dropped, then fitted again.
+def _profile(
+    poses: PoseTrack,
+    dists: DistanceTrack,
+    tip: FloatArray,
+    tau: float,
+    s_start: FloatArray,
+    c: float,
+    kp: BoolArray,
+    mean: bool = False,
+) -> tuple[float, FloatArray]:
+    """The seed fitted at τ, scored by the median |residual| (or the mean Cauchy cost): before the gate,
+    readings spoilt by a gross pose error change with τ (their interpolation weights do), which makes a
+    mean cost jump by more than τ's own signal."""
+    p = pair_plain(poses, dists, tip, tau, kp)
+    if len(p.d) < 20:
+        return np.inf, s_start
+    s_t, cost, r = _fit_seed(p, s_start, c)
+    return (cost if mean else float(np.median(np.abs(r)))), s_t
 
-    The coarse profile scores τ by the median |residual|; τ is then refined near its estimate, on the poses
-    kept, by the Cauchy cost."""
-    keep = np.ones(len(poses), dtype=bool)
-    pr = pair_plain(poses, dists, tip, 0.0, keep)
-    if len(pr.d) < 20:
-        raise ValueError("too few pairs for the plain solver")
-    near = np.argsort(pr.d)[:30]
-    p0 = pr
-    # Initial seed: the closest readings pushed along the probe axis (tip offset direction) by their range.
-    qx = poses.q_wxyz[:, [1, 2, 3, 0]]
-    axis_dir = Rotation.from_quat(qx[p0.nearest[near]]).apply(unit(tip))
-    s0 = np.median(p0.tips[near] + p0.d[near, None] * axis_dir, axis=0)
-    s, _, r = _fit_seed(pr, s0, 5.0)
-    c0 = 2.385 * mad_sigma(r)
 
-    def profile(
-        tau: float, s_start: FloatArray, c: float, kp: BoolArray, mean: bool = False
-    ) -> tuple[float, FloatArray]:
-        """The seed fitted at τ, scored by the median |residual| (or the mean Cauchy cost): before the gate,
-        readings spoilt by a gross pose error change with τ (their interpolation weights do), which makes a
-        mean cost jump by more than τ's own signal."""
-        p = pair_plain(poses, dists, tip, tau, kp)
-        if len(p.d) < 20:
-            return np.inf, s_start
-        s_t, cost, r = _fit_seed(p, s_start, c)
-        return (cost if mean else float(np.median(np.abs(r)))), s_t
+def _best_tau(
+    poses: PoseTrack,
+    dists: DistanceTrack,
+    tip: FloatArray,
+    s_start: FloatArray,
+    c: float,
+    kp: BoolArray,
+    grid: FloatArray,
+    mean: bool = False,
+) -> tuple[float, FloatArray]:
+    """τ of the lowest profile score over grid (s), refined between grid points; with its seed."""
+    costs, seeds = [], []
+    s_prev = s_start
+    for tau in grid:
+        cost, s_prev = _profile(poses, dists, tip, float(tau), s_prev, c, kp, mean)
+        costs.append(cost)
+        seeds.append(s_prev)
+    j = int(np.argmin(costs))
+    # Refine: the vertex of a parabola through the grid points around the minimum.
+    lo, hi = max(j - 2, 0), min(j + 3, len(grid))
+    tau_b = float(grid[j])
+    if hi - lo >= 3 and np.all(np.isfinite(costs[lo:hi])):
+        a, b, _ = np.polyfit(grid[lo:hi] - grid[j], costs[lo:hi], 2)
+        if a > 0:
+            step = float(grid[1] - grid[0])
+            tau_b = float(grid[j] + np.clip(-b / (2 * a), -step, step))
+    return tau_b, _profile(poses, dists, tip, tau_b, seeds[j], c, kp, mean)[1]
 
-    def best_tau(
-        s_start: FloatArray, c: float, kp: BoolArray, grid: FloatArray, mean: bool = False
-    ) -> tuple[float, FloatArray]:
-        costs, seeds = [], []
-        s_prev = s_start
-        for tau in grid:
-            cost, s_prev = profile(float(tau), s_prev, c, kp, mean)
-            costs.append(cost)
-            seeds.append(s_prev)
-        j = int(np.argmin(costs))
-        # Refine: the vertex of a parabola through the grid points around the minimum.
-        lo, hi = max(j - 2, 0), min(j + 3, len(grid))
-        tau_b = float(grid[j])
-        if hi - lo >= 3 and np.all(np.isfinite(costs[lo:hi])):
-            a, b, _ = np.polyfit(grid[lo:hi] - grid[j], costs[lo:hi], 2)
-            if a > 0:
-                step = float(grid[1] - grid[0])
-                tau_b = float(grid[j] + np.clip(-b / (2 * a), -step, step))
-        return tau_b, profile(tau_b, seeds[j], c, kp, mean)[1]
 
-    tau, s = best_tau(s, c0, keep, np.arange(-0.2, 0.2 + 1e-9, 0.005))
-    for _ in range(2):  # scale from the residuals at the current fit
-        pr = pair_plain(poses, dists, tip, tau, keep)
+def _refit(
+    poses: PoseTrack, dists: DistanceTrack, tip: FloatArray, tau: float, kp: BoolArray, s: FloatArray
+) -> tuple[Paired, FloatArray, FloatArray, float]:
+    """Two Cauchy fits at τ on the poses kept, each with the scale of the residuals at the fit before:
+    (pairs, seed, residuals, σ̂)."""
+    for _ in range(2):
+        pr = pair_plain(poses, dists, tip, tau, kp)
         sig = mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
         s, _, r = _fit_seed(pr, s, 2.385 * sig)
-    # Per-pose gate: a pose whose readings sit far off the fit is a gross pose error. Every reading counts for
-    # both poses it is interpolated between (at 60 Hz some poses are nobody's nearest), so a clean neighbour
-    # shares an outlier's readings: drop only the worst of neighbours, re-pair (the neighbour's readings are
-    # then interpolated across the gap and clean) and repeat until nothing more goes.
+    return pr, s, r, sig
+
+
+def _initial_seed(poses: PoseTrack, pr: Paired, tip: FloatArray) -> FloatArray:
+    """The closest readings pushed along the probe axis (tip offset direction) by their range."""
+    near = np.argsort(pr.d)[:30]
+    qx = poses.q_wxyz[:, [1, 2, 3, 0]]
+    axis_dir = Rotation.from_quat(qx[pr.nearest[near]]).apply(unit(tip))
+    return np.asarray(np.median(pr.tips[near] + pr.d[near, None] * axis_dir, axis=0), dtype=float)
+
+
+def _gate_poses(
+    poses: PoseTrack,
+    dists: DistanceTrack,
+    tip: FloatArray,
+    tau: float,
+    fit: tuple[Paired, FloatArray, FloatArray, float],
+) -> tuple[BoolArray, tuple[Paired, FloatArray, FloatArray, float]]:
+    """Per-pose gate: a pose whose readings sit far off the fit is a gross pose error. Every reading counts
+    for both poses it is interpolated between (at 60 Hz some poses are nobody's nearest), so a clean
+    neighbour shares an outlier's readings: drop only the worst of neighbours, re-pair (the neighbour's
+    readings are then interpolated across the gap and clean) and repeat until nothing more goes.
+    Returns the poses dropped and the fit (pairs, seed, residuals, σ̂) without them."""
+    pr, s, r, sig = fit
     bad = np.zeros(len(poses), dtype=bool)
     for _ in range(6):
         sig = mad_sigma(r)
@@ -118,17 +140,29 @@ def plain_solve(poses: PoseTrack, dists: DistanceTrack, tip: FloatArray) -> dict
         if not new_bad.any():
             break
         bad |= new_bad
-        for _ in range(2):
-            pr = pair_plain(poses, dists, tip, tau, ~bad)
-            sig = mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
-            s, _, r = _fit_seed(pr, s, 2.385 * sig)
+        pr, s, r, sig = _refit(poses, dists, tip, tau, ~bad, s)
+    return bad, (pr, s, r, sig)
+
+
+def plain_solve(poses: PoseTrack, dists: DistanceTrack, tip: FloatArray) -> dict[str, Any]:
+    """Cauchy range fit (scale 2.385·σ̂, σ̂ from the MAD), τ profiled over ±0.2 s at 5 ms and refined,
+    poses whose readings' median |residual| exceeds 3·σ̂ dropped, then fitted again.
+
+    The coarse profile scores τ by the median |residual|; τ is then refined near its estimate, on the poses
+    kept, by the Cauchy cost."""
+    keep = np.ones(len(poses), dtype=bool)
+    pr = pair_plain(poses, dists, tip, 0.0, keep)
+    if len(pr.d) < 20:
+        raise ValueError("too few pairs for the plain solver")
+    s, _, r = _fit_seed(pr, _initial_seed(poses, pr, tip), 5.0)
+    c0 = 2.385 * mad_sigma(r)
+    tau, s = _best_tau(poses, dists, tip, s, c0, keep, np.arange(-0.2, 0.2 + 1e-9, 0.005))
+    bad, (pr, s, r, sig) = _gate_poses(poses, dists, tip, tau, _refit(poses, dists, tip, tau, keep, s))
     # τ again on the poses kept, near where it was, by the Cauchy cost: with the gross errors gone it is the
     # sharper criterion.
-    tau, s = best_tau(s, 2.385 * sig, ~bad, tau + np.arange(-0.01, 0.01 + 1e-9, 0.0025), mean=True)
-    for _ in range(2):
-        pr = pair_plain(poses, dists, tip, tau, ~bad)
-        sig = mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
-        s, _, r = _fit_seed(pr, s, 2.385 * sig)
+    tau_grid = tau + np.arange(-0.01, 0.01 + 1e-9, 0.0025)
+    tau, s = _best_tau(poses, dists, tip, s, 2.385 * sig, ~bad, tau_grid, mean=True)
+    pr, s, r, sig = _refit(poses, dists, tip, tau, ~bad, s)
     # Its own covariance, white and from the robust scale over the inliers: what a plain solver would publish.
     inl = np.abs(r) < 3.0 * sig
     J = unit(s - pr.tips[inl])
