@@ -1,19 +1,18 @@
-"""What the page tests share: Debian's chromium, the seedloc command line, screenshots, text waits."""
+"""What the page tests share: Debian's chromium, the seedloc processes (testkit), screenshots, text waits."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from testkit.processes import ndi_emulator
 from tests.hil.support import SCENE, wait_port
 
 CHROMIUM = next(
@@ -22,38 +21,13 @@ CHROMIUM = next(
 NEEDS_CHROMIUM = pytest.mark.skipif(
     CHROMIUM is None, reason="no chromium browser (apt-get install chromium; .ci/run installs it)"
 )
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 SHOTS = Path(os.environ["SEEDLOC_UI_SHOTS"]) if os.environ.get("SEEDLOC_UI_SHOTS") else None
-
-
-def start_ui(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
-    """`seedloc ui` with args; returns the process and the address it printed once ready."""
-    with open(log, "wb") as f:
-        proc = subprocess.Popen([*PY, "ui", *args], stdout=subprocess.PIPE, stderr=f)
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert line, f"seedloc ui did not start: {log.read_text()}"
-    return proc, json.loads(line)["ui"]
 
 
 def start_ndi_emulator(port: int, epoch_ns: int, log: Path) -> subprocess.Popen[bytes]:
     """The NDI emulator on 127.0.0.1:port playing the HIL scene from epoch_ns, once it listens."""
     with open(log, "wb") as f:
-        proc = subprocess.Popen(
-            [
-                *PY,
-                "emulate",
-                "ndi",
-                "--listen",
-                f"127.0.0.1:{port}",
-                "--scene",
-                SCENE,
-                "--epoch-ns",
-                str(epoch_ns),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=f,
-        )
+        proc = ndi_emulator(port, SCENE, epoch_ns, f)
     wait_port(port)
     return proc
 

@@ -18,11 +18,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from testkit.browser import chromium
+from testkit.processes import spawn_daemon, spawn_ui, wait_ready
 from tests.hil.support import free_port, stop, write_config
 from tests.unit.service.ui.browser import (
     CHROMIUM,
     NEEDS_CHROMIUM,
-    PY,
     SHOTS,
     start_ndi_emulator,
     text,
@@ -46,34 +47,13 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             folder, "calpage", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns, {"enabled": False}
         )
         # The daemon, the ui and the browser start side by side: each takes seconds to import on a busy box.
-        with open(folder / "daemon.log", "wb") as f:
-            daemon = subprocess.Popen(
-                [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
-                stdout=subprocess.PIPE,
-                stderr=f,
-            )
+        daemon = spawn_daemon(cfg, folder, folder / "daemon.log")
         procs.append(daemon)
-        with open(folder / "ui.log", "wb") as f:
-            ui = subprocess.Popen(
-                [*PY, "ui", "--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}"],
-                stdout=subprocess.PIPE,
-                stderr=f,
-            )
+        ui = spawn_ui(["--config", str(cfg), "--listen", f"127.0.0.1:{free_port()}"], folder / "ui.log")
         procs.append(ui)
-        from playwright.sync_api import sync_playwright
-
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            try:
-                assert daemon.stdout is not None and daemon.stdout.readline(), (
-                    folder / "daemon.log"
-                ).read_text()
-                assert ui.stdout is not None
-                line = ui.stdout.readline()
-                assert line, (folder / "ui.log").read_text()
-                yield {"browser": browser, "url": json.loads(line)["ui"]}
-            finally:
-                browser.close()
+        with chromium(CHROMIUM) as browser:
+            wait_ready(daemon, folder / "daemon.log")
+            yield {"browser": browser, "url": wait_ready(ui, folder / "ui.log")["ui"]}
     finally:
         for p in reversed(procs):
             stop(p)

@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -29,24 +27,15 @@ from seedloc.drivers.camera.model import CameraModel
 from seedloc.drivers.camera.source import Frame
 from seedloc.service.camera_frames import FramePublisher, scaled_intrinsics
 from seedloc.service.config import VideoSettings
+from testkit.browser import checked_page, chromium
+from testkit.messages import seed_message, status_message
+from testkit.processes import eventually, peer, ui_on_peer
 from tests.hil.support import free_port, stop
-from tests.unit.service.ui.browser import CHROMIUM, NEEDS_CHROMIUM
+from tests.unit.service.ui.browser import CHROMIUM, NEEDS_CHROMIUM, shot
 
 pytestmark = [NEEDS_CHROMIUM, pytest.mark.slow]  # Chromium's start-up: begin early on a worker
 
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 NODE = "overlay"
-SHOTS = os.environ.get("SEEDLOC_UI_SHOTS", "")
-
-
-def _shot(page: Any, name: str) -> None:
-    if SHOTS:
-        from pathlib import Path
-
-        Path(SHOTS).mkdir(parents=True, exist_ok=True)
-        (Path(SHOTS) / f"{name}.png").write_bytes(page.screenshot(full_page=True))
-
-
 K95_2 = 7.814727903251178
 # A calibrated 1280×720 camera with real-looking distortion; the frames go out at 640×360.
 CAM = CameraModel(
@@ -63,35 +52,11 @@ SEED_MM = R_EST_TO_CAM.T @ (SEED_CAM_MM - T_EST_TO_CAM)  # the estimate, in its 
 COV_MM2 = np.array([[9.0, 2.0, -1.0], [2.0, 4.0, 0.5], [-1.0, 0.5, 16.0]])
 
 
-def _peer(listen: list[str]) -> zenoh.Session:
-    return zenoh.open(
-        zenoh.Config.from_json5(
-            json.dumps(
-                {
-                    "mode": "peer",
-                    "listen": {"endpoints": listen},
-                    "connect": {"endpoints": []},
-                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                }
-            )
-        )
-    )
-
-
-def _wait(cond: Any, timeout_s: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return bool(cond())
-
-
 @pytest.fixture(scope="module")
 def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     folder = tmp_path_factory.mktemp("overlay")
     zport = free_port()
-    session = _peer([f"tcp/127.0.0.1:{zport}"])
+    session = peer(listen=[f"tcp/127.0.0.1:{zport}"])
     frames = FramePublisher(session, f"seedloc/{NODE}", NODE, VideoSettings(fps=10, width=640), 0.0)
     frames.start()
     pubs = {
@@ -102,19 +67,7 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
 
     def beat() -> None:  # the daemon's 1 s status and health, so the page sees a live camera
         while not done.wait(0.5):
-            pubs["status"].put(
-                json.dumps(
-                    {
-                        "schema": "seedloc.status/1",
-                        "node": NODE,
-                        "state": "localizing",
-                        "message": "",
-                        "calibration": None,
-                        "devices": {},
-                        "recording": None,
-                    }
-                )
-            )
+            pubs["status"].put(json.dumps(status_message(NODE)))
             pubs["health/camera"].put(
                 json.dumps(
                     {
@@ -138,38 +91,10 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     beater.start()
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        with open(folder / "ui.log", "wb") as f:
-            ui = subprocess.Popen(
-                [
-                    *PY,
-                    "ui",
-                    "--node",
-                    NODE,
-                    "--connect",
-                    f"tcp/127.0.0.1:{zport}",
-                    "--listen",
-                    f"127.0.0.1:{free_port()}",
-                ],
-                stdout=subprocess.PIPE,
-                stderr=f,
-            )
+        ui, url = ui_on_peer(NODE, zport, free_port(), folder / "ui.log")
         procs.append(ui)
-        assert ui.stdout is not None
-        line = ui.stdout.readline()
-        assert line, (folder / "ui.log").read_text()
-        from playwright.sync_api import sync_playwright
-
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            try:
-                yield {
-                    "browser": browser,
-                    "url": json.loads(line)["ui"],
-                    "frames": frames,
-                    "seed": pubs["seed"],
-                }
-            finally:
-                browser.close()
+        with chromium(CHROMIUM) as browser:
+            yield {"browser": browser, "url": url, "frames": frames, "seed": pubs["seed"]}
     finally:
         for p in procs:
             stop(p)
@@ -181,15 +106,10 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
 
 @pytest.fixture
 def page(cart: dict[str, Any]) -> Iterator[Any]:
-    ctx = cart["browser"].new_context(viewport={"width": 1280, "height": 800})
-    p = ctx.new_page()
-    errors: list[str] = []
-    p.on("pageerror", lambda e: errors.append(str(e)))
-    p.goto(cart["url"])
-    p.wait_for_function("() => window.seedlocOverlay !== undefined")
-    yield p
-    ctx.close()
-    assert errors == [], errors
+    with checked_page(cart["browser"]) as p:
+        p.goto(cart["url"])
+        p.wait_for_function("() => window.seedlocOverlay !== undefined")
+        yield p
 
 
 def test_projection_matches_cv2_project_points(page: Any) -> None:
@@ -243,27 +163,13 @@ def test_the_outline_is_the_95_percent_ellipsoids_silhouette(page: Any) -> None:
 def test_the_page_draws_the_seed_where_the_projection_puts_it(cart: dict[str, Any], page: Any) -> None:
     frames: FramePublisher = cart["frames"]
     page.wait_for_selector("#video", state="visible")  # a camera's health: the video panel is shown
-    assert _wait(lambda: frames.watching), "seedloc ui did not subscribe to camera/frame for the page"
+    assert eventually(lambda: frames.watching, 15.0), (
+        "seedloc ui did not subscribe to camera/frame for the page"
+    )
     seed = json.dumps(
-        {
-            "schema": "seedloc.seed/1",
-            "node": NODE,
-            "seq": 77,
-            "t_unix_s": time.time(),
-            "frame": "tracker",
-            "position_mm": SEED_MM.tolist(),
-            "covariance_mm2": COV_MM2.tolist(),
-            "r95_mm": 11.2,
-            "weak_axis": [0.0, 0.0, 1.0],
-            "state": "converging",
-            "stop_ready": False,
-            "n_used": 100,
-            "n_rejected": 0,
-            "residual_rms_mm": 0.5,
-            "gdop": 3.0,
-            "coverage": 10,
-            "time_offset_s": 0.0,
-        }
+        seed_message(
+            NODE, 77, SEED_MM.tolist(), COV_MM2.tolist(), 11.2, weak_axis=[0.0, 0.0, 1.0], n_used=100
+        )
     )
     yy, xx = np.mgrid[0:720, 0:1280]
     gray = (100 + 40 * np.sin(xx / 37.0) * np.cos(yy / 23.0)).astype(np.uint8)  # a textured scene
@@ -283,7 +189,7 @@ def test_the_page_draws_the_seed_where_the_projection_puts_it(cart: dict[str, An
             pass
     else:
         raise AssertionError(page.evaluate("document.getElementById('video-label').textContent"))
-    _shot(page, "overlay-1280")
+    shot(page, "overlay-1280")
     k = scaled_intrinsics(CAM.K, 0.5, 0.5)
     uv, _ = cv2.projectPoints(SEED_MM, cv2.Rodrigues(R_EST_TO_CAM)[0], T_EST_TO_CAM, k, CAM.dist)
     u, v = uv.reshape(2)
@@ -322,15 +228,15 @@ def test_the_subscription_ends_with_the_last_page_and_the_video_fits_a_768_px_ta
     cart: dict[str, Any],
 ) -> None:
     frames: FramePublisher = cart["frames"]
-    assert _wait(lambda: not frames.watching), "the ui kept camera/frame after its pages closed"
+    assert eventually(lambda: not frames.watching, 15.0), "the ui kept camera/frame after its pages closed"
     ctx = cart["browser"].new_context(viewport={"width": 768, "height": 1024})
     try:
         p = ctx.new_page()
         p.goto(cart["url"])
         p.wait_for_selector("#video", state="visible")
-        assert _wait(lambda: frames.watching)
+        assert eventually(lambda: frames.watching, 15.0)
         assert p.evaluate("document.documentElement.scrollWidth") <= 768
-        _shot(p, "overlay-768")
+        shot(p, "overlay-768")
         for sel in ("#video-canvas", "#scene", "#state", "button.cmd[data-verb=stop]"):
             box = p.locator(sel).bounding_box()
             assert (
@@ -338,4 +244,4 @@ def test_the_subscription_ends_with_the_last_page_and_the_video_fits_a_768_px_ta
             ), sel
     finally:
         ctx.close()
-    assert _wait(lambda: not frames.watching)
+    assert eventually(lambda: not frames.watching, 15.0)

@@ -25,15 +25,15 @@ import pytest
 import zenoh
 
 from seedloc.drivers.scene import scenario
+from testkit.browser import checked_page, chromium
+from testkit.processes import peer, spawn_daemon, start_ui, wait_ready
 from tests.hil.support import SCENE, free_port, stop, write_config
 from tests.unit.service.ui.browser import (
     CHROMIUM,
     NEEDS_CHROMIUM,
-    PY,
     SHOTS,
     shot,
     start_ndi_emulator,
-    start_ui,
     text,
     wait_text,
 )
@@ -54,27 +54,12 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         procs.append(start_ndi_emulator(ndi_port, epoch_ns, folder / "ndi.log"))
         zenoh_table = {"listen": [f"tcp/127.0.0.1:{zport}"]}
         tools_port = free_port()
-        tools = zenoh.open(
-            zenoh.Config.from_json5(
-                json.dumps(
-                    {
-                        "mode": "peer",
-                        "listen": {"endpoints": [f"tcp/127.0.0.1:{tools_port}"]},
-                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                    }
-                )
-            )
-        )
+        tools = peer(listen=[f"tcp/127.0.0.1:{tools_port}"])
         sessions.append(tools)
         cfg = write_config(folder, "uipage", zenoh_table, ndi_port, epoch_ns, {"enabled": False})
-        with open(folder / "daemon.log", "wb") as f:
-            daemon = subprocess.Popen(
-                [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
-                stdout=subprocess.PIPE,
-                stderr=f,
-            )
+        daemon = spawn_daemon(cfg, folder, folder / "daemon.log")
         procs.append(daemon)
-        assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
+        wait_ready(daemon, folder / "daemon.log")
         operator, op_url = start_ui(
             [
                 "--config",
@@ -103,20 +88,8 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             folder / "ui-lan.log",
         )
         procs.append(lan)
-        from playwright.sync_api import sync_playwright
-
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            try:
-                yield {
-                    "browser": browser,
-                    "url": op_url,
-                    "lan_url": lan_url,
-                    "folder": folder,
-                    "tools": tools,
-                }
-            finally:
-                browser.close()
+        with chromium(CHROMIUM) as browser:
+            yield {"browser": browser, "url": op_url, "lan_url": lan_url, "folder": folder, "tools": tools}
     finally:
         for p in reversed(procs):
             stop(p)
@@ -128,13 +101,8 @@ def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
 
 @pytest.fixture
 def page(cart: dict[str, Any]) -> Iterator[Any]:
-    ctx = cart["browser"].new_context(viewport={"width": 1280, "height": 800})
-    p = ctx.new_page()
-    errors: list[str] = []
-    p.on("pageerror", lambda e: errors.append(str(e)))
-    yield p
-    ctx.close()
-    assert errors == [], errors
+    with checked_page(cart["browser"]) as p:
+        yield p
 
 
 def test_page_loads_only_from_loopback_and_weighs_under_1_mb(cart: dict[str, Any], page: Any) -> None:

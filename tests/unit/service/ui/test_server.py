@@ -27,6 +27,8 @@ from seedloc.service.config import ConfigError, parse_config
 from seedloc.service.ui import server as ui
 from seedloc.service.ui.server import UiOptions, UiServer
 from testkit.config import write_daemon_config
+from testkit.messages import seed_message, status_message
+from testkit.processes import peer
 from tests.hil.support import free_port
 
 NODE = "uitest"
@@ -37,17 +39,7 @@ class FakeDaemon:
     """The daemon's side of the zenoh contract, enough for the ui: publish, answer cmd/*, keep queries."""
 
     def __init__(self, port: int) -> None:
-        self.session = zenoh.open(
-            zenoh.Config.from_json5(
-                json.dumps(
-                    {
-                        "mode": "peer",
-                        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                    }
-                )
-            )
-        )
+        self.session = peer(listen=[f"tcp/127.0.0.1:{port}"])
         self.queryable = self.session.declare_queryable(f"seedloc/{NODE}/cmd/*")
         self.queries: list[tuple[str, str]] = []
         self.state = "localizing"
@@ -114,25 +106,17 @@ def run(test: Callable[[], Awaitable[None]]) -> None:
     asyncio.run(test())
 
 
-SEED = {
-    "schema": "seedloc.seed/1",
-    "node": NODE,
-    "seq": 7,
-    "t_unix_s": 1.0,
-    "frame": "tracker",
-    "position_mm": [1.0, 2.0, 3.0],
-    "covariance_mm2": [[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
-    "r95_mm": 0.56,
-    "weak_axis": [1.0, 0.0, 0.0],
-    "state": "converging",
-    "stop_ready": False,
-    "n_used": 40,
-    "n_rejected": 1,
-    "residual_rms_mm": 0.5,
-    "gdop": 3.0,
-    "coverage": 5,
-    "time_offset_s": 0.0,
-}
+SEED = seed_message(
+    NODE,
+    7,
+    [1.0, 2.0, 3.0],
+    [[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
+    0.56,
+    t_unix_s=1.0,
+    n_used=40,
+    n_rejected=1,
+    coverage=5,
+)
 
 
 def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon() -> None:
@@ -354,15 +338,7 @@ def test_a_message_that_is_not_strict_json_is_ignored_and_the_next_one_delivered
 def test_link_is_lost_after_the_status_stops_and_comes_back_with_it(monkeypatch: pytest.MonkeyPatch) -> None:
     # Nothing arrives once the daemon is gone, so no message can tell the ui: its timer must.
     monkeypatch.setattr(ui, "LINK_LOST_S", 0.5)
-    status = {
-        "schema": "seedloc.status/1",
-        "node": NODE,
-        "state": "idle",
-        "message": "",
-        "calibration": None,
-        "devices": {},
-        "recording": None,
-    }
+    status = status_message(NODE, state="idle")
 
     async def body() -> None:
         async with (
