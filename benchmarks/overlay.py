@@ -30,13 +30,15 @@ import cv2
 import numpy as np
 import zenoh
 
-from benchmarks.daemon import cpu_s, rss_mb
 from seedloc.drivers.camera.model import CameraModel
 from seedloc.drivers.camera.source import from_url
 from seedloc.service.demo import free_port
+from seedloc.service.watch import client_config
+from testkit.browser import chromium
 from testkit.config import write_daemon_config
+from testkit.processes import spawn_daemon, ui_on_peer, wait_ready
+from testkit.procstat import cpu_s, rss_mb
 
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 NODE = "bench"
 
 
@@ -65,6 +67,87 @@ def status(session: zenoh.Session) -> dict[str, Any]:
     raise RuntimeError("no status from the daemon")
 
 
+def _start(
+    folder: Path, args: argparse.Namespace, zport: int, procs: list[subprocess.Popen[bytes]]
+) -> tuple[str, int]:
+    """The daemon on the pre-rendered camera and `seedloc ui` for it (appended to procs as they start);
+    returns the page's address and the video's frames."""
+    video = folder / "run.avi"
+    n_frames = render_video(video, 10.0, 1280, 720, 30.0)
+    calib = folder / "cam.yaml"
+    CameraModel.default(1280, 720).save_opencv(calib)
+    cfg = write_daemon_config(
+        folder / "seedloc.toml",
+        node=NODE,
+        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
+        devices={"camera": f"camera+file://{video}?calib={calib}&loop=1"},
+        recording={"enabled": False},
+        video={"fps": args.fps, "width": args.width},
+    )
+    daemon = spawn_daemon(cfg, folder, folder / "daemon.log")
+    procs.append(daemon)
+    wait_ready(daemon, folder / "daemon.log")
+    ui, url = ui_on_peer(NODE, zport, free_port(), folder / "ui.log")
+    procs.append(ui)
+    return url, n_frames
+
+
+def _nobody_watching(session: zenoh.Session, daemon_pid: int, seconds: float) -> dict[str, Any]:
+    """A window with no page open: the daemon's CPU %, its RSS and the frames it published meanwhile."""
+    time.sleep(3.0)  # warm-up: the camera open, the detector built
+    st0 = status(session)
+    c0, t0 = cpu_s(daemon_pid), time.monotonic()
+    time.sleep(seconds)
+    idle_pct = 100 * (cpu_s(daemon_pid) - c0) / (time.monotonic() - t0)
+    idle_rss = rss_mb(daemon_pid)
+    st1 = status(session)
+    return {
+        "daemon_cpu_pct": idle_pct,
+        "daemon_rss_mb": idle_rss,
+        "frames_published": st1.get("video", {}).get("published", 0)
+        - st0.get("video", {}).get("published", 0),
+    }
+
+
+def _page_watching(
+    page: Any, session: zenoh.Session, daemon_pid: int, ui_pid: int, seconds: float
+) -> dict[str, Any]:
+    """A window with the page showing the video: the daemon's and the ui's CPU %, the encoder's, frames
+    published, dropped, received and drawn per second, and capture → drawn latency on the page."""
+    state = "window.seedlocOverlay.state"
+    page.wait_for_function(f"() => window.seedlocOverlay && {state}.drawn > 5", timeout=30000)
+    page.wait_for_timeout(2000)
+    v2 = status(session)["video"]
+    c2, u2, t2 = cpu_s(daemon_pid), cpu_s(ui_pid), time.monotonic()
+    n2 = page.evaluate(f"{state}.drawLog.length")
+    r2 = page.evaluate(f"[{state}.frames, {state}.skipped]")
+    t_end = t2 + seconds
+    while time.monotonic() < t_end:
+        page.wait_for_timeout(250)  # Playwright's loop serves the page meanwhile
+    t3 = time.monotonic()
+    watch_pct = 100 * (cpu_s(daemon_pid) - c2) / (t3 - t2)
+    ui_pct = 100 * (cpu_s(ui_pid) - u2) / (t3 - t2)
+    v3 = status(session)["video"]
+    log = page.evaluate(f"{state}.drawLog")[n2:]
+    r3 = page.evaluate(f"[{state}.frames, {state}.skipped]")
+    lat = np.array([drawn_ms - capture_ms for _, drawn_ms, capture_ms in log])
+    window = t3 - t2
+    return {
+        "daemon_cpu_pct": watch_pct,
+        "frames_published_per_s": (v3["published"] - v2["published"]) / window,
+        "frames_dropped_busy": v3["dropped"] - v2["dropped"],
+        "encoder_thread_cpu_pct": 100 * (v3["cpu_s"] - v2["cpu_s"]) / window,
+        "page_frames_received_per_s": (r3[0] - r2[0]) / window,
+        "page_frames_drawn_per_s": len(log) / window,
+        "page_frames_skipped_while_decoding": r3[1] - r2[1],
+        "capture_to_drawn_ms": {
+            "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99)),
+        },
+        "ui_cpu_pct": ui_pct,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
@@ -75,124 +158,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chromium", default="/usr/bin/chromium")
     args = ap.parse_args(argv)
     folder = Path(tempfile.mkdtemp(prefix="seedloc-overlay-bench-"))
-    video = folder / "run.avi"
-    n_frames = render_video(video, 10.0, 1280, 720, 30.0)
-    calib = folder / "cam.yaml"
-    CameraModel.default(1280, 720).save_opencv(calib)
-    zport, ui_port = free_port(), free_port()
-    cfg = write_daemon_config(
-        folder / "seedloc.toml",
-        node=NODE,
-        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
-        devices={"camera": f"camera+file://{video}?calib={calib}&loop=1"},
-        recording={"enabled": False},
-        video={"fps": args.fps, "width": args.width},
-    )
+    zport = free_port()
     procs: list[subprocess.Popen[bytes]] = []
-    session = zenoh.open(
-        zenoh.Config.from_json5(
-            json.dumps(
-                {
-                    "mode": "peer",
-                    "connect": {"endpoints": [f"tcp/127.0.0.1:{zport}"]},
-                    "listen": {"endpoints": []},
-                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                }
-            )
-        )
-    )
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"]))
     try:
-        with open(folder / "daemon.log", "wb") as log:
-            daemon = subprocess.Popen(
-                [*PY, "run", "--config", str(cfg), "--state-dir", str(folder)],
-                stdout=subprocess.PIPE,
-                stderr=log,
-            )
-        procs.append(daemon)
-        assert daemon.stdout is not None and daemon.stdout.readline(), (folder / "daemon.log").read_text()
-        with open(folder / "ui.log", "wb") as log:
-            ui = subprocess.Popen(
-                [
-                    *PY,
-                    "ui",
-                    "--node",
-                    NODE,
-                    "--connect",
-                    f"tcp/127.0.0.1:{zport}",
-                    "--listen",
-                    f"127.0.0.1:{ui_port}",
-                ],
-                stdout=subprocess.PIPE,
-                stderr=log,
-            )
-        procs.append(ui)
-        assert ui.stdout is not None
-        url = json.loads(ui.stdout.readline())["ui"]
-        time.sleep(3.0)  # warm-up: the camera open, the detector built
-        st0 = status(session)
-        c0, t0 = cpu_s(daemon.pid), time.monotonic()
-        time.sleep(args.seconds)
-        idle_pct = 100 * (cpu_s(daemon.pid) - c0) / (time.monotonic() - t0)
-        idle_rss = rss_mb(daemon.pid)
-        st1 = status(session)
-        from playwright.sync_api import sync_playwright
-
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=args.chromium, args=["--no-sandbox"])
+        url, n_frames = _start(folder, args, zport, procs)
+        daemon, ui = procs
+        idle = _nobody_watching(session, daemon.pid, args.seconds)
+        with chromium(args.chromium) as browser:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(url)
-            page.wait_for_function(
-                "() => window.seedlocOverlay && window.seedlocOverlay.state.drawn > 5", timeout=30000
-            )
-            page.wait_for_timeout(2000)
-            st2 = status(session)
-            c2, u2, t2 = cpu_s(daemon.pid), cpu_s(ui.pid), time.monotonic()
-            n2 = page.evaluate("window.seedlocOverlay.state.drawLog.length")
-            r2 = page.evaluate("[window.seedlocOverlay.state.frames, window.seedlocOverlay.state.skipped]")
-            t_end = t2 + args.seconds
-            while time.monotonic() < t_end:
-                page.wait_for_timeout(250)  # Playwright's loop serves the page meanwhile
-            t3 = time.monotonic()
-            watch_pct = 100 * (cpu_s(daemon.pid) - c2) / (t3 - t2)
-            ui_pct = 100 * (cpu_s(ui.pid) - u2) / (t3 - t2)
-            st3 = status(session)
-            log = page.evaluate("window.seedlocOverlay.state.drawLog")[n2:]
-            r3 = page.evaluate("[window.seedlocOverlay.state.frames, window.seedlocOverlay.state.skipped]")
-            browser.close()
+            watching = _page_watching(page, session, daemon.pid, ui.pid, args.seconds)
         daemon_rss, ui_rss = rss_mb(daemon.pid), rss_mb(ui.pid)
     finally:
         session.close()
         for p in reversed(procs):
             p.terminate()
             p.wait(15)
-    v1, v2, v3 = st1.get("video", {}), st2["video"], st3["video"]
-    lat = np.array([drawn_ms - capture_ms for _, drawn_ms, capture_ms in log])
-    window = t3 - t2
     out = {
         "seconds": args.seconds,
         "video_fps_cap": args.fps,
         "video_width": args.width,
         "camera": f"{n_frames} frames 1280x720 at 30 fps, MJPG AVI, looped in real time",
-        "nobody_watching": {
-            "daemon_cpu_pct": idle_pct,
-            "daemon_rss_mb": idle_rss,
-            "frames_published": v1.get("published", 0) - st0.get("video", {}).get("published", 0),
-        },
-        "page_watching": {
-            "daemon_cpu_pct": watch_pct,
-            "frames_published_per_s": (v3["published"] - v2["published"]) / window,
-            "frames_dropped_busy": v3["dropped"] - v2["dropped"],
-            "encoder_thread_cpu_pct": 100 * (v3["cpu_s"] - v2["cpu_s"]) / window,
-            "page_frames_received_per_s": (r3[0] - r2[0]) / window,
-            "page_frames_drawn_per_s": len(log) / window,
-            "page_frames_skipped_while_decoding": r3[1] - r2[1],
-            "capture_to_drawn_ms": {
-                "p50": float(np.percentile(lat, 50)),
-                "p99": float(np.percentile(lat, 99)),
-            },
-            "ui_cpu_pct": ui_pct,
-        },
-        "frame_publishing_cpu_pct_of_one_core": watch_pct - idle_pct,
+        "nobody_watching": idle,
+        "page_watching": watching,
+        "frame_publishing_cpu_pct_of_one_core": watching["daemon_cpu_pct"] - idle["daemon_cpu_pct"],
         "daemon_rss_mb": daemon_rss,
         "ui_rss_mb": ui_rss,
     }
