@@ -40,7 +40,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -48,9 +50,9 @@ import zenoh
 from seedloc.service.demo import free_port
 from seedloc.service.watch import client_config
 from testkit.config import TIP_IN_MARKER_MM, unit_allocator_env, write_daemon_config
+from testkit.processes import ndi_emulator, spawn_daemon, wait_ready
 from testkit.procstat import cpu_s, rss_mb
 
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 SCENE_SEED = 0
 WIDTH, HEIGHT, FPS = 1280, 720, 30.0
 WARMUP_S = 5.0
@@ -155,7 +157,7 @@ def render_frames(folder: Path, seconds: float) -> tuple[Path, int, bool]:
     return calib, n, n == scene_frames
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
         "--seconds", type=float, default=60.0, help=f"measured window, after {WARMUP_S:g} s of warm-up"
@@ -180,15 +182,25 @@ def main(argv: list[str] | None = None) -> int:
         help="run the daemon with the systemd unit's allocator "
         "settings (the MALLOC_* of systemd/seedloc.service), as deployed; without it, glibc's defaults",
     )
-    args = ap.parse_args(argv)
-    if args.frames is not None and args.camera != "file":
-        ap.error("--frames goes with --camera file")
-    print(f"machine: {machine()}", file=sys.stderr)
-    if args.unit_env:
-        print(
-            f"daemon environment: {' '.join(f'{k}={v}' for k, v in unit_allocator_env().items())}",
-            file=sys.stderr,
-        )
+    return ap
+
+
+@dataclass
+class Setup:
+    """What a run is: its folder, config, ports, scene, the scene's epoch (monotonic ns) and the frames."""
+
+    work: Path
+    cfg: Path
+    zport: int
+    ndi_port: int
+    scene: str
+    epoch: int
+    frames_dir: Path | None
+
+
+def _setup(args: argparse.Namespace) -> Setup:
+    """The run's folder and daemon config: the NDI emulator's tracker or the camera, and the probe; with
+    --camera file, the frames rendered first (before the epoch is chosen: rendering takes a while)."""
     work = Path(tempfile.mkdtemp(prefix="seedloc-bench-"))
     zport, ndi_port = free_port(), free_port()
     scene = "S2" if args.camera else "S1"
@@ -221,59 +233,65 @@ def main(argv: list[str] | None = None) -> int:
         estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": noise},
         recording={"dir": work},
     )
+    return Setup(work, cfg, zport, ndi_port, scene, epoch, frames_dir)
+
+
+@dataclass
+class Window:
+    """The measured window: receipt latencies (s; `steady` from 10 s on), the samples' own stamps
+    (read_mono_s), the last estimate, CPU s per process at both ends, the daemon's status after it and
+    each process's (role, RSS MiB, PSS MiB) at the end."""
+
+    lat: list[float]
+    steady: list[float]
+    read_s: list[float]
+    last: dict[str, object]
+    cpu0: dict[int, float]
+    cpu1: dict[int, float]
+    t0: float
+    t1: float
+    st: dict[str, Any]
+    procs_end: dict[int, tuple[str, float, float]]
+
+
+def _measure(d: subprocess.Popen[bytes], setup: Setup, seconds: float) -> Window:
+    """Subscribe to the daemon's estimates, wait out the warm-up and measure for `seconds`."""
+    with zenoh.open(client_config([f"tcp/127.0.0.1:{setup.zport}"])) as s:
+        sub = s.declare_subscriber("seedloc/bench/seed", zenoh.handlers.FifoChannel(100_000))
+        time.sleep(max(0.0, (setup.epoch - time.monotonic_ns()) * 1e-9) + WARMUP_S)  # connect, first anchors
+        while sub.try_recv() is not None:
+            pass
+        pids = family(d.pid)
+        cpu0, t0 = cpus(pids), time.monotonic()
+        lat, steady, read_s = [], [], []
+        last: dict[str, object] = {}
+        while time.monotonic() - t0 < seconds:
+            x = sub.recv()
+            now = time.monotonic()
+            last = json.loads(x.payload.to_string())
+            read_s.append(float(last["read_mono_s"]))  # type: ignore[arg-type]
+            lat.append(now - read_s[-1])
+            if now - t0 > 10.0:  # past the first anchors' fresh starts (the first ~300 pairs)
+                steady.append(lat[-1])
+        cpu1, t1 = cpus(pids), time.monotonic()
+        st = json.loads(next(iter(s.get("seedloc/bench/cmd/status", timeout=5))).ok.payload.to_string())
+        procs_end = {p: (role(p, d.pid), rss_mb(p), pss_mb(p)) for p in family(d.pid)}
+    return Window(lat, steady, read_s, last, cpu0, cpu1, t0, t1, st, procs_end)
+
+
+def _run(args: argparse.Namespace, setup: Setup) -> Window:
+    """The NDI emulator (without a camera) and the daemon as processes, measured, then stopped."""
     procs = []
-    load0 = os.getloadavg()[0]
-    last: dict[str, object] = {}
     try:
         if not args.camera:
-            procs.append(
-                subprocess.Popen(
-                    [
-                        *PY,
-                        "emulate",
-                        "ndi",
-                        "--listen",
-                        f"127.0.0.1:{ndi_port}",
-                        "--scene",
-                        scene,
-                        "--epoch-ns",
-                        str(epoch),
-                    ],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
-            )
+            procs.append(ndi_emulator(setup.ndi_port, setup.scene, setup.epoch, subprocess.DEVNULL))
             time.sleep(1.0)
-        with open(work / "daemon.log", "wb") as log:
-            d = subprocess.Popen(
-                [*PY, "run", "--config", str(cfg), "--state-dir", str(work)],
-                stdout=subprocess.PIPE,
-                stderr=log,
-                env={**os.environ, **(unit_allocator_env() if args.unit_env else {})},
-            )
+        env = {**os.environ, **(unit_allocator_env() if args.unit_env else {})}
+        d = spawn_daemon(setup.cfg, setup.work, setup.work / "daemon.log", env=env)
         procs.append(d)
-        assert d.stdout is not None
-        d.stdout.readline()
+        wait_ready(d, setup.work / "daemon.log")
         print(f"daemon pid {d.pid}", file=sys.stderr, flush=True)
-        with zenoh.open(client_config([f"tcp/127.0.0.1:{zport}"])) as s:
-            sub = s.declare_subscriber("seedloc/bench/seed", zenoh.handlers.FifoChannel(100_000))
-            time.sleep(max(0.0, (epoch - time.monotonic_ns()) * 1e-9) + WARMUP_S)  # connect, first anchors
-            while sub.try_recv() is not None:
-                pass
-            pids = family(d.pid)
-            cpu0, t0 = cpus(pids), time.monotonic()
-            lat, steady, read_s = [], [], []
-            while time.monotonic() - t0 < args.seconds:
-                x = sub.recv()
-                now = time.monotonic()
-                last = json.loads(x.payload.to_string())
-                read_s.append(float(last["read_mono_s"]))  # type: ignore[arg-type]
-                lat.append(now - read_s[-1])
-                if now - t0 > 10.0:  # past the first anchors' fresh starts (the first ~300 pairs)
-                    steady.append(lat[-1])
-            cpu1, t1 = cpus(pids), time.monotonic()
-            st = json.loads(next(iter(s.get("seedloc/bench/cmd/status", timeout=5))).ok.payload.to_string())
-            procs_end = {p: (role(p, d.pid), rss_mb(p), pss_mb(p)) for p in family(d.pid)}
+        return _measure(d, setup, args.seconds)
     finally:
         for p in reversed(procs):
             p.send_signal(signal.SIGTERM)
@@ -281,19 +299,27 @@ def main(argv: list[str] | None = None) -> int:
             p.wait(15)
             if p.stdout is not None:
                 p.stdout.close()
-    lat_ms = np.asarray(lat) * 1e3
-    both = cpu0.keys() & cpu1.keys()  # a process that ended inside the window is not counted
-    c0, c1 = sum(cpu0[p] for p in both), sum(cpu1[p] for p in both)
-    rss = sum(r for _, r, _ in procs_end.values())
-    for p, (name, r, ps) in procs_end.items():
-        busy = 100 * (cpu1[p] - cpu0[p]) / (t1 - t0) if p in cpu0 and p in cpu1 else math.nan
+
+
+def _print_processes(w: Window) -> tuple[float, float]:
+    """Each process's CPU %, RSS and PSS, and their sum; returns (CPU % of all, RSS MiB of all)."""
+    both = w.cpu0.keys() & w.cpu1.keys()  # a process that ended inside the window is not counted
+    c0, c1 = sum(w.cpu0[p] for p in both), sum(w.cpu1[p] for p in both)
+    rss = sum(r for _, r, _ in w.procs_end.values())
+    for p, (name, r, ps) in w.procs_end.items():
+        busy = 100 * (w.cpu1[p] - w.cpu0[p]) / (w.t1 - w.t0) if p in w.cpu0 and p in w.cpu1 else math.nan
         print(f"  pid {p} {name}: CPU {busy:.1f} %, RSS {r:.0f} MB, PSS {ps:.0f} MB", file=sys.stderr)
+    cpu_pct = 100 * (c1 - c0) / (w.t1 - w.t0)
     print(
-        f"  all {len(procs_end)}: CPU {100 * (c1 - c0) / (t1 - t0):.1f} %, RSS {rss:.0f} MB, "
-        f"PSS {sum(ps for _, _, ps in procs_end.values()):.0f} MB",
+        f"  all {len(w.procs_end)}: CPU {cpu_pct:.1f} %, RSS {rss:.0f} MB, "
+        f"PSS {sum(ps for _, _, ps in w.procs_end.values()):.0f} MB",
         file=sys.stderr,
     )
-    # The pipeline alone: replay the session's recording (the same Pipeline, no devices, no zenoh).
+    return cpu_pct, rss
+
+
+def _print_pipeline_alone(work: Path, seconds: float) -> None:
+    """The pipeline alone: replay the session's recording (the same Pipeline, no devices, no zenoh)."""
     from seedloc.service.replay import replay_file
 
     rec = next((work / "recordings").glob("*.mcap"))
@@ -301,22 +327,28 @@ def main(argv: list[str] | None = None) -> int:
     replay_file(rec)
     print(
         f"pipeline alone (replay of {rec.name}, reading the file included): {time.perf_counter() - r0:.2f} s "
-        f"for a session of about {args.seconds + WARMUP_S:.0f} s",
+        f"for a session of about {seconds + WARMUP_S:.0f} s",
         file=sys.stderr,
     )
-    if args.camera:
-        # Which sample completed each estimate: a frame's capture instant lies on the camera's grid
-        # (epoch + k / fps, to the nanosecond), a distance's arrival stamp does not.
-        phase_ns = np.mod(np.round(np.asarray(read_s) * 1e9) - epoch, 1e9 / FPS)
-        by_frame = np.minimum(phase_ns, 1e9 / FPS - phase_ns) < 2_000.0
-        for what, sel in (("a camera frame", by_frame), ("a distance", ~by_frame)):
-            if sel.any():
-                p50, p99 = np.percentile(lat_ms[sel], [50, 99])
-                print(
-                    f"  estimates completed by {what}: {sel.sum()}, sample → subscriber p50 {p50:.2f} / "
-                    f"p99 {p99:.2f} ms",
-                    file=sys.stderr,
-                )
+
+
+def _print_by_completing_sample(w: Window, epoch: int) -> None:
+    """Which sample completed each estimate: a frame's capture instant lies on the camera's grid
+    (epoch + k / fps, to the nanosecond), a distance's arrival stamp does not."""
+    lat_ms = np.asarray(w.lat) * 1e3
+    phase_ns = np.mod(np.round(np.asarray(w.read_s) * 1e9) - epoch, 1e9 / FPS)
+    by_frame = np.minimum(phase_ns, 1e9 / FPS - phase_ns) < 2_000.0
+    for what, sel in (("a camera frame", by_frame), ("a distance", ~by_frame)):
+        if sel.any():
+            p50, p99 = np.percentile(lat_ms[sel], [50, 99])
+            print(
+                f"  estimates completed by {what}: {sel.sum()}, sample → subscriber p50 {p50:.2f} / "
+                f"p99 {p99:.2f} ms",
+                file=sys.stderr,
+            )
+
+
+def _print_last_estimate(last: dict[str, object], scene: str, load0: float) -> None:
     from seedloc.drivers.scene import scenario
 
     truth = np.asarray(scenario(scene, SCENE_SEED).seed_mm)
@@ -328,14 +360,37 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.getloadavg()[0]:.2f} at the end",
         file=sys.stderr,
     )
-    if frames_dir is not None and args.frames is None:
-        shutil.rmtree(frames_dir, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
+    args = ap.parse_args(argv)
+    if args.frames is not None and args.camera != "file":
+        ap.error("--frames goes with --camera file")
+    print(f"machine: {machine()}", file=sys.stderr)
+    if args.unit_env:
+        print(
+            f"daemon environment: {' '.join(f'{k}={v}' for k, v in unit_allocator_env().items())}",
+            file=sys.stderr,
+        )
+    setup = _setup(args)
+    load0 = os.getloadavg()[0]
+    w = _run(args, setup)
+    lat_ms = np.asarray(w.lat) * 1e3
+    cpu_pct, rss = _print_processes(w)
+    _print_pipeline_alone(setup.work, args.seconds)
+    if args.camera:
+        _print_by_completing_sample(w, setup.epoch)
+    _print_last_estimate(w.last, setup.scene, load0)
+    if setup.frames_dir is not None and args.frames is None:
+        shutil.rmtree(setup.frames_dir, ignore_errors=True)
     label = {"file": "camera 1280×720 @ 30 fps, file", "synthetic": "camera 1280×720 @ 30 fps, rendered live"}
+    st, rate = w.st, len(w.lat) / (w.t1 - w.t0)
     print(
         f"| {label.get(args.camera or '', 'optical (NDI 60 Hz)')} + probe 45 Hz | {args.seconds:.0f} s | "
         f"{st['latency_ms']['p50']:.2f} / {st['latency_ms']['p99']:.2f} | {np.percentile(lat_ms, 50):.2f} / "
-        f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(steady) * 1e3, 99):.2f} | {len(lat) / (t1 - t0):.1f} | {100 * (c1 - c0) / (t1 - t0):.1f} % | {rss:.0f} MB | "
-        f"{st['dropped_samples']} |"
+        f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(w.steady) * 1e3, 99):.2f} | {rate:.1f} | "
+        f"{cpu_pct:.1f} % | {rss:.0f} MB | {st['dropped_samples']} |"
     )
     return 0
 
