@@ -34,7 +34,7 @@ from seedloc.drivers.camera.marker import MarkerDetector, MarkerSpec, PoseTracke
 from seedloc.drivers.camera.model import CameraModel
 from seedloc.drivers.camera.render import Imaging, Renderer, marker_target
 from seedloc.drivers.camera.source import CameraDevice, Frame, SyntheticOptions, SyntheticSource
-from seedloc.drivers.scene import scenario
+from seedloc.drivers.scene import Scene, scenario
 from seedloc.estimator import quality
 from seedloc.estimator.geometry import matrix_to_quat, rotation_angle
 from seedloc.estimator.samples import PoseSample
@@ -195,11 +195,9 @@ def flips(quick: bool, far: bool = False) -> None:
         print(f"| {z / 10:.0f} cm{' (size gate 15 px)' if z > 1000 else ''} | " + " | ".join(cells) + " |")
 
 
-def acquisition(seed: int, quick: bool) -> tuple[float, float]:
-    base = scenario("S2", seed)
-    duration = 40.0 if quick else 120.0
-    scene = replace(base, motion=replace(base.motion, max_polar_deg=35.0, duration_s=duration))
-    fps = 15.0
+def _camera_poses(scene: Scene, duration: float, fps: float) -> tuple[PoseTrack, dict[str, int], int, float]:
+    """The probe's poses from the synthetic camera's frames through the camera pipeline, as fast as it
+    renders: (poses, the device's counts, frames, seconds taken)."""
     cam = CameraModel.default()
     src = SyntheticSource(scene, cam, SPEC, None, SyntheticOptions(fps=fps, pace="fast"), epoch_ns=0)
     dev = CameraDevice("camera+synthetic://benchmark", src, SPEC)
@@ -216,18 +214,13 @@ def acquisition(seed: int, quick: bool) -> tuple[float, float]:
                 samples.append(s)
     elapsed = time.perf_counter() - t0
     src.close()
-    poses = PoseTrack.from_samples(samples)
-    kd = np.arange(scene.n_distances())
-    kd = kd[scene.distance_time(kd) <= duration - 0.5]
-    t_d, d = scene.distances(kd)
-    distances = DistanceTrack(np.asarray(t_d), np.asarray(d))
-    tip = np.asarray(scene.tip_in_marker_mm)
-    sol = localize(poses, distances, tip, SolveOptions(spec=quality.CAMERA_SPEC))
-    err = float(np.linalg.norm(sol.seed_mm - scene.seed_mm))
-    # The same acquisition with the true poses at the same accepted frames: what the camera costs.
-    r_t, p_t = scene.pose_at(poses.t_s)
+    return PoseTrack.from_samples(samples), dict(dev.counts), n_frames, elapsed
 
-    exact = PoseTrack.from_arrays(
+
+def _true_poses(scene: Scene, poses: PoseTrack) -> PoseTrack:
+    """The scene's true poses at the same accepted frames, with negligible covariances."""
+    r_t, p_t = scene.pose_at(poses.t_s)
+    return PoseTrack.from_arrays(
         poses.t_s,
         matrix_to_quat(r_t),
         p_t,
@@ -235,10 +228,13 @@ def acquisition(seed: int, quick: bool) -> tuple[float, float]:
         np.broadcast_to(np.eye(3) * 1e-6, (len(poses), 3, 3)).copy(),
         np.broadcast_to(np.eye(3) * 1e-10, (len(poses), 3, 3)).copy(),
     )
-    sol_exact = localize(exact, distances, tip, SolveOptions(spec=quality.CAMERA_SPEC))
-    err_exact = float(np.linalg.norm(sol_exact.seed_mm - scene.seed_mm))
-    # CRLB of this acquisition: the valid poses' true tips, each pose's reported covariance, the
-    # per-pose distance fit's variance.
+
+
+def _crlb(
+    scene: Scene, poses: PoseTrack, distances: DistanceTrack, tip: np.ndarray
+) -> tuple[float, float, int]:
+    """CRLB (RMS, mm) of this acquisition: the valid poses' true tips, each pose's reported covariance, the
+    per-pose distance fit's variance; then with perfect poses; and the pairs."""
     pairs, _ = pair_at_poses(poses, distances)
     r_true, p_true = scene.pose_at(poses.t_s[pairs.index])
     tips_true = np.einsum("nij,j->ni", r_true, tip) + p_true
@@ -250,17 +246,41 @@ def acquisition(seed: int, quick: bool) -> tuple[float, float]:
     var_d = scene.distance.sigma_mm**2 * pairs.d_gain
     crlb = quality.rms_of(np.linalg.inv(quality.fisher_seed(u, var_full)))
     crlb_d = quality.rms_of(np.linalg.inv(quality.fisher_seed(u, var_d)))
-    # The poses' own error, for scale (tip error = what the marker pose does to the tip).
+    return crlb, crlb_d, len(pairs)
+
+
+def _tip_error_mm(scene: Scene, poses: PoseTrack, tip: np.ndarray) -> np.ndarray:
+    """The poses' own error, for scale (tip error = what the marker pose does to the tip)."""
     valid = poses.valid
     r_all, p_all = scene.pose_at(poses.t_s[valid])
     tip_meas = np.einsum("nij,j->ni", poses.R[valid], tip) + poses.p_mm[valid]
-    tip_err = np.linalg.norm(tip_meas - (np.einsum("nij,j->ni", r_all, tip) + p_all), axis=1)
-    counts = dict(dev.counts)
+    return np.asarray(np.linalg.norm(tip_meas - (np.einsum("nij,j->ni", r_all, tip) + p_all), axis=1))
+
+
+def acquisition(seed: int, quick: bool) -> tuple[float, float]:
+    base = scenario("S2", seed)
+    duration = 40.0 if quick else 120.0
+    scene = replace(base, motion=replace(base.motion, max_polar_deg=35.0, duration_s=duration))
+    fps = 15.0
+    poses, counts, n_frames, elapsed = _camera_poses(scene, duration, fps)
+    kd = np.arange(scene.n_distances())
+    kd = kd[scene.distance_time(kd) <= duration - 0.5]
+    t_d, d = scene.distances(kd)
+    distances = DistanceTrack(np.asarray(t_d), np.asarray(d))
+    tip = np.asarray(scene.tip_in_marker_mm)
+    sol = localize(poses, distances, tip, SolveOptions(spec=quality.CAMERA_SPEC))
+    err = float(np.linalg.norm(sol.seed_mm - scene.seed_mm))
+    # The same acquisition with the true poses at the same accepted frames: what the camera costs.
+    sol_exact = localize(_true_poses(scene, poses), distances, tip, SolveOptions(spec=quality.CAMERA_SPEC))
+    err_exact = float(np.linalg.norm(sol_exact.seed_mm - scene.seed_mm))
+    crlb, crlb_d, n_pairs = _crlb(scene, poses, distances, tip)
+    tip_err = _tip_error_mm(scene, poses, tip)
+    valid = poses.valid
     print(
         f"\n### Seed from a camera acquisition (S2 seed {seed}, probe within 35° of vertical, {duration:.0f} s at {fps:.0f} fps)\n"
     )
     print(
-        f"- frames {n_frames}, poses accepted {int(valid.sum())} ({100 * valid.mean():.0f} %), pairs {len(pairs)}; "
+        f"- frames {n_frames}, poses accepted {int(valid.sum())} ({100 * valid.mean():.0f} %), pairs {n_pairs}; "
         f"render + pipeline {1e3 * elapsed / n_frames:.1f} ms a frame"
     )
     print(

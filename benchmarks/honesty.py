@@ -276,7 +276,8 @@ def generator_table(results: list[dict[str, Any]], summary: dict[str, dict[str, 
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _arguments(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
+    """The parsed command line and the families it names (the parser's error on a bad one)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument(
@@ -295,17 +296,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     if a.runs < 1 or a.jobs < 1 or a.duration < 15 or a.live_seconds < 0:
         ap.error("--runs and --jobs must be >= 1, --duration >= 15 s, --live-seconds >= 0")
-    m = machine()
-    print(f"machine: {m['platform']}, Python {m['python']}, nproc {m['nproc']}, load average {m['loadavg']}")
-    print(f"estimator: {m['estimator']}")
-    print(
-        f"command: python -m benchmarks.honesty --runs {a.runs} --families {a.families} --jobs {a.jobs} "
-        f"--duration {a.duration:g} --live-seconds {a.live_seconds:g}\n"
-    )
-    tasks = [(n, i, a.duration, a.live_seconds) for n in names for i in range(a.runs)]
+    return a, names
+
+
+def _run_all(tasks: list[tuple[str, int, float, float]], jobs: int) -> list[dict[str, Any]]:
+    """Every task on `jobs` processes, in the order of tasks whatever order they finish in."""
     t0 = time.perf_counter()
     results: list[dict[str, Any]] = []
-    with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
+    with multiprocessing.get_context("fork").Pool(jobs) as pool:
         # Progress on stderr: a full run takes about half an hour on two cores.
         for r in pool.imap_unordered(_task, tasks, chunksize=1):
             results.append(r)
@@ -320,6 +318,21 @@ def main(argv: list[str] | None = None) -> int:
     print(file=sys.stderr)
     order = {(n, i): k for k, (n, i, *_rest) in enumerate(tasks)}
     results.sort(key=lambda r: order[(r["family"], r["index"])])
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    a, names = _arguments(argv)
+    m = machine()
+    print(f"machine: {m['platform']}, Python {m['python']}, nproc {m['nproc']}, load average {m['loadavg']}")
+    print(f"estimator: {m['estimator']}")
+    print(
+        f"command: python -m benchmarks.honesty --runs {a.runs} --families {a.families} --jobs {a.jobs} "
+        f"--duration {a.duration:g} --live-seconds {a.live_seconds:g}\n"
+    )
+    tasks = [(n, i, a.duration, a.live_seconds) for n in names for i in range(a.runs)]
+    t0 = time.perf_counter()
+    results = _run_all(tasks, a.jobs)
     wall = time.perf_counter() - t0
     summary = summarise(results)
     print(table(summary))
@@ -335,19 +348,8 @@ def main(argv: list[str] | None = None) -> int:
         for err in s["errors"]:
             print(f"{fam}: failed run: {err}")
     if a.out is not None:
-        a.out.write_text(
-            json.dumps(
-                {
-                    "machine": m,
-                    "args": vars(a) | {"out": str(a.out)},
-                    "wall_s": wall,
-                    "summary": summary,
-                    "runs": results,
-                },
-                indent=1,
-                default=_json_default,
-            )
-        )
+        doc = {"machine": m, "args": vars(a) | {"out": str(a.out)}, "wall_s": wall, "summary": summary}
+        a.out.write_text(json.dumps({**doc, "runs": results}, indent=1, default=_json_default))
     return 0
 
 
