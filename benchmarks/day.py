@@ -280,7 +280,7 @@ def recorder_chunks(n: int) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks.day",
         description=__doc__,
@@ -321,23 +321,11 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N",
         help="instead of the day: RSS of N flushed recorder chunks (86400: a day of 1 s flushes)",
     )
-    args = ap.parse_args(argv)
-    if args.recorder_chunks is not None:
-        return recorder_chunks(args.recorder_chunks)
-    if args.hours < 1 or args.session_s <= 5 or args.idle_s < 0:
-        ap.error("--hours must be >= 1, --session-s > 5 and --idle-s >= 0")
-    args.uptime_ns = round(args.uptime_days * 86400e9)
-    print(
-        f"# {' '.join([sys.executable.rsplit('/', 1)[-1], '-m', 'benchmarks.day', *(argv or sys.argv[1:])])}"
-    )
-    print(
-        f"# start host_ns {args.uptime_ns} ({args.uptime_days:g} days of uptime); scene {args.scene}; "
-        f"session {args.session_s:g} s + idle {args.idle_s:g} s per hour ({args.idle_state})"
-    )
-    print(HEADER)
-    t_start = time.perf_counter()
-    hours, rec, idle_rate = run_day(args)
-    wall = time.perf_counter() - t_start
+    return ap
+
+
+def _print_summary(hours: list[Hour], rec: Recording, idle_rate: float, args: argparse.Namespace) -> None:
+    """The day's trends (RSS and p99 slopes), its errors and, when recording, the size per day."""
     rec_mb = rec.size_mb()
     rec.close()
     rss_slope = slope_per_hour(hours, [h.rss_mb for h in hours])
@@ -367,6 +355,28 @@ def main(argv: list[str] | None = None) -> int:
             f"# recording {rec.path}: {rec_mb:.1f} MB for {len(hours)} h as simulated; idle streaming "
             f"{idle_rate * 3600:.0f} MB/h, so ~{per_day / 1024:.2f} GB per day if the devices stream around the clock"
         )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
+    args = ap.parse_args(argv)
+    if args.recorder_chunks is not None:
+        return recorder_chunks(args.recorder_chunks)
+    if args.hours < 1 or args.session_s <= 5 or args.idle_s < 0:
+        ap.error("--hours must be >= 1, --session-s > 5 and --idle-s >= 0")
+    args.uptime_ns = round(args.uptime_days * 86400e9)
+    print(
+        f"# {' '.join([sys.executable.rsplit('/', 1)[-1], '-m', 'benchmarks.day', *(argv or sys.argv[1:])])}"
+    )
+    print(
+        f"# start host_ns {args.uptime_ns} ({args.uptime_days:g} days of uptime); scene {args.scene}; "
+        f"session {args.session_s:g} s + idle {args.idle_s:g} s per hour ({args.idle_state})"
+    )
+    print(HEADER)
+    t_start = time.perf_counter()
+    hours, rec, idle_rate = run_day(args)
+    wall = time.perf_counter() - t_start
+    _print_summary(hours, rec, idle_rate, args)
     print(f"# {wall:.0f} s on this box ({os.cpu_count()} cores)")
     return 0
 

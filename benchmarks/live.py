@@ -17,12 +17,13 @@ import time
 
 import numpy as np
 
-from seedloc.drivers.scene import scenario
+from seedloc.drivers.scene import Scene, scenario
 from seedloc.estimator import quality, solve
 from seedloc.estimator.live import LiveConfig, LiveEstimate, LiveFilter
 from seedloc.estimator.quality import CHI2_3_95
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service.offline import acquisition
+from testkit.replay import add_sample, time_order
 
 CHECKPOINTS = (5.0, 10.0, 30.0, 60.0, 120.0)
 
@@ -34,17 +35,9 @@ def timed_replay(
     out: list[LiveEstimate] = []
     plain: list[float] = []
     anchored: list[float] = []
-    i = j = 0
-    n, m = len(poses), len(dists)
-    while i < n or j < m:
+    for kind, k in time_order(poses, dists):
         t0 = time.perf_counter()
-        if j >= m or (i < n and poses.t_s[i] <= dists.t_s[j]):
-            new = live.add_pose(float(poses.t_s[i]), poses.q_wxyz[i], poses.p_mm[i], bool(poses.valid[i]))
-            i += 1
-        else:
-            d = float(dists.d_mm[j])
-            new = live.add_distance(float(dists.t_s[j]), None if not np.isfinite(d) else d)
-            j += 1
+        new = add_sample(live, poses, dists, kind, k)
         dt = time.perf_counter() - t0
         if new:
             (anchored if any(e.anchored for e in new) else plain).append(dt / len(new))
@@ -55,6 +48,35 @@ def timed_replay(
 def at(est: list[LiveEstimate], t: float) -> LiveEstimate:
     k = int(np.searchsorted([e.t_s for e in est], t))
     return est[min(max(k - 1, 0), len(est) - 1)]
+
+
+def _checkpoint(e: LiveEstimate, seed_mm: np.ndarray) -> tuple[float, float, bool]:
+    """(error mm, r95 mm, whether the 95 % ellipsoid holds the truth) of one estimate."""
+    v = np.asarray(e.position_mm) - seed_mm
+    return (
+        float(np.linalg.norm(v)),
+        e.r95_mm,
+        float(v @ np.linalg.solve(np.asarray(e.covariance_mm2), v)) <= CHI2_3_95,
+    )
+
+
+def _crlb_trace(poses: PoseTrack, dists: DistanceTrack, scene: Scene, spec: quality.NoiseSpec) -> float:
+    """trace of the seed's CRLB (mm²) over the acquisition's pairs."""
+    tip = np.asarray(scene.tip_in_marker_mm)
+    m = solve._Model(poses, dists, 0.0, solve.SolveOptions(spec=spec), False, False, tip)
+    pr = m.pairs
+    return float(
+        np.trace(
+            quality.crlb_seed(
+                scene.seed_mm, pr.tips(tip), pr.R, tip, spec, pr.nearest, noise_gain=pr.noise_gain
+            )
+        )
+    )
+
+
+def _ms(costs: list[float]) -> tuple[float, float]:
+    """Median and p99 of per-call costs, in ms."""
+    return 1e3 * float(np.median(costs)), 1e3 * float(np.percentile(costs, 99))
 
 
 def run_scenario(
@@ -71,33 +93,16 @@ def run_scenario(
     for seed in range(runs):
         scene = scenario(name, seed)
         poses, dists = acquisition(scene)
-        tip = np.asarray(scene.tip_in_marker_mm)
         est, plain, anch = timed_replay(poses, dists, LiveConfig(tip_mm=scene.tip_in_marker_mm, spec=spec))
         costs_plain += plain
         costs_anchor += anch
         for c in CHECKPOINTS:
-            e = at(est, c)
-            v = np.asarray(e.position_mm) - scene.seed_mm
-            rows[c].append(
-                (
-                    float(np.linalg.norm(v)),
-                    e.r95_mm,
-                    float(v @ np.linalg.solve(np.asarray(e.covariance_mm2), v)) <= CHI2_3_95,
-                )
-            )
+            rows[c].append(_checkpoint(at(est, c), scene.seed_mm))
         ready = next((e for e in est if e.stop_ready), None)
         if ready is not None:
             stop.append((ready.t_s, float(np.linalg.norm(np.asarray(ready.position_mm) - scene.seed_mm))))
         final.append(float(np.sum((np.asarray(est[-1].position_mm) - scene.seed_mm) ** 2)))
-        m = solve._Model(poses, dists, 0.0, solve.SolveOptions(spec=spec), False, False, tip)
-        pr = m.pairs
-        crlb.append(
-            np.trace(
-                quality.crlb_seed(
-                    scene.seed_mm, pr.tips(tip), pr.R, tip, spec, pr.nearest, noise_gain=pr.noise_gain
-                )
-            )
-        )
+        crlb.append(_crlb_trace(poses, dists, scene, spec))
         ts = np.array([e.t_s for e in est])
         errs = np.array([np.linalg.norm(np.asarray(e.position_mm) - scene.seed_mm) for e in est])
         r95s = np.array([e.r95_mm for e in est])
@@ -107,21 +112,14 @@ def run_scenario(
     res: dict[str, object] = {
         "scenario": name,
         "runs": runs,
-        "checkpoints": {
-            c: (
-                np.mean([r[0] for r in rows[c]]),
-                np.mean([r[1] for r in rows[c]]),
-                np.mean([r[2] for r in rows[c]]),
-            )
-            for c in CHECKPOINTS
-        },
+        "checkpoints": {c: tuple(np.mean([r[f] for r in rows[c]]) for f in range(3)) for c in CHECKPOINTS},
         "stop_ready_runs": len(stop),
         "stop_time_median_s": float(np.median([s[0] for s in stop])) if stop else float("nan"),
         "stop_err_mean": float(np.mean([s[1] for s in stop])) if stop else float("nan"),
         "stop_err_max": float(np.max([s[1] for s in stop])) if stop else float("nan"),
         "final_rms_over_crlb": float(np.sqrt(np.mean(final)) / np.sqrt(np.mean(crlb))),
-        "update_ms": (1e3 * float(np.median(costs_plain)), 1e3 * float(np.percentile(costs_plain, 99))),
-        "anchor_ms": (1e3 * float(np.median(costs_anchor)), 1e3 * float(np.percentile(costs_anchor, 99))),
+        "update_ms": _ms(costs_plain),
+        "anchor_ms": _ms(costs_anchor),
     }
     return res, curves
 

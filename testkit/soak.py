@@ -439,6 +439,69 @@ def truth_mm(node: str) -> np.ndarray:
     return np.asarray(scenario(SCENES[node], 0).seed_mm)
 
 
+def _recovery(faults: list[Fault], acc: Accounting) -> dict[str, Any]:
+    """How the devices' faults recovered: how many, the unrecovered, p50/p95/max (s) and the worst's kind."""
+    device_faults = [f for f in faults if f.device != "zenoh"]
+    rec_s = [recovery_s(f, acc) for f in device_faults]
+    measured = [r for r in rec_s if r is not None]
+    worst = max(
+        zip(rec_s, device_faults, strict=True), key=lambda x: -1 if x[0] is None else x[0], default=None
+    )
+    return {
+        "n": len(measured),
+        "unrecovered": len(rec_s) - len(measured),
+        "p50": _pct(measured, 50),
+        "p95": _pct(measured, 95),
+        "max": max(measured, default=None),
+        "worst": None if worst is None else worst[1].kind,
+    }
+
+
+def _rss(c: Campaign, n: Node) -> dict[str, Any]:
+    """RSS: median of the first minute of the faults' window against the median of the last minute
+    (a batch re-anchor's temporaries come and go by several MB from one sample to the next)."""
+    t_from = max(30.0, c.warmup_s)
+    first = [mb for t, mb in n.rss_mb if t_from <= t < t_from + 60.0]
+    last = [mb for t, mb in n.rss_mb if t >= c.total_s - 60.0]
+    return {
+        "from_s": t_from,
+        "first_minute": _median(first),
+        "last_minute": _median(last),
+        "growth": float(np.median(last) - np.median(first)) if first and last else None,
+        "max": max((mb for _t, mb in n.rss_mb), default=None),
+    }
+
+
+def _healthy_subscriber(n: Node, acc: Accounting) -> dict[str, Any]:
+    """The healthy viewer's longest silence, against what the daemon published while it listened: the
+    daemon's own pauses (no pairs while the probe is out of range) are the floor for that silence."""
+    seeds = np.asarray(n.seed_times)
+    silence = float(np.max(np.diff(seeds))) if len(seeds) > 1 else float("nan")
+    est = np.asarray(acc.estimate_ns) * 1e-9
+    est = est[(est >= seeds[0]) & (est <= seeds[-1])] if len(seeds) > 1 else est[:0]
+    published_gap = float(np.max(np.diff(est))) if len(est) > 1 else float("nan")
+    return {
+        "estimates": len(seeds),
+        "published_meanwhile": len(est),
+        "longest_silence_s": silence,
+        "longest_publish_gap_s": published_gap,
+    }
+
+
+def _error_each_minute(c: Campaign, acc: Accounting, name: str) -> list[list[float]]:
+    """[minute, error mm, r95 mm] of the last estimate before each minute's end: with --control (no faults,
+    the same counter-based scene noise) this is a paired comparison, minute by minute."""
+    track = []
+    for minute in range(1, int(c.total_s // 60) + 1):
+        i = int(np.searchsorted(acc.estimate_ns, c.epoch_ns + minute * 60_000_000_000)) - 1
+        if i >= 0:
+            pos, r = acc.estimates[i]
+            track.append(
+                [minute, round(float(np.linalg.norm(np.asarray(pos) - truth_mm(name))), 4), round(r, 4)]
+            )
+    return track
+
+
 def summarise(
     c: Campaign, codes: dict[str, int | None], finals: dict[str, dict[str, Any] | None]
 ) -> dict[str, Any]:
@@ -447,52 +510,17 @@ def summarise(
         rec = sorted((n.folder / "recordings").glob("*.mcap"))
         acc = account(rec[-1])
         faults = [f for f in c.faults if f.node == name and f.start_ns <= time.monotonic_ns()]
-        device_faults = [f for f in faults if f.device != "zenoh"]
-        rec_s = [recovery_s(f, acc) for f in device_faults]
-        measured = [r for r in rec_s if r is not None]
-        # RSS: median of the first minute of the faults' window against the median of the last minute
-        # (a batch re-anchor's temporaries come and go by several MB from one sample to the next).
-        t_from = max(30.0, c.warmup_s)
-        first = [mb for t, mb in n.rss_mb if t_from <= t < t_from + 60.0]
-        last = [mb for t, mb in n.rss_mb if t >= c.total_s - 60.0]
-        seeds = np.asarray(n.seed_times)
-        silence = float(np.max(np.diff(seeds))) if len(seeds) > 1 else float("nan")
-        # What the daemon published while the healthy viewer listened: its own pauses (no pairs while the
-        # probe is out of range) are the floor for the viewer's silence.
-        est = np.asarray(acc.estimate_ns) * 1e-9
-        est = est[(est >= seeds[0]) & (est <= seeds[-1])] if len(seeds) > 1 else est[:0]
-        published_gap = float(np.max(np.diff(est))) if len(est) > 1 else float("nan")
         final = finals.get(name)
         err = r95 = None
         if final is not None:
             err = float(np.linalg.norm(np.asarray(final["position_mm"]) - truth_mm(name)))
             r95 = final.get("r95_mm")
-        # The error every minute: with --control (no faults, the same counter-based scene noise) this is a
-        # paired comparison, minute by minute.
-        track = []
-        for minute in range(1, int(c.total_s // 60) + 1):
-            i = int(np.searchsorted(acc.estimate_ns, c.epoch_ns + minute * 60_000_000_000)) - 1
-            if i >= 0:
-                pos, r = acc.estimates[i]
-                track.append(
-                    [minute, round(float(np.linalg.norm(np.asarray(pos) - truth_mm(name))), 4), round(r, 4)]
-                )
-        worst = max(
-            zip(rec_s, device_faults, strict=True), key=lambda x: -1 if x[0] is None else x[0], default=None
-        )
         out[name] = {
             "exited_during_run": n.exited,
             "exit_code_at_sigterm": codes.get(name),
             "faults": len(faults),
             "by_kind": dict(Counter(f.kind for f in faults)),
-            "recovery_s": {
-                "n": len(measured),
-                "unrecovered": len(rec_s) - len(measured),
-                "p50": _pct(measured, 50),
-                "p95": _pct(measured, 95),
-                "max": max(measured, default=None),
-                "worst": None if worst is None else worst[1].kind,
-            },
+            "recovery_s": _recovery(faults, acc),
             "recording_complete": acc.complete,
             "samples": acc.samples,
             "repeats": acc.repeats,
@@ -503,23 +531,12 @@ def summarise(
             "outages_with_fault_event": acc.outages_with_fault_event,
             "duplicate_events": acc.duplicate_events,
             "queue_overflow_events": acc.overflow_events,
-            "rss_mb": {
-                "from_s": t_from,
-                "first_minute": _median(first),
-                "last_minute": _median(last),
-                "growth": float(np.median(last) - np.median(first)) if first and last else None,
-                "max": max((mb for _t, mb in n.rss_mb), default=None),
-            },
-            "healthy_subscriber": {
-                "estimates": len(seeds),
-                "published_meanwhile": len(est),
-                "longest_silence_s": silence,
-                "longest_publish_gap_s": published_gap,
-            },
+            "rss_mb": _rss(c, n),
+            "healthy_subscriber": _healthy_subscriber(n, acc),
             "stalled_subscriber_received": n.stalled_received,
             "final_error_mm": err,
             "final_r95_mm": r95,
-            "error_each_minute_mm": track,
+            "error_each_minute_mm": _error_each_minute(c, acc, name),
         }
     return out
 

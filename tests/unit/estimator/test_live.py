@@ -117,17 +117,12 @@ def test_an_always_on_filter_keeps_bounded_buffers_and_stays_right():
     scene = _short("S1", 5, 60.0)
     poses, dists = acquisition(scene)
     live = LiveFilter(LiveConfig(tip_mm=scene.tip_in_marker_mm, max_pairs=600))
+    from testkit.replay import add_sample, time_order
+
     last = None
     sizes = []
-    i = j = 0
-    while i < len(poses) or j < len(dists):
-        if j >= len(dists) or (i < len(poses) and poses.t_s[i] <= dists.t_s[j]):
-            out = live.add_pose(float(poses.t_s[i]), poses.q_wxyz[i], poses.p_mm[i], bool(poses.valid[i]))
-            i += 1
-        else:
-            d = float(dists.d_mm[j])
-            out = live.add_distance(float(dists.t_s[j]), None if not np.isfinite(d) else d)
-            j += 1
+    for kind, k in time_order(poses, dists):
+        out = add_sample(live, poses, dists, kind, k)
         if out:
             last = out[-1]
         sizes.append(live._raw.n_poses)
