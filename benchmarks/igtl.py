@@ -37,35 +37,34 @@ from seedloc.service.bus import Bus, zenoh_config
 from seedloc.service.config import OpenIGTLinkSettings, ZenohSettings
 from seedloc.service.demo import free_port
 from seedloc.service.openigtlink import IgtlAdapter
+from testkit.messages import seed_message
 
 NODE = "igtlbench"
 
 
+# A converged, stop-ready estimate of a localisation: what the adapter turns into SeedStatus.
+CONVERGED = {
+    "mode": "localize",
+    "weak_axis": [0.0, 0.0, 1.0],
+    "state": "converged",
+    "stop_ready": True,
+    "n_pairs": 900,
+    "n_used": 880,
+    "n_rejected": 20,
+    "residual_rms_mm": 0.45,
+    "residual_ratio": 0.9,
+    "gdop": 2.1,
+    "coverage": 12,
+    "time_offset_s": 0.0004,
+}
+
+
 def seed_payload(seq: int) -> dict[str, Any]:
-    return {
-        "schema": "seedloc.seed/1",
-        "node": NODE,
-        "seq": seq,
-        "t_unix_s": time.time(),
-        "t_mono_s": time.monotonic(),
-        "frame": "tracker",
-        "mode": "localize",
-        "position_mm": [60.0, -110.0, -1450.0],
-        "covariance_mm2": [[0.004, 0.001, 0.0], [0.001, 0.003, 0.0005], [0.0, 0.0005, 0.009]],
-        "r95_mm": 0.27,
-        "weak_axis": [0.0, 0.0, 1.0],
-        "state": "converged",
-        "stop_ready": True,
-        "n_pairs": 900,
-        "n_used": 880,
-        "n_rejected": 20,
-        "residual_rms_mm": 0.45,
-        "residual_ratio": 0.9,
-        "gdop": 2.1,
-        "coverage": 12,
-        "time_offset_s": 0.0004,
-        "read_mono_s": time.monotonic(),
-    }
+    cov = [[0.004, 0.001, 0.0], [0.001, 0.003, 0.0005], [0.0, 0.0005, 0.009]]
+    now = time.monotonic()
+    return seed_message(
+        NODE, seq, [60.0, -110.0, -1450.0], cov, 0.27, **CONVERGED, t_mono_s=now, read_mono_s=now
+    )
 
 
 def tip_payload(k: int) -> dict[str, Any]:

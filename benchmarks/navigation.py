@@ -22,37 +22,20 @@ import time
 import numpy as np
 
 from seedloc.drivers.scene import scenario
-from seedloc.service.config import parse_config
 from seedloc.service.navigation import Navigator
 from seedloc.service.pipeline import Calibration, Pipeline
+from testkit.navigation import pointer_config, pointer_poses
 
 
 def run(rng_seed: int, seconds: float) -> dict[str, float]:
     scene = scenario("S1", rng_seed)
-    cfg = parse_config(
-        {
-            "node": {"name": "bench"},
-            "recording": {"enabled": False},
-            "navigation": {"tools": ["pointer"], "pointer": {"tip_mm": list(scene.pointer_tip_in_marker_mm)}},
-        }
-    )
+    cfg = pointer_config(scene, "bench")
     p = Pipeline(cfg, Calibration(scene.tip_in_marker_mm, 0.0, "bench"), 0.0, None)
     nav = Navigator(cfg, 0.0)
-    kp = np.arange(int(seconds * scene.tracker.rate_hz))
-    kd = np.arange(int(seconds * scene.distance.rate_hz))
-    items = sorted(
-        [(scene.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp]
-        + [(scene.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd]
-    )
     excess, z, tip_along = [], [], []
     nav_s = 0.0
     n_nav = 0
-    for _, kind, k in items:
-        if kind == 1:
-            p.on_distance("probe", scene.distance_sample(k))
-            continue
-        p.on_pose("tracker", scene.pose_sample(k))
-        s = scene.pose_sample(k, "pointer")
+    for k, s in pointer_poses(scene, seconds, p):
         t0 = time.perf_counter()
         outs = nav.on_pose(s, p.latest)
         nav_s += time.perf_counter() - t0

@@ -33,15 +33,10 @@ from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.emulator import EmulatorConfig
 from seedloc.drivers.ndi.tracker import NdiTracker
 from seedloc.estimator.samples import PoseSample
+from testkit.figures import percentiles_text
+from testkit.streaming import read_until
 
 EMULATOR_FRAME0 = EmulatorConfig().frame0  # wire frame number at the epoch
-
-
-def _pct(values: list[float]) -> str:
-    a = np.asarray(values)
-    if a.size == 0:
-        return "n/a"
-    return " / ".join(f"{np.percentile(a, q):.2f}" for q in (50, 95, 99)) + f" / {a.max():.2f}"
 
 
 def _start_emulator(
@@ -74,10 +69,7 @@ def run(transport: str, seconds: float, rate: float) -> dict[str, str]:
                 lat_ms: list[float] = []
                 repeats0 = dev.stats.extra.get("repeat_polls", 0)
                 cpu0, wall0 = time.process_time(), time.monotonic()
-                end = wall0 + seconds
-                while time.monotonic() < end:
-                    samples = dev.read(0.1)
-                    returned = time.monotonic_ns()
+                for samples, returned in read_until(dev, wall0 + seconds):
                     for s in samples:
                         assert isinstance(s, PoseSample)
                         frames[s.tool].append(s.counter)
@@ -111,7 +103,7 @@ def run(transport: str, seconds: float, rate: float) -> dict[str, str]:
         "polls per frame": f"{1 + repeats / max(n_frames, 1):.2f}",
         "CPU (% of one core)": f"{100 * cpu / wall:.2f}",
         "CPU per frame (µs)": f"{1e6 * cpu / max(n_frames, 1):.0f}",
-        "latency p50/p95/p99/max (ms)": _pct(lat_ms),
+        "latency p50/p95/p99/max (ms)": percentiles_text(lat_ms),
     }
 
 

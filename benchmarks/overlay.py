@@ -36,6 +36,7 @@ from seedloc.service.demo import free_port
 from seedloc.service.watch import client_config
 from testkit.browser import chromium
 from testkit.config import write_daemon_config
+from testkit.figures import p50_p99
 from testkit.processes import spawn_daemon, ui_on_peer, wait_ready
 from testkit.procstat import cpu_s, rss_mb
 
@@ -140,10 +141,7 @@ def _page_watching(
         "page_frames_received_per_s": (r3[0] - r2[0]) / window,
         "page_frames_drawn_per_s": len(log) / window,
         "page_frames_skipped_while_decoding": r3[1] - r2[1],
-        "capture_to_drawn_ms": {
-            "p50": float(np.percentile(lat, 50)),
-            "p99": float(np.percentile(lat, 99)),
-        },
+        "capture_to_drawn_ms": p50_p99(lat),
         "ui_cpu_pct": ui_pct,
     }
 

@@ -31,13 +31,8 @@ from seedloc.drivers.probe.emulator import EmulatedUsbBackend, ProbeFirmware
 from seedloc.drivers.probe.protocol import Frame, FrameReader, SP16Codec
 from seedloc.drivers.probe.usb import ProbeDevice, UsbLink, from_url
 from seedloc.drivers.scene import SceneClock, scenario
-
-
-def _pct(values: list[float]) -> str:
-    a = np.asarray(values)
-    if a.size == 0:
-        return "n/a"
-    return " / ".join(f"{np.percentile(a, q):.2f}" for q in (50, 95, 99)) + f" / {a.max():.2f}"
+from testkit.figures import percentiles_text
+from testkit.streaming import read_until
 
 
 def _stream(dev: ProbeDevice, seconds: float, due_ns: object) -> tuple[list[float], float, float, int]:
@@ -45,10 +40,7 @@ def _stream(dev: ProbeDevice, seconds: float, due_ns: object) -> tuple[list[floa
     lat_ms: list[float] = []
     n = 0
     cpu0, wall0 = time.process_time(), time.monotonic()
-    end = wall0 + seconds
-    while time.monotonic() < end:
-        samples = dev.read(0.1)
-        returned = time.monotonic_ns()
+    for samples, returned in read_until(dev, wall0 + seconds):
         for s in samples:
             lat_ms.append((returned - due_ns(s.counter)) * 1e-6)  # type: ignore[operator]
         n += len(samples)
@@ -91,7 +83,7 @@ def bench_usb(seconds: float) -> dict[str, str]:
     return {
         "path": "USB (pyusb + emulated backend)",
         "rate_hz": f"{n / wall:.1f}",
-        "latency_ms": _pct(lat),
+        "latency_ms": percentiles_text(lat),
         "cpu_pct": f"{100 * cpu / wall:.2f} total, {100 * (cpu - emu_cpu) / wall:.2f} driver",
         "samples": str(n),
     }
@@ -123,7 +115,7 @@ def bench_serial(seconds: float) -> dict[str, str]:
     return {
         "path": "CDC-ACM (pty, emulator in a child process)",
         "rate_hz": f"{n / wall:.1f}",
-        "latency_ms": _pct(lat),
+        "latency_ms": percentiles_text(lat),
         "cpu_pct": f"{100 * cpu / wall:.2f} driver",
         "samples": str(n),
     }
@@ -163,8 +155,8 @@ def bench_recovery(trials: int, poll_s: float) -> dict[str, str]:
         finally:
             dev.close()
     return {
-        "detect_ms": _pct(detect_ms),
-        "recover_ms": _pct(recover_ms),
+        "detect_ms": percentiles_text(detect_ms),
+        "recover_ms": percentiles_text(recover_ms),
         "trials": str(trials),
     }
 

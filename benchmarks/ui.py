@@ -28,6 +28,7 @@ import zenoh
 
 from seedloc.service.demo import free_port
 from testkit.browser import chromium
+from testkit.figures import p50_p99
 from testkit.messages import seed_message, status_message
 from testkit.processes import peer, ui_on_peer
 from testkit.procstat import cpu_s, rss_mb
@@ -147,16 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": args.seconds,
         "seeds_published": len(published),
         "seeds_drawn": int(lat.size),
-        "latency_ms": {
-            "p50": float(np.percentile(lat, 50)),
-            "p99": float(np.percentile(lat, 99)),
-            "max": float(lat.max()),
-        },
-        "every_seed_ms": {"p50": float(np.percentile(every, 50)), "p99": float(np.percentile(every, 99))},
-        "publish_to_page_message_ms": {
-            "p50": float(np.percentile(recv, 50)),
-            "p99": float(np.percentile(recv, 99)),
-        },
+        "latency_ms": {**p50_p99(lat), "max": float(lat.max())},
+        "every_seed_ms": p50_p99(every),
+        "publish_to_page_message_ms": p50_p99(recv),
         "ui_cpu_pct_of_one_core": cpu_pct,
         "ui_rss_mb": rss,
     }

@@ -10,6 +10,7 @@ Used by benchmarks/honesty.py and by the generator's own tests (tests/unit/test_
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -48,20 +49,17 @@ def _median_by_pose(a: FloatArray, pr: Paired, n_poses: int) -> FloatArray:
     return med
 
 
+# Pairs at τ (s) of the poses kept: pair_plain on one acquisition.
+Pairer = Callable[[float, BoolArray], Paired]
+
+
 def _profile(
-    poses: PoseTrack,
-    dists: DistanceTrack,
-    tip: FloatArray,
-    tau: float,
-    s_start: FloatArray,
-    c: float,
-    kp: BoolArray,
-    mean: bool = False,
+    pair: Pairer, tau: float, s_start: FloatArray, c: float, kp: BoolArray, mean: bool = False
 ) -> tuple[float, FloatArray]:
     """The seed fitted at τ, scored by the median |residual| (or the mean Cauchy cost): before the gate,
     readings spoilt by a gross pose error change with τ (their interpolation weights do), which makes a
     mean cost jump by more than τ's own signal."""
-    p = pair_plain(poses, dists, tip, tau, kp)
+    p = pair(tau, kp)
     if len(p.d) < 20:
         return np.inf, s_start
     s_t, cost, r = _fit_seed(p, s_start, c)
@@ -69,20 +67,13 @@ def _profile(
 
 
 def _best_tau(
-    poses: PoseTrack,
-    dists: DistanceTrack,
-    tip: FloatArray,
-    s_start: FloatArray,
-    c: float,
-    kp: BoolArray,
-    grid: FloatArray,
-    mean: bool = False,
+    pair: Pairer, s_start: FloatArray, c: float, kp: BoolArray, grid: FloatArray, mean: bool = False
 ) -> tuple[float, FloatArray]:
     """τ of the lowest profile score over grid (s), refined between grid points; with its seed."""
     costs, seeds = [], []
     s_prev = s_start
     for tau in grid:
-        cost, s_prev = _profile(poses, dists, tip, float(tau), s_prev, c, kp, mean)
+        cost, s_prev = _profile(pair, float(tau), s_prev, c, kp, mean)
         costs.append(cost)
         seeds.append(s_prev)
     j = int(np.argmin(costs))
@@ -94,16 +85,16 @@ def _best_tau(
         if a > 0:
             step = float(grid[1] - grid[0])
             tau_b = float(grid[j] + np.clip(-b / (2 * a), -step, step))
-    return tau_b, _profile(poses, dists, tip, tau_b, seeds[j], c, kp, mean)[1]
+    return tau_b, _profile(pair, tau_b, seeds[j], c, kp, mean)[1]
 
 
 def _refit(
-    poses: PoseTrack, dists: DistanceTrack, tip: FloatArray, tau: float, kp: BoolArray, s: FloatArray
+    pair: Pairer, tau: float, kp: BoolArray, s: FloatArray
 ) -> tuple[Paired, FloatArray, FloatArray, float]:
     """Two Cauchy fits at τ on the poses kept, each with the scale of the residuals at the fit before:
     (pairs, seed, residuals, σ̂)."""
     for _ in range(2):
-        pr = pair_plain(poses, dists, tip, tau, kp)
+        pr = pair(tau, kp)
         sig = mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
         s, _, r = _fit_seed(pr, s, 2.385 * sig)
     return pr, s, r, sig
@@ -118,11 +109,7 @@ def _initial_seed(poses: PoseTrack, pr: Paired, tip: FloatArray) -> FloatArray:
 
 
 def _gate_poses(
-    poses: PoseTrack,
-    dists: DistanceTrack,
-    tip: FloatArray,
-    tau: float,
-    fit: tuple[Paired, FloatArray, FloatArray, float],
+    pair: Pairer, n_poses: int, tau: float, fit: tuple[Paired, FloatArray, FloatArray, float]
 ) -> tuple[BoolArray, tuple[Paired, FloatArray, FloatArray, float]]:
     """Per-pose gate: a pose whose readings sit far off the fit is a gross pose error. Every reading counts
     for both poses it is interpolated between (at 60 Hz some poses are nobody's nearest), so a clean
@@ -130,17 +117,17 @@ def _gate_poses(
     readings are then interpolated across the gap and clean) and repeat until nothing more goes.
     Returns the poses dropped and the fit (pairs, seed, residuals, σ̂) without them."""
     pr, s, r, sig = fit
-    bad = np.zeros(len(poses), dtype=bool)
+    bad = np.zeros(n_poses, dtype=bool)
     for _ in range(6):
         sig = mad_sigma(r)
-        med = _median_by_pose(np.abs(r), pr, len(poses))
+        med = _median_by_pose(np.abs(r), pr, n_poses)
         left = np.r_[-np.inf, med[:-1]]
         right = np.r_[med[1:], -np.inf]
         new_bad = (med > 3.0 * sig) & (med >= left) & (med >= right) & ~bad
         if not new_bad.any():
             break
         bad |= new_bad
-        pr, s, r, sig = _refit(poses, dists, tip, tau, ~bad, s)
+        pr, s, r, sig = _refit(pair, tau, ~bad, s)
     return bad, (pr, s, r, sig)
 
 
@@ -151,18 +138,22 @@ def plain_solve(poses: PoseTrack, dists: DistanceTrack, tip: FloatArray) -> dict
     The coarse profile scores τ by the median |residual|; τ is then refined near its estimate, on the poses
     kept, by the Cauchy cost."""
     keep = np.ones(len(poses), dtype=bool)
-    pr = pair_plain(poses, dists, tip, 0.0, keep)
+
+    def pair(tau: float, kp: BoolArray) -> Paired:
+        return pair_plain(poses, dists, tip, tau, kp)
+
+    pr = pair(0.0, keep)
     if len(pr.d) < 20:
         raise ValueError("too few pairs for the plain solver")
     s, _, r = _fit_seed(pr, _initial_seed(poses, pr, tip), 5.0)
     c0 = 2.385 * mad_sigma(r)
-    tau, s = _best_tau(poses, dists, tip, s, c0, keep, np.arange(-0.2, 0.2 + 1e-9, 0.005))
-    bad, (pr, s, r, sig) = _gate_poses(poses, dists, tip, tau, _refit(poses, dists, tip, tau, keep, s))
+    tau, s = _best_tau(pair, s, c0, keep, np.arange(-0.2, 0.2 + 1e-9, 0.005))
+    bad, (pr, s, r, sig) = _gate_poses(pair, len(poses), tau, _refit(pair, tau, keep, s))
     # τ again on the poses kept, near where it was, by the Cauchy cost: with the gross errors gone it is the
     # sharper criterion.
     tau_grid = tau + np.arange(-0.01, 0.01 + 1e-9, 0.0025)
-    tau, s = _best_tau(poses, dists, tip, s, 2.385 * sig, ~bad, tau_grid, mean=True)
-    pr, s, r, sig = _refit(poses, dists, tip, tau, ~bad, s)
+    tau, s = _best_tau(pair, s, 2.385 * sig, ~bad, tau_grid, mean=True)
+    pr, s, r, sig = _refit(pair, tau, ~bad, s)
     # Its own covariance, white and from the robust scale over the inliers: what a plain solver would publish.
     inl = np.abs(r) < 3.0 * sig
     J = unit(s - pr.tips[inl])

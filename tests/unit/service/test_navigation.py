@@ -16,16 +16,11 @@ from seedloc.service.foxglove import FoxgloveScene
 from seedloc.service.navigation import Navigator
 from seedloc.service.openigtlink import tool_messages
 from seedloc.service.pipeline import Calibration, Pipeline
+from testkit.navigation import pointer_config, pointer_poses
 from tests.unit.service.test_foxglove import THEIRS
 
 SCENE = scenario("S1", 3)
-CFG = parse_config(
-    {
-        "node": {"name": "t"},
-        "recording": {"enabled": False},
-        "navigation": {"tools": ["pointer"], "pointer": {"tip_mm": list(SCENE.pointer_tip_in_marker_mm)}},
-    }
-)
+CFG = pointer_config(SCENE, "t")
 
 
 def schema() -> Draft202012Validator:
@@ -38,19 +33,8 @@ def run() -> tuple[list[dict[str, Any]], list[float]]:
     """S1 localised for 8 s; the pointer's poses go to the navigator against the latest estimate."""
     p = Pipeline(CFG, Calibration(SCENE.tip_in_marker_mm, 0.0, "test"), wall_offset_s=0.0, state_dir=None)
     nav = Navigator(CFG, 0.0)
-    kp = np.arange(int(8 * SCENE.tracker.rate_hz))
-    kd = np.arange(int(8 * SCENE.distance.rate_hz))
-    items = sorted(
-        [(SCENE.pose_sample(int(k)).host_ns, 0, int(k)) for k in kp]
-        + [(SCENE.distance_sample(int(k)).host_ns, 1, int(k)) for k in kd]
-    )
     msgs, times = [], []
-    for _, kind, k in items:
-        if kind == 1:
-            p.on_distance("probe", SCENE.distance_sample(k))
-            continue
-        p.on_pose("tracker", SCENE.pose_sample(k))
-        s = SCENE.pose_sample(k, "pointer")
+    for k, s in pointer_poses(SCENE, 8, p):
         for o in nav.on_pose(s, p.latest):
             assert o.key == "tool/pointer"
             msgs.append(o.payload)
