@@ -16,7 +16,6 @@ import datetime
 import ipaddress
 import json
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -30,9 +29,9 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from seedloc.service.recording import read_recording
+from testkit.processes import ndi_emulator, spawn_daemon, wait_ready
 from tests.hil.support import SCENE, free_port, stop, wait_for, wait_port, write_config
 
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 EXAMPLE = Path(__file__).resolve().parents[2] / "systemd" / "zenoh-tls-acl.json5"
 EXAMPLE_TLS_DIR = '"/etc/seedloc/tls/'  # the quoted values, not the comments
 EXAMPLE_LISTEN = "tls/0.0.0.0:7447"
@@ -183,35 +182,11 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     sessions: list[zenoh.Session] = []
     try:
         with open(folder / "ndi.log", "wb") as f:
-            procs.append(
-                subprocess.Popen(
-                    [
-                        *PY,
-                        "emulate",
-                        "ndi",
-                        "--listen",
-                        f"127.0.0.1:{ndi_port}",
-                        "--scene",
-                        SCENE,
-                        "--epoch-ns",
-                        str(epoch_ns),
-                    ],
-                    stdout=subprocess.DEVNULL,
-                    stderr=f,
-                )
-            )
+            procs.append(ndi_emulator(ndi_port, SCENE, epoch_ns, f))
         wait_port(ndi_port)
-        with open(folder / "daemon.log", "wb") as log:
-            daemon = subprocess.Popen(
-                [*PY, "run", "--config", str(cfg), "--zenoh-config", str(zcfg), "--state-dir", str(folder)],
-                stdout=subprocess.PIPE,
-                stderr=log,
-            )
+        daemon = spawn_daemon(cfg, folder, folder / "daemon.log", "--zenoh-config", str(zcfg))
         procs.append(daemon)
-        assert daemon.stdout is not None
-        line = daemon.stdout.readline()
-        assert line, f"daemon did not start: {(folder / 'daemon.log').read_text()}"
-        ready = json.loads(line)
+        ready = wait_ready(daemon, folder / "daemon.log")
 
         def connect(tls_cfg: dict[str, Any] | None, ep: str = endpoint) -> zenoh.Session:
             s = zenoh.open(client_config(ep, tls_cfg))

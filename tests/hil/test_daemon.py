@@ -246,19 +246,12 @@ def test_bad_zenoh_config_file_exits_78_naming_it(tmp_path: Path) -> None:
 def test_router_topology_and_two_nodes(tmp_path: Path) -> None:
     """Two daemons (nodes a, b) in client mode on a router (a Python session in router mode stands in for
     zenohd); a client on the router's endpoint sees both estimates on their own keys."""
+    from seedloc.service.bus import zenoh_config
+    from seedloc.service.config import ZenohSettings
+
     rport = free_port()
     epoch_ns = time.monotonic_ns() + 1_000_000_000
-    router = zenoh.open(
-        zenoh.Config.from_json5(
-            json.dumps(
-                {
-                    "mode": "router",
-                    "listen": {"endpoints": [f"tcp/127.0.0.1:{rport}"]},
-                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                }
-            )
-        )
-    )
+    router = zenoh.open(zenoh_config(ZenohSettings(mode="router", listen=(f"tcp/127.0.0.1:{rport}",))))
     emus = {node: Emulator(free_port(), epoch_ns, tmp_path / f"ndi-{node}.log") for node in ("a", "b")}
     procs = []
     try:

@@ -26,45 +26,22 @@ from seedloc.drivers.camera.model import CameraModel
 from seedloc.drivers.camera.source import CameraDevice, from_url
 from seedloc.service.camera_frames import FramePublisher, frame_size, scaled_intrinsics
 from seedloc.service.config import ConfigError, VideoSettings, parse_config
+from testkit.processes import eventually, peer
 from tests.hil.support import free_port
 
 SCHEMA = json.loads((Path(__file__).resolve().parents[3] / "service/schemas/camera-frame.json").read_text())
 
 
-def _peer(listen: list[str], connect: list[str]) -> zenoh.Session:
-    return zenoh.open(
-        zenoh.Config.from_json5(
-            json.dumps(
-                {
-                    "mode": "peer",
-                    "listen": {"endpoints": listen},
-                    "connect": {"endpoints": connect},
-                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                }
-            )
-        )
-    )
-
-
 @pytest.fixture
 def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
     port = free_port()
-    daemon = _peer([f"tcp/127.0.0.1:{port}"], [])
-    viewer = _peer([], [f"tcp/127.0.0.1:{port}"])
+    daemon = peer(listen=[f"tcp/127.0.0.1:{port}"])
+    viewer = peer(connect=[f"tcp/127.0.0.1:{port}"])
     try:
         yield daemon, viewer
     finally:
         viewer.close()
         daemon.close()
-
-
-def _wait(cond: Any, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
 
 
 def _read_frames(dev: CameraDevice, pub: FramePublisher, n: int) -> list[int]:
@@ -95,7 +72,7 @@ def test_frames_go_only_while_someone_subscribes_and_at_the_rate_cap(
         assert not pub.watching and pub.published == 0 and pub.offered == 0  # nobody watches: nothing encoded
 
         sub = viewer.declare_subscriber("seedloc/t/camera/frame", zenoh.handlers.FifoChannel(1000))
-        assert _wait(lambda: pub.watching), "the matching listener never saw the subscriber"
+        assert eventually(lambda: pub.watching), "the matching listener never saw the subscriber"
         _read_frames(dev, pub, 30)  # 1 s of camera time
         got = _collect(sub, 10)
         # 30 frames at 30 fps under a 10 fps cap: every third goes, none is dropped (encoder idle).
@@ -120,7 +97,7 @@ def test_frames_go_only_while_someone_subscribes_and_at_the_rate_cap(
         assert m["estimate_to_camera"] == {"R": np.eye(3).tolist(), "t_mm": [0.0, 0.0, 0.0]}
 
         sub.undeclare()
-        assert _wait(lambda: not pub.watching), "the publisher never saw the subscriber leave"
+        assert eventually(lambda: not pub.watching), "the publisher never saw the subscriber leave"
         published = pub.published
         _read_frames(dev, pub, 9)
         assert pub.published == published  # off again
@@ -159,7 +136,7 @@ def test_a_busy_encoder_drops_frames_instead_of_delaying_the_camera(
         pub._poll_matching()  # the encoder thread does this; it is not started yet
         return pub.watching
 
-    assert _wait(matched)
+    assert eventually(matched)
     # The encoder thread is not started: it is as busy as can be. offer() still returns at once, and the
     # slot keeps only the newest frame.
     from seedloc.drivers.camera.source import Frame
@@ -171,7 +148,7 @@ def test_a_busy_encoder_drops_frames_instead_of_delaying_the_camera(
     assert pub.offered == 20 and pub.dropped == 19
     pub.start()
     assert pub.wait_idle(5.0)
-    assert _wait(lambda: pub.published == 1)
+    assert eventually(lambda: pub.published == 1)
     got = _collect(sub, 1)
     assert len(got) == 1 and got[0][0]["index"] == 19 and got[0][0]["estimate_to_camera"] is None
     sub.undeclare()
