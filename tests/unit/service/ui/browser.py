@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from testkit.processes import ndi_emulator
-from tests.hil.support import SCENE, wait_port
+from tests.hil.support import SCENE, free_port, wait_port, write_config
 
 CHROMIUM = next(
     (p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and os.path.exists(p)), None
@@ -24,12 +24,17 @@ NEEDS_CHROMIUM = pytest.mark.skipif(
 SHOTS = Path(os.environ["SEEDLOC_UI_SHOTS"]) if os.environ.get("SEEDLOC_UI_SHOTS") else None
 
 
-def start_ndi_emulator(port: int, epoch_ns: int, log: Path) -> subprocess.Popen[bytes]:
-    """The NDI emulator on 127.0.0.1:port playing the HIL scene from epoch_ns, once it listens."""
-    with open(log, "wb") as f:
-        proc = ndi_emulator(port, SCENE, epoch_ns, f)
-    wait_port(port)
-    return proc
+def start_cart(folder: Path, node: str, zport: int) -> tuple[subprocess.Popen[bytes], Path]:
+    """The cart on emulators: the NDI emulator playing the HIL scene from a second from now (returned once
+    it listens), and the config of a daemon on it (the emulated probe too) that listens for zenoh on zport
+    and records nothing."""
+    ndi_port = free_port()
+    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    with open(folder / "ndi.log", "wb") as f:
+        proc = ndi_emulator(ndi_port, SCENE, epoch_ns, f)
+    wait_port(ndi_port)
+    zenoh_table = {"listen": [f"tcp/127.0.0.1:{zport}"]}
+    return proc, write_config(folder, node, zenoh_table, ndi_port, epoch_ns, {"enabled": False})
 
 
 def text(page: Any, sel: str) -> str:

@@ -11,7 +11,6 @@ import io
 import json
 import re
 import subprocess
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -20,12 +19,12 @@ import pytest
 
 from testkit.browser import chromium
 from testkit.processes import spawn_daemon, spawn_ui, wait_ready
-from tests.hil.support import free_port, stop, write_config
+from tests.hil.support import free_port, stop
 from tests.unit.service.ui.browser import (
     CHROMIUM,
     NEEDS_CHROMIUM,
     SHOTS,
-    start_ndi_emulator,
+    start_cart,
     text,
     wait_text,
 )
@@ -38,14 +37,10 @@ ACQUISITION_S = 4.0  # of real time: ~180 readings, plenty for τ (the solver ne
 @pytest.fixture(scope="module")
 def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     folder = tmp_path_factory.mktemp("calpage")
-    ndi_port, zport = free_port(), free_port()
-    epoch_ns = time.monotonic_ns() + 1_000_000_000
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        procs.append(start_ndi_emulator(ndi_port, epoch_ns, folder / "ndi.log"))
-        cfg = write_config(
-            folder, "calpage", {"listen": [f"tcp/127.0.0.1:{zport}"]}, ndi_port, epoch_ns, {"enabled": False}
-        )
+        ndi, cfg = start_cart(folder, "calpage", free_port())
+        procs.append(ndi)
         # The daemon, the ui and the browser start side by side: each takes seconds to import on a busy box.
         daemon = spawn_daemon(cfg, folder, folder / "daemon.log")
         procs.append(daemon)

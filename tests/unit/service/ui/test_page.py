@@ -27,13 +27,13 @@ import zenoh
 from seedloc.drivers.scene import scenario
 from testkit.browser import checked_page, chromium
 from testkit.processes import peer, spawn_daemon, start_ui, wait_ready
-from tests.hil.support import SCENE, free_port, stop, write_config
+from tests.hil.support import SCENE, free_port, stop
 from tests.unit.service.ui.browser import (
     CHROMIUM,
     NEEDS_CHROMIUM,
     SHOTS,
     shot,
-    start_ndi_emulator,
+    start_cart,
     text,
     wait_text,
 )
@@ -46,17 +46,15 @@ TOKEN = "cart-7-operator-token-for-tests"
 @pytest.fixture(scope="module")
 def cart(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     folder = tmp_path_factory.mktemp("ui")
-    ndi_port, zport = free_port(), free_port()
-    epoch_ns = time.monotonic_ns() + 1_000_000_000
+    zport = free_port()
     procs: list[subprocess.Popen[bytes]] = []
     sessions: list[Any] = []
     try:
-        procs.append(start_ndi_emulator(ndi_port, epoch_ns, folder / "ndi.log"))
-        zenoh_table = {"listen": [f"tcp/127.0.0.1:{zport}"]}
+        ndi, cfg = start_cart(folder, "uipage", zport)
+        procs.append(ndi)
         tools_port = free_port()
         tools = peer(listen=[f"tcp/127.0.0.1:{tools_port}"])
         sessions.append(tools)
-        cfg = write_config(folder, "uipage", zenoh_table, ndi_port, epoch_ns, {"enabled": False})
         daemon = spawn_daemon(cfg, folder, folder / "daemon.log")
         procs.append(daemon)
         wait_ready(daemon, folder / "daemon.log")

@@ -91,6 +91,18 @@ async def system(**opts: Any) -> AsyncIterator[tuple[UiServer, FakeDaemon, str]]
         daemon.close()
 
 
+@asynccontextmanager
+async def hello_page() -> AsyncIterator[tuple[FakeDaemon, aiohttp.ClientWebSocketResponse]]:
+    """One loopback page on a ui over FakeDaemon, past the server's hello."""
+    async with (
+        system() as (_, daemon, url),
+        aiohttp.ClientSession() as http,
+        http.ws_connect(url + "ws") as ws,
+    ):
+        await until(ws, lambda m: m["type"] == "hello")
+        yield daemon, ws
+
+
 async def until(
     ws: aiohttp.ClientWebSocketResponse, pred: Callable[[dict[str, Any]], bool]
 ) -> dict[str, Any]:
@@ -183,32 +195,28 @@ def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon
 )
 def test_bad_messages_are_refused_clearly_and_the_connection_stays(message: str, expected: str) -> None:
     async def body() -> None:
-        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
-            async with http.ws_connect(url + "ws") as ws:
-                await until(ws, lambda m: m["type"] == "hello")
-                await ws.send_str(message)
-                r = await until(ws, lambda m: m["type"] in ("error", "reply"))
-                assert expected in r["error"], r
-                await ws.send_json({"type": "cmd", "id": 9, "verb": "stop"})  # still connected and working
-                r = await until(ws, lambda m: m["type"] == "reply")
-                assert r["id"] == 9 and r["ok"]
-            assert [v for v, _ in daemon.queries] == ["stop"]  # the bad message never reached the daemon
+        async with hello_page() as (daemon, ws):
+            await ws.send_str(message)
+            r = await until(ws, lambda m: m["type"] in ("error", "reply"))
+            assert expected in r["error"], r
+            await ws.send_json({"type": "cmd", "id": 9, "verb": "stop"})  # still connected and working
+            r = await until(ws, lambda m: m["type"] == "reply")
+            assert r["id"] == 9 and r["ok"]
+        assert [v for v, _ in daemon.queries] == ["stop"]  # the bad message never reached the daemon
 
     run(body)
 
 
 def test_message_over_the_limit_is_refused_with_its_size() -> None:
     async def body() -> None:
-        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
-            async with http.ws_connect(url + "ws") as ws:
-                await until(ws, lambda m: m["type"] == "hello")
-                await ws.send_str(json.dumps({"type": "cmd", "id": 1, "verb": "stop", "pad": "x" * 9000}))
-                r = await until(ws, lambda m: m["type"] == "error")
-                assert r["error"].startswith("message is 90") and "the limit is 8192" in r["error"]
-                await ws.send_bytes(b"\x00\x01")
-                r = await until(ws, lambda m: m["type"] == "error")
-                assert "binary frames are not accepted" in r["error"]
-            assert daemon.queries == []
+        async with hello_page() as (daemon, ws):
+            await ws.send_str(json.dumps({"type": "cmd", "id": 1, "verb": "stop", "pad": "x" * 9000}))
+            r = await until(ws, lambda m: m["type"] == "error")
+            assert r["error"].startswith("message is 90") and "the limit is 8192" in r["error"]
+            await ws.send_bytes(b"\x00\x01")
+            r = await until(ws, lambda m: m["type"] == "error")
+            assert "binary frames are not accepted" in r["error"]
+        assert daemon.queries == []
 
     run(body)
 
