@@ -144,7 +144,7 @@ def live_rows(p: Pipeline) -> tuple[int, int, int]:
     lf = p.live
     if lf is None:
         return (0, 0, 0)
-    return (lf._pt.n, lf._dt.n, sum(len(x) for x in lf._pairs))
+    return (lf._raw.n_poses, lf._raw.n_distances, sum(len(x) for x in lf._pairs))
 
 
 Latencies = tuple[list[int], list[int], list[int]]  # on_pose CPU, on_distance CPU, every call's wall ns
