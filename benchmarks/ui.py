@@ -93,7 +93,9 @@ def _publish_and_watch(
     return published, 100 * (cpu_s(ui_pid) - cpu0) / (time.monotonic() - t_cpu0), rss_mb(ui_pid)
 
 
-def _measure(args: argparse.Namespace) -> tuple[dict[int, float], list[list[float]], float, float]:
+def _measure(
+    args: argparse.Namespace,
+) -> tuple[dict[int, float], list[tuple[int, float, float]], float, float]:
     """The ui and a page against this process as the daemon: the seeds published (seq → wall s), the
     page's draw log ([seq, drawn ms, received ms]), the ui's CPU % and RSS MiB."""
     zport = free_port()
@@ -121,7 +123,7 @@ def _measure(args: argparse.Namespace) -> tuple[dict[int, float], list[list[floa
     return published, log, cpu_pct, rss
 
 
-def _every_seed_ms(published: dict[int, float], log: list[list[float]]) -> list[float]:
+def _every_seed_ms(published: dict[int, float], log: list[tuple[int, float, float]]) -> list[float]:
     """Every published estimate: until the first frame that showed it or a newer one (ms)."""
     firsts = sorted((seq, t_ms) for seq, t_ms, _ in log if seq in published)
     every: list[float] = []
