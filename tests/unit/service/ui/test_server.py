@@ -114,6 +114,21 @@ async def until(
                 return m
 
 
+async def command(
+    ws: aiohttp.ClientWebSocketResponse, cmd_id: int, verb: str, args: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Send the command `verb` (with args) as cmd_id; the server's next reply."""
+    await ws.send_json(
+        {"type": "cmd", "id": cmd_id, "verb": verb, **({} if args is None else {"args": args})}
+    )
+    return await until(ws, lambda m: m["type"] == "reply")
+
+
+def reply(cmd_id: int, verb: str, **outcome: Any) -> dict[str, Any]:
+    """The reply the page should get to command cmd_id: ok with its result, or not with its error."""
+    return {"type": "reply", "id": cmd_id, "verb": verb, **outcome}
+
+
 def run(test: Callable[[], Awaitable[None]]) -> None:
     asyncio.run(test())
 
@@ -146,28 +161,14 @@ def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon
                 async with http.ws_connect(url + "ws") as late:  # a page opened later gets it, with its age
                     m = await until(late, lambda m: m.get("key") == "seed")
                     assert m["data"] == SEED and 0.2 <= m["age_s"] < 5
-                await ws.send_json({"type": "cmd", "id": 1, "verb": "stop"})
-                r = await until(ws, lambda m: m["type"] == "reply")
-                assert r == {
-                    "type": "reply",
-                    "id": 1,
-                    "verb": "stop",
-                    "ok": True,
-                    "result": {"ok": True, "state": "idle"},
-                }
-                await ws.send_json({"type": "cmd", "id": 2, "verb": "start", "args": {"mode": "localize"}})
-                r = await until(ws, lambda m: m["type"] == "reply")
+                r = await command(ws, 1, "stop")
+                assert r == reply(1, "stop", ok=True, result={"ok": True, "state": "idle"})
+                r = await command(ws, 2, "start", {"mode": "localize"})
                 assert r["ok"] and r["result"]["state"] == "localizing"
                 # A refusal comes back with the daemon's own text.
-                await ws.send_json({"type": "cmd", "id": 3, "verb": "calibrate-tip"})
-                r = await until(ws, lambda m: m["type"] == "reply")
-                assert r == {
-                    "type": "reply",
-                    "id": 3,
-                    "verb": "calibrate-tip",
-                    "ok": False,
-                    "error": "calibrate-tip needs state tip-calibration (now localizing)",
-                }
+                r = await command(ws, 3, "calibrate-tip")
+                error = "calibrate-tip needs state tip-calibration (now localizing)"
+                assert r == reply(3, "calibrate-tip", ok=False, error=error)
             assert daemon.queries == [("stop", ""), ("start", '{"mode":"localize"}'), ("calibrate-tip", "")]
 
     run(body)
@@ -199,8 +200,7 @@ def test_bad_messages_are_refused_clearly_and_the_connection_stays(message: str,
             await ws.send_str(message)
             r = await until(ws, lambda m: m["type"] in ("error", "reply"))
             assert expected in r["error"], r
-            await ws.send_json({"type": "cmd", "id": 9, "verb": "stop"})  # still connected and working
-            r = await until(ws, lambda m: m["type"] == "reply")
+            r = await command(ws, 9, "stop")  # still connected and working
             assert r["id"] == 9 and r["ok"]
         assert [v for v, _ in daemon.queries] == ["stop"]  # the bad message never reached the daemon
 
@@ -250,8 +250,7 @@ def test_view_only_page_cannot_command_until_it_sends_the_token(caplog: pytest.L
                 hello = await until(ws, lambda m: m["type"] == "hello")
                 assert hello["role"] == "viewer" and hello["token_accepted"]
                 assert "view only" in hello["why"]
-                await ws.send_json({"type": "cmd", "id": 1, "verb": "stop"})
-                r = await until(ws, lambda m: m["type"] == "reply")
+                r = await command(ws, 1, "stop")
                 assert not r["ok"] and "view only" in r["error"]
                 await ws.send_json({"type": "auth", "token": TOKEN[:-1] + "x"})
                 r = await until(ws, lambda m: m["type"] == "role")
@@ -261,8 +260,7 @@ def test_view_only_page_cannot_command_until_it_sends_the_token(caplog: pytest.L
                 assert daemon.queries == []
                 await ws.send_json({"type": "auth", "token": TOKEN})
                 assert (await until(ws, lambda m: m["type"] == "role"))["role"] == "operator"
-                await ws.send_json({"type": "cmd", "id": 2, "verb": "stop"})
-                assert (await until(ws, lambda m: m["type"] == "reply"))["ok"]
+                assert (await command(ws, 2, "stop"))["ok"]
             async with http.ws_connect(url + "ws") as ws:  # the role belongs to that connection only
                 assert (await until(ws, lambda m: m["type"] == "hello"))["role"] == "viewer"
             assert daemon.queries == [("stop", "")]
@@ -312,8 +310,7 @@ def test_no_daemon_gives_a_clear_reply_and_link_down() -> None:
             async with aiohttp.ClientSession() as http, http.ws_connect(url + "ws") as ws:
                 link = await until(ws, lambda m: m["type"] == "link")
                 assert not link["up"] and "is the daemon running?" in link["why"]
-                await ws.send_json({"type": "cmd", "id": 1, "verb": "status"})
-                r = await until(ws, lambda m: m["type"] == "reply")
+                r = await command(ws, 1, "status")
                 assert (
                     not r["ok"]
                     and r["error"] == "no reply from the daemon on seedloc/nobody/cmd/status: is it running?"
