@@ -27,6 +27,8 @@ from seedloc.service.config import ConfigError, parse_config
 from seedloc.service.ui import server as ui
 from seedloc.service.ui.server import UiOptions, UiServer
 from testkit.config import write_daemon_config
+from testkit.messages import seed_message, status_message
+from testkit.processes import peer
 from tests.hil.support import free_port
 
 NODE = "uitest"
@@ -37,17 +39,7 @@ class FakeDaemon:
     """The daemon's side of the zenoh contract, enough for the ui: publish, answer cmd/*, keep queries."""
 
     def __init__(self, port: int) -> None:
-        self.session = zenoh.open(
-            zenoh.Config.from_json5(
-                json.dumps(
-                    {
-                        "mode": "peer",
-                        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                    }
-                )
-            )
-        )
+        self.session = peer(listen=[f"tcp/127.0.0.1:{port}"])
         self.queryable = self.session.declare_queryable(f"seedloc/{NODE}/cmd/*")
         self.queries: list[tuple[str, str]] = []
         self.state = "localizing"
@@ -99,6 +91,18 @@ async def system(**opts: Any) -> AsyncIterator[tuple[UiServer, FakeDaemon, str]]
         daemon.close()
 
 
+@asynccontextmanager
+async def hello_page() -> AsyncIterator[tuple[FakeDaemon, aiohttp.ClientWebSocketResponse]]:
+    """One loopback page on a ui over FakeDaemon, past the server's hello."""
+    async with (
+        system() as (_, daemon, url),
+        aiohttp.ClientSession() as http,
+        http.ws_connect(url + "ws") as ws,
+    ):
+        await until(ws, lambda m: m["type"] == "hello")
+        yield daemon, ws
+
+
 async def until(
     ws: aiohttp.ClientWebSocketResponse, pred: Callable[[dict[str, Any]], bool]
 ) -> dict[str, Any]:
@@ -110,29 +114,36 @@ async def until(
                 return m
 
 
+async def command(
+    ws: aiohttp.ClientWebSocketResponse, cmd_id: int, verb: str, args: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Send the command `verb` (with args) as cmd_id; the server's next reply."""
+    await ws.send_json(
+        {"type": "cmd", "id": cmd_id, "verb": verb, **({} if args is None else {"args": args})}
+    )
+    return await until(ws, lambda m: m["type"] == "reply")
+
+
+def reply(cmd_id: int, verb: str, **outcome: Any) -> dict[str, Any]:
+    """The reply the page should get to command cmd_id: ok with its result, or not with its error."""
+    return {"type": "reply", "id": cmd_id, "verb": verb, **outcome}
+
+
 def run(test: Callable[[], Awaitable[None]]) -> None:
     asyncio.run(test())
 
 
-SEED = {
-    "schema": "seedloc.seed/1",
-    "node": NODE,
-    "seq": 7,
-    "t_unix_s": 1.0,
-    "frame": "tracker",
-    "position_mm": [1.0, 2.0, 3.0],
-    "covariance_mm2": [[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
-    "r95_mm": 0.56,
-    "weak_axis": [1.0, 0.0, 0.0],
-    "state": "converging",
-    "stop_ready": False,
-    "n_used": 40,
-    "n_rejected": 1,
-    "residual_rms_mm": 0.5,
-    "gdop": 3.0,
-    "coverage": 5,
-    "time_offset_s": 0.0,
-}
+SEED = seed_message(
+    NODE,
+    7,
+    [1.0, 2.0, 3.0],
+    [[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
+    0.56,
+    t_unix_s=1.0,
+    n_used=40,
+    n_rejected=1,
+    coverage=5,
+)
 
 
 def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon() -> None:
@@ -150,28 +161,14 @@ def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon
                 async with http.ws_connect(url + "ws") as late:  # a page opened later gets it, with its age
                     m = await until(late, lambda m: m.get("key") == "seed")
                     assert m["data"] == SEED and 0.2 <= m["age_s"] < 5
-                await ws.send_json({"type": "cmd", "id": 1, "verb": "stop"})
-                r = await until(ws, lambda m: m["type"] == "reply")
-                assert r == {
-                    "type": "reply",
-                    "id": 1,
-                    "verb": "stop",
-                    "ok": True,
-                    "result": {"ok": True, "state": "idle"},
-                }
-                await ws.send_json({"type": "cmd", "id": 2, "verb": "start", "args": {"mode": "localize"}})
-                r = await until(ws, lambda m: m["type"] == "reply")
+                r = await command(ws, 1, "stop")
+                assert r == reply(1, "stop", ok=True, result={"ok": True, "state": "idle"})
+                r = await command(ws, 2, "start", {"mode": "localize"})
                 assert r["ok"] and r["result"]["state"] == "localizing"
                 # A refusal comes back with the daemon's own text.
-                await ws.send_json({"type": "cmd", "id": 3, "verb": "calibrate-tip"})
-                r = await until(ws, lambda m: m["type"] == "reply")
-                assert r == {
-                    "type": "reply",
-                    "id": 3,
-                    "verb": "calibrate-tip",
-                    "ok": False,
-                    "error": "calibrate-tip needs state tip-calibration (now localizing)",
-                }
+                r = await command(ws, 3, "calibrate-tip")
+                error = "calibrate-tip needs state tip-calibration (now localizing)"
+                assert r == reply(3, "calibrate-tip", ok=False, error=error)
             assert daemon.queries == [("stop", ""), ("start", '{"mode":"localize"}'), ("calibrate-tip", "")]
 
     run(body)
@@ -199,32 +196,27 @@ def test_loopback_page_is_operator_gets_the_stream_and_commands_reach_the_daemon
 )
 def test_bad_messages_are_refused_clearly_and_the_connection_stays(message: str, expected: str) -> None:
     async def body() -> None:
-        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
-            async with http.ws_connect(url + "ws") as ws:
-                await until(ws, lambda m: m["type"] == "hello")
-                await ws.send_str(message)
-                r = await until(ws, lambda m: m["type"] in ("error", "reply"))
-                assert expected in r["error"], r
-                await ws.send_json({"type": "cmd", "id": 9, "verb": "stop"})  # still connected and working
-                r = await until(ws, lambda m: m["type"] == "reply")
-                assert r["id"] == 9 and r["ok"]
-            assert [v for v, _ in daemon.queries] == ["stop"]  # the bad message never reached the daemon
+        async with hello_page() as (daemon, ws):
+            await ws.send_str(message)
+            r = await until(ws, lambda m: m["type"] in ("error", "reply"))
+            assert expected in r["error"], r
+            r = await command(ws, 9, "stop")  # still connected and working
+            assert r["id"] == 9 and r["ok"]
+        assert [v for v, _ in daemon.queries] == ["stop"]  # the bad message never reached the daemon
 
     run(body)
 
 
 def test_message_over_the_limit_is_refused_with_its_size() -> None:
     async def body() -> None:
-        async with system() as (_, daemon, url), aiohttp.ClientSession() as http:
-            async with http.ws_connect(url + "ws") as ws:
-                await until(ws, lambda m: m["type"] == "hello")
-                await ws.send_str(json.dumps({"type": "cmd", "id": 1, "verb": "stop", "pad": "x" * 9000}))
-                r = await until(ws, lambda m: m["type"] == "error")
-                assert r["error"].startswith("message is 90") and "the limit is 8192" in r["error"]
-                await ws.send_bytes(b"\x00\x01")
-                r = await until(ws, lambda m: m["type"] == "error")
-                assert "binary frames are not accepted" in r["error"]
-            assert daemon.queries == []
+        async with hello_page() as (daemon, ws):
+            await ws.send_str(json.dumps({"type": "cmd", "id": 1, "verb": "stop", "pad": "x" * 9000}))
+            r = await until(ws, lambda m: m["type"] == "error")
+            assert r["error"].startswith("message is 90") and "the limit is 8192" in r["error"]
+            await ws.send_bytes(b"\x00\x01")
+            r = await until(ws, lambda m: m["type"] == "error")
+            assert "binary frames are not accepted" in r["error"]
+        assert daemon.queries == []
 
     run(body)
 
@@ -258,8 +250,7 @@ def test_view_only_page_cannot_command_until_it_sends_the_token(caplog: pytest.L
                 hello = await until(ws, lambda m: m["type"] == "hello")
                 assert hello["role"] == "viewer" and hello["token_accepted"]
                 assert "view only" in hello["why"]
-                await ws.send_json({"type": "cmd", "id": 1, "verb": "stop"})
-                r = await until(ws, lambda m: m["type"] == "reply")
+                r = await command(ws, 1, "stop")
                 assert not r["ok"] and "view only" in r["error"]
                 await ws.send_json({"type": "auth", "token": TOKEN[:-1] + "x"})
                 r = await until(ws, lambda m: m["type"] == "role")
@@ -269,8 +260,7 @@ def test_view_only_page_cannot_command_until_it_sends_the_token(caplog: pytest.L
                 assert daemon.queries == []
                 await ws.send_json({"type": "auth", "token": TOKEN})
                 assert (await until(ws, lambda m: m["type"] == "role"))["role"] == "operator"
-                await ws.send_json({"type": "cmd", "id": 2, "verb": "stop"})
-                assert (await until(ws, lambda m: m["type"] == "reply"))["ok"]
+                assert (await command(ws, 2, "stop"))["ok"]
             async with http.ws_connect(url + "ws") as ws:  # the role belongs to that connection only
                 assert (await until(ws, lambda m: m["type"] == "hello"))["role"] == "viewer"
             assert daemon.queries == [("stop", "")]
@@ -320,8 +310,7 @@ def test_no_daemon_gives_a_clear_reply_and_link_down() -> None:
             async with aiohttp.ClientSession() as http, http.ws_connect(url + "ws") as ws:
                 link = await until(ws, lambda m: m["type"] == "link")
                 assert not link["up"] and "is the daemon running?" in link["why"]
-                await ws.send_json({"type": "cmd", "id": 1, "verb": "status"})
-                r = await until(ws, lambda m: m["type"] == "reply")
+                r = await command(ws, 1, "status")
                 assert (
                     not r["ok"]
                     and r["error"] == "no reply from the daemon on seedloc/nobody/cmd/status: is it running?"
@@ -354,15 +343,7 @@ def test_a_message_that_is_not_strict_json_is_ignored_and_the_next_one_delivered
 def test_link_is_lost_after_the_status_stops_and_comes_back_with_it(monkeypatch: pytest.MonkeyPatch) -> None:
     # Nothing arrives once the daemon is gone, so no message can tell the ui: its timer must.
     monkeypatch.setattr(ui, "LINK_LOST_S", 0.5)
-    status = {
-        "schema": "seedloc.status/1",
-        "node": NODE,
-        "state": "idle",
-        "message": "",
-        "calibration": None,
-        "devices": {},
-        "recording": None,
-    }
+    status = status_message(NODE, state="idle")
 
     async def body() -> None:
         async with (
