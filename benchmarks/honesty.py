@@ -84,10 +84,10 @@ def evaluate(run: Run, live: bool = True, live_seconds: float = 30.0) -> dict[st
     sandwich_cov = bound.pop("sandwich_cov_mm2")
     out.update(bound)
     out["interp_floor_mm"] = interpolation_floor(run)
-    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tip_cov_mm2=_tip_cov(run))
     try:
         t0 = time.perf_counter()
-        sol = solve.localize(poses, dists, run.tip_mm, opts)
+        sol = solve.localize(poses, dists, run.tip_in_use_mm, opts)
         out["solve_s"] = time.perf_counter() - t0
         e = sol.seed_mm - run.seed_mm
         out["err_mm"] = float(np.linalg.norm(e))
@@ -101,7 +101,7 @@ def evaluate(run: Run, live: bool = True, live_seconds: float = 30.0) -> dict[st
         out["error"] = f"batch: {type(exc).__name__}: {exc}"
     try:
         t0 = time.perf_counter()
-        pl = plain_solve(poses, dists, run.tip_mm)
+        pl = plain_solve(poses, dists, run.tip_in_use_mm)
         out["plain_s"] = time.perf_counter() - t0
         out["plain_err_mm"] = float(np.linalg.norm(pl["seed_mm"] - run.seed_mm))
         out["plain_tau_err_ms"] = (pl["tau_s"] - run.tau_s) * 1e3
@@ -120,14 +120,25 @@ def evaluate(run: Run, live: bool = True, live_seconds: float = 30.0) -> dict[st
     return out
 
 
+def _tip_cov(run: Run) -> tuple[tuple[float, float, float], ...] | None:
+    """The tip covariance the user configures with the tip it has (None: the tip is exact)."""
+    c = run.tip_cov_mm2
+    return None if c is None else tuple((float(r[0]), float(r[1]), float(r[2])) for r in c)
+
+
 def _evaluate_live(run: Run, poses: PoseTrack, dists: DistanceTrack, seconds: float) -> dict[str, Any]:
     t_start = float(min(poses.t_s[0], dists.t_s[0]))
     pm = poses.t_s <= t_start + seconds
     dm = dists.t_s <= t_start + seconds
     p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
     d = DistanceTrack(dists.t_s[dm], dists.d_mm[dm])
-    tip = (float(run.tip_mm[0]), float(run.tip_mm[1]), float(run.tip_mm[2]))
-    cfg = LiveConfig(tip_mm=tip, spec=run.configured, time_offset_s=run.configured_tau_s)
+    t = run.tip_in_use_mm
+    cfg = LiveConfig(
+        tip_mm=(float(t[0]), float(t[1]), float(t[2])),
+        spec=run.configured,
+        time_offset_s=run.configured_tau_s,
+        tip_cov_mm2=_tip_cov(run),
+    )
     t0 = time.perf_counter()
     ests = replay_live(p, d, cfg)
     dt = time.perf_counter() - t0

@@ -55,6 +55,9 @@ class Family:
     drift_sd_mm: float = 0.0  # slow distance offset: Gaussian process, squared-exponential kernel
     drift_length_s: float = 8.0
     drop_frac: float = 0.0  # poses dropped and written as valid=0 rows with blank pose fields
+    # The tip the user has is off by a draw from its calibration's covariance (sd across and along the tip
+    # direction), and that covariance is configured with it.
+    tip_sd_mm: tuple[float, float] = (0.0, 0.0)
     configured: NoiseSpec = field(default_factory=lambda: OPTICAL_SPEC)
     configured_name: str = "optical"
     configured_tau_s: float = 0.0  # what the user tells the live filter (none of the families set one)
@@ -94,6 +97,7 @@ FAMILIES: dict[str, Family] = {
         ),
         Family("tau", tau_s=(0.0, 0.1)),
         Family("blank-rows", drop_frac=0.10),
+        Family("tip-error", tip_sd_mm=(0.1, 0.05)),
     )
 }
 
@@ -134,6 +138,12 @@ class Run:
     drift_length_s: float
     tilt_deg: FloatArray  # angle between the probe axis and the line of sight to the seed, per pose
     speed_mm_s: FloatArray  # tip speed per pose
+    tip_given_mm: FloatArray | None = None  # the tip the solver is given (None: the true one)...
+    tip_cov_mm2: FloatArray | None = None  # ...and the covariance configured with it
+
+    @property
+    def tip_in_use_mm(self) -> FloatArray:
+        return self.tip_mm if self.tip_given_mm is None else self.tip_given_mm
 
     def pose_track(self) -> PoseTrack:
         return PoseTrack.from_arrays(self.pose_t_s, self.pose_q_wxyz, self.pose_p_mm, self.pose_valid)
@@ -375,6 +385,12 @@ def generate(family_name: str, rng: np.random.Generator, duration_s: float = 60.
     motion_at = _motion(rng, seed, up, tip, duration_s)
     poses = _pose_stream(rng, fam, motion_at, seed, tip, duration_s)
     distances = _distance_stream(rng, fam, motion_at, seed, tau, duration_s)
+    tip_error: dict[str, Any] = {}
+    if any(fam.tip_sd_mm):  # drawn last: the other families' acquisitions stay what they were
+        axis = unit(tip)
+        along = np.outer(axis, axis)
+        cov = fam.tip_sd_mm[0] ** 2 * (np.eye(3) - along) + fam.tip_sd_mm[1] ** 2 * along
+        tip_error = {"tip_given_mm": tip + rng.multivariate_normal(np.zeros(3), cov), "tip_cov_mm2": cov}
     return Run(
         family=family_name,
         seed_mm=seed,
@@ -387,6 +403,7 @@ def generate(family_name: str, rng: np.random.Generator, duration_s: float = 60.
         drift_length_s=fam.drift_length_s,
         **poses,
         **distances,
+        **tip_error,
     )
 
 
@@ -511,4 +528,5 @@ def realised_noise(run: Run) -> dict[str, Any]:
         "tilt_p95_deg": float(np.percentile(run.tilt_deg, 95)),
         "frac_outlier": float(np.mean(run.pose_outlier)),
         "frac_dropped": float(np.mean(~run.pose_valid)),
+        "tip_error_mm": float(np.linalg.norm(run.tip_in_use_mm - run.tip_mm)),
     }

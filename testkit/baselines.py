@@ -197,6 +197,9 @@ def correlated_bound(run: Run) -> dict[str, Any]:
     ):
         v = grp_w[:, None] * u[grp_rows]
         C[np.ix_(grp_rows, grp_rows)] += v @ run.pose_cov_tip_mm2[pose] @ v.T
+    if run.tip_cov_mm2 is not None:  # one tip error shared by every reading: ∂r_i/∂t = −u_iᵀ R_i
+        b = np.einsum("ni,nij->nj", u, run.pose_R_true[i0])
+        C += b @ run.tip_cov_mm2 @ b.T
     if run.drift_sd_mm > 0:
         dt = tq[ok][:, None] - tq[ok][None, :]
         C += run.drift_sd_mm**2 * np.exp(-0.5 * (dt / run.drift_length_s) ** 2)
