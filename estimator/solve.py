@@ -698,6 +698,80 @@ def _robust_scale(z: FloatArray) -> float:
     return max(1.0, MAD_TO_SIGMA * mad)
 
 
+class _Point(NamedTuple):
+    """A parameter vector and the model's evaluation there (what _Model/PairModel.evaluate return)."""
+
+    x: FloatArray
+    z: FloatArray
+    jac: FloatArray
+    resid: FloatArray
+    u: FloatArray
+    r: FloatArray
+
+
+def _evaluate_at(model: _Model | PairModel, x: FloatArray) -> _Point:
+    return _Point(x, *model.evaluate(x))
+
+
+# Prior rows (beyond nd) are Gaussian, never robust: a prior that the data contradict must still pull.
+def _irls_cost(z: FloatArray, k: float, nd: int, robust: bool) -> float:
+    tail = 0.5 * float(z[nd:] @ z[nd:])
+    return (_cauchy_cost(z[:nd], CAUCHY_C * k) if robust else 0.5 * float(z[:nd] @ z[:nd])) + tail
+
+
+def _irls_weights(z: FloatArray, k: float, nd: int, robust: bool) -> FloatArray:
+    w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+    w[nd:] = 1.0
+    return w
+
+
+class _Step(NamedTuple):
+    point: _Point
+    cost: float
+    lam: float
+    improved: bool  # a damping was found that lowers the cost
+    small: bool  # ...and the step it took was negligible
+
+
+def _damped_step(
+    model: _Model | PairModel, pt: _Point, cost: float, k: float, lam: float, nd: int, robust: bool
+) -> _Step:
+    """One Levenberg–Marquardt step: the damping raised until the cost does not rise (at most 10 tries)."""
+    w = _irls_weights(pt.z, k, nd, robust)
+    h = pt.jac.T @ (w[:, None] * pt.jac)
+    g = pt.jac.T @ (w * pt.z)
+    for _ in range(10):
+        try:
+            step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), g)
+        except np.linalg.LinAlgError:
+            lam *= 10
+            continue
+        trial = _evaluate_at(model, pt.x + step)
+        cn = _irls_cost(trial.z, k, nd, robust)
+        if cn <= cost:
+            tau_at = model.n_params - 1
+            small = np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
+            return _Step(trial, cn, max(lam / 3, 1e-9), True, bool(small))
+        lam *= 4
+    return _Step(pt, cost, lam, False, False)
+
+
+def _eiv_refine(
+    model: _Model | PairModel, pt: _Point, k: float, nd: int, robust: bool, eiv_steps: int
+) -> _Point:
+    """Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
+    optimum (the correction is small, so no line search is needed)."""
+    for _ in range(eiv_steps):
+        w = _irls_weights(pt.z, k, nd, robust)
+        h = pt.jac.T @ (w[:, None] * pt.jac)
+        g = pt.jac.T @ (w * pt.z)
+        corr = np.zeros_like(g)
+        corr[:3] = (w[:nd, None] * model.last_score_bias).sum(axis=0)
+        step = -np.linalg.solve(h + 1e-9 * np.eye(len(h)), g - corr)
+        pt = _evaluate_at(model, pt.x + step)
+    return pt
+
+
 def _irls(
     model: _Model | PairModel,
     x0: FloatArray,
@@ -707,76 +781,32 @@ def _irls(
     eiv_steps: int = 3,
 ) -> Fit:
     """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes."""
-    x = np.asarray(x0, dtype=float).copy()
-    tau_at = model.n_params - 1
-    z, jac, resid, u, r = model.evaluate(x)
-    nd = getattr(model, "n_data", len(z))
-    k = _robust_scale(z[:nd]) if (robust and scale is None) else (scale or 1.0)
+    pt = _evaluate_at(model, np.asarray(x0, dtype=float).copy())
+    nd = getattr(model, "n_data", len(pt.z))
+    k = _robust_scale(pt.z[:nd]) if (robust and scale is None) else (scale or 1.0)
     lam = 1e-3
     converged = False
     it = 0
-
-    # Prior rows (beyond nd) are Gaussian, never robust: a prior that the data contradict must still pull.
-    def cost_of(zz: FloatArray, kk: float) -> float:
-        tail = 0.5 * float(zz[nd:] @ zz[nd:])
-        return (_cauchy_cost(zz[:nd], CAUCHY_C * kk) if robust else 0.5 * float(zz[:nd] @ zz[:nd])) + tail
-
-    def weights(zz: FloatArray, kk: float) -> FloatArray:
-        w = 1.0 / (1.0 + (zz / (CAUCHY_C * kk)) ** 2) if robust else np.ones_like(zz)
-        w[nd:] = 1.0
-        return w
-
-    cost = cost_of(z, k)
+    cost = _irls_cost(pt.z, k, nd, robust)
     for it in range(1, max_iter + 1):  # noqa: B007 (iterations are reported)
-        w = weights(z, k)
-        h = jac.T @ (w[:, None] * jac)
-        g = jac.T @ (w * z)
-        improved = False
-        for _ in range(10):
-            try:
-                step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            xn = x + step
-            zn, jn, rn, un, rrn = model.evaluate(xn)
-            cn = cost_of(zn, k)
-            if cn <= cost:
-                x, z, jac, resid, u, r, cost = xn, zn, jn, rn, un, rrn, cn
-                lam = max(lam / 3, 1e-9)
-                improved = True
-                break
-            lam *= 4
-        small = (
-            improved and np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
-        )
+        st = _damped_step(model, pt, cost, k, lam, nd, robust)
+        pt, cost, lam = st.point, st.cost, st.lam
         if robust and scale is None:
-            k_new = _robust_scale(z[:nd])
+            k_new = _robust_scale(pt.z[:nd])
             if abs(k_new - k) > 1e-3 * k:
                 k = k_new
-                cost = cost_of(z, k)
+                cost = _irls_cost(pt.z, k, nd, robust)
                 continue
-        if small or not improved:
+        if st.small or not st.improved:
             # No descent possible at any damping means a stationary point: converged either way.
             converged = True
             break
     if model.opts.eiv:
-        # Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
-        # optimum (the correction is small, so no line search is needed).
-        for _ in range(eiv_steps):
-            w = weights(z, k)
-            h = jac.T @ (w[:, None] * jac)
-            g = jac.T @ (w * z)
-            corr = np.zeros_like(g)
-            corr[:3] = (w[:nd, None] * model.last_score_bias).sum(axis=0)
-            step = -np.linalg.solve(h + 1e-9 * np.eye(len(h)), g - corr)
-            x = x + step
-            z, jac, resid, u, r = model.evaluate(x)
-    w = weights(z, k)
+        pt = _eiv_refine(model, pt, k, nd, robust, eiv_steps)
+    w = _irls_weights(pt.z, k, nd, robust)
     spread = line_of_sight_spread(model.last_ranges) if model.opts.eiv else None
-    cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s, spread)
-    z, w = z[:nd], w[:nd]
-    return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)
+    cov = _covariance(pt.z, pt.jac, k, nd, robust, model.pairs.t_s, spread)
+    return Fit(pt.x, cov, pt.z[:nd], pt.resid, w[:nd], k, cost, it, converged, pt.u, pt.r)
 
 
 def _summarise_seed(
