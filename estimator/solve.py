@@ -890,20 +890,7 @@ def localize(
         fit = _final(base, fit.x, opts)
         return _summarise_seed(base, fit, opts, tau_fixed, None)
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
-    best_tau, best_s, best_score = opts.tau_prior_s, x0, np.inf
-    s_prev = x0
-    k0 = _irls(base, x0, opts.robust, 5).scale
-    profile: list[tuple[float, float, float]] = []  # (τ, score, inlier RMS) for Diagnostics
-    for tau in _tau_grid(opts):
-        m = _Model(poses, distances, float(tau), opts, False, False, tip)
-        if len(m.pairs) < opts.min_pairs:
-            continue
-        f = _irls(m, s_prev, opts.robust, 10, scale=k0)
-        score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
-        profile.append((float(tau), score, _profile_rms(f, opts)))
-        s_prev = f.x
-        if score < best_score:
-            best_tau, best_s, best_score = float(tau), f.x, score
+    best_tau, best_s, profile = _tau_profile(poses, distances, opts, base, x0, tip, 10)
     m = _Model(poses, distances, best_tau, opts, False, False, tip)
     f = _prefer_in_front(m, _irls(m, best_s, opts.robust, 20), tip, opts)
     gated, m, f = _gate_until_clean(poses, distances, best_tau, opts, tip, m, f)
@@ -1016,6 +1003,38 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
     return replace(poses, valid=valid).valid_only()
 
 
+def _tau_profile(
+    poses: PoseTrack,
+    distances: DistanceTrack,
+    opts: SolveOptions,
+    base: _Model,
+    x0: FloatArray,
+    tip: FloatArray | None,
+    max_iter: int,
+) -> tuple[float, FloatArray, list[tuple[float, float, float]]]:
+    """τ's profile over its grid at one robust scale (the cost is not convex in τ): the best τ, the
+    parameters there, and (τ, score, inlier RMS) per grid point for Diagnostics.
+
+    Each τ is solved warm from the previous one's answer; with `tip` None the tip is a parameter too (tip
+    calibration). Grid points with fewer than opts.min_pairs pairs are skipped.
+    """
+    best_tau, best_x, best_score = opts.tau_prior_s, x0, np.inf
+    x_prev = x0
+    k0 = _irls(base, x0, opts.robust, 5).scale
+    profile: list[tuple[float, float, float]] = []
+    for tau in _tau_grid(opts):
+        m = _Model(poses, distances, float(tau), opts, tip is None, False, tip)
+        if len(m.pairs) < opts.min_pairs:
+            continue
+        f = _irls(m, x_prev, opts.robust, max_iter, scale=k0)
+        x_prev = f.x
+        score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
+        profile.append((float(tau), score, _profile_rms(f, opts)))
+        if score < best_score:
+            best_tau, best_x, best_score = float(tau), f.x, score
+    return best_tau, best_x, profile
+
+
 def _tau_grid(opts: SolveOptions) -> FloatArray:
     n = round(opts.tau_range_s / opts.tau_step_s)
     return np.asarray(opts.tau_prior_s + np.arange(-n, n + 1) * opts.tau_step_s, dtype=float)
@@ -1086,31 +1105,10 @@ def calibrate_tip(
     tau_start = 0.0 if tau_fixed is None else tau_fixed
     base = _Model(poses, distances, tau_start, opts, fit_tip=True, fit_tau=False, tip_mm=None)
     _require_pairs(base, opts)
-    s_lin, b_lin, axis = init_seed_tip_linear(base.pairs)
-    # Multi-start over the tip length along the fitted axis: tracker coordinates ~1.5 m from the origin
-    # make a bad start land in a wrong basin.
-    starts = [np.r_[s_lin, b_lin]]
-    for length in (60.0, 100.0, 140.0, 180.0, 220.0, 260.0):
-        tip0 = length * axis
-        s0 = _seed_given_tip(base.pairs, tip0)
-        starts.append(np.r_[s0, tip0])
-    fits = [_irls(base, x, opts.robust, 12) for x in starts]
-    x0 = min(fits, key=lambda f: f.cost if np.all(np.isfinite(f.x)) else np.inf).x
+    x0 = _seed_tip_start(base, opts)
     profile: list[tuple[float, float, float]] = []  # (τ, score, inlier RMS) for Diagnostics
     if tau_fixed is None:
-        best_tau, best_x, best_score = opts.tau_prior_s, x0, np.inf
-        x_prev = x0
-        k0 = _irls(base, x0, opts.robust, 5).scale
-        for tau in _tau_grid(opts):
-            m = _Model(poses, distances, float(tau), opts, True, False, None)
-            if len(m.pairs) < opts.min_pairs:
-                continue
-            f = _irls(m, x_prev, opts.robust, 12, scale=k0)
-            x_prev = f.x
-            score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
-            profile.append((float(tau), score, _profile_rms(f, opts)))
-            if score < best_score:
-                best_tau, best_x, best_score = float(tau), f.x, score
+        best_tau, best_x, profile = _tau_profile(poses, distances, opts, base, x0, None, 12)
         model = _Model(poses, distances, best_tau, opts, True, True, None)
         fit = _final(model, np.r_[best_x, best_tau], opts)
         tau, tau_sd = float(fit.x[-1]), float(np.sqrt(max(fit.cov[-1, -1], 0.0)))
@@ -1118,6 +1116,34 @@ def calibrate_tip(
         model = base
         fit = _final(model, x0, opts)
         tau, tau_sd = tau_fixed, None
+    return _summarise_tip(model, fit, opts, tau, tau_sd, profile)
+
+
+def _seed_tip_start(base: _Model, opts: SolveOptions) -> FloatArray:
+    """[seed, tip]: the best of short solves from the linear guess and from tips of 60–260 mm along its axis.
+
+    Multi-start over the tip length along the fitted axis: tracker coordinates ~1.5 m from the origin make a
+    bad start land in a wrong basin.
+    """
+    s_lin, b_lin, axis = init_seed_tip_linear(base.pairs)
+    starts = [np.r_[s_lin, b_lin]]
+    for length in (60.0, 100.0, 140.0, 180.0, 220.0, 260.0):
+        tip0 = length * axis
+        s0 = _seed_given_tip(base.pairs, tip0)
+        starts.append(np.r_[s0, tip0])
+    fits = [_irls(base, x, opts.robust, 12) for x in starts]
+    return min(fits, key=lambda f: f.cost if np.all(np.isfinite(f.x)) else np.inf).x
+
+
+def _summarise_tip(
+    model: _Model,
+    fit: Fit,
+    opts: SolveOptions,
+    tau: float,
+    tau_sd: float | None,
+    profile: list[tuple[float, float, float]],
+) -> TipSolution:
+    """The tip calibration's result; SolveError when the tilt or the tip's sd says the tip is not known."""
     inl = np.abs(fit.z) <= opts.outlier_k * fit.scale
     pr = model._pairs_at(tau)
     spread = tilt_spread_deg(pr.R[inl], fit.u[inl])
