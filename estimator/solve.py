@@ -217,7 +217,27 @@ class TipSolution:
 
 
 # ----- the residual model ----------------------------------------------------------------------------------
-class _Model:
+class _RangeFit:
+    """What both residual models (_Model, PairModel) share: the range model at the current seed, kept as
+    last evaluated for _irls (the EIV score bias, the lines of sight of the covariance)."""
+
+    opts: SolveOptions
+    m: FloatArray  # readings per shared pose (quality.shared_pose_counts)
+    last_ranges: Ranges
+    last_score_bias: FloatArray
+
+    def _ranges(
+        self, v: FloatArray, sig_tip: FloatArray, tr_sig: FloatArray, pairs: Pairs
+    ) -> tuple[Ranges, FloatArray, FloatArray]:
+        """The range model from v = seed − tip (N, 3), the residuals (mm) and their inverse sd."""
+        rm = range_model(v, sig_tip, tr_sig, self.opts.spec.sigma_d_mm, pairs.d_gain, self.m, self.opts.eiv)
+        if rm.score_bias is not None:
+            self.last_score_bias = rm.score_bias
+        self.last_ranges = rm
+        return rm, rm.pred - pairs.d_mm, 1.0 / np.sqrt(rm.var)
+
+
+class _Model(_RangeFit):
     """Normalised range residuals and their Jacobian for parameters [s] + [t] (fit_tip) + [τ] (fit_tau).
 
     With fit_tau, the pairs are re-interpolated at each τ from a fixed set of readings, so the residual
@@ -321,21 +341,8 @@ class _Model:
         s, t, tau = self.split(x)
         pr = self._pairs_at(tau)
         sig_tip, tr_sig = self._tip_covariance(t, pr)
-        rm = range_model(
-            s - (pr.R @ t + pr.p_mm),
-            sig_tip,
-            tr_sig,
-            self.opts.spec.sigma_d_mm,
-            pr.d_gain,
-            self.m,
-            self.opts.eiv,
-        )
+        rm, resid, inv_sd = self._ranges(s - (pr.R @ t + pr.p_mm), sig_tip, tr_sig, pr)
         r, u = rm.r, rm.u
-        if rm.score_bias is not None:
-            self.last_score_bias = rm.score_bias
-        self.last_ranges = rm
-        resid = rm.pred - pr.d_mm
-        inv_sd = 1.0 / np.sqrt(rm.var)
         z = resid * inv_sd
         cols = [u]
         if self.fit_tip:
@@ -437,7 +444,7 @@ def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatA
     return pred, var + perp * perp / (4.0 * np.maximum(r * r, 1.0))
 
 
-class PairModel:
+class PairModel(_RangeFit):
     """Residuals over a fixed set of pairs with the tip known: what the live filter re-solves.
 
     Per-pair constants (tips, tip covariances) are computed once. Optional extras:
@@ -487,21 +494,10 @@ class PairModel:
         return np.asarray(x[:3] + (self.pairs.t_s - self.t_ref)[:, None] * x[3:6])
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        rm = range_model(
-            self.seed_at_pairs(x) - self.q,
-            self.sig_tip,
-            self.tr_sig,
-            self.opts.spec.sigma_d_mm,
-            self.pairs.d_gain,
-            self.m,
-            self.opts.eiv,
+        rm, resid, inv_sd = self._ranges(
+            self.seed_at_pairs(x) - self.q, self.sig_tip, self.tr_sig, self.pairs
         )
         r, u = rm.r, rm.u
-        if rm.score_bias is not None:
-            self.last_score_bias = rm.score_bias
-        self.last_ranges = rm
-        resid = rm.pred - self.pairs.d_mm
-        inv_sd = 1.0 / np.sqrt(rm.var)
         self.last_inv_sd = inv_sd
         z = resid * inv_sd
         cols = [u] if self.t_ref is None else [u, u * (self.pairs.t_s - self.t_ref)[:, None]]
