@@ -107,10 +107,27 @@ def learn_noise(
     """
     if np.count_nonzero(weights) < MIN_NOISE_READINGS:
         return prior
+    f = _variance_design(u, R, tip_in_marker_mm, d_gain, pose_gain)
+    theta0 = _noise_prior(prior, cov_p, cov_r)
+    y = np.asarray(resid_mm, dtype=float) ** 2 / trimmed_fraction
+    theta = _fit_variances(f, y, np.asarray(weights, dtype=float), theta0)
+    xx, yy, zz, xy, xz, yz = theta[1:7]
+    return NoiseSpec(
+        sigma_d_mm=float(np.sqrt(theta[0])),
+        sigma_p_mm=(float(np.sqrt(xx)), float(np.sqrt(yy)), float(np.sqrt(zz))),
+        sigma_r_deg=float(np.rad2deg(np.sqrt(theta[7]))),
+        cov_p_offdiag_mm2=(float(xy), float(xz), float(yz)),
+    )
+
+
+def _variance_design(
+    u: FloatArray, R: FloatArray, tip_in_marker_mm: FloatArray, d_gain: FloatArray, pose_gain: FloatArray
+) -> FloatArray:
+    """Each reading's variance as a linear function (N, 8) of (σ_d², Σp xx yy zz xy xz yz, σ_r²)."""
     ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
     lever = R @ np.asarray(tip_in_marker_mm, dtype=float)
     rot = np.sum(np.cross(lever, u) ** 2, axis=1)
-    f = np.column_stack(
+    return np.column_stack(
         [
             d_gain,
             *(
@@ -120,34 +137,37 @@ def learn_noise(
             pose_gain * rot,
         ]
     )
+
+
+def _noise_prior(prior: NoiseSpec, cov_p: FloatArray | None, cov_r: FloatArray | None) -> FloatArray:
+    """The prior's variance components (σ_d², Σp xx yy zz xy xz yz, σ_r²): the per-pose covariances' mean
+    where there are any, else the configured spec."""
     cp = prior.cov_p_mm2 if cov_p is None else np.mean(cov_p, axis=0)
     sr2 = (
         np.deg2rad(prior.sigma_r_deg) ** 2
         if cov_r is None
         else float(np.mean(np.trace(cov_r, axis1=1, axis2=2)) / 3)
     )
-    theta0 = np.array([prior.sigma_d_mm**2, cp[0, 0], cp[1, 1], cp[2, 2], cp[0, 1], cp[0, 2], cp[1, 2], sr2])
-    y = np.asarray(resid_mm, dtype=float) ** 2 / trimmed_fraction
+    return np.array([prior.sigma_d_mm**2, cp[0, 0], cp[1, 1], cp[2, 2], cp[0, 1], cp[0, 2], cp[1, 2], sr2])
+
+
+def _fit_variances(f: FloatArray, y: FloatArray, weights: FloatArray, theta0: FloatArray) -> FloatArray:
+    """The components θ with f θ ≈ y (squared residuals): weights 1/var² and the robust weights, three
+    reweighting rounds, each variance known to within NOISE_PRIOR_REL_SD times its prior θ0."""
     diag = np.maximum(theta0[1:4], 1e-8)
     scale = np.r_[theta0[0], diag, np.sqrt(diag[[0, 0, 1]] * diag[[1, 2, 2]]), theta0[7]]
     lam = 1.0 / (NOISE_PRIOR_REL_SD * np.maximum(scale, 1e-8)) ** 2
     theta = theta0
     for _ in range(3):
         var = np.maximum(f @ theta, 1e-6)
-        w = np.asarray(weights, dtype=float) / var**2
+        w = weights / var**2
         info = f.T @ (w[:, None] * f)
         # σ_r shows in the range variance only through the tilt (|t × u|² is small while the probe points at
         # the seed), yet sets most of the cross-track EIV correction: hold it as firmly as the data.
         lam[7] = max(float(lam[7]), ROTATION_PRIOR_WEIGHT * float(info[7, 7]))
         theta = np.linalg.solve(info + np.diag(lam), f.T @ (w * y) + lam * theta0)
         theta = _project(theta, theta0)
-    xx, yy, zz, xy, xz, yz = theta[1:7]
-    return NoiseSpec(
-        sigma_d_mm=float(np.sqrt(theta[0])),
-        sigma_p_mm=(float(np.sqrt(xx)), float(np.sqrt(yy)), float(np.sqrt(zz))),
-        sigma_r_deg=float(np.rad2deg(np.sqrt(theta[7]))),
-        cov_p_offdiag_mm2=(float(xy), float(xz), float(yz)),
-    )
+    return theta
 
 
 def _project(theta: FloatArray, theta0: FloatArray) -> FloatArray:
