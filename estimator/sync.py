@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -119,26 +119,11 @@ class PoseTrack:
         the full track instead loses every reading next to a dropped frame (19 % of them at 10 % dropped)."""
         if bool(np.all(self.valid)):
             return self
-        v = self.valid
-        return PoseTrack(
-            self.t_s[v],
-            self.q_wxyz[v],
-            self.p_mm[v],
-            self.valid[v],
-            None if self.cov_p_mm2 is None else self.cov_p_mm2[v],
-            None if self.cov_r_rad2 is None else self.cov_r_rad2[v],
-        )
+        return _take_rows(self, self.valid)
 
     def since(self, k: int) -> PoseTrack:
         """The poses from index k on, rotations kept: work on a recent window then costs the window."""
-        out = PoseTrack(
-            self.t_s[k:],
-            self.q_wxyz[k:],
-            self.p_mm[k:],
-            self.valid[k:],
-            None if self.cov_p_mm2 is None else self.cov_p_mm2[k:],
-            None if self.cov_r_rad2 is None else self.cov_r_rad2[k:],
-        )
+        out = _take_rows(self, slice(k, None))
         if "_R_cache" in self.__dict__:
             object.__setattr__(out, "_R_cache", self.__dict__["_R_cache"][k:])
         return out
@@ -291,20 +276,7 @@ class Pairs:
         return np.asarray(self.R @ np.asarray(tip_in_marker_mm) + self.p_mm)
 
     def subset(self, mask: BoolArray | IntArray) -> Pairs:
-        return Pairs(
-            self.t_s[mask],
-            self.d_mm[mask],
-            self.R[mask],
-            self.p_mm[mask],
-            self.index[mask],
-            self.bracket[mask],
-            self.nearest[mask],
-            None if self.cov_p_mm2 is None else self.cov_p_mm2[mask],
-            None if self.cov_r_rad2 is None else self.cov_r_rad2[mask],
-            self.noise_gain[mask],
-            self.d_gain[mask],
-            self.d_slope[mask],
-        )
+        return _take_rows(self, mask)
 
     @staticmethod
     def empty() -> Pairs:
@@ -335,6 +307,20 @@ class Pairs:
             cat("d_gain"),
             cat("d_slope"),
         )
+
+
+_Rows = TypeVar("_Rows", PoseTrack, Pairs)
+_ROW_FIELDS: dict[type[Any], tuple[str, ...]] = {
+    c: tuple(f.name for f in fields(c)) for c in (PoseTrack, Pairs)
+}
+
+
+def _take_rows(rows: _Rows, index: BoolArray | IntArray | slice) -> _Rows:
+    """`rows` with every per-row array indexed alike; an absent per-pose covariance (None) stays absent."""
+    taken: list[Any] = [
+        None if (c := getattr(rows, n)) is None else c[index] for n in _ROW_FIELDS[type(rows)]
+    ]
+    return type(rows)(*taken)
 
 
 @dataclass(frozen=True)
