@@ -31,6 +31,7 @@ from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
 ROOT = Path(__file__).resolve().parents[3]
 SYSTEMD = ROOT / "systemd"
 UNIT = SYSTEMD / "seedloc.service"
+PY = [sys.executable, "-m", "seedloc.service.cli"]
 
 
 class FakeManager:
@@ -324,6 +325,11 @@ def test_without_watchdog_usec_tick_does_nothing(manager: FakeManager) -> None:
 # --- the daemon under a fake manager (what systemd sees of `seedloc run`) ----------------------------
 
 
+def _run_command(cfg: Path, state_dir: Path) -> list[str]:
+    """`seedloc run` on this config (the unit's ExecStart), its state in state_dir."""
+    return [*PY, "run", "--config", str(cfg), "--state-dir", str(state_dir)]
+
+
 def test_daemon_notifies_ready_pings_and_stops_on_sigterm(manager: FakeManager, tmp_path: Path) -> None:
     from tests.hil.support import free_port
 
@@ -337,17 +343,9 @@ def test_daemon_notifies_ready_pings_and_stops_on_sigterm(manager: FakeManager, 
     )
     env = {**os.environ, **manager.env, "WATCHDOG_USEC": "1000000"}  # WatchdogSec=1s: ping every 0.5 s
     manager.sock.settimeout(30.0)  # interpreter, numpy, zenoh start-up on a loaded CI box
-    cmd = [
-        sys.executable,
-        "-m",
-        "seedloc.service.cli",
-        "run",
-        "--config",
-        str(cfg),
-        "--state-dir",
-        str(tmp_path),
-    ]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        _run_command(cfg, tmp_path), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     try:
         text, pid = manager.recv()
         assert text.startswith("READY=1\nSTATUS=")
@@ -376,17 +374,9 @@ def test_daemon_exits_78_on_a_bad_config_before_notifying(manager: FakeManager, 
     # The exit code RestartPreventExitStatus=78 relies on; and no READY for a daemon that never ran.
     cfg = write_daemon_config(tmp_path / "seedloc.toml", estimator={"sigma_d_mm": -1})
     env = {**os.environ, **manager.env}
-    cmd = [
-        sys.executable,
-        "-m",
-        "seedloc.service.cli",
-        "run",
-        "--config",
-        str(cfg),
-        "--state-dir",
-        str(tmp_path),
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        _run_command(cfg, tmp_path), env=env, capture_output=True, text=True, timeout=60, check=False
+    )
     assert proc.returncode == 78
     assert "sigma_d_mm" in proc.stderr
     manager.assert_silent()
@@ -679,7 +669,7 @@ def test_ui_notifies_ready_and_exits_78_on_a_bad_token_file(manager: FakeManager
     )
     env = {**os.environ, **manager.env, "WATCHDOG_USEC": "1000000"}
     manager.sock.settimeout(30.0)
-    cmd = [sys.executable, "-m", "seedloc.service.cli", "ui", "--config", str(cfg)]
+    cmd = [*PY, "ui", "--config", str(cfg)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         text, pid = manager.recv()
