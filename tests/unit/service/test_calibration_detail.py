@@ -16,7 +16,7 @@ from seedloc.service import calibration_detail as cd
 from seedloc.service.config import parse_config
 from seedloc.service.pipeline import Calibration, Command, save_calibration
 from tests.hil.support import free_port
-from tests.unit.service.test_pipeline import feed, pipeline, validator
+from tests.unit.service.test_pipeline import feed, pipeline, run_tip_calibration, validator
 
 
 def test_a_time_calibration_keeps_its_residuals_and_tau_profile() -> None:
@@ -72,12 +72,7 @@ def test_a_tip_calibration_keeps_the_tips_sd_and_its_plots(tip_calibrated: tuple
 
 @pytest.fixture(scope="module")
 def tip_calibrated() -> tuple[dict, dict]:
-    scene = scenario("S3", 2)
-    scene = dataclasses.replace(scene, motion=dataclasses.replace(scene.motion, duration_s=30.0))
-    p = pipeline(None)
-    p.on_command(Command("start", {"mode": "tip-calibration"}, 0))
-    feed(p, scene, 30.0)
-    reply, _ = p.on_command(Command("calibrate-tip", {}, 1))
+    _, p, reply, _ = run_tip_calibration(30.0)
     assert p.calibration_detail is not None
     return reply, p.calibration_detail
 

@@ -82,13 +82,20 @@ def test_without_a_tip_the_pipeline_waits_and_says_how_to_proceed() -> None:
     assert p.state == "idle"
 
 
-def test_tip_calibration_through_the_state_machine() -> None:
+def run_tip_calibration(seconds: float) -> tuple[Scene, Pipeline, dict[str, Any], list[Any]]:
+    """A pipeline without a tip, through a tip calibration on `seconds` of scene S3: the scene, the
+    pipeline, and the calibrate-tip command's reply and messages."""
     scene = scenario("S3", 2)
-    scene = dataclasses.replace(scene, motion=dataclasses.replace(scene.motion, duration_s=50.0))
+    scene = dataclasses.replace(scene, motion=dataclasses.replace(scene.motion, duration_s=seconds))
     p = pipeline(None)
     p.on_command(Command("start", {"mode": "tip-calibration"}, 0))
-    feed(p, scene, 50.0)
+    feed(p, scene, seconds)
     reply, outs = p.on_command(Command("calibrate-tip", {}, 1))
+    return scene, p, reply, outs
+
+
+def test_tip_calibration_through_the_state_machine() -> None:
+    scene, p, reply, outs = run_tip_calibration(50.0)
     cal = reply["calibration"]
     assert np.linalg.norm(np.asarray(cal["tip_mm"]) - np.asarray(scene.tip_in_marker_mm)) < 0.3
     assert p.state == "idle"
