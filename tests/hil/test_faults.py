@@ -7,7 +7,6 @@ both daemons, every transport, a stalled zenoh viewer. The 10-minute figures are
 from __future__ import annotations
 
 import contextlib
-import json
 import signal
 import subprocess
 import time
@@ -21,7 +20,7 @@ import pytest
 from seedloc.service.recording import read_recording
 from seedloc.service.replay import replay_file
 from testkit.soak import campaign
-from tests.hil.support import PY, wait_for, write_config
+from tests.hil.support import PY, start_daemon, wait_for, write_config
 
 pytestmark = pytest.mark.slow  # daemons in real time
 
@@ -91,15 +90,9 @@ def running_daemon(
         cfg = write_config(
             tmp_path, "hard", {"listen": ["tcp/127.0.0.1:0"]}, ndi.tcp.address[1], epoch, recording
         )
-        with open(tmp_path / "daemon.log", "wb") as log:
-            proc = subprocess.Popen(
-                [*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
-                stdout=subprocess.PIPE,
-                stderr=log,
-            )
+        proc = start_daemon(cfg, tmp_path, "daemon")
         try:
-            assert proc.stdout is not None
-            yield proc, json.loads(proc.stdout.readline())
+            yield proc, proc.ready  # type: ignore[attr-defined]
         finally:
             if proc.poll() is None:
                 proc.kill()

@@ -15,6 +15,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Self
 
 import cv2
 import numpy as np
@@ -22,11 +23,9 @@ import pytest
 import zenoh
 
 from testkit.config import write_daemon_config
-from tests.hil.support import free_port, stop
+from tests.hil.support import PY, free_port, start_daemon, stop, wait_for
 
 pytestmark = pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
-
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 
 
 class Demo:
@@ -57,6 +56,15 @@ class Demo:
                 break
             time.sleep(0.05)
         raise AssertionError(f"no line matching {pattern!r}: {self.lines}")
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """A demo the test did not end (it failed first) is killed, so it leaves nothing behind."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.finish()
 
     def finish(self, timeout_s: float = 60.0) -> int:
         try:
@@ -93,15 +101,6 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
-
-
-def wait_for(pred: object, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():  # type: ignore[operator]
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def assert_they_end(pids: set[int], timeout_s: float = 30.0) -> None:
@@ -147,40 +146,29 @@ def readme_client_gets_a_seed(endpoint: str, timeout_s: float) -> dict[str, obje
 
 
 def test_demo_on_a_taken_port_says_where_to_connect_and_sigterm_ends_everything(tmp_path: Path) -> None:
-    with held_port() as taken:
-        demo = Demo(tmp_path, "--duration", "20", "--zenoh-port", str(taken))
-        try:
-            m = demo.wait_line(rf"zenoh port 127\.0\.0\.1:{taken} is taken.*using (\d+) instead")
-            endpoint = f"tcp/127.0.0.1:{m.group(1)}"
-            demo.wait_line(rf"zenoh: connect to {re.escape(endpoint)}; .*seedloc/demo/seed")
-            children = children_of(demo.proc.pid)
-            assert len(children) >= 2  # the NDI emulator and the daemon (the page starts next)
-            msg = readme_client_gets_a_seed(endpoint, 90.0)
-            assert msg["node"] == "demo"
-            children |= children_of(demo.proc.pid)
-            assert len(children) == 3  # emulator, daemon, page
-            demo.proc.send_signal(signal.SIGTERM)
-            code = demo.finish()
-        finally:
-            if demo.proc.poll() is None:
-                demo.proc.kill()
-                demo.finish()
+    with held_port() as taken, Demo(tmp_path, "--duration", "20", "--zenoh-port", str(taken)) as demo:
+        m = demo.wait_line(rf"zenoh port 127\.0\.0\.1:{taken} is taken.*using (\d+) instead")
+        endpoint = f"tcp/127.0.0.1:{m.group(1)}"
+        demo.wait_line(rf"zenoh: connect to {re.escape(endpoint)}; .*seedloc/demo/seed")
+        children = children_of(demo.proc.pid)
+        assert len(children) >= 2  # the NDI emulator and the daemon (the page starts next)
+        msg = readme_client_gets_a_seed(endpoint, 90.0)
+        assert msg["node"] == "demo"
+        children |= children_of(demo.proc.pid)
+        assert len(children) == 3  # emulator, daemon, page
+        demo.proc.send_signal(signal.SIGTERM)
+        code = demo.finish()
     assert_they_end(children)
     assert code == 128 + signal.SIGTERM, demo.stderr[-2000:]
     assert not list(tmp_path.glob("seedloc-demo-*"))  # the folder goes with the demo
 
 
 def test_demo_keep_keeps_its_folder_and_prints_it(tmp_path: Path) -> None:
-    demo = Demo(tmp_path, "--duration", "20", "--zenoh-port", str(free_port()), "--keep")
-    try:
+    with Demo(tmp_path, "--duration", "20", "--zenoh-port", str(free_port()), "--keep") as demo:
         demo.wait_line(r"^daemon up")
         children = children_of(demo.proc.pid)
         demo.proc.send_signal(signal.SIGTERM)
         code = demo.finish()
-    finally:
-        if demo.proc.poll() is None:
-            demo.proc.kill()
-            demo.finish()
     assert_they_end(children)
     assert code == 128 + signal.SIGTERM
     folders = list(tmp_path.glob("seedloc-demo-*"))
@@ -190,17 +178,12 @@ def test_demo_keep_keeps_its_folder_and_prints_it(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_demo_children_end_even_when_the_demo_is_killed(tmp_path: Path) -> None:
-    demo = Demo(tmp_path, "--duration", "20", "--zenoh-port", str(free_port()))
-    try:
+    with Demo(tmp_path, "--duration", "20", "--zenoh-port", str(free_port())) as demo:
         demo.wait_line(r"^daemon up")
         children = children_of(demo.proc.pid)
         assert len(children) >= 2
         demo.proc.kill()  # no clean-up runs in the demo: the kernel tells its children
         demo.finish()
-    finally:
-        if demo.proc.poll() is None:
-            demo.proc.kill()
-            demo.finish()
     assert_they_end(children)
 
 
@@ -220,14 +203,8 @@ def test_the_daemon_reports_a_file_that_ended_and_runs_on(tmp_path: Path) -> Non
         devices={"camera": f"camera+file://{video}?pace=fast", "probe": "probe+emu://?scene=S1&seed=0"},
         recording={"enabled": False},
     )
-    with open(tmp_path / "daemon.log", "wb") as log:
-        proc = subprocess.Popen(
-            [*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
-            stdout=subprocess.PIPE,
-            stderr=log,
-        )
+    proc = start_daemon(cfg, tmp_path, "daemon")
     try:
-        assert proc.stdout is not None and proc.stdout.readline(), (tmp_path / "daemon.log").read_text()
         with zenoh.open(
             zenoh.Config.from_json5(
                 json.dumps(
