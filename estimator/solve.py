@@ -240,7 +240,27 @@ class TipSolution:
 
 
 # ----- the residual model ----------------------------------------------------------------------------------
-class _Model:
+class _RangeFit:
+    """What both residual models (_Model, PairModel) share: the range model at the current seed, kept as
+    last evaluated for _irls (the EIV score bias, the lines of sight of the covariance)."""
+
+    opts: SolveOptions
+    m: FloatArray  # readings per shared pose (quality.shared_pose_counts)
+    last_ranges: Ranges
+    last_score_bias: FloatArray
+
+    def _ranges(
+        self, v: FloatArray, sig_tip: FloatArray, tr_sig: FloatArray, pairs: Pairs
+    ) -> tuple[Ranges, FloatArray, FloatArray]:
+        """The range model from v = seed − tip (N, 3), the residuals (mm) and their inverse sd."""
+        rm = range_model(v, sig_tip, tr_sig, self.opts.spec.sigma_d_mm, pairs.d_gain, self.m, self.opts.eiv)
+        if rm.score_bias is not None:
+            self.last_score_bias = rm.score_bias
+        self.last_ranges = rm
+        return rm, rm.pred - pairs.d_mm, 1.0 / np.sqrt(rm.var)
+
+
+class _Model(_RangeFit):
     """Normalised range residuals and their Jacobian for parameters [s] + [t] (fit_tip) + [τ] (fit_tau).
 
     With fit_tau, the pairs are re-interpolated at each τ from a fixed set of readings, so the residual
@@ -344,21 +364,8 @@ class _Model:
         s, t, tau = self.split(x)
         pr = self._pairs_at(tau)
         sig_tip, tr_sig = self._tip_covariance(t, pr)
-        rm = range_model(
-            s - (pr.R @ t + pr.p_mm),
-            sig_tip,
-            tr_sig,
-            self.opts.spec.sigma_d_mm,
-            pr.d_gain,
-            self.m,
-            self.opts.eiv,
-        )
+        rm, resid, inv_sd = self._ranges(s - (pr.R @ t + pr.p_mm), sig_tip, tr_sig, pr)
         r, u = rm.r, rm.u
-        if rm.score_bias is not None:
-            self.last_score_bias = rm.score_bias
-        self.last_ranges = rm
-        resid = rm.pred - pr.d_mm
-        inv_sd = 1.0 / np.sqrt(rm.var)
         z = resid * inv_sd
         cols = [u]
         if self.fit_tip:
@@ -460,7 +467,7 @@ def _eiv_range(r: FloatArray, perp: FloatArray, var: FloatArray) -> tuple[FloatA
     return pred, var + perp * perp / (4.0 * np.maximum(r * r, 1.0))
 
 
-class PairModel:
+class PairModel(_RangeFit):
     """Residuals over a fixed set of pairs with the tip known: what the live filter re-solves.
 
     Per-pair constants (tips, tip covariances) are computed once. Optional extras:
@@ -510,21 +517,10 @@ class PairModel:
         return np.asarray(x[:3] + (self.pairs.t_s - self.t_ref)[:, None] * x[3:6])
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        rm = range_model(
-            self.seed_at_pairs(x) - self.q,
-            self.sig_tip,
-            self.tr_sig,
-            self.opts.spec.sigma_d_mm,
-            self.pairs.d_gain,
-            self.m,
-            self.opts.eiv,
+        rm, resid, inv_sd = self._ranges(
+            self.seed_at_pairs(x) - self.q, self.sig_tip, self.tr_sig, self.pairs
         )
         r, u = rm.r, rm.u
-        if rm.score_bias is not None:
-            self.last_score_bias = rm.score_bias
-        self.last_ranges = rm
-        resid = rm.pred - self.pairs.d_mm
-        inv_sd = 1.0 / np.sqrt(rm.var)
         self.last_inv_sd = inv_sd
         z = resid * inv_sd
         cols = [u] if self.t_ref is None else [u, u * (self.pairs.t_s - self.t_ref)[:, None]]
@@ -753,6 +749,80 @@ def _robust_scale(z: FloatArray) -> float:
     return max(1.0, MAD_TO_SIGMA * mad)
 
 
+class _Point(NamedTuple):
+    """A parameter vector and the model's evaluation there (what _Model/PairModel.evaluate return)."""
+
+    x: FloatArray
+    z: FloatArray
+    jac: FloatArray
+    resid: FloatArray
+    u: FloatArray
+    r: FloatArray
+
+
+def _evaluate_at(model: _Model | PairModel, x: FloatArray) -> _Point:
+    return _Point(x, *model.evaluate(x))
+
+
+# Prior rows (beyond nd) are Gaussian, never robust: a prior that the data contradict must still pull.
+def _irls_cost(z: FloatArray, k: float, nd: int, robust: bool) -> float:
+    tail = 0.5 * float(z[nd:] @ z[nd:])
+    return (_cauchy_cost(z[:nd], CAUCHY_C * k) if robust else 0.5 * float(z[:nd] @ z[:nd])) + tail
+
+
+def _irls_weights(z: FloatArray, k: float, nd: int, robust: bool) -> FloatArray:
+    w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+    w[nd:] = 1.0
+    return w
+
+
+class _Step(NamedTuple):
+    point: _Point
+    cost: float
+    lam: float
+    improved: bool  # a damping was found that lowers the cost
+    small: bool  # ...and the step it took was negligible
+
+
+def _damped_step(
+    model: _Model | PairModel, pt: _Point, cost: float, k: float, lam: float, nd: int, robust: bool
+) -> _Step:
+    """One Levenberg–Marquardt step: the damping raised until the cost does not rise (at most 10 tries)."""
+    w = _irls_weights(pt.z, k, nd, robust)
+    h = pt.jac.T @ (w[:, None] * pt.jac)
+    g = pt.jac.T @ (w * pt.z)
+    for _ in range(10):
+        try:
+            step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), g)
+        except np.linalg.LinAlgError:
+            lam *= 10
+            continue
+        trial = _evaluate_at(model, pt.x + step)
+        cn = _irls_cost(trial.z, k, nd, robust)
+        if cn <= cost:
+            tau_at = model.n_params - 1
+            small = np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
+            return _Step(trial, cn, max(lam / 3, 1e-9), True, bool(small))
+        lam *= 4
+    return _Step(pt, cost, lam, False, False)
+
+
+def _eiv_refine(
+    model: _Model | PairModel, pt: _Point, k: float, nd: int, robust: bool, eiv_steps: int
+) -> _Point:
+    """Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
+    optimum (the correction is small, so no line search is needed)."""
+    for _ in range(eiv_steps):
+        w = _irls_weights(pt.z, k, nd, robust)
+        h = pt.jac.T @ (w[:, None] * pt.jac)
+        g = pt.jac.T @ (w * pt.z)
+        corr = np.zeros_like(g)
+        corr[:3] = (w[:nd, None] * model.last_score_bias).sum(axis=0)
+        step = -np.linalg.solve(h + 1e-9 * np.eye(len(h)), g - corr)
+        pt = _evaluate_at(model, pt.x + step)
+    return pt
+
+
 def _irls(
     model: _Model | PairModel,
     x0: FloatArray,
@@ -762,76 +832,32 @@ def _irls(
     eiv_steps: int = 3,
 ) -> Fit:
     """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes."""
-    x = np.asarray(x0, dtype=float).copy()
-    tau_at = model.n_params - 1
-    z, jac, resid, u, r = model.evaluate(x)
-    nd = getattr(model, "n_data", len(z))
-    k = _robust_scale(z[:nd]) if (robust and scale is None) else (scale or 1.0)
+    pt = _evaluate_at(model, np.asarray(x0, dtype=float).copy())
+    nd = getattr(model, "n_data", len(pt.z))
+    k = _robust_scale(pt.z[:nd]) if (robust and scale is None) else (scale or 1.0)
     lam = 1e-3
     converged = False
     it = 0
-
-    # Prior rows (beyond nd) are Gaussian, never robust: a prior that the data contradict must still pull.
-    def cost_of(zz: FloatArray, kk: float) -> float:
-        tail = 0.5 * float(zz[nd:] @ zz[nd:])
-        return (_cauchy_cost(zz[:nd], CAUCHY_C * kk) if robust else 0.5 * float(zz[:nd] @ zz[:nd])) + tail
-
-    def weights(zz: FloatArray, kk: float) -> FloatArray:
-        w = 1.0 / (1.0 + (zz / (CAUCHY_C * kk)) ** 2) if robust else np.ones_like(zz)
-        w[nd:] = 1.0
-        return w
-
-    cost = cost_of(z, k)
+    cost = _irls_cost(pt.z, k, nd, robust)
     for it in range(1, max_iter + 1):  # noqa: B007 (iterations are reported)
-        w = weights(z, k)
-        h = jac.T @ (w[:, None] * jac)
-        g = jac.T @ (w * z)
-        improved = False
-        for _ in range(10):
-            try:
-                step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            xn = x + step
-            zn, jn, rn, un, rrn = model.evaluate(xn)
-            cn = cost_of(zn, k)
-            if cn <= cost:
-                x, z, jac, resid, u, r, cost = xn, zn, jn, rn, un, rrn, cn
-                lam = max(lam / 3, 1e-9)
-                improved = True
-                break
-            lam *= 4
-        small = (
-            improved and np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
-        )
+        st = _damped_step(model, pt, cost, k, lam, nd, robust)
+        pt, cost, lam = st.point, st.cost, st.lam
         if robust and scale is None:
-            k_new = _robust_scale(z[:nd])
+            k_new = _robust_scale(pt.z[:nd])
             if abs(k_new - k) > 1e-3 * k:
                 k = k_new
-                cost = cost_of(z, k)
+                cost = _irls_cost(pt.z, k, nd, robust)
                 continue
-        if small or not improved:
+        if st.small or not st.improved:
             # No descent possible at any damping means a stationary point: converged either way.
             converged = True
             break
     if model.opts.eiv:
-        # Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
-        # optimum (the correction is small, so no line search is needed).
-        for _ in range(eiv_steps):
-            w = weights(z, k)
-            h = jac.T @ (w[:, None] * jac)
-            g = jac.T @ (w * z)
-            corr = np.zeros_like(g)
-            corr[:3] = (w[:nd, None] * model.last_score_bias).sum(axis=0)
-            step = -np.linalg.solve(h + 1e-9 * np.eye(len(h)), g - corr)
-            x = x + step
-            z, jac, resid, u, r = model.evaluate(x)
-    w = weights(z, k)
+        pt = _eiv_refine(model, pt, k, nd, robust, eiv_steps)
+    w = _irls_weights(pt.z, k, nd, robust)
     spread = line_of_sight_spread(model.last_ranges) if model.opts.eiv else None
-    cov = _covariance(z, jac, k, nd, robust, model.pairs.t_s, spread)
-    z, w = z[:nd], w[:nd]
-    return Fit(x, cov, z, resid, w, k, cost, it, converged, u, r)
+    cov = _covariance(pt.z, pt.jac, k, nd, robust, model.pairs.t_s, spread)
+    return Fit(pt.x, cov, pt.z[:nd], pt.resid, w[:nd], k, cost, it, converged, pt.u, pt.r)
 
 
 def _summarise_seed(
@@ -915,20 +941,7 @@ def localize(
         fit = _with_tip_term(base, _final(base, fit.x, opts), opts)
         return _summarise_seed(base, fit, opts, tau_fixed, None)
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
-    best_tau, best_s, best_score = opts.tau_prior_s, x0, np.inf
-    s_prev = x0
-    k0 = _irls(base, x0, opts.robust, 5).scale
-    profile: list[tuple[float, float, float]] = []  # (τ, score, inlier RMS) for Diagnostics
-    for tau in _tau_grid(opts):
-        m = _Model(poses, distances, float(tau), opts, False, False, tip)
-        if len(m.pairs) < opts.min_pairs:
-            continue
-        f = _irls(m, s_prev, opts.robust, 10, scale=k0)
-        score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
-        profile.append((float(tau), score, _profile_rms(f, opts)))
-        s_prev = f.x
-        if score < best_score:
-            best_tau, best_s, best_score = float(tau), f.x, score
+    best_tau, best_s, profile = _tau_profile(poses, distances, opts, base, x0, tip, 10)
     m = _Model(poses, distances, best_tau, opts, False, False, tip)
     f = _prefer_in_front(m, _irls(m, best_s, opts.robust, 20), tip, opts)
     gated, m, f = _gate_until_clean(poses, distances, best_tau, opts, tip, m, f)
@@ -1048,6 +1061,38 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
     return replace(poses, valid=valid).valid_only()
 
 
+def _tau_profile(
+    poses: PoseTrack,
+    distances: DistanceTrack,
+    opts: SolveOptions,
+    base: _Model,
+    x0: FloatArray,
+    tip: FloatArray | None,
+    max_iter: int,
+) -> tuple[float, FloatArray, list[tuple[float, float, float]]]:
+    """τ's profile over its grid at one robust scale (the cost is not convex in τ): the best τ, the
+    parameters there, and (τ, score, inlier RMS) per grid point for Diagnostics.
+
+    Each τ is solved warm from the previous one's answer; with `tip` None the tip is a parameter too (tip
+    calibration). Grid points with fewer than opts.min_pairs pairs are skipped.
+    """
+    best_tau, best_x, best_score = opts.tau_prior_s, x0, np.inf
+    x_prev = x0
+    k0 = _irls(base, x0, opts.robust, 5).scale
+    profile: list[tuple[float, float, float]] = []
+    for tau in _tau_grid(opts):
+        m = _Model(poses, distances, float(tau), opts, tip is None, False, tip)
+        if len(m.pairs) < opts.min_pairs:
+            continue
+        f = _irls(m, x_prev, opts.robust, max_iter, scale=k0)
+        x_prev = f.x
+        score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
+        profile.append((float(tau), score, _profile_rms(f, opts)))
+        if score < best_score:
+            best_tau, best_x, best_score = float(tau), f.x, score
+    return best_tau, best_x, profile
+
+
 def _tau_grid(opts: SolveOptions) -> FloatArray:
     n = round(opts.tau_range_s / opts.tau_step_s)
     return np.asarray(opts.tau_prior_s + np.arange(-n, n + 1) * opts.tau_step_s, dtype=float)
@@ -1118,31 +1163,10 @@ def calibrate_tip(
     tau_start = 0.0 if tau_fixed is None else tau_fixed
     base = _Model(poses, distances, tau_start, opts, fit_tip=True, fit_tau=False, tip_mm=None)
     _require_pairs(base, opts)
-    s_lin, b_lin, axis = init_seed_tip_linear(base.pairs)
-    # Multi-start over the tip length along the fitted axis: tracker coordinates ~1.5 m from the origin
-    # make a bad start land in a wrong basin.
-    starts = [np.r_[s_lin, b_lin]]
-    for length in (60.0, 100.0, 140.0, 180.0, 220.0, 260.0):
-        tip0 = length * axis
-        s0 = _seed_given_tip(base.pairs, tip0)
-        starts.append(np.r_[s0, tip0])
-    fits = [_irls(base, x, opts.robust, 12) for x in starts]
-    x0 = min(fits, key=lambda f: f.cost if np.all(np.isfinite(f.x)) else np.inf).x
+    x0 = _seed_tip_start(base, opts)
     profile: list[tuple[float, float, float]] = []  # (τ, score, inlier RMS) for Diagnostics
     if tau_fixed is None:
-        best_tau, best_x, best_score = opts.tau_prior_s, x0, np.inf
-        x_prev = x0
-        k0 = _irls(base, x0, opts.robust, 5).scale
-        for tau in _tau_grid(opts):
-            m = _Model(poses, distances, float(tau), opts, True, False, None)
-            if len(m.pairs) < opts.min_pairs:
-                continue
-            f = _irls(m, x_prev, opts.robust, 12, scale=k0)
-            x_prev = f.x
-            score = _profile_score(f, len(base.pairs), k0, opts) + _tau_penalty(float(tau), opts)
-            profile.append((float(tau), score, _profile_rms(f, opts)))
-            if score < best_score:
-                best_tau, best_x, best_score = float(tau), f.x, score
+        best_tau, best_x, profile = _tau_profile(poses, distances, opts, base, x0, None, 12)
         model = _Model(poses, distances, best_tau, opts, True, True, None)
         fit = _final(model, np.r_[best_x, best_tau], opts)
         tau, tau_sd = float(fit.x[-1]), float(np.sqrt(max(fit.cov[-1, -1], 0.0)))
@@ -1150,6 +1174,34 @@ def calibrate_tip(
         model = base
         fit = _final(model, x0, opts)
         tau, tau_sd = tau_fixed, None
+    return _summarise_tip(model, fit, opts, tau, tau_sd, profile)
+
+
+def _seed_tip_start(base: _Model, opts: SolveOptions) -> FloatArray:
+    """[seed, tip]: the best of short solves from the linear guess and from tips of 60–260 mm along its axis.
+
+    Multi-start over the tip length along the fitted axis: tracker coordinates ~1.5 m from the origin make a
+    bad start land in a wrong basin.
+    """
+    s_lin, b_lin, axis = init_seed_tip_linear(base.pairs)
+    starts = [np.r_[s_lin, b_lin]]
+    for length in (60.0, 100.0, 140.0, 180.0, 220.0, 260.0):
+        tip0 = length * axis
+        s0 = _seed_given_tip(base.pairs, tip0)
+        starts.append(np.r_[s0, tip0])
+    fits = [_irls(base, x, opts.robust, 12) for x in starts]
+    return min(fits, key=lambda f: f.cost if np.all(np.isfinite(f.x)) else np.inf).x
+
+
+def _summarise_tip(
+    model: _Model,
+    fit: Fit,
+    opts: SolveOptions,
+    tau: float,
+    tau_sd: float | None,
+    profile: list[tuple[float, float, float]],
+) -> TipSolution:
+    """The tip calibration's result; SolveError when the tilt or the tip's sd says the tip is not known."""
     inl = np.abs(fit.z) <= opts.outlier_k * fit.scale
     pr = model._pairs_at(tau)
     spread = tilt_spread_deg(pr.R[inl], fit.u[inl])
