@@ -25,7 +25,7 @@ import struct
 import threading
 import time
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import resources
 from pathlib import Path
@@ -482,133 +482,167 @@ class RecordingReader:
 
     def _scan(self) -> Iterator[tuple[_Raw, dict[str, Any]]]:
         """Every readable message in file order; sets `report` when the file is exhausted."""
-        path = self._path
         self._report = None
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        total = path.stat().st_size
-        good_end = 0  # byte offset just past the last record read whole
-        chunks_ok = 0
-        n = 0
-        last_log: int | None = None
-        bad_chunks: list[int] = []
-        skipped = 0  # messages in whole chunks that could not be decoded (no channel, not JSON)
-        saw_data_end = saw_footer = finished = False
-        with open(path, "rb") as f:
-            records = iter(
-                StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=total).records
-            )
-            while total > 0:
-                start = f.tell()
-                try:
-                    record = next(records)
-                except StopIteration:
-                    finished = True
-                    good_end = f.tell()
-                    break
-                except Exception:  # noqa: BLE001 - whatever the parser raises on cut or damaged bytes
-                    break
-                inner: list[object] = [record]
-                if isinstance(record, Chunk):
-                    try:
-                        inner = list(breakup_chunk(record, validate_crc=True))
-                    except Exception:  # noqa: BLE001 - a whole chunk with damaged bytes: skip it, read on
-                        bad_chunks.append(start)
-                        inner = []
-                    else:
-                        chunks_ok += 1
-                good_end = f.tell()
-                saw_data_end = saw_data_end or isinstance(record, DataEnd)
-                saw_footer = saw_footer or isinstance(record, Footer)
-                for r in inner:
-                    if isinstance(r, Schema):
-                        schemas[r.id] = r
-                    elif isinstance(r, Channel):
-                        channels[r.id] = r
-                    elif isinstance(r, Message):
-                        channel = channels.get(r.channel_id)
-                        try:
-                            payload = json.loads(r.data) if channel is not None else None
-                        except ValueError:
-                            payload = None
-                        if channel is None or not isinstance(payload, dict):
-                            skipped += 1
-                            continue
-                        n += 1
-                        last_log = r.log_time if last_log is None else max(last_log, r.log_time)
-                        yield _Raw(r, channel, schemas.get(channel.schema_id)), payload
-            f.seek(0)
-            starts_like_mcap = total > 0 and MCAP0_MAGIC.startswith(f.read(len(MCAP0_MAGIC)))
-            self._is_mcap = starts_like_mcap or total == 0
-            next_opcode: int | None = None
-            next_length: int | None = None
-            if not finished and good_end < total:
-                f.seek(good_end)
-                head = f.read(9)
-                if head:
-                    next_opcode = head[0]
-                if len(head) == 9:
-                    next_length = struct.unpack("<Q", head[1:])[0]
-
-        chunk_words = f"{chunks_ok} whole chunk{'s' if chunks_ok != 1 else ''}"
-        if total == 0:
-            detail = f"{path.name} is empty: nothing was written (the writer died before its first flush)."
-        elif good_end == 0 and not starts_like_mcap:
-            detail = (
-                f"{path.name} is not an MCAP file (it does not start with the MCAP magic); nothing recovered."
-            )
-        elif good_end == 0:
-            detail = (
-                f"{path.name} is cut inside its magic and header (only {total} bytes): nothing was recorded."
-            )
-        elif finished and (bad_chunks or skipped):
-            detail = (
-                f"{path.name} was finalised (summary and footer present), but is damaged: "
-                f"{n} messages in {chunk_words}."
-            )
-        elif finished:
-            detail = f"{path.name} is complete: {n} messages in {chunk_words}, summary and footer present."
-            if good_end < total:
-                detail += f" {total - good_end} bytes after the footer were ignored."
-        elif saw_footer:
-            detail = (
-                f"{path.name}: all {n} messages read, but the closing magic after the footer is cut "
-                f"(file ends at byte {total})."
-            )
-        elif saw_data_end:
-            detail = (
-                f"{path.name}: all {n} messages read (data section complete), but the summary is cut at byte "
-                f"{good_end} of {total}; `seedloc recover` rewrites it."
-            )
-        elif good_end == total:
-            detail = (
-                f"{path.name} was not finalised (writer killed, or still recording): {n} messages in "
-                f"{chunk_words}, all {total} bytes read; whatever the writer still held in memory (at most "
-                "one flush period) is not in the file."
-            )
-        else:
-            what = "record" if next_opcode is None else f"{_opcode_name(next_opcode)} record"
-            declared = "" if next_length is None else f" (declared {next_length} bytes)"
-            detail = (
-                f"{path.name} is cut inside a {what}{declared} starting at byte {good_end} of {total}: "
-                f"{n} messages read from {chunk_words} before it; the last {total - good_end} bytes are lost."
-            )
-        if bad_chunks:
-            where = ", ".join(str(b) for b in bad_chunks[:5]) + (", ..." if len(bad_chunks) > 5 else "")
-            detail += (
-                f" {len(bad_chunks)} damaged chunk(s) failed their CRC or decompression and were skipped "
-                f"(at byte {where})."
-            )
-        if skipped:
-            detail += f" {skipped} message(s) without a known channel or with invalid JSON were skipped."
+        scan = _Scan(total=self._path.stat().st_size)
+        with open(self._path, "rb") as f:
+            for inner in _whole_records(f, scan):
+                yield from _messages(inner, scan)
+            _look_at_the_end(f, scan)
+        self._is_mcap = scan.starts_like_mcap or scan.total == 0
         self._report = ReadReport(
-            messages=n,
-            complete=finished and not bad_chunks and not skipped,
-            bytes_read=good_end,
-            bytes_total=total,
-            last_log_time_ns=last_log,
-            detail=detail,
+            messages=scan.n,
+            complete=scan.finished and not scan.bad_chunks and not scan.skipped,
+            bytes_read=scan.good_end,
+            bytes_total=scan.total,
+            last_log_time_ns=scan.last_log,
+            detail=_state_sentence(self._path.name, scan) + _losses_sentence(scan),
         )
+
+
+@dataclass(slots=True)
+class _Scan:
+    """What reading a recording has found so far (RecordingReader._scan fills it as it reads)."""
+
+    total: int  # the file's size in bytes
+    good_end: int = 0  # byte offset just past the last record read whole
+    chunks_ok: int = 0
+    n: int = 0  # messages yielded
+    last_log: int | None = None
+    bad_chunks: list[int] = field(default_factory=list)  # byte offsets of chunks that failed CRC or decoding
+    skipped: int = 0  # messages in whole chunks that could not be decoded (no channel, not JSON)
+    saw_data_end: bool = False
+    saw_footer: bool = False
+    finished: bool = False  # the stream reader reached the end of a finalised file
+    starts_like_mcap: bool = False
+    next_opcode: int | None = None  # of the record that is cut, if any
+    next_length: int | None = None
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+
+
+def _whole_records(f: IO[bytes], scan: _Scan) -> Iterator[list[object]]:
+    """The records of each whole top-level record in turn (a chunk's contents, or the record itself), up
+    to the first that is cut or unreadable; a chunk that fails its CRC or decompression gives none."""
+    records = iter(
+        StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=scan.total).records
+    )
+    while scan.total > 0:
+        start = f.tell()
+        try:
+            record = next(records)
+        except StopIteration:
+            scan.finished = True
+            scan.good_end = f.tell()
+            return
+        except Exception:  # noqa: BLE001 - whatever the parser raises on cut or damaged bytes
+            return
+        inner: list[object] = [record]
+        if isinstance(record, Chunk):
+            try:
+                inner = list(breakup_chunk(record, validate_crc=True))
+            except Exception:  # noqa: BLE001 - a whole chunk with damaged bytes: skip it, read on
+                scan.bad_chunks.append(start)
+                inner = []
+            else:
+                scan.chunks_ok += 1
+        scan.good_end = f.tell()
+        scan.saw_data_end = scan.saw_data_end or isinstance(record, DataEnd)
+        scan.saw_footer = scan.saw_footer or isinstance(record, Footer)
+        yield inner
+
+
+def _messages(records: list[object], scan: _Scan) -> Iterator[tuple[_Raw, dict[str, Any]]]:
+    """The messages among `records` whose channel is known and whose payload is a JSON object; schemas and
+    channels are taken note of as they come."""
+    for r in records:
+        if isinstance(r, Schema):
+            scan.schemas[r.id] = r
+        elif isinstance(r, Channel):
+            scan.channels[r.id] = r
+        elif isinstance(r, Message):
+            channel = scan.channels.get(r.channel_id)
+            try:
+                payload = json.loads(r.data) if channel is not None else None
+            except ValueError:
+                payload = None
+            if channel is None or not isinstance(payload, dict):
+                scan.skipped += 1
+                continue
+            scan.n += 1
+            scan.last_log = r.log_time if scan.last_log is None else max(scan.last_log, r.log_time)
+            yield _Raw(r, channel, scan.schemas.get(channel.schema_id)), payload
+
+
+def _look_at_the_end(f: IO[bytes], scan: _Scan) -> None:
+    """Whether the file starts like an MCAP, and the opcode and declared length of the record it is cut in."""
+    f.seek(0)
+    scan.starts_like_mcap = scan.total > 0 and MCAP0_MAGIC.startswith(f.read(len(MCAP0_MAGIC)))
+    if not scan.finished and scan.good_end < scan.total:
+        f.seek(scan.good_end)
+        head = f.read(9)
+        if head:
+            scan.next_opcode = head[0]
+        if len(head) == 9:
+            scan.next_length = struct.unpack("<Q", head[1:])[0]
+
+
+def _state_sentence(name: str, scan: _Scan) -> str:
+    """How the file ends: empty, not an MCAP, complete, unfinalised, or cut (and where)."""
+    n, total, good_end = scan.n, scan.total, scan.good_end
+    chunk_words = f"{scan.chunks_ok} whole chunk{'s' if scan.chunks_ok != 1 else ''}"
+    if total == 0:
+        return f"{name} is empty: nothing was written (the writer died before its first flush)."
+    if good_end == 0 and not scan.starts_like_mcap:
+        return f"{name} is not an MCAP file (it does not start with the MCAP magic); nothing recovered."
+    if good_end == 0:
+        return f"{name} is cut inside its magic and header (only {total} bytes): nothing was recorded."
+    if scan.finished and (scan.bad_chunks or scan.skipped):
+        return (
+            f"{name} was finalised (summary and footer present), but is damaged: "
+            f"{n} messages in {chunk_words}."
+        )
+    if scan.finished:
+        detail = f"{name} is complete: {n} messages in {chunk_words}, summary and footer present."
+        if good_end < total:
+            detail += f" {total - good_end} bytes after the footer were ignored."
+        return detail
+    if scan.saw_footer:
+        return (
+            f"{name}: all {n} messages read, but the closing magic after the footer is cut "
+            f"(file ends at byte {total})."
+        )
+    if scan.saw_data_end:
+        return (
+            f"{name}: all {n} messages read (data section complete), but the summary is cut at byte "
+            f"{good_end} of {total}; `seedloc recover` rewrites it."
+        )
+    if good_end == total:
+        return (
+            f"{name} was not finalised (writer killed, or still recording): {n} messages in "
+            f"{chunk_words}, all {total} bytes read; whatever the writer still held in memory (at most "
+            "one flush period) is not in the file."
+        )
+    what = "record" if scan.next_opcode is None else f"{_opcode_name(scan.next_opcode)} record"
+    declared = "" if scan.next_length is None else f" (declared {scan.next_length} bytes)"
+    return (
+        f"{name} is cut inside a {what}{declared} starting at byte {good_end} of {total}: "
+        f"{n} messages read from {chunk_words} before it; the last {total - good_end} bytes are lost."
+    )
+
+
+def _losses_sentence(scan: _Scan) -> str:
+    """What was skipped inside the part that was read (empty when nothing was)."""
+    detail = ""
+    if scan.bad_chunks:
+        bad = scan.bad_chunks
+        where = ", ".join(str(b) for b in bad[:5]) + (", ..." if len(bad) > 5 else "")
+        detail += (
+            f" {len(bad)} damaged chunk(s) failed their CRC or decompression and were skipped "
+            f"(at byte {where})."
+        )
+    if scan.skipped:
+        detail += f" {scan.skipped} message(s) without a known channel or with invalid JSON were skipped."
+    return detail
 
 
 def read_recording(path: Path) -> tuple[list[RecordedMessage], ReadReport]:
