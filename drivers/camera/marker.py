@@ -214,44 +214,59 @@ def refine_edges(gray: U8Array, coarse: FloatArray, camera: CameraModel | None) 
     module = side / 6.0  # 4x4 bits + border; for other sizes still well inside the black border
     half = float(np.clip(0.35 * module, 1.5, 4.0))
     offsets = np.linspace(-half, half, round(half / 0.25) * 2 + 1)
-    h, w = gray.shape
     lines = []
     for i in range(4):
-        a, b = coarse[i], coarse[(i + 1) % 4]
-        d = b - a
-        length = float(np.linalg.norm(d))
-        if length < 8:
-            return None
-        d /= length
-        normal = np.array([d[1], -d[0]])  # outward for TL, TR, BR, BL order with y down
-        n_samples = int(np.clip(0.8 * length, 8, 160))
-        s = np.linspace(0.2, 0.8, n_samples) * length
-        base = a + s[:, None] * d
-        # Two passes: the 50 % level is only unbiased when the profile is centred on the edge, and the
-        # coarse corners sit inside it by up to half a pixel as blur grows, so re-centre and measure again.
-        good = np.ones(len(base), bool)
-        for _ in range(4):
-            pts = base[:, None, :] + offsets[None, :, None] * normal
-            if (
-                pts[..., 0].min() < 0
-                or pts[..., 1].min() < 0
-                or pts[..., 0].max() > w - 1
-                or pts[..., 1].max() > h - 1
-            ):
-                return None
-            o, ok = _crossings(gray, pts, offsets)
-            good &= ok
-            base = base + o[:, None] * normal
-        edge = base
-        edge = edge[good]
-        if len(edge) < 6:
-            return None
-        if camera is not None:
-            edge = camera.undistort_to_normalized(edge)
-        line = _fit_line(edge)
+        line = _edge_line(gray, coarse[i], coarse[(i + 1) % 4], offsets, camera)
         if line is None:
             return None
         lines.append(line)
+    out = _corners_of(lines, camera)
+    if out is None or np.max(np.linalg.norm(out - coarse, axis=1)) > max(2.0, 0.03 * side):
+        return None
+    return out
+
+
+def _edge_line(
+    gray: U8Array, a: FloatArray, b: FloatArray, offsets: FloatArray, camera: CameraModel | None
+) -> FloatArray | None:
+    """The line through the edge from corner a to corner b (undistorted, normalised when a camera is
+    given, else pixels), measured on profiles across it at `offsets` (px); None if it cannot be measured."""
+    h, w = gray.shape
+    d = b - a
+    length = float(np.linalg.norm(d))
+    if length < 8:
+        return None
+    d /= length
+    normal = np.array([d[1], -d[0]])  # outward for TL, TR, BR, BL order with y down
+    n_samples = int(np.clip(0.8 * length, 8, 160))
+    s = np.linspace(0.2, 0.8, n_samples) * length
+    base = a + s[:, None] * d
+    # Two passes: the 50 % level is only unbiased when the profile is centred on the edge, and the
+    # coarse corners sit inside it by up to half a pixel as blur grows, so re-centre and measure again.
+    good = np.ones(len(base), bool)
+    for _ in range(4):
+        pts = base[:, None, :] + offsets[None, :, None] * normal
+        if (
+            pts[..., 0].min() < 0
+            or pts[..., 1].min() < 0
+            or pts[..., 0].max() > w - 1
+            or pts[..., 1].max() > h - 1
+        ):
+            return None
+        o, ok = _crossings(gray, pts, offsets)
+        good &= ok
+        base = base + o[:, None] * normal
+    edge = base[good]
+    if len(edge) < 6:
+        return None
+    if camera is not None:
+        edge = camera.undistort_to_normalized(edge)
+    return _fit_line(edge)
+
+
+def _corners_of(lines: list[FloatArray], camera: CameraModel | None) -> FloatArray | None:
+    """Corners (4, 2) in pixels where consecutive edge lines meet (lines in the frame `_edge_line` gives);
+    None when two are parallel."""
     corners = []
     for i in range(4):
         # Corner i is where edge i-1 (into it) meets edge i (out of it).
@@ -264,8 +279,6 @@ def refine_edges(gray: U8Array, coarse: FloatArray, camera: CameraModel | None) 
         pts3 = np.c_[out, np.ones(4)]
         px, _ = cv2.projectPoints(pts3.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), camera.K, camera.dist)
         out = px.reshape(4, 2).astype(np.float64)
-    if np.max(np.linalg.norm(out - coarse, axis=1)) > max(2.0, 0.03 * side):
-        return None
     return out
 
 
@@ -324,55 +337,20 @@ class PoseTracker:
         self._rms2 = None
 
     def update(self, detection: Detection | None, t_ns: int) -> MarkerPose:
+        """The pose of this frame's detection (None: not seen), gated; an accepted one becomes the prior."""
         mid = self.spec.marker_id
         if detection is None:
             return MarkerPose(mid, seen=False)
         g = self.gates
         c = detection.corners
-        w, h = self.camera.size
         flags: list[str] = [] if detection.refined else ["unrefined"]
-        reasons: list[str] = []
-        sides = np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)
-        side_px = float(sides.mean())
-        border_px = float(min(c[:, 0].min(), c[:, 1].min(), (w - 1) - c[:, 0].max(), (h - 1) - c[:, 1].max()))
-        if side_px < g.min_side_px:
-            reasons.append("small")
-        if sides.max() > g.max_side_ratio * max(sides.min(), 1e-9) or not cv2.isContourConvex(
-            c.astype(np.float32).reshape(-1, 1, 2)
-        ):
-            reasons.append("shape")
-        if border_px < g.min_border_px:
-            reasons.append("border")
-
+        side_px, border_px, reasons = self._outline_gates(c)
         cands = self._candidates(c)
         if not cands:
             return MarkerPose(
                 mid, seen=True, corners=c, side_px=side_px, border_px=border_px, reasons=("pnp",)
             )
-        r_best, t_best, e_best = cands[0]
-        if len(cands) > 1:
-            r2, _, e2 = cands[1]
-            distinct = math.degrees(float(rotation_angle(r_best, r2))) > g.ambiguity_deg
-            ambiguous = distinct and e_best / max(e2, 1e-12) > g.ambiguity_ratio
-            prior = self._prior
-            if prior is not None and (t_ns - prior[1]) * 1e-9 > g.max_prior_age_s:
-                prior = None
-            if distinct and prior is not None:
-                # A hand-held probe cannot turn by the angle between the two solutions in one frame, so
-                # any candidate that fits as well as this track's corner noise allows is judged by the
-                # previous pose first: under noise the wrong one often fits better even by a factor of
-                # three. A candidate fitting far worse than the track's usual RMS is not plausible, so a
-                # track that started flipped is put right as soon as the image says so clearly.
-                limit = g.max_rms_px
-                if self._rms2 is not None:
-                    limit = min(limit, max(3.0 * math.sqrt(self._rms2), 3.0 * g.corner_sigma_px))
-                plausible = [k for k in cands if k[2] <= limit] or cands[:1]
-                pick = min(plausible, key=lambda k: float(rotation_angle(k[0], prior[0])))
-                if pick is not cands[0] or ambiguous:
-                    flags.append("ambiguity-resolved")
-                r_best, t_best, e_best = pick
-            elif ambiguous:
-                reasons.append("ambiguous")
+        r_best, t_best, e_best = self._choose(cands, t_ns, flags, reasons)
         view_deg = _view_angle_deg(r_best, t_best)
         if view_deg > g.max_view_deg:
             reasons.append("edge-on")
@@ -380,22 +358,7 @@ class PoseTracker:
             reasons.append("reprojection")
         if view_deg < g.frontal_deg:
             flags.append("frontal")
-        # Corner noise from the residuals. rms is per corner (2-D), so with 8 residuals and 6 unknowns
-        # E[rms²] = (8 - 6) σ² / 4 = σ²/2. One frame's RMS has only 2 degrees of freedom, so it is
-        # averaged over recent accepted frames.
-        a = g.rms_smoothing
-        rms2 = e_best**2 if self._rms2 is None else (1 - a) * self._rms2 + a * e_best**2
-        sigma_c = max(g.corner_sigma_px, math.sqrt(2.0 * rms2))
-        if not detection.refined:
-            # SUBPIX corners carry a blur-dependent inward bias (0.1-0.6 px) the residuals cannot show.
-            sigma_c = max(sigma_c, g.unrefined_sigma_px)
-        cov6 = self._covariance(r_best, t_best, sigma_c)
-        if view_deg < g.frontal_deg:
-            # Near frontal views the two IPPE minima merge and the error is far from the linear model for
-            # small markers: measured rotation NEES 9 (of 3) at 69 px a side, 3 at 137 px; the translation
-            # stays near 3. Inflate the rotation rows and columns accordingly.
-            s = np.r_[np.full(3, max(1.0, g.frontal_side_px / side_px)), np.ones(3)]
-            cov6 = cov6 * np.outer(s, s)
+        cov6, rms2 = self._noise_and_covariance(r_best, t_best, e_best, detection.refined, view_deg, side_px)
         accepted = not reasons
         if accepted:
             self._prior = (r_best, t_ns)
@@ -415,6 +378,85 @@ class PoseTracker:
             flags=tuple(flags),
             cov6=cov6,
         )
+
+    def _outline_gates(self, c: FloatArray) -> tuple[float, float, list[str]]:
+        """Mean side (px), distance to the image border (px), and the gates the corners alone fail."""
+        g = self.gates
+        w, h = self.camera.size
+        reasons: list[str] = []
+        sides = np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)
+        side_px = float(sides.mean())
+        border_px = float(min(c[:, 0].min(), c[:, 1].min(), (w - 1) - c[:, 0].max(), (h - 1) - c[:, 1].max()))
+        if side_px < g.min_side_px:
+            reasons.append("small")
+        if sides.max() > g.max_side_ratio * max(sides.min(), 1e-9) or not cv2.isContourConvex(
+            c.astype(np.float32).reshape(-1, 1, 2)
+        ):
+            reasons.append("shape")
+        if border_px < g.min_border_px:
+            reasons.append("border")
+        return side_px, border_px, reasons
+
+    def _choose(
+        self,
+        cands: list[tuple[FloatArray, FloatArray, float]],
+        t_ns: int,
+        flags: list[str],
+        reasons: list[str],
+    ) -> tuple[FloatArray, FloatArray, float]:
+        """The candidate (R, t, rms) to keep: the best fit, unless the two differ in rotation and a recent
+        previous pose picks between them ("ambiguity-resolved" in `flags`); two that fit about as well with
+        no recent previous pose put "ambiguous" in `reasons`."""
+        g = self.gates
+        if len(cands) < 2:
+            return cands[0]
+        r_best, _, e_best = cands[0]
+        r2, _, e2 = cands[1]
+        distinct = math.degrees(float(rotation_angle(r_best, r2))) > g.ambiguity_deg
+        ambiguous = distinct and e_best / max(e2, 1e-12) > g.ambiguity_ratio
+        prior = self._prior
+        if prior is not None and (t_ns - prior[1]) * 1e-9 > g.max_prior_age_s:
+            prior = None
+        if distinct and prior is not None:
+            # A hand-held probe cannot turn by the angle between the two solutions in one frame, so
+            # any candidate that fits as well as this track's corner noise allows is judged by the
+            # previous pose first: under noise the wrong one often fits better even by a factor of
+            # three. A candidate fitting far worse than the track's usual RMS is not plausible, so a
+            # track that started flipped is put right as soon as the image says so clearly.
+            limit = g.max_rms_px
+            if self._rms2 is not None:
+                limit = min(limit, max(3.0 * math.sqrt(self._rms2), 3.0 * g.corner_sigma_px))
+            plausible = [k for k in cands if k[2] <= limit] or cands[:1]
+            pick = min(plausible, key=lambda k: float(rotation_angle(k[0], prior[0])))
+            if pick is not cands[0] or ambiguous:
+                flags.append("ambiguity-resolved")
+            return pick
+        if ambiguous:
+            reasons.append("ambiguous")
+        return cands[0]
+
+    def _noise_and_covariance(
+        self, r: FloatArray, t: FloatArray, rms_px: float, refined: bool, view_deg: float, side_px: float
+    ) -> tuple[FloatArray, float]:
+        """The pose's 6×6 covariance, and the running mean of RMS² (px²) it assumed (kept if accepted)."""
+        g = self.gates
+        # Corner noise from the residuals. rms is per corner (2-D), so with 8 residuals and 6 unknowns
+        # E[rms²] = (8 - 6) σ² / 4 = σ²/2. One frame's RMS has only 2 degrees of freedom, so it is
+        # averaged over recent accepted frames.
+        a = g.rms_smoothing
+        rms2 = rms_px**2 if self._rms2 is None else (1 - a) * self._rms2 + a * rms_px**2
+        sigma_c = max(g.corner_sigma_px, math.sqrt(2.0 * rms2))
+        if not refined:
+            # SUBPIX corners carry a blur-dependent inward bias (0.1-0.6 px) the residuals cannot show.
+            sigma_c = max(sigma_c, g.unrefined_sigma_px)
+        cov6 = self._covariance(r, t, sigma_c)
+        if view_deg < g.frontal_deg:
+            # Near frontal views the two IPPE minima merge and the error is far from the linear model for
+            # small markers: measured rotation NEES 9 (of 3) at 69 px a side, 3 at 137 px; the translation
+            # stays near 3. Inflate the rotation rows and columns accordingly.
+            s = np.r_[np.full(3, max(1.0, g.frontal_side_px / side_px)), np.ones(3)]
+            cov6 = cov6 * np.outer(s, s)
+        return cov6, rms2
 
     def _candidates(self, corners: FloatArray) -> list[tuple[FloatArray, FloatArray, float]]:
         img = corners.reshape(4, 1, 2).astype(np.float64)
