@@ -81,6 +81,7 @@ class View:
 
 
 def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: float = 1.0) -> str:
+    """The view as text: state, seed, coverage, tip, tools, devices, events (the truth, if given, in mm)."""
     lines = [f"seedloc · {title}", ""]
     st = view.latest.get("status", {})
     lines.append(f"state   {st.get('state', '?'):18s} {st.get('message', '')}")
@@ -88,66 +89,82 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
     if seed is None:
         lines.append("seed    (no estimate yet)")
     else:
-        p = seed["position_mm"]
-        r95 = seed["r95_mm"] if seed["r95_mm"] is not None else float("inf")
-        bar_n = int(max(0, min(30, 30 * (1 - np.log10(max(r95, 1e-3) / stop_r95_mm) / 2))))
-        lines.append(
-            f"seed    [{p[0]:9.2f} {p[1]:9.2f} {p[2]:9.2f}] mm ({seed['frame']})   {seed['state']}"
-            f"{'  STOP-READY' if seed['stop_ready'] else ''}"
-        )
-        lines.append(f"r95     {r95:8.3f} mm  [{'#' * bar_n}{'.' * (30 - bar_n)}]  target < {stop_r95_mm} mm")
-        if truth_mm is not None:
-            err = float(np.linalg.norm(np.asarray(p) - truth_mm))
-            lines.append(f"error   {err:8.3f} mm against the emulated truth")
-        ratio = seed.get("residual_ratio")
-        lines.append(
-            f"fit     {seed['n_used']} readings used, {seed['n_rejected']} rejected, residual "
-            f"{seed['residual_rms_mm'] if seed['residual_rms_mm'] is not None else float('nan'):.2f} mm "
-            f"({ratio if ratio is not None else float('nan'):.2f}× spec), GDOP "
-            f"{seed['gdop'] if seed['gdop'] is not None else float('inf'):.1f}, τ {1e3 * seed['time_offset_s']:.1f} ms"
-        )
+        lines += _seed_lines(seed, truth_mm, stop_r95_mm)
     g = view.latest.get("guidance")
     if g is not None:
-        cells = g["cells"]
-        lines.append("coverage (4 rings from the top × 5 sectors; darker = more readings)")
-        for ring in range(4):
-            row = "".join(CELL[min(3, (c + 4) // 5)] * 2 + " " for c in cells[ring * 5 : ring * 5 + 5])
-            lines.append(f"        {row}")
-        mt = g["move_toward"]
-        lines.append(
-            f"next    move the probe towards [{mt[0]:+.2f} {mt[1]:+.2f} {mt[2]:+.2f}] (from the seed); "
-            f"{len(g['uncovered_cells'])} cells still empty"
-        )
+        lines += _guidance_lines(g)
     cal = view.latest.get("calibration") or (st.get("calibration") if st else None)
     if cal:
         t = cal["tip_mm"]
         lines.append(
             f"tip     [{t[0]:.2f} {t[1]:.2f} {t[2]:.2f}] mm (marker frame), τ {1e3 * cal['time_offset_s']:.1f} ms"
         )
-    for name, t in sorted(view.tools.items()):
-        if t.get("distance_mm") is None:
-            lines.append(
-                f"tool    {name:8s} tip [{t['tip_mm'][0]:.1f} {t['tip_mm'][1]:.1f} {t['tip_mm'][2]:.1f}] mm, no estimate yet"
-            )
-        else:
-            lines.append(
-                f"tool    {name:8s} {t['distance_mm']:7.1f} ± {t.get('distance_sd_mm') or float('nan'):.2f} mm to the seed, "
-                f"{t['ahead_deg']:5.1f}° off its axis"
-            )
-    for name, h in sorted(view.health.items()):
-        if h.get("stopped"):  # for good: a configuration error or a file at its end, not retried
-            lines.append(f"device  {name:8s} STOPPED  {h['stopped']}")
-            continue
-        lines.append(
-            f"device  {name:8s} {'up  ' if h['connected'] else 'DOWN'} {h['rate_hz']:5.0f} Hz  "
-            f"errors {h['errors']}  reconnects {h['reconnects']}"
-            f"{'  last: ' + h['last_error'] if h.get('last_error') else ''}"
-        )
+    lines += [_tool_line(name, t) for name, t in sorted(view.tools.items())]
+    lines += [_device_line(name, h) for name, h in sorted(view.health.items())]
     if view.events:
         lines.append(f"events  {' · '.join(view.events)}")
     if view.notice and not view.n_messages:
         lines.append(f"note    {view.notice}")
     return "\n".join(lines)
+
+
+def _seed_lines(seed: dict[str, Any], truth_mm: np.ndarray | None, stop_r95_mm: float) -> list[str]:
+    """The estimate: position, r95 against the stop threshold, the error against the truth, the fit."""
+    p = seed["position_mm"]
+    r95 = seed["r95_mm"] if seed["r95_mm"] is not None else float("inf")
+    bar_n = int(max(0, min(30, 30 * (1 - np.log10(max(r95, 1e-3) / stop_r95_mm) / 2))))
+    stop_ready = "  STOP-READY" if seed["stop_ready"] else ""
+    lines = [
+        f"seed    [{p[0]:9.2f} {p[1]:9.2f} {p[2]:9.2f}] mm ({seed['frame']})   {seed['state']}{stop_ready}",
+        f"r95     {r95:8.3f} mm  [{'#' * bar_n}{'.' * (30 - bar_n)}]  target < {stop_r95_mm} mm",
+    ]
+    if truth_mm is not None:
+        err = float(np.linalg.norm(np.asarray(p) - truth_mm))
+        lines.append(f"error   {err:8.3f} mm against the emulated truth")
+    ratio = seed.get("residual_ratio")
+    lines.append(
+        f"fit     {seed['n_used']} readings used, {seed['n_rejected']} rejected, residual "
+        f"{seed['residual_rms_mm'] if seed['residual_rms_mm'] is not None else float('nan'):.2f} mm "
+        f"({ratio if ratio is not None else float('nan'):.2f}× spec), GDOP "
+        f"{seed['gdop'] if seed['gdop'] is not None else float('inf'):.1f}, τ {1e3 * seed['time_offset_s']:.1f} ms"
+    )
+    return lines
+
+
+def _guidance_lines(g: dict[str, Any]) -> list[str]:
+    """The coverage map (4 rings × 5 sectors) and where to move the probe next."""
+    cells = g["cells"]
+    lines = ["coverage (4 rings from the top × 5 sectors; darker = more readings)"]
+    for ring in range(4):
+        row = "".join(CELL[min(3, (c + 4) // 5)] * 2 + " " for c in cells[ring * 5 : ring * 5 + 5])
+        lines.append(f"        {row}")
+    mt = g["move_toward"]
+    lines.append(
+        f"next    move the probe towards [{mt[0]:+.2f} {mt[1]:+.2f} {mt[2]:+.2f}] (from the seed); "
+        f"{len(g['uncovered_cells'])} cells still empty"
+    )
+    return lines
+
+
+def _tool_line(name: str, t: dict[str, Any]) -> str:
+    """A navigated tool: its distance and angle to the seed, or its tip while there is no estimate."""
+    if t.get("distance_mm") is None:
+        return f"tool    {name:8s} tip [{t['tip_mm'][0]:.1f} {t['tip_mm'][1]:.1f} {t['tip_mm'][2]:.1f}] mm, no estimate yet"
+    return (
+        f"tool    {name:8s} {t['distance_mm']:7.1f} ± {t.get('distance_sd_mm') or float('nan'):.2f} mm to the seed, "
+        f"{t['ahead_deg']:5.1f}° off its axis"
+    )
+
+
+def _device_line(name: str, h: dict[str, Any]) -> str:
+    """One device's health, or why it stopped for good."""
+    if h.get("stopped"):  # for good: a configuration error or a file at its end, not retried
+        return f"device  {name:8s} STOPPED  {h['stopped']}"
+    return (
+        f"device  {name:8s} {'up  ' if h['connected'] else 'DOWN'} {h['rate_hz']:5.0f} Hz  "
+        f"errors {h['errors']}  reconnects {h['reconnects']}"
+        f"{'  last: ' + h['last_error'] if h.get('last_error') else ''}"
+    )
 
 
 def watch_loop(
