@@ -63,7 +63,7 @@ def verdict(
     """What looks wrong, one sentence each; empty when nothing does."""
     problems = []
     if time_offset_sd_s is not None:
-        if not time_offset_sd_s < solve.TAU_IDENTIFIED_FRACTION * opts.tau_prior_sd_s:
+        if not tau_identified(time_offset_sd_s, opts):
             problems.append(
                 f"τ not identified: its sd {1e3 * time_offset_sd_s:.0f} ms is not much below its prior's "
                 f"{1e3 * opts.tau_prior_sd_s:.0f} ms; move the probe to and fro along the line of sight"
@@ -87,6 +87,13 @@ def verdict(
             f"(more than {100 * REJECTED_WARN_FRACTION:.0f} %): look for a loose marker or a disturbed probe"
         )
     return problems
+
+
+def tau_identified(time_offset_sd_s: float | None, opts: solve.SolveOptions) -> bool | None:
+    """Whether the data pinned τ down (its sd well below its prior's); None when τ was not solved."""
+    if time_offset_sd_s is None:
+        return None
+    return bool(time_offset_sd_s < solve.TAU_IDENTIFIED_FRACTION * opts.tau_prior_sd_s)
 
 
 def _r(a: np.ndarray, digits: int) -> list[float | None]:
@@ -113,14 +120,9 @@ def detail_message(
     kind: "tip-calibration" or "time-calibration"; calibration: the calibration now in use (as_dict);
     t0_s: the acquisition's first sample time, on the diagnostics' clock.
     """
-    d = diagnostics
-    keep = decimate(d.inlier)
     cov = calibration.get("tip_covariance_mm2")
     tip_sd = None if cov is None else [float(np.sqrt(max(cov[i][i], 0.0))) for i in range(3)]
     tau = float(calibration["time_offset_s"])
-    identified = None
-    if time_offset_sd_s is not None:
-        identified = bool(time_offset_sd_s < solve.TAU_IDENTIFIED_FRACTION * opts.tau_prior_sd_s)
     problems = verdict(
         residual_rms_mm=residual_rms_mm,
         n_used=n_used,
@@ -129,7 +131,7 @@ def detail_message(
         time_offset_sd_s=time_offset_sd_s,
         opts=opts,
     )
-    cost = d.tau_cost - (np.min(d.tau_cost) if len(d.tau_cost) else 0.0)
+    d = diagnostics
     return {
         "schema": DETAIL_SCHEMA,
         "node": node,
@@ -139,28 +141,40 @@ def detail_message(
         "tip_sd_mm": tip_sd,
         "time_offset_s": tau,
         "time_offset_sd_s": time_offset_sd_s,
-        "time_offset_identified": identified,
+        "time_offset_identified": tau_identified(time_offset_sd_s, opts),
         "residual_rms_mm": residual_rms_mm if np.isfinite(residual_rms_mm) else None,
         "n_used": n_used,
         "n_rejected": n_rejected,
         "range_noise_mm": range_noise_mm(opts.spec),
         "duration_s": float(np.ptp(d.t_s)) if len(d.t_s) else 0.0,
-        "residuals": {
-            "n": len(d.t_s),
-            "shown": len(keep),
-            "t_s": _r(d.t_s[keep] - t0_s, 3),
-            "d_mm": _r(d.d_mm[keep], 3),
-            "resid_mm": _r(d.resid_mm[keep], 4),
-            "rejected": [int(i) for i in np.flatnonzero(~d.inlier[keep])],
-        },
-        "tau_profile": {
-            "tau_s": _r(d.tau_grid_s, 4),
-            "cost": _r(cost, 3),
-            "rms_mm": _r(d.tau_rms_mm, 4),
-            "prior_s": opts.tau_prior_s,
-            "prior_sd_s": opts.tau_prior_sd_s,
-        },
+        "residuals": _residuals(d, t0_s),
+        "tau_profile": _tau_profile(d, opts),
         "verdict": {"ok": not problems, "problems": problems},
+    }
+
+
+def _residuals(d: solve.Diagnostics, t0_s: float) -> dict[str, Any]:
+    """The decimated readings: time from t0_s (s), measured range and range residual (mm), which rejected."""
+    keep = decimate(d.inlier)
+    return {
+        "n": len(d.t_s),
+        "shown": len(keep),
+        "t_s": _r(d.t_s[keep] - t0_s, 3),
+        "d_mm": _r(d.d_mm[keep], 3),
+        "resid_mm": _r(d.resid_mm[keep], 4),
+        "rejected": [int(i) for i in np.flatnonzero(~d.inlier[keep])],
+    }
+
+
+def _tau_profile(d: solve.Diagnostics, opts: solve.SolveOptions) -> dict[str, Any]:
+    """τ's profile: the cost above its minimum and the residual RMS at each grid τ, and τ's prior."""
+    cost = d.tau_cost - (np.min(d.tau_cost) if len(d.tau_cost) else 0.0)
+    return {
+        "tau_s": _r(d.tau_grid_s, 4),
+        "cost": _r(cost, 3),
+        "rms_mm": _r(d.tau_rms_mm, 4),
+        "prior_s": opts.tau_prior_s,
+        "prior_sd_s": opts.tau_prior_sd_s,
     }
 
 
