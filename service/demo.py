@@ -230,44 +230,16 @@ def _start(
     say: Callable[[str], None],
 ) -> None:
     """The NDI emulator, the daemon and the page, in `procs` as they start (so that all are stopped)."""
-    py = [sys.executable, "-m", "seedloc.service.cli"]
-    kw: dict[str, Any] = {"env": dict(os.environ, NO_COLOR="1"), "preexec_fn": die_with_parent()}
     zenoh_at = f"tcp/127.0.0.1:{ports['zenoh']}"
-    with open(work / "ndi.log", "wb") as ndi_log, open(work / "daemon.log", "wb") as daemon_log:
-        # The children hold their own copies of the log descriptors.
-        procs.append(
-            subprocess.Popen(
-                [
-                    *py,
-                    "emulate",
-                    "ndi",
-                    "--listen",
-                    f"127.0.0.1:{ports['ndi']}",
-                    "--scene",
-                    scene_name,
-                    "--epoch-ns",
-                    str(epoch_ns),
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=ndi_log,
-                **kw,
-            )
-        )
-        _wait_listening(ports["ndi"], procs[0])
-        procs.append(
-            subprocess.Popen(
-                [*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
-                stdout=subprocess.PIPE,
-                stderr=daemon_log,
-                **kw,
-            )
-        )
-    assert procs[1].stdout is not None
-    ready = procs[1].stdout.readline()
+    ndi_at = f"127.0.0.1:{ports['ndi']}"
+    emulator = ["emulate", "ndi", "--listen", ndi_at, "--scene", scene_name, "--epoch-ns", str(epoch_ns)]
+    _wait_listening(ports["ndi"], _spawn(procs, emulator, work / "ndi.log", subprocess.DEVNULL))
+    daemon = _spawn(procs, ["run", "--config", str(cfg_path), "--state-dir", str(work)], work / "daemon.log")
+    ready = _first_line(daemon)
     if not ready:
         raise UserError(f"the daemon did not start; see {work / 'daemon.log'}")
     summary.update(recording=json.loads(ready).get("recording"), zenoh=zenoh_at, seed_key="seedloc/demo/seed")
-    say(f"daemon up (NDI emulator on 127.0.0.1:{ports['ndi']}); folder {work}")
+    say(f"daemon up (NDI emulator on {ndi_at}); folder {work}")
     say(
         f"zenoh: connect to {zenoh_at}; the estimate is published on seedloc/demo/seed (the README's client "
         f"subscribes to seedloc/*/seed; or: seedloc watch --node demo --connect {zenoh_at})"
@@ -275,22 +247,36 @@ def _start(
     say(f"OpenIGTLink for 3D Slicer on 127.0.0.1:{ports['igtl']} (docs/slicer.md)")
     summary["openigtlink"] = f"127.0.0.1:{ports['igtl']}"
     ui_port = UI_PORT if _port_free(UI_PORT) else free_port()
-    with open(work / "ui.log", "wb") as ui_log:
-        procs.append(
-            subprocess.Popen(
-                [*py, "ui", "--node", "demo", "--connect", zenoh_at, "--listen", f"127.0.0.1:{ui_port}"],
-                stdout=subprocess.PIPE,
-                stderr=ui_log,
-                **kw,
-            )
-        )
-    assert procs[2].stdout is not None
-    ui_ready = procs[2].stdout.readline()
+    page = ["ui", "--node", "demo", "--connect", zenoh_at, "--listen", f"127.0.0.1:{ui_port}"]
+    ui_ready = _first_line(_spawn(procs, page, work / "ui.log"))
     if ui_ready:
         summary["ui"] = json.loads(ui_ready)["ui"]
         say(f"the cart's page: {summary['ui']} (open it in a browser; it follows the demo live)")
     else:  # the demo goes on without it
         say(f"the page did not start; see {work / 'ui.log'}")
+
+
+def _spawn(
+    procs: list[subprocess.Popen[bytes]], words: list[str], log_path: Path, stdout: int = subprocess.PIPE
+) -> subprocess.Popen[bytes]:
+    """`seedloc WORDS` as a child that ends with this process, its stderr in log_path; appended to procs."""
+    with open(log_path, "wb") as log_file:  # the child holds its own copy of the descriptor
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "seedloc.service.cli", *words],
+                stdout=stdout,
+                stderr=log_file,
+                env=dict(os.environ, NO_COLOR="1"),
+                preexec_fn=die_with_parent(),  # noqa: PLW1509 - it calls prctl and getppid only, no locks
+            )
+        )
+    return procs[-1]
+
+
+def _first_line(proc: subprocess.Popen[bytes]) -> bytes:
+    """The first line the child writes on stdout (its ready line), b"" when it ends without one."""
+    assert proc.stdout is not None
+    return proc.stdout.readline()
 
 
 def _operate(
