@@ -24,6 +24,7 @@ from seedloc.drivers.base import (
 from seedloc.estimator.samples import DistanceSample
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
+from tests.hil.support import wait_for
 
 
 class Scripted(Device):
@@ -138,15 +139,18 @@ def test_the_daemon_reader_builds_its_device_once_and_reports_its_reconnects() -
             with lock:
                 events.append(s)
 
-    # Unplugged from 0.3 s for 0.4 s, then back: a fault, failed re-opens, a reconnection.
-    runner = DeviceRunner(
-        "probe", "probe+emu://?scene=S1&seed=0&fault=unplug@0.3%2B0.4", sink, factory=factory
-    )
+    # Unplugged, then plugged back only once a re-open has failed: a fault, failed re-opens, a reconnection,
+    # in that order however late the reader thread runs (a scheduled unplug of 0.4 s could end before a
+    # loaded reader's first re-open, and then none failed).
+    runner = DeviceRunner("probe", "probe+emu://?scene=S1&seed=0", sink, factory=factory)
+    backend = built[0].link.backend  # type: ignore[attr-defined]
     runner.start()
     try:
-        deadline = time.monotonic() + 20.0
-        while runner.reconnects < 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(lambda: runner.connected, 20.0, "the first open")
+        backend.unplug()
+        wait_for(lambda: runner.errors >= 2, 20.0, "the fault and a failed re-open")
+        backend.replug()
+        wait_for(lambda: runner.reconnects >= 1, 20.0, "the reconnection")
     finally:
         assert runner.stop()
     assert len(built) == 1
