@@ -166,7 +166,9 @@ def test_the_daemon_reader_builds_its_device_once_and_reports_its_reconnects() -
 
 def test_monitor_reconnects_come_from_the_device_counters() -> None:
     out = io.StringIO()
-    assert run_monitor("probe+emu://?scene=S1&seed=0&fault=unplug@0.3%2B0.4", seconds=2.0, out=out) == 0
+    # Unplugged for 1 s: the re-opens 0.2 s apart fail however late the reader runs, short of a 0.8 s stall
+    # (a 0.4 s unplug allowed 0.2 s); the monitor builds its own device, so the test cannot time the replug.
+    assert run_monitor("probe+emu://?scene=S1&seed=0&fault=unplug@0.3%2B1.0", seconds=2.5, out=out) == 0
     summary = json.loads(out.getvalue().splitlines()[-1])
     # One reconnection (failed re-opens are faults, not reconnections), as the daemon counts them.
     assert summary["reconnects"] == 1 and summary["errors"] == summary["faults"] >= 2
