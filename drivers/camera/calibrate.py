@@ -25,12 +25,12 @@ from numpy.typing import NDArray
 
 from seedloc.drivers.base import DeviceConfigError, DeviceError
 from seedloc.drivers.camera.model import CameraModel
+from seedloc.drivers.camera.source import image_files
 
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 U8Array = NDArray[np.uint8]
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm"}
 
 
 @dataclass(frozen=True)
@@ -167,9 +167,7 @@ def coverage_picture(result: Result, path: Path) -> None:
 def views_from_folder(
     folder: Path, finder: BoardFinder, min_corners: int
 ) -> tuple[list[View], tuple[int, int]]:
-    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise DeviceConfigError(f"{folder}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    files = image_files(folder)
     views: list[View] = []
     size: tuple[int, int] | None = None
     for f in files:

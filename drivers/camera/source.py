@@ -77,6 +77,14 @@ U8Array = NDArray[np.uint8]
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm"}
 
 
+def image_files(folder: Path | str) -> list[Path]:
+    """The images in a folder (IMAGE_SUFFIXES, any case), in name order; DeviceConfigError if none."""
+    files = sorted(f for f in Path(folder).iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise DeviceConfigError(f"{folder}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    return files
+
+
 @dataclass(frozen=True)
 class Frame:
     """One grey frame. capture_ns: when it was exposed, on the time.monotonic_ns() clock.
@@ -267,9 +275,7 @@ class FileSource(FrameSource):
     def open(self) -> None:
         p = Path(self.path)
         if p.is_dir():
-            self._images = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
-            if not self._images:
-                raise DeviceConfigError(f"{self.path}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+            self._images = image_files(self.path)
         elif p.is_file():
             cap = cv2.VideoCapture(str(p), cv2.CAP_FFMPEG)
             if not cap.isOpened():
@@ -786,14 +792,7 @@ def from_url(url: str) -> CameraDevice:
         if "extrinsic" in q:
             r, t = load_extrinsic(q.raw["extrinsic"])
             extrinsic = Transform(r, t)
-        d = QualityGates()
-        gates = QualityGates(
-            max_rms_px=q.number("max_rms_px", d.max_rms_px),
-            min_side_px=q.number("min_side_px", d.min_side_px),
-            max_view_deg=q.number("max_view_deg", d.max_view_deg),
-            min_border_px=q.number("min_border_px", d.min_border_px),
-            corner_sigma_px=q.number("corner_px", d.corner_sigma_px),
-        )
+        gates = QualityGates(**_url_fields(QualityGates(), q, _GATE_OPTIONS))
         refine = Refine(q.text("refine", "edges"))
         frame = q.text("frame", "tracker")
         if frame not in ("tracker", "reference"):
@@ -806,6 +805,41 @@ def from_url(url: str) -> CameraDevice:
             raise
         raise DeviceConfigError(f"bad option in {url!r}: {exc}") from exc
     return CameraDevice(url, source, probe, reference, calib, gates, refine, frame == "reference", extrinsic)
+
+
+# field -> URL option, for the options read as they are (a number, an integer or a word)
+_GATE_OPTIONS = {
+    "max_rms_px": "max_rms_px",
+    "min_side_px": "min_side_px",
+    "max_view_deg": "max_view_deg",
+    "min_border_px": "min_border_px",
+    "corner_sigma_px": "corner_px",
+}
+_SYNTHETIC_OPTIONS = {
+    "fps": "fps",
+    "blur_px": "blur",
+    "noise_dn": "noise",
+    "jpeg_quality": "jpeg",
+    "lighting": "lighting",
+    "occlusion": "occlusion",
+    "ss": "ss",
+    "pace": "pace",
+}
+
+
+def _url_fields(defaults: object, q: UrlOptions, option_of: dict[str, str]) -> dict[str, Any]:
+    """Field values from the URL (field -> option name), each parsed as its default in `defaults` is
+    typed (int, float or str), and that default where the option is absent."""
+    out: dict[str, Any] = {}
+    for name, option in option_of.items():
+        default = getattr(defaults, name)
+        if isinstance(default, int):
+            out[name] = q.integer(option, default)
+        elif isinstance(default, float):
+            out[name] = q.number(option, default)
+        else:
+            out[name] = q.text(option, default)
+    return out
 
 
 def _dictionary(name: str) -> int:
@@ -850,17 +884,8 @@ def _source(url: str, q: UrlOptions, probe: MarkerSpec, reference: MarkerSpec | 
         except KeyError as exc:
             raise DeviceConfigError(str(exc.args[0])) from None
         width, height = q.integer("width", 1280), q.integer("height", 720)
-        d = SyntheticOptions()
         opts = SyntheticOptions(
-            fps=q.number("fps", d.fps),
-            blur_px=q.number("blur", d.blur_px),
-            noise_dn=q.number("noise", d.noise_dn),
-            jpeg_quality=q.integer("jpeg", d.jpeg_quality),
-            lighting=q.number("lighting", d.lighting),
-            occlusion=q.number("occlusion", d.occlusion),
-            ss=q.integer("ss", d.ss),
-            pace=q.text("pace", d.pace),
-            lost_s=parse_lost(q.text("fault")),
+            **_url_fields(SyntheticOptions(), q, _SYNTHETIC_OPTIONS), lost_s=parse_lost(q.text("fault"))
         )
         epoch = q.integer("epoch_ns", 0) if "epoch_ns" in q else None
         return SyntheticSource(scene, CameraModel.default(width, height), probe, reference, opts, epoch)

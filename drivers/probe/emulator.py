@@ -321,30 +321,24 @@ _INTERFACE = _desc(
     iInterface=0,
     extra_descriptors=[],
 )
-_ENDPOINTS = (
-    _desc(
+
+
+def _in_endpoint(address: int, attributes: int, interval: int) -> SimpleNamespace:
+    """An IN endpoint's descriptor, PACKET_BYTES a packet; attributes 0x02 bulk, 0x03 interrupt."""
+    return _desc(
         bLength=7,
         bDescriptorType=5,
-        bEndpointAddress=EP_BULK_IN,
-        bmAttributes=0x02,
+        bEndpointAddress=address,
+        bmAttributes=attributes,
         wMaxPacketSize=PACKET_BYTES,
-        bInterval=0,
+        bInterval=interval,
         bRefresh=0,
         bSynchAddress=0,
         extra_descriptors=[],
-    ),
-    _desc(
-        bLength=7,
-        bDescriptorType=5,
-        bEndpointAddress=EP_INTR_IN,
-        bmAttributes=0x03,
-        wMaxPacketSize=PACKET_BYTES,
-        bInterval=4,
-        bRefresh=0,
-        bSynchAddress=0,
-        extra_descriptors=[],
-    ),
-)
+    )
+
+
+_ENDPOINTS = (_in_endpoint(EP_BULK_IN, 0x02, 0), _in_endpoint(EP_INTR_IN, 0x03, 4))
 
 
 class _Handle:

@@ -46,6 +46,20 @@ def _read_until_error(dev: usb.core.Device, timeout_ms: int) -> None:
     raise AssertionError("no error in 1000 reads")
 
 
+def _read_error(dev: usb.core.Device, size: int = 64) -> usb.core.USBError:
+    """The USBError that one read raises (the test fails if it raises none)."""
+    with pytest.raises(usb.core.USBError) as info:
+        dev.read(EP_BULK_IN, size, timeout=200)
+    return info.value
+
+
+def _streaming(backend: EmulatedUsbBackend) -> usb.core.Device:
+    """The probe, found and read once: it streams."""
+    dev = _find(backend)
+    dev.read(EP_BULK_IN, 64, timeout=200)
+    return dev
+
+
 def test_find_and_descriptors(backend: EmulatedUsbBackend) -> None:
     dev = _find(backend)
     assert dev is not None
@@ -95,8 +109,7 @@ def test_frames_carry_the_scene_distances(backend: EmulatedUsbBackend) -> None:
 
 
 def test_timeout_is_libusb_shaped(backend: EmulatedUsbBackend) -> None:
-    dev = _find(backend)
-    dev.read(EP_BULK_IN, 64, timeout=200)
+    dev = _streaming(backend)
     backend.pause(1.0)
     with pytest.raises(usb.core.USBTimeoutError) as info:
         _read_until_error(dev, 50)
@@ -105,13 +118,10 @@ def test_timeout_is_libusb_shaped(backend: EmulatedUsbBackend) -> None:
 
 
 def test_unplug_then_replug_at_a_new_address(backend: EmulatedUsbBackend) -> None:
-    dev = _find(backend)
-    dev.read(EP_BULK_IN, 64, timeout=200)
+    dev = _streaming(backend)
     backend.unplug()
-    with pytest.raises(usb.core.USBError) as info:
-        dev.read(EP_BULK_IN, 64, timeout=200)
-    assert info.value.errno == errno.ENODEV
-    assert not isinstance(info.value, usb.core.USBTimeoutError)
+    gone = _read_error(dev)
+    assert gone.errno == errno.ENODEV and not isinstance(gone, usb.core.USBTimeoutError)
     usb.util.dispose_resources(dev)  # safe on a dead device
     assert _find(backend) is None
     backend.replug()
@@ -119,19 +129,14 @@ def test_unplug_then_replug_at_a_new_address(backend: EmulatedUsbBackend) -> Non
     assert dev2.address == 6
     assert len(dev2.read(EP_BULK_IN, 64, timeout=200)) >= 16
     # The old object stays dead: only a fresh find() reaches the device.
-    with pytest.raises(usb.core.USBError) as info:
-        dev.read(EP_BULK_IN, 64, timeout=200)
-    assert info.value.errno == errno.ENODEV
+    assert _read_error(dev).errno == errno.ENODEV
     usb.util.dispose_resources(dev2)
 
 
 def test_stall_until_clear_halt(backend: EmulatedUsbBackend) -> None:
-    dev = _find(backend)
-    dev.read(EP_BULK_IN, 64, timeout=200)
+    dev = _streaming(backend)
     backend.stall()
-    with pytest.raises(usb.core.USBError) as info:
-        dev.read(EP_BULK_IN, 64, timeout=200)
-    assert info.value.errno == errno.EPIPE
+    assert _read_error(dev).errno == errno.EPIPE
     dev.clear_halt(EP_BULK_IN)
     assert len(dev.read(EP_BULK_IN, 64, timeout=200)) >= 16
     usb.util.dispose_resources(dev)
@@ -139,25 +144,19 @@ def test_stall_until_clear_halt(backend: EmulatedUsbBackend) -> None:
 
 def test_small_buffer_overflows(backend: EmulatedUsbBackend) -> None:
     dev = _find(backend)
-    with pytest.raises(usb.core.USBError) as info:
-        dev.read(EP_BULK_IN, 8, timeout=200)
-    assert info.value.errno == errno.EOVERFLOW
+    assert _read_error(dev, 8).errno == errno.EOVERFLOW
     usb.util.dispose_resources(dev)
 
 
 def test_access_denied_and_busy(backend: EmulatedUsbBackend) -> None:
     backend.probe.deny_access = True
     dev = _find(backend)  # enumeration works without permission, as with libusb
-    with pytest.raises(usb.core.USBError) as info:
-        dev.read(EP_BULK_IN, 64, timeout=200)
-    assert info.value.errno == errno.EACCES
+    assert _read_error(dev).errno == errno.EACCES
     usb.util.dispose_resources(dev)
     backend.probe.deny_access = False
     backend.probe.busy = True
     dev = _find(backend)
-    with pytest.raises(usb.core.USBError) as info:
-        dev.read(EP_BULK_IN, 64, timeout=200)
-    assert info.value.errno == errno.EBUSY
+    assert _read_error(dev).errno == errno.EBUSY
     usb.util.dispose_resources(dev)
 
 
