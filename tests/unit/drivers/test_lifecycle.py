@@ -24,6 +24,7 @@ from seedloc.drivers.base import (
 from seedloc.estimator.samples import DistanceSample
 from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
+from testkit.devices import emulated_backend
 from tests.hil.support import wait_for
 
 
@@ -143,7 +144,7 @@ def test_the_daemon_reader_builds_its_device_once_and_reports_its_reconnects() -
     # in that order however late the reader thread runs (a scheduled unplug of 0.4 s could end before a
     # loaded reader's first re-open, and then none failed).
     runner = DeviceRunner("probe", "probe+emu://?scene=S1&seed=0", sink, factory=factory)
-    backend = built[0].link.backend  # type: ignore[attr-defined]
+    backend = emulated_backend(built[0])
     runner.start()
     try:
         wait_for(lambda: runner.connected, 20.0, "the first open")

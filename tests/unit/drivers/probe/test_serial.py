@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import errno
 import os
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -17,13 +16,12 @@ from seedloc.drivers.probe.protocol import AsciiCodec, FrameCodec, SP16Codec
 from seedloc.drivers.probe.usb import (
     SERIAL_GROUP,
     UDEV_RULE_FILE,
-    ProbeDevice,
     SerialLink,
     from_url,
     serial_error,
 )
 from seedloc.drivers.scene import scenario
-from seedloc.estimator.samples import DistanceSample
+from testkit.devices import read_distances
 
 
 class PtyProbe:
@@ -44,21 +42,12 @@ def pty_probe() -> Iterator[PtyProbe]:
     p.close()
 
 
-def _collect(dev: ProbeDevice, n: int, limit_s: float = 5.0) -> list[DistanceSample]:
-    out: list[DistanceSample] = []
-    deadline = time.monotonic() + limit_s
-    while len(out) < n:
-        assert time.monotonic() < deadline, f"only {len(out)} samples in {limit_s} s"
-        out += dev.read(0.1)  # type: ignore[arg-type]
-    return out
-
-
 def test_streams_over_a_pty(pty_probe: PtyProbe) -> None:
     dev = from_url(f"probe+serial://{pty_probe.path}")
     with dev:
         # Start writing only once the port is open (raw mode), so no line discipline touches the bytes.
         pty_probe.emu.start()
-        samples = _collect(dev, 45)
+        samples = read_distances(dev, 45)
     counters = [s.counter for s in samples]
     assert counters == list(range(counters[0], counters[0] + len(counters)))
     rate = (len(samples) - 1) / ((samples[-1].host_ns - samples[0].host_ns) * 1e-9)
@@ -74,9 +63,9 @@ def test_ascii_codec_over_a_pty() -> None:
     try:
         with from_url(f"probe+serial://{p.path}?codec=ascii") as dev:
             p.emu.start()
-            samples = _collect(dev, 10)
+            samples = read_distances(dev, 10)
             p.emu.firmware.corrupt_next(1)
-            samples += _collect(dev, 10)
+            samples += read_distances(dev, 10)
         counters = [s.counter for s in samples]
         assert counters[-1] - counters[0] == len(counters)  # exactly one reading missing
         assert dev.stats.corrupt == 1
@@ -89,10 +78,10 @@ def test_unplug_is_a_disconnect_and_the_port_is_gone(pty_probe: PtyProbe) -> Non
     dev.open()
     try:
         pty_probe.emu.start()
-        _collect(dev, 3)
+        read_distances(dev, 3)
         pty_probe.emu.unplug()
         with pytest.raises(DeviceDisconnected, match="gone while reading"):
-            _collect(dev, 1000)
+            read_distances(dev, 1000)
     finally:
         dev.close()
     with pytest.raises(DeviceDisconnected):
@@ -139,7 +128,7 @@ def test_emulator_in_another_process() -> None:
         assert url.startswith("probe+serial:///dev/pts/")
         assert url.endswith("?codec=ascii")
         with from_url(url) as dev:
-            samples = _collect(dev, 10)
+            samples = read_distances(dev, 10)
         assert dev.stats.corrupt == 0
         assert samples[-1].counter - samples[0].counter == len(samples) - 1
     finally:
@@ -159,4 +148,4 @@ def test_baud_option_is_applied(pty_probe: PtyProbe) -> None:
         assert isinstance(dev.link, SerialLink)
         assert dev.link.baud == 9600
         pty_probe.emu.start()
-        assert len(_collect(dev, 3)) >= 3
+        assert len(read_distances(dev, 3)) >= 3

@@ -29,23 +29,7 @@ from seedloc.drivers.probe.protocol import (
 )
 from seedloc.drivers.probe.usb import UDEV_RULE_FILE, USB_GROUP, ProbeDevice, UsbLink, from_url
 from seedloc.drivers.scene import DistanceModel, Scene, SceneClock, scenario
-from seedloc.estimator.samples import DistanceSample
-
-
-def _collect(dev: ProbeDevice, n: int, limit_s: float = 5.0) -> list[DistanceSample]:
-    out: list[DistanceSample] = []
-    deadline = time.monotonic() + limit_s
-    while len(out) < n:
-        assert time.monotonic() < deadline, f"only {len(out)} samples in {limit_s} s"
-        out += dev.read(0.1)  # type: ignore[arg-type]
-    return out
-
-
-def _backend_of(dev: ProbeDevice) -> EmulatedUsbBackend:
-    assert isinstance(dev.link, UsbLink)
-    backend = dev.link.backend
-    assert isinstance(backend, EmulatedUsbBackend)
-    return backend
+from testkit.devices import emulated_backend, read_distances
 
 
 def _reopen(dev: ProbeDevice, limit_s: float = 3.0) -> int:
@@ -80,7 +64,7 @@ def test_open_url_dispatches_to_the_probe_driver() -> None:
 
 def test_streams_the_scene_at_45_hz(emu: ProbeDevice) -> None:
     t0 = time.monotonic_ns()
-    samples = _collect(emu, 68)
+    samples = read_distances(emu, 68)
     elapsed_s = (time.monotonic_ns() - t0) * 1e-9
     counters = [s.counter for s in samples]
     assert counters == list(range(counters[0], counters[0] + len(counters)))
@@ -100,7 +84,7 @@ def test_samples_arrive_at_their_scene_time() -> None:
     epoch = time.monotonic_ns() - 1_000_000_000  # one second into the scene: sample k is the counter
     dev = from_url(f"probe+emu://?scene=S5&epoch_ns={epoch}")  # S5: 60 ms distance latency
     with dev:
-        samples = _collect(dev, 10)
+        samples = read_distances(dev, 10)
     scene = scenario("S5", 0)
     for s in samples:
         due_ns = epoch + round(float(scene.distance_time(s.counter)) * 1e9) + 60_000_000
@@ -118,7 +102,7 @@ def test_no_reading_beyond_range() -> None:
     fw = ProbeFirmware(scene, SceneClock(epoch, scene.motion.duration_s), SP16Codec(), boot_ns=now)
     dev = from_url("probe+usb://1209:0001", backend=EmulatedUsbBackend([VirtualProbe(fw)]))
     with dev:
-        samples = _collect(dev, 45)
+        samples = read_distances(dev, 45)
     r = scene.true_range(scene.distance_time(np.array([s.counter for s in samples])))
     none = np.array([s.d_mm is None for s in samples])
     assert none.any()
@@ -131,8 +115,8 @@ def test_no_reading_beyond_range() -> None:
 def test_interrupt_endpoint_and_unconfigured_device() -> None:
     dev = from_url("probe+emu://?ep=0x82&configured=0")
     with dev:
-        assert len(_collect(dev, 5)) >= 5
-        assert _backend_of(dev).probe.configuration == 1  # the driver set it
+        assert len(read_distances(dev, 5)) >= 5
+        assert emulated_backend(dev).probe.configuration == 1  # the driver set it
 
 
 def test_serial_number_picks_the_right_probe() -> None:
@@ -147,7 +131,7 @@ def test_serial_number_picks_the_right_probe() -> None:
     backend = EmulatedUsbBackend([a, b])
     dev = from_url("probe+usb://1209:0001?serial=B2", backend=backend)
     with dev:
-        _collect(dev, 2)
+        read_distances(dev, 2)
         assert isinstance(dev.link, UsbLink)
         assert dev.link.bus_address == (1, 9)
         assert b.claimed
@@ -158,8 +142,8 @@ def test_serial_number_picks_the_right_probe() -> None:
 
 
 def test_unplug_raises_disconnected_and_reopen_finds_the_new_address(emu: ProbeDevice) -> None:
-    before = _collect(emu, 5)
-    backend = _backend_of(emu)
+    before = read_distances(emu, 5)
+    backend = emulated_backend(emu)
     backend.unplug()
     with pytest.raises(DeviceDisconnected, match="gone while reading"):
         emu.read(0.1)
@@ -168,7 +152,7 @@ def test_unplug_raises_disconnected_and_reopen_finds_the_new_address(emu: ProbeD
         emu.open()
     backend.replug()
     assert _reopen(emu) == 1
-    after = _collect(emu, 5)
+    after = read_distances(emu, 5)
     assert isinstance(emu.link, UsbLink)
     assert emu.link.bus_address == (1, 6)
     assert emu.stats.extra["reenumerations"] == 1
@@ -180,10 +164,10 @@ def test_unplug_from_the_url_recovers() -> None:
     dev = from_url("probe+emu://?fault=unplug@0.3%2B0.3")
     with dev:
         with pytest.raises(DeviceDisconnected):
-            _collect(dev, 1000)
+            read_distances(dev, 1000)
         attempts = _reopen(dev)
         assert attempts > 1  # it was absent for a while
-        _collect(dev, 3)
+        read_distances(dev, 3)
         assert isinstance(dev.link, UsbLink)
         assert dev.link.bus_address == (1, 6)
 
@@ -199,16 +183,16 @@ def test_a_schedule_from_the_epoch_survives_the_hosts_reopen() -> None:
 
     first = from_url(url)
     with first:  # at 2.0 s: the first unplug is over and not replayed
-        assert _collect(first, 3)
+        assert read_distances(first, 3)
         with pytest.raises(DeviceDisconnected):
-            _collect(first, 1000)
+            read_distances(first, 1000)
         assert 2.3 < scene_s() < 2.8
     with pytest.raises(DeviceDisconnected):
         from_url(url).open()  # a new backend inside the window: still unplugged
     while scene_s() < 2.85:
         time.sleep(0.02)
     with from_url(url) as again:
-        got = _collect(again, 20)  # through the truncated frame at 3.0 s
+        got = read_distances(again, 20)  # through the truncated frame at 3.0 s
         assert again.stats.corrupt >= 1
     assert all(b.counter > a.counter for a, b in itertools.pairwise(got))
 
@@ -218,12 +202,12 @@ def test_pause_raises_timeout_after_stale_s_and_recovers() -> None:
     with dev:
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeout, match="no valid frame"):
-            _collect(dev, 1000)
+            read_distances(dev, 1000)
         assert time.monotonic() - t0 >= 0.65  # 0.2 s of data, then 0.5 s of silence
         assert dev.stats.extra["read_timeouts"] >= 1
         _reopen(dev)
         # Readings resume after the pause (same device, same address); the gap shows as lost readings.
-        samples = _collect(dev, 5, limit_s=3.0)
+        samples = read_distances(dev, 5, limit_s=3.0)
         assert samples
         assert dev.stats.extra["lost"] >= 20
         assert isinstance(dev.link, UsbLink)
@@ -231,10 +215,10 @@ def test_pause_raises_timeout_after_stale_s_and_recovers() -> None:
 
 
 def test_stall_is_cleared_in_place(emu: ProbeDevice) -> None:
-    _collect(emu, 3)
-    _backend_of(emu).stall()
+    read_distances(emu, 3)
+    emulated_backend(emu).stall()
     time.sleep(0.3)  # ~13 frames queue behind the halted endpoint: 4 transfers of up to 4 frames
-    samples = _collect(emu, 12)
+    samples = read_distances(emu, 12)
     assert emu.stats.extra["stalls"] == 1
     counters = [s.counter for s in samples]
     assert counters == list(range(counters[0], counters[0] + len(counters)))
@@ -249,17 +233,17 @@ def test_a_wedged_endpoint_times_out_and_recovers_after_reopen() -> None:
     dev = from_url("probe+emu://?fault=stall@0.1%2B0.6&stale_s=0.3")
     with dev:
         with pytest.raises(DeviceTimeout):
-            _collect(dev, 1000)
+            read_distances(dev, 1000)
         assert dev.stats.extra["stalls"] > 3  # cleared again and again, in vain
         time.sleep(0.4)  # the wedge lasts 0.6 s
         _reopen(dev)
-        assert len(_collect(dev, 3)) >= 3
+        assert len(read_distances(dev, 3)) >= 3
 
 
 def test_a_corrupt_frame_is_dropped_and_counted(emu: ProbeDevice) -> None:
-    first = _collect(emu, 3)
-    _backend_of(emu).corrupt(1)
-    rest = _collect(emu, 5)
+    first = read_distances(emu, 3)
+    emulated_backend(emu).corrupt(1)
+    rest = read_distances(emu, 5)
     assert emu.stats.corrupt == 1
     counters = [s.counter for s in first + rest]
     assert len(set(np.diff(counters))) == 2  # one step of 2 where the damaged frame was
@@ -271,14 +255,14 @@ def test_sustained_corruption_is_a_protocol_error_and_recovers(caplog: pytest.Lo
     dev = from_url("probe+emu://?fault=corrupt@0.1%2B0.15&max_corrupt=5")
     with dev:
         with pytest.raises(ProtocolError, match=r"5 corrupt frames in a row.*codec=sp16"):
-            _collect(dev, 1000)
+            read_distances(dev, 1000)
         assert dev.stats.corrupt >= 5
         # The raw evidence is logged once, at ERROR, on the wire logger.
         wire = [r for r in caplog.records if r.name == "seedloc.drivers.probe.wire"]
         assert len(wire) == 1
         assert "53 50 01" in wire[0].getMessage()
         _reopen(dev)
-        samples = _collect(dev, 5)  # good frames again once the damage stops
+        samples = read_distances(dev, 5)  # good frames again once the damage stops
         assert all(s.d_mm is not None for s in samples)
         assert dev.stats.corrupt >= 5
 
@@ -292,13 +276,13 @@ def test_wrong_codec_is_a_protocol_error_naming_the_codec() -> None:
         "probe+usb://1209:0001?max_corrupt=3&stale_s=5", backend=EmulatedUsbBackend([VirtualProbe(fw)])
     )
     with dev, pytest.raises(ProtocolError, match="codec=sp16"):
-        _collect(dev, 1000)
+        read_distances(dev, 1000)
 
 
 def test_overrun_when_the_host_does_not_read(emu: ProbeDevice) -> None:
-    _collect(emu, 1)
+    read_distances(emu, 1)
     time.sleep(1.0)  # 45 readings; the FIFO holds 32
-    samples = _collect(emu, 5)
+    samples = read_distances(emu, 5)
     assert emu.stats.extra["overruns"] == 1
     assert samples[0].status_bits & STATUS_OVERRUN
     assert emu.stats.extra["lost"] >= 10
@@ -309,7 +293,7 @@ def test_sequence_wrap_keeps_the_counter_increasing() -> None:
     period_ns = 1e9 / 45
     epoch = time.monotonic_ns() - round((65536 - 20 + 0.37) * period_ns)
     with from_url(f"probe+emu://?epoch_ns={epoch}") as dev:
-        samples = _collect(dev, 40)
+        samples = read_distances(dev, 40)
     counters = [s.counter for s in samples]
     assert counters == list(range(counters[0], counters[0] + len(counters)))
     assert counters[0] < 65536 < counters[-1]
@@ -327,9 +311,9 @@ def test_permission_error_names_the_udev_rule_and_group() -> None:
     assert isinstance(info.value, PermissionError)
     assert not dev.is_open
     # Once the rule is installed, the same device object opens.
-    _backend_of(dev).probe.deny_access = False
+    emulated_backend(dev).probe.deny_access = False
     with dev:
-        _collect(dev, 1)
+        read_distances(dev, 1)
 
 
 def test_permission_error_while_matching_serial() -> None:
@@ -344,7 +328,7 @@ def test_busy_interface_is_reported() -> None:
         dev.open()
     time.sleep(0.35)
     with dev:
-        _collect(dev, 1)
+        read_distances(dev, 1)
 
 
 @pytest.mark.parametrize(
@@ -389,7 +373,7 @@ def test_read_on_a_closed_device() -> None:
 def test_dump_captures_every_byte_whatever_the_codec(tmp_path: Path) -> None:
     good = tmp_path / "good.bin"
     with from_url(f"probe+emu://?dump={good}") as dev:
-        samples = _collect(dev, 5)
+        samples = read_distances(dev, 5)
     frames = FrameReader(SP16Codec()).feed(good.read_bytes())
     assert [f.seq for f in frames] == [s.counter % 65536 for s in samples]
     # Told the wrong codec, the driver decodes nothing, but the capture has the real stream.
@@ -409,12 +393,12 @@ def test_dump_to_a_bad_path_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(DeviceConfigError, match="dump="):
         dev.open()
     assert not dev.is_open
-    assert not _backend_of(dev).probe.claimed  # the link was released again
+    assert not emulated_backend(dev).probe.claimed  # the link was released again
 
 
 def test_emulator_identity_options() -> None:
     with from_url("probe+emu://1209:0002?address=42&emu_serial=SN-7&serial=SN-7") as dev:
-        _collect(dev, 1)
+        read_distances(dev, 1)
         assert isinstance(dev.link, UsbLink)
         assert dev.link.bus_address == (1, 42)
         assert (dev.link.vid, dev.link.pid) == (0x1209, 0x0002)
@@ -426,4 +410,4 @@ def test_missing_interface_is_a_config_error() -> None:
     dev = from_url("probe+emu://?interface=1")
     with pytest.raises(DeviceConfigError, match="no interface 1"):
         dev.open()
-    assert not _backend_of(dev).probe.claimed
+    assert not emulated_backend(dev).probe.claimed
