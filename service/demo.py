@@ -13,7 +13,6 @@ Linux the kernel stops them if the demo is killed outright. Its temporary folder
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import shutil
@@ -263,11 +262,10 @@ def _spawn(
     with open(log_path, "wb") as log_file:  # the child holds its own copy of the descriptor
         procs.append(
             subprocess.Popen(
-                [sys.executable, "-m", "seedloc.service.cli", *words],
+                [sys.executable, "-c", _CHILD_MAIN, str(os.getpid()), *words],
                 stdout=stdout,
                 stderr=log_file,
                 env=dict(os.environ, NO_COLOR="1"),
-                preexec_fn=die_with_parent(),  # noqa: PLW1509 - it calls prctl and getppid only, no locks
             )
         )
     return procs[-1]
@@ -352,21 +350,22 @@ def _stop_all(procs: list[subprocess.Popen[bytes]]) -> None:
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
-
-def die_with_parent() -> Callable[[], None] | None:
-    """A preexec_fn that has Linux send the child SIGTERM when this process dies, however it dies (even
-    SIGKILL, which runs no clean-up here); None elsewhere, where the signal handlers are all there is."""
-    if not sys.platform.startswith("linux"):
-        return None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up before the fork: the child only calls it
-    parent_pid = os.getpid()
-
-    def preexec() -> None:
-        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
-        if os.getppid() != parent_pid:  # the parent died before prctl took effect
-            os._exit(1)
-
-    return preexec
+# What every child runs first, in its own interpreter, before `seedloc WORDS`: on Linux it has the kernel
+# send it SIGTERM when the demo dies, however the demo dies (even SIGKILL, which runs no clean-up here),
+# and leaves if the demo died before that took effect; elsewhere the demo's signal handlers are all there
+# is. Not a preexec_fn: that runs Python between fork and exec (unsafe beside numpy's threads), and makes
+# the fork run Python's at-fork hooks in the demo (logging's), where the SystemExit of a stop signal that
+# arrives meanwhile is printed as "Exception ignored" and lost, so the demo ran on to its end.
+_CHILD_MAIN = f"""
+import os, runpy, sys
+parent_pid = int(sys.argv.pop(1))
+if sys.platform.startswith("linux"):
+    import ctypes, signal
+    ctypes.CDLL(None, use_errno=True).prctl({PR_SET_PDEATHSIG}, int(signal.SIGTERM))
+    if os.getppid() != parent_pid:
+        os._exit(1)
+runpy.run_module("seedloc.service.cli", run_name="__main__", alter_sys=True)
+"""
 
 
 def _pointer_check(scene: Any, pointer: dict[str, Any], epoch_ns: int) -> dict[str, Any]:
