@@ -247,11 +247,9 @@ class Reconnecting:
             self.opening = True
             try:
                 self.device.open()
-            except (DeviceConfigError, DeviceEnded) as exc:
-                return self._failed(exc)
             except DeviceError as exc:
-                self._failed(exc)
-                listener.on_fault(exc, True)
+                if self._fault(exc, listener):
+                    return exc
             else:
                 if opened:
                     self.device.stats.reconnects += 1
@@ -260,11 +258,9 @@ class Reconnecting:
                 try:
                     if self._read(listener, until_ns):
                         backoff = self.backoff_start_s
-                except (DeviceConfigError, DeviceEnded) as exc:
-                    return self._failed(exc)
                 except DeviceError as exc:
-                    self._failed(exc)
-                    listener.on_fault(exc, False)
+                    if self._fault(exc, listener):
+                        return exc
                 finally:
                     self._close()
                     listener.on_close()
@@ -290,10 +286,15 @@ class Reconnecting:
         except DeviceError as exc:  # it is being given up anyway; the next open starts afresh
             log.warning("%s: error while closing: %s", self.device.url, exc)
 
-    def _failed(self, exc: DeviceError) -> DeviceError:
+    def _fault(self, exc: DeviceError, listener: ReaderListener) -> bool:
+        """Note a fault of open (`opening`) or read; True when it ends the run (a DeviceConfigError or
+        DeviceEnded, which a retry cannot help), else it is reported to the listener and retried."""
         if not isinstance(exc, DeviceEnded):
             self.last_error = f"{type(exc).__name__}: {exc}"
-        return exc
+        if isinstance(exc, DeviceConfigError | DeviceEnded):
+            return True
+        listener.on_fault(exc, self.opening)
+        return False
 
     def _over(self, until_ns: int | None) -> bool:
         return self.stop.is_set() or (until_ns is not None and time.monotonic_ns() >= until_ns)

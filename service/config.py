@@ -500,14 +500,20 @@ def listen_address(text: str, what: str) -> str:
     return text
 
 
+def read_user_file(path: Path, error: type[Exception], missing_hint: str = "") -> str:
+    """A user's UTF-8 text file; `error` with a one-line "PATH: no such file" (then the hint, if any) or
+    "PATH: cannot read: why" when it cannot be had."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such file{missing_hint}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read: {exc}") from None
+
+
 def load_config(path: str | Path) -> Config:
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such file; pass --config with the path of a seedloc.toml") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read: {exc}") from None
+    text = read_user_file(p, ConfigError, "; pass --config with the path of a seedloc.toml")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.service.config import read_user_file
 from seedloc.service.errors import UserError
 
 POSE_COLUMNS = ["t_s", "qw", "qx", "qy", "qz", "x_mm", "y_mm", "z_mm"]
@@ -26,12 +27,7 @@ DISTANCE_COLUMNS = ["t_s", "d_mm"]
 def _rows(
     path: Path, required: list[str], optional: list[str]
 ) -> tuple[list[str], list[tuple[int, list[str]]]]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: cannot read: {exc}") from None
+    text = read_user_file(path, UserError)
     reader = csv.reader(text.splitlines())
     try:
         header = [h.strip() for h in next(reader)]

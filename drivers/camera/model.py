@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,12 +78,7 @@ class CameraModel:
     def load(cls, path: str | os.PathLike[str]) -> CameraModel:
         """Read OpenCV YAML/JSON (`camera_matrix`, `distortion_coefficients`) or ROS camera_info YAML."""
         p = Path(path)
-        if not p.is_file():
-            raise CalibrationFileError(f"calibration file {str(p)!r} does not exist")
-        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-        try:
-            if not fs.isOpened():
-                raise CalibrationFileError(f"calibration file {str(p)!r} is not OpenCV YAML/JSON")
+        with _storage(p, "calibration") as fs:
             k = _read_matrix(fs, "camera_matrix", p)
             d = _read_matrix(fs, "distortion_coefficients", p)
             w = fs.getNode("image_width")
@@ -91,8 +88,6 @@ class CameraModel:
             width, height = int(w.real()), int(h.real())
             name_node = fs.getNode("camera_name")
             name = name_node.string() if not name_node.empty() and name_node.isString() else p.stem
-        finally:
-            fs.release()
         if k.shape != (3, 3):
             raise CalibrationFileError(f"{str(p)!r}: camera_matrix must be 3x3, got {k.shape}")
         d = d.reshape(-1)
@@ -142,6 +137,21 @@ class CameraModel:
         Path(path).write_text(text)
 
 
+@contextmanager
+def _storage(path: Path, what: str) -> Iterator[cv2.FileStorage]:
+    """The file open for reading as an OpenCV FileStorage, released after; CalibrationFileError naming
+    `what` file it is when it does not exist or is not OpenCV YAML/JSON."""
+    if not path.is_file():
+        raise CalibrationFileError(f"{what} file {str(path)!r} does not exist")
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        if not fs.isOpened():
+            raise CalibrationFileError(f"{what} file {str(path)!r} is not OpenCV YAML/JSON")
+        yield fs
+    finally:
+        fs.release()
+
+
 def _read_matrix(fs: cv2.FileStorage, key: str, path: Path) -> FloatArray:
     node = fs.getNode(key)
     if node.empty():
@@ -164,15 +174,8 @@ def load_extrinsic(path: str | os.PathLike[str]) -> tuple[FloatArray, FloatArray
     Returns (R, t_mm) with x_world = R x_camera + t.
     """
     p = Path(path)
-    if not p.is_file():
-        raise CalibrationFileError(f"extrinsic file {str(p)!r} does not exist")
-    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    try:
-        if not fs.isOpened():
-            raise CalibrationFileError(f"extrinsic file {str(p)!r} is not OpenCV YAML/JSON")
+    with _storage(p, "extrinsic") as fs:
         m = _read_matrix(fs, "camera_to_world", p)
-    finally:
-        fs.release()
     if m.shape != (4, 4):
         raise CalibrationFileError(f"{str(p)!r}: camera_to_world must be 4x4, got {m.shape}")
     r = m[:3, :3]
