@@ -79,10 +79,7 @@ class Notifier:
 
     def ready(self, status: str = "") -> bool:
         """READY=1 (Type=notify: the unit becomes active), with a status line if given."""
-        fields = ["READY=1"]
-        if status:
-            fields.append(_status_field(status))
-        return self.notify(*fields)
+        return self.notify("READY=1", *_status_if_any(status))
 
     def status(self, text: str) -> bool:
         """STATUS=: the free text `systemctl status` shows."""
@@ -94,10 +91,7 @@ class Notifier:
 
     def stopping(self, status: str = "") -> bool:
         """STOPPING=1: we got the stop request and are shutting down cleanly."""
-        fields = ["STOPPING=1"]
-        if status:
-            fields.append(_status_field(status))
-        return self.notify(*fields)
+        return self.notify("STOPPING=1", *_status_if_any(status))
 
     def extend_timeout(self, seconds: float) -> bool:
         """EXTEND_TIMEOUT_USEC=: ask for more time to start or stop (e.g. a slow tracker initialisation)."""
@@ -131,6 +125,11 @@ class Notifier:
 def _status_field(text: str) -> str:
     # A newline would start a new field: "ok\nREADY=1" must not become a READY notification.
     return "STATUS=" + " ".join(text.splitlines())
+
+
+def _status_if_any(text: str) -> list[str]:
+    """The STATUS= field of a state change, or none when it has no status text."""
+    return [_status_field(text)] if text else []
 
 
 class Watchdog:

@@ -328,7 +328,8 @@ class PolarisDevice:
     def _error(self, code: int) -> Reply:
         return self._text(f"ERROR{code:02X}")
 
-    def _handle_param(self, params: str, allocated: bool = True) -> tuple[int, _Port | None]:
+    def _handle_param(self, params: str) -> tuple[int, _Port]:
+        """The port handle the parameters start with (two hex digits) and its port; NOT_ALLOCATED if none."""
         if len(params) < 2:
             raise p.CommandError(p.Err.BAD_PARAMS)
         try:
@@ -336,7 +337,7 @@ class PolarisDevice:
         except ValueError:
             raise p.CommandError(p.Err.BAD_HANDLE) from None
         port = self.ports.get(h)
-        if allocated and port is None:
+        if port is None:
             raise p.CommandError(p.Err.NOT_ALLOCATED)
         return h, port
 
@@ -480,7 +481,6 @@ class PolarisDevice:
         if len(params) != 134:
             raise p.CommandError(p.Err.BAD_PARAMS)
         _, port = self._handle_param(params)
-        assert port is not None
         try:
             address = int(params[2:6], 16)
             data = bytes.fromhex(params[6:])
@@ -497,7 +497,6 @@ class PolarisDevice:
 
     def _cmd_pinit(self, params: str) -> Reply:
         _, port = self._handle_param(params)
-        assert port is not None
         if not port.occupied:
             raise p.CommandError(p.Err.NO_TOOL)
         port.tool = self._assign_tool(port)
@@ -518,7 +517,6 @@ class PolarisDevice:
         if len(params) != 3:
             raise p.CommandError(p.Err.BAD_PARAMS)
         _, port = self._handle_param(params)
-        assert port is not None
         if params[2].upper() not in "SDB":
             raise p.CommandError(p.Err.BAD_PRIORITY)
         if not port.initialised:
@@ -528,7 +526,6 @@ class PolarisDevice:
 
     def _cmd_pdis(self, params: str) -> Reply:
         _, port = self._handle_param(params)
-        assert port is not None
         if not port.enabled:
             raise p.CommandError(p.Err.NOT_ENABLED)
         port.enabled = False
@@ -536,7 +533,6 @@ class PolarisDevice:
 
     def _cmd_phinf(self, params: str) -> Reply:
         h, port = self._handle_param(params)
-        assert port is not None
         try:
             option = int(params[2:6], 16) if len(params) >= 6 else 1
         except ValueError:
