@@ -1,14 +1,17 @@
-"""Device helpers for the driver tests: read a number of distances from an open probe, and reach the
-emulated pyusb backend of a `probe+emu://` device (to unplug, stall or pause it by hand)."""
+"""Device helpers for the driver tests: read a number of distances from an open probe, reach the emulated
+pyusb backend of a `probe+emu://` device (to unplug, stall or pause it by hand), and keep the outage
+events a daemon reader (service.devices.DeviceRunner) reports."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 from seedloc.drivers.base import Device
 from seedloc.drivers.probe.emulator import EmulatedUsbBackend
 from seedloc.drivers.probe.usb import ProbeDevice, UsbLink
-from seedloc.estimator.samples import DistanceSample
+from seedloc.estimator.samples import DistanceSample, PoseSample
+from seedloc.service.devices import DeviceEvent
 
 
 def read_distances(dev: Device, n: int, limit_s: float = 5.0) -> list[DistanceSample]:
@@ -29,3 +32,17 @@ def emulated_backend(dev: Device) -> EmulatedUsbBackend:
     backend = dev.link.backend
     assert isinstance(backend, EmulatedUsbBackend), backend
     return backend
+
+
+class DeviceEvents:
+    """A DeviceRunner sink that keeps the DeviceEvents it is handed, in order, and drops the samples; the
+    reader thread calls it, so read `events` once the runner has stopped (or copy it)."""
+
+    def __init__(self) -> None:
+        self.events: list[DeviceEvent] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, _name: str, item: DistanceSample | PoseSample | DeviceEvent) -> None:
+        if isinstance(item, DeviceEvent):
+            with self._lock:
+                self.events.append(item)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import threading
 import time
 
 import pytest
@@ -22,9 +21,9 @@ from seedloc.drivers.base import (
     open_url,
 )
 from seedloc.estimator.samples import DistanceSample
-from seedloc.service.devices import DeviceEvent, DeviceRunner
+from seedloc.service.devices import DeviceRunner
 from seedloc.service.monitor import run_monitor
-from testkit.devices import emulated_backend
+from testkit.devices import DeviceEvents, emulated_backend
 from tests.hil.support import wait_for
 
 
@@ -132,14 +131,7 @@ def test_the_daemon_reader_builds_its_device_once_and_reports_its_reconnects() -
         built.append(open_url(url))
         return built[-1]
 
-    events: list[DeviceEvent] = []
-    lock = threading.Lock()
-
-    def sink(_name: str, s: object) -> None:
-        if isinstance(s, DeviceEvent):
-            with lock:
-                events.append(s)
-
+    sink = DeviceEvents()
     # Unplugged, then plugged back only once a re-open has failed: a fault, failed re-opens, a reconnection,
     # in that order however late the reader thread runs (a scheduled unplug of 0.4 s could end before a
     # loaded reader's first re-open, and then none failed).
@@ -160,9 +152,9 @@ def test_the_daemon_reader_builds_its_device_once_and_reports_its_reconnects() -
     assert isinstance(driver, dict)
     assert health["reconnects"] == driver["reconnects"] == 1  # one set of counters
     assert health["errors"] == driver["errors"] >= 2  # gone, then not found at least once
-    kinds = [e.kind for e in events]
+    kinds = [e.kind for e in sink.events]
     assert kinds[0] == "device-connected" and "device-fault" in kinds and kinds[-1] == "device-connected"
-    assert events[-1].detail["reconnects"] == 1
+    assert sink.events[-1].detail["reconnects"] == 1
 
 
 def test_monitor_reconnects_come_from_the_device_counters() -> None:

@@ -8,8 +8,6 @@ import json
 import socket
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import cv2
@@ -25,7 +23,8 @@ from seedloc.service.devices import DeviceEvent, DeviceRunner
 from seedloc.service.monitor import run_monitor
 from seedloc.service.watch import View, client_config, render
 from testkit.config import write_daemon_config
-from tests.hil.support import free_port
+from testkit.devices import DeviceEvents
+from tests.hil.support import free_port, wait_for
 
 
 def _video(path: Path, n_frames: int) -> Path:
@@ -41,15 +40,6 @@ def _video(path: Path, n_frames: int) -> Path:
 
 def _lines(text: str) -> list[dict[str, object]]:
     return [json.loads(x) for x in text.splitlines()]
-
-
-def _wait(pred: object, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():  # type: ignore[operator]
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 # ----- a file ends --------------------------------------------------------------------------------------
@@ -77,24 +67,18 @@ def test_monitor_stops_at_the_end_of_a_file_and_says_so(tmp_path: Path) -> None:
 
 
 def _runner_events(url: str) -> tuple[DeviceRunner, list[DeviceEvent]]:
-    events: list[DeviceEvent] = []
-    lock = threading.Lock()
-
-    def sink(_name: str, s: object) -> None:
-        if isinstance(s, DeviceEvent):
-            with lock:
-                events.append(s)
-
+    """A started daemon reader of url, and the outage events it reports (read them once it has stopped)."""
+    sink = DeviceEvents()
     runner = DeviceRunner("camera", url, sink)
     runner.start()
-    return runner, events
+    return runner, sink.events
 
 
 def test_daemon_reader_stops_at_the_end_of_a_file_and_reports_it(tmp_path: Path) -> None:
     video = _video(tmp_path / "run.avi", 3)
     runner, events = _runner_events(f"camera+file://{video}?pace=fast")
     try:
-        _wait(lambda: runner.stopped, 20.0, "the reader to stop at the end of the file")
+        wait_for(lambda: runner.stopped, 20.0, "the reader to stop at the end of the file")
     finally:
         assert runner.stop()
     assert runner.stopped.startswith("ended: ") and "after 3 frames" in runner.stopped
@@ -127,7 +111,7 @@ def test_monitor_stops_at_a_configuration_error(tmp_path: Path, capsys: pytest.C
 def test_daemon_reader_does_not_retry_a_configuration_error(tmp_path: Path) -> None:
     runner, events = _runner_events(_mismatched_camera(tmp_path))
     try:
-        _wait(lambda: runner.stopped, 20.0, "the reader to stop at the configuration error")
+        wait_for(lambda: runner.stopped, 20.0, "the reader to stop at the configuration error")
     finally:
         assert runner.stop()
     assert runner.stopped.startswith("configuration error: ") and "640x360" in runner.stopped
