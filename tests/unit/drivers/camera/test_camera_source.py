@@ -299,8 +299,10 @@ def test_v4l2_index_urls_parse() -> None:
 
 
 def test_a_lost_synthetic_camera_fails_until_its_window_is_over() -> None:
+    # Lost from 1 s from now for 1.5 s: the first open (a renderer to build) comes before the window and
+    # the second open inside it even on a loaded box (0.3 s and 0.4 s of slack were not always enough).
     epoch = time.monotonic_ns() - round(10.0 * 1e9)
-    url = f"camera+synthetic://?scene=S2&width=640&height=360&epoch_ns={epoch}&fault=lost@10.3%2B0.4"
+    url = f"camera+synthetic://?scene=S2&width=640&height=360&epoch_ns={epoch}&fault=lost@11%2B1.5"
     dev = open_url(url)
     dev.open()
     try:
@@ -311,7 +313,7 @@ def test_a_lost_synthetic_camera_fails_until_its_window_is_over() -> None:
         dev.close()
     with pytest.raises(DeviceDisconnected, match="lost"):
         open_url(url).open()  # still inside the window
-    time.sleep(max(0.0, epoch * 1e-9 + 10.75 - time.monotonic()))
+    time.sleep(max(0.0, epoch * 1e-9 + 12.55 - time.monotonic()))
     with open_url(url) as back:
         assert any(back.read(0.2) for _ in range(10))
 
