@@ -275,6 +275,34 @@ def test_a_taken_demo_port_is_said_and_another_used() -> None:
     assert pick_port(free, "zenoh", said.append) == free and len(said) == 1
 
 
+_SPAWN_IN_A_FRESH_PROCESS = """
+import os, subprocess, sys
+from pathlib import Path
+from seedloc.service import demo
+ran = []
+os.register_at_fork(before=lambda: ran.append("before"), after_in_parent=lambda: ran.append("after"))
+procs = []
+demo._spawn(procs, sys.argv[2:], Path(sys.argv[1]), subprocess.DEVNULL)
+print(" ".join(ran) or "none", procs[0].wait(60))
+"""
+
+
+def test_the_demo_starts_a_child_without_running_python_at_the_fork(tmp_path: Path) -> None:
+    """A SIGTERM handled inside an at-fork hook (logging registers one) has its SystemExit printed as
+    "Exception ignored" and lost: the demo then ran on to its end. Its children are started with no hook
+    run, and still run their `seedloc` verb (here a short monitor) to its exit code."""
+    words = ["monitor", "probe+emu://?scene=S1&seed=0", "--seconds", "0.2"]
+    proc = subprocess.run(
+        [sys.executable, "-c", _SPAWN_IN_A_FRESH_PROCESS, str(tmp_path / "child.log"), *words],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.stdout.split() == ["none", "0"], proc.stderr  # in a fresh process: hooks cannot be removed
+    assert (tmp_path / "child.log").is_file()
+
+
 def test_a_demo_port_out_of_range_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["demo", "--zenoh-port", "70000"]) == 2
     assert "--zenoh-port must be 1..65535, got 70000" in capsys.readouterr().err
