@@ -383,8 +383,11 @@ def _pointer_check(scene: Any, pointer: dict[str, Any], epoch_ns: int) -> dict[s
     }
 
 
-def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> None:
-    """Start the daemon only once the emulated tracker accepts connections (a clean first connect)."""
+def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    """Start the daemon only once the emulated tracker accepts connections (a clean first connect).
+
+    An emulator that exits ends the wait at once; the deadline is for one that hangs, and is long because
+    on a loaded 2-core box the demo took 20-45 s from its start to "daemon up"."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
