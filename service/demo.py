@@ -13,7 +13,6 @@ Linux the kernel stops them if the demo is killed outright. Its temporary folder
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import shutil
@@ -230,44 +229,16 @@ def _start(
     say: Callable[[str], None],
 ) -> None:
     """The NDI emulator, the daemon and the page, in `procs` as they start (so that all are stopped)."""
-    py = [sys.executable, "-m", "seedloc.service.cli"]
-    kw: dict[str, Any] = {"env": dict(os.environ, NO_COLOR="1"), "preexec_fn": die_with_parent()}
     zenoh_at = f"tcp/127.0.0.1:{ports['zenoh']}"
-    with open(work / "ndi.log", "wb") as ndi_log, open(work / "daemon.log", "wb") as daemon_log:
-        # The children hold their own copies of the log descriptors.
-        procs.append(
-            subprocess.Popen(
-                [
-                    *py,
-                    "emulate",
-                    "ndi",
-                    "--listen",
-                    f"127.0.0.1:{ports['ndi']}",
-                    "--scene",
-                    scene_name,
-                    "--epoch-ns",
-                    str(epoch_ns),
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=ndi_log,
-                **kw,
-            )
-        )
-        _wait_listening(ports["ndi"], procs[0])
-        procs.append(
-            subprocess.Popen(
-                [*py, "run", "--config", str(cfg_path), "--state-dir", str(work)],
-                stdout=subprocess.PIPE,
-                stderr=daemon_log,
-                **kw,
-            )
-        )
-    assert procs[1].stdout is not None
-    ready = procs[1].stdout.readline()
+    ndi_at = f"127.0.0.1:{ports['ndi']}"
+    emulator = ["emulate", "ndi", "--listen", ndi_at, "--scene", scene_name, "--epoch-ns", str(epoch_ns)]
+    _wait_listening(ports["ndi"], _spawn(procs, emulator, work / "ndi.log", subprocess.DEVNULL))
+    daemon = _spawn(procs, ["run", "--config", str(cfg_path), "--state-dir", str(work)], work / "daemon.log")
+    ready = _first_line(daemon)
     if not ready:
         raise UserError(f"the daemon did not start; see {work / 'daemon.log'}")
     summary.update(recording=json.loads(ready).get("recording"), zenoh=zenoh_at, seed_key="seedloc/demo/seed")
-    say(f"daemon up (NDI emulator on 127.0.0.1:{ports['ndi']}); folder {work}")
+    say(f"daemon up (NDI emulator on {ndi_at}); folder {work}")
     say(
         f"zenoh: connect to {zenoh_at}; the estimate is published on seedloc/demo/seed (the README's client "
         f"subscribes to seedloc/*/seed; or: seedloc watch --node demo --connect {zenoh_at})"
@@ -275,22 +246,35 @@ def _start(
     say(f"OpenIGTLink for 3D Slicer on 127.0.0.1:{ports['igtl']} (docs/slicer.md)")
     summary["openigtlink"] = f"127.0.0.1:{ports['igtl']}"
     ui_port = UI_PORT if _port_free(UI_PORT) else free_port()
-    with open(work / "ui.log", "wb") as ui_log:
-        procs.append(
-            subprocess.Popen(
-                [*py, "ui", "--node", "demo", "--connect", zenoh_at, "--listen", f"127.0.0.1:{ui_port}"],
-                stdout=subprocess.PIPE,
-                stderr=ui_log,
-                **kw,
-            )
-        )
-    assert procs[2].stdout is not None
-    ui_ready = procs[2].stdout.readline()
+    page = ["ui", "--node", "demo", "--connect", zenoh_at, "--listen", f"127.0.0.1:{ui_port}"]
+    ui_ready = _first_line(_spawn(procs, page, work / "ui.log"))
     if ui_ready:
         summary["ui"] = json.loads(ui_ready)["ui"]
         say(f"the cart's page: {summary['ui']} (open it in a browser; it follows the demo live)")
     else:  # the demo goes on without it
         say(f"the page did not start; see {work / 'ui.log'}")
+
+
+def _spawn(
+    procs: list[subprocess.Popen[bytes]], words: list[str], log_path: Path, stdout: int = subprocess.PIPE
+) -> subprocess.Popen[bytes]:
+    """`seedloc WORDS` as a child that ends with this process, its stderr in log_path; appended to procs."""
+    with open(log_path, "wb") as log_file:  # the child holds its own copy of the descriptor
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-c", _CHILD_MAIN, str(os.getpid()), *words],
+                stdout=stdout,
+                stderr=log_file,
+                env=dict(os.environ, NO_COLOR="1"),
+            )
+        )
+    return procs[-1]
+
+
+def _first_line(proc: subprocess.Popen[bytes]) -> bytes:
+    """The first line the child writes on stdout (its ready line), b"" when it ends without one."""
+    assert proc.stdout is not None
+    return proc.stdout.readline()
 
 
 def _operate(
@@ -366,21 +350,22 @@ def _stop_all(procs: list[subprocess.Popen[bytes]]) -> None:
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
-
-def die_with_parent() -> Callable[[], None] | None:
-    """A preexec_fn that has Linux send the child SIGTERM when this process dies, however it dies (even
-    SIGKILL, which runs no clean-up here); None elsewhere, where the signal handlers are all there is."""
-    if not sys.platform.startswith("linux"):
-        return None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up before the fork: the child only calls it
-    parent_pid = os.getpid()
-
-    def preexec() -> None:
-        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
-        if os.getppid() != parent_pid:  # the parent died before prctl took effect
-            os._exit(1)
-
-    return preexec
+# What every child runs first, in its own interpreter, before `seedloc WORDS`: on Linux it has the kernel
+# send it SIGTERM when the demo dies, however the demo dies (even SIGKILL, which runs no clean-up here),
+# and leaves if the demo died before that took effect; elsewhere the demo's signal handlers are all there
+# is. Not a preexec_fn: that runs Python between fork and exec (unsafe beside numpy's threads), and makes
+# the fork run Python's at-fork hooks in the demo (logging's), where the SystemExit of a stop signal that
+# arrives meanwhile is printed as "Exception ignored" and lost, so the demo ran on to its end.
+_CHILD_MAIN = f"""
+import os, runpy, sys
+parent_pid = int(sys.argv.pop(1))
+if sys.platform.startswith("linux"):
+    import ctypes, signal
+    ctypes.CDLL(None, use_errno=True).prctl({PR_SET_PDEATHSIG}, int(signal.SIGTERM))
+    if os.getppid() != parent_pid:
+        os._exit(1)
+runpy.run_module("seedloc.service.cli", run_name="__main__", alter_sys=True)
+"""
 
 
 def _pointer_check(scene: Any, pointer: dict[str, Any], epoch_ns: int) -> dict[str, Any]:
@@ -398,8 +383,11 @@ def _pointer_check(scene: Any, pointer: dict[str, Any], epoch_ns: int) -> dict[s
     }
 
 
-def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> None:
-    """Start the daemon only once the emulated tracker accepts connections (a clean first connect)."""
+def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    """Start the daemon only once the emulated tracker accepts connections (a clean first connect).
+
+    An emulator that exits ends the wait at once; the deadline is for one that hangs, and is long because
+    on a loaded 2-core box the demo took 20-45 s from its start to "daemon up"."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:

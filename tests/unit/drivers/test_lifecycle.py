@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import threading
 import time
 
 import pytest
@@ -22,8 +21,10 @@ from seedloc.drivers.base import (
     open_url,
 )
 from seedloc.estimator.samples import DistanceSample
-from seedloc.service.devices import DeviceEvent, DeviceRunner
+from seedloc.service.devices import DeviceRunner
 from seedloc.service.monitor import run_monitor
+from testkit.devices import DeviceEvents, emulated_backend
+from tests.hil.support import wait_for
 
 
 class Scripted(Device):
@@ -130,23 +131,19 @@ def test_the_daemon_reader_builds_its_device_once_and_reports_its_reconnects() -
         built.append(open_url(url))
         return built[-1]
 
-    events: list[DeviceEvent] = []
-    lock = threading.Lock()
-
-    def sink(_name: str, s: object) -> None:
-        if isinstance(s, DeviceEvent):
-            with lock:
-                events.append(s)
-
-    # Unplugged from 0.3 s for 0.4 s, then back: a fault, failed re-opens, a reconnection.
-    runner = DeviceRunner(
-        "probe", "probe+emu://?scene=S1&seed=0&fault=unplug@0.3%2B0.4", sink, factory=factory
-    )
+    sink = DeviceEvents()
+    # Unplugged, then plugged back only once a re-open has failed: a fault, failed re-opens, a reconnection,
+    # in that order however late the reader thread runs (a scheduled unplug of 0.4 s could end before a
+    # loaded reader's first re-open, and then none failed).
+    runner = DeviceRunner("probe", "probe+emu://?scene=S1&seed=0", sink, factory=factory)
+    backend = emulated_backend(built[0])
     runner.start()
     try:
-        deadline = time.monotonic() + 20.0
-        while runner.reconnects < 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(lambda: runner.connected, 20.0, "the first open")
+        backend.unplug()
+        wait_for(lambda: runner.errors >= 2, 20.0, "the fault and a failed re-open")
+        backend.replug()
+        wait_for(lambda: runner.reconnects >= 1, 20.0, "the reconnection")
     finally:
         assert runner.stop()
     assert len(built) == 1
@@ -155,14 +152,16 @@ def test_the_daemon_reader_builds_its_device_once_and_reports_its_reconnects() -
     assert isinstance(driver, dict)
     assert health["reconnects"] == driver["reconnects"] == 1  # one set of counters
     assert health["errors"] == driver["errors"] >= 2  # gone, then not found at least once
-    kinds = [e.kind for e in events]
+    kinds = [e.kind for e in sink.events]
     assert kinds[0] == "device-connected" and "device-fault" in kinds and kinds[-1] == "device-connected"
-    assert events[-1].detail["reconnects"] == 1
+    assert sink.events[-1].detail["reconnects"] == 1
 
 
 def test_monitor_reconnects_come_from_the_device_counters() -> None:
     out = io.StringIO()
-    assert run_monitor("probe+emu://?scene=S1&seed=0&fault=unplug@0.3%2B0.4", seconds=2.0, out=out) == 0
+    # Unplugged for 1 s: the re-opens 0.2 s apart fail however late the reader runs, short of a 0.8 s stall
+    # (a 0.4 s unplug allowed 0.2 s); the monitor builds its own device, so the test cannot time the replug.
+    assert run_monitor("probe+emu://?scene=S1&seed=0&fault=unplug@0.3%2B1.0", seconds=2.5, out=out) == 0
     summary = json.loads(out.getvalue().splitlines()[-1])
     # One reconnection (failed re-opens are faults, not reconnections), as the daemon counts them.
     assert summary["reconnects"] == 1 and summary["errors"] == summary["faults"] >= 2
