@@ -7,13 +7,14 @@ URL like hardware; this is only their command line.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
 import threading
 import time
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import FrameType
 
 from seedloc.drivers.base import DeviceConfigError
@@ -73,13 +74,7 @@ def run_ndi(args: argparse.Namespace) -> int:
         scenario(args.scene, args.seed)
     except (ValueError, KeyError, ndi_protocol.ProtocolError) as exc:
         raise DeviceConfigError(str(exc)) from None
-    done = threading.Event()
-
-    def _stop(signum: int, frame: FrameType | None) -> None:
-        done.set()
-
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with _stop_signals() as done:
         try:
             emu = ndi_emulator.Emulator(config, tcp=tcp, pty_link=args.pty)
         except (OSError, ValueError) as exc:
@@ -92,10 +87,25 @@ def run_ndi(args: argparse.Namespace) -> int:
                 print(f"ndi emulator serial port {emu.pty.path} (ndi://{args.pty})", flush=True)
             while not done.wait(0.2):
                 pass
+    return 0
+
+
+@contextlib.contextmanager
+def _stop_signals() -> Iterator[threading.Event]:
+    """An event that SIGINT and SIGTERM set while inside (the old handlers come back after). An emulator
+    waits on it, so a signal never lands as a KeyboardInterrupt between starting its thread and stopping
+    it, which left the thread running and the process waiting on it for ever."""
+    done = threading.Event()
+
+    def _stop(signum: int, frame: FrameType | None) -> None:
+        done.set()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield done
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    return 0
 
 
 def add_probe_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,22 +123,21 @@ def run_probe(args: argparse.Namespace) -> int:
         scene = scene_from_query({"scene": args.scene, "seed": str(args.seed)})
     except (KeyError, ValueError) as exc:
         raise DeviceConfigError(str(exc)) from None
-    master, slave = os.openpty()
-    tty.setraw(slave)  # clean bytes even for a client that opens the port after the first frames
-    emu = probe_emulator.SerialProbeEmulator.from_scene(
-        master, scene, codec_by_name(args.codec), args.epoch_ns
-    )
-    print(f"probe+serial://{os.ttyname(slave)}?codec={args.codec}", file=sys.stdout, flush=True)
-    emu.start()
-    try:
-        deadline = None if args.seconds is None else time.monotonic() + args.seconds
-        while deadline is None or time.monotonic() < deadline:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        emu.stop()
-        os.close(slave)
+    with _stop_signals() as done:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # clean bytes even for a client that opens the port after the first frames
+        emu = probe_emulator.SerialProbeEmulator.from_scene(
+            master, scene, codec_by_name(args.codec), args.epoch_ns
+        )
+        print(f"probe+serial://{os.ttyname(slave)}?codec={args.codec}", file=sys.stdout, flush=True)
+        try:
+            emu.start()
+            deadline = None if args.seconds is None else time.monotonic() + args.seconds
+            while not done.wait(0.2) and (deadline is None or time.monotonic() < deadline):
+                pass
+        finally:
+            emu.stop()
+            os.close(slave)
     return 0
 
 

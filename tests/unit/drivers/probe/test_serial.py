@@ -149,3 +149,30 @@ def test_baud_option_is_applied(pty_probe: PtyProbe) -> None:
         assert dev.link.baud == 9600
         pty_probe.emu.start()
         assert len(read_distances(dev, 3)) >= 3
+
+
+def test_the_emulator_stops_on_a_signal_the_moment_it_names_its_port() -> None:
+    """A stop signal right after the port line lands while the writer thread starts; it must still end
+    the process at once (as a KeyboardInterrupt there, it left the thread running and the process hung)."""
+    import signal
+    import subprocess
+    import sys
+
+    code = (
+        "import argparse; from seedloc.service.emulate import run_probe; "
+        "run_probe(argparse.Namespace(scene='S1', seed=0, epoch_ns=None, codec='ascii', seconds=30))"
+    )
+    for stop in (signal.SIGINT, signal.SIGTERM):
+        child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        try:
+            assert child.stdout is not None
+            assert child.stdout.readline().startswith("probe+serial://")
+            child.send_signal(stop)
+            rc = child.wait(10)
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
+            if child.stdout is not None:
+                child.stdout.close()
+        assert rc == 0, (stop, rc)
