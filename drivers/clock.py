@@ -42,27 +42,45 @@ class CounterUnwrapper:
         return step
 
 
-class MinOffsetClock:
-    """host = device + min(observed host − device) over the observations whose key is within `window`
-    of the newest (keys: a count or a time). Amortised O(1): a deque of increasing offsets, oldest first.
-    """
+class SlidingMin:
+    """The smallest value pushed with a key within `window` of the newest key (keys: a count or a time).
+    Amortised O(1): a deque of increasing values, oldest first."""
 
     def __init__(self, window: float) -> None:
         self.window = window
-        self._mins: collections.deque[tuple[float, float]] = collections.deque()  # (key, offset)
+        self._mins: collections.deque[tuple[float, float]] = collections.deque()  # (key, value)
 
-    def observe(self, key: float, device: float, host: float) -> None:
-        offset = host - device
+    def push(self, key: float, value: float) -> None:
         mins = self._mins
-        while mins and mins[-1][1] >= offset:
+        while mins and mins[-1][1] >= value:
             mins.pop()
-        mins.append((key, offset))
+        mins.append((key, value))
         while mins[0][0] < key - self.window:
             mins.popleft()
 
+    @property
+    def value(self) -> float:
+        """The minimum; at least one push first."""
+        return self._mins[0][1]
+
+    def clear(self) -> None:
+        self._mins.clear()
+
+
+class MinOffsetClock:
+    """host = device + min(observed host − device) over the observations whose key is within `window`
+    of the newest (keys: a count or a time)."""
+
+    def __init__(self, window: float) -> None:
+        self.window = window
+        self._offsets = SlidingMin(window)
+
+    def observe(self, key: float, device: float, host: float) -> None:
+        self._offsets.push(key, host - device)
+
     def host(self, device: float) -> float:
         """The host time of a device time; at least one observation first."""
-        return device + self._mins[0][1]
+        return device + self._offsets.value
 
     def reset(self) -> None:
-        self._mins.clear()
+        self._offsets.clear()

@@ -54,7 +54,7 @@ from seedloc.drivers.base import (
     UrlOptions,
     no_pose,
 )
-from seedloc.drivers.clock import CounterUnwrapper, MinOffsetClock
+from seedloc.drivers.clock import CounterUnwrapper, MinOffsetClock, SlidingMin
 from seedloc.drivers.ndi import protocol as p
 from seedloc.drivers.ndi.roms import ROM_MAGIC, make_rom
 from seedloc.estimator.geometry import relative_pose
@@ -163,15 +163,27 @@ class _FrameClock:
     window is the best estimate and lets it follow slow drift between the device and host clocks.
     Polling slightly before the predicted frame (see NdiTracker._read) keeps pushing the bound down
     until it meets the real frame boundary, so the stamps are as regular as the device's frames.
+
+    The bound holds only for a reply the device made at once. One answered late (a loaded box) carries
+    the frame of when it answered, newer than the send time allows, and as the window's minimum it
+    stamped every frame early by that delay for a whole window (110 ms for 480 frames, in a full-suite
+    run). So a reply whose round trip exceeds the window's promptest by more than a quarter period is
+    stamped from the fit but not observed (`late_replies`).
     """
 
     def __init__(self, period_ns: float, window: int = 256) -> None:
         self.period_ns = period_ns
         self._fit = MinOffsetClock(window - 1)  # keyed by update count: the last `window` updates
+        self._round_trip = SlidingMin(window - 1)
         self._n = 0
+        self.late_replies = 0
 
-    def update(self, frame_rel: int, sent_ns: int) -> int:
-        self._fit.observe(self._n, frame_rel * self.period_ns, sent_ns)
+    def update(self, frame_rel: int, sent_ns: int, round_trip_ns: int = 0) -> int:
+        self._round_trip.push(self._n, round_trip_ns)
+        if self._n == 0 or round_trip_ns <= self._round_trip.value + self.period_ns / 4:
+            self._fit.observe(self._n, frame_rel * self.period_ns, sent_ns)
+        else:
+            self.late_replies += 1
         self._n += 1
         return round(self._fit.host(frame_rel * self.period_ns))
 
@@ -552,7 +564,9 @@ class NdiTracker(Device):
                 frames.value = (t.frame - self._frame_origin) % p.UINT32
             elif step > 1:
                 self.stats.extra["lost_frames"] = self.stats.extra.get("lost_frames", 0) + step - 1
-            host_ns = self._clock.update(frames.value, sent_ns)
+            host_ns = self._clock.update(frames.value, sent_ns, self._last_arrival_ns - sent_ns)
+            if self._clock.late_replies:
+                self.stats.extra["late_replies"] = self._clock.late_replies
             out.append(_pose_sample(name, t, host_ns))
         result: list[Sample] = [*self._to_frame(out)]
         return result

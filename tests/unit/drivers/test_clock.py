@@ -59,3 +59,24 @@ def test_the_ndi_frame_clock_and_the_probe_stamper_follow_the_fit() -> None:
         offsets.append((read_ns, read_ns - (4_294_000_000 + k * 22_000) * 1000))
         best = min(o for r, o in offsets if r >= read_ns - 500_000_000)
         assert st.stamp(dev_us, read_ns) == max((4_294_000_000 + k * 22_000) * 1000 + best, read_ns - 10**9)
+
+
+def test_a_late_reply_does_not_pull_the_ndi_stamps_early() -> None:
+    """A reply the tracker made 110 ms after the poll was sent carries that later frame; taken as a bound
+    it stamped the next window of frames 110 ms early. Its long round trip keeps it out of the fit."""
+    period = 1e9 / 60
+
+    def run(late_round_trip_ns: int) -> tuple[list[float], int]:
+        clock, errors_ms = _FrameClock(period, window=64), []
+        for f in range(200):
+            sent = f * period + 1e6  # polled 1 ms after frame f, answered at once (0.5 ms)...
+            frame, round_trip = f, 500_000
+            if f == 50:  # ...but this one: answered 110 ms late, with the frame of then
+                frame, round_trip = f + 6, late_round_trip_ns
+            errors_ms.append((clock.update(frame, round(sent), round_trip) - frame * period) * 1e-6)
+        return errors_ms[51:], clock.late_replies
+
+    errors, late = run(110_500_000)
+    assert late == 1 and max(abs(e) for e in errors) < 1.5
+    errors, late = run(500_000)  # the same reply with a prompt round trip: what the fit used to see
+    assert late == 0 and min(errors) < -99.0
