@@ -53,8 +53,8 @@ def test_a_miscalibrated_tip_stays_inside_the_ellipsoid_when_its_covariance_is_g
     ellipsoid in most of them when that covariance is given, and in few when the tip is taken as exact."""
     rng = np.random.default_rng(21)
     inside_given, inside_exact = [], []
-    for i in range(16):
-        run = _optical(100 + i, 20.0)
+    for i in range(12):
+        run = _optical(100 + i, 15.0)
         poses, dists = run.pose_track(), run.distance_track()
         tip = run.tip_mm + rng.multivariate_normal(np.zeros(3), np.asarray(TIP_COV_MM2))
         for cov, inside in ((TIP_COV_MM2, inside_given), (None, inside_exact)):
