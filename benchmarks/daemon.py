@@ -182,6 +182,12 @@ def _parser() -> argparse.ArgumentParser:
         help="run the daemon with the systemd unit's allocator "
         "settings (the MALLOC_* of systemd/seedloc.service), as deployed; without it, glibc's defaults",
     )
+    ap.add_argument(
+        "--keep",
+        action="store_true",
+        help="keep the run's folder (config, daemon log, recording) and print its path; without it the "
+        "folder is removed at the end, unless the run failed",
+    )
     return ap
 
 
@@ -374,6 +380,20 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
     setup = _setup(args)
+    try:
+        _run_and_report(args, setup)
+    except BaseException:
+        print(f"the run failed; its folder (config, logs, recording) is kept: {setup.work}", file=sys.stderr)
+        raise
+    if args.keep:
+        print(f"the run's folder (config, logs, recording): {setup.work}", file=sys.stderr)
+    else:
+        shutil.rmtree(setup.work, ignore_errors=True)
+    return 0
+
+
+def _run_and_report(args: argparse.Namespace, setup: Setup) -> None:
+    """Run the daemon, measure it and print every figure; the table row last."""
     load0 = os.getloadavg()[0]
     w = _run(args, setup)
     lat_ms = np.asarray(w.lat) * 1e3
@@ -392,7 +412,6 @@ def main(argv: list[str] | None = None) -> int:
         f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(w.steady) * 1e3, 99):.2f} | {rate:.1f} | "
         f"{cpu_pct:.1f} % | {rss:.0f} MB | {st['dropped_samples']} |"
     )
-    return 0
 
 
 if __name__ == "__main__":
