@@ -122,8 +122,7 @@ def evaluate(run: Run, live: bool = True, live_seconds: float = 30.0) -> dict[st
 
 def _tip_cov(run: Run) -> tuple[tuple[float, float, float], ...] | None:
     """The tip covariance the user configures with the tip it has (None: the tip is exact)."""
-    c = run.tip_cov_mm2
-    return None if c is None else tuple((float(r[0]), float(r[1]), float(r[2])) for r in c)
+    return None if run.tip_cov_mm2 is None else solve.tip_cov_rows(run.tip_cov_mm2)
 
 
 def _evaluate_live(run: Run, poses: PoseTrack, dists: DistanceTrack, seconds: float) -> dict[str, Any]:

@@ -49,9 +49,8 @@ FloatArray = NDArray[np.float64]
 class LiveConfig:
     tip_mm: tuple[float, float, float]
     spec: NoiseSpec = field(default_factory=NoiseSpec)
-    tip_cov_mm2: tuple[tuple[float, float, float], ...] | None = (
-        None  # the tip's uncertainty (solve.SolveOptions)
-    )
+    # The tip's own uncertainty (marker frame, mm²; solve.SolveOptions.tip_cov_mm2).
+    tip_cov_mm2: tuple[tuple[float, float, float], ...] | None = None
     time_offset_s: float = 0.0
     tracking: bool = False
     reanchor_every: int = 10

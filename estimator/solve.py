@@ -94,6 +94,12 @@ def check_tip_covariance(c: object) -> FloatArray:
     return a
 
 
+def tip_cov_rows(c: object) -> tuple[tuple[float, float, float], ...]:
+    """A tip covariance (any 3×3 array-like) checked and as the rows SolveOptions and LiveConfig hold."""
+    a = check_tip_covariance(c)
+    return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
+
+
 @dataclass(frozen=True)
 class Fit:
     """Outcome of one IRLS solve: parameters, covariance, residuals and their robust statistics."""

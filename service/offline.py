@@ -157,12 +157,8 @@ def _options(
         robust=not args.no_robust,
         time_offset_s=tau,
         tau_prior_s=tau_prior_s,
-        tip_cov_mm2=None if tip_cov_mm2 is None else _rows(tip_cov_mm2),
+        tip_cov_mm2=None if tip_cov_mm2 is None else solve.tip_cov_rows(tip_cov_mm2),
     )
-
-
-def _rows(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
-    return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
 
 
 def _load(args: argparse.Namespace) -> tuple[PoseTrack, DistanceTrack]:

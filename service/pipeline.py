@@ -104,7 +104,7 @@ class Calibration:
     def tip_cov_mm2(self) -> tuple[tuple[float, float, float], ...] | None:
         """The tip's covariance from its calibration (detail's tip_covariance_mm2), None if not known."""
         c = self.detail.get("tip_covariance_mm2")
-        return None if c is None else tuple((float(r[0]), float(r[1]), float(r[2])) for r in c)
+        return None if c is None else solve.tip_cov_rows(c)
 
     def as_dict(self) -> dict[str, Any]:
         return {
