@@ -10,6 +10,7 @@
 - navigation, replay: a scene's pointer navigated, a LiveFilter fed in time order (a benchmark and its tests)
 - streaming, figures: a driver read for a while; percentiles as the benchmarks print them
 - procstat, soak: a process's CPU and RSS; the fault campaign
+- devices: distances read from an open probe, a probe+emu:// device's backend, a reader's outage events
 
 Both import it with the repository root on sys.path (pytest's pythonpath, `python -m benchmarks.x`).
 """
