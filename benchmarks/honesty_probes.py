@@ -1,0 +1,130 @@
+"""Follow-up probes of the honesty benchmark's families (docs/benchmarks.md, issue 12), on its own seeds:
+
+    .venv/bin/python -m benchmarks.honesty_probes prefix --family drift --runs 50 --spans 15,30,60
+    .venv/bin/python -m benchmarks.honesty_probes tip --runs 50
+    .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
+        [--no-noise-learning]
+
+- prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
+  Mahalanobis². What the live filter adopts at those times.
+- tip: the tip-error family solved WITHOUT the tip's covariance (the estimator before it was counted).
+- eiv: the batch with and without the EIV correction, against the plain solver; the correction's shift s
+  against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²). --linear: linear tip
+  interpolation only (no cubic); --no-noise-learning: the configured noise, not learned from residuals.
+  These two patch module constants of the estimator for the run (an ablation, not an option of seedloc).
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import sys
+
+import numpy as np
+
+from benchmarks.honesty import _mahalanobis2, _run_seed, machine
+from seedloc.estimator import solve, sync
+from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from testkit.acquisition import Run, generate
+from testkit.baselines import plain_solve
+
+CHI2_3_95 = 7.81
+
+
+def _run(family: str, index: int) -> Run:
+    return generate(family, np.random.default_rng(_run_seed(family, index)), 60.0)
+
+
+def _prefix(args: tuple[str, int, list[float]]) -> list[float]:
+    family, index, spans = args
+    run = _run(family, index)
+    poses, dists = run.pose_track(), run.distance_track()
+    t0 = float(min(poses.t_s[0], dists.t_s[0]))
+    out = []
+    for span in spans:
+        pm, dm = poses.t_s <= t0 + span, dists.t_s <= t0 + span
+        p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
+        d = DistanceTrack(dists.t_s[dm], dists.d_mm[dm])
+        sol = solve.localize(
+            p, d, run.tip_in_use_mm, solve.SolveOptions(spec=run.configured, time_offset_s=None)
+        )
+        out.append(_mahalanobis2(sol.seed_mm - run.seed_mm, sol.covariance_mm2))
+    return out
+
+
+def _tip(index: int) -> float:
+    run = _run("tip-error", index)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
+    sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_in_use_mm, opts)
+    return _mahalanobis2(sol.seed_mm - run.seed_mm, sol.covariance_mm2)
+
+
+def _eiv(args: tuple[str, int, float | None]) -> list[float]:
+    family, index, tau = args
+    run = _run(family, index)
+    poses, dists = run.pose_track(), run.distance_track()
+    with_eiv = solve.localize(
+        poses, dists, run.tip_in_use_mm, solve.SolveOptions(spec=run.configured, time_offset_s=tau)
+    )
+    without = solve.localize(
+        poses, dists, run.tip_in_use_mm, solve.SolveOptions(spec=run.configured, time_offset_s=tau, eiv=False)
+    )
+    plain = plain_solve(poses, dists, run.tip_in_use_mm)["seed_mm"]
+    return [*(without.seed_mm - run.seed_mm), *(with_eiv.seed_mm - without.seed_mm), *(plain - run.seed_mm)]
+
+
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("probe", choices=("prefix", "tip", "eiv"))
+    ap.add_argument("--family", default="drift", help="honesty family (prefix, eiv; default drift)")
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--spans", default="15,30,60", help="prefix: seconds, comma-separated")
+    ap.add_argument("--tau-fixed", action="store_true", help="eiv: τ fixed at 0 instead of solved")
+    ap.add_argument("--linear", action="store_true", help="eiv: linear tip interpolation only")
+    ap.add_argument("--no-noise-learning", action="store_true", help="eiv: the configured noise only")
+    a = ap.parse_args(argv)
+    m = machine()
+    print(f"machine: {m['platform']}, nproc {m['nproc']}, load average {m['loadavg']}; {m['estimator']}")
+    print("command: python -m benchmarks.honesty_probes " + " ".join(sys.argv[1:] if argv is None else argv))
+    if a.linear:
+        sync.CUBIC_MAX_SPAN = 0.0  # forked workers inherit it
+    if a.no_noise_learning:
+        solve.NOISE_ROUNDS = 0
+    with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
+        if a.probe == "prefix":
+            spans = [float(s) for s in a.spans.split(",")]
+            m2 = np.array(pool.map(_prefix, [(a.family, i, spans) for i in range(a.runs)]))
+            for k, span in enumerate(spans):
+                print(
+                    f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2[:, k] <= CHI2_3_95):.2f}, "
+                    f"mean Mahalanobis² {m2[:, k].mean():.2f}"
+                )
+        elif a.probe == "tip":
+            m2 = np.array(pool.map(_tip, range(a.runs)))
+            print(
+                f"tip-error without the tip covariance, {a.runs} runs: coverage {np.mean(m2 <= CHI2_3_95):.2f}, "
+                f"mean Mahalanobis² {m2.mean():.1f}"
+            )
+        else:
+            tau = 0.0 if a.tau_fixed else None
+            r = np.array(pool.map(_eiv, [(a.family, i, tau) for i in range(a.runs)]))
+            e, s, p = r[:, :3], r[:, 3:6], r[:, 6:]
+            cos = np.sum(e * s, axis=1) / np.maximum(
+                np.linalg.norm(e, axis=1) * np.linalg.norm(s, axis=1), 1e-300
+            )
+            print(
+                f"{a.family}, {a.runs} runs: RMS with EIV {_rms(e + s):.4f} mm, without {_rms(e):.4f}, plain "
+                f"{_rms(p):.4f}; shift median {np.median(np.linalg.norm(s, axis=1)):.4f} mm, mean cos(e, s) "
+                f"{np.mean(cos):.2f}, 2·E[e·s] {2 * np.mean(np.sum(e * s, axis=1)):.1e} mm², "
+                f"E|s|² {np.mean(np.sum(s * s, axis=1)):.1e} mm²"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
