@@ -301,6 +301,9 @@ class _Model(_RangeFit):
             self.pairs = self.pairs.subset(keep)
             self.t_dist = dist.t_s[self.pairs.index]
         self.m = quality.shared_pose_counts(self.pairs.nearest)
+        # What learn_noise takes as its prior every round: the configured noise and the tracker's own
+        # per-pose covariances, never a previous round's estimate (that would count the data twice).
+        self.noise_prior = (opts.spec, self.pairs.cov_p_mm2, self.pairs.cov_r_rad2)
         self.n_params = 3 + (3 if fit_tip else 0) + (1 if fit_tau else 0)
         self.n_data = len(self.pairs)
         self._sig: FloatArray = np.zeros((0, 3, 3))
@@ -357,9 +360,7 @@ class _Model(_RangeFit):
             pr.d_gain,
             pr.noise_gain,
             w,
-            self.opts.spec,
-            pr.cov_p_mm2,
-            pr.cov_r_rad2,
+            *self.noise_prior,
             TRIM_VAR,
         )
         self.opts = replace(self.opts, spec=learned)

@@ -252,6 +252,24 @@ def test_noise_components_are_learned_from_the_residuals() -> None:
     assert np.linalg.norm(sol.seed_mm - cam.seed_mm) < 3 * np.sqrt(np.trace(sol.covariance_mm2))
 
 
+def test_every_round_of_noise_learning_starts_from_the_configured_prior() -> None:
+    """The batch learns the noise, re-fits and learns again: every round's prior is the configured noise.
+    Were it the previous round's estimate, the same residuals would count again each round and the pose
+    variances drift away (here from the true 0.1 mm to 0.26 mm in four rounds on the same residuals)."""
+    run = _run("optical", 3, 30.0)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s)
+    poses = run.pose_track().valid_only()
+    model = solve._Model(poses, run.distance_track(), run.tau_s, opts, False, False, run.tip_mm)
+    x = solve._irls(model, run.seed_mm, True, 20).x
+    rounds = []
+    for _ in range(4):  # the same residuals each time: the estimate settles, it does not walk
+        model.learn_noise(x, None)
+        s = model.opts.spec
+        rounds.append([s.sigma_d_mm, *s.sigma_p_mm, s.sigma_r_deg])
+    assert np.allclose(rounds[-1], rounds[-2], rtol=1e-3)
+    assert max(rounds[-1][1:4]) < 0.2
+
+
 def test_live_covariance_carries_the_time_offset_uncertainty() -> None:
     """The live filter publishes a covariance marginal over τ: the same stream with τ's prior made exact
     publishes a smaller one."""
