@@ -4,6 +4,8 @@
     .venv/bin/python -m benchmarks.honesty_probes tip --runs 50
     .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
         [--no-noise-learning]
+    .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
+        [--rotation-prior-weight 0.33]
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
@@ -12,6 +14,9 @@
   against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²). --linear: linear tip
   interpolation only (no cubic); --no-noise-learning: the configured noise, not learned from residuals.
   These two patch module constants of the estimator for the run (an ablation, not an option of seedloc).
+- batch: the batch (τ solved) alone: RMS, coverage, mean Mahalanobis², the learned noise's medians. --noise-prior-sd and
+  --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
+  width) for the run, for any probe.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import sys
 import numpy as np
 
 from benchmarks.honesty import _mahalanobis2, _run_seed, machine
-from seedloc.estimator import solve, sync
+from seedloc.estimator import quality, solve, sync
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from testkit.acquisition import Run, generate
 from testkit.baselines import plain_solve
@@ -73,13 +78,21 @@ def _eiv(args: tuple[str, int, float | None]) -> list[float]:
     return [*(without.seed_mm - run.seed_mm), *(with_eiv.seed_mm - without.seed_mm), *(plain - run.seed_mm)]
 
 
+def _batch(args: tuple[str, int]) -> list[float]:
+    run = _run(*args)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
+    sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_in_use_mm, opts)
+    e, n = sol.seed_mm - run.seed_mm, sol.noise
+    return [float(e @ e), _mahalanobis2(e, sol.covariance_mm2), n.sigma_d_mm, *n.sigma_p_mm, n.sigma_r_deg]
+
+
 def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=("prefix", "tip", "eiv"))
+    ap.add_argument("probe", choices=("prefix", "tip", "eiv", "batch"))
     ap.add_argument("--family", default="drift", help="honesty family (prefix, eiv; default drift)")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=2)
@@ -87,6 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tau-fixed", action="store_true", help="eiv: τ fixed at 0 instead of solved")
     ap.add_argument("--linear", action="store_true", help="eiv: linear tip interpolation only")
     ap.add_argument("--no-noise-learning", action="store_true", help="eiv: the configured noise only")
+    ap.add_argument(
+        "--noise-prior-sd", type=float, default=None, help="quality.NOISE_PRIOR_REL_SD for the run"
+    )
+    ap.add_argument(
+        "--rotation-prior-weight", type=float, default=None, help="quality.ROTATION_PRIOR_WEIGHT for the run"
+    )
     a = ap.parse_args(argv)
     m = machine()
     print(f"machine: {m['platform']}, nproc {m['nproc']}, load average {m['loadavg']}; {m['estimator']}")
@@ -95,6 +114,10 @@ def main(argv: list[str] | None = None) -> int:
         sync.CUBIC_MAX_SPAN = 0.0  # forked workers inherit it
     if a.no_noise_learning:
         solve.NOISE_ROUNDS = 0
+    if a.noise_prior_sd is not None:
+        quality.NOISE_PRIOR_REL_SD = a.noise_prior_sd
+    if a.rotation_prior_weight is not None:
+        quality.ROTATION_PRIOR_WEIGHT = a.rotation_prior_weight
     with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
         if a.probe == "prefix":
             spans = [float(s) for s in a.spans.split(",")]
@@ -104,6 +127,14 @@ def main(argv: list[str] | None = None) -> int:
                     f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2[:, k] <= CHI2_3_95):.2f}, "
                     f"mean Mahalanobis² {m2[:, k].mean():.2f}"
                 )
+        elif a.probe == "batch":
+            r = np.array(pool.map(_batch, [(a.family, i) for i in range(a.runs)]))
+            print(
+                f"{a.family}, {a.runs} runs: RMS {np.sqrt(r[:, 0].mean()):.4f} mm, coverage "
+                f"{np.mean(r[:, 1] <= CHI2_3_95):.2f}, mean Mahalanobis² {r[:, 1].mean():.2f}; learned noise "
+                f"(medians): σ_d {np.median(r[:, 2]):.3f} mm, σ_p {np.round(np.median(r[:, 3:6], axis=0), 3)} mm, "
+                f"σ_r {np.median(r[:, 6]):.3f}°"
+            )
         elif a.probe == "tip":
             m2 = np.array(pool.map(_tip, range(a.runs)))
             print(
