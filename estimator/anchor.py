@@ -81,6 +81,16 @@ class TauState:
 
 
 @dataclass(frozen=True)
+class TipState:
+    """The tip in use (marker frame, mm), its covariance (None: taken as exact) and when it was last
+    stepped: the calibration's, then refined by the readings (_step_tip) with the calibration as prior."""
+
+    tip_mm: FloatArray
+    cov_mm2: FloatArray | None
+    stepped_t: float
+
+
+@dataclass(frozen=True)
 class Tracking:
     """Tracking mode's window: where it starts, a suspected or detected step, the seed's drift, and the
     anchors the window's prior is drawn from (t, seed, velocity, covariance)."""
@@ -98,7 +108,7 @@ class AnchorInput:
     """What the filter knew when the anchor was due (time t)."""
 
     cfg: LiveConfig
-    tip: FloatArray
+    tip_state: TipState
     opts: solve.SolveOptions
     t: float
     pairs: Pairs  # every pair so far (trimmed), with their tips and tip covariances
@@ -116,6 +126,10 @@ class AnchorInput:
     eiv_shift: FloatArray
     tau: TauState
     tracking: Tracking
+
+    @property
+    def tip(self) -> FloatArray:
+        return self.tip_state.tip_mm
 
 
 @dataclass(frozen=True)
@@ -154,6 +168,7 @@ class AnchorResult:
     learned_sigs: FloatArray | None  # ...and, if learned here, the snapshot's tip covariances with it
     eiv_shift: FloatArray
     tau: TauState
+    tip: TipState  # the tip from now on: when it moved, `repaired` pairs every reading with it
     repaired: Repaired | None
     solved: Solved | None
 
@@ -189,7 +204,7 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
     """The warm-started robust batch over the snapshot's pairs (see live.py's module docstring)."""
     tracking, batch = _window(a)
     nothing = AnchorResult(
-        a, tracking, False, a.spec, a.noise_learned_t, None, a.eiv_shift, a.tau, None, None
+        a, tracking, False, a.spec, a.noise_learned_t, None, a.eiv_shift, a.tau, a.tip_state, None, None
     )
     if len(batch.pairs) < a.cfg.min_pairs:
         return nothing
@@ -202,15 +217,16 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
         return nothing
     batch, fit, bad, n_gated_out = gated
     opts, spec, learned_t, learned_sigs, eiv_shift = _noise(a, batch, fit)
-    x_anchor, tau, repaired = _step_time_offset(a, opts, spec, learned_t, fit, bad)
+    x_tip, tip = _step_tip(a, opts, batch, fit)
+    x_anchor, tau, repaired = _step_time_offset(a, opts, spec, learned_t, fit, bad, x_tip, tip)
     # Marginal over τ (the seed moves by ∂s/∂τ for every second τ is off) and over the EIV correction.
     cov = (
         fit.cov[:3, :3]
         + np.outer(tau.gain, tau.gain) * tau.sd**2
         + solve.EIV_REL_SD**2 * np.outer(eiv_shift, eiv_shift)
     )
-    if a.opts.tip_cov_mm2 is not None:  # and over the tip's own uncertainty, as the batch (solve.tip_term)
-        cov = cov + solve.tip_term(batch.model(a), fit, a.opts.tip_cov_mm2)[:3, :3]
+    if tip.cov_mm2 is not None:  # and over the tip's own uncertainty (solve.tip_term; _step_tip)
+        cov = cov + solve.tip_term(batch.model(a), fit, tip.cov_mm2)[:3, :3]
     cov = 0.5 * (cov + cov.T)
     if batch.t_ref is not None:
         velocity = fit.x[3:6].copy()
@@ -227,7 +243,9 @@ def solve_anchor(a: AnchorInput) -> AnchorResult:
     # moved the seed along them between anchors (S2, 12 seeds: error at 120 s 0.39 → 0.29 mm).
     ekf_cov = 0.5 * (fit.cov[:3, :3] + fit.cov[:3, :3].T)
     solved = Solved(np.asarray(x_anchor, dtype=float), cov, ekf_cov, scale, len(batch.pairs), view)
-    return AnchorResult(a, tracking, True, spec, learned_t, learned_sigs, eiv_shift, tau, repaired, solved)
+    return AnchorResult(
+        a, tracking, True, spec, learned_t, learned_sigs, eiv_shift, tau, tip, repaired, solved
+    )
 
 
 def _window(a: AnchorInput) -> tuple[Tracking, _Batch]:
@@ -351,27 +369,79 @@ def _step_time_offset(
     learned_t: float,
     fit: solve.Fit,
     bad: NDArray[np.int64],
+    x: FloatArray,
+    tip: TipState,
 ) -> tuple[FloatArray, TauState, Repaired | None]:
     """Every tau_period_s, a step of τ (_tau_step). τ moves, and every reading is re-paired there, when
-    the step is more than tau_repair_s and its sd. Returns the seed at the τ now in use, τ's state, and
-    the re-pairing."""
-    cfg, x, old = a.cfg, fit.x[:3], a.tau
+    the step is more than tau_repair_s and its sd. x and tip: the seed and tip after _step_tip (a tip that
+    moved re-pairs every reading too). Returns the seed at the τ now in use, τ's state, and the
+    re-pairing."""
+    cfg, old = a.cfg, a.tau
+    learned = learned_t > -np.inf
+    retip = (
+        None
+        if tip is a.tip_state
+        else repair(a.poses, a.dists, old.tau, tip.tip_mm, spec, learned, cfg.max_gap_s)
+    )
     if cfg.tracking or a.n_pairs < cfg.min_tau_pairs or a.t - old.stepped_t < cfg.tau_period_s:
-        return np.asarray(x), old, None
+        return np.asarray(x), old, retip
     step = _tau_step(a, opts, fit, bad)
     if step is None:
-        return np.asarray(x), dataclasses.replace(old, stepped_t=a.t), None
+        return np.asarray(x), dataclasses.replace(old, stepped_t=a.t), retip
     move, sd, gain = step
     tau = TauState(old.tau, sd, sd < solve.TAU_IDENTIFIED_FRACTION * cfg.time_offset_sd_s, a.t, gain)
     # The window's fit only measures how τ moves the seed: the anchor (all pairs) stays the estimate.
-    learned = learned_t > -np.inf
     if abs(move) > max(cfg.tau_repair_s, sd):
         new_tau = float(np.clip(old.tau + move, -1.0, 1.0))
-        rep = repair(a.poses, a.dists, new_tau, a.tip, spec, learned, cfg.max_gap_s)
+        rep = repair(a.poses, a.dists, new_tau, tip.tip_mm, spec, learned, cfg.max_gap_s)
         return np.asarray(x + gain * move), dataclasses.replace(tau, tau=new_tau), rep
     # Re-pair at the same τ all the same: readings paired linearly while they were the newest now have
     # the poses after them, and their tips are interpolated as the batch does (PoseTrack.tip_weights).
-    return np.asarray(x), tau, repair(a.poses, a.dists, old.tau, a.tip, spec, learned, cfg.max_gap_s)
+    rep = retip or repair(a.poses, a.dists, old.tau, tip.tip_mm, spec, learned, cfg.max_gap_s)
+    return np.asarray(x), tau, rep
+
+
+def _step_tip(
+    a: AnchorInput, opts: solve.SolveOptions, batch: _Batch, fit: solve.Fit
+) -> tuple[FloatArray, TipState]:
+    """Every tau_period_s, when the tip's covariance is configured: one Gauss–Newton step in (seed, tip)
+    over the anchor's pairs, with the calibrated tip as the tip's prior, as the batch solves them jointly
+    (solve._final_with_tip). Returns the seed at the new tip, and the tip's state: the new tip and its
+    covariance after the readings. With that covariance, the fixed-tip anchors' solve.tip_term gives the
+    joint fit's marginal covariance of the seed (block inversion: H_ss⁻¹ + A Σ_t|data Aᵀ)."""
+    cfg, old, x = a.cfg, a.tip_state, fit.x[:3]
+    if (
+        cfg.tip_cov_mm2 is None
+        or cfg.tracking
+        or a.n_pairs < cfg.min_tau_pairs
+        or a.t - old.stepped_t < cfg.tau_period_s
+        or quality.r95(fit.cov[:3, :3]) > NOISE_MAX_R95_MM  # an early basin would drag the tip along
+    ):
+        return np.asarray(x), old
+    model = batch.model(a, opts)
+    z, jac, _, _, _ = model.evaluate(fit.x)
+    nd = model.n_data
+    jt = -np.einsum("nji,nj->ni", batch.pairs.R, jac[:nd, :3])  # ∂z/∂t = −Rᵀ ∂z/∂s (solve.tip_sensitivity)
+    whiten = solve._whitener(np.asarray(cfg.tip_cov_mm2, dtype=float))
+    p = jac.shape[1]
+    full = np.zeros((len(z) + 3, p + 3))
+    full[: len(z), :p] = jac
+    full[:nd, p:] = jt
+    full[len(z) :, p:] = whiten
+    zf = np.r_[z, whiten @ (a.tip - np.asarray(cfg.tip_mm, dtype=float))]
+    k = max(fit.scale, 1.0)
+    w = np.r_[1.0 / (1.0 + (z[:nd] / (solve.CAUCHY_C * k)) ** 2), np.ones(len(zf) - nd)]
+    h = full.T @ (w[:, None] * full)
+    try:
+        step = -np.linalg.solve(h, full.T @ (w * zf))
+    except np.linalg.LinAlgError:
+        return np.asarray(x), dataclasses.replace(old, stepped_t=a.t)
+    spread = solve.line_of_sight_spread(model.last_ranges) if opts.eiv else None
+    cov = solve._covariance(zf, full, k, nd, True, batch.pairs.t_s, spread)
+    cov_t = 0.5 * (cov[p:, p:] + cov[p:, p:].T)
+    if not np.all(np.isfinite(step)) or not np.all(np.isfinite(cov_t)):
+        return np.asarray(x), dataclasses.replace(old, stepped_t=a.t)
+    return np.asarray(x + step[:3]), TipState(np.asarray(a.tip + step[p:], dtype=float), cov_t, a.t)
 
 
 def _tau_step(

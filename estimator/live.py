@@ -35,7 +35,15 @@ from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
 
 from seedloc.estimator import anchor, quality, solve
-from seedloc.estimator.anchor import AnchorResult, AnchorView, Guidance, LiveState, TauState, Tracking
+from seedloc.estimator.anchor import (
+    AnchorResult,
+    AnchorView,
+    Guidance,
+    LiveState,
+    TauState,
+    TipState,
+    Tracking,
+)
 from seedloc.estimator.buffers import Grow, RawSamples
 from seedloc.estimator.quality import NoiseSpec, StopRule
 from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack, pair_one, pair_streams
@@ -182,7 +190,6 @@ class LiveFilter:
         Either way an anchor is adopted at the next anchor point, so the estimates are the same."""
         self.cfg = config
         self._executor = executor
-        self.tip = np.asarray(config.tip_mm, dtype=float)
         self.opts = solve.SolveOptions(
             spec=config.spec,
             time_offset_s=config.time_offset_s,
@@ -195,6 +202,8 @@ class LiveFilter:
     def reset(self) -> None:
         """Forget everything (new acquisition), keep the configuration."""
         self._raw = RawSamples()
+        cov_t = None if self.cfg.tip_cov_mm2 is None else np.asarray(self.cfg.tip_cov_mm2, dtype=float)
+        self._tip_state = TipState(np.asarray(self.cfg.tip_mm, dtype=float), cov_t, -np.inf)
         self._next_dist = 0  # first distance not yet paired (distance-time pairing)
         self._since_unpaired_check = 0
         self._pairs: list[Pairs] = []
@@ -219,6 +228,12 @@ class LiveFilter:
         self._n_gated = 0
         self._last_t = -np.inf
         self._last: LiveEstimate | None = None
+
+    @property
+    def tip(self) -> FloatArray:
+        """The tip in use (marker frame, mm): the configured one, refined by the anchors when its
+        covariance is configured (anchor._step_tip)."""
+        return self._tip_state.tip_mm
 
     @property
     def tau(self) -> float:
@@ -503,7 +518,7 @@ class LiveFilter:
         s = self._solved
         return anchor.AnchorInput(
             cfg=self.cfg,
-            tip=self.tip,
+            tip_state=self._tip_state,
             opts=self.opts,
             t=t,
             pairs=self._all_pairs(),
@@ -532,6 +547,7 @@ class LiveFilter:
         self._tracking = res.tracking
         self._eiv_shift = res.eiv_shift
         self._tau = res.tau
+        self._tip_state = res.tip  # before any re-pairing below: the pairs since the snapshot use it
         if res.learned_sigs is not None:
             self.spec = res.spec
             self.opts = dataclasses.replace(self.opts, spec=res.spec)

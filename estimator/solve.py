@@ -100,6 +100,12 @@ def tip_cov_rows(c: object) -> tuple[tuple[float, float, float], ...]:
     return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
 
 
+def _whitener(cov: FloatArray, floor_mm: float = 1e-4) -> FloatArray:
+    """W with Wᵀ W = cov⁻¹: a prior's rows. A direction the covariance calls exact is held to floor_mm."""
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    return np.asarray((v / np.sqrt(np.maximum(w, floor_mm**2))).T, dtype=float)
+
+
 @dataclass(frozen=True)
 class Fit:
     """Outcome of one IRLS solve: parameters, covariance, residuals and their robust statistics."""
@@ -193,8 +199,20 @@ class SeedSolution:
     noise: NoiseSpec  # the noise components in use: learned from the residuals, the configured as prior
     time_offset_identified: bool | None = None  # None: τ was given, not solved
     diagnostics: Diagnostics | None = field(default=None, repr=False, compare=False)
+    # The tip (marker frame) as the readings refined it from its calibration (SolveOptions.tip_cov_mm2)
+    # and its covariance after them; None where the tip was taken as exact.
+    tip_mm: FloatArray | None = None
+    tip_covariance_mm2: FloatArray | None = None
 
     def as_dict(self) -> dict[str, object]:
+        tip = (
+            {}
+            if self.tip_mm is None or self.tip_covariance_mm2 is None
+            else {
+                "tip_mm": self.tip_mm.tolist(),
+                "tip_covariance_mm2": self.tip_covariance_mm2.tolist(),
+            }
+        )
         return {
             "seed_mm": self.seed_mm.tolist(),
             "covariance_mm2": self.covariance_mm2.tolist(),
@@ -210,6 +228,7 @@ class SeedSolution:
             "gdop": self.gdop,
             "cond": self.condition,
             "coverage_cells": int(quality.covered(self.cells)),
+            **tip,
         }
 
 
@@ -282,10 +301,14 @@ class _Model(_RangeFit):
         fit_tip: bool,
         fit_tau: bool,
         tip_mm: FloatArray | None,
+        tip_cov_mm2: FloatArray | None = None,
     ) -> None:
         self.poses, self.dist, self.opts = poses, dist, opts
         self.fit_tip, self.fit_tau = fit_tip, fit_tau
         self.tip_fixed = None if tip_mm is None else np.asarray(tip_mm, dtype=float)
+        # With fit_tip, tip_cov_mm2 makes tip_mm a prior (three pseudo-measurement rows): the tip is
+        # refined by the readings as far as they tell it, and held by its calibration where they do not.
+        self.tip_whiten = None if tip_cov_mm2 is None else _whitener(tip_cov_mm2)
         # Every reading is paired with the pose interpolated at its time, also when poses come slower:
         # interpolation halves a slow camera's noise between frames, and the sandwich covariance counts
         # the readings that share a frame's error (pairing at the poses instead cost 0.3 mm on
@@ -386,6 +409,11 @@ class _Model(_RangeFit):
             row[0, -1] = 1.0 / self.opts.tau_prior_sd_s
             z = np.r_[z, (tau - self.opts.tau_prior_s) / self.opts.tau_prior_sd_s]
             jac = np.vstack([jac, row])
+        if self.fit_tip and self.tip_whiten is not None and self.tip_fixed is not None:
+            rows = np.zeros((3, jac.shape[1]))
+            rows[:, 3:6] = self.tip_whiten
+            z = np.r_[z, self.tip_whiten @ (t - self.tip_fixed)]
+            jac = np.vstack([jac, rows])
         return z, jac, resid, u, r
 
 
@@ -900,6 +928,8 @@ def _summarise_seed(
         noise=model.opts.spec,
         time_offset_identified=identified,
         diagnostics=_diagnostics(model, fit, inl, profile or []),
+        tip_mm=fit.x[3:6].copy() if model.fit_tip else None,
+        tip_covariance_mm2=0.5 * (fit.cov[3:6, 3:6] + fit.cov[3:6, 3:6].T) if model.fit_tip else None,
     )
 
 
@@ -945,7 +975,7 @@ def localize(
     if tau_fixed is not None:
         fit = _prefer_in_front(base, _irls(base, x0, opts.robust, opts.max_iter), tip, opts)
         _, base, fit = _gate_until_clean(poses, distances, tau_fixed, opts, tip, base, fit)
-        fit = _with_tip_term(base, _final(base, fit.x, opts), opts)
+        base, fit = _final_with_tip(base, fit.x, opts)
         return _summarise_seed(base, fit, opts, tau_fixed, None)
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
     best_tau, best_s, profile = _tau_profile(poses, distances, opts, base, x0, tip, 10)
@@ -955,7 +985,7 @@ def localize(
     best_s = f.x
     model = _Model(gated, distances, best_tau, opts, False, True, tip)
     _require_pairs(model, opts)
-    fit = _with_tip_term(model, _final(model, np.r_[best_s, best_tau], opts), opts)
+    model, fit = _final_with_tip(model, np.r_[best_s, best_tau], opts)
     tau = float(fit.x[-1])
     sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))), profile)
     return sol
@@ -982,11 +1012,17 @@ def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:
     return replace(fit, cov=fit.cov + EIV_REL_SD**2 * np.outer(shift, shift))
 
 
-def _with_tip_term(model: _Model, fit: Fit, opts: SolveOptions) -> Fit:
-    """The fit's covariance marginal over the tip's own uncertainty, when one is configured."""
-    if opts.tip_cov_mm2 is None or model.fit_tip:
-        return fit
-    return replace(fit, cov=fit.cov + tip_term(model, fit, opts.tip_cov_mm2))
+def _final_with_tip(model: _Model, x0: FloatArray, opts: SolveOptions) -> tuple[_Model, Fit]:
+    """_final, with the tip a parameter when its covariance is given (SolveOptions.tip_cov_mm2): the
+    calibrated tip is then the tip's prior, the readings refine it as far as they tell it (a tilted probe
+    shows a tip error across its axis; along it the error is a range offset and stays the prior's), and
+    the seed's covariance is marginal over the tip. Returns the model solved and its fit ([s, t, τ])."""
+    if opts.tip_cov_mm2 is None or model.fit_tip or model.tip_fixed is None:
+        return model, _final(model, x0, opts)
+    tip = model.tip_fixed
+    cov_t = np.asarray(opts.tip_cov_mm2, dtype=float)
+    joint = _Model(model.poses, model.dist, model.tau0, opts, True, model.fit_tau, tip, cov_t)
+    return joint, _final(joint, np.r_[x0[:3], tip, x0[3:]], opts)
 
 
 def seed_in_front(seed_mm: FloatArray, pairs: Pairs, tip_mm: FloatArray) -> float:

@@ -18,7 +18,11 @@ def replay_live(
     poses: PoseTrack, dists: DistanceTrack, cfg: LiveConfig, anchor_executor: Executor | None = None
 ) -> list[LiveEstimate]:
     """Feed both streams to a LiveFilter merged by time (poses first on ties); return every estimate."""
-    live = LiveFilter(cfg, anchor_executor)
+    return feed(LiveFilter(cfg, anchor_executor), poses, dists)
+
+
+def feed(live: LiveFilter, poses: PoseTrack, dists: DistanceTrack) -> list[LiveEstimate]:
+    """replay_live on a filter of the caller's (whose state it can then read)."""
     out: list[LiveEstimate] = []
     i = j = 0
     n, m = len(poses), len(dists)

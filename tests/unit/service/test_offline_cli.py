@@ -70,8 +70,9 @@ def test_calibrate_tip_output_is_accepted_as_tip(tmp_path, capsys):
 
 
 def test_the_tip_file_s_covariance_is_counted_and_checked(s1, tmp_path, capsys):
-    """Localising from one side (S1), the seed moves with the tip's axial error: the tip file's covariance
-    widens the seed's; the same tip typed in is taken as exact. A malformed covariance is refused."""
+    """Localising from one side (S1), the seed moves with the tip's axial error: with the tip file's
+    covariance the tip is refined from it (reported, with its covariance after the readings) and the seed's
+    covariance widens; the same tip typed in is taken as exact. A malformed covariance is refused."""
     cal = {
         "tip_mm": [5.0, -8.0, 150.0],
         "tip_covariance_mm2": [[0.0015, 0, 0], [0, 0.0013, 0], [0, 0, 0.0004]],
@@ -83,8 +84,11 @@ def test_the_tip_file_s_covariance_is_counted_and_checked(s1, tmp_path, capsys):
     with_file = json.loads(capsys.readouterr().out)
     assert main(_solve(s1, "--tip-mm", "5,-8,150", "--time-offset", "0")) == 0
     exact = json.loads(capsys.readouterr().out)
-    assert with_file["seed_mm"] == pytest.approx(exact["seed_mm"], abs=1e-9)
+    assert np.linalg.norm(np.subtract(with_file["seed_mm"], exact["seed_mm"])) < exact["r95_mm"]
     assert with_file["r95_mm"] > 1.1 * exact["r95_mm"]
+    assert "tip_mm" not in exact
+    assert np.linalg.norm(np.subtract(with_file["tip_mm"], cal["tip_mm"])) < 0.2
+    assert np.trace(with_file["tip_covariance_mm2"]) < np.trace(cal["tip_covariance_mm2"])
     cal["tip_covariance_mm2"] = [[1.0, 0.0], [0.0, 1.0]]
     tip_file.write_text(json.dumps(cal))
     assert main(_solve(s1, "--tip", str(tip_file), "--time-offset", "0")) == 2
