@@ -548,6 +548,11 @@ def _learn_noise(a: AnchorInput, fit: solve.Fit, pairs: Pairs) -> tuple[NoiseSpe
     if cfg.tracking or quality.r95(fit.cov[:3, :3]) > NOISE_MAX_R95_MM:
         return None
     w = solve.noise_weights(fit.z, max(fit.scale, 1.0))
+    # The prior as the batch's (solve._Model._noise_prior): the pose stream's own jitter where the poses
+    # carry no covariance of their own.
+    prior, measured = (
+        (cfg.spec, False) if pairs.cov_p_mm2 is not None else quality.prior_from_poses(cfg.spec, a.poses)
+    )
     spec = quality.learn_noise(
         fit.resid_mm,
         fit.u,
@@ -556,10 +561,11 @@ def _learn_noise(a: AnchorInput, fit: solve.Fit, pairs: Pairs) -> tuple[NoiseSpe
         pairs.d_gain,
         pairs.noise_gain,
         w,
-        cfg.spec,
+        prior,
         pairs.cov_p_mm2,
         pairs.cov_r_rad2,
         solve.TRIM_VAR,
+        pose_measured=measured,
     )
     return spec, tip_sigs(a.pairs, a.tip, spec, learned=True)
 

@@ -14,10 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from seedloc.estimator.geometry import skew
+from seedloc.estimator.geometry import matrix_to_rotvec, skew
+from seedloc.estimator.sync import PoseTrack
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
 N_CELLS = 20
@@ -74,8 +76,93 @@ def tip_covariance(
     return np.asarray(cp + k @ cr @ np.swapaxes(k, -1, -2))
 
 
+JITTER_HALF = 2  # pose_jitter: a quadratic through 2·JITTER_HALF + 1 consecutive poses...
+JITTER_MIN_WINDOWS = 30  # ...and at least this many clean windows, or the configured noise stands
+_CHI2_3_99 = 11.344866730144373  # 99 % quantile of chi-square with 3 degrees of freedom
+# E[χ²₃ | χ²₃ ≤ q] / 3 at q = _CHI2_3_99: P(χ²₅ ≤ q) / P(χ²₃ ≤ q), the trimmed covariance's shortfall
+_TRIM_3_99 = 0.9571
+
+
+def pose_jitter(
+    t_s: FloatArray, R: FloatArray, p_mm: FloatArray, valid: BoolArray
+) -> tuple[FloatArray, float] | None:
+    """The pose stream's own noise: Σ_p (3×3, mm², tracker frame) and σ_r (degrees), or None.
+
+    The hand moves smoothly on the scale of a few pose periods and the tracker's error does not: a quadratic
+    through 2·JITTER_HALF + 1 consecutive, evenly spaced valid poses follows the motion, and what the centre
+    pose leaves over is its noise (variance scaled by 1 − the hat value). Windows do not overlap, so their
+    residuals are independent. Robust: windows beyond the 99 % ellipsoid (a gross pose error) are trimmed
+    and the covariance corrected for the trimming. Motion the quadratic cannot follow (a tremor at the pose
+    rate) only adds, so this can overstate the noise, never understate it; learn_noise takes it as the prior
+    in place of the configured pose noise. The rotation noise is taken isotropic (marker frame)."""
+    n, k = len(t_s), JITTER_HALF
+    w = 2 * k + 1
+    if n < w * JITTER_MIN_WINDOWS:
+        return None
+    starts = np.arange(0, n - w + 1, w)
+    idx = starts[:, None] + np.arange(w)[None, :]
+    dt = np.diff(t_s[idx], axis=1)
+    med = float(np.median(dt))
+    ok = np.all(valid[idx], axis=1) & np.all(np.abs(dt - med) <= 0.2 * med, axis=1)
+    idx = idx[ok]
+    if len(idx) < JITTER_MIN_WINDOWS or not med > 0:
+        return None
+    x = np.arange(-k, k + 1, dtype=float)
+    v = np.vander(x, 3)
+    hat = v @ np.linalg.pinv(v)
+    leave = hat[k] * -1.0
+    leave[k] += 1.0  # the centre's residual: (e_k − H_k) · samples
+    gain = float(leave @ leave)  # = 1 − H_kk
+    centre = R[idx[:, k]]
+    rel = np.swapaxes(centre, -1, -2)[:, None] @ R[idx]  # rotations relative to the centre (marker frame)
+    res_r = np.einsum("j,mji->mi", leave, matrix_to_rotvec(rel)) / np.sqrt(gain)
+    res_p = np.einsum("j,mji->mi", leave, p_mm[idx]) / np.sqrt(gain)
+    cov_p, keep_p = _trimmed_covariance(res_p)
+    cov_r, keep_r = _trimmed_covariance(res_r)
+    if min(keep_p, keep_r) < JITTER_MIN_WINDOWS:
+        return None
+    return cov_p, float(np.degrees(np.sqrt(np.trace(cov_r) / 3.0)))
+
+
+def _trimmed_covariance(res: FloatArray, rounds: int = 4) -> tuple[FloatArray, int]:
+    """Covariance of residual vectors (M, 3) without those beyond the 99 % ellipsoid, corrected for the
+    trimming; the start is the per-axis MAD. Returns it and how many residuals it kept."""
+    scale = np.median(np.abs(res - np.median(res, axis=0)), axis=0) / 0.6745
+    cov = np.diag(np.maximum(scale, 1e-9) ** 2)
+    keep = np.ones(len(res), dtype=bool)
+    for _ in range(rounds):
+        try:
+            m2 = np.einsum("mi,ij,mj->m", res, np.linalg.inv(cov), res)
+        except np.linalg.LinAlgError:
+            break
+        keep = m2 <= _CHI2_3_99
+        if np.count_nonzero(keep) < 4:
+            break
+        kept = res[keep]
+        cov = kept.T @ kept / len(kept) / _TRIM_3_99
+    return np.asarray(cov), int(np.count_nonzero(keep))
+
+
+def prior_from_poses(spec: NoiseSpec, poses: PoseTrack) -> tuple[NoiseSpec, bool]:
+    """The configured noise with its pose components replaced by the pose stream's own (pose_jitter)
+    where the stream tells them, and whether it did; σ_d stays the configured one."""
+    jitter = pose_jitter(poses.t_s, poses.R, poses.p_mm, poses.valid)
+    if jitter is None:
+        return spec, False
+    cov_p, sigma_r_deg = jitter
+    return NoiseSpec(
+        sigma_d_mm=spec.sigma_d_mm,
+        sigma_p_mm=(float(np.sqrt(cov_p[0, 0])), float(np.sqrt(cov_p[1, 1])), float(np.sqrt(cov_p[2, 2]))),
+        sigma_r_deg=sigma_r_deg,
+        cov_p_offdiag_mm2=(float(cov_p[0, 1]), float(cov_p[0, 2]), float(cov_p[1, 2])),
+    ), True
+
+
 NOISE_PRIOR_REL_SD = 2.0  # each configured variance is known to within this many times itself...
 ROTATION_PRIOR_WEIGHT = 1.0  # ...and σ_r² at least as well as the data know it
+# Pose components measured from the pose stream itself (pose_jitter, hundreds of windows): known to within
+# this fraction of themselves, which leaves the range residuals to tell σ_d, the part they do identify.
+MEASURED_POSE_REL_SD = 0.25
 MIN_NOISE_READINGS = 30  # fewer inliers than this teach nothing: the prior is returned as it is
 
 
@@ -91,6 +178,7 @@ def learn_noise(
     cov_p: FloatArray | None = None,
     cov_r: FloatArray | None = None,
     trimmed_fraction: float = 1.0,
+    pose_measured: bool = False,
 ) -> NoiseSpec:
     """Variance components from range residuals: σ_d, the full pose-translation covariance, σ_r.
 
@@ -110,7 +198,7 @@ def learn_noise(
     f = _variance_design(u, R, tip_in_marker_mm, d_gain, pose_gain)
     theta0 = _noise_prior(prior, cov_p, cov_r)
     y = np.asarray(resid_mm, dtype=float) ** 2 / trimmed_fraction
-    theta = _fit_variances(f, y, np.asarray(weights, dtype=float), theta0)
+    theta = _fit_variances(f, y, np.asarray(weights, dtype=float), theta0, pose_measured)
     xx, yy, zz, xy, xz, yz = theta[1:7]
     return NoiseSpec(
         sigma_d_mm=float(np.sqrt(theta[0])),
@@ -151,12 +239,17 @@ def _noise_prior(prior: NoiseSpec, cov_p: FloatArray | None, cov_r: FloatArray |
     return np.array([prior.sigma_d_mm**2, cp[0, 0], cp[1, 1], cp[2, 2], cp[0, 1], cp[0, 2], cp[1, 2], sr2])
 
 
-def _fit_variances(f: FloatArray, y: FloatArray, weights: FloatArray, theta0: FloatArray) -> FloatArray:
+def _fit_variances(
+    f: FloatArray, y: FloatArray, weights: FloatArray, theta0: FloatArray, pose_measured: bool = False
+) -> FloatArray:
     """The components θ with f θ ≈ y (squared residuals): weights 1/var² and the robust weights, three
     reweighting rounds, each variance known to within NOISE_PRIOR_REL_SD times its prior θ0."""
     diag = np.maximum(theta0[1:4], 1e-8)
     scale = np.r_[theta0[0], diag, np.sqrt(diag[[0, 0, 1]] * diag[[1, 2, 2]]), theta0[7]]
-    lam = 1.0 / (NOISE_PRIOR_REL_SD * np.maximum(scale, 1e-8)) ** 2
+    rel = np.full(8, NOISE_PRIOR_REL_SD)
+    if pose_measured:
+        rel[1:] = MEASURED_POSE_REL_SD
+    lam = 1.0 / (rel * np.maximum(scale, 1e-8)) ** 2
     theta = theta0
     for _ in range(3):
         var = np.maximum(f @ theta, 1e-6)

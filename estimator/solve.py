@@ -324,9 +324,10 @@ class _Model(_RangeFit):
             self.pairs = self.pairs.subset(keep)
             self.t_dist = dist.t_s[self.pairs.index]
         self.m = quality.shared_pose_counts(self.pairs.nearest)
-        # What learn_noise takes as its prior every round: the configured noise and the tracker's own
-        # per-pose covariances, never a previous round's estimate (that would count the data twice).
-        self.noise_prior = (opts.spec, self.pairs.cov_p_mm2, self.pairs.cov_r_rad2)
+        # What learn_noise takes as its prior every round: the tracker's own per-pose covariances, else
+        # the pose stream's jitter (quality.pose_jitter) or the configured noise; never a previous round's
+        # estimate (that would count the data twice). The jitter is computed when first needed.
+        self.noise_prior: tuple[NoiseSpec, FloatArray | None, FloatArray | None, bool] | None = None
         self.n_params = 3 + (3 if fit_tip else 0) + (1 if fit_tau else 0)
         self.n_data = len(self.pairs)
         self._sig: FloatArray = np.zeros((0, 3, 3))
@@ -383,11 +384,23 @@ class _Model(_RangeFit):
             pr.d_gain,
             pr.noise_gain,
             w,
-            *self.noise_prior,
+            *self._noise_prior()[:3],
             TRIM_VAR,
+            pose_measured=self._noise_prior()[3],
         )
         self.opts = replace(self.opts, spec=learned)
         self.pairs = replace(self.pairs, cov_p_mm2=None, cov_r_rad2=None)
+
+    def _noise_prior(self) -> tuple[NoiseSpec, FloatArray | None, FloatArray | None, bool]:
+        if self.noise_prior is None:
+            cp, cr = self.pairs.cov_p_mm2, self.pairs.cov_r_rad2
+            spec, measured = (
+                (self.opts.spec, False)
+                if cp is not None
+                else quality.prior_from_poses(self.opts.spec, self.poses)
+            )
+            self.noise_prior = (spec, cp, cr, measured)
+        return self.noise_prior
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
         """z (N,), J (N, P), resid_mm (N,), u (N, 3), ranges (N,)."""

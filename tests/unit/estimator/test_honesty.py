@@ -9,7 +9,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from seedloc.estimator import live, solve
+from seedloc.estimator import live, quality, solve
+from seedloc.estimator.geometry import matrix_to_quat, skew
 from seedloc.estimator.live import LiveConfig
 from seedloc.estimator.quality import NoiseSpec
 from seedloc.estimator.sync import DistanceTrack, Pairs, PoseTrack
@@ -250,6 +251,45 @@ def test_noise_components_are_learned_from_the_residuals() -> None:
     learned_axis = np.linalg.eigh(sol.noise.cov_p_mm2)[1][:, -1]
     assert abs(float(true_axis @ learned_axis)) > np.cos(np.radians(25))
     assert np.linalg.norm(sol.seed_mm - cam.seed_mm) < 3 * np.sqrt(np.trace(sol.covariance_mm2))
+
+
+def test_the_pose_stream_tells_its_own_noise() -> None:
+    """A quadratic through five poses follows the hand; what the centre pose leaves over is the tracker's
+    noise. Camera grade (1/1/3 mm in a random frame, 0.8°, 8 % gross pose errors): the covariance's axes and
+    sizes and σ_r come back; noise-free poses give next to nothing (the motion is followed, not counted)."""
+    cam = _run("camera", 5, 30.0)
+    poses = cam.pose_track()
+    jitter = quality.pose_jitter(poses.t_s, poses.R, poses.p_mm, poses.valid)
+    assert jitter is not None
+    cov_p, sigma_r_deg = jitter
+    sr = np.radians(acquisition.FAMILIES["camera"].sigma_r_deg)
+    lever = skew(cam.pose_R_true[0] @ cam.tip_mm)  # the tip's covariance less the rotation's part
+    w_true, v_true = np.linalg.eigh(cam.pose_cov_tip_mm2[0] - sr**2 * lever @ lever.T)
+    w, v = np.linalg.eigh(cov_p)
+    np.testing.assert_allclose(np.sqrt(w), np.sqrt(w_true), rtol=0.2)
+    assert abs(float(v[:, -1] @ v_true[:, -1])) > np.cos(np.radians(15))
+    assert sigma_r_deg == pytest.approx(0.8, rel=0.2)
+    exact = PoseTrack.from_arrays(cam.pose_t_s, matrix_to_quat(cam.pose_R_true), cam.pose_p_true_mm)
+    cov_0, sigma_r_0 = quality.pose_jitter(exact.t_s, exact.R, exact.p_mm, exact.valid) or (np.eye(3), 1.0)
+    assert float(np.sqrt(np.max(np.linalg.eigvalsh(cov_0)))) < 0.02  # mm, against 1–3 mm of noise
+    assert sigma_r_0 < 0.02
+
+
+def test_the_pose_noise_measured_from_the_poses_splits_what_the_ranges_cannot() -> None:
+    """An isotropic pose noise adds to every range as range noise does: the ranges alone cannot tell the
+    two apart, and with the configured 0.5 mm / 0.1 mm as the prior the 0.3-mm poses of the
+    underconfigured family were learned as 0.1 mm and the range noise took the rest. With the pose
+    stream's own jitter as the pose prior, both come out near the truth (1.5 mm, 0.3 mm)."""
+    under = _run("underconfigured", 4, 30.0)
+    sol = solve.localize(
+        under.pose_track(),
+        under.distance_track(),
+        under.tip_mm,
+        solve.SolveOptions(spec=under.configured, time_offset_s=0.0),
+    )
+    assert sol.noise.sigma_d_mm == pytest.approx(1.5, rel=0.1)
+    assert np.sqrt(np.linalg.eigvalsh(sol.noise.cov_p_mm2)) == pytest.approx([0.3, 0.3, 0.3], rel=0.25)
+    assert sol.noise.sigma_r_deg == pytest.approx(0.15, rel=0.25)
 
 
 def test_every_round_of_noise_learning_starts_from_the_configured_prior() -> None:
