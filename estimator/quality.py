@@ -80,7 +80,7 @@ JITTER_HALF = 2  # pose_jitter: a quadratic through 2·JITTER_HALF + 1 consecuti
 JITTER_MIN_WINDOWS = 30  # ...and at least this many clean windows, or the configured noise stands
 _CHI2_3_99 = 11.344866730144373  # 99 % quantile of chi-square with 3 degrees of freedom
 # E[χ²₃ | χ²₃ ≤ q] / 3 at q = _CHI2_3_99: P(χ²₅ ≤ q) / P(χ²₃ ≤ q), the trimmed covariance's shortfall
-_TRIM_3_99 = 0.9571
+_TRIM_3_99 = 0.9647
 
 
 def pose_jitter(
