@@ -785,8 +785,9 @@ def _slow_meat(
     if best is None:
         return zero
     _, c_s, phi = best
-    ell = np.abs(np.arange(g)[:, None] - np.arange(g)[None, :])
-    kernel = np.where(ell > 0, c_s * phi**ell, 0.0)
+    by_lag = c_s * phi ** np.arange(g)  # one power per lag, looked up: a g×g of powers cost 2 ms a call
+    by_lag[0] = 0.0
+    kernel = by_lag[np.abs(np.arange(g)[:, None] - np.arange(g)[None, :])]
     return np.asarray(sens.T @ kernel @ sens)
 
 
