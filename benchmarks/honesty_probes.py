@@ -90,6 +90,18 @@ def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
 
+def _patch(a: argparse.Namespace) -> None:
+    """The ablations: module constants of the estimator for this run (forked workers inherit them)."""
+    if a.linear:
+        sync.CUBIC_MAX_SPAN = 0.0
+    if a.no_noise_learning:
+        solve.NOISE_ROUNDS = 0
+    if a.noise_prior_sd is not None:
+        quality.NOISE_PRIOR_REL_SD = a.noise_prior_sd
+    if a.rotation_prior_weight is not None:
+        quality.ROTATION_PRIOR_WEIGHT = a.rotation_prior_weight
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("probe", choices=("prefix", "tip", "eiv", "batch"))
@@ -107,17 +119,10 @@ def main(argv: list[str] | None = None) -> int:
         "--rotation-prior-weight", type=float, default=None, help="quality.ROTATION_PRIOR_WEIGHT for the run"
     )
     a = ap.parse_args(argv)
+    _patch(a)
     m = machine()
     print(f"machine: {m['platform']}, nproc {m['nproc']}, load average {m['loadavg']}; {m['estimator']}")
     print("command: python -m benchmarks.honesty_probes " + " ".join(sys.argv[1:] if argv is None else argv))
-    if a.linear:
-        sync.CUBIC_MAX_SPAN = 0.0  # forked workers inherit it
-    if a.no_noise_learning:
-        solve.NOISE_ROUNDS = 0
-    if a.noise_prior_sd is not None:
-        quality.NOISE_PRIOR_REL_SD = a.noise_prior_sd
-    if a.rotation_prior_weight is not None:
-        quality.ROTATION_PRIOR_WEIGHT = a.rotation_prior_weight
     with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
         if a.probe == "prefix":
             spans = [float(s) for s in a.spans.split(",")]
