@@ -377,28 +377,27 @@ def _step_time_offset(
     moved re-pairs every reading too). Returns the seed at the τ now in use, τ's state, and the
     re-pairing."""
     cfg, old = a.cfg, a.tau
+    x_out, state = np.asarray(x), old
+    repair_at = None if tip is a.tip_state else old.tau  # τ to re-pair every reading at, once, if any
+    if not (cfg.tracking or a.n_pairs < cfg.min_tau_pairs or a.t - old.stepped_t < cfg.tau_period_s):
+        step = _tau_step(a, opts, fit, bad)
+        if step is None:
+            state = dataclasses.replace(old, stepped_t=a.t)
+        else:
+            move, sd, gain = step
+            identified = sd < solve.TAU_IDENTIFIED_FRACTION * cfg.time_offset_sd_s
+            state = TauState(old.tau, sd, identified, a.t, gain)
+            # Re-pair at the same τ all the same: readings paired linearly while they were the newest now
+            # have the poses after them, and their tips are interpolated as the batch does (tip_weights).
+            repair_at = old.tau
+            # The window's fit only measures how τ moves the seed: the anchor (all pairs) stays the estimate.
+            if abs(move) > max(cfg.tau_repair_s, sd):
+                repair_at = float(np.clip(old.tau + move, -1.0, 1.0))
+                x_out, state = np.asarray(x + gain * move), dataclasses.replace(state, tau=repair_at)
+    if repair_at is None:
+        return x_out, state, None
     learned = learned_t > -np.inf
-    retip = (
-        None
-        if tip is a.tip_state
-        else repair(a.poses, a.dists, old.tau, tip.tip_mm, spec, learned, cfg.max_gap_s)
-    )
-    if cfg.tracking or a.n_pairs < cfg.min_tau_pairs or a.t - old.stepped_t < cfg.tau_period_s:
-        return np.asarray(x), old, retip
-    step = _tau_step(a, opts, fit, bad)
-    if step is None:
-        return np.asarray(x), dataclasses.replace(old, stepped_t=a.t), retip
-    move, sd, gain = step
-    tau = TauState(old.tau, sd, sd < solve.TAU_IDENTIFIED_FRACTION * cfg.time_offset_sd_s, a.t, gain)
-    # The window's fit only measures how τ moves the seed: the anchor (all pairs) stays the estimate.
-    if abs(move) > max(cfg.tau_repair_s, sd):
-        new_tau = float(np.clip(old.tau + move, -1.0, 1.0))
-        rep = repair(a.poses, a.dists, new_tau, tip.tip_mm, spec, learned, cfg.max_gap_s)
-        return np.asarray(x + gain * move), dataclasses.replace(tau, tau=new_tau), rep
-    # Re-pair at the same τ all the same: readings paired linearly while they were the newest now have
-    # the poses after them, and their tips are interpolated as the batch does (PoseTrack.tip_weights).
-    rep = retip or repair(a.poses, a.dists, old.tau, tip.tip_mm, spec, learned, cfg.max_gap_s)
-    return np.asarray(x), tau, rep
+    return x_out, state, repair(a.poses, a.dists, repair_at, tip.tip_mm, spec, learned, cfg.max_gap_s)
 
 
 def _step_tip(

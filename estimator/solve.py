@@ -375,6 +375,7 @@ class _Model(_RangeFit):
         z, _, resid, u, _ = self.evaluate(x)
         z = z[: self.n_data]
         w = noise_weights(z, _robust_scale(z) if scale is None else scale)
+        spec, cov_p, cov_r, measured = self._noise_prior()
         learned = quality.learn_noise(
             resid,
             u,
@@ -383,9 +384,11 @@ class _Model(_RangeFit):
             pr.d_gain,
             pr.noise_gain,
             w,
-            *self._noise_prior()[:3],
+            spec,
+            cov_p,
+            cov_r,
             TRIM_VAR,
-            pose_measured=self._noise_prior()[3],
+            pose_measured=measured,
         )
         self.opts = replace(self.opts, spec=learned)
         self.pairs = replace(self.pairs, cov_p_mm2=None, cov_r_rad2=None)
