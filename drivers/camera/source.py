@@ -31,7 +31,7 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 from urllib.parse import unquote, urlsplit
@@ -384,13 +384,14 @@ class FileSource(FrameSource):
 # ----- synthetic ---------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SyntheticOptions:
+    """How the synthetic camera forms its frames: `imaging` is the base of every frame, whose blur and gain
+    then vary from frame to frame."""
+
     fps: float = 30.0
-    blur_px: float = 0.8
-    noise_dn: float = 2.0
-    jpeg_quality: int = 0
+    # Supersampling 2 keeps a 1280×720 stream at 30 fps, accuracy as with 3.
+    imaging: Imaging = field(default_factory=lambda: Imaging(ss=2))
     lighting: float = 0.15  # amplitude of the slow gain change (0.15 = ±15 %)
     occlusion: float = 0.0  # fraction of frames in which a finger covers part of the probe marker
-    ss: int = 2  # supersampling; 2 keeps a 1280×720 stream at 30 fps, accuracy as with 3
     pace: str = "realtime"
     lost_s: tuple[tuple[float, float], ...] = ()  # (start, end) windows, seconds after the epoch
 
@@ -505,12 +506,8 @@ class SyntheticSource(FrameSource):
         gain = 1.0 + o.lighting * (
             0.7 * math.sin(2 * math.pi * t / 7.0) + 0.3 * math.sin(2 * math.pi * t / 1.3)
         )
-        imaging = Imaging(
-            blur_px=o.blur_px * float(rng.uniform(0.85, 1.15)),
-            noise_dn=o.noise_dn,
-            gain=gain,
-            jpeg_quality=o.jpeg_quality,
-            ss=o.ss,
+        imaging = replace(
+            o.imaging, blur_px=o.imaging.blur_px * float(rng.uniform(0.85, 1.15)), gain=o.imaging.gain * gain
         )
         targets = [(self._targets[mid], r, p) for mid, (r, p) in truth.items()]
         occluders = []
@@ -815,16 +812,8 @@ _GATE_OPTIONS = {
     "min_border_px": "min_border_px",
     "corner_sigma_px": "corner_px",
 }
-_SYNTHETIC_OPTIONS = {
-    "fps": "fps",
-    "blur_px": "blur",
-    "noise_dn": "noise",
-    "jpeg_quality": "jpeg",
-    "lighting": "lighting",
-    "occlusion": "occlusion",
-    "ss": "ss",
-    "pace": "pace",
-}
+_SYNTHETIC_OPTIONS = {"fps": "fps", "lighting": "lighting", "occlusion": "occlusion", "pace": "pace"}
+_IMAGING_OPTIONS = {"blur_px": "blur", "noise_dn": "noise", "jpeg_quality": "jpeg", "ss": "ss"}
 
 
 def _url_fields(defaults: object, q: UrlOptions, option_of: dict[str, str]) -> dict[str, Any]:
@@ -884,8 +873,11 @@ def _source(url: str, q: UrlOptions, probe: MarkerSpec, reference: MarkerSpec | 
         except KeyError as exc:
             raise DeviceConfigError(str(exc.args[0])) from None
         width, height = q.integer("width", 1280), q.integer("height", 720)
+        base = SyntheticOptions()
         opts = SyntheticOptions(
-            **_url_fields(SyntheticOptions(), q, _SYNTHETIC_OPTIONS), lost_s=parse_lost(q.text("fault"))
+            **_url_fields(base, q, _SYNTHETIC_OPTIONS),
+            imaging=replace(base.imaging, **_url_fields(base.imaging, q, _IMAGING_OPTIONS)),
+            lost_s=parse_lost(q.text("fault")),
         )
         epoch = q.integer("epoch_ns", 0) if "epoch_ns" in q else None
         return SyntheticSource(scene, CameraModel.default(width, height), probe, reference, opts, epoch)
