@@ -1,5 +1,5 @@
 """One typed URL-options helper: every device parser refuses a bad value the same way, naming the option,
-the value and the URL."""
+the value and the URL; and every driver refuses a bad URL as a config error that says what is wrong."""
 
 from __future__ import annotations
 
@@ -27,6 +27,48 @@ def test_every_parser_names_the_option_the_value_and_the_url(url: str, name: str
     with pytest.raises(DeviceConfigError) as err:
         open_url(url)
     assert str(err.value).startswith(f"bad option in {url!r}: {name}={value} (")
+
+
+# Most are refused when the URL is parsed; the probe's endpoint and read size only when it is opened.
+REFUSED = [
+    ("camera+synthetic://?bogus=1", "unknown option"),
+    ("camera+synthetic://?dict=DICT_9X9_1", "dictionary"),
+    ("camera+synthetic://?scene=S1", "in front of the camera"),
+    ("camera+synthetic://?scene=nope", "unknown scenario"),
+    ("camera+synthetic://?frame=reference", "ref_id"),
+    ("camera+synthetic://?calib=/nonexistent.yaml", "does not exist"),
+    ("camera+synthetic://?id=x", "bad option"),
+    ("camera+file://", "needs a path"),
+    ("camera+v4l2:///dev/video0?pace=fast", "unknown option"),
+    ("igtl://127.0.0.1:18944", "tool must name"),
+    ("igtl://127.0.0.1:18944?tool=" + "x" * 21, "tool must name"),
+    ("igtl://127.0.0.1:18944?tool=P&missing=0", "missing='0'"),
+    ("igtl://127.0.0.1:18944?tool=P&timeout=soon", "timeout='soon'"),
+    ("igtl://127.0.0.1:18944?tool=P&rate=60", "unknown option"),
+    ("igtl://127.0.0.1:99999?tool=P", "not a host:port"),
+    ("igtl:///dev/x?tool=P", "expected igtl://host:port"),
+    ("probe+usb://zz:01", "VID:PID"),
+    ("probe+usb://1209:0001?colour=red", "unknown option"),
+    ("probe+emu://?codec=morse", "unknown probe codec"),
+    ("probe+emu://?fault=melt@1", "bad fault"),
+    ("probe+emu://?scene=S99", "unknown scenario"),
+    ("probe+emu://?stale_s=0", "stale_s"),
+    ("probe+serial://", "no port"),
+    ("probe+emu://?ep=0x83", "no IN endpoint 0x83"),
+    ("probe+emu://?read_size=100", "multiple"),
+]
+
+
+@pytest.mark.parametrize(("url", "match"), REFUSED)
+def test_every_driver_refuses_a_bad_url_as_a_config_error(url: str, match: str) -> None:
+    with pytest.raises(DeviceConfigError, match=match):
+        _open_and_close(url)
+
+
+def _open_and_close(url: str) -> None:
+    dev = open_url(url)
+    dev.open()
+    dev.close()
 
 
 def test_typed_reads() -> None:

@@ -228,25 +228,6 @@ def test_calibration_size_must_match_the_frames(tmp_path: Path) -> None:
         dev.read(0.5)
 
 
-@pytest.mark.parametrize(
-    ("url", "match"),
-    [
-        ("camera+synthetic://?bogus=1", "unknown option"),
-        ("camera+synthetic://?dict=DICT_9X9_1", "dictionary"),
-        ("camera+synthetic://?scene=S1", "in front of the camera"),
-        ("camera+synthetic://?scene=nope", "unknown scenario"),
-        ("camera+synthetic://?frame=reference", "ref_id"),
-        ("camera+synthetic://?calib=/nonexistent.yaml", "does not exist"),
-        ("camera+synthetic://?id=x", "bad option"),
-        ("camera+file://", "needs a path"),
-        ("camera+v4l2:///dev/video0?pace=fast", "unknown option"),
-    ],
-)
-def test_bad_urls_are_config_errors(url: str, match: str) -> None:
-    with pytest.raises(DeviceConfigError, match=match):
-        open_url(url)
-
-
 def test_missing_v4l2_camera_is_a_disconnect() -> None:
     dev = open_url("camera+v4l2:///dev/video-seedloc-test-none?width=640&height=480&fps=30&exposure=80")
     with pytest.raises(DeviceDisconnected, match="does not exist"):

@@ -16,7 +16,7 @@ import numpy as np
 import pyigtl
 import pytest
 
-from seedloc.drivers.base import DeviceConfigError, DeviceDisconnected, ProtocolError, open_url
+from seedloc.drivers.base import DeviceDisconnected, ProtocolError, open_url
 from seedloc.drivers.igtl.source import IgtlPoseSource
 from seedloc.estimator.samples import PoseSample, PoseStatus
 from seedloc.service.config import parse_config
@@ -204,23 +204,6 @@ def test_a_bad_server_is_a_device_fault(payload: bytes, error: type[Exception], 
     finally:
         srv.stop()
     assert error is DeviceDisconnected or dev.stats.corrupt == 1
-
-
-@pytest.mark.parametrize(
-    ("url", "match"),
-    [
-        ("igtl://127.0.0.1:18944", "tool must name"),
-        ("igtl://127.0.0.1:18944?tool=" + "x" * 21, "tool must name"),
-        ("igtl://127.0.0.1:18944?tool=P&missing=0", "missing='0'"),
-        ("igtl://127.0.0.1:18944?tool=P&timeout=soon", "timeout='soon'"),
-        ("igtl://127.0.0.1:18944?tool=P&rate=60", "unknown option"),
-        ("igtl://127.0.0.1:99999?tool=P", "not a host:port"),
-        ("igtl:///dev/x?tool=P", "expected igtl://host:port"),
-    ],
-)
-def test_bad_urls_are_config_errors(url: str, match: str) -> None:
-    with pytest.raises(DeviceConfigError, match=match):
-        open_url(url)
 
 
 def test_the_config_accepts_an_igtl_tracker() -> None:

@@ -331,31 +331,6 @@ def test_busy_interface_is_reported() -> None:
         read_distances(dev, 1)
 
 
-@pytest.mark.parametrize(
-    ("url", "message"),
-    [
-        ("probe+usb://zz:01", "VID:PID"),
-        ("probe+usb://1209:0001?colour=red", "unknown option"),
-        ("probe+emu://?codec=morse", "unknown probe codec"),
-        ("probe+emu://?fault=melt@1", "bad fault"),
-        ("probe+emu://?scene=S99", "unknown scenario"),
-        ("probe+emu://?stale_s=0", "stale_s"),
-        ("probe+serial://", "no port"),
-        ("probe+emu://?ep=0x83", "no IN endpoint 0x83"),
-        ("probe+emu://?read_size=100", "multiple"),
-    ],
-)
-def test_config_errors(url: str, message: str) -> None:
-    with pytest.raises(DeviceConfigError, match=message):
-        _open_and_close(url)
-
-
-def _open_and_close(url: str) -> None:
-    dev = from_url(url)
-    dev.open()
-    dev.close()
-
-
 def test_real_usb_without_a_device() -> None:
     # On a box without libusb this is a config error naming it; with libusb, simply not found.
     dev = from_url("probe+usb://1209:0001?serial=nothing-here")
