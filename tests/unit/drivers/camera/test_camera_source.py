@@ -258,10 +258,10 @@ def test_synthetic_imaging_options_still_give_poses() -> None:
     scene = scenario("S2", 0)
     url = f"camera+synthetic://?scene=S2&{SMALL}&blur=1.3&noise=4&jpeg=80&lighting=0.3&ss=3"
     with open_url(url) as dev:
-        assert isinstance(dev.source, SyntheticSource)
+        assert isinstance(dev, CameraDevice) and isinstance(dev.source, SyntheticSource)
         assert dev.source.options.imaging == Imaging(blur_px=1.3, noise_dn=4.0, jpeg_quality=80, ss=3)
         assert dev.source.options.lighting == 0.3
-        dev.source._k = round(T_VISIBLE * FPS)  # type: ignore[attr-defined]
+        dev.source._k = round(T_VISIBLE * FPS)
         samples = [s for s in _read_frames(dev, 6) if s.valid]
     assert len(samples) >= 4
     for s in samples:
