@@ -1,5 +1,9 @@
-"""`seedloc demo` as a new user meets it: where to connect, a port already taken, a signal from `timeout`
-or systemd, and the demo's folder."""
+"""`seedloc demo` as a new user meets it: from start to its summary, where to connect, a port already
+taken, a signal from `timeout` or systemd, and the demo's folder.
+
+Every demo of the suite is in this file, so they run one after another on one worker: each listens on
+the usual IGTL and page ports when they look free, and two demos started together would both see them
+free and one daemon would lose the bind."""
 
 from __future__ import annotations
 
@@ -25,7 +29,27 @@ import zenoh
 from testkit.config import write_daemon_config
 from tests.hil.support import PY, free_port, start_daemon, stop, wait_for
 
-pytestmark = pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1")
+pytestmark = [
+    pytest.mark.skipif(os.environ.get("SEEDLOC_SKIP_DEMO") == "1", reason="SEEDLOC_SKIP_DEMO=1"),
+    pytest.mark.slow,  # demos and daemons in real time
+]
+
+
+def test_demo_headless_calibrates_the_tip_then_localises() -> None:
+    p = subprocess.run(
+        [*PY, "demo", "--headless", "--duration", "36"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    summary = json.loads(p.stdout[p.stdout.index("{\n") :])
+    assert summary["tip_error_mm"] < 0.5
+    assert summary["error_mm"] < 0.5
+    assert summary["daemon_exit"] == 0
+    # Without a terminal too, the demo starts the cart's page and stops it cleanly.
+    assert summary["ui"].startswith("http://127.0.0.1:") and summary["ui_exit"] == 0
 
 
 class Demo:
