@@ -1,11 +1,15 @@
 """Daemon benchmark (issue 7 §7, issue 16): sample read → estimate published latency, CPU and RSS over a run.
 
     .venv/bin/python -m benchmarks.daemon --seconds 60                   # optical: NDI 60 Hz + probe 45 Hz
+    .venv/bin/python -m benchmarks.daemon --seconds 60 --probe emu       # … the probe emulated in the daemon
     .venv/bin/python -m benchmarks.daemon --seconds 60 --camera file     # camera 1280×720 @ 30 fps from a file
     .venv/bin/python -m benchmarks.daemon --seconds 60 --camera synthetic  # … rendered live (plain `--camera`)
 
-The daemon runs as `seedloc run` in its own process against the emulators (the NDI emulator in another
-process; the probe is an in-process backend, so its emulation cost is counted in the daemon's CPU).
+The daemon runs as `seedloc run` in its own process against the emulators, each in a process of its own:
+the NDI emulator on TCP, and the probe (`--probe serial`, the default) as a CDC-ACM serial device on a
+pseudo-terminal, which the daemon reads through probe+serial:// as it would a real probe. So the daemon's
+CPU is its drivers and its work, not the simulated world. `--probe emu` puts the emulated USB backend
+(probe+emu://) inside the daemon instead, as the tests do, and its simulation then counts too.
 The camera comes two ways:
 - `file`: scenario S2 (seed 0, 1280×720, 30 fps) is first rendered once, by the same SyntheticSource that
   `camera+synthetic://` uses, into a folder of lossless PGM frames with the camera's calibration beside
@@ -50,7 +54,7 @@ import zenoh
 from seedloc.service.demo import free_port
 from seedloc.service.watch import client_config
 from testkit.config import TIP_IN_MARKER_MM, unit_allocator_env, write_daemon_config
-from testkit.processes import ndi_emulator, spawn_daemon, wait_ready
+from testkit.processes import ndi_emulator, probe_emulator, spawn_daemon, wait_ready
 from testkit.procstat import cpu_s, rss_mb
 
 SCENE_SEED = 0
@@ -177,6 +181,14 @@ def _parser() -> argparse.ArgumentParser:
         "and re-used by later runs (default: a temporary folder, removed at the end)",
     )
     ap.add_argument(
+        "--probe",
+        choices=("serial", "emu"),
+        default="serial",
+        help="'serial' (default): the probe emulator in a process of its own on a pseudo-terminal, read "
+        "through probe+serial://; 'emu': the emulated USB backend inside the daemon (probe+emu://), its "
+        "simulation counted in the daemon's CPU",
+    )
+    ap.add_argument(
         "--unit-env",
         action="store_true",
         help="run the daemon with the systemd unit's allocator "
@@ -196,7 +208,9 @@ class Setup:
     """What a run is: its folder, config, ports, scene, the scene's epoch (monotonic ns) and the frames."""
 
     work: Path
-    cfg: Path
+    cfg: Path  # written by _run, once the probe emulator has said where it is
+    pose: dict[str, str]  # the pose device's entry of the config's [devices]
+    noise: str
     zport: int
     ndi_port: int
     scene: str
@@ -231,15 +245,18 @@ def _setup(args: argparse.Namespace) -> Setup:
     else:
         pose = {"tracker": f"ndi+socket://127.0.0.1:{ndi_port}"}
         noise = "optical"
-    cfg = write_daemon_config(
-        work / "bench.toml",
+    return Setup(work, work / "bench.toml", pose, noise, zport, ndi_port, scene, epoch, frames_dir)
+
+
+def _write_config(setup: Setup, probe_url: str) -> None:
+    write_daemon_config(
+        setup.cfg,
         node="bench",
-        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
-        devices={**pose, "probe": f"probe+emu://?scene={scene}&seed={SCENE_SEED}&epoch_ns={epoch}"},
-        estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": noise},
-        recording={"dir": work},
+        zenoh={"listen": [f"tcp/127.0.0.1:{setup.zport}"]},
+        devices={**setup.pose, "probe": probe_url},
+        estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": setup.noise},
+        recording={"dir": setup.work},
     )
-    return Setup(work, cfg, zport, ndi_port, scene, epoch, frames_dir)
 
 
 @dataclass
@@ -286,12 +303,19 @@ def _measure(d: subprocess.Popen[bytes], setup: Setup, seconds: float) -> Window
 
 
 def _run(args: argparse.Namespace, setup: Setup) -> Window:
-    """The NDI emulator (without a camera) and the daemon as processes, measured, then stopped."""
+    """The NDI emulator (without a camera), the probe emulator (with --probe serial) and the daemon as
+    processes, measured, then stopped."""
     procs = []
     try:
         if not args.camera:
             procs.append(ndi_emulator(setup.ndi_port, setup.scene, setup.epoch, subprocess.DEVNULL))
             time.sleep(1.0)
+        if args.probe == "serial":
+            probe, probe_url = probe_emulator(setup.scene, SCENE_SEED, setup.epoch)
+            procs.append(probe)
+        else:
+            probe_url = f"probe+emu://?scene={setup.scene}&seed={SCENE_SEED}&epoch_ns={setup.epoch}"
+        _write_config(setup, probe_url)
         env = {**os.environ, **(unit_allocator_env() if args.unit_env else {})}
         d = spawn_daemon(setup.cfg, setup.work, setup.work / "daemon.log", env=env)
         procs.append(d)
@@ -303,8 +327,9 @@ def _run(args: argparse.Namespace, setup: Setup) -> Window:
             p.send_signal(signal.SIGTERM)
         for p in procs:
             p.wait(15)
-            if p.stdout is not None:
-                p.stdout.close()
+            for pipe in (p.stdout, p.stderr):
+                if pipe is not None:
+                    pipe.close()
 
 
 def _print_processes(w: Window) -> tuple[float, float]:
@@ -407,7 +432,8 @@ def _run_and_report(args: argparse.Namespace, setup: Setup) -> None:
     label = {"file": "camera 1280×720 @ 30 fps, file", "synthetic": "camera 1280×720 @ 30 fps, rendered live"}
     st, rate = w.st, len(w.lat) / (w.t1 - w.t0)
     print(
-        f"| {label.get(args.camera or '', 'optical (NDI 60 Hz)')} + probe 45 Hz | {args.seconds:.0f} s | "
+        f"| {label.get(args.camera or '', 'optical (NDI 60 Hz)')} + probe 45 Hz ({args.probe}) | "
+        f"{args.seconds:.0f} s | "
         f"{st['latency_ms']['p50']:.2f} / {st['latency_ms']['p99']:.2f} | {np.percentile(lat_ms, 50):.2f} / "
         f"{np.percentile(lat_ms, 99):.2f} | {np.percentile(np.asarray(w.steady) * 1e3, 99):.2f} | {rate:.1f} | "
         f"{cpu_pct:.1f} % | {rss:.0f} MB | {st['dropped_samples']} |"

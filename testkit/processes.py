@@ -1,6 +1,6 @@
 """The seedloc processes that tests and benchmarks start, and their zenoh peer on loopback.
 
-`seedloc run`, `seedloc ui` and `seedloc emulate ndi` as subprocesses of this interpreter, each with its
+`seedloc run`, `seedloc ui`, `seedloc emulate ndi` and `seedloc emulate probe` as subprocesses of this interpreter, each with its
 stderr in a log file that a failed start quotes; a zenoh peer with multicast scouting off that talks only
 to the endpoints it is given; and a poll for a condition that may take a while to come true.
 """
@@ -35,6 +35,19 @@ def ndi_emulator(port: int, scene: str, epoch_ns: int, stderr: Any) -> subproces
     return subprocess.Popen(
         [*argv, "--listen", f"127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=stderr
     )
+
+
+def probe_emulator(scene: str, seed: int, epoch_ns: int) -> tuple[subprocess.Popen[bytes], str]:
+    """`seedloc emulate probe`: the probe as a CDC-ACM serial device on a pseudo-terminal, playing scene
+    (RNG seed) from epoch_ns, in a process of its own; with the probe+serial:// URL it prints."""
+    argv = [*PY, "emulate", "probe", "--scene", scene, "--seed", str(seed), "--epoch-ns", str(epoch_ns)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    url = proc.stdout.readline().decode().strip()
+    if not url.startswith("probe+serial://"):
+        proc.kill()
+        raise RuntimeError(f"seedloc emulate probe did not start: {url!r} {proc.stderr.read().decode()!r}")
+    return proc, url
 
 
 def spawn_daemon(
