@@ -349,7 +349,7 @@ class LiveFilter:
         for i in range(len(new)):
             self._tips.append(tips[i])
             self._sigs.append(sigs[i])
-            est = self._update(new.subset(np.array([i])), tips[i], sigs[i])
+            est = self._update(new if len(new) == 1 else new.subset(np.array([i])), tips[i], sigs[i])
             if est is not None:
                 out.append(est)
         return out
