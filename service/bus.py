@@ -6,14 +6,17 @@ latest estimate), calibration/detail (queryable: the last calibration's plot dat
 device/<name>/alive (liveliness tokens). Payloads are JSON with Encoding.APPLICATION_JSON and a `schema`
 field.
 
-Queryables use zenoh's FIFO handler and are polled by the pipeline thread, so commands run on the one
-thread that owns the state and no zenoh callback thread is ever started.
+A query arrives on zenoh's own thread, where the queryable's callback only wraps it in a Request and hands
+it on (the daemon puts it on the pipeline thread's queue): commands run on the one thread that owns the
+state, and that thread sleeps until a sample or a query comes instead of polling for queries.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,18 +72,36 @@ class Request:
             self.query.reply_err(dumps({"error": message}), encoding=zenoh.Encoding.APPLICATION_JSON)
 
 
+def _deliver(on_request: Callable[[Request], None], endpoint: str, query: zenoh.Query) -> None:
+    on_request(_request(endpoint, query))
+
+
+def _request(endpoint: str, query: zenoh.Query) -> Request:
+    key = str(query.key_expr)
+    verb = key.rsplit("/", 1)[-1] if endpoint == "cmd" else endpoint
+    payload = query.payload.to_bytes() if query.payload is not None else b""
+    params = {str(k): str(v) for k, v in dict(query.parameters).items()}  # type: ignore[call-overload]
+    return Request(endpoint, verb, payload, params, query)
+
+
+# The queryables: endpoint -> key under the prefix.
+QUERYABLES = {"cmd": "cmd/*", "status": "status", "seed": "seed", "calibration/detail": "calibration/detail"}
+
+
 class Bus:
-    def __init__(self, node: str, config: zenoh.Config) -> None:
+    def __init__(
+        self, node: str, config: zenoh.Config, on_request: Callable[[Request], None] | None = None
+    ) -> None:
+        """on_request: called on zenoh's thread with each query as a Request (None: no queryables)."""
         self.node = node
         self.prefix = f"seedloc/{node}"
         self.session = zenoh.open(config)
         self._pubs: dict[str, Any] = {}
-        self._queryables = {
-            "cmd": self.session.declare_queryable(f"{self.prefix}/cmd/*"),
-            "status": self.session.declare_queryable(f"{self.prefix}/status"),
-            "seed": self.session.declare_queryable(f"{self.prefix}/seed"),
-            "calibration/detail": self.session.declare_queryable(f"{self.prefix}/calibration/detail"),
-        }
+        self._queryables = []
+        if on_request is not None:
+            for endpoint, key in QUERYABLES.items():
+                deliver = functools.partial(_deliver, on_request, endpoint)
+                self._queryables.append(self.session.declare_queryable(f"{self.prefix}/{key}", deliver))
         self._alive = self.session.liveliness().declare_token(f"{self.prefix}/alive")
         self._device_tokens: dict[str, Any] = {}
         self.publish_errors = 0
@@ -102,20 +123,6 @@ class Bus:
         except (ValueError, zenoh.ZError) as exc:
             self.publish_errors += 1
             log.error("cannot publish %s: %s", key, exc)
-
-    def poll(self) -> list[Request]:
-        out = []
-        for endpoint, q in self._queryables.items():
-            while True:
-                query = q.try_recv()
-                if query is None:
-                    break
-                key = str(query.key_expr)
-                verb = key.rsplit("/", 1)[-1] if endpoint == "cmd" else endpoint
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                params = {str(k): str(v) for k, v in dict(query.parameters).items()}  # type: ignore[call-overload]
-                out.append(Request(endpoint, verb, payload, params, query))
-        return out
 
     def device_alive(self, name: str, alive: bool) -> None:
         tok = self._device_tokens.get(name)

@@ -8,6 +8,7 @@ systemd watchdog only while all of them are alive. Shutdown is in reverse order 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -97,7 +98,11 @@ class Daemon:
                 Path(self.calibration.source), self.calibration.tip_mm, self.calibration.time_offset_s
             )
         self.navigator = Navigator(cfg, self.wall_offset_s) if cfg.navigation.tools else None
-        self.queue: queue.Queue[tuple[str, Sample | DeviceEvent, int]] = queue.Queue(QUEUE_MAX)
+        # What the pipeline thread waits on: the devices' samples and events, zenoh's queries, and None,
+        # which only wakes it (to stop).
+        self.queue: queue.Queue[tuple[str, Sample | DeviceEvent | Request | None, int]] = queue.Queue(
+            QUEUE_MAX
+        )
         self.dropped = 0
         self._dropped_reported = 0
         # Per stream (device, tool): the last counter seen since the device (re)connected. A jump is a
@@ -106,7 +111,7 @@ class Daemon:
         self.gaps: dict[str, int] = {}
         self.internal_errors = 0
         self.stop_event = threading.Event()
-        self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file))
+        self.bus = Bus(cfg.node, zenoh_config(cfg.zenoh, zenoh_config_file), self._request_arrived)
         self.igtl, self.foxglove_live = self._adapters()
         self.recorder: recording.Recorder | None = None
         self.foxglove = FoxgloveScene()  # Foxglove's 3-D view, recorded alongside
@@ -194,6 +199,8 @@ class Daemon:
 
     def stop(self) -> None:
         self.stop_event.set()
+        with contextlib.suppress(queue.Full):  # a full queue wakes the thread anyway
+            self.queue.put_nowait(("", None, 0))
         for r in reversed(self.runners):
             if not r.stop():
                 log.error("device %s did not stop in time", r.name)
@@ -235,38 +242,37 @@ class Daemon:
             self.dropped += 1  # counted and published in status; the pipeline is far behind
 
     def _pipeline_loop(self) -> None:
+        """Samples, events and queries in arrival order, each as it comes; the periodic work every
+        PERIODIC_S. The thread sleeps on the queue in between: no polling, no wake-up without work."""
         next_periodic = 0.0
         try:
             while not self.stop_event.is_set():
-                self._pipeline_beat = time.monotonic()
-                try:
-                    item = self.queue.get(timeout=0.01)
-                except queue.Empty:
-                    item = None
-                n = 0
-                while item is not None:
-                    self._handle_sample(*item)
-                    if self.recorder is not None:
-                        self.recorder.flush_if_due()
-                    n += 1
-                    if n >= 500:
-                        break
-                    try:
-                        item = self.queue.get_nowait()
-                    except queue.Empty:
-                        item = None
-                for req in self.bus.poll():
-                    self._handle_request(req)
-                    if self.recorder is not None:
-                        self.recorder.flush_if_due()
                 now = time.monotonic()
+                self._pipeline_beat = now
                 if now >= next_periodic:
                     next_periodic = now + PERIODIC_S
                     self._periodic()
+                try:
+                    device, item, t_ns = self.queue.get(timeout=max(next_periodic - time.monotonic(), 0.0))
+                except queue.Empty:
+                    continue
+                if isinstance(item, Request):
+                    self._handle_request(item)
+                elif item is not None:
+                    self._handle_sample(device, item, t_ns)
+                if self.recorder is not None:
+                    self.recorder.flush_if_due()
         except BaseException as exc:  # a bug here must show on the watchdog, not vanish
             self._pipeline_error = exc
             log.exception("pipeline thread failed")
             raise
+
+    def _request_arrived(self, req: Request) -> None:
+        """A query, on zenoh's thread: it waits its turn on the pipeline thread, which owns the state."""
+        try:
+            self.queue.put_nowait(("", req, time.monotonic_ns()))
+        except queue.Full:
+            req.reply_error("the daemon is overloaded (its sample queue is full); try again")
 
     def _open_recording(self, continues: Path | None) -> None:
         """A new file; after a rotation its config record names the file it continues (replay chains them)."""
