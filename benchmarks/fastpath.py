@@ -1,0 +1,236 @@
+"""The daemon's fast path alone: CPU per sample on the pipeline thread, without devices or real time.
+
+    .venv/bin/python -m benchmarks.fastpath --seconds 60             # scene S1: NDI 60 Hz + probe 45 Hz
+    .venv/bin/python -m benchmarks.fastpath --seconds 60 --profile   # ... and where the time goes
+
+What the pipeline thread of `seedloc run` does per sample (Daemon._handle_sample: the counter check, the
+recording of the sample, the live filter, the publishes on zenoh, the seed's recording and Foxglove's 3-D
+view), run on samples of scene S1 (drivers/scene.py, 60-Hz probe poses, 45-Hz distances) fed one after
+another as fast as they go, by the real Daemon with its real zenoh session (loopback, a subscriber
+connected) and its real MCAP recorder. Neither device threads nor the pipeline thread are started: this
+thread plays the pipeline thread, and its CPU time (time.thread_time) is the fast path's cost. The live
+filter's anchors, which the daemon solves on its worker thread, are solved here in place, where the
+daemon would adopt them (as `seedloc replay` does), and their CPU is counted apart: so the run is the same
+each time, and no anchor competes with the fast path for the interpreter.
+
+So the figure is the fast path's, free of the drivers, the emulators, GIL hand-offs and the box's other
+load: what a change to the per-sample code saves shows here, where the daemon benchmark
+(benchmarks/daemon.py) spreads by ±2 % of a core between runs. As a share of a core it is the cost per
+sample times the 105 samples a second of the real rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import pstats
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, Future
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from benchmarks.daemon import machine
+from seedloc.drivers.scene import scenario
+from seedloc.estimator.samples import DistanceSample, PoseSample
+from seedloc.service.config import load_config
+from seedloc.service.daemon import Daemon
+from seedloc.service.demo import free_port
+from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
+
+SCENE, SCENE_SEED = "S1", 0
+
+
+class _InlineTimed(Executor):
+    """Runs each task at once, in the caller's thread, and adds its thread CPU time to `cpu_s`."""
+
+    def __init__(self) -> None:
+        self.cpu_s = 0.0
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        f: Future[Any] = Future()
+        t0 = time.thread_time()
+        f.set_result(fn(*args, **kwargs))
+        self.cpu_s += time.thread_time() - t0
+        return f
+
+
+def samples(seconds: float) -> list[tuple[str, PoseSample | DistanceSample]]:
+    """Scene S1's probe poses and distances over `seconds`, in time order, as the drivers hand them over."""
+    scene = scenario(SCENE, SCENE_SEED)
+    t0_ns = time.monotonic_ns()
+    n_pose = min(scene.n_poses(), int(seconds * scene.tracker.rate_hz))
+    n_dist = min(scene.n_distances(), int(seconds * scene.distance.rate_hz))
+    out: list[tuple[int, str, PoseSample | DistanceSample]] = []
+    for k in range(n_pose):
+        s = scene.pose_sample(k, t0_ns=t0_ns)
+        out.append((s.host_ns, "tracker", s))
+    for j in range(n_dist):
+        d = scene.distance_sample(j, t0_ns=t0_ns)
+        out.append((d.host_ns, "probe", d))
+    out.sort(key=lambda x: x[0])
+    return [(dev, s) for _, dev, s in out]
+
+
+# A viewer in a process of its own, as a headset is: it counts what it receives until its stdin closes.
+_VIEWER = """
+import sys, zenoh
+from seedloc.service.watch import client_config
+n = [0]
+with zenoh.open(client_config([sys.argv[1]])) as s:
+    sub = s.declare_subscriber("seedloc/bench/**", lambda _x: n.__setitem__(0, n[0] + 1))
+    print("ready", flush=True)
+    sys.stdin.read()
+print(n[0])
+"""
+
+
+@contextmanager
+def _viewer(zport: int) -> Iterator[list[int]]:
+    """The viewer subscribed to the daemon's keys; after the block, the list holds what it received."""
+    p = subprocess.Popen(
+        [sys.executable, "-c", _VIEWER, f"tcp/127.0.0.1:{zport}"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert p.stdin is not None and p.stdout is not None
+    received: list[int] = []
+    try:
+        if p.stdout.readline().strip() != "ready":
+            raise RuntimeError("the viewer process did not start")
+        time.sleep(0.5)  # its interest reaches the daemon's session
+        yield received
+    finally:
+        p.stdin.close()
+        try:
+            received.append(int(p.stdout.read() or -1))
+            p.wait(10)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            p.stdout.close()
+
+
+def _daemon(work: Path, zport: int) -> Daemon:
+    cfg = write_daemon_config(
+        work / "fastpath.toml",
+        node="bench",
+        zenoh={"listen": [f"tcp/127.0.0.1:{zport}"]},
+        estimator={"tip_mm": TIP_IN_MARKER_MM, "tracker_noise": "optical"},
+        recording={"dir": work},
+    )
+    return Daemon(load_config(cfg), state_dir=work)
+
+
+def _thread_cpu_s(native_id: int) -> float:
+    """utime + stime of one thread of this process (s), from /proc."""
+    with open(f"/proc/self/task/{native_id}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _feed_paced(d: Daemon, feed: list[tuple[str, PoseSample | DistanceSample]]) -> float:
+    """The samples put on the daemon's queue at their own pace, as its device threads put them, and
+    handled by its own pipeline thread; returns that thread's CPU time (s)."""
+    d._pipeline_thread.start()
+    native_id = d._pipeline_thread.native_id
+    assert native_id is not None
+    cpu0 = _thread_cpu_s(native_id)
+    start_ns, first_ns = time.monotonic_ns(), feed[0][1].host_ns
+    for device, s in feed:
+        wait_ns = (s.host_ns - first_ns) - (time.monotonic_ns() - start_ns)
+        if wait_ns > 0:
+            time.sleep(wait_ns * 1e-9)
+        d._sink(device, s)
+    while d.queue.qsize():
+        time.sleep(0.01)
+    time.sleep(0.1)  # the last sample handled
+    cpu = _thread_cpu_s(native_id) - cpu0
+    d.stop_event.set()
+    d._pipeline_thread.join(5.0)
+    return cpu
+
+
+def run(seconds: float, profile: bool, paced: bool = False) -> dict[str, float]:
+    """Feed `seconds` of S1 through a Daemon's _handle_sample on this thread (or, paced, through its queue
+    to its pipeline thread in real time); CPU figures (s, µs)."""
+    feed = samples(seconds)
+    work = Path(tempfile.mkdtemp(prefix="seedloc-fastpath-"))
+    zport = free_port()
+    d = _daemon(work, zport)
+    anchors = _InlineTimed()
+    assert d.pipeline.live is not None
+    d.pipeline.live._executor = anchors  # the daemon's worker thread, replaced (see the module's doc)
+    prof = cProfile.Profile() if profile else None
+    try:
+        with _viewer(zport) as received:
+            thr0, wall0 = time.thread_time(), time.perf_counter()
+            if paced:
+                thr = _feed_paced(d, feed) - anchors.cpu_s
+            else:
+                if prof is not None:
+                    prof.enable()
+                for device, s in feed:
+                    d._handle_sample(device, s, time.monotonic_ns())
+                    if d.recorder is not None:
+                        d.recorder.flush_if_due()
+                if prof is not None:
+                    prof.disable()
+                thr = time.thread_time() - thr0 - anchors.cpu_s
+            wall = time.perf_counter() - wall0
+            time.sleep(0.3)
+    finally:  # what Daemon.stop does for the parts this run uses (its threads never started)
+        d.anchor_worker.shutdown(wait=True, cancel_futures=True)
+        if d.recorder is not None:
+            d.recorder.close()
+        d.bus.close()
+        shutil.rmtree(work, ignore_errors=True)
+    if prof is not None:
+        pstats.Stats(prof, stream=sys.stderr).sort_stats("tottime").print_stats(30)
+    n = len(feed)
+    return {
+        "samples": n,
+        "published_received": received[0],
+        "estimates": d.pipeline.seq,
+        "fast_path_cpu_s": thr,
+        "wall_s": wall,
+        "us_per_sample": 1e6 * thr / n,
+        "percent_of_a_core_at_105_hz": 100 * thr / n * 105.0,
+        "anchors_cpu_s": anchors.cpu_s,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=60.0, help="scene time fed (S1 lasts 120 s)")
+    ap.add_argument("--profile", action="store_true", help="cProfile the fast path, top 30 by own time")
+    ap.add_argument(
+        "--paced",
+        action="store_true",
+        help="put the samples on the daemon's queue in real time and let its own pipeline thread handle "
+        "them (the run then takes --seconds): the fast path with its thread hand-offs and idle polling",
+    )
+    args = ap.parse_args(argv)
+    if args.paced and args.profile:
+        ap.error("--profile profiles this thread; it goes without --paced")
+    print(f"machine: {machine()}", file=sys.stderr)
+    r = run(args.seconds, args.profile, args.paced)
+    print(json.dumps(r, indent=1))
+    print(
+        f"| fast path{', paced' if args.paced else ''}, S1 {args.seconds:.0f} s | {r['samples']} | {r['us_per_sample']:.0f} µs | "
+        f"{r['percent_of_a_core_at_105_hz']:.2f} % | {r['anchors_cpu_s']:.2f} s |"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
