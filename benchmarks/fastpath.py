@@ -2,21 +2,25 @@
 
     .venv/bin/python -m benchmarks.fastpath --seconds 60             # scene S1: NDI 60 Hz + probe 45 Hz
     .venv/bin/python -m benchmarks.fastpath --seconds 60 --profile   # ... and where the time goes
+    .venv/bin/python -m benchmarks.fastpath --seconds 60 --paced     # ... through the pipeline thread
 
 What the pipeline thread of `seedloc run` does per sample (Daemon._handle_sample: the counter check, the
 recording of the sample, the live filter, the publishes on zenoh, the seed's recording and Foxglove's 3-D
 view), run on samples of scene S1 (drivers/scene.py, 60-Hz probe poses, 45-Hz distances) fed one after
-another as fast as they go, by the real Daemon with its real zenoh session (loopback, a subscriber
-connected) and its real MCAP recorder. Neither device threads nor the pipeline thread are started: this
-thread plays the pipeline thread, and its CPU time (time.thread_time) is the fast path's cost. The live
-filter's anchors, which the daemon solves on its worker thread, are solved here in place, where the
-daemon would adopt them (as `seedloc replay` does), and their CPU is counted apart: so the run is the same
-each time, and no anchor competes with the fast path for the interpreter.
+another as fast as they go, by the real Daemon with its real zenoh session (loopback, a viewer
+subscribed from a process of its own) and its real MCAP recorder. Neither device threads nor the pipeline
+thread are started: this thread plays the pipeline thread, and its CPU time (time.thread_time) is the
+fast path's cost. The live filter's anchors, which the daemon solves on its worker thread, are solved
+here in place, where the daemon would adopt them (as `seedloc replay` does), and their CPU is counted
+apart: so the run is the same each time, and no anchor competes with the fast path for the interpreter.
 
 So the figure is the fast path's, free of the drivers, the emulators, GIL hand-offs and the box's other
 load: what a change to the per-sample code saves shows here, where the daemon benchmark
 (benchmarks/daemon.py) spreads by ±2 % of a core between runs. As a share of a core it is the cost per
 sample times the 105 samples a second of the real rates.
+
+`--paced` puts the same samples on the daemon's queue at their real pace instead, for its own pipeline
+thread to handle (the run then takes --seconds): the fast path with its thread's wake-ups, as in the daemon.
 """
 
 from __future__ import annotations
