@@ -311,7 +311,7 @@ def _run(args: argparse.Namespace, setup: Setup) -> Window:
             procs.append(ndi_emulator(setup.ndi_port, setup.scene, setup.epoch, subprocess.DEVNULL))
             time.sleep(1.0)
         if args.probe == "serial":
-            probe, probe_url = probe_emulator(setup.scene, SCENE_SEED, setup.epoch)
+            probe, probe_url = probe_emulator(setup.scene, SCENE_SEED, setup.epoch, setup.work / "probe.log")
             procs.append(probe)
         else:
             probe_url = f"probe+emu://?scene={setup.scene}&seed={SCENE_SEED}&epoch_ns={setup.epoch}"
@@ -327,9 +327,8 @@ def _run(args: argparse.Namespace, setup: Setup) -> Window:
             p.send_signal(signal.SIGTERM)
         for p in procs:
             p.wait(15)
-            for pipe in (p.stdout, p.stderr):
-                if pipe is not None:
-                    pipe.close()
+            if p.stdout is not None:
+                p.stdout.close()
 
 
 def _print_processes(w: Window) -> tuple[float, float]:

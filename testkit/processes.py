@@ -37,16 +37,19 @@ def ndi_emulator(port: int, scene: str, epoch_ns: int, stderr: Any) -> subproces
     )
 
 
-def probe_emulator(scene: str, seed: int, epoch_ns: int) -> tuple[subprocess.Popen[bytes], str]:
+def probe_emulator(scene: str, seed: int, epoch_ns: int, log: Path) -> tuple[subprocess.Popen[bytes], str]:
     """`seedloc emulate probe`: the probe as a CDC-ACM serial device on a pseudo-terminal, playing scene
-    (RNG seed) from epoch_ns, in a process of its own; with the probe+serial:// URL it prints."""
+    (RNG seed) from epoch_ns, in a process of its own, its stderr in `log`; with the probe+serial:// URL
+    it prints once it serves."""
     argv = [*PY, "emulate", "probe", "--scene", scene, "--seed", str(seed), "--epoch-ns", str(epoch_ns)]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    assert proc.stdout is not None and proc.stderr is not None
+    with open(log, "wb") as f:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=f)
+    assert proc.stdout is not None
     url = proc.stdout.readline().decode().strip()
     if not url.startswith("probe+serial://"):
         proc.kill()
-        raise RuntimeError(f"seedloc emulate probe did not start: {url!r} {proc.stderr.read().decode()!r}")
+        proc.wait()
+        raise RuntimeError(f"seedloc emulate probe did not start ({url!r}); {log}:\n{log.read_text()}")
     return proc, url
 
 
