@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
-import os
 import pstats
 import shutil
 import subprocess
@@ -48,6 +47,7 @@ from seedloc.service.config import load_config
 from seedloc.service.daemon import Daemon
 from seedloc.service.demo import free_port
 from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
+from testkit.procstat import thread_cpu_s
 
 SCENE, SCENE_SEED = "S1", 0
 
@@ -135,20 +135,13 @@ def _daemon(work: Path, zport: int) -> Daemon:
     return Daemon(load_config(cfg), state_dir=work)
 
 
-def _thread_cpu_s(native_id: int) -> float:
-    """utime + stime of one thread of this process (s), from /proc."""
-    with open(f"/proc/self/task/{native_id}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _feed_paced(d: Daemon, feed: list[tuple[str, PoseSample | DistanceSample]]) -> float:
     """The samples put on the daemon's queue at their own pace, as its device threads put them, and
     handled by its own pipeline thread; returns that thread's CPU time (s)."""
     d._pipeline_thread.start()
     native_id = d._pipeline_thread.native_id
     assert native_id is not None
-    cpu0 = _thread_cpu_s(native_id)
+    cpu0 = thread_cpu_s(native_id)
     start_ns, first_ns = time.monotonic_ns(), feed[0][1].host_ns
     for device, s in feed:
         wait_ns = (s.host_ns - first_ns) - (time.monotonic_ns() - start_ns)
@@ -158,7 +151,7 @@ def _feed_paced(d: Daemon, feed: list[tuple[str, PoseSample | DistanceSample]]) 
     while d.queue.qsize():
         time.sleep(0.01)
     time.sleep(0.1)  # the last sample handled
-    cpu = _thread_cpu_s(native_id) - cpu0
+    cpu = thread_cpu_s(native_id) - cpu0
     d.stop_event.set()
     d._pipeline_thread.join(5.0)
     return cpu

@@ -429,7 +429,7 @@ def _step_tip(
     full[len(z) :, p:] = whiten
     zf = np.r_[z, whiten @ (a.tip - np.asarray(cfg.tip_mm, dtype=float))]
     k = max(fit.scale, 1.0)
-    w = np.r_[1.0 / (1.0 + (z[:nd] / (solve.CAUCHY_C * k)) ** 2), np.ones(len(zf) - nd)]
+    w = solve._irls_weights(zf, k, nd, True)  # Cauchy on the readings, 1 on the prior rows
     h = full.T @ (w[:, None] * full)
     try:
         step = -np.linalg.solve(h, full.T @ (w * zf))

@@ -749,8 +749,8 @@ def _slow_meat(
     The blocks' robust mean residuals μ_b show a slow component as autocovariance at lags ≥ 1 (white
     noise has none there). It is used whenever the fit below finds one, however faint: a gate at 2 sd of
     the lag-1 value missed drift often enough to cover 0.88 of the honesty drift family's runs (0.92
-    without it), while white-noise families only widen a little (optical mean Mahalanobis² 3.08 → 2.94;
-    docs/decisions.md).
+    without it), while white-noise families only widen a little (optical mean Mahalanobis² 3.08 → 2.81,
+    `python -m benchmarks.honesty_probes batch --family optical --runs 50`; docs/decisions.md).
     The fit has absorbed the component's mean over the acquisition (a constant range offset is, to first
     order, a seed shift along the mean line of sight), so every lag of μ's autocovariance is short by the
     variance v̄ of that mean: c(ℓ) = c_s φ^ℓ is fitted to acov(ℓ) ≈ c_s (φ^ℓ − v̄(φ)), ℓ = 1..L. Fitted

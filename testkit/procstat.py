@@ -8,7 +8,16 @@ from pathlib import Path
 
 def cpu_s(pid: int) -> float:
     """utime + stime of the process, in seconds."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return _stat_cpu_s(Path(f"/proc/{pid}/stat"))
+
+
+def thread_cpu_s(native_id: int) -> float:
+    """utime + stime of one thread of this process (threading.Thread.native_id), in seconds."""
+    return _stat_cpu_s(Path(f"/proc/self/task/{native_id}/stat"))
+
+
+def _stat_cpu_s(stat: Path) -> float:
+    fields = stat.read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
