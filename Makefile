@@ -28,13 +28,14 @@ typecheck: $(VENV)
 	ln -sfn ../../testkit build/mypy/testkit
 	cd build/mypy && ../../$(BIN)/mypy --config-file ../../pyproject.toml seedloc testkit
 
-# The suite on xdist workers: two per core, at least two and at most 8 (tests/hil/support.py gives each
-# worker its own block of ports). Half of the suite's time is waiting on real-time emulators and daemons,
-# so on two cores four workers finish sooner than two (2026-12-18, quiet box: the whole target in 225 s on
-# four, against 336 s for pytest alone on two; the CPU-bound tests take longer each, the waits overlap). --dist loadfile keeps each file on one
-# worker: several files share a daemon, a browser or a fault campaign in a module fixture, and their tests
-# run in order against it (one stops the daemon at the end). TEST_WORKERS=0 runs it in this process.
-TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); n=$$(( 2 * n )); echo $$(( n < 2 ? 2 : (n > 8 ? 8 : n) )))
+# The suite on xdist workers, two unless the machine has more cores (at most 8: tests/hil/support.py
+# gives each worker its own block of ports). Much of it waits on real-time emulators and daemons, so two
+# workers halve it even on two cores. Three or four were a little faster on two cores (234 and 225–262 s
+# against 276 s, 2026-12-18) but put the timing-sensitive tests under enough load to fail three of the
+# last four runs with them (docs/benchmarks.md). --dist loadfile keeps each file on one worker: several
+# files share a daemon, a browser or a fault campaign in a module fixture, and their tests run in order
+# against it (one stops the daemon at the end). TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( n < 2 ? 2 : (n > 8 ? 8 : n) )))
 
 # mypy runs beside the tests (a cold cache takes a core for ~10 s while the first tests wait on real
 # time); its report follows theirs, and either failing fails the target.
