@@ -11,7 +11,6 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import Any
 import zenoh
 
 from testkit.config import TIP_IN_MARKER_MM, Table, write_daemon_config
+from testkit.processes import PY
 
 SCENE = "S1"
 
@@ -116,9 +116,6 @@ def wait_for(pred: Any, timeout_s: float, what: str) -> Any:
             return v
         time.sleep(0.05)
     raise AssertionError(f"timed out waiting for {what}")
-
-
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 
 
 class Emulator:

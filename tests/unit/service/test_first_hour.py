@@ -24,6 +24,7 @@ from seedloc.service.monitor import run_monitor
 from seedloc.service.watch import View, client_config, render
 from testkit.config import write_daemon_config
 from testkit.devices import DeviceEvents
+from testkit.processes import PY
 from tests.hil.support import free_port, wait_for
 
 
@@ -157,16 +158,7 @@ def test_daemon_refuses_a_bad_device_option_at_start(tmp_path: Path) -> None:
         recording={"enabled": False},
     )
     proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "seedloc.service.cli",
-            "run",
-            "--config",
-            str(cfg),
-            "--state-dir",
-            str(tmp_path),
-        ],
+        [*PY, "run", "--config", str(cfg), "--state-dir", str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=60,

@@ -27,11 +27,11 @@ import pytest
 
 from seedloc.service.sdnotify import Notifier, Watchdog
 from testkit.config import TIP_IN_MARKER_MM, write_daemon_config
+from testkit.processes import PY
 
 ROOT = Path(__file__).resolve().parents[3]
 SYSTEMD = ROOT / "systemd"
 UNIT = SYSTEMD / "seedloc.service"
-PY = [sys.executable, "-m", "seedloc.service.cli"]
 
 
 class FakeManager:

@@ -6,7 +6,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import termios
 from dataclasses import replace
 
@@ -26,6 +25,7 @@ from seedloc.drivers.ndi.emulator import (
 )
 from seedloc.drivers.ndi.roms import make_rom, rom_tool_name
 from seedloc.drivers.scene import scenario
+from testkit.processes import PY
 
 
 class FakeClock:
@@ -249,17 +249,7 @@ def test_pty_drops_bytes_at_the_wrong_line_rate() -> None:
 
 def test_cli_serves_until_sigterm() -> None:
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "seedloc.service.cli",
-            "emulate",
-            "ndi",
-            "--listen",
-            "127.0.0.1:0",
-            "--rate",
-            "20",
-        ],
+        [*PY, "emulate", "ndi", "--listen", "127.0.0.1:0", "--rate", "20"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

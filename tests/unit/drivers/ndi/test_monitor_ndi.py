@@ -5,19 +5,19 @@ from __future__ import annotations
 import io
 import json
 import subprocess
-import sys
 
 import pytest
 
 from seedloc.drivers.ndi.emulator import Emulator, EmulatorConfig
 from seedloc.service.monitor import run_monitor
+from testkit.processes import PY
 
 
 def _monitor(url: str, transport: str) -> list[dict[str, object]]:
     if transport == "cli":
         # The console script in a child process, as a user runs it (the emulator stays in this one).
         proc = subprocess.run(
-            [sys.executable, "-m", "seedloc.service.cli", "monitor", url, "--seconds", "0.6"],
+            [*PY, "monitor", url, "--seconds", "0.6"],
             capture_output=True,
             text=True,
             timeout=60,

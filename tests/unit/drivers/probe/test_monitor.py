@@ -5,9 +5,9 @@ from __future__ import annotations
 import io
 import json
 import subprocess
-import sys
 
 from seedloc.service.monitor import run_monitor
+from testkit.processes import PY
 
 
 def test_monitor_prints_distances_faults_and_a_summary() -> None:
@@ -36,7 +36,7 @@ def test_monitor_prints_distances_faults_and_a_summary() -> None:
 def _seedloc(*args: str) -> subprocess.CompletedProcess[str]:
     # The console script itself, in a child process: the real end-to-end path.
     return subprocess.run(
-        [sys.executable, "-m", "seedloc.service.cli", *args],
+        [*PY, *args],
         capture_output=True,
         text=True,
         timeout=60,
