@@ -412,6 +412,8 @@ class SyntheticSource(FrameSource):
     camera does, and they are counted as dropped); "fast" renders back to back.
     """
 
+    camera: CameraModel  # always known: the frames are rendered with it
+
     def __init__(
         self,
         scene: Scene,
@@ -429,7 +431,6 @@ class SyntheticSource(FrameSource):
             )
         self.scene = scene
         self.camera = camera
-        self._cam = camera
         self.probe = probe
         self.reference = reference
         self.options = options
@@ -445,7 +446,7 @@ class SyntheticSource(FrameSource):
 
     def open(self) -> None:
         if self._renderer is None:
-            self._renderer = Renderer(self._cam, rng_seed=self.scene.rng_seed)
+            self._renderer = Renderer(self.camera, rng_seed=self.scene.rng_seed)
         if self.epoch_ns is None:  # scene time 0 is the first open; a re-open after a fault goes on from it
             self.epoch_ns = time.monotonic_ns()
         epoch = self.epoch_ns
@@ -525,7 +526,7 @@ class SyntheticSource(FrameSource):
                     [sx * h * 1.6, sy * h * 0.4, 0],
                 ]
             )
-            occluders.append((self._cam.project(pts, r, p), 150))
+            occluders.append((self.camera.project(pts, r, p), 150))
         return self._renderer.render(targets, imaging, occluders)
 
     def close(self) -> None:
