@@ -8,11 +8,13 @@ reading's guess) resets its state and covariance. Gating uses that batch covaria
 scale, and a long run of rejections forces a re-anchor, so good data is never locked out. What is
 published (position from the filter, covariance from the last anchor) is what the batch can defend.
 
-An anchor is solved from a snapshot (estimator/anchor.py) taken at one anchor point and adopted at the
-next, then caught up with the pairs that came in between. So the batch may run on another thread (the
-daemon's worker) while samples are paired, filtered and published, and the estimates do not depend on
-where or how fast it ran: adoption happens at a point fixed by the data, waiting for the solve only if it
-took longer than a whole period.
+An anchor is solved from a snapshot (estimator/anchor.py) taken at one anchor point and adopted at a
+later one, then caught up with the pairs that came in between. So the batch may run on another thread
+(the daemon's worker) while samples are paired, filtered and published, and no sample ever waits for it:
+an anchor still being solved at an anchor point is adopted at the first one after it is done. Where that
+was depends on how fast the solve ran, so each estimate says whether it adopted one (`anchored`), and a
+replay given those points (`adopt_at`) adopts at the same estimates and reproduces every one of them.
+Solved in place (no executor, no `adopt_at`), an anchor is adopted at the next anchor point.
 
 Tracking mode follows a seed that moves with tissue: random-walk process noise in the EKF, and the batch
 runs over a sliding window with a constant-velocity seed; a step (tissue pushed) is detected from the
@@ -185,11 +187,15 @@ def _vec(a: FloatArray) -> tuple[float, float, float]:
 class LiveFilter:
     """See the module docstring. Not thread-safe: one pipeline thread owns it."""
 
-    def __init__(self, config: LiveConfig, executor: Executor | None = None) -> None:
+    def __init__(
+        self, config: LiveConfig, executor: Executor | None = None, adopt_at: frozenset[int] | None = None
+    ) -> None:
         """executor: where anchors are solved (the daemon's worker thread); None solves them in place.
-        Either way an anchor is adopted at the next anchor point, so the estimates are the same."""
+        adopt_at: the estimates (0-based, in the order this filter returns them) that adopt an anchor, as a
+        recording says they did (replay); None: the first anchor point where the anchor is solved."""
         self.cfg = config
         self._executor = executor
+        self._adopt_at = adopt_at
         self.opts = solve.SolveOptions(
             spec=config.spec,
             time_offset_s=config.time_offset_s,
@@ -228,6 +234,7 @@ class LiveFilter:
         self._n_gated = 0
         self._last_t = -np.inf
         self._last: LiveEstimate | None = None
+        self._n_estimates = 0  # estimates returned so far (the index adopt_at counts in)
 
     @property
     def tip(self) -> FloatArray:
@@ -444,16 +451,22 @@ class LiveFilter:
         self._since_anchor += 1
         if not self._due(t):
             return self._publish(t, anchored=False)
-        # The anchor solved since the last anchor point is adopted now (waiting only if its solve took
-        # longer than a whole period), and the next one starts from there.
-        anchored = self._inflight is not None
-        if self._inflight is not None:
+        # The anchor in flight is adopted at the first anchor point where it is solved (or where the
+        # recording says it was), and the next one starts from there; until then the filter carries on.
+        anchored = self._inflight is not None and self._adopt_now(self._inflight[0])
+        if anchored:
+            assert self._inflight is not None
             res = self._inflight[0]
             self._adopt(res.result() if isinstance(res, Future) else res)
             self._inflight = None
-        if self._n_pairs >= self.cfg.min_pairs:
+        if self._inflight is None and self._n_pairs >= self.cfg.min_pairs:
             self._dispatch(t)
         return self._publish(t, anchored)
+
+    def _adopt_now(self, res: Future[AnchorResult] | AnchorResult) -> bool:
+        if self._adopt_at is not None:
+            return self._n_estimates in self._adopt_at  # a replay: waits for the solve if need be
+        return not isinstance(res, Future) or res.done()
 
     def _due(self, t: float) -> bool:
         every = max(self.cfg.reanchor_every, int(self.cfg.reanchor_fraction * self._batch_n()))
@@ -678,4 +691,5 @@ class LiveFilter:
             time_offset_identified=self._tau.identified,
         )
         self._last = est
+        self._n_estimates += 1
         return est

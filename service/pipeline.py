@@ -192,11 +192,15 @@ class Pipeline:
         wall_offset_s: float,
         state_dir: Path | None,
         anchor_executor: Executor | None = None,
+        adoptions: frozenset[int] | None = None,
     ) -> None:
         """anchor_executor: where the live filter solves its anchors (the daemon's worker thread, so the
-        samples never wait for them); None solves them in this thread. The estimates are the same."""
+        samples never wait for them); None solves them in this thread.
+        adoptions: the `seq` of the seed messages that adopted an anchor, from a recording (replay), so the
+        filters adopt at the same estimates; None: as soon as each anchor is solved."""
         self.cfg = cfg
         self.anchor_executor = anchor_executor
+        self.adoptions = adoptions
         self.calibration = calibration
         self.wall_offset_s = wall_offset_s
         self.state_dir = state_dir
@@ -366,6 +370,7 @@ class Pipeline:
             "time_offset_s": d["time_offset_s"],
             "time_offset_sd_s": d["time_offset_sd_s"],
             "time_offset_identified": d["time_offset_identified"],
+            "anchored": e.anchored,
             "noise": None if self.live is None else self.live.spec.as_dict(),
         }
 
@@ -457,8 +462,15 @@ class Pipeline:
                     stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
                 ),
                 self.anchor_executor,
+                self._adopt_at(),
             )
         self.message = MESSAGES[state]
+
+    def _adopt_at(self) -> frozenset[int] | None:
+        """The recorded adoptions as a new filter counts its estimates: its first gets seq + 1."""
+        if self.adoptions is None:
+            return None
+        return frozenset(s - self.seq - 1 for s in self.adoptions if s > self.seq)
 
     def _window_full(self, buf: deque[Any], what: str, host_ns: int) -> list[Output]:
         """The one event that says a calibration acquisition left running now keeps only its newest samples."""

@@ -27,7 +27,17 @@ if TYPE_CHECKING:
     from seedloc.service.recording import ReadReport, RecordedMessage
 
 
-def _config_from_record(rec: dict[str, Any]) -> tuple[Pipeline, dict[str, Any]]:
+def _adoptions(recorded: list[dict[str, Any]]) -> frozenset[int] | None:
+    """The seq of the recorded estimates that adopted an anchor; None for a recording made before seed
+    messages said so (its anchors were adopted at the next anchor point, as a replay then does)."""
+    if not any("anchored" in m for m in recorded):
+        return None
+    return frozenset(int(m["seq"]) for m in recorded if m.get("anchored"))
+
+
+def _config_from_record(
+    rec: dict[str, Any], adoptions: frozenset[int] | None = None
+) -> tuple[Pipeline, dict[str, Any]]:
     c = rec["config"]
     data: dict[str, Any] = {
         "node": {"name": c["node"]},
@@ -48,7 +58,7 @@ def _config_from_record(rec: dict[str, Any]) -> tuple[Pipeline, dict[str, Any]]:
         extra = {k: v for k, v in cal.items() if k not in ("schema", "tip_mm", "time_offset_s", "source")}
         t = [float(v) for v in cal["tip_mm"]]
         calibration = Calibration((t[0], t[1], t[2]), float(cal["time_offset_s"]), str(cal["source"]), extra)
-    return Pipeline(cfg, calibration, float(rec["wall_offset_s"]), None), data
+    return Pipeline(cfg, calibration, float(rec["wall_offset_s"]), None, adoptions=adoptions), data
 
 
 def _pose(p: dict[str, Any]) -> PoseSample:
@@ -81,8 +91,8 @@ def replay_file(path: Path, *more: Path) -> dict[str, Any]:
     """Replay one recording, or the parts of a rotated session in order (path, then more)."""
     messages, report = _read_session(path, more)
     config = next(m.payload for m in messages if m.channel == "config")
-    pipeline, _ = _config_from_record(config)
     recorded = [m.payload for m in messages if m.channel == "estimate"]
+    pipeline, _ = _config_from_record(config, _adoptions(recorded))
     replayed, refused = _feed(pipeline, messages)
     n = min(len(recorded), len(replayed))
     same = sum(1 for a, b in zip(recorded[:n], replayed[:n], strict=True) if a == b)

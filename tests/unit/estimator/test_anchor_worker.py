@@ -1,4 +1,5 @@
-"""The re-anchor off the sample path: solved on another thread, adopted at a point the data fix."""
+"""The re-anchor off the sample path: solved on another thread, adopted at the first anchor point after
+it is solved, never waited for; a replay given those points reproduces every estimate."""
 
 import dataclasses
 import threading
@@ -9,13 +10,22 @@ import numpy as np
 from seedloc.drivers.scene import scenario
 from seedloc.estimator import anchor
 from seedloc.estimator.live import LiveConfig, LiveFilter
-from seedloc.service.livetrace import replay_live
+from seedloc.service.livetrace import feed, replay_live
 from seedloc.service.offline import acquisition
 
 
 def _short(name: str, seed: int, seconds: float):
     s = scenario(name, seed)
     return dataclasses.replace(s, motion=dataclasses.replace(s.motion, duration_s=seconds))
+
+
+class _NoWait(Future):
+    """A future the filter may take the result of only once it is done: waiting for it would block the
+    pipeline thread behind the batch."""
+
+    def result(self, timeout=None):  # type: ignore[no-untyped-def]
+        assert self.done(), "the filter waited for an anchor still being solved"
+        return super().result(timeout)
 
 
 class _Held(Executor):
@@ -25,7 +35,7 @@ class _Held(Executor):
         self.pending: list[tuple[Future, anchor.AnchorInput]] = []
 
     def submit(self, fn, /, *args, **kwargs):  # type: ignore[no-untyped-def]
-        f: Future = Future()
+        f: Future = _NoWait()
         self.pending.append((f, args[0]))
         return f
 
@@ -48,7 +58,16 @@ def _samples(scene):
             j += 1
 
 
-def test_anchors_solved_on_a_worker_thread_give_the_same_estimates():
+def _run(live: LiveFilter, scene, release=None) -> list:
+    out = []
+    for kind, args in _samples(scene):
+        out += (live.add_pose if kind == "pose" else live.add_distance)(*args)
+        if release is not None:
+            release(live)
+    return out
+
+
+def test_anchors_solved_on_a_worker_thread_replay_the_same_given_where_they_were_adopted():
     scene = _short("S2", 1, 15.0)  # camera grade: noise learned, τ stepped and every reading re-paired
     cfg = LiveConfig(tip_mm=scene.tip_in_marker_mm)
     threads: set[str] = set()
@@ -61,12 +80,39 @@ def test_anchors_solved_on_a_worker_thread_give_the_same_estimates():
         def submit(self, fn, /, *args, **kwargs):  # type: ignore[no-untyped-def]
             return super().submit(solve_noting_thread, *args, **kwargs)
 
-    inline = replay_live(*acquisition(scene), cfg)
     with Noting(max_workers=1, thread_name_prefix="test-anchor") as worker:
         threaded = replay_live(*acquisition(scene), cfg, worker)
     assert threads and all(t.startswith("test-anchor") for t in threads)
-    assert sum(e.anchored for e in inline) > 20
-    assert [e.as_dict() for e in threaded] == [e.as_dict() for e in inline]
+    adopted = frozenset(i for i, e in enumerate(threaded) if e.anchored)
+    # Fed faster than real time, the worker falls behind: how many it adopted depends on the box.
+    assert len(adopted) >= 3
+    replayed = feed(LiveFilter(cfg, None, adopted), *acquisition(scene))
+    assert [e.as_dict() for e in replayed] == [e.as_dict() for e in threaded]
+    assert [e.anchored for e in replayed] == [e.anchored for e in threaded]
+
+
+def test_an_anchor_solved_late_is_adopted_later_without_the_filter_ever_waiting():
+    scene = _short("S1", 2, 8.0)
+    cfg = LiveConfig(tip_mm=scene.tip_in_marker_mm)
+    held = _Held()
+
+    def release_three_anchor_points_late(live: LiveFilter) -> None:
+        if held.pending and live._since_anchor >= 3 * live.cfg.reanchor_every:
+            held.release()
+
+    late = _run(LiveFilter(cfg, held), scene, release_three_anchor_points_late)
+    inline = _run(LiveFilter(cfg), scene)
+    adopted = frozenset(i for i, e in enumerate(late) if e.anchored)
+    inline_adopted = [i for i, e in enumerate(inline) if e.anchored]
+    # Every adoption came later than the inline filter's (which adopts at the next anchor point), and
+    # the estimates meanwhile were published from the anchor before.
+    assert len(adopted) > 5 and min(adopted) > inline_adopted[0]
+    assert np.diff(sorted(adopted)).min() >= 2 * cfg.reanchor_every
+    assert late[-1].stop_ready and np.linalg.norm(np.asarray(late[-1].position_mm) - scene.seed_mm) < 0.3
+    # Given the points where it adopted, the inline filter makes the same estimates, bit for bit.
+    replayed = _run(LiveFilter(cfg, None, adopted), scene)
+    assert [e.as_dict() for e in replayed] == [e.as_dict() for e in late]
+    assert [e.anchored for e in replayed] == [e.anchored for e in late]
 
 
 def test_samples_are_filtered_and_published_while_an_anchor_is_being_solved():

@@ -204,3 +204,59 @@ def test_the_calibrated_tip_s_covariance_goes_to_the_live_filter() -> None:
     p = Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
     assert p.live is not None and p.live.cfg.tip_cov_mm2 == cov
     assert pipeline((5.0, -8.0, 150.0)).live.cfg.tip_cov_mm2 is None  # a configured tip: taken as exact
+
+
+def test_a_replay_adopts_each_anchor_at_the_estimate_the_recording_says_it_was_adopted() -> None:
+    """The daemon adopts an anchor when its worker has solved it, so where depends on the box; the seed
+    messages say where (`anchored`), and a replay that follows them reproduces every estimate, across
+    two acquisitions (the second filter's estimates are counted from its own first seq)."""
+    from concurrent.futures import Executor, Future
+
+    from seedloc.service.replay import _adoptions
+
+    class Held(Executor):
+        def __init__(self) -> None:
+            self.pending: list[tuple[Future[Any], Any, Any]] = []
+
+        def submit(self, fn, /, *args, **kwargs):  # type: ignore[no-untyped-def]
+            f: Future[Any] = Future()
+            self.pending.append((f, fn, args))
+            return f
+
+    scene = scenario("S1", 5)
+    cfg = parse_config({"node": {"name": "t"}, "recording": {"enabled": False}})
+    cal = Calibration(scene.tip_in_marker_mm, 0.0, "test")
+    poses = [scene.pose_sample(k) for k in range(int(10.0 * scene.tracker.rate_hz))]
+    dists = [scene.distance_sample(k) for k in range(int(10.0 * scene.distance.rate_hz))]
+    items = sorted(
+        [(s.host_ns, 0, s) for s in poses] + [(s.host_ns, 1, s) for s in dists], key=lambda x: x[:2]
+    )
+    restart_ns = items[len(items) // 2][0]
+
+    def run(p: Pipeline, held: Held | None) -> list[dict[str, Any]]:
+        out: list[Any] = []
+        restarted = False
+        for ns, kind, s in items:
+            if not restarted and ns >= restart_ns:
+                out += p.on_command(Command("start", {"mode": "localize"}, ns))[1]
+                restarted = True
+            out += p.on_pose("tracker", s) if kind == 0 else p.on_distance("probe", s)
+            # Each anchor solved only a dozen (then two dozen) estimates past the anchor point it was due at.
+            late = 35 if restarted else 22
+            if held is not None and held.pending and p.live is not None and p.live._since_anchor >= late:
+                for f, fn, args in held.pending:
+                    f.set_result(fn(*args))
+                held.pending.clear()
+        return [json.loads(json.dumps(o.payload)) for o in out if o.record == "estimate"]
+
+    held = Held()
+    recorded = run(Pipeline(cfg, cal, 1.7e9, None, held), held)
+    adoptions = _adoptions(recorded)
+    assert adoptions is not None and len(adoptions) > 10
+    seqs = [m["seq"] for m in recorded]
+    assert any(a > seqs[-1] - 200 for a in adoptions) and any(a < seqs[0] + 200 for a in adoptions)
+    in_place = run(Pipeline(cfg, cal, 1.7e9, None), None)
+    assert [m["anchored"] for m in in_place] != [m["anchored"] for m in recorded]  # it did adopt later
+    replayed = run(Pipeline(cfg, cal, 1.7e9, None, adoptions=adoptions), None)
+    assert replayed == recorded
+    assert _adoptions([{k: v for k, v in m.items() if k != "anchored"} for m in recorded]) is None
