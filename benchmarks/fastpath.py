@@ -3,6 +3,7 @@
     .venv/bin/python -m benchmarks.fastpath --seconds 60             # scene S1: NDI 60 Hz + probe 45 Hz
     .venv/bin/python -m benchmarks.fastpath --seconds 60 --profile   # ... and where the time goes
     .venv/bin/python -m benchmarks.fastpath --seconds 60 --paced     # ... through the pipeline thread
+    .venv/bin/python -m benchmarks.fastpath --seconds 60 --worker    # ... anchors on the worker thread
 
 What the pipeline thread of `seedloc run` does per sample (Daemon._handle_sample: the counter check, the
 recording of the sample, the live filter, the publishes on zenoh, the seed's recording and Foxglove's 3-D
@@ -18,6 +19,10 @@ So the figure is the fast path's, free of the drivers, the emulators, GIL hand-o
 load: what a change to the per-sample code saves shows here, where the daemon benchmark
 (benchmarks/daemon.py) spreads by ±2 % of a core between runs. As a share of a core it is the cost per
 sample times the 105 samples a second of the real rates.
+
+`--worker` leaves the anchors on the daemon's worker thread, as `seedloc run` has them, and feeds the
+samples as fast as they go: each sample's wall time beside each anchor solve's shows that no sample waits
+for an anchor (one still being solved is adopted at a later anchor point).
 
 `--paced` puts the same samples on the daemon's queue at their real pace instead, for its own pipeline
 thread to handle (the run then takes --seconds): the fast path with its thread's wake-ups, as in the daemon.
@@ -39,6 +44,8 @@ from concurrent.futures import Executor, Future
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from benchmarks.daemon import machine
 from seedloc.drivers.scene import scenario
@@ -64,6 +71,24 @@ class _InlineTimed(Executor):
         f.set_result(fn(*args, **kwargs))
         self.cpu_s += time.thread_time() - t0
         return f
+
+
+class _TimedOn(Executor):
+    """Runs each task on `inner` (the daemon's worker thread) and notes how long each took (wall, s)."""
+
+    def __init__(self, inner: Executor) -> None:
+        self.inner = inner
+        self.wall_s: list[float] = []
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        def timed() -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.wall_s.append(time.perf_counter() - t0)
+
+        return self.inner.submit(timed)
 
 
 def samples(seconds: float) -> list[tuple[str, PoseSample | DistanceSample]]:
@@ -157,22 +182,46 @@ def _feed_paced(d: Daemon, feed: list[tuple[str, PoseSample | DistanceSample]]) 
     return cpu
 
 
-def run(seconds: float, profile: bool, paced: bool = False) -> dict[str, float]:
+def _feed_timed(d: Daemon, feed: list[tuple[str, PoseSample | DistanceSample]]) -> list[float]:
+    """The samples through _handle_sample one after another; each one's wall time (s)."""
+    took = []
+    for device, s in feed:
+        t0 = time.perf_counter()
+        d._handle_sample(device, s, time.monotonic_ns())
+        if d.recorder is not None:
+            d.recorder.flush_if_due()
+        took.append(time.perf_counter() - t0)
+    return took
+
+
+def _percentiles_ms(x: list[float]) -> dict[str, float]:
+    a = 1e3 * np.asarray(x)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def run(seconds: float, profile: bool, paced: bool = False, worker: bool = False) -> dict[str, Any]:
     """Feed `seconds` of S1 through a Daemon's _handle_sample on this thread (or, paced, through its queue
-    to its pipeline thread in real time); CPU figures (s, µs)."""
+    to its pipeline thread in real time); CPU figures (s, µs). worker: the anchors on the daemon's own
+    worker thread, as `seedloc run` solves them, with each sample's wall time and each solve's."""
     feed = samples(seconds)
     work = Path(tempfile.mkdtemp(prefix="seedloc-fastpath-"))
     zport = free_port()
     d = _daemon(work, zport)
     anchors = _InlineTimed()
+    on_worker = _TimedOn(d.anchor_worker)
     assert d.pipeline.live is not None
-    d.pipeline.live._executor = anchors  # the daemon's worker thread, replaced (see the module's doc)
+    # The daemon's worker thread, replaced (see the module's doc) or timed.
+    d.pipeline.live._executor = on_worker if worker else anchors
     prof = cProfile.Profile() if profile else None
+    took: list[float] = []
     try:
         with _viewer(zport) as received:
             thr0, wall0 = time.thread_time(), time.perf_counter()
             if paced:
                 thr = _feed_paced(d, feed) - anchors.cpu_s
+            elif worker:
+                took = _feed_timed(d, feed)
+                thr = time.thread_time() - thr0
             else:
                 if prof is not None:
                     prof.enable()
@@ -194,7 +243,15 @@ def run(seconds: float, profile: bool, paced: bool = False) -> dict[str, float]:
     if prof is not None:
         pstats.Stats(prof, stream=sys.stderr).sort_stats("tottime").print_stats(30)
     n = len(feed)
+    timings = {}
+    if worker:
+        timings = {
+            "sample_wall_ms": _percentiles_ms(took),
+            "anchor_solve_wall_ms": _percentiles_ms(on_worker.wall_s),
+            "anchors_solved": len(on_worker.wall_s),
+        }
     return {
+        **timings,
         "samples": n,
         "published_received": received[0],
         "estimates": d.pipeline.seq,
@@ -216,11 +273,20 @@ def main(argv: list[str] | None = None) -> int:
         help="put the samples on the daemon's queue in real time and let its own pipeline thread handle "
         "them (the run then takes --seconds): the fast path with its thread hand-offs and idle polling",
     )
+    ap.add_argument(
+        "--worker",
+        action="store_true",
+        help="solve the anchors on the daemon's worker thread, as `seedloc run` does, with the samples fed "
+        "as fast as they go: each sample's wall time against each anchor solve's (the fast path never "
+        "waits for one); the anchors then share the interpreter with the fast path",
+    )
     args = ap.parse_args(argv)
     if args.paced and args.profile:
         ap.error("--profile profiles this thread; it goes without --paced")
+    if args.worker and (args.paced or args.profile):
+        ap.error("--worker goes without --paced and --profile")
     print(f"machine: {machine()}", file=sys.stderr)
-    r = run(args.seconds, args.profile, args.paced)
+    r = run(args.seconds, args.profile, args.paced, args.worker)
     print(json.dumps(r, indent=1))
     print(
         f"| fast path{', paced' if args.paced else ''}, S1 {args.seconds:.0f} s | {r['samples']} | {r['us_per_sample']:.0f} µs | "
