@@ -85,7 +85,10 @@ def join_coordinates(words: list[str]) -> list[str]:
     return out
 
 
-def _build_parser() -> argparse.ArgumentParser:
+def _build_parser(verb: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with `verb`, only that verb's module is imported for its options (the
+    others are listed by name and help): `seedloc run` would otherwise carry the page server's aiohttp and
+    the camera calibration's OpenCV for its whole life (13 MB of its RSS)."""
     p = argparse.ArgumentParser(
         prog="seedloc",
         description="Live 3-D localisation of a magnetic seed from a tracked distance probe.",
@@ -108,13 +111,16 @@ def _build_parser() -> argparse.ArgumentParser:
     m.add_argument("--max-samples", type=int, default=None, help="stop after this many samples")
     m.set_defaults(func=_cmd_monitor)
 
-    for verb, (module, add_name, run_name, text) in VERBS.items():
+    for name, (module, add_name, run_name, text) in VERBS.items():
+        if verb is not None and name != verb:
+            sub.add_parser(name, help=text)
+            continue
         try:
             mod = importlib.import_module(module)
         except ImportError as exc:  # a broken optional part must not take the other verbs down
-            sub.add_parser(verb, help=f"(unavailable: {exc})")
+            sub.add_parser(name, help=f"(unavailable: {exc})")
             continue
-        vp = sub.add_parser(verb, help=text, description=text[0].upper() + text[1:] + ".")
+        vp = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
         getattr(mod, add_name)(vp)
         vp.set_defaults(func=getattr(mod, run_name))
 
@@ -141,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         from seedloc.service.ui.server import main as ui_main
 
         return ui_main(words[1:])
-    parser = _build_parser()
+    parser = _build_parser(words[0] if words[:1] and words[0] in VERBS else None)
     args = parser.parse_args(join_coordinates(words))
     func: Callable[[argparse.Namespace], int] = args.func
     try:

@@ -205,3 +205,27 @@ def test_invalid_rows_may_leave_the_pose_blank(tmp_path):
     _write(p, "t_s,qw,qx,qy,qz,x_mm,y_mm,z_mm,valid\n0.0,1,0,0,0,0,0,0,1\n0.1,1,0,0,0,,,,0\n")
     with pytest.raises(UserError, match=r"poses.csv:3: x_mm is not a number: ''"):
         read_poses(p)  # a half-blank row is a damaged row, not a missing tool
+
+
+def test_a_verb_imports_only_its_own_module() -> None:
+    """`seedloc run` lives for months: it must not carry the page server (aiohttp) or the camera
+    calibration (OpenCV) that other verbs need, while `seedloc --help` still lists every verb."""
+    import subprocess
+    import sys
+
+    from testkit.processes import PY
+
+    probe = (
+        "import sys; from seedloc.service import cli; p = cli._build_parser({verb}); "
+        "print(sorted(m for m in ('cv2', 'aiohttp') if m in sys.modules))"
+    )
+    only_run = subprocess.run(
+        [sys.executable, "-c", probe.format(verb="'run'")], capture_output=True, text=True, check=True
+    )
+    assert only_run.stdout.strip() == "[]", only_run.stdout
+    everything = subprocess.run(
+        [sys.executable, "-c", probe.format(verb="None")], capture_output=True, text=True, check=True
+    )
+    assert everything.stdout.strip() == "['aiohttp', 'cv2']", everything.stdout
+    listed = subprocess.run([*PY, "--help"], capture_output=True, text=True, check=True)
+    assert all(verb in listed.stdout for verb in ("run", "demo", "ui", "camera-calibrate", "replay"))
