@@ -58,6 +58,7 @@ bench: $(VENV)
 	$(BIN)/python -m benchmarks.honesty --runs 50 --families all --jobs 2 --duration 60 --live-seconds 30
 	$(BIN)/python -m benchmarks.live --runs 20 --moving-runs 10 --plot docs/live-s1-s2.png
 	$(BIN)/python -m benchmarks.fastpath --seconds 60
+	$(BIN)/python -m benchmarks.fastpath --seconds 60 --worker
 	$(BIN)/python -m benchmarks.daemon --seconds 60
 	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera file
 	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera synthetic
