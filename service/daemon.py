@@ -316,18 +316,28 @@ class Daemon:
             return
         try:
             if isinstance(s, DistanceSample):
-                self._record("distance", distance_json(device, s), s.host_ns)
                 outs = self.pipeline.on_distance(device, s)
             else:
                 assert isinstance(s, PoseSample)
-                self._record("pose", pose_json(device, s), s.host_ns)
                 outs = self.pipeline.on_pose(device, s)
                 if self.navigator is not None:  # a navigated tool against the latest estimate
                     outs += self.navigator.on_pose(s, self.pipeline.latest)
         except Exception as exc:  # noqa: BLE001 — a bug on one sample must not stop the appliance
+            self._record_sample(device, s)
             self._internal_error("sample", exc, s.host_ns)
             return
-        self._emit(outs, s.host_ns, read_ns)
+        # What the sample produced goes out first; then the sample and its outputs are recorded, in that
+        # order (a replay feeds the inputs in file order), off the estimate's path to its subscribers.
+        self._publish(outs, read_ns)
+        self._record_sample(device, s)
+        self._record_outputs(outs, s.host_ns)
+
+    def _record_sample(self, device: str, s: Sample) -> None:
+        if isinstance(s, DistanceSample):
+            self._record("distance", distance_json(device, s), s.host_ns)
+        else:
+            assert isinstance(s, PoseSample)
+            self._record("pose", pose_json(device, s), s.host_ns)
 
     def _device_event(self, device: str, ev: DeviceEvent) -> None:
         if ev.kind == "device-connected":  # a new connection numbers its samples afresh
@@ -387,11 +397,18 @@ class Daemon:
             t_ns,
         )
 
-    def _emit(self, outs: list[Output], t_ns: int, read_ns: int | None = None) -> None:
+    def _emit(self, outs: list[Output], t_ns: int) -> None:
+        self._publish(outs, None)
+        self._record_outputs(outs, t_ns)
+
+    def _publish(self, outs: list[Output], read_ns: int | None) -> None:
         for o in outs:
             self.bus.publish(o.key, o.payload)
             if o.key == "seed" and read_ns is not None:
                 self.latency_ns.append(time.monotonic_ns() - read_ns)
+
+    def _record_outputs(self, outs: list[Output], t_ns: int) -> None:
+        for o in outs:
             if o.record is not None:
                 self._record(o.record, o.payload, t_ns)
             if self.recorder is not None:
