@@ -12,8 +12,8 @@ another as fast as they go, by the real Daemon with its real zenoh session (loop
 subscribed from a process of its own) and its real MCAP recorder. Neither device threads nor the pipeline
 thread are started: this thread plays the pipeline thread, and its CPU time (time.thread_time) is the
 fast path's cost. The live filter's anchors, which the daemon solves on its worker thread, are solved
-here in place, where the daemon would adopt them (as `seedloc replay` does), and their CPU is counted
-apart: so the run is the same each time, and no anchor competes with the fast path for the interpreter.
+here in place and adopted at the next anchor point (where the daemon adopts them when its worker keeps
+up, as on a quiet box in real time), and their CPU is counted apart: so the run is the same each time, and no anchor competes with the fast path for the interpreter.
 
 So the figure is the fast path's, free of the drivers, the emulators, GIL hand-offs and the box's other
 load: what a change to the per-sample code saves shows here, where the daemon benchmark
@@ -259,7 +259,7 @@ def run(seconds: float, profile: bool, paced: bool = False, worker: bool = False
         "wall_s": wall,
         "us_per_sample": 1e6 * thr / n,
         "percent_of_a_core_at_105_hz": 100 * thr / n * 105.0,
-        "anchors_cpu_s": anchors.cpu_s,
+        "anchors_cpu_s": None if worker else anchors.cpu_s,
     }
 
 
@@ -288,6 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {machine()}", file=sys.stderr)
     r = run(args.seconds, args.profile, args.paced, args.worker)
     print(json.dumps(r, indent=1))
+    if args.worker:  # the anchors' CPU is the worker thread's, not counted here
+        w, a = r["sample_wall_ms"], r["anchor_solve_wall_ms"]
+        print(
+            f"| fast path, anchors on the worker, S1 {args.seconds:.0f} s | {w['p50']:.1f} / {w['p99']:.1f} / "
+            f"{w['max']:.1f} ms | {r['anchors_solved']} | {a['p50']:.0f} / {a['max']:.0f} ms | "
+            f"{r['us_per_sample']:.0f} µs |"
+        )
+        return 0
     print(
         f"| fast path{', paced' if args.paced else ''}, S1 {args.seconds:.0f} s | {r['samples']} | {r['us_per_sample']:.0f} µs | "
         f"{r['percent_of_a_core_at_105_hz']:.2f} % | {r['anchors_cpu_s']:.2f} s |"

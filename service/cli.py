@@ -88,7 +88,7 @@ def join_coordinates(words: list[str]) -> list[str]:
 def _build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     """The whole command line; with `verb`, only that verb's module is imported for its options (the
     others are listed by name and help): `seedloc run` would otherwise carry the page server's aiohttp and
-    the camera calibration's OpenCV for its whole life (13 MB of its RSS)."""
+    the camera calibration's OpenCV for its whole life (28 MB of its RSS, docs/benchmarks.md)."""
     p = argparse.ArgumentParser(
         prog="seedloc",
         description="Live 3-D localisation of a magnetic seed from a tracked distance probe.",
