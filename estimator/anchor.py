@@ -2,7 +2,8 @@
 
 LiveFilter (live.py) takes a snapshot of what it knows when an anchor is due (`AnchorInput`), hands it to
 `solve_anchor` — in its own thread, or on a worker thread in the daemon — and adopts the `AnchorResult`
-at the next anchor point, so the pairing, the EKF update and the publish never wait for it.
+at the first anchor point after it is ready, so the pairing, the EKF update and the publish never wait
+for it.
 
 Nothing here touches the filter. A snapshot's arrays are views of buffers the filter only appends past
 while an anchor is out (it trims and drops only between anchors), and everything the solve decides —
