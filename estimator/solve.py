@@ -12,7 +12,9 @@ k = max(1, robust residual scale), so an optimistic noise spec is caught by the 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -107,10 +109,13 @@ def _whitener(cov: FloatArray, floor_mm: float = 1e-4) -> FloatArray:
 
 @dataclass(frozen=True)
 class Fit:
-    """Outcome of one IRLS solve: parameters, covariance, residuals and their robust statistics."""
+    """Outcome of one IRLS solve: parameters, covariance, residuals and their robust statistics.
+
+    The covariance is computed when first asked for: most solves (fresh starts that lose, the fit
+    without EIV that measures the correction, τ steps, the fit before a gate) use only x and the
+    residuals, and the sandwich with its slow component was a quarter of an anchor's time."""
 
     x: FloatArray
-    cov: FloatArray
     z: FloatArray  # residuals normalised by σ_i
     resid_mm: FloatArray  # residuals in mm (predicted − measured)
     weights: FloatArray
@@ -120,6 +125,11 @@ class Fit:
     converged: bool
     u: FloatArray
     ranges_mm: FloatArray
+    cov_of: Callable[[], FloatArray] = field(repr=False, compare=False)
+
+    @cached_property
+    def cov(self) -> FloatArray:
+        return self.cov_of()
 
 
 def _counts(n_used: int, n_rejected: int, pairing: PairingStats) -> dict[str, int]:
@@ -909,9 +919,14 @@ def _irls(
     if model.opts.eiv:
         pt = _eiv_refine(model, pt, k, nd, robust, eiv_steps)
     w = _irls_weights(pt.z, k, nd, robust)
-    spread = line_of_sight_spread(model.last_ranges) if model.opts.eiv else None
-    cov = _covariance(pt.z, pt.jac, k, nd, robust, model.pairs.t_s, spread)
-    return Fit(pt.x, cov, pt.z[:nd], pt.resid, w[:nd], k, cost, it, converged, pt.u, pt.r)
+    # What the covariance needs, as it is now: the model's last ranges move on with its next evaluation.
+    ranges, t_s = (model.last_ranges if model.opts.eiv else None), model.pairs.t_s
+
+    def cov_of() -> FloatArray:
+        spread = None if ranges is None else line_of_sight_spread(ranges)
+        return _covariance(pt.z, pt.jac, k, nd, robust, t_s, spread)
+
+    return Fit(pt.x, pt.z[:nd], pt.resid, w[:nd], k, cost, it, converged, pt.u, pt.r, cov_of)
 
 
 def _summarise_seed(
@@ -1028,7 +1043,8 @@ def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:
     plain = _irls(model, fit.x, opts.robust, 8, scale=fit.scale)
     model.opts = learned
     shift = fit.x - plain.x
-    return replace(fit, cov=fit.cov + EIV_REL_SD**2 * np.outer(shift, shift))
+    learned_fit = fit
+    return replace(fit, cov_of=lambda: learned_fit.cov + EIV_REL_SD**2 * np.outer(shift, shift))
 
 
 def _final_with_tip(model: _Model, x0: FloatArray, opts: SolveOptions) -> tuple[_Model, Fit]:
