@@ -219,16 +219,10 @@ def run(seconds: float, profile: bool, paced: bool = False, worker: bool = False
             thr0, wall0 = time.thread_time(), time.perf_counter()
             if paced:
                 thr = _feed_paced(d, feed) - anchors.cpu_s
-            elif worker:
-                took = _feed_timed(d, feed)
-                thr = time.thread_time() - thr0
-            else:
+            else:  # with --worker, anchors.cpu_s stays 0: the worker thread spends it
                 if prof is not None:
                     prof.enable()
-                for device, s in feed:
-                    d._handle_sample(device, s, time.monotonic_ns())
-                    if d.recorder is not None:
-                        d.recorder.flush_if_due()
+                took = _feed_timed(d, feed)
                 if prof is not None:
                     prof.disable()
                 thr = time.thread_time() - thr0 - anchors.cpu_s

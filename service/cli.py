@@ -143,7 +143,7 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     words = sys.argv[1:] if argv is None else argv
-    if words[:1] == ["ui"]:  # the page's server stays small: building every verb's parser imports OpenCV
+    if words[:1] == ["ui"]:  # the page's server has a parser of its own, with the page's longer help
         from seedloc.service.ui.server import main as ui_main
 
         return ui_main(words[1:])

@@ -798,7 +798,7 @@ def run_ui(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`seedloc ui` on its own parser (service/cli.py hands over before building the others)."""
+    """`seedloc ui` on its own parser, with the page's help (service/cli.py hands over to it)."""
     import sys
 
     from seedloc.service.errors import UserError
