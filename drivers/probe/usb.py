@@ -312,7 +312,7 @@ class UsbLink:
 class SerialLink:
     """A probe that presents as a serial port (CDC-ACM, /dev/ttyACM*), read with pyserial."""
 
-    _POLL_S = 0.02
+    _OPEN_TIMEOUT_S = 0.02  # each read_chunk sets its own, to the time it has left
 
     def __init__(self, port: str, baud: int = 115200) -> None:
         self.port = port
@@ -324,7 +324,7 @@ class SerialLink:
     def open(self) -> None:
         try:
             self._serial = serial.serial_for_url(
-                self.port, baudrate=self.baud, timeout=self._POLL_S, exclusive=True
+                self.port, baudrate=self.baud, timeout=self._OPEN_TIMEOUT_S, exclusive=True
             )
         except serial.SerialException as exc:
             raise serial_error(exc, self.description) from exc
@@ -337,6 +337,9 @@ class SerialLink:
         deadline = time.monotonic() + timeout_s
         try:
             while True:
+                # One wait for the first byte, up to the deadline: not a poll every few ms, since on this
+                # kind of box each wake-up costs more than the frame's own work (docs/benchmarks.md).
+                port.timeout = max(deadline - time.monotonic(), 0.0)
                 data = bytes(port.read(max(1, port.in_waiting)))
                 if data:
                     waiting = port.in_waiting

@@ -176,3 +176,30 @@ def test_the_emulator_stops_on_a_signal_the_moment_it_names_its_port() -> None:
             if child.stdout is not None:
                 child.stdout.close()
         assert rc == 0, (stop, rc)
+
+
+def test_a_quiet_port_is_one_wait_until_the_deadline_not_a_poll() -> None:
+    """Between frames the reader sleeps until its data or its deadline: each wake-up costs more CPU than a
+    frame's work on a virtual machine (docs/decisions.md). A 20-ms poll made ten reads of 0.2 s of silence."""
+    master, slave = os.openpty()
+    link = SerialLink(os.ttyname(slave))
+    try:
+        link.open()
+        port = link._serial
+        assert port is not None
+        reads: list[int] = []
+        real_read = port.read
+
+        def counting_read(size: int = 1) -> bytes:
+            reads.append(size)
+            return bytes(real_read(size))
+
+        port.read = counting_read  # type: ignore[method-assign]
+        assert link.read_chunk(0.2) == b""
+        assert len(reads) == 1 and link.counters["read_timeouts"] == 1
+        os.write(master, b"\x55\xaa")  # data ends the wait at once, whatever is left of the deadline
+        assert link.read_chunk(5.0) == b"\x55\xaa"
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)
