@@ -59,6 +59,8 @@ bench: $(VENV)
 	$(BIN)/python -m benchmarks.live --runs 20 --moving-runs 10 --plot docs/live-s1-s2.png
 	$(BIN)/python -m benchmarks.fastpath --seconds 60
 	$(BIN)/python -m benchmarks.fastpath --seconds 60 --worker
+	$(BIN)/python -m benchmarks.wakeups
+	$(BIN)/python -m benchmarks.import_rss
 	$(BIN)/python -m benchmarks.daemon --seconds 60
 	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera file
 	$(BIN)/python -m benchmarks.daemon --seconds 60 --camera synthetic

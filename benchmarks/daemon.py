@@ -26,7 +26,8 @@ by processes); and that subscriber p99 again from 10 s into the measured window 
 filter's fresh starts.
 CPU is utime+stime of the daemon process and every process under it (a camera worker, if any) over the
 measured window, as % of one core; RSS summed over them at the end (PSS too: shared library pages counted
-once). The last estimate's distance to the scene's true seed is printed: figures of a daemon whose
+once); and how often the daemon's threads woke from a sleep (voluntary context switches per second), which
+on a virtual machine costs more than most of their work (benchmarks/wakeups.py). The last estimate's distance to the scene's true seed is printed: figures of a daemon whose
 estimate did not converge would mean nothing.
 """
 
@@ -55,7 +56,7 @@ from seedloc.service.demo import free_port
 from seedloc.service.watch import client_config
 from testkit.config import TIP_IN_MARKER_MM, unit_allocator_env, write_daemon_config
 from testkit.processes import ndi_emulator, probe_emulator, spawn_daemon, wait_ready
-from testkit.procstat import cpu_s, rss_mb
+from testkit.procstat import cpu_s, rss_mb, wakeups
 
 SCENE_SEED = 0
 WIDTH, HEIGHT, FPS = 1280, 720, 30.0
@@ -275,6 +276,7 @@ class Window:
     t1: float
     st: dict[str, Any]
     procs_end: dict[int, tuple[str, float, float]]
+    daemon_wakeups: int  # voluntary context switches of the daemon's threads in the window
 
 
 def _measure(d: subprocess.Popen[bytes], setup: Setup, seconds: float) -> Window:
@@ -285,7 +287,7 @@ def _measure(d: subprocess.Popen[bytes], setup: Setup, seconds: float) -> Window
         while sub.try_recv() is not None:
             pass
         pids = family(d.pid)
-        cpu0, t0 = cpus(pids), time.monotonic()
+        cpu0, t0, wake0 = cpus(pids), time.monotonic(), wakeups(d.pid)
         lat, steady, read_s = [], [], []
         last: dict[str, object] = {}
         while time.monotonic() - t0 < seconds:
@@ -296,10 +298,10 @@ def _measure(d: subprocess.Popen[bytes], setup: Setup, seconds: float) -> Window
             lat.append(now - read_s[-1])
             if now - t0 > 10.0:  # past the first anchors' fresh starts (the first ~300 pairs)
                 steady.append(lat[-1])
-        cpu1, t1 = cpus(pids), time.monotonic()
+        cpu1, t1, wake1 = cpus(pids), time.monotonic(), wakeups(d.pid)
         st = json.loads(next(iter(s.get("seedloc/bench/cmd/status", timeout=5))).ok.payload.to_string())
         procs_end = {p: (role(p, d.pid), rss_mb(p), pss_mb(p)) for p in family(d.pid)}
-    return Window(lat, steady, read_s, last, cpu0, cpu1, t0, t1, st, procs_end)
+    return Window(lat, steady, read_s, last, cpu0, cpu1, t0, t1, st, procs_end, wake1 - wake0)
 
 
 def _run(args: argparse.Namespace, setup: Setup) -> Window:
@@ -343,6 +345,11 @@ def _print_processes(w: Window) -> tuple[float, float]:
     print(
         f"  all {len(w.procs_end)}: CPU {cpu_pct:.1f} %, RSS {rss:.0f} MB, "
         f"PSS {sum(ps for _, _, ps in w.procs_end.values()):.0f} MB",
+        file=sys.stderr,
+    )
+    # What the CPU is mostly made of on a virtual machine (benchmarks/wakeups.py): how often threads sleep.
+    print(
+        f"  daemon wake-ups: {w.daemon_wakeups / (w.t1 - w.t0):.0f}/s (its threads' voluntary context switches)",
         file=sys.stderr,
     )
     return cpu_pct, rss

@@ -16,6 +16,19 @@ def thread_cpu_s(native_id: int) -> float:
     return _stat_cpu_s(Path(f"/proc/self/task/{native_id}/stat"))
 
 
+def wakeups(pid: int) -> int:
+    """Voluntary context switches of all the process's threads so far: each is a sleep its thread woke from
+    (a blocking read, a queue, a lock or the interpreter's lock)."""
+    n = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            status = (task / "status").read_text()
+        except FileNotFoundError:  # a thread that ended meanwhile
+            continue
+        n += int(status.split("voluntary_ctxt_switches:", 1)[1].split()[0])
+    return n
+
+
 def _stat_cpu_s(stat: Path) -> float:
     fields = stat.read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
