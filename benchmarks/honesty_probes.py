@@ -5,7 +5,7 @@
     .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
         [--no-noise-learning]
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
-        [--rotation-prior-weight 0.33]
+        [--rotation-prior-weight 0.33] [--tau-fixed]
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
@@ -14,7 +14,8 @@
   against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²). --linear: linear tip
   interpolation only (no cubic); --no-noise-learning: the configured noise, not learned from residuals.
   These two patch module constants of the estimator for the run (an ablation, not an option of seedloc).
-- batch: the batch (τ solved) alone: RMS, coverage, mean Mahalanobis², the learned noise's medians. --noise-prior-sd and
+- batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
+  Mahalanobis², the learned noise's medians. --noise-prior-sd and
   --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
   width) for the run, for any probe.
 """
@@ -64,9 +65,10 @@ def _tip(index: int) -> float:
     return _mahalanobis2(sol.seed_mm - run.seed_mm, sol.covariance_mm2)
 
 
-def _eiv(args: tuple[str, int, float | None]) -> list[float]:
-    family, index, tau = args
+def _eiv(args: tuple[str, int, bool]) -> list[float]:
+    family, index, tau_fixed = args
     run = _run(family, index)
+    tau = run.tau_s if tau_fixed else None
     poses, dists = run.pose_track(), run.distance_track()
     with_eiv = solve.localize(
         poses, dists, run.tip_in_use_mm, solve.SolveOptions(spec=run.configured, time_offset_s=tau)
@@ -78,9 +80,10 @@ def _eiv(args: tuple[str, int, float | None]) -> list[float]:
     return [*(without.seed_mm - run.seed_mm), *(with_eiv.seed_mm - without.seed_mm), *(plain - run.seed_mm)]
 
 
-def _batch(args: tuple[str, int]) -> list[float]:
-    run = _run(*args)
-    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
+def _batch(args: tuple[str, int, bool]) -> list[float]:
+    family, index, tau_fixed = args
+    run = _run(family, index)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s if tau_fixed else None)
     sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_in_use_mm, opts)
     e, n = sol.seed_mm - run.seed_mm, sol.noise
     return [float(e @ e), _mahalanobis2(e, sol.covariance_mm2), n.sigma_d_mm, *n.sigma_p_mm, n.sigma_r_deg]
@@ -109,7 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--spans", default="15,30,60", help="prefix: seconds, comma-separated")
-    ap.add_argument("--tau-fixed", action="store_true", help="eiv: τ fixed at 0 instead of solved")
+    ap.add_argument(
+        "--tau-fixed",
+        action="store_true",
+        help="eiv, batch: τ fixed at the run's true value instead of solved",
+    )
     ap.add_argument("--linear", action="store_true", help="eiv: linear tip interpolation only")
     ap.add_argument("--no-noise-learning", action="store_true", help="eiv: the configured noise only")
     ap.add_argument(
@@ -133,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"mean Mahalanobis² {m2[:, k].mean():.2f}"
                 )
         elif a.probe == "batch":
-            r = np.array(pool.map(_batch, [(a.family, i) for i in range(a.runs)]))
+            r = np.array(pool.map(_batch, [(a.family, i, a.tau_fixed) for i in range(a.runs)]))
             print(
                 f"{a.family}, {a.runs} runs: RMS {np.sqrt(r[:, 0].mean()):.4f} mm, coverage "
                 f"{np.mean(r[:, 1] <= CHI2_3_95):.2f}, mean Mahalanobis² {r[:, 1].mean():.2f}; learned noise "
@@ -147,8 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"mean Mahalanobis² {m2.mean():.1f}"
             )
         else:
-            tau = 0.0 if a.tau_fixed else None
-            r = np.array(pool.map(_eiv, [(a.family, i, tau) for i in range(a.runs)]))
+            r = np.array(pool.map(_eiv, [(a.family, i, a.tau_fixed) for i in range(a.runs)]))
             e, s, p = r[:, :3], r[:, 3:6], r[:, 6:]
             cos = np.sum(e * s, axis=1) / np.maximum(
                 np.linalg.norm(e, axis=1) * np.linalg.norm(s, axis=1), 1e-300
