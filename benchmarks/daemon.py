@@ -27,8 +27,9 @@ filter's fresh starts.
 CPU is utime+stime of the daemon process and every process under it (a camera worker, if any) over the
 measured window, as % of one core; RSS summed over them at the end (PSS too: shared library pages counted
 once); and how often the daemon's threads woke from a sleep (voluntary context switches per second), which
-on a virtual machine costs more than most of their work (benchmarks/wakeups.py). The last estimate's distance to the scene's true seed is printed: figures of a daemon whose
-estimate did not converge would mean nothing.
+on a virtual machine costs more than most of their work (benchmarks/wakeups.py). The last estimate's
+distance to the scene's true seed is printed: figures of a daemon whose estimate did not converge would
+mean nothing.
 """
 
 from __future__ import annotations

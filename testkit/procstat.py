@@ -25,7 +25,7 @@ def wakeups(pid: int) -> int:
             status = (task / "status").read_text()
         except FileNotFoundError:  # a thread that ended meanwhile
             continue
-        n += int(status.split("voluntary_ctxt_switches:", 1)[1].split()[0])
+        n += next(int(line.split()[1]) for line in status.splitlines() if line.startswith("voluntary_ctxt"))
     return n
 
 

@@ -312,8 +312,6 @@ class UsbLink:
 class SerialLink:
     """A probe that presents as a serial port (CDC-ACM, /dev/ttyACM*), read with pyserial."""
 
-    _OPEN_TIMEOUT_S = 0.02  # each read_chunk sets its own, to the time it has left
-
     def __init__(self, port: str, baud: int = 115200) -> None:
         self.port = port
         self.baud = baud
@@ -323,9 +321,8 @@ class SerialLink:
 
     def open(self) -> None:
         try:
-            self._serial = serial.serial_for_url(
-                self.port, baudrate=self.baud, timeout=self._OPEN_TIMEOUT_S, exclusive=True
-            )
+            # timeout=0 until a read: read_chunk gives each read what is left of its deadline.
+            self._serial = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0, exclusive=True)
         except serial.SerialException as exc:
             raise serial_error(exc, self.description) from exc
         self.counters["opens"] += 1
