@@ -197,7 +197,7 @@ def test_a_quiet_port_is_one_wait_until_the_deadline_not_a_poll() -> None:
         port.read = counting_read  # type: ignore[method-assign]
         assert link.read_chunk(0.2) == b""
         assert len(reads) == 1 and link.counters["read_timeouts"] == 1
-        os.write(master, b"\x55\xaa")  # data ends the wait at once, whatever is left of the deadline
+        os.write(master, b"\x55\xaa")  # and bytes that are there are returned (5 s left on the deadline)
         assert link.read_chunk(5.0) == b"\x55\xaa"
     finally:
         link.close()
