@@ -15,6 +15,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from testkit.procstat import memory_mib
+
 # The order matters only for attribution: each row is what that import adds to the ones above it.
 MODULES = (
     "numpy",
@@ -32,25 +34,16 @@ MODULES = (
 )
 
 
-def _status_mib() -> dict[str, float]:
-    with open("/proc/self/status", encoding="ascii") as f:
-        return {
-            k: int(v.split()[0]) / 1024
-            for k, v in (line.split(":", 1) for line in f)
-            if k in ("VmRSS", "RssAnon", "RssFile")
-        }
-
-
 def main() -> int:
     if any(m in sys.modules for m in MODULES):
         raise SystemExit("run this in a fresh interpreter: python -m benchmarks.import_rss")
     print("| import | + RSS MiB | + anonymous | + file-backed | RSS after |")
     print("|---|---|---|---|---|")
-    before = _status_mib()
+    before = memory_mib()
     print(f"| (interpreter) | | | | {before['VmRSS']:.1f} |")
     for name in MODULES:
         importlib.import_module(name)
-        now = _status_mib()
+        now = memory_mib()
         d = {k: now[k] - before[k] for k in now}
         print(f"| {name} | {d['VmRSS']:.1f} | {d['RssAnon']:.1f} | {d['RssFile']:.1f} | {now['VmRSS']:.1f} |")
         before = now

@@ -12,6 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from testkit.procstat import memory_mib
+
 
 def main() -> int:
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
@@ -20,12 +22,7 @@ def main() -> int:
     _corners, ids, _rejected = cv2.aruco.ArucoDetector(d, cv2.aruco.DetectorParameters()).detectMarkers(img)
     if ids is None or ids.ravel().tolist() != [7]:
         raise SystemExit(f"marker 7 not detected (ids {ids})")
-    with open("/proc/self/status", encoding="ascii") as f:
-        mib = {
-            k: int(v.split()[0]) / 1024
-            for k, v in (line.split(":", 1) for line in f)
-            if k.startswith(("VmRSS", "RssAnon", "RssFile"))
-        }
+    mib = memory_mib()
     print(
         f"cv2 {cv2.__version__}: VmRSS {mib['VmRSS']:.1f} MiB "
         f"(anonymous {mib['RssAnon']:.1f}, file-backed {mib['RssFile']:.1f})"
