@@ -54,15 +54,15 @@ class Guidance:
 class AnchorView:
     """What the last anchor says, ready to publish."""
 
-    covariance: tuple[tuple[float, float, float], ...]
-    r95: float
-    weak: tuple[float, float, float]
+    covariance_mm2: tuple[tuple[float, float, float], ...]
+    r95_mm: float
+    weak_axis: tuple[float, float, float]
     state: LiveState
-    ready: bool
+    stop_ready: bool
     n_used: int
     n_rejected: int
-    residual_rms: float
-    ratio: float
+    residual_rms_mm: float
+    residual_ratio: float
     gdop: float
     cond: float
     coverage: int
@@ -338,15 +338,15 @@ def _view(
     )
     state = LiveState.DIVERGED if ratio > 3.0 else (LiveState.CONVERGED if ready else LiveState.CONVERGING)
     return AnchorView(
-        covariance=tuple(_vec(r) for r in cov),
-        r95=r95,
-        weak=_vec(quality.weak_axis(cov)),
+        covariance_mm2=tuple(_vec(r) for r in cov),
+        r95_mm=r95,
+        weak_axis=_vec(quality.weak_axis(cov)),
         state=state,
-        ready=ready,
+        stop_ready=ready,
         n_used=int(inl.sum()),
         n_rejected=int((~inl).sum()) + n_gated_out,
-        residual_rms=float(np.sqrt(np.mean(resid**2))),
-        ratio=ratio,
+        residual_rms_mm=float(np.sqrt(np.mean(resid**2))),
+        residual_ratio=ratio,
         gdop=gdop,
         cond=cond,
         coverage=covered,

@@ -109,27 +109,15 @@ class LiveConfig:
 
 
 @dataclass(frozen=True)
-class LiveEstimate:
+class LiveEstimate(AnchorView):
+    """The filter's position now, beside what the last anchor says of it (AnchorView's fields)."""
+
     t_s: float
     position_mm: tuple[float, float, float]
-    covariance_mm2: tuple[tuple[float, float, float], ...]
-    r95_mm: float
-    weak_axis: tuple[float, float, float]
-    state: LiveState
-    stop_ready: bool
     n_pairs: int
-    n_used: int
-    n_rejected: int
     n_gated: int
-    residual_rms_mm: float
-    residual_ratio: float
-    gdop: float
-    cond: float
-    coverage: int
-    cells: tuple[int, ...]
     time_offset_s: float
     anchored: bool
-    guidance: Guidance | None
     time_offset_sd_s: float = float("nan")
     time_offset_identified: bool = False
 
@@ -650,43 +638,31 @@ class LiveFilter:
         if a is None:
             cov = np.asarray(self._ekf.P)
             a = AnchorView(
-                covariance=tuple(_vec(r) for r in cov),
-                r95=quality.r95(cov),
-                weak=_vec(quality.weak_axis(cov)),
+                covariance_mm2=tuple(_vec(r) for r in cov),
+                r95_mm=quality.r95(cov),
+                weak_axis=_vec(quality.weak_axis(cov)),
                 state=LiveState.INITIALISING,
-                ready=False,
+                stop_ready=False,
                 n_used=self._n_pairs,
                 n_rejected=0,
-                residual_rms=float("nan"),
-                ratio=float("nan"),
+                residual_rms_mm=float("nan"),
+                residual_ratio=float("nan"),
                 gdop=float("inf"),
                 cond=float("inf"),
                 coverage=0,
                 cells=(0,) * quality.N_CELLS,
                 guidance=None,
             )
-        finite = bool(np.all(np.isfinite(x)))
+        if not np.all(np.isfinite(x)):
+            a = dataclasses.replace(a, state=LiveState.DIVERGED, stop_ready=False)
         est = LiveEstimate(
+            **vars(a),
             t_s=t,
             position_mm=_vec(x),
-            covariance_mm2=a.covariance,
-            r95_mm=a.r95,
-            weak_axis=a.weak,
-            state=a.state if finite else LiveState.DIVERGED,
-            stop_ready=a.ready and finite,
             n_pairs=self._n_pairs,
-            n_used=a.n_used,
-            n_rejected=a.n_rejected,
             n_gated=self._n_gated,
-            residual_rms_mm=a.residual_rms,
-            residual_ratio=a.ratio,
-            gdop=a.gdop,
-            cond=a.cond,
-            coverage=a.coverage,
-            cells=a.cells,
             time_offset_s=self.tau,
             anchored=anchored,
-            guidance=a.guidance,
             time_offset_sd_s=self._tau.sd,
             time_offset_identified=self._tau.identified,
         )
