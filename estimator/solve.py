@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -132,17 +132,6 @@ class Fit:
         return self.cov_of()
 
 
-def _counts(n_used: int, n_rejected: int, pairing: PairingStats) -> dict[str, int]:
-    """What happened to every reading: used, rejected as outlier, no distance, no pose at its time."""
-    return {
-        "n_used": n_used,
-        "n_rejected": n_rejected,
-        "n_distances": pairing.n_distances,
-        "n_no_reading": pairing.n_no_reading,
-        "n_no_pose": pairing.n_no_pose,
-    }
-
-
 @dataclass(frozen=True)
 class Diagnostics:
     """What a person judges a solve by (the cart's calibration page): each paired reading's range residual
@@ -187,12 +176,11 @@ def _diagnostics(
     )
 
 
-@dataclass(frozen=True)
-class SeedSolution:
-    seed_mm: FloatArray
-    covariance_mm2: FloatArray
-    r95_mm: float
-    weak_axis: FloatArray
+@dataclass(frozen=True, kw_only=True)
+class FitReport:
+    """What every solve reports of its fit beside its estimate: τ, the residuals, what became of every
+    reading (used, rejected as outlier, no distance, no pose at its time)."""
+
     time_offset_s: float
     time_offset_sd_s: float | None
     residual_rms_mm: float
@@ -200,14 +188,57 @@ class SeedSolution:
     n_used: int
     n_rejected: int
     pairing: PairingStats
+    iterations: int
+    diagnostics: Diagnostics | None = field(default=None, repr=False, compare=False)
+
+    def fit_dict(self) -> dict[str, object]:
+        return {
+            "time_offset_s": self.time_offset_s,
+            "time_offset_sd_s": self.time_offset_sd_s,
+            "residual_rms_mm": self.residual_rms_mm,
+            "robust_scale": self.robust_scale,
+            "n_used": self.n_used,
+            "n_rejected": self.n_rejected,
+            "n_distances": self.pairing.n_distances,
+            "n_no_reading": self.pairing.n_no_reading,
+            "n_no_pose": self.pairing.n_no_pose,
+        }
+
+
+def _fit_report(
+    model: _Model,
+    fit: Fit,
+    inl: BoolArray,
+    tau: float,
+    tau_sd: float | None,
+    profile: list[tuple[float, float, float]],
+) -> dict[str, Any]:
+    """FitReport's fields of a final fit whose inliers are `inl`, for either solution's constructor."""
+    return {
+        "time_offset_s": tau,
+        "time_offset_sd_s": tau_sd,
+        "residual_rms_mm": float(np.sqrt(np.mean(fit.resid_mm[inl] ** 2))) if inl.any() else float("nan"),
+        "robust_scale": fit.scale,
+        "n_used": int(inl.sum()),
+        "n_rejected": int((~inl).sum()),
+        "pairing": model.stats,
+        "iterations": fit.iterations,
+        "diagnostics": _diagnostics(model, fit, inl, profile),
+    }
+
+
+@dataclass(frozen=True, kw_only=True)
+class SeedSolution(FitReport):
+    seed_mm: FloatArray
+    covariance_mm2: FloatArray
+    r95_mm: float
+    weak_axis: FloatArray
     gdop: float
     condition: float
     cells: NDArray[np.int64]
     inliers: BoolArray
-    iterations: int
     noise: NoiseSpec  # the noise components in use: learned from the residuals, the configured as prior
     time_offset_identified: bool | None = None  # None: τ was given, not solved
-    diagnostics: Diagnostics | None = field(default=None, repr=False, compare=False)
     # The tip (marker frame) as the readings refined it from its calibration (SolveOptions.tip_cov_mm2)
     # and its covariance after them; None where the tip was taken as exact.
     tip_mm: FloatArray | None = None
@@ -227,13 +258,9 @@ class SeedSolution:
             "covariance_mm2": self.covariance_mm2.tolist(),
             "r95_mm": self.r95_mm,
             "weak_axis": self.weak_axis.tolist(),
-            "time_offset_s": self.time_offset_s,
-            "time_offset_sd_s": self.time_offset_sd_s,
+            **self.fit_dict(),
             "time_offset_identified": self.time_offset_identified,
             "noise": self.noise.as_dict(),
-            "residual_rms_mm": self.residual_rms_mm,
-            "robust_scale": self.robust_scale,
-            **_counts(self.n_used, self.n_rejected, self.pairing),
             "gdop": self.gdop,
             "cond": self.condition,
             "coverage_cells": int(quality.covered(self.cells)),
@@ -241,22 +268,13 @@ class SeedSolution:
         }
 
 
-@dataclass(frozen=True)
-class TipSolution:
+@dataclass(frozen=True, kw_only=True)
+class TipSolution(FitReport):
     tip_mm: FloatArray
     tip_covariance_mm2: FloatArray
     seed_mm: FloatArray
     seed_covariance_mm2: FloatArray
-    time_offset_s: float
-    time_offset_sd_s: float | None
-    residual_rms_mm: float
-    robust_scale: float
-    n_used: int
-    n_rejected: int
-    pairing: PairingStats
     tilt_spread_deg: float
-    iterations: int
-    diagnostics: Diagnostics | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -264,11 +282,7 @@ class TipSolution:
             "tip_covariance_mm2": self.tip_covariance_mm2.tolist(),
             "seed_mm": self.seed_mm.tolist(),
             "seed_covariance_mm2": self.seed_covariance_mm2.tolist(),
-            "time_offset_s": self.time_offset_s,
-            "time_offset_sd_s": self.time_offset_sd_s,
-            "residual_rms_mm": self.residual_rms_mm,
-            "robust_scale": self.robust_scale,
-            **_counts(self.n_used, self.n_rejected, self.pairing),
+            **self.fit_dict(),
             "tilt_spread_deg": self.tilt_spread_deg,
         }
 
@@ -947,21 +961,13 @@ def _summarise_seed(
         covariance_mm2=0.5 * (cov + cov.T),
         r95_mm=quality.r95(cov),
         weak_axis=quality.weak_axis(cov),
-        time_offset_s=tau,
-        time_offset_sd_s=tau_sd,
-        residual_rms_mm=float(np.sqrt(np.mean(fit.resid_mm[inl] ** 2))) if inl.any() else float("nan"),
-        robust_scale=fit.scale,
-        n_used=int(inl.sum()),
-        n_rejected=int((~inl).sum()),
-        pairing=model.stats,
         gdop=quality.gdop(u_in),
         condition=quality.condition(u_in),
         cells=quality.coverage_cells(u_in),
         inliers=inl,
-        iterations=fit.iterations,
         noise=model.opts.spec,
         time_offset_identified=identified,
-        diagnostics=_diagnostics(model, fit, inl, profile or []),
+        **_fit_report(model, fit, inl, tau, tau_sd, profile or []),
         tip_mm=fit.x[3:6].copy() if model.fit_tip else None,
         tip_covariance_mm2=0.5 * (fit.cov[3:6, 3:6] + fit.cov[3:6, 3:6].T) if model.fit_tip else None,
     )
@@ -1297,16 +1303,8 @@ def _summarise_tip(
         tip_covariance_mm2=0.5 * (tip_cov + tip_cov.T),
         seed_mm=fit.x[:3].copy(),
         seed_covariance_mm2=fit.cov[:3, :3].copy(),
-        time_offset_s=tau,
-        time_offset_sd_s=tau_sd,
-        residual_rms_mm=float(np.sqrt(np.mean(fit.resid_mm[inl] ** 2))),
-        robust_scale=fit.scale,
-        n_used=int(inl.sum()),
-        n_rejected=int((~inl).sum()),
-        pairing=model.stats,
         tilt_spread_deg=spread,
-        iterations=fit.iterations,
-        diagnostics=_diagnostics(model, fit, inl, profile),
+        **_fit_report(model, fit, inl, tau, tau_sd, profile),
     )
 
 
