@@ -35,6 +35,7 @@ from seedloc.estimator.sync import (
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
 
 CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian
 MAD_TO_SIGMA = 1.4826
@@ -42,6 +43,7 @@ SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise lev
 BLOCK_MIN_S, BLOCK_MAX_S, MAX_BLOCKS = 0.2, 1.0, 400  # sandwich time blocks (_blocks)
 SLOW_PHI_GRID = np.linspace(0.0, 0.98, 50)  # _slow_meat: the slow component's block-to-block correlation
 GATE_ROUNDS = 3  # gate gross pose errors, refit, gate again: at most this often (_gate_until_clean)
+WITNESS_WEIGHT = 0.25  # _cleared_poses: a reading leaning on a pose by this much can clear it
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
 TRIM_SD = 3.0  # noise_weights: residuals beyond this many robust sd teach the noise nothing...
 TRIM_VAR = 0.9733  # ...and the Gaussian's variance within ±3 sd is this fraction of its own
@@ -1127,7 +1129,8 @@ def median_by_key(keys: NDArray[np.int64], values: FloatArray) -> tuple[NDArray[
 
 
 def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -> PoseTrack | None:
-    """The track without the poses whose own readings are outliers (median |z| > k·scale).
+    """The track without the poses whose own readings are outliers (median |z| > k·scale), unless the
+    readings beside them clear them (_cleared_poses).
 
     A camera pose that is off by centimetres also spoils the readings interpolated between it and its
     good neighbours, with errors small enough to pass as inliers and a range bias that does not average
@@ -1136,13 +1139,59 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
     """
     if not opts.robust or len(fit.z) == 0:
         return None
+    threshold = opts.outlier_k * fit.scale
     keys, med = median_by_key(model.pairs.nearest, np.abs(fit.z))
-    bad = keys[med > opts.outlier_k * fit.scale]
+    flagged = keys[med > threshold]
+    bad = flagged[~_cleared_poses(poses, model.pairs, fit.z, flagged, threshold)]
     if len(bad) == 0:
         return None
     valid = poses.valid.copy()
     valid[bad] = False
     return replace(poses, valid=valid).valid_only()
+
+
+def _cleared_poses(
+    poses: PoseTrack, pairs: Pairs, z: FloatArray, flagged: IntArray, threshold: float
+) -> BoolArray:
+    """For each flagged pose, whether its witnesses say the error is in its readings, not in the pose.
+
+    A flagged pose's own readings cannot tell a gross pose error from a heavy-tailed distance: either
+    explains them. A pose error also shows in every other reading interpolated through the pose, in
+    proportion to its weight there; a reading that leans on the pose by at least WITNESS_WEIGHT is a
+    witness. Take the pose error along the line of sight that explains the pose's own readings (the
+    median of z / weight) and the readings it predicts at the witnesses: the pose is cleared when every
+    witness is an inlier and, together, they sit nearer zero than that prediction (a Gaussian likelihood
+    ratio in z). A pose with no witness stays gated. Without this, a heavy-tailed reading gated its pose,
+    still missed once re-paired across the gap, and gated the next pose in the next round: the gap grew
+    for nothing (in a Student-t run of the honesty benchmark, 14 of the 18 poses its second round flags
+    are cleared; at 60 Hz poses and 45 Hz readings the first round has no witnesses).
+    """
+    cleared = np.zeros(len(flagged), dtype=bool)
+    n = len(pairs)
+    if len(flagged) == 0 or len(poses) < 2 or n == 0:
+        return cleared
+    z = np.asarray(z[:n], dtype=float)
+    t = poses.t_s
+    i0 = np.clip(pairs.bracket, 0, len(t) - 2)
+    w = np.clip((pairs.t_s - t[i0]) / np.maximum(t[i0 + 1] - t[i0], 1e-9), 0.0, 1.0)
+    c, idx = poses.tip_weights(i0, w)
+    # Each flagged pose's error, in z per unit weight, from its own readings.
+    c_near = np.sum(np.where(idx == pairs.nearest[:, None], c, 0.0), axis=1)
+    own = np.isin(pairs.nearest, flagged) & (np.abs(c_near) > 1e-3)
+    keys, a = median_by_key(pairs.nearest[own], z[own] / c_near[own])
+    a_of = np.full(len(t), np.nan)
+    a_of[keys] = a
+    # Witness entries: (reading, support slot) on a flagged pose that is not the reading's own.
+    j, m = np.nonzero(np.isin(idx, flagged) & (idx != pairs.nearest[:, None]) & (np.abs(c) >= WITNESS_WEIGHT))
+    pose, zj = idx[j, m], z[j]
+    pz = c[j, m] * a_of[pose]
+    ok = np.isfinite(pz)
+    pose, zj, pz = pose[ok], zj[ok], pz[ok]
+    size = len(t)
+    n_witness = np.bincount(pose, minlength=size)[flagged]
+    n_outlying = np.bincount(pose, weights=np.abs(zj) > threshold, minlength=size)[flagged]
+    llr = np.bincount(pose, weights=zj**2 - (zj - pz) ** 2, minlength=size)[flagged]
+    return np.asarray((n_witness > 0) & (n_outlying == 0) & (llr < 0), dtype=bool)
 
 
 def _tau_profile(

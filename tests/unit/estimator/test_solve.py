@@ -6,7 +6,7 @@ import pytest
 from seedloc.drivers.scene import DistanceModel, Motion, TrackerModel, scenario
 from seedloc.estimator import quality, solve
 from seedloc.estimator.geometry import matrix_to_quat
-from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.estimator.sync import DistanceTrack, PoseTrack, pair_streams
 
 NOISELESS = quality.NoiseSpec(sigma_d_mm=0.5, sigma_p_mm=(0.0, 0.0, 0.0), sigma_r_deg=0.0)
 
@@ -120,3 +120,45 @@ def test_median_by_key_is_numpys_median_of_each_group() -> None:
         want_keys = np.unique(keys)
         assert np.array_equal(got_keys, want_keys)
         assert np.array_equal(got, [np.median(values[keys == k]) for k in want_keys])
+
+
+def _sweep_and_readings(shift_pose: int | None = None, shift_mm: float = 0.0):
+    """30 Hz poses sweeping past a seed, 43.7 Hz exact readings; the tip is the marker origin. With
+    shift_pose, that one pose is measured shift_mm nearer the seed than it was."""
+    t = np.arange(60) / 30.0
+    p = np.c_[np.linspace(0.0, 30.0, 60), np.zeros(60), np.zeros(60)]
+    seed = np.array([15.0, 0.0, -30.0])
+    t_d = np.arange(0.1, t[-1] - 0.1, 1 / 43.7)
+    d = np.linalg.norm(
+        seed - np.c_[np.interp(t_d, t, p[:, 0]), np.zeros(len(t_d)), np.zeros(len(t_d))], axis=1
+    )
+    measured = p.copy()
+    if shift_pose is not None:
+        measured[shift_pose] += shift_mm * (seed - p[shift_pose]) / np.linalg.norm(seed - p[shift_pose])
+    poses = PoseTrack.from_arrays(t, np.tile([1.0, 0.0, 0.0, 0.0], (60, 1)), measured)
+    return poses, seed, DistanceTrack(t_d, d)
+
+
+def _z(poses, seed, dists, sigma_mm=0.05):
+    pairs, _ = pair_streams(poses, dists)
+    return pairs, (np.linalg.norm(seed - pairs.tips(np.zeros(3)), axis=1) - pairs.d_mm) / sigma_mm
+
+
+def test_a_distance_outlier_is_cleared_by_its_poses_witnesses_and_a_pose_error_is_not():
+    # One reading 10 sd off: its pose is flagged, and a reading that leans on the same pose and fits clears
+    # it. Without the witnesses every such pose would be gated (its neighbours' interpolation widened for
+    # nothing); a rule that clears every pose would keep the gross ones below.
+    poses, seed, dists = _sweep_and_readings()
+    cleared = []
+    for i in range(10, 70):
+        bad = DistanceTrack(dists.t_s, dists.d_mm + np.where(np.arange(len(dists)) == i, -0.5, 0.0))
+        pairs, z = _z(poses, seed, bad)
+        assert abs(z[i]) == pytest.approx(10.0, rel=1e-6)
+        cleared.append(bool(solve._cleared_poses(poses, pairs, z, pairs.nearest[i : i + 1], 3.0)[0]))
+    assert 0.3 < np.mean(cleared) < 1.0  # a pose whose only reading is the outlier has no witness
+    # A pose measured 3 mm off towards the seed spoils every reading interpolated through it: never cleared.
+    for k in range(8, 52):
+        poses_k, seed, dists = _sweep_and_readings(shift_pose=k, shift_mm=3.0)
+        pairs, z = _z(poses_k, seed, dists)
+        assert np.max(np.abs(z[pairs.nearest == k])) > 3.0
+        assert not solve._cleared_poses(poses_k, pairs, z, np.array([k]), 3.0)[0]
