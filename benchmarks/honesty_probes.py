@@ -5,7 +5,7 @@
     .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
         [--no-noise-learning]
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
-        [--rotation-prior-weight 0.33] [--tau-fixed]
+        [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2]
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
@@ -17,7 +17,8 @@
 - batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
   Mahalanobis², the learned noise's medians. --noise-prior-sd and
   --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
-  width) for the run, for any probe.
+  width) for the run, for any probe; --witness-weight patches solve.WITNESS_WEIGHT (above 1: no pose is
+  cleared by its witnesses, the pose gate as it was before them).
 """
 
 from __future__ import annotations
@@ -93,16 +94,25 @@ def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
 
+# The ablations that set a module constant of the estimator for the run (forked workers inherit them):
+# option -> (module, constant, help).
+_CONSTANTS = {
+    "--noise-prior-sd": (quality, "NOISE_PRIOR_REL_SD", "the noise prior's relative width"),
+    "--rotation-prior-weight": (quality, "ROTATION_PRIOR_WEIGHT", "how firmly σ_r's prior is held"),
+    "--witness-weight": (solve, "WITNESS_WEIGHT", "above 1: no witnesses, the pose gate before them"),
+}
+
+
 def _patch(a: argparse.Namespace) -> None:
     """The ablations: module constants of the estimator for this run (forked workers inherit them)."""
     if a.linear:
         sync.CUBIC_MAX_SPAN = 0.0
     if a.no_noise_learning:
         solve.NOISE_ROUNDS = 0
-    if a.noise_prior_sd is not None:
-        quality.NOISE_PRIOR_REL_SD = a.noise_prior_sd
-    if a.rotation_prior_weight is not None:
-        quality.ROTATION_PRIOR_WEIGHT = a.rotation_prior_weight
+    for option, (module, name, _) in _CONSTANTS.items():
+        value = getattr(a, option[2:].replace("-", "_"))
+        if value is not None:
+            setattr(module, name, value)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,12 +129,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--linear", action="store_true", help="eiv: linear tip interpolation only")
     ap.add_argument("--no-noise-learning", action="store_true", help="eiv: the configured noise only")
-    ap.add_argument(
-        "--noise-prior-sd", type=float, default=None, help="quality.NOISE_PRIOR_REL_SD for the run"
-    )
-    ap.add_argument(
-        "--rotation-prior-weight", type=float, default=None, help="quality.ROTATION_PRIOR_WEIGHT for the run"
-    )
+    for option, (module, name, text) in _CONSTANTS.items():
+        ap.add_argument(
+            option, type=float, default=None, help=f"{module.__name__}.{name} for the run: {text}"
+        )
     a = ap.parse_args(argv)
     _patch(a)
     m = machine()
