@@ -155,7 +155,7 @@ def test_a_distance_outlier_is_cleared_by_its_poses_witnesses_and_a_pose_error_i
         pairs, z = _z(poses, seed, bad)
         assert abs(z[i]) == pytest.approx(10.0, rel=1e-6)
         cleared.append(bool(solve._cleared_poses(poses, pairs, z, pairs.nearest[i : i + 1], 3.0)[0]))
-    assert 0.3 < np.mean(cleared) < 1.0  # a pose whose only reading is the outlier has no witness
+    assert 0.3 < np.mean(cleared) < 1.0  # no other reading leans on some poses by 0.25: no witness
     # A pose measured 3 mm off towards the seed spoils every reading interpolated through it: never cleared.
     for k in range(8, 52):
         poses_k, seed, dists = _sweep_and_readings(shift_pose=k, shift_mm=3.0)
