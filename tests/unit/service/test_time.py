@@ -225,13 +225,16 @@ def _collect(dev: Any, n: int, limit_s: float = 10.0) -> list[Sample]:
 
 
 # ----- the NDI frame counter wrap, end to end ------------------------------------------------------
+SETTLE_FRAMES = 10  # 0.5 s at 20 Hz: the frame clock has seen the connect's late replies out
+
+
 def test_the_ndi_frame_counter_wraps_without_a_duplicate_a_jump_or_a_step_back() -> None:
-    """Driver against the emulator with the device's uint32 frame counter 1.5 s before the wrap: one sample
+    """Driver against the emulator with the device's uint32 frame counter 3 s before the wrap: one sample
     per new frame per tool through the wrap, stamps one period per frame apart, lost frames counted only
     where frames were really skipped, and the pipeline sees nothing late."""
     rate_hz = 20.0
     with (
-        Emulator(EmulatorConfig(rate_hz=rate_hz, frame0=2**32 - 30)) as emu,
+        Emulator(EmulatorConfig(rate_hz=rate_hz, frame0=2**32 - 60)) as emu,
         open_url(emu.tcp_url + "?tools=probe,reference") as dev,
     ):
         assert isinstance(dev, NdiTracker)
@@ -257,8 +260,19 @@ def test_the_ndi_frame_counter_wraps_without_a_duplicate_a_jump_or_a_step_back()
         # The stamps step by the frame count times the period, across the wrap too: a wrapped counter
         # neither restarts the frame clock nor looks like a jump. (A frame lost because this shared box
         # stalled the reader for a period shows in both, and in lost_frames; on a quiet box there is none.)
+        # The frame clock's offset is the smallest poll-to-frame delay seen so far, so its first stamps
+        # after the connect move earlier as faster replies come (steps of 34-44 ms against 50 on a loaded
+        # box, all ahead of the wrap): the steps are checked once SETTLE_FRAMES frames are in, and the wrap
+        # lies well after that.
         steps_ms = np.diff([s.host_ns for s in series]) * 1e-6
-        np.testing.assert_allclose(steps_ms, steps * period_ms, atol=0.25 * period_ms)
+        assert np.all(steps_ms > 0), "a stamp stepped back"
+        wrap = int(np.argmax(np.diff(frames) < 0))
+        assert wrap >= SETTLE_FRAMES + 5, (
+            f"the wrap came {wrap} frames in: too early to check the stamps there"
+        )
+        np.testing.assert_allclose(
+            steps_ms[SETTLE_FRAMES:], steps[SETTLE_FRAMES:] * period_ms, atol=0.25 * period_ms
+        )
         gaps += int(np.sum(steps - 1))
     assert lost == gaps
     assert p.n_out_of_order == 0
