@@ -1163,23 +1163,21 @@ def _cleared_poses(
     witness is an inlier and, together, they sit nearer zero than that prediction (a Gaussian likelihood
     ratio in z). A pose with no witness stays gated. Without this, a heavy-tailed reading gated its pose,
     still missed once re-paired across the gap, and gated the next pose in the next round: the gap grew
-    for nothing (in a Student-t run of the honesty benchmark, 14 of the 18 poses its second round flags
-    are cleared; at 60 Hz poses and 45 Hz readings the first round has no witnesses).
+    for nothing. (At 60 Hz poses and 45 Hz readings a first round has no witnesses: no other reading is
+    close enough to the pose; once a gate has widened a gap, the readings beside it are.)
     """
     cleared = np.zeros(len(flagged), dtype=bool)
     n = len(pairs)
     if len(flagged) == 0 or len(poses) < 2 or n == 0:
         return cleared
     z = np.asarray(z[:n], dtype=float)
-    t = poses.t_s
-    i0 = np.clip(pairs.bracket, 0, len(t) - 2)
-    w = np.clip((pairs.t_s - t[i0]) / np.maximum(t[i0 + 1] - t[i0], 1e-9), 0.0, 1.0)
+    i0, w, _ = poses.brackets(pairs.t_s, np.inf)  # the pairs' own brackets, with the weights
     c, idx = poses.tip_weights(i0, w)
     # Each flagged pose's error, in z per unit weight, from its own readings.
     c_near = np.sum(np.where(idx == pairs.nearest[:, None], c, 0.0), axis=1)
     own = np.isin(pairs.nearest, flagged) & (np.abs(c_near) > 1e-3)
     keys, a = median_by_key(pairs.nearest[own], z[own] / c_near[own])
-    a_of = np.full(len(t), np.nan)
+    a_of = np.full(len(poses), np.nan)
     a_of[keys] = a
     # Witness entries: (reading, support slot) on a flagged pose that is not the reading's own.
     j, m = np.nonzero(np.isin(idx, flagged) & (idx != pairs.nearest[:, None]) & (np.abs(c) >= WITNESS_WEIGHT))
@@ -1187,7 +1185,7 @@ def _cleared_poses(
     pz = c[j, m] * a_of[pose]
     ok = np.isfinite(pz)
     pose, zj, pz = pose[ok], zj[ok], pz[ok]
-    size = len(t)
+    size = len(poses)
     n_witness = np.bincount(pose, minlength=size)[flagged]
     n_outlying = np.bincount(pose, weights=np.abs(zj) > threshold, minlength=size)[flagged]
     llr = np.bincount(pose, weights=zj**2 - (zj - pz) ** 2, minlength=size)[flagged]
