@@ -1,4 +1,4 @@
-"""Rotations, quaternions (scalar-first, w x y z), slerp, rigid registration, rotation means.
+"""Rotations, quaternions (scalar-first, w x y z), rigid registration, rotation means.
 
 Every function accepts a single item or a stack along the first axis where it says so. Quaternions are
 normalised on input where it matters; a zero quaternion is a caller error and raises ValueError.
@@ -121,34 +121,6 @@ def relative_pose(
     d = (0.0, t[0] - p_ref[0], t[1] - p_ref[1], t[2] - p_ref[2])
     v = quat_multiply_one(quat_multiply_one(conj, d), q_ref)
     return q_rel, (v[1], v[2], v[3])
-
-
-def quat_conjugate(q_wxyz: ArrayLike) -> FloatArray:
-    q = np.array(q_wxyz, dtype=float)
-    q[..., 1:] *= -1
-    return q
-
-
-def slerp(q0: ArrayLike, q1: ArrayLike, w: ArrayLike) -> FloatArray:
-    """Spherical interpolation between unit quaternions, vectorised: q0, q1 (N, 4), w (N,) in [0, 1].
-
-    Takes the short way round (q and -q are the same rotation) and falls back to a normalised lerp when the
-    two are nearly equal, where slerp's division is ill-conditioned.
-    """
-    a = normalize_quat(q0)
-    b = normalize_quat(q1)
-    t = np.asarray(w, dtype=float)[..., None]
-    dot = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(dot < 0, -b, b)
-    dot = np.abs(dot)
-    near = dot > 0.9995
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_t = np.sin(theta)
-    safe = np.where(near, 1.0, sin_t)
-    s0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
-    s1 = np.where(near, t, np.sin(t * theta) / safe)
-    out = s0 * a + s1 * b
-    return np.asarray(out / np.linalg.norm(out, axis=-1, keepdims=True))
 
 
 def skew(v: ArrayLike) -> FloatArray:

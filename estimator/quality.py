@@ -290,17 +290,6 @@ def range_variance(
     return np.asarray(sigma_d_mm**2 + mm * along)
 
 
-def eiv_bias(u: FloatArray, ranges_mm: FloatArray, sigma_tip: FloatArray) -> FloatArray:
-    """Second-order inflation of the predicted range by tip noise across the line of sight (§2.2).
-
-    E||s − q̃|| ≈ sqrt(r² + tr(P⊥ Σ)), P⊥ = I − u uᵀ: r + tr(P⊥Σ)/(2r) for r ≫ σ, and bounded where the
-    second-order series blows up (ranges of a few mm with camera-grade noise).
-    """
-    tr = np.trace(sigma_tip, axis1=-2, axis2=-1) - np.einsum("ni,nij,nj->n", u, sigma_tip, u)
-    r = np.asarray(ranges_mm, dtype=float)
-    return np.asarray(np.sqrt(r * r + np.maximum(tr, 0.0)) - r)
-
-
 def fisher_seed(u: FloatArray, var: FloatArray) -> FloatArray:
     """J_s = Σ u uᵀ/σ²."""
     return np.asarray(np.einsum("ni,nj,n->ij", u, u, 1.0 / var))

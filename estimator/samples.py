@@ -65,22 +65,3 @@ class DistanceSample:
     @property
     def t_s(self) -> float:
         return self.host_ns * 1e-9
-
-
-@dataclass(frozen=True, slots=True)
-class Pair:
-    """A distance with the probe pose interpolated at its (latency-corrected) time.
-
-    t_s: the distance's corrected time. R (row-major 3x3) and p_mm: interpolated marker -> tracker pose.
-    pose_var_los_mm2: variance of the tip position seen along the line of sight is not known here (it
-    needs the seed); the estimator builds it from cov_p_mm2 / cov_r_rad2 (None: configured spec).
-    bracket: index of the earlier bracketing pose, so pairs that share pose noise can be grouped.
-    """
-
-    t_s: float
-    d_mm: float
-    R: Mat3
-    p_mm: Vec3
-    bracket: int
-    cov_p_mm2: Mat3 | None = None
-    cov_r_rad2: Mat3 | None = None

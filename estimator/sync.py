@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from seedloc.estimator.geometry import normalize_quat, quat_to_matrix, slerp
+from seedloc.estimator.geometry import normalize_quat, quat_to_matrix
 from seedloc.estimator.samples import DistanceSample, PoseSample
 
 FloatArray = NDArray[np.float64]
@@ -106,12 +106,6 @@ class PoseTrack:
         w = np.where(dt > 0, (tq - t[i0]) / np.where(dt > 0, dt, 1.0), 0.0)
         ok = (w >= 0.0) & (w <= 1.0) & (dt <= max_gap_s) & self.valid[i0] & self.valid[i0 + 1]
         return i0.astype(np.int64), np.clip(w, 0.0, 1.0), ok
-
-    def interpolate(self, i0: IntArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Pose (R (M, 3, 3), p (M, 3)) at the given brackets: slerp + linear, for display and publishing."""
-        q = slerp(self.q_wxyz[i0], self.q_wxyz[i0 + 1], w)
-        p = (1.0 - w)[:, None] * self.p_mm[i0] + w[:, None] * self.p_mm[i0 + 1]
-        return quat_to_matrix(q), p
 
     def valid_only(self) -> PoseTrack:
         """The track without its invalid poses (tool missing, gated out): a reading then pairs across a
@@ -351,13 +345,6 @@ def pair_streams(
     pairs = Pairs(tq[use], distances.d_mm[use], R, p, idx, i0[use], nearest, cp, cr, gain, ones, 0.0 * ones)
     stats = PairingStats(len(distances), int((~has).sum()), int((has & ~ok).sum()), len(idx))
     return pairs, stats
-
-
-def pose_rate_is_slower(poses: PoseTrack, distances: DistanceTrack) -> bool:
-    """True when poses come markedly slower than readings (a camera at 15 Hz against a 45 Hz probe)."""
-    if len(poses) < 3 or len(distances) < 3:
-        return False
-    return bool(np.median(np.diff(poses.t_s)) > 1.5 * np.median(np.diff(distances.t_s)))
 
 
 def pair_at_poses(

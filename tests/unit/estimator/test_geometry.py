@@ -33,21 +33,6 @@ def test_zero_quaternion_is_an_error():
         g.normalize_quat([0, 0, 0, 0])
 
 
-@given(quats, quats, st.floats(0, 1))
-def test_slerp_endpoints_and_unit_norm(a, b, w):
-    qa, qb = g.normalize_quat(a), g.normalize_quat(b)
-    assert np.allclose(np.abs(np.sum(g.slerp(qa[None], qb[None], np.array([0.0]))[0] * qa)), 1, atol=1e-9)
-    assert np.allclose(np.abs(np.sum(g.slerp(qa[None], qb[None], np.array([1.0]))[0] * qb)), 1, atol=1e-9)
-    assert np.isclose(np.linalg.norm(g.slerp(qa[None], qb[None], np.array([w]))[0]), 1.0)
-
-
-def test_slerp_midpoint_halves_the_angle():
-    r = g.rotvec_to_matrix(np.array([0, 0, 1.0]))
-    q = g.matrix_to_quat(r)
-    mid = g.slerp(np.array([[1.0, 0, 0, 0]]), q[None], np.array([0.5]))[0]
-    assert np.allclose(g.matrix_to_rotvec(g.quat_to_matrix(mid)), [0, 0, 0.5], atol=1e-9)
-
-
 @settings(max_examples=50)
 @given(quats, vecs, st.integers(0, 2**31 - 1))
 def test_registration_recovers_a_random_transform(q, t, seed):
