@@ -71,14 +71,6 @@ class RawSamples:
         self._dt, self._dd = Grow(()), Grow(())
 
     @property
-    def n_poses(self) -> int:
-        return self._t.n
-
-    @property
-    def n_distances(self) -> int:
-        return self._dt.n
-
-    @property
     def pose_t(self) -> FloatArray:
         return self._t.view
 

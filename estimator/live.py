@@ -290,7 +290,7 @@ class LiveFilter:
         dropped stretch only, so no index moves but the next-to-pair cursors.
         """
         raw = self._raw
-        n_p, n_d = raw.n_poses, raw.n_distances
+        n_p, n_d = len(raw.pose_t), len(raw.distance_t)
         newest = max(raw.pose_t[-1] if n_p else -np.inf, raw.distance_t[-1] if n_d else -np.inf)
         cut = newest - _UNPAIRED_KEEP_S
         a_p = a_d = 0
@@ -320,9 +320,9 @@ class LiveFilter:
 
     def _advance(self) -> list[LiveEstimate]:
         raw = self._raw
-        if raw.n_poses < 2 or raw.n_distances < 2:
+        if len(raw.pose_t) < 2 or len(raw.distance_t) < 2:
             return []
-        if self._next_dist >= raw.n_distances or raw.distance_t[self._next_dist] > raw.pose_t[-1] + self.tau:
+        if self._next_dist >= len(raw.distance_t) or raw.distance_t[self._next_dist] > raw.pose_t[-1] + self.tau:
             return []  # nothing new can be paired yet: skip building the tracks
         poses, dists = self._tracks()
         new = self._pairs_ready(poses, dists)
@@ -506,7 +506,7 @@ class LiveFilter:
             res: Future[AnchorResult] | AnchorResult = anchor.solve_anchor(inp)
         else:
             res = self._executor.submit(anchor.solve_anchor, inp)
-        self._inflight = (res, self._raw.n_poses, self._raw.n_distances)
+        self._inflight = (res, len(self._raw.pose_t), len(self._raw.distance_t))
         self._since_anchor = 0
         self._last_anchor_t = t
 

@@ -924,7 +924,7 @@ def pipeline_snapshot(p: pipeline.Pipeline) -> str:
             "buffered": [len(p._poses), len(p._dists)],
             "live": None
             if live is None
-            else [id(live), live._n_pairs, live._raw.n_distances, live._raw.n_poses, live._next_dist],
+            else [id(live), live._n_pairs, len(live._raw.distance_t), len(live._raw.pose_t), live._next_dist],
             "last_t": [p._last_pose_t, p._last_distance_t],
         },
         sort_keys=True,

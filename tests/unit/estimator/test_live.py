@@ -125,7 +125,7 @@ def test_an_always_on_filter_keeps_bounded_buffers_and_stays_right():
         out = add_sample(live, poses, dists, kind, k)
         if out:
             last = out[-1]
-        sizes.append(live._raw.n_poses)
+        sizes.append(len(live._raw.pose_t))
     assert max(sizes[len(sizes) // 2 :]) < 1200  # 60 s of 60 Hz poses would be 3600
     assert last is not None
     assert np.linalg.norm(np.asarray(last.position_mm) - scene.seed_mm) < 0.2

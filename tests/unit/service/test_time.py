@@ -129,7 +129,7 @@ def _estimates(lf: LiveFilter, samples: Sequence[Sample], t0_ns: int) -> list[Li
 
 
 def _rows(lf: LiveFilter) -> tuple[int, int]:
-    return lf._raw.n_poses, lf._raw.n_distances
+    return len(lf._raw.pose_t), len(lf._raw.distance_t)
 
 
 # ----- wall-clock jumps ----------------------------------------------------------------------------
