@@ -519,16 +519,17 @@ class PolarisDevice:
         _, port = self._handle_param(params)
         if params[2].upper() not in "SDB":
             raise p.CommandError(p.Err.BAD_PRIORITY)
-        if not port.initialised:
-            raise p.CommandError(p.Err.NOT_INITIALISED)
-        port.enabled = True
-        return self._text("OKAY")
+        return self._set_enabled(port, True)
 
     def _cmd_pdis(self, params: str) -> Reply:
         _, port = self._handle_param(params)
-        if not port.enabled:
-            raise p.CommandError(p.Err.NOT_ENABLED)
-        port.enabled = False
+        return self._set_enabled(port, False)
+
+    def _set_enabled(self, port: _Port, enabled: bool) -> Reply:
+        """PENA needs an initialised handle, PDIS an enabled one."""
+        if not (port.initialised if enabled else port.enabled):
+            raise p.CommandError(p.Err.NOT_INITIALISED if enabled else p.Err.NOT_ENABLED)
+        port.enabled = enabled
         return self._text("OKAY")
 
     def _cmd_phinf(self, params: str) -> Reply:
