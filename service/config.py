@@ -10,12 +10,15 @@ from __future__ import annotations
 import socket
 import sys
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 from seedloc.drivers.base import schemes
+
+if TYPE_CHECKING:
+    from seedloc.estimator.quality import NoiseSpec
 
 EX_CONFIG = 78
 
@@ -55,6 +58,13 @@ class EstimatorSettings:
     mode: str = "localize"
     stop_r95_mm: float = 1.0
     frame: str = "tracker"
+
+    def noise_spec(self) -> NoiseSpec:
+        """The configured noise: the tracker grade's pose noise, with this distance σ."""
+        from seedloc.estimator import quality  # numpy: not for the config check's fast start
+
+        grade = quality.CAMERA_SPEC if self.tracker_noise == "camera" else quality.OPTICAL_SPEC
+        return replace(grade, sigma_d_mm=self.sigma_d_mm)
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from seedloc.estimator import quality
 from seedloc.estimator.geometry import quat_to_matrix_one, skew
 from seedloc.estimator.samples import PoseSample
 from seedloc.service.config import Config
@@ -35,7 +34,7 @@ class Navigator:
         self.cfg = cfg
         self.wall_offset_s = wall_offset_s
         self.latency_s = cfg.latency.camera_s if cfg.devices.camera else cfg.latency.tracker_s
-        spec = quality.CAMERA_SPEC if cfg.estimator.tracker_noise == "camera" else quality.OPTICAL_SPEC
+        spec = cfg.estimator.noise_spec()
         self._cov_p = np.diag(np.square(spec.sigma_p_mm))
         self._cov_r = np.eye(3) * np.deg2rad(spec.sigma_r_deg) ** 2
         self.tools: dict[str, tuple[np.ndarray, float]] = {}

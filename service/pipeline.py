@@ -204,15 +204,7 @@ class Pipeline:
         self.calibration = calibration
         self.wall_offset_s = wall_offset_s
         self.state_dir = state_dir
-        self.spec = quality.NoiseSpec(
-            sigma_d_mm=cfg.estimator.sigma_d_mm,
-            sigma_p_mm=(
-                quality.CAMERA_SPEC if cfg.estimator.tracker_noise == "camera" else quality.OPTICAL_SPEC
-            ).sigma_p_mm,
-            sigma_r_deg=(
-                quality.CAMERA_SPEC if cfg.estimator.tracker_noise == "camera" else quality.OPTICAL_SPEC
-            ).sigma_r_deg,
-        )
+        self.spec = cfg.estimator.noise_spec()
         self.pose_latency_s = cfg.latency.camera_s if cfg.devices.camera else cfg.latency.tracker_s
         self.probe_latency_s = cfg.latency.probe_s
         self.state = State.IDLE
