@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from seedloc.estimator import quality, solve
 from seedloc.estimator.geometry import quat_to_matrix_one
@@ -31,6 +32,7 @@ from seedloc.service.calibration_detail import detail_message
 from seedloc.service.config import Config
 
 log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
 
 # A calibration acquisition takes a minute or two. One left running keeps only its newest 5 minutes (60 Hz
 # poses, 45 Hz readings): bounded memory, and a solve that stays a few seconds long.
@@ -236,9 +238,9 @@ class Pipeline:
         if s.tool != "probe":
             return out
         t = s.host_ns * 1e-9 - self.pose_latency_s
-        if self.calibration is not None and finite_pose(s):
+        tip = self.tip_in_use_mm()
+        if tip is not None and finite_pose(s):
             r = quat_to_matrix_one(s.q_wxyz)
-            tip = np.asarray(self.calibration.tip_mm)
             pos = r @ tip + np.asarray(s.p_mm)
             axis = r @ (tip / np.linalg.norm(tip))
             out.append(
@@ -251,6 +253,7 @@ class Pipeline:
                         "frame": self.cfg.estimator.frame,
                         "tip_mm": pos.tolist(),
                         "axis": axis.tolist(),
+                        "tip_in_marker_mm": tip.tolist(),
                         "frame_counter": s.counter,
                         "marker_q_wxyz": list(s.q_wxyz),
                         "marker_p_mm": list(s.p_mm),
@@ -571,13 +574,22 @@ class Pipeline:
             record="event",
         )
 
+    def tip_in_use_mm(self) -> FloatArray | None:
+        """The tip the estimate uses (marker frame): the calibration's, as the live filter has refined it
+        when the calibration gave its covariance; None without a calibration."""
+        if self.live is not None:
+            return self.live.tip
+        return None if self.calibration is None else np.asarray(self.calibration.tip_mm, dtype=float)
+
     def status(self) -> dict[str, Any]:
+        tip = self.tip_in_use_mm()
         return {
             "schema": "seedloc.status/1",
             "node": self.cfg.node,
             "state": self.state,
             "message": self.message,
             "calibration": None if self.calibration is None else self.calibration.as_dict(),
+            "tip_in_use_mm": None if tip is None else tip.tolist(),
             "buffered": {"poses": len(self._poses), "distances": len(self._dists)},
             "samples": {
                 "poses": self.n_poses,

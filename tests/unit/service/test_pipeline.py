@@ -13,6 +13,7 @@ import pytest
 from jsonschema import Draft202012Validator
 
 from seedloc.drivers.scene import Scene, scenario
+from seedloc.estimator.geometry import quat_to_matrix_one
 from seedloc.service.config import parse_config
 from seedloc.service.pipeline import Calibration, Command, CommandError, Pipeline, parse_command
 
@@ -204,6 +205,31 @@ def test_the_calibrated_tip_s_covariance_goes_to_the_live_filter() -> None:
     p = Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
     assert p.live is not None and p.live.cfg.tip_cov_mm2 == cov
     assert pipeline((5.0, -8.0, 150.0)).live.cfg.tip_cov_mm2 is None  # a configured tip: taken as exact
+
+
+def test_the_published_tip_is_the_tip_the_estimate_uses() -> None:
+    """A calibration that gives its covariance is refined by the live filter (anchor._step_tip); probe/tip
+    and status show the refined tip, so a headset or Slicer draws the tip the seed was solved with."""
+    scene = scenario("S1", 3)
+    true = np.asarray(scene.tip_in_marker_mm)
+    wrong = true + np.array([0.4, -0.4, 0.6])
+    cfg = parse_config({"node": {"name": "t"}, "recording": {"enabled": False}})
+    cov = (0.25 * np.eye(3)).tolist()
+    p = Pipeline(cfg, Calibration(tuple(wrong), 0.0, "test", {"tip_covariance_mm2": cov}), 1.7e9, None)
+    outs = feed(p, scene, 15.0)
+    first = next(o.payload for o in outs if o.key == "probe/tip")
+    assert np.allclose(first["tip_in_marker_mm"], wrong)  # before the first anchor: the calibration's
+    assert p.live is not None
+    in_use = p.live.tip
+    assert np.linalg.norm(in_use - true) < 0.6 * np.linalg.norm(wrong - true)  # the readings refined it
+    more = p.on_pose("tracker", scene.pose_sample(int(15.0 * scene.tracker.rate_hz)))
+    (tip,) = [o.payload for o in more if o.key == "probe/tip"]
+    validator("tip.json").validate(json.loads(json.dumps(tip)))
+    assert np.allclose(tip["tip_in_marker_mm"], in_use)
+    r = quat_to_matrix_one(tuple(tip["marker_q_wxyz"]))
+    assert np.allclose(tip["tip_mm"], r @ in_use + np.asarray(tip["marker_p_mm"]))
+    assert np.allclose(p.status()["tip_in_use_mm"], in_use)
+    assert p.status()["calibration"]["tip_mm"] == list(wrong)  # the calibration itself is unchanged
 
 
 def test_a_replay_adopts_each_anchor_at_the_estimate_the_recording_says_it_was_adopted() -> None:
