@@ -322,7 +322,10 @@ class LiveFilter:
         raw = self._raw
         if len(raw.pose_t) < 2 or len(raw.distance_t) < 2:
             return []
-        if self._next_dist >= len(raw.distance_t) or raw.distance_t[self._next_dist] > raw.pose_t[-1] + self.tau:
+        if (
+            self._next_dist >= len(raw.distance_t)
+            or raw.distance_t[self._next_dist] > raw.pose_t[-1] + self.tau
+        ):
             return []  # nothing new can be paired yet: skip building the tracks
         poses, dists = self._tracks()
         new = self._pairs_ready(poses, dists)
