@@ -174,7 +174,7 @@ function showStatus() {
   $("state").textContent = s.state;
   $("state").classList.toggle("long", s.state.length > 10);
   $("state").title = s.message || "";
-  if (!latest.calibration && s.calibration) showCalibration();
+  if (s.calibration) showCalibration(); // its tip in use moves as the live filter refines it
   if (s.state !== shownState) { shownState = s.state; showGuidance(); showSeed(); }
 }
 let shownState = null;
@@ -230,8 +230,13 @@ function showCalibration() {
   const c = latest.calibration || (latest.status && latest.status.calibration);
   if (!c) { $("calibration").textContent = "none: run a tip calibration"; return; }
   const when = c.date_unix_s ? new Date(1e3 * c.date_unix_s).toLocaleString() : "date unknown";
+  // The tip the estimate uses, when the live filter has moved it off the calibration's (by 0.05 mm or more).
+  const inUse = latest.status && latest.status.tip_in_use_mm;
+  const refined = Array.isArray(inUse) && Array.isArray(c.tip_mm) &&
+    inUse.some((x, i) => Math.abs(x - c.tip_mm[i]) >= 0.05);
   $("calibration").textContent =
-    `tip ${vec(c.tip_mm)} mm (marker frame) · τ ${fmt(1e3 * c.time_offset_s, 1)} ms · ` +
+    `tip ${vec(c.tip_mm)} mm (marker frame)` + (refined ? `, in use ${vec(inUse)} (refined by the readings)` : "") +
+    ` · τ ${fmt(1e3 * c.time_offset_s, 1)} ms · ` +
     (c.residual_rms_mm !== undefined && c.residual_rms_mm !== null ? `residual ${fmt(c.residual_rms_mm)} mm · ` : "") +
     (c.date_unix_s ? `${when} · ` : "") + `from ${c.source}`;
 }

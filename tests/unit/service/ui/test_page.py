@@ -164,6 +164,46 @@ def test_shows_a_converging_estimate_from_the_emulated_devices(cart: dict[str, A
     assert "start" in text(page, "#events")
 
 
+def test_a_tip_the_live_filter_refined_shows_beside_the_calibration(cart: dict[str, Any], page: Any) -> None:
+    """status carries the tip in use; once the live filter has moved it off the calibration's, the page
+    says so. The cart's tip is configured, so exact: a status as a refining daemon sends it comes from the
+    test, twenty times a second against the daemon's one."""
+    page.goto(cart["url"])
+    calibrated = r"tip \[5\.00, -8\.00, 150\.00\] mm \(marker frame\)"
+    wait_text(page, "#calibration", calibrated + " · τ")
+    status = {
+        "schema": "seedloc.status/1",
+        "node": "uipage",
+        "state": "localizing",
+        "message": "localizing",
+        "calibration": {"tip_mm": [5.0, -8.0, 150.0], "time_offset_s": 0.0, "source": "config"},
+        "tip_in_use_mm": [5.21, -8.02, 149.93],
+        "devices": {},
+        "recording": None,
+    }
+    stop_publishing = threading.Event()
+
+    def publishing() -> None:
+        while not stop_publishing.wait(0.05):
+            cart["tools"].put(
+                "seedloc/uipage/status", json.dumps(status), encoding=zenoh.Encoding.APPLICATION_JSON
+            )
+
+    publisher = threading.Thread(target=publishing, name="test-status-publisher")
+    publisher.start()
+    try:
+        wait_text(
+            page,
+            "#calibration",
+            calibrated + r", in use \[5\.21, -8\.02, 149\.93\] \(refined by the readings\)",
+        )
+        shot(page, "tip-refined-1280")
+    finally:
+        stop_publishing.set()
+        publisher.join()
+    wait_text(page, "#calibration", calibrated + " · τ")  # the daemon's own status again: the tip as given
+
+
 def test_buttons_change_the_state_and_a_refusal_shows_the_daemons_text(
     cart: dict[str, Any], page: Any
 ) -> None:
