@@ -100,6 +100,7 @@ _CONSTANTS = {
     "--noise-prior-sd": (quality, "NOISE_PRIOR_REL_SD", "the noise prior's relative width"),
     "--rotation-prior-weight": (quality, "ROTATION_PRIOR_WEIGHT", "how firmly σ_r's prior is held"),
     "--witness-weight": (solve, "WITNESS_WEIGHT", "above 1: no witnesses, the pose gate before them"),
+    "--eiv-rel-sd": (solve, "EIV_REL_SD", "the EIV correction's uncertainty, a fraction of its shift"),
 }
 
 
