@@ -61,7 +61,7 @@ class EstimatorSettings:
 
     def noise_spec(self) -> NoiseSpec:
         """The configured noise: the tracker grade's pose noise, with this distance σ."""
-        from seedloc.estimator import quality  # numpy: not for the config check's fast start
+        from seedloc.estimator import quality  # here: `seedloc ui` loads the config and runs without numpy
 
         grade = quality.CAMERA_SPEC if self.tracker_noise == "camera" else quality.OPTICAL_SPEC
         return replace(grade, sigma_d_mm=self.sigma_d_mm)
