@@ -96,8 +96,15 @@ def render(view: View, truth_mm: np.ndarray | None, title: str, stop_r95_mm: flo
     cal = view.latest.get("calibration") or (st.get("calibration") if st else None)
     if cal:
         t = cal["tip_mm"]
+        u = st.get("tip_in_use_mm") if st else None  # the live filter's refined tip, when it moved
+        refined = (
+            ""
+            if u is None or max(abs(a - b) for a, b in zip(u, t, strict=True)) < 0.05
+            else f", in use [{u[0]:.2f} {u[1]:.2f} {u[2]:.2f}] (refined)"
+        )
         lines.append(
-            f"tip     [{t[0]:.2f} {t[1]:.2f} {t[2]:.2f}] mm (marker frame), τ {1e3 * cal['time_offset_s']:.1f} ms"
+            f"tip     [{t[0]:.2f} {t[1]:.2f} {t[2]:.2f}] mm (marker frame){refined}, "
+            f"τ {1e3 * cal['time_offset_s']:.1f} ms"
         )
     lines += [_tool_line(name, t) for name, t in sorted(view.tools.items())]
     lines += [_device_line(name, h) for name, h in sorted(view.health.items())]

@@ -319,3 +319,22 @@ def test_watch_shows_a_device_stopped_for_good() -> None:
         }
         text = render(view, None, "t")
     assert "device  camera   STOPPED  ended: run.avi: file ended after 3 frames" in text
+
+
+def test_watch_shows_the_tip_in_use_once_the_live_filter_refined_it() -> None:
+    calibration = {"tip_mm": [5.0, -8.0, 150.0], "time_offset_s": 0.0, "source": "tip.json"}
+    with zenoh.open(client_config([])) as session:
+        view = View(session, "n")
+        view.latest["status"] = {
+            "state": "localizing",
+            "calibration": calibration,
+            "tip_in_use_mm": [5.0, -8.0, 150.0],
+        }
+        as_given = render(view, None, "t")
+        view.latest["status"]["tip_in_use_mm"] = [5.21, -8.02, 149.93]
+        refined = render(view, None, "t")
+    assert "tip     [5.00 -8.00 150.00] mm (marker frame), τ 0.0 ms" in as_given
+    assert (
+        "tip     [5.00 -8.00 150.00] mm (marker frame), in use [5.21 -8.02 149.93] (refined), τ 0.0 ms"
+        in refined
+    )
