@@ -222,14 +222,15 @@ def test_the_published_tip_is_the_tip_the_estimate_uses() -> None:
     assert p.live is not None
     in_use = p.live.tip
     assert np.linalg.norm(in_use - true) < 0.6 * np.linalg.norm(wrong - true)  # the readings refined it
+    assert np.allclose(p.status()["tip_in_use_mm"], in_use)
+    assert p.status()["calibration"]["tip_mm"] == list(wrong)  # the calibration itself is unchanged
+    # The next pose's message is built before that pose reaches the filter, so with this tip.
     more = p.on_pose("tracker", scene.pose_sample(int(15.0 * scene.tracker.rate_hz)))
     (tip,) = [o.payload for o in more if o.key == "probe/tip"]
     validator("tip.json").validate(json.loads(json.dumps(tip)))
     assert np.allclose(tip["tip_in_marker_mm"], in_use)
     r = quat_to_matrix_one(tuple(tip["marker_q_wxyz"]))
     assert np.allclose(tip["tip_mm"], r @ in_use + np.asarray(tip["marker_p_mm"]))
-    assert np.allclose(p.status()["tip_in_use_mm"], in_use)
-    assert p.status()["calibration"]["tip_mm"] == list(wrong)  # the calibration itself is unchanged
 
 
 def test_a_replay_adopts_each_anchor_at_the_estimate_the_recording_says_it_was_adopted() -> None:
