@@ -1,4 +1,4 @@
-"""Suite-wide: every test must leave no thread behind; files with slow tests run first."""
+"""Suite-wide: every test must leave no thread behind."""
 
 from __future__ import annotations
 
@@ -13,13 +13,6 @@ from hypothesis import settings
 # 250 ms now and then (a slerp property failed so once). Speed belongs in benchmarks/, not in tests.
 settings.register_profile("seedloc", deadline=None)
 settings.load_profile("seedloc")
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Files with a test marked slow go first, each file's own order kept: `make test`'s workers take whole
-    files, so the long ones start at once and the short ones fill in at the end."""
-    slow = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow)
 
 
 @pytest.fixture(autouse=True)
