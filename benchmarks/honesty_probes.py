@@ -15,7 +15,8 @@
   interpolation only (no cubic); --no-noise-learning: the configured noise, not learned from residuals.
   These two patch module constants of the estimator for the run (an ablation, not an option of seedloc).
 - batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
-  Mahalanobis², the learned noise's medians. --noise-prior-sd and
+  Mahalanobis², the learned noise's medians, and the error along each covariance's axes (weak to strong,
+  mean squared in sd: 1 where that axis is sized right). --noise-prior-sd and
   --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
   width) for the run, for any probe; --witness-weight patches solve.WITNESS_WEIGHT (above 1: no pose is
   cleared by its witnesses, the pose gate as it was before them).
@@ -87,7 +88,17 @@ def _batch(args: tuple[str, int, bool]) -> list[float]:
     opts = solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s if tau_fixed else None)
     sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_in_use_mm, opts)
     e, n = sol.seed_mm - run.seed_mm, sol.noise
-    return [float(e @ e), _mahalanobis2(e, sol.covariance_mm2), n.sigma_d_mm, *n.sigma_p_mm, n.sigma_r_deg]
+    # The error along the covariance's own axes, weak first, in its sd there: which axis is mis-sized.
+    var, axes = np.linalg.eigh(sol.covariance_mm2)
+    z2 = ((axes.T @ e) ** 2 / var)[::-1]
+    return [
+        float(e @ e),
+        _mahalanobis2(e, sol.covariance_mm2),
+        n.sigma_d_mm,
+        *n.sigma_p_mm,
+        n.sigma_r_deg,
+        *z2,
+    ]
 
 
 def _rms(e: np.ndarray) -> float:
@@ -154,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{a.family}, {a.runs} runs: RMS {np.sqrt(r[:, 0].mean()):.4f} mm, coverage "
                 f"{np.mean(r[:, 1] <= CHI2_3_95):.2f}, mean Mahalanobis² {r[:, 1].mean():.2f}; learned noise "
                 f"(medians): σ_d {np.median(r[:, 2]):.3f} mm, σ_p {np.round(np.median(r[:, 3:6], axis=0), 3)} mm, "
-                f"σ_r {np.median(r[:, 6]):.3f}°"
+                f"σ_r {np.median(r[:, 6]):.3f}°; mean squared error in sd along the covariance's axes, weak "
+                f"to strong: {np.round(r[:, 7:10].mean(axis=0), 2)}"
             )
         elif a.probe == "tip":
             m2 = np.array(pool.map(_tip, range(a.runs)))
