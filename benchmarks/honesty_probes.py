@@ -5,7 +5,7 @@
     .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
         [--no-noise-learning]
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
-        [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2]
+        [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2] [--in-line-chi2 0]
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
@@ -19,7 +19,8 @@
   mean squared in sd: 1 where that axis is sized right). --noise-prior-sd and
   --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
   width) for the run, for any probe; --witness-weight patches solve.WITNESS_WEIGHT (above 1: no pose is
-  cleared by its witnesses, the pose gate as it was before them).
+  cleared by its witnesses, the pose gate as it was before them); --in-line-chi2 patches
+  solve.IN_LINE_CHI2 (0: no pose is cleared by the pose stream, the gate as it was before that).
 """
 
 from __future__ import annotations
@@ -112,6 +113,7 @@ _CONSTANTS = {
     "--rotation-prior-weight": (quality, "ROTATION_PRIOR_WEIGHT", "how firmly σ_r's prior is held"),
     "--witness-weight": (solve, "WITNESS_WEIGHT", "above 1: no witnesses, the pose gate before them"),
     "--eiv-rel-sd": (solve, "EIV_REL_SD", "the EIV correction's uncertainty, a fraction of its shift"),
+    "--in-line-chi2": (solve, "IN_LINE_CHI2", "0: no flagged pose cleared by the pose stream itself"),
 }
 
 

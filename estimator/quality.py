@@ -78,8 +78,8 @@ def tip_covariance(
 
 JITTER_HALF = 2  # pose_jitter: a quadratic through 2·JITTER_HALF + 1 consecutive poses...
 JITTER_MIN_WINDOWS = 30  # ...and at least this many clean windows, or the configured noise stands
-_CHI2_3_99 = 11.344866730144373  # 99 % quantile of chi-square with 3 degrees of freedom
-# E[χ²₃ | χ²₃ ≤ q] / 3 at q = _CHI2_3_99: P(χ²₅ ≤ q) / P(χ²₃ ≤ q), the trimmed covariance's shortfall
+CHI2_3_99 = 11.344866730144373  # 99 % quantile of chi-square with 3 degrees of freedom
+# E[χ²₃ | χ²₃ ≤ q] / 3 at q = CHI2_3_99: P(χ²₅ ≤ q) / P(χ²₃ ≤ q), the trimmed covariance's shortfall
 _TRIM_3_99 = 0.9647
 
 
@@ -117,14 +117,14 @@ def pose_jitter(
     rel = np.swapaxes(centre, -1, -2)[:, None] @ R[idx]  # rotations relative to the centre (marker frame)
     res_r = np.einsum("j,mji->mi", leave, matrix_to_rotvec(rel)) / np.sqrt(gain)
     res_p = np.einsum("j,mji->mi", leave, p_mm[idx]) / np.sqrt(gain)
-    cov_p, keep_p = _trimmed_covariance(res_p)
-    cov_r, keep_r = _trimmed_covariance(res_r)
+    cov_p, keep_p = trimmed_covariance(res_p)
+    cov_r, keep_r = trimmed_covariance(res_r)
     if min(keep_p, keep_r) < JITTER_MIN_WINDOWS:
         return None
     return cov_p, float(np.degrees(np.sqrt(np.trace(cov_r) / 3.0)))
 
 
-def _trimmed_covariance(res: FloatArray, rounds: int = 4) -> tuple[FloatArray, int]:
+def trimmed_covariance(res: FloatArray, rounds: int = 4) -> tuple[FloatArray, int]:
     """Covariance of residual vectors (M, 3) without those beyond the 99 % ellipsoid, corrected for the
     trimming; the start is the per-axis MAD. Returns it and how many residuals it kept."""
     scale = np.median(np.abs(res - np.median(res, axis=0)), axis=0) / 0.6745
@@ -135,12 +135,61 @@ def _trimmed_covariance(res: FloatArray, rounds: int = 4) -> tuple[FloatArray, i
             m2 = np.einsum("mi,ij,mj->m", res, np.linalg.inv(cov), res)
         except np.linalg.LinAlgError:
             break
-        keep = m2 <= _CHI2_3_99
+        keep = m2 <= CHI2_3_99
         if np.count_nonzero(keep) < 4:
             break
         kept = res[keep]
         cov = kept.T @ kept / len(kept) / _TRIM_3_99
     return np.asarray(cov), int(np.count_nonzero(keep))
+
+
+IN_LINE_SPAN = 4.5  # in_line_residuals: neighbours within this many pose periods (two suspects skipped)
+
+
+def in_line_residuals(
+    t_s: FloatArray, tips_mm: FloatArray, suspects: IntArray
+) -> tuple[FloatArray, FloatArray, BoolArray] | None:
+    """How far each suspect pose's tip lies off the stream's own motion, and whether that is its jitter.
+
+    The residual is the tip minus a quadratic in time through the nearest two poses on either side that
+    are not suspects; its Mahalanobis² is taken under that same residual's covariance over every other
+    pose (trimmed as in pose_jitter, so a few gross errors do not widen it). Returns (residual (M, 3) mm,
+    Mahalanobis² (M,), usable (M,): its neighbours lie within IN_LINE_SPAN pose periods), or None when the
+    stream is too short or too gappy to tell its jitter. A gross pose error shows here whatever the
+    readings say; a heavy-tailed reading at a clean pose does not."""
+    n = len(t_s)
+    if n < (2 * JITTER_HALF + 1) * JITTER_MIN_WINDOWS or len(suspects) == 0:
+        return None
+    period = float(np.median(np.diff(t_s)))
+    if not period > 0:
+        return None
+    others = np.setdiff1d(np.arange(n), suspects)
+    res, gain, ok = _off_motion(t_s, tips_mm, others, others, period)
+    cov, kept = trimmed_covariance(res[ok] / gain[ok, None])
+    if kept < JITTER_MIN_WINDOWS:
+        return None
+    res, gain, ok = _off_motion(t_s, tips_mm, np.asarray(suspects), others, period)
+    m2 = np.einsum("mi,ij,mj->m", res, np.linalg.inv(cov), res) / gain**2
+    return res, m2, ok
+
+
+def _off_motion(
+    t_s: FloatArray, tips_mm: FloatArray, centre: IntArray, others: IntArray, period: float
+) -> tuple[FloatArray, FloatArray, BoolArray]:
+    """Each centre's tip minus a quadratic through the two nearest `others` on either side (not itself),
+    the residual's sd gain over one pose's noise, and whether those neighbours exist and are near."""
+    lo = np.searchsorted(others, centre, "left")
+    hi = np.searchsorted(others, centre, "right")
+    slots = np.stack([lo - 2, lo - 1, hi, hi + 1], axis=1)
+    ok = np.all((slots >= 0) & (slots < len(others)), axis=1)
+    nb = others[np.clip(slots, 0, len(others) - 1)]
+    dt = (t_s[nb] - t_s[centre][:, None]) / period
+    ok &= np.all(np.abs(dt) <= IN_LINE_SPAN, axis=1)
+    design = np.stack([np.ones_like(dt), dt, dt * dt], axis=-1)  # (M, 4, 3)
+    g = np.linalg.pinv(np.where(ok[:, None, None], design, np.array([1.0, 0.0, 0.0])))[:, 0, :]
+    g = np.where(ok[:, None], g, 0.0)  # the prediction at the centre, as weights on the neighbours
+    res = tips_mm[centre] - np.einsum("mj,mji->mi", g, tips_mm[nb])
+    return res, np.sqrt(1.0 + np.sum(g * g, axis=1)), ok
 
 
 def prior_from_poses(spec: NoiseSpec, poses: PoseTrack) -> tuple[NoiseSpec, bool]:

@@ -44,6 +44,7 @@ BLOCK_MIN_S, BLOCK_MAX_S, MAX_BLOCKS = 0.2, 1.0, 400  # sandwich time blocks (_b
 SLOW_PHI_GRID = np.linspace(0.0, 0.98, 50)  # _slow_meat: the slow component's block-to-block correlation
 GATE_ROUNDS = 3  # gate gross pose errors, refit, gate again: at most this often (_gate_until_clean)
 WITNESS_WEIGHT = 0.25  # _cleared_poses: a reading leaning on a pose by this much can clear it
+IN_LINE_CHI2 = quality.CHI2_3_99  # _in_line_poses: a pose this close to its neighbours' motion can be cleared
 NOISE_ROUNDS = 2  # learn the noise components, then re-fit, this many times (_final)
 TRIM_SD = 3.0  # noise_weights: residuals beyond this many robust sd teach the noise nothing...
 TRIM_VAR = 0.9733  # ...and the Gaussian's variance within ±3 sd is this fraction of its own
@@ -1130,7 +1131,7 @@ def median_by_key(keys: NDArray[np.int64], values: FloatArray) -> tuple[NDArray[
 
 def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -> PoseTrack | None:
     """The track without the poses whose own readings are outliers (median |z| > k·scale), unless the
-    readings beside them clear them (_cleared_poses).
+    readings beside them (_cleared_poses) or the pose stream itself (_in_line_poses) clear them.
 
     A camera pose that is off by centimetres also spoils the readings interpolated between it and its
     good neighbours, with errors small enough to pass as inliers and a range bias that does not average
@@ -1142,12 +1143,63 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
     threshold = opts.outlier_k * fit.scale
     keys, med = median_by_key(model.pairs.nearest, np.abs(fit.z))
     flagged = keys[med > threshold]
-    bad = flagged[~_cleared_poses(poses, model.pairs, fit.z, flagged, threshold)]
+    cleared = _cleared_poses(poses, model.pairs, fit.z, flagged, threshold)
+    if model.tip_fixed is not None:
+        cleared |= _in_line_poses(poses, model.pairs, fit, flagged, model.tip_fixed)
+    bad = flagged[~cleared]
     if len(bad) == 0:
         return None
     valid = poses.valid.copy()
     valid[bad] = False
     return replace(poses, valid=valid).valid_only()
+
+
+def _own_readings(
+    poses: PoseTrack, pairs: Pairs, flagged: IntArray
+) -> tuple[FloatArray, IntArray, FloatArray, BoolArray]:
+    """Every pair's tip weights on its support poses (N, 4) and those poses, its weight on its nearest
+    pose, and whether it is a flagged pose's own reading that leans on it enough to speak for it."""
+    i0, w, _ = poses.brackets(pairs.t_s, np.inf)  # the pairs' own brackets, with the weights
+    c, idx = poses.tip_weights(i0, w)
+    c_near = np.sum(np.where(idx == pairs.nearest[:, None], c, 0.0), axis=1)
+    own = np.isin(pairs.nearest, flagged) & (np.abs(c_near) > 1e-3)
+    return c, idx, c_near, own
+
+
+def _in_line_poses(
+    poses: PoseTrack, pairs: Pairs, fit: Fit, flagged: IntArray, tip_mm: FloatArray
+) -> BoolArray:
+    """For each flagged pose, whether the pose stream itself says its tip is where it should be.
+
+    The pose error along the line of sight that would explain the pose's own readings (the median of
+    −resid / weight: a tip moved by e shortens the predicted range by uᵀe) must also show in the pose
+    stream, as the tip's offset from the motion through its neighbours (quality.in_line_residuals). The
+    pose is cleared when that offset is within the stream's own jitter (Mahalanobis² ≤ IN_LINE_CHI2)
+    and, along the line of sight, nearer zero than the error the readings ask for: then a heavy-tailed
+    reading explains them, not the pose. One reading per pose cannot tell the two apart, and at 60 Hz
+    poses no other reading leans on a pose enough to witness it (_cleared_poses); the stream can.
+    """
+    cleared = np.zeros(len(flagged), dtype=bool)
+    n = len(pairs)
+    if len(flagged) == 0 or n == 0 or IN_LINE_CHI2 <= 0:
+        return cleared
+    tips = poses.p_mm + poses.R @ np.asarray(tip_mm, dtype=float)
+    got = quality.in_line_residuals(poses.t_s, tips, flagged)
+    if got is None:
+        return cleared
+    offset_mm, m2, usable = got
+    _, _, c_near, own = _own_readings(poses, pairs, flagged)
+    keys, along_mm = median_by_key(pairs.nearest[own], -fit.resid_mm[:n][own] / c_near[own])
+    if len(keys) == 0:
+        return cleared
+    at = np.minimum(np.searchsorted(keys, flagged), len(keys) - 1)
+    present = keys[at] == flagged
+    # The flagged poses' mean line of sight over their own readings.
+    u = np.stack([np.bincount(pairs.nearest[own], fit.u[:n][own, i], len(poses)) for i in range(3)], axis=1)
+    u = u[flagged] / np.maximum(np.linalg.norm(u[flagged], axis=1, keepdims=True), 1e-12)
+    shown = np.einsum("mi,mi->m", u, offset_mm)
+    asked = along_mm[at]
+    return np.asarray(usable & present & (m2 <= IN_LINE_CHI2) & (shown**2 < (shown - asked) ** 2), dtype=bool)
 
 
 def _cleared_poses(
@@ -1171,11 +1223,8 @@ def _cleared_poses(
     if len(flagged) == 0 or len(poses) < 2 or n == 0:
         return cleared
     z = np.asarray(z[:n], dtype=float)
-    i0, w, _ = poses.brackets(pairs.t_s, np.inf)  # the pairs' own brackets, with the weights
-    c, idx = poses.tip_weights(i0, w)
+    c, idx, c_near, own = _own_readings(poses, pairs, flagged)
     # Each flagged pose's error, in z per unit weight, from its own readings.
-    c_near = np.sum(np.where(idx == pairs.nearest[:, None], c, 0.0), axis=1)
-    own = np.isin(pairs.nearest, flagged) & (np.abs(c_near) > 1e-3)
     keys, a = median_by_key(pairs.nearest[own], z[own] / c_near[own])
     a_of = np.full(len(poses), np.nan)
     a_of[keys] = a

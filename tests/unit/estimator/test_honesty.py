@@ -360,3 +360,64 @@ def test_gross_pose_errors_are_gated_until_none_is_left() -> None:
         gated, m, f = solve._gate_until_clean(poses, dists, run.tau_s, opts, run.tip_mm, model, fit)
         assert len(gated) < len(once)
         assert solve._gate_poses(gated, m, f, opts) is None
+
+
+def test_the_pose_stream_tells_a_gross_pose_from_its_neighbours() -> None:
+    """A pose's tip against a quadratic through its neighbours: within the stream's own jitter for a clean
+    pose (Mahalanobis² about χ²₃), far outside it for a 2-mm gross error. A clean pose next to a gross one
+    is predicted from the poses beyond it when both are suspects, so its neighbour does not spoil it."""
+    run = _run("optical", 2, 20.0)
+    poses = run.pose_track()
+    tips = poses.p_mm + poses.R @ run.tip_mm
+    clean = np.arange(100, 1100, 7)
+    got = quality.in_line_residuals(poses.t_s, tips, clean)
+    assert got is not None
+    _, m2, usable = got
+    assert usable.all() and 2.4 < float(np.mean(m2)) < 3.6
+    gross, beside = clean[::2], clean[::2] + 1
+    moved = tips.copy()
+    moved[gross] += 2.0 * np.array([0.6, 0.0, 0.8])
+    _, m2_gross, _ = quality.in_line_residuals(poses.t_s, moved, gross) or (None, np.zeros(1), None)
+    assert np.all(m2_gross > 3 * quality.CHI2_3_99)
+    both = np.sort(np.r_[gross, beside])
+    got = quality.in_line_residuals(poses.t_s, moved, both)
+    assert got is not None
+    _, m2_both, usable = got
+    assert usable.all() and np.all(m2_both[np.isin(both, gross)] > 3 * quality.CHI2_3_99)
+    m2_beside = m2_both[np.isin(both, beside)]
+    assert float(np.mean(m2_beside)) < 4.5 and np.mean(m2_beside < quality.CHI2_3_99) > 0.95
+    # Predicted through the gross neighbour instead (it is not a suspect), most look gross themselves.
+    _, m2_spoilt, _ = quality.in_line_residuals(poses.t_s, moved, beside) or (None, np.zeros(1), None)
+    assert np.mean(m2_spoilt > quality.CHI2_3_99) > 0.9
+
+
+def test_a_heavy_reading_at_a_clean_pose_is_cleared_by_the_pose_stream_and_a_gross_pose_is_not() -> None:
+    """60 Hz poses, 45 Hz readings: one reading per pose, and no other reading leans on a pose enough to
+    witness it. A reading 3 mm short flags its pose; the pose stream shows that pose where its neighbours
+    put it, so the reading is the outlier and the pose stays (before, heavy-tailed distances gated about
+    40 clean poses a run). A pose measured 3 mm off towards the seed flags its readings the same way and is
+    not cleared: the stream shows the 3 mm."""
+    run = _run("optical", 6, 20.0)
+    poses, dists = run.pose_track().valid_only(), run.distance_track()
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s)
+    model = solve._Model(poses, dists, run.tau_s, opts, False, False, run.tip_mm)
+    fit = solve._irls(model, run.seed_mm, True, 30)
+    pairs = model.pairs
+    heavy = np.arange(200, len(pairs) - 200, 23)
+    flagged = np.unique(pairs.nearest[heavy])
+    short = dataclasses.replace(fit, resid_mm=fit.resid_mm + np.isin(np.arange(len(pairs)), heavy) * 3.0)
+    z = short.resid_mm * (fit.z / np.where(fit.resid_mm == 0, 1.0, fit.resid_mm))
+    witnessed = solve._cleared_poses(poses, pairs, z, flagged, 3.0 * fit.scale)
+    assert np.mean(witnessed) < 0.2  # the readings beside them cannot tell
+    assert np.mean(solve._in_line_poses(poses, pairs, short, flagged, run.tip_mm)) > 0.95
+    # The same poses, each measured 3 mm nearer the seed: every one stays flagged and gated.
+    tips = pairs.tips(run.tip_mm)
+    p = poses.p_mm.copy()
+    for k in flagged:
+        mine = pairs.nearest == k
+        u = np.mean(run.seed_mm - tips[mine], axis=0)
+        p[k] += 3.0 * u / np.linalg.norm(u)
+    moved = dataclasses.replace(poses, p_mm=p)
+    m_moved = solve._Model(moved, dists, run.tau_s, opts, False, False, run.tip_mm)
+    f_moved = solve._irls(m_moved, run.seed_mm, True, 30)
+    assert not np.any(solve._in_line_poses(moved, m_moved.pairs, f_moved, flagged, run.tip_mm))
