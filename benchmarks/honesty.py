@@ -250,7 +250,7 @@ def table(summary: dict[str, dict[str, Any]]) -> str:
     for fam, s in summary.items():
         lines.append(
             f"| {fam} | {s['runs']} | {s['failed']} | {f(s['batch_coverage'], '.2f')} | "
-            f"{f(s['live_coverage'], '.2f')} | {f(s['rms_mm'], '.3f')} | {f(s['plain_rms_mm'], '.3f')} | "
+            f"{f(s['live_coverage'], '.2f')} | {f(s['rms_mm'], '.4f')} | {f(s['plain_rms_mm'], '.4f')} | "
             f"{f(s['bound_mm'], '.3f')} | {f(s['rms_over_bound'], '.2f')} | {f(s['tau_err_ms_median'], '.1f')} | "
             f"{f(s['tau_err_ms_max'], '.1f')} | {f(s['solve_s_median'], '.2f')} |"
         )
