@@ -11,12 +11,13 @@
   Mahalanobis². What the live filter adopts at those times.
 - tip: the tip-error family solved WITHOUT the tip's covariance (the estimator before it was counted).
 - eiv: the batch with and without the EIV correction, against the plain solver; the correction's shift s
-  against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²). --linear: linear tip
+  against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²); τ's error and the poses gated,
+  seedloc's (with the correction) against the plain solver's. --linear: linear tip
   interpolation only (no cubic); --no-noise-learning: the configured noise, not learned from residuals.
   These two patch module constants of the estimator for the run (an ablation, not an option of seedloc).
 - batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
-  Mahalanobis², the learned noise's medians, and the error along each covariance's axes (weak to strong,
-  mean squared in sd: 1 where that axis is sized right). --noise-prior-sd and
+  Mahalanobis², the learned noise's medians, the error along each covariance's axes (weak to strong,
+  mean squared in sd: 1 where that axis is sized right), and the poses the gate left out per run. --noise-prior-sd and
   --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
   width) for the run, for any probe; --witness-weight patches solve.WITNESS_WEIGHT (above 1: no pose is
   cleared by its witnesses, the pose gate as it was before them); --in-line-chi2 patches
@@ -79,8 +80,16 @@ def _eiv(args: tuple[str, int, bool]) -> list[float]:
     without = solve.localize(
         poses, dists, run.tip_in_use_mm, solve.SolveOptions(spec=run.configured, time_offset_s=tau, eiv=False)
     )
-    plain = plain_solve(poses, dists, run.tip_in_use_mm)["seed_mm"]
-    return [*(without.seed_mm - run.seed_mm), *(with_eiv.seed_mm - without.seed_mm), *(plain - run.seed_mm)]
+    plain = plain_solve(poses, dists, run.tip_in_use_mm)
+    return [
+        *(without.seed_mm - run.seed_mm),
+        *(with_eiv.seed_mm - without.seed_mm),
+        *(plain["seed_mm"] - run.seed_mm),
+        with_eiv.time_offset_s - run.tau_s,
+        plain["tau_s"] - run.tau_s,
+        with_eiv.n_gated_poses,
+        plain["n_gated_poses"],
+    ]
 
 
 def _batch(args: tuple[str, int, bool]) -> list[float]:
@@ -99,6 +108,7 @@ def _batch(args: tuple[str, int, bool]) -> list[float]:
         *n.sigma_p_mm,
         n.sigma_r_deg,
         *z2,
+        sol.n_gated_poses,
     ]
 
 
@@ -168,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.mean(r[:, 1] <= CHI2_3_95):.2f}, mean Mahalanobis² {r[:, 1].mean():.2f}; learned noise "
                 f"(medians): σ_d {np.median(r[:, 2]):.3f} mm, σ_p {np.round(np.median(r[:, 3:6], axis=0), 3)} mm, "
                 f"σ_r {np.median(r[:, 6]):.3f}°; mean squared error in sd along the covariance's axes, weak "
-                f"to strong: {np.round(r[:, 7:10].mean(axis=0), 2)}"
+                f"to strong: {np.round(r[:, 7:10].mean(axis=0), 2)}; poses gated per run (mean) {r[:, 10].mean():.1f}"
             )
         elif a.probe == "tip":
             m2 = np.array(pool.map(_tip, range(a.runs)))
@@ -178,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         else:
             r = np.array(pool.map(_eiv, [(a.family, i, a.tau_fixed) for i in range(a.runs)]))
-            e, s, p = r[:, :3], r[:, 3:6], r[:, 6:]
+            e, s, p = r[:, :3], r[:, 3:6], r[:, 6:9]
+            tau_err_ms = 1e3 * r[:, 9:11]
             cos = np.sum(e * s, axis=1) / np.maximum(
                 np.linalg.norm(e, axis=1) * np.linalg.norm(s, axis=1), 1e-300
             )
@@ -186,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{a.family}, {a.runs} runs: RMS with EIV {_rms(e + s):.4f} mm, without {_rms(e):.4f}, plain "
                 f"{_rms(p):.4f}; shift median {np.median(np.linalg.norm(s, axis=1)):.4f} mm, mean cos(e, s) "
                 f"{np.mean(cos):.2f}, 2·E[e·s] {2 * np.mean(np.sum(e * s, axis=1)):.1e} mm², "
-                f"E|s|² {np.mean(np.sum(s * s, axis=1)):.1e} mm²"
+                f"E|s|² {np.mean(np.sum(s * s, axis=1)):.1e} mm²; τ error RMS {_rms(tau_err_ms[:, :1]):.2f} ms, "
+                f"plain {_rms(tau_err_ms[:, 1:]):.2f}; poses gated per run {r[:, 11].mean():.1f}, plain "
+                f"{r[:, 12].mean():.1f}"
             )
     return 0
 

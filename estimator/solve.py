@@ -242,6 +242,7 @@ class SeedSolution(FitReport):
     inliers: BoolArray
     noise: NoiseSpec  # the noise components in use: learned from the residuals, the configured as prior
     time_offset_identified: bool | None = None  # None: τ was given, not solved
+    n_gated_poses: int = 0  # valid poses left out as gross pose errors (_gate_until_clean)
     # The tip (marker frame) as the readings refined it from its calibration (SolveOptions.tip_cov_mm2)
     # and its covariance after them; None where the tip was taken as exact.
     tip_mm: FloatArray | None = None
@@ -263,6 +264,7 @@ class SeedSolution(FitReport):
             "weak_axis": self.weak_axis.tolist(),
             **self.fit_dict(),
             "time_offset_identified": self.time_offset_identified,
+            "n_gated_poses": self.n_gated_poses,
             "noise": self.noise.as_dict(),
             "gdop": self.gdop,
             "cond": self.condition,
@@ -953,6 +955,7 @@ def _summarise_seed(
     tau: float,
     tau_sd: float | None,
     profile: list[tuple[float, float, float]] | None = None,
+    n_gated_poses: int = 0,
 ) -> SeedSolution:
     # τ counts as identified when the data, not its prior, carry most of what is known of it.
     identified = None if tau_sd is None else bool(tau_sd < TAU_IDENTIFIED_FRACTION * opts.tau_prior_sd_s)
@@ -970,6 +973,7 @@ def _summarise_seed(
         inliers=inl,
         noise=model.opts.spec,
         time_offset_identified=identified,
+        n_gated_poses=n_gated_poses,
         **_fit_report(model, fit, inl, tau, tau_sd, profile or []),
         tip_mm=fit.x[3:6].copy() if model.fit_tip else None,
         tip_covariance_mm2=0.5 * (fit.cov[3:6, 3:6] + fit.cov[3:6, 3:6].T) if model.fit_tip else None,
@@ -1017,9 +1021,9 @@ def localize(
         x0 = min(fits, key=lambda f: f.cost / max(f.scale, 1.0) ** 2 + 1e6 * (not np.all(np.isfinite(f.x)))).x
     if tau_fixed is not None:
         fit = _prefer_in_front(base, _irls(base, x0, opts.robust, opts.max_iter), tip, opts)
-        _, base, fit = _gate_until_clean(poses, distances, tau_fixed, opts, tip, base, fit)
+        gated, base, fit = _gate_until_clean(poses, distances, tau_fixed, opts, tip, base, fit)
         base, fit = _final_with_tip(base, fit.x, opts)
-        return _summarise_seed(base, fit, opts, tau_fixed, None)
+        return _summarise_seed(base, fit, opts, tau_fixed, None, n_gated_poses=len(poses) - len(gated))
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
     best_tau, best_s, profile = _tau_profile(poses, distances, opts, base, x0, tip, 10)
     m = _Model(poses, distances, best_tau, opts, False, False, tip)
@@ -1030,8 +1034,8 @@ def localize(
     _require_pairs(model, opts)
     model, fit = _final_with_tip(model, np.r_[best_s, best_tau], opts)
     tau = float(fit.x[-1])
-    sol = _summarise_seed(model, fit, opts, tau, float(np.sqrt(max(fit.cov[-1, -1], 0.0))), profile)
-    return sol
+    tau_sd = float(np.sqrt(max(fit.cov[-1, -1], 0.0)))
+    return _summarise_seed(model, fit, opts, tau, tau_sd, profile, n_gated_poses=len(poses) - len(gated))
 
 
 def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:

@@ -106,7 +106,7 @@ def add_parsers(sub: Any) -> None:
         help="locate the seed from interchange CSV files (tip known)",
         description="Solve the seed position (tracker frame, mm) from poses.csv and distances.csv with a known tip, "
         "and print one JSON object: seed_mm, covariance_mm2, r95_mm, time_offset_s, residual_rms_mm, n_used, "
-        "n_rejected, ...",
+        "n_rejected, n_gated_poses (poses left out as gross pose errors), ...",
     )
     _add_common(s)
     tip = s.add_mutually_exclusive_group(required=True)

@@ -421,3 +421,17 @@ def test_a_heavy_reading_at_a_clean_pose_is_cleared_by_the_pose_stream_and_a_gro
     m_moved = solve._Model(moved, dists, run.tau_s, opts, False, False, run.tip_mm)
     f_moved = solve._irls(m_moved, run.seed_mm, True, 30)
     assert not np.any(solve._in_line_poses(moved, m_moved.pairs, f_moved, flagged, run.tip_mm))
+
+
+def test_the_solve_reports_the_poses_its_gate_left_out() -> None:
+    """Nothing silent: a pose the gate leaves out is counted in the solution (`seedloc solve` prints it)."""
+    run = _run("outliers", 8, 20.0)
+    sol = solve.localize(
+        run.pose_track(), run.distance_track(), run.tip_mm, solve.SolveOptions(spec=run.configured)
+    )
+    n_outliers = int(np.sum(run.pose_outlier & run.pose_valid))
+    assert 0.5 * n_outliers <= sol.n_gated_poses <= 2.0 * n_outliers
+    assert sol.as_dict()["n_gated_poses"] == sol.n_gated_poses
+    clean = _run("optical", 8, 20.0)
+    opts = solve.SolveOptions(spec=clean.configured)
+    assert solve.localize(clean.pose_track(), clean.distance_track(), clean.tip_mm, opts).n_gated_poses < 5
