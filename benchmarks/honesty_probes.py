@@ -12,13 +12,13 @@
 - tip: the tip-error family solved WITHOUT the tip's covariance (the estimator before it was counted).
 - eiv: the batch with and without the EIV correction, against the plain solver; the correction's shift s
   against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²); τ's error and the poses gated,
-  seedloc's (with the correction) against the plain solver's. --linear: linear tip
-  interpolation only (no cubic); --no-noise-learning: the configured noise, not learned from residuals.
-  These two patch module constants of the estimator for the run (an ablation, not an option of seedloc).
+  seedloc's (with the correction) against the plain solver's. --linear: linear tip interpolation only (no
+  cubic); --no-noise-learning: the configured noise, not learned from residuals. These two patch module
+  constants of the estimator for the run (an ablation, not an option of seedloc).
 - batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
   Mahalanobis², the learned noise's medians, the error along each covariance's axes (weak to strong,
-  mean squared in sd: 1 where that axis is sized right), and the poses the gate left out per run. --noise-prior-sd and
-  --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
+  mean squared in sd: 1 where that axis is sized right), and the poses the gate left out per run.
+  --noise-prior-sd and --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
   width) for the run, for any probe; --witness-weight patches solve.WITNESS_WEIGHT (above 1: no pose is
   cleared by its witnesses, the pose gate as it was before them); --in-line-chi2 patches
   solve.IN_LINE_CHI2 (0: no pose is cleared by the pose stream, the gate as it was before that).

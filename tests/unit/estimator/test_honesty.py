@@ -395,7 +395,7 @@ def test_a_heavy_reading_at_a_clean_pose_is_cleared_by_the_pose_stream_and_a_gro
     """60 Hz poses, 45 Hz readings: one reading per pose, and no other reading leans on a pose enough to
     witness it. A reading 3 mm short flags its pose; the pose stream shows that pose where its neighbours
     put it, so the reading is the outlier and the pose stays (before, heavy-tailed distances gated about
-    40 clean poses a run). A pose measured 3 mm off towards the seed flags its readings the same way and is
+    40 clean poses a run). A pose measured 3 mm off towards the seed spoils its readings the same way and is
     not cleared: the stream shows the 3 mm."""
     run = _run("optical", 6, 20.0)
     poses, dists = run.pose_track().valid_only(), run.distance_track()
@@ -410,7 +410,7 @@ def test_a_heavy_reading_at_a_clean_pose_is_cleared_by_the_pose_stream_and_a_gro
     witnessed = solve._cleared_poses(poses, pairs, z, flagged, 3.0 * fit.scale)
     assert np.mean(witnessed) < 0.2  # the readings beside them cannot tell
     assert np.mean(solve._in_line_poses(poses, pairs, short, flagged, run.tip_mm)) > 0.95
-    # The same poses, each measured 3 mm nearer the seed: every one stays flagged and gated.
+    # The same poses, each measured 3 mm nearer the seed: the stream clears none of them.
     tips = pairs.tips(run.tip_mm)
     p = poses.p_mm.copy()
     for k in flagged:
