@@ -185,9 +185,14 @@ def _off_motion(
     nb = others[np.clip(slots, 0, len(others) - 1)]
     dt = (t_s[nb] - t_s[centre][:, None]) / period
     ok &= np.all(np.abs(dt) <= IN_LINE_SPAN, axis=1)
+    dt = np.where(ok[:, None], dt, np.array([-2.0, -1.0, 1.0, 2.0]))  # a regular window where unusable
     design = np.stack([np.ones_like(dt), dt, dt * dt], axis=-1)  # (M, 4, 3)
-    g = np.linalg.pinv(np.where(ok[:, None, None], design, np.array([1.0, 0.0, 0.0])))[:, 0, :]
-    g = np.where(ok[:, None], g, 0.0)  # the prediction at the centre, as weights on the neighbours
+    # The fit's value at the centre as weights on the neighbours: e₁ᵀ (XᵀX)⁻¹ Xᵀ (normal equations: four
+    # distinct times within a few periods are well conditioned, and a batched SVD was most of the cost).
+    a = np.linalg.solve(
+        np.swapaxes(design, 1, 2) @ design, np.broadcast_to([1.0, 0.0, 0.0], (len(dt), 3))[..., None]
+    )
+    g = np.where(ok[:, None], (design @ a)[..., 0], 0.0)
     res = tips_mm[centre] - np.einsum("mj,mji->mi", g, tips_mm[nb])
     return res, np.sqrt(1.0 + np.sum(g * g, axis=1)), ok
 
