@@ -185,6 +185,7 @@ def _off_motion(
     nb = others[np.clip(slots, 0, len(others) - 1)]
     dt = (t_s[nb] - t_s[centre][:, None]) / period
     ok &= np.all(np.abs(dt) <= IN_LINE_SPAN, axis=1)
+    ok &= np.all(np.diff(dt, axis=1) > 1e-6, axis=1)  # two frames stamped alike: no quadratic through them
     dt = np.where(ok[:, None], dt, np.array([-2.0, -1.0, 1.0, 2.0]))  # a regular window where unusable
     design = np.stack([np.ones_like(dt), dt, dt * dt], axis=-1)  # (M, 4, 3)
     # The fit's value at the centre as weights on the neighbours: e₁ᵀ (XᵀX)⁻¹ Xᵀ (normal equations: four

@@ -391,6 +391,18 @@ def test_the_pose_stream_tells_a_gross_pose_from_its_neighbours() -> None:
     assert np.mean(m2_spoilt > quality.CHI2_3_99) > 0.9
 
 
+def test_the_pose_stream_test_skips_poses_whose_neighbours_repeat_a_time() -> None:
+    """A tracker export may stamp frames alike. Pose 299's four neighbours then have only two times, and no
+    quadratic goes through them: those poses are not judged (usable False) rather than failing the solve."""
+    run = _run("optical", 3, 10.0)
+    t = run.pose_t_s.copy()
+    t[298], t[301] = t[297], t[300]
+    poses = PoseTrack.from_arrays(t, run.pose_q_wxyz, run.pose_p_mm)
+    got = quality.in_line_residuals(poses.t_s, poses.p_mm + poses.R @ run.tip_mm, np.array([299, 400]))
+    assert got is not None
+    assert got[2].tolist() == [False, True]
+
+
 def test_a_heavy_reading_at_a_clean_pose_is_cleared_by_the_pose_stream_and_a_gross_pose_is_not() -> None:
     """60 Hz poses, 45 Hz readings: one reading per pose, and no other reading leans on a pose enough to
     witness it. A reading 3 mm short flags its pose; the pose stream shows that pose where its neighbours
