@@ -12,9 +12,11 @@
 - tip: the tip-error family solved WITHOUT the tip's covariance (the estimator before it was counted).
 - eiv: the batch with and without the EIV correction, against the plain solver; the correction's shift s
   against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²); τ's error and the poses gated,
-  seedloc's (with the correction) against the plain solver's. --linear: linear tip interpolation only (no
-  cubic); --no-noise-learning: the configured noise, not learned from residuals. These two patch module
-  constants of the estimator for the run (an ablation, not an option of seedloc).
+  seedloc's (with the correction) against the plain solver's; the squared error less the plain solver's,
+  paired by run, with its standard error (is a gap between the two RMS more than the runs' scatter).
+  --linear: linear tip interpolation only (no cubic); --no-noise-learning: the configured noise, not
+  learned from residuals. These two patch module constants of the estimator for the run (an ablation,
+  not an option of seedloc).
 - batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
   Mahalanobis², the learned noise's medians, the error along each covariance's axes (weak to strong,
   mean squared in sd: 1 where that axis is sized right), and the poses the gate left out per run.
@@ -190,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
             r = np.array(pool.map(_eiv, [(a.family, i, a.tau_fixed) for i in range(a.runs)]))
             e, s, p = r[:, :3], r[:, 3:6], r[:, 6:9]
             tau_err_ms = 1e3 * r[:, 9:11]
+            # Paired by run: seedloc's squared error less the plain solver's, with its standard error.
+            d2 = np.sum((e + s) ** 2, axis=1) - np.sum(p * p, axis=1)
             cos = np.sum(e * s, axis=1) / np.maximum(
                 np.linalg.norm(e, axis=1) * np.linalg.norm(s, axis=1), 1e-300
             )
@@ -199,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.mean(cos):.2f}, 2·E[e·s] {2 * np.mean(np.sum(e * s, axis=1)):.1e} mm², "
                 f"E|s|² {np.mean(np.sum(s * s, axis=1)):.1e} mm²; τ error RMS {_rms(tau_err_ms[:, :1]):.2f} ms, "
                 f"plain {_rms(tau_err_ms[:, 1:]):.2f}; poses gated per run {r[:, 11].mean():.1f}, plain "
-                f"{r[:, 12].mean():.1f}"
+                f"{r[:, 12].mean():.1f}; squared error less plain's, paired {d2.mean():.1e} ± "
+                f"{d2.std(ddof=1) / np.sqrt(len(d2)):.1e} mm² (se)"
             )
     return 0
 

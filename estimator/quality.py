@@ -146,6 +146,71 @@ def trimmed_covariance(res: FloatArray, rounds: int = 4) -> tuple[FloatArray, in
 IN_LINE_SPAN = 4.5  # in_line_residuals: neighbours within this many pose periods (two suspects skipped)
 
 
+# stream_outliers: a tip 10 sd off its neighbours' motion is beyond any jitter (and a hand's turn: the
+# quadratic's own misfit is in the trimmed covariance)...
+STREAM_OUTLIER_CHI2 = 100.0
+# ...and against at least this jitter per axis: the best optical tracker's static error (Vega, 0.045 mm
+# RMSE: reference/ndi-combined-api.md), so that a noise-free simulated stream's turns are not gross.
+STREAM_FLOOR_MM = 0.05
+STREAM_HALF = 3  # the neighbours either side a pose is judged against; any 4 of them may predict it
+_SUBSETS = np.array(
+    [c for c in np.ndindex(*(2,) * (2 * STREAM_HALF)) if sum(c) == 4], dtype=bool
+)  # (15, 6): which 4 of the 6 neighbours
+
+
+def stream_outliers(t_s: FloatArray, tips_mm: FloatArray) -> IntArray:
+    """The poses whose tip lies off the stream's own motion by far more than its jitter, by the stream alone.
+
+    Each pose's tip is predicted by a quadratic in time through 4 of its 6 nearest neighbours (3 either
+    side): the 4 that a quadratic fits best, so that up to two gross neighbours (a reflection held for two
+    frames) do not move the prediction, nor make a clean pose beside them look gross. The offset's
+    Mahalanobis² is taken under its trimmed covariance over the whole stream (at least STREAM_FLOOR_MM per
+    axis); beyond STREAM_OUTLIER_CHI2 the pose is a gross error, provided the 4 agree among themselves.
+    Returns their indices (none when the stream is too short to tell its jitter)."""
+    n = len(t_s)
+    none = np.zeros(0, dtype=np.int64)
+    if n < (2 * JITTER_HALF + 1) * JITTER_MIN_WINDOWS:
+        return none
+    period = float(np.median(np.diff(t_s)))
+    if not period > 0:
+        return none
+    steps = np.r_[np.arange(-STREAM_HALF, 0), np.arange(1, STREAM_HALF + 1)]
+    raw = np.arange(n)[:, None] + steps
+    ok = np.all((raw >= 0) & (raw < n), axis=1)
+    nb = np.clip(raw, 0, n - 1)
+    dt = (t_s[nb] - t_s[:, None]) / period
+    ok &= np.all(np.abs(dt) <= IN_LINE_SPAN, axis=1)
+    ok &= np.all(np.diff(np.insert(dt, STREAM_HALF, 0.0, axis=1), axis=1) > 1e-6, axis=1)
+    dt = np.where(ok[:, None], dt, steps.astype(float))  # a regular window where unusable
+    # Each subset's 4 times (n, 15, 4) and tips (n, 15, 4, 3). The least-squares quadratic through 4 points
+    # leaves one direction v over (the third divided difference, which every quadratic zeroes); its value
+    # at the pose's time is the cubic through the points (Lagrange weights L) less that direction's part.
+    cols = np.nonzero(_SUBSETS)[1].reshape(len(_SUBSETS), 4)
+    sub_t, sub_y = dt[:, cols], tips_mm[nb[:, cols]]
+    gaps = sub_t[..., :, None] - sub_t[..., None, :]
+    gaps[..., np.arange(4), np.arange(4)] = 1.0
+    w = 1.0 / np.prod(gaps, axis=-1)
+    v = w / np.linalg.norm(w, axis=-1, keepdims=True)
+    lagrange = np.prod(np.where(np.eye(4, dtype=bool), 1.0, -sub_t[..., None, :] / gaps), axis=-1)
+    left = np.einsum("mck,mcki->mci", v, sub_y)  # (n, 15, 3): the misfit along v, per axis
+    best = np.argmin(np.sum(left**2, axis=-1), axis=1)
+    rows = np.arange(n)
+    vb, lb, yb, misfit = v[rows, best], lagrange[rows, best], sub_y[rows, best], left[rows, best]
+    g = lb - np.sum(lb * vb, axis=1, keepdims=True) * vb  # the prediction's weights on its 4 neighbours
+    pred = np.einsum("mk,mki->mi", g, yb)
+    res = tips_mm - pred
+    gain = np.sqrt(1.0 + np.sum(g * g, axis=1))
+    cov, kept = trimmed_covariance(res[ok] / gain[ok, None])
+    if kept < JITTER_MIN_WINDOWS:
+        return none
+    info = np.linalg.inv(cov + STREAM_FLOOR_MM**2 * np.eye(3))
+    m2 = np.einsum("mi,ij,mj->m", res, info, res) / gain**2
+    # The 4 neighbours must agree among themselves: their quadratic's misfit, in the same metric, is a
+    # single pose's noise (χ²₃). Where no 4 of the 6 agree (three gross poses near), the pose is not judged.
+    agree = np.einsum("mi,ij,mj->m", misfit, info, misfit) <= CHI2_3_99
+    return np.asarray(np.flatnonzero(ok & agree & (m2 > STREAM_OUTLIER_CHI2)), dtype=np.int64)
+
+
 def in_line_residuals(
     t_s: FloatArray, tips_mm: FloatArray, suspects: IntArray
 ) -> tuple[FloatArray, FloatArray, BoolArray] | None:

@@ -1007,8 +1007,9 @@ def localize(
 ) -> SeedSolution:
     """Seed position with the tip known; τ fixed (opts.time_offset_s) or solved jointly (None)."""
     opts = opts or SolveOptions()
-    poses = poses.valid_only()
     tip = np.asarray(tip_mm, dtype=float)
+    n_valid = int(np.count_nonzero(poses.valid))
+    poses = _without_stream_outliers(poses.valid_only(), tip)
     tau_fixed = opts.time_offset_s
     tau_start = 0.0 if tau_fixed is None else tau_fixed
     base = _Model(poses, distances, tau_start, opts, fit_tip=False, fit_tau=False, tip_mm=tip)
@@ -1023,7 +1024,7 @@ def localize(
         fit = _prefer_in_front(base, _irls(base, x0, opts.robust, opts.max_iter), tip, opts)
         gated, base, fit = _gate_until_clean(poses, distances, tau_fixed, opts, tip, base, fit)
         base, fit = _final_with_tip(base, fit.x, opts)
-        return _summarise_seed(base, fit, opts, tau_fixed, None, n_gated_poses=len(poses) - len(gated))
+        return _summarise_seed(base, fit, opts, tau_fixed, None, n_gated_poses=n_valid - len(gated))
     # Joint τ: profile over a grid (the cost is not convex in τ), then refine (s, τ) together.
     best_tau, best_s, profile = _tau_profile(poses, distances, opts, base, x0, tip, 10)
     m = _Model(poses, distances, best_tau, opts, False, False, tip)
@@ -1035,7 +1036,7 @@ def localize(
     model, fit = _final_with_tip(model, np.r_[best_s, best_tau], opts)
     tau = float(fit.x[-1])
     tau_sd = float(np.sqrt(max(fit.cov[-1, -1], 0.0)))
-    return _summarise_seed(model, fit, opts, tau, tau_sd, profile, n_gated_poses=len(poses) - len(gated))
+    return _summarise_seed(model, fit, opts, tau, tau_sd, profile, n_gated_poses=n_valid - len(gated))
 
 
 def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:
@@ -1094,6 +1095,22 @@ def _prefer_in_front(model: _Model, fit: Fit, tip: FloatArray, opts: SolveOption
     if seed_in_front(alt.x[:3], pairs, tip) >= 0.5 and alt.cost <= 1.05 * fit.cost + 5.0:
         return alt
     return fit
+
+
+def _without_stream_outliers(poses: PoseTrack, tip_mm: FloatArray) -> PoseTrack:
+    """The track without the poses the pose stream alone shows to be gross errors (quality.stream_outliers).
+
+    Removed before any reading is paired: the readings' own gate (_gate_poses) flags a pose by the readings
+    nearest it, and at 60 Hz poses and 45 Hz readings a quarter of the poses are no reading's nearest. A
+    gross error there was never flagged; its clean neighbour was instead, and gated, because the in-line
+    test of that neighbour leaned on the gross pose. That left the outlier family 2.8 % behind a plain
+    solver (docs/benchmarks.md)."""
+    bad = quality.stream_outliers(poses.t_s, poses.p_mm + poses.R @ tip_mm)
+    if len(bad) == 0:
+        return poses
+    valid = poses.valid.copy()
+    valid[bad] = False
+    return replace(poses, valid=valid).valid_only()
 
 
 def _gate_until_clean(

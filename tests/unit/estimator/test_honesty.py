@@ -391,6 +391,42 @@ def test_the_pose_stream_tells_a_gross_pose_from_its_neighbours() -> None:
     assert np.mean(m2_spoilt > quality.CHI2_3_99) > 0.9
 
 
+def test_the_pose_stream_finds_its_own_gross_errors() -> None:
+    """quality.stream_outliers, the stream alone: 5-mm errors at scattered poses, two of them side by side,
+    are found and nothing else is (a gross pose also spoils its neighbours' fits, by less); a clean stream
+    and a noise-free one whose motion turns give none. On camera grade (1/1/3 mm, 8 % gross errors of
+    5–50 mm) what it finds is gross: the many it leaves, within 10 sd of the jitter, are the readings'
+    gate's to judge."""
+    run = _run("optical", 2, 20.0)
+    poses = run.pose_track()
+    tips = poses.p_mm + poses.R @ run.tip_mm
+    assert len(quality.stream_outliers(poses.t_s, tips)) == 0
+    gross = np.r_[np.arange(100, 1100, 37), 500, 501]
+    moved = tips.copy()
+    moved[gross] += 5.0 * np.array([0.0, 0.6, 0.8])
+    assert quality.stream_outliers(poses.t_s, moved).tolist() == np.unique(gross).tolist()
+    exact = PoseTrack.from_arrays(run.pose_t_s, matrix_to_quat(run.pose_R_true), run.pose_p_true_mm)
+    assert len(quality.stream_outliers(exact.t_s, exact.p_mm + exact.R @ run.tip_mm)) == 0
+    cam = _run("camera", 5, 30.0)
+    p = cam.pose_track()
+    found = quality.stream_outliers(p.t_s, p.p_mm + p.R @ cam.tip_mm)
+    assert len(found) > 10 and np.mean(cam.pose_outlier[found]) >= 0.9
+
+
+def test_gross_poses_nobody_reads_at_do_not_take_their_clean_neighbours_with_them() -> None:
+    """60 Hz poses, 45 Hz readings: a quarter of the poses are no reading's nearest, and a gross error there
+    is not flagged by the readings' gate; its clean neighbour was, instead, and gated (its in-line test
+    leant on the gross pose). With the stream's own gross errors taken out first (solve._without_stream_
+    outliers), the solve leaves out about as many poses as are gross; it left a quarter more before."""
+    n_gated, n_gross = 0, 0
+    for seed in (0, 1, 3):
+        run = _run("outliers", seed, 20.0)
+        opts = solve.SolveOptions(spec=run.configured)
+        n_gated += solve.localize(run.pose_track(), run.distance_track(), run.tip_mm, opts).n_gated_poses
+        n_gross += int(np.sum(run.pose_outlier & run.pose_valid))
+    assert 0.9 * n_gross <= n_gated <= 1.1 * n_gross
+
+
 def test_the_pose_stream_test_skips_poses_whose_neighbours_repeat_a_time() -> None:
     """A tracker export may stamp frames alike. Pose 299's four neighbours then have only two times, and no
     quadratic goes through them: those poses are not judged (usable False) rather than failing the solve."""
