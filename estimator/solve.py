@@ -242,7 +242,7 @@ class SeedSolution(FitReport):
     inliers: BoolArray
     noise: NoiseSpec  # the noise components in use: learned from the residuals, the configured as prior
     time_offset_identified: bool | None = None  # None: τ was given, not solved
-    n_gated_poses: int = 0  # valid poses left out as gross pose errors (_gate_until_clean)
+    n_gated_poses: int = 0  # valid poses left out as gross pose errors (by the stream and by the gate)
     # The tip (marker frame) as the readings refined it from its calibration (SolveOptions.tip_cov_mm2)
     # and its covariance after them; None where the tip was taken as exact.
     tip_mm: FloatArray | None = None
