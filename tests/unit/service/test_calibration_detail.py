@@ -6,12 +6,14 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from seedloc.drivers.scene import scenario
 from seedloc.estimator import quality, solve
+from seedloc.estimator.samples import DistanceSample
 from seedloc.service import calibration_detail as cd
 from seedloc.service.config import parse_config
 from seedloc.service.pipeline import Calibration, Command, save_calibration
@@ -19,17 +21,28 @@ from tests.hil.support import free_port
 from tests.unit.service.test_pipeline import feed, pipeline, run_tip_calibration, validator
 
 
+@dataclasses.dataclass(frozen=True)
+class LongReadings:
+    """The scene with every 40th reading 8 mm short, for the residual listing to mark as rejected. (Gross
+    pose errors no longer give rejected readings: the solve takes them out of the pose stream first.)"""
+
+    scene: Any
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.scene, name)
+
+    def distance_sample(self, k: int, t0_ns: int = 0) -> DistanceSample:
+        s = self.scene.distance_sample(k, t0_ns)
+        return s if k % 40 or s.d_mm is None or s.d_mm < 10.0 else dataclasses.replace(s, d_mm=s.d_mm - 8.0)
+
+
 def test_a_time_calibration_keeps_its_residuals_and_tau_profile() -> None:
     scene = scenario("S1", 3)
-    scene = dataclasses.replace(
-        scene,
-        tracker=dataclasses.replace(scene.tracker, outlier_fraction=0.04),
-        distance=dataclasses.replace(scene.distance, latency_s=0.06),
-    )
+    scene = dataclasses.replace(scene, distance=dataclasses.replace(scene.distance, latency_s=0.06))
     p = pipeline(scene.tip_in_marker_mm)
     assert p.calibration_detail is None
     p.on_command(Command("start", {"mode": "time-calibration"}, 0))
-    feed(p, scene, 15.0)
+    feed(p, LongReadings(scene), 15.0)
     reply, _ = p.on_command(Command("calibrate-time", {}, 7_000_000_000))
     d = p.calibration_detail
     assert d is not None
