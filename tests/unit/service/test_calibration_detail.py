@@ -22,7 +22,7 @@ from tests.unit.service.test_pipeline import feed, pipeline, run_tip_calibration
 
 
 @dataclasses.dataclass(frozen=True)
-class LongReadings:
+class ShortReadings:
     """The scene with every 40th reading 8 mm short, for the residual listing to mark as rejected. (Gross
     pose errors no longer give rejected readings: the solve takes them out of the pose stream first.)"""
 
@@ -42,7 +42,7 @@ def test_a_time_calibration_keeps_its_residuals_and_tau_profile() -> None:
     p = pipeline(scene.tip_in_marker_mm)
     assert p.calibration_detail is None
     p.on_command(Command("start", {"mode": "time-calibration"}, 0))
-    feed(p, LongReadings(scene), 15.0)
+    feed(p, ShortReadings(scene), 15.0)
     reply, _ = p.on_command(Command("calibrate-time", {}, 7_000_000_000))
     d = p.calibration_detail
     assert d is not None
