@@ -59,8 +59,11 @@ def verdict(
     time_offset_s: float,
     time_offset_sd_s: float | None,
     opts: solve.SolveOptions,
+    n_gated_poses: int | None = None,
+    n_poses: int = 0,
 ) -> list[str]:
-    """What looks wrong, one sentence each; empty when nothing does."""
+    """What looks wrong, one sentence each; empty when nothing does. n_gated_poses of n_poses: the poses
+    the solve left out as gross pose errors (None: it does not tell, as the tip calibration)."""
     problems = []
     if time_offset_sd_s is not None:
         if not tau_identified(time_offset_sd_s, opts):
@@ -85,6 +88,14 @@ def verdict(
         problems.append(
             f"{100.0 * n_rejected / total:.0f} % of the readings were rejected as outliers "
             f"(more than {100 * REJECTED_WARN_FRACTION:.0f} %): look for a loose marker or a disturbed probe"
+        )
+    # Gross pose errors leave no rejected reading behind (the solve takes them out of the pose stream
+    # first), so they are counted here in their own right.
+    if n_gated_poses is not None and n_poses and n_gated_poses > REJECTED_WARN_FRACTION * n_poses:
+        problems.append(
+            f"{100.0 * n_gated_poses / n_poses:.0f} % of the poses were left out as gross pose errors "
+            f"(more than {100 * REJECTED_WARN_FRACTION:.0f} %): look for reflections in the tracker's view "
+            "or a damaged marker"
         )
     return problems
 
@@ -114,11 +125,14 @@ def detail_message(
     n_used: int,
     n_rejected: int,
     opts: solve.SolveOptions,
+    n_gated_poses: int | None = None,
+    n_poses: int = 0,
 ) -> dict[str, Any]:
     """The `seedloc.calibration-detail/1` object (service/schemas/calibration_detail.json).
 
     kind: "tip-calibration" or "time-calibration"; calibration: the calibration now in use (as_dict);
-    t0_s: the acquisition's first sample time, on the diagnostics' clock.
+    t0_s: the acquisition's first sample time, on the diagnostics' clock; n_gated_poses of n_poses: as
+    verdict's.
     """
     cov = calibration.get("tip_covariance_mm2")
     tip_sd = None if cov is None else [float(np.sqrt(max(cov[i][i], 0.0))) for i in range(3)]
@@ -130,6 +144,8 @@ def detail_message(
         time_offset_s=tau,
         time_offset_sd_s=time_offset_sd_s,
         opts=opts,
+        n_gated_poses=n_gated_poses,
+        n_poses=n_poses,
     )
     d = diagnostics
     return {
@@ -145,6 +161,7 @@ def detail_message(
         "residual_rms_mm": residual_rms_mm if np.isfinite(residual_rms_mm) else None,
         "n_used": n_used,
         "n_rejected": n_rejected,
+        "n_gated_poses": n_gated_poses,
         "range_noise_mm": range_noise_mm(opts.spec),
         "duration_s": float(np.ptp(d.t_s)) if len(d.t_s) else 0.0,
         "residuals": _residuals(d, t0_s),

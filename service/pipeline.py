@@ -554,6 +554,8 @@ class Pipeline:
             n_used=sol.n_used,
             n_rejected=sol.n_rejected,
             opts=opts,
+            n_gated_poses=sol.n_gated_poses if isinstance(sol, solve.SeedSolution) else None,
+            n_poses=int(np.count_nonzero(poses.valid)),
         )
 
     def device_event(self, kind: str, detail: dict[str, Any], host_ns: int) -> Output:

@@ -86,6 +86,8 @@ function render() {
     ["time offset τ", "fig-tau", `${fmt(1e3 * d.time_offset_s, 1)}${tauSd} ms${ident}`],
     ["residual RMS", "fig-rms", `${fmt(d.residual_rms_mm)} mm (noise ${fmt(d.range_noise_mm)} mm)`],
     ["readings", "fig-counts", `${d.n_used} used · ${d.n_rejected} rejected`],
+    ["poses left out", "fig-gated",
+      d.n_gated_poses == null ? "— (not counted here)" : `${d.n_gated_poses} as gross pose errors`],
     ["acquisition", "fig-duration",
       `${fmt(d.duration_s, 1)} s${r.shown < r.n ? ` · ${r.shown} of ${r.n} readings plotted` : ""}`],
   ];

@@ -54,6 +54,7 @@ def test_a_time_calibration_keeps_its_residuals_and_tau_profile() -> None:
     r = d["residuals"]
     assert r["n"] == r["shown"] == d["n_used"] + d["n_rejected"] == len(r["t_s"]) == len(r["resid_mm"])
     assert d["n_rejected"] > 0 and len(r["rejected"]) == d["n_rejected"]
+    assert d["n_gated_poses"] <= 3  # S1's tracker has no gross errors (a short reading may gate its pose)
     used = np.delete(np.asarray(r["resid_mm"]), r["rejected"])
     assert np.sqrt(np.mean(used**2)) == pytest.approx(d["residual_rms_mm"], abs=1e-3)
     # Time from the acquisition's start; the readings' own ranges.
@@ -81,6 +82,25 @@ def test_a_tip_calibration_keeps_the_tips_sd_and_its_plots(tip_calibrated: tuple
     assert (d["n_used"], d["n_rejected"]) == (cal["n_used"], cal["n_rejected"])
     assert d["residuals"]["n"] == cal["n_used"] + cal["n_rejected"]
     assert d["residual_rms_mm"] == cal["residual_rms_mm"] and len(d["tau_profile"]["tau_s"]) == 21
+    assert d["n_gated_poses"] is None  # the tip calibration's solve does not count them
+
+
+def test_a_time_calibration_through_many_gross_poses_says_so() -> None:
+    """15 % of the tracker's poses centimetres off (reflections): the readings pair between the good poses,
+    so hardly any is rejected, and the verdict names the poses instead."""
+    scene = scenario("S1", 3)
+    scene = dataclasses.replace(scene, tracker=dataclasses.replace(scene.tracker, outlier_fraction=0.15))
+    p = pipeline(scene.tip_in_marker_mm)
+    p.on_command(Command("start", {"mode": "time-calibration"}, 0))
+    feed(p, scene, 15.0)
+    p.on_command(Command("calibrate-time", {}, 7_000_000_000))
+    d = p.calibration_detail
+    assert d is not None
+    validator("calibration_detail.json").validate(json.loads(json.dumps(d, allow_nan=False)))
+    n_poses = int(15.0 * scene.tracker.rate_hz)
+    assert 0.12 * n_poses < d["n_gated_poses"] < 0.18 * n_poses
+    assert d["n_rejected"] < 0.10 * (d["n_used"] + d["n_rejected"])
+    assert [q for q in d["verdict"]["problems"] if "of the poses were left out as gross pose errors" in q]
 
 
 @pytest.fixture(scope="module")
@@ -121,6 +141,10 @@ def test_the_verdict_names_what_looks_wrong() -> None:
     assert "τ not identified" in text and "edge of the searched ±200 ms" in text
     assert "residual RMS 2.40 mm is 4.7× the configured range noise 0.51 mm" in text
     assert "20 % of the readings were rejected" in text
+    # Gross pose errors leave no rejected reading (they are out of the pose stream before pairing).
+    assert cd.verdict(**good, opts=opts, n_gated_poses=30, n_poses=1000) == []
+    gated = cd.verdict(**good, opts=opts, n_gated_poses=150, n_poses=1000)
+    assert len(gated) == 1 and "15 % of the poses were left out as gross pose errors" in gated[0]
 
 
 def test_without_a_calibration_since_start_there_is_no_detail() -> None:

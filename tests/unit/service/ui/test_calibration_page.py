@@ -113,6 +113,7 @@ def test_after_a_time_calibration_the_page_shows_its_numbers_and_plots(cart: dic
         )
         assert text(page, "#fig-tip") == "[5.00, -8.00, 150.00]"
         assert text(page, "#fig-counts") == f"{detail['n_used']} used · {detail['n_rejected']} rejected"
+        assert text(page, "#fig-gated") == f"{detail['n_gated_poses']} as gross pose errors"
         assert text(page, "#fig-rms").startswith(f"{detail['residual_rms_mm']:.2f} mm")
         assert text(page, "#fig-kind") == "time calibration"
         verdict = text(page, "#cal-verdict")
