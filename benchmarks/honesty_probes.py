@@ -2,6 +2,7 @@
 
     .venv/bin/python -m benchmarks.honesty_probes prefix --family drift --runs 50 --spans 15,30,60
     .venv/bin/python -m benchmarks.honesty_probes tip --runs 50
+    .venv/bin/python -m benchmarks.honesty_probes gate --family outliers --runs 150 [--no-stream-outliers]
     .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
         [--no-noise-learning]
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
@@ -17,6 +18,10 @@
   --linear: linear tip interpolation only (no cubic); --no-noise-learning: the configured noise, not
   learned from residuals. These two patch module constants of the estimator for the run (an ablation,
   not an option of seedloc).
+- gate: where the batch's pose gate stands, per run: seedloc's RMS, and seedloc's on the plain solver's
+  kept poses and on the generator's own (every gross pose out); the poses gated, of them clean, and the
+  gross poses kept; what quality.stream_outliers finds (of it gross) and its time per call.
+  --no-stream-outliers: the solve without that pre-filter (solve._without_stream_outliers), as before it.
 - batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
   Mahalanobis², the learned noise's medians, the error along each covariance's axes (weak to strong,
   mean squared in sd: 1 where that axis is sized right), and the poses the gate left out per run.
@@ -31,6 +36,8 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import sys
+import time
+from typing import Any
 
 import numpy as np
 
@@ -114,6 +121,53 @@ def _batch(args: tuple[str, int, bool]) -> list[float]:
     ]
 
 
+_KEPT: dict[str, np.ndarray] = {}  # the final track's stamps of the last solve (gate probe)
+_gate_until_clean = solve._gate_until_clean
+
+
+def _recording_gate(poses: PoseTrack, *args: Any, **kwargs: Any) -> Any:
+    out = _gate_until_clean(poses, *args, **kwargs)
+    _KEPT["t_s"] = out[0].t_s.copy()
+    return out
+
+
+def _gate(args: tuple[str, int, bool]) -> list[float]:
+    family, index, _ = args
+    run = _run(family, index)
+    poses, dists, tip = run.pose_track(), run.distance_track(), run.tip_in_use_mm
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
+
+    def err2(p: PoseTrack) -> float:
+        e = solve.localize(p, dists, tip, opts).seed_mm - run.seed_mm
+        return float(e @ e)
+
+    solve._gate_until_clean = _recording_gate
+    try:
+        ours = err2(poses)
+    finally:
+        solve._gate_until_clean = _gate_until_clean
+    valid, gross = run.pose_valid, run.pose_outlier & run.pose_valid
+    kept = np.isin(run.pose_t_s, _KEPT["t_s"]) & valid
+    plain = plain_solve(poses, dists, tip)
+    p = poses.valid_only()
+    t0 = time.perf_counter()
+    found = quality.stream_outliers(p.t_s, p.p_mm + p.R @ tip)
+    stream_ms = 1e3 * (time.perf_counter() - t0)
+    return [
+        ours,
+        err2(PoseTrack(poses.t_s, poses.q_wxyz, poses.p_mm, valid & ~plain["gated_poses"])),
+        err2(PoseTrack(poses.t_s, poses.q_wxyz, poses.p_mm, valid & ~gross)),
+        float(np.sum((plain["seed_mm"] - run.seed_mm) ** 2)),
+        float(np.sum(valid & ~kept)),
+        float(np.sum(valid & ~kept & ~gross)),
+        float(np.sum(gross & kept)),
+        float(np.sum(gross)),
+        float(len(found)),
+        float(np.sum(run.pose_outlier[np.flatnonzero(valid)][found])),
+        stream_ms,
+    ]
+
+
 def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
@@ -135,6 +189,8 @@ def _patch(a: argparse.Namespace) -> None:
         sync.CUBIC_MAX_SPAN = 0.0
     if a.no_noise_learning:
         solve.NOISE_ROUNDS = 0
+    if a.no_stream_outliers:
+        solve._without_stream_outliers = lambda poses, tip_mm: poses.valid_only()
     for option, (module, name, _) in _CONSTANTS.items():
         value = getattr(a, option[2:].replace("-", "_"))
         if value is not None:
@@ -143,7 +199,7 @@ def _patch(a: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=("prefix", "tip", "eiv", "batch"))
+    ap.add_argument("probe", choices=("prefix", "tip", "eiv", "batch", "gate"))
     ap.add_argument("--family", default="drift", help="honesty family (prefix, eiv; default drift)")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=2)
@@ -155,6 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--linear", action="store_true", help="eiv: linear tip interpolation only")
     ap.add_argument("--no-noise-learning", action="store_true", help="eiv: the configured noise only")
+    ap.add_argument(
+        "--no-stream-outliers", action="store_true", help="any probe: no pose taken out by the stream first"
+    )
     for option, (module, name, text) in _CONSTANTS.items():
         ap.add_argument(
             option, type=float, default=None, help=f"{module.__name__}.{name} for the run: {text}"
@@ -181,6 +240,16 @@ def main(argv: list[str] | None = None) -> int:
                 f"(medians): σ_d {np.median(r[:, 2]):.3f} mm, σ_p {np.round(np.median(r[:, 3:6], axis=0), 3)} mm, "
                 f"σ_r {np.median(r[:, 6]):.3f}°; mean squared error in sd along the covariance's axes, weak "
                 f"to strong: {np.round(r[:, 7:10].mean(axis=0), 2)}; poses gated per run (mean) {r[:, 10].mean():.1f}"
+            )
+        elif a.probe == "gate":
+            r = np.array(pool.map(_gate, [(a.family, i, False) for i in range(a.runs)]))
+            rms = np.sqrt(r[:, :4].mean(axis=0))
+            print(
+                f"{a.family}, {a.runs} runs: RMS {rms[0]:.4f} mm, on the plain solver's kept poses "
+                f"{rms[1]:.4f}, on the generator's (no gross pose) {rms[2]:.4f}, plain {rms[3]:.4f}; per run: "
+                f"poses gated {r[:, 4].mean():.1f}, of them clean {r[:, 5].mean():.1f}, gross kept "
+                f"{r[:, 6].mean():.1f}, gross in all {r[:, 7].mean():.1f}; stream_outliers finds "
+                f"{r[:, 8].mean():.1f}, of them gross {r[:, 9].mean():.1f}, median {np.median(r[:, 10]):.0f} ms"
             )
         elif a.probe == "tip":
             m2 = np.array(pool.map(_tip, range(a.runs)))

@@ -182,21 +182,14 @@ def stream_outliers(t_s: FloatArray, tips_mm: FloatArray) -> IntArray:
     ok &= np.all(np.abs(dt) <= IN_LINE_SPAN, axis=1)
     ok &= np.all(np.diff(np.insert(dt, STREAM_HALF, 0.0, axis=1), axis=1) > 1e-6, axis=1)
     dt = np.where(ok[:, None], dt, steps.astype(float))  # a regular window where unusable
-    # Each subset's 4 times (n, 15, 4) and tips (n, 15, 4, 3). The least-squares quadratic through 4 points
-    # leaves one direction v over (the third divided difference, which every quadratic zeroes); its value
-    # at the pose's time is the cubic through the points (Lagrange weights L) less that direction's part.
+    # Each subset's 4 times (n, 15, 4) and tips (n, 15, 4, 3); the misfit of its quadratic along v.
     cols = np.nonzero(_SUBSETS)[1].reshape(len(_SUBSETS), 4)
     sub_t, sub_y = dt[:, cols], tips_mm[nb[:, cols]]
-    gaps = sub_t[..., :, None] - sub_t[..., None, :]
-    gaps[..., np.arange(4), np.arange(4)] = 1.0
-    w = 1.0 / np.prod(gaps, axis=-1)
-    v = w / np.linalg.norm(w, axis=-1, keepdims=True)
-    lagrange = np.prod(np.where(np.eye(4, dtype=bool), 1.0, -sub_t[..., None, :] / gaps), axis=-1)
-    left = np.einsum("mck,mcki->mci", v, sub_y)  # (n, 15, 3): the misfit along v, per axis
+    g_all, v = _quadratic_at_zero(sub_t)
+    left = np.einsum("mck,mcki->mci", v, sub_y)  # (n, 15, 3)
     best = np.argmin(np.sum(left**2, axis=-1), axis=1)
     rows = np.arange(n)
-    vb, lb, yb, misfit = v[rows, best], lagrange[rows, best], sub_y[rows, best], left[rows, best]
-    g = lb - np.sum(lb * vb, axis=1, keepdims=True) * vb  # the prediction's weights on its 4 neighbours
+    g, yb, misfit = g_all[rows, best], sub_y[rows, best], left[rows, best]  # g: weights on the 4 neighbours
     pred = np.einsum("mk,mki->mi", g, yb)
     res = tips_mm - pred
     gain = np.sqrt(1.0 + np.sum(g * g, axis=1))
@@ -209,6 +202,19 @@ def stream_outliers(t_s: FloatArray, tips_mm: FloatArray) -> IntArray:
     # single pose's noise (χ²₃). Where no 4 of the 6 agree (three gross poses near), the pose is not judged.
     agree = np.einsum("mi,ij,mj->m", misfit, info, misfit) <= CHI2_3_99
     return np.asarray(np.flatnonzero(ok & agree & (m2 > STREAM_OUTLIER_CHI2)), dtype=np.int64)
+
+
+def _quadratic_at_zero(dt: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """For 4 distinct times (..., 4): the least-squares quadratic's value at 0 as weights on the 4 points,
+    and the one direction v the quadratic leaves over (unit; the third divided difference, which every
+    quadratic zeroes). That value is the cubic through the points (Lagrange weights L at 0) less v's part,
+    L − (L·v) v: closed form, where a batched solve or SVD per window was most of the cost."""
+    gaps = dt[..., :, None] - dt[..., None, :]
+    gaps[..., np.arange(4), np.arange(4)] = 1.0
+    w = 1.0 / np.prod(gaps, axis=-1)
+    v = w / np.linalg.norm(w, axis=-1, keepdims=True)
+    lagrange = np.prod(np.where(np.eye(4, dtype=bool), 1.0, -dt[..., None, :] / gaps), axis=-1)
+    return lagrange - np.sum(lagrange * v, axis=-1, keepdims=True) * v, v
 
 
 def in_line_residuals(
@@ -252,13 +258,7 @@ def _off_motion(
     ok &= np.all(np.abs(dt) <= IN_LINE_SPAN, axis=1)
     ok &= np.all(np.diff(dt, axis=1) > 1e-6, axis=1)  # two frames stamped alike: no quadratic through them
     dt = np.where(ok[:, None], dt, np.array([-2.0, -1.0, 1.0, 2.0]))  # a regular window where unusable
-    design = np.stack([np.ones_like(dt), dt, dt * dt], axis=-1)  # (M, 4, 3)
-    # The fit's value at the centre as weights on the neighbours: e₁ᵀ (XᵀX)⁻¹ Xᵀ (normal equations: four
-    # distinct times within a few periods are well conditioned, and a batched SVD was most of the cost).
-    a = np.linalg.solve(
-        np.swapaxes(design, 1, 2) @ design, np.broadcast_to([1.0, 0.0, 0.0], (len(dt), 3))[..., None]
-    )
-    g = np.where(ok[:, None], (design @ a)[..., 0], 0.0)
+    g = np.where(ok[:, None], _quadratic_at_zero(dt)[0], 0.0)  # the fit at the centre, on the neighbours
     res = tips_mm[centre] - np.einsum("mj,mji->mi", g, tips_mm[nb])
     return res, np.sqrt(1.0 + np.sum(g * g, axis=1)), ok
 

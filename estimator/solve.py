@@ -1105,12 +1105,7 @@ def _without_stream_outliers(poses: PoseTrack, tip_mm: FloatArray) -> PoseTrack:
     gross error there was never flagged; its clean neighbour was instead, and gated, because the in-line
     test of that neighbour leaned on the gross pose. That left the outlier family 2.8 % behind a plain
     solver (docs/benchmarks.md)."""
-    bad = quality.stream_outliers(poses.t_s, poses.p_mm + poses.R @ tip_mm)
-    if len(bad) == 0:
-        return poses
-    valid = poses.valid.copy()
-    valid[bad] = False
-    return replace(poses, valid=valid).valid_only()
+    return poses.without(quality.stream_outliers(poses.t_s, poses.p_mm + poses.R @ tip_mm))
 
 
 def _gate_until_clean(
@@ -1170,9 +1165,7 @@ def _gate_poses(poses: PoseTrack, model: _Model, fit: Fit, opts: SolveOptions) -
     bad = flagged[~cleared]
     if len(bad) == 0:
         return None
-    valid = poses.valid.copy()
-    valid[bad] = False
-    return replace(poses, valid=valid).valid_only()
+    return poses.without(bad)
 
 
 def _own_readings(

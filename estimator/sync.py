@@ -115,6 +115,14 @@ class PoseTrack:
             return self
         return _take_rows(self, self.valid)
 
+    def without(self, poses: IntArray) -> PoseTrack:
+        """The valid poses but those indexed (gated out as gross errors)."""
+        if len(poses) == 0:
+            return self.valid_only()
+        valid = self.valid.copy()
+        valid[poses] = False
+        return _take_rows(self, valid)
+
     def since(self, k: int) -> PoseTrack:
         """The poses from index k on, rotations kept: work on a recent window then costs the window."""
         out = _take_rows(self, slice(k, None))
