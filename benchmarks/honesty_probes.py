@@ -6,7 +6,7 @@
     .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
         [--no-noise-learning]
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
-        [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2] [--in-line-chi2 0]
+        [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2] [--in-line-chi2 0] [--tuning 2.385]
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
@@ -22,9 +22,11 @@
   kept poses and on the generator's own (every gross pose out); the poses gated, of them clean, and the
   gross poses kept; what quality.stream_outliers finds (of it gross) and its time per call.
   --no-stream-outliers: the solve without that pre-filter (solve._without_stream_outliers), as before it.
-- batch: the batch (τ solved, or with --tau-fixed held at the truth) alone: RMS, coverage, mean
-  Mahalanobis², the learned noise's medians, the error along each covariance's axes (weak to strong,
-  mean squared in sd: 1 where that axis is sized right), and the poses the gate left out per run.
+  --tuning C: the final fit's Cauchy constant held at C (2.385: as before it was chosen by solve._tuning_for).
+- batch: the batch (τ solved, or with --tau-fixed held at the truth; the tip's covariance where the family
+  has one, as the benchmark) alone: RMS, coverage, mean Mahalanobis², the learned noise's medians, the
+  error along each covariance's axes (weak to strong, mean squared in sd: 1 where that axis is sized
+  right), the poses the gate left out per run and the Cauchy constants the final fits chose.
   --noise-prior-sd and --rotation-prior-weight patch quality.NOISE_PRIOR_REL_SD and ROTATION_PRIOR_WEIGHT (the noise prior's
   width) for the run, for any probe; --witness-weight patches solve.WITNESS_WEIGHT (above 1: no pose is
   cleared by its witnesses, the pose gate as it was before them); --in-line-chi2 patches
@@ -41,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.honesty import _mahalanobis2, _run_seed, machine
+from benchmarks.honesty import _mahalanobis2, _run_seed, _tip_cov, machine
 from seedloc.estimator import quality, solve, sync
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from testkit.acquisition import Run, generate
@@ -104,7 +106,9 @@ def _eiv(args: tuple[str, int, bool]) -> list[float]:
 def _batch(args: tuple[str, int, bool]) -> list[float]:
     family, index, tau_fixed = args
     run = _run(family, index)
-    opts = solve.SolveOptions(spec=run.configured, time_offset_s=run.tau_s if tau_fixed else None)
+    opts = solve.SolveOptions(
+        spec=run.configured, time_offset_s=run.tau_s if tau_fixed else None, tip_cov_mm2=_tip_cov(run)
+    )
     sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_in_use_mm, opts)
     e, n = sol.seed_mm - run.seed_mm, sol.noise
     # The error along the covariance's own axes, weak first, in its sd there: which axis is mis-sized.
@@ -118,6 +122,7 @@ def _batch(args: tuple[str, int, bool]) -> list[float]:
         n.sigma_r_deg,
         *z2,
         sol.n_gated_poses,
+        np.nan if sol.cauchy_c is None else sol.cauchy_c,
     ]
 
 
@@ -191,6 +196,8 @@ def _patch(a: argparse.Namespace) -> None:
         solve.NOISE_ROUNDS = 0
     if a.no_stream_outliers:
         solve._without_stream_outliers = lambda poses, tip_mm: poses.valid_only()
+    if a.tuning is not None:
+        solve.TUNING_GRID = (a.tuning,)
     for option, (module, name, _) in _CONSTANTS.items():
         value = getattr(a, option[2:].replace("-", "_"))
         if value is not None:
@@ -213,6 +220,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-noise-learning", action="store_true", help="eiv: the configured noise only")
     ap.add_argument(
         "--no-stream-outliers", action="store_true", help="any probe: no pose taken out by the stream first"
+    )
+    ap.add_argument(
+        "--tuning",
+        type=float,
+        default=None,
+        help=f"any probe: the final fit's Cauchy constant fixed at this (robust sd; {solve.CAUCHY_C}: as before "
+        "it was chosen from the residuals)",
     )
     for option, (module, name, text) in _CONSTANTS.items():
         ap.add_argument(
@@ -239,7 +253,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.mean(r[:, 1] <= CHI2_3_95):.2f}, mean Mahalanobis² {r[:, 1].mean():.2f}; learned noise "
                 f"(medians): σ_d {np.median(r[:, 2]):.3f} mm, σ_p {np.round(np.median(r[:, 3:6], axis=0), 3)} mm, "
                 f"σ_r {np.median(r[:, 6]):.3f}°; mean squared error in sd along the covariance's axes, weak "
-                f"to strong: {np.round(r[:, 7:10].mean(axis=0), 2)}; poses gated per run (mean) {r[:, 10].mean():.1f}"
+                f"to strong: {np.round(r[:, 7:10].mean(axis=0), 2)}; poses gated per run (mean) {r[:, 10].mean():.1f}; "
+                f"Cauchy constant (robust sd) median {np.median(r[:, 11]):g}, {np.min(r[:, 11]):g}–"
+                f"{np.max(r[:, 11]):g}"
             )
         elif a.probe == "gate":
             r = np.array(pool.map(_gate, [(a.family, i, False) for i in range(a.runs)]))

@@ -430,14 +430,14 @@ def _step_tip(
     full[len(z) :, p:] = whiten
     zf = np.r_[z, whiten @ (a.tip - np.asarray(cfg.tip_mm, dtype=float))]
     k = max(fit.scale, 1.0)
-    w = solve._irls_weights(zf, k, nd, True)  # Cauchy on the readings, 1 on the prior rows
+    w = solve._irls_weights(zf, solve.CAUCHY_C * k, nd)  # Cauchy on the readings, 1 on the prior rows
     h = full.T @ (w[:, None] * full)
     try:
         step = -np.linalg.solve(h, full.T @ (w * zf))
     except np.linalg.LinAlgError:
         return np.asarray(x), dataclasses.replace(old, stepped_t=a.t)
     spread = solve.line_of_sight_spread(model.last_ranges) if opts.eiv else None
-    cov = solve._covariance(zf, full, k, nd, True, batch.pairs.t_s, spread)
+    cov = solve._covariance(zf, full, solve.CAUCHY_C * k, nd, batch.pairs.t_s, spread)
     cov_t = 0.5 * (cov[p:, p:] + cov[p:, p:].T)
     if not np.all(np.isfinite(step)) or not np.all(np.isfinite(cov_t)):
         return np.asarray(x), dataclasses.replace(old, stepped_t=a.t)
@@ -489,7 +489,7 @@ def _tau_step(
     except np.linalg.LinAlgError:
         return None
     spread = solve.line_of_sight_spread(model.last_ranges) if opts.eiv else None
-    cov = solve._covariance(z, jac, k, len(f.z), True, pr.t_s, spread)
+    cov = solve._covariance(z, jac, solve.CAUCHY_C * k, len(f.z), pr.t_s, spread)
     if not cov[3, 3] > 0:
         return None
     move = float(np.clip(step[3], -3 * cfg.tau_step_s, 3 * cfg.tau_step_s))

@@ -37,7 +37,10 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 
-CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian
+CAUCHY_C = 2.385  # 95 % efficiency at the Gaussian: the loss wherever the residuals are not yet clean...
+# ...and the final fit's constants to choose from by the residuals' own tails (_tuning_for); never below the
+# default: on heavy-tailed readings the independent-readings criterion asks for less, and costs accuracy.
+TUNING_GRID = (CAUCHY_C, 3.0, 4.0, 5.0, 6.5, 8.0)
 MAD_TO_SIGMA = 1.4826
 SMOOTH_N = 31  # readings (~0.7 s at 45 Hz) over which the per-reading noise level is averaged
 BLOCK_MIN_S, BLOCK_MAX_S, MAX_BLOCKS = 0.2, 1.0, 400  # sandwich time blocks (_blocks)
@@ -123,6 +126,7 @@ class Fit:
     resid_mm: FloatArray  # residuals in mm (predicted − measured)
     weights: FloatArray
     scale: float  # robust scale k (>= 1: residuals are at least as large as the spec says)
+    tuning: float | None  # the Cauchy constant in units of k (None: least squares)
     cost: float
     iterations: int
     converged: bool
@@ -133,6 +137,11 @@ class Fit:
     @cached_property
     def cov(self) -> FloatArray:
         return self.cov_of()
+
+    @property
+    def cauchy_c(self) -> float | None:
+        """The Cauchy constant in units of z (None: least squares)."""
+        return None if self.tuning is None else self.tuning * self.scale
 
 
 @dataclass(frozen=True)
@@ -188,6 +197,7 @@ class FitReport:
     time_offset_sd_s: float | None
     residual_rms_mm: float
     robust_scale: float
+    cauchy_c: float | None  # the loss's constant in robust sd (_tuning_for; None: least squares)
     n_used: int
     n_rejected: int
     pairing: PairingStats
@@ -200,6 +210,7 @@ class FitReport:
             "time_offset_sd_s": self.time_offset_sd_s,
             "residual_rms_mm": self.residual_rms_mm,
             "robust_scale": self.robust_scale,
+            "cauchy_c": self.cauchy_c,
             "n_used": self.n_used,
             "n_rejected": self.n_rejected,
             "n_distances": self.pairing.n_distances,
@@ -222,6 +233,7 @@ def _fit_report(
         "time_offset_sd_s": tau_sd,
         "residual_rms_mm": float(np.sqrt(np.mean(fit.resid_mm[inl] ** 2))) if inl.any() else float("nan"),
         "robust_scale": fit.scale,
+        "cauchy_c": fit.tuning,
         "n_used": int(inl.sum()),
         "n_rejected": int((~inl).sum()),
         "pairing": model.stats,
@@ -627,9 +639,9 @@ def solve_pairs(
     return _irls(model, x0, model.opts.robust, max_iter, scale, eiv_steps)
 
 
-def _psi(z: FloatArray, c: float, robust: bool) -> tuple[FloatArray, FloatArray]:
-    """Cauchy ψ(z) and ψ'(z) ≥ 0 (an outlier, ψ' ≈ 0, informs nothing); z and 1 for least squares."""
-    if not robust:
+def _psi(z: FloatArray, c: float | None) -> tuple[FloatArray, FloatArray]:
+    """Cauchy ψ(z) and ψ'(z) ≥ 0 (an outlier, ψ' ≈ 0, informs nothing); z and 1 for least squares (c None)."""
+    if c is None:
         return z, np.ones_like(z)
     a = 1.0 + (z / c) ** 2
     return z / a, np.clip((1.0 - (z / c) ** 2) / (a * a), 0.0, None)
@@ -655,9 +667,8 @@ def _blocks(t_s: FloatArray) -> tuple[NDArray[np.int64], int]:
 def _covariance(
     z: FloatArray,
     jac: FloatArray,
-    k: float,
+    c: float | None,
     nd: int,
-    robust: bool,
     t_s: FloatArray | None = None,
     sight_spread: FloatArray | None = None,
 ) -> FloatArray:
@@ -677,11 +688,11 @@ def _covariance(
     the measured lines of sight adds to it (_less_noise_spread): 2-mm tip noise at 20 mm looks like lateral
     information the readings do not have.
     Prior rows (beyond nd) add their information as it is.
-    Without times (t_s None) it is Huber's asymptotic form, as for independent readings.
+    Without times (t_s None) it is Huber's asymptotic form, as for independent readings. c is the Cauchy
+    constant in units of z (None: least squares).
     """
-    c = CAUCHY_C * k
     zd, jd = z[:nd], jac[:nd]
-    psi, dpsi = _psi(zd, c, robust)
+    psi, dpsi = _psi(zd, c)
     h = jd.T @ (dpsi[:, None] * jd)
     factor = float(np.mean(psi**2) / max(float(np.mean(dpsi)), 1e-12)) if nd else 1.0
     model_meat = factor * h
@@ -721,7 +732,7 @@ def tip_sensitivity(model: _Model | PairModel, fit: Fit) -> FloatArray:
     """
     z, jac, _, _, _ = model.evaluate(fit.x)
     nd = model.n_data
-    _, dpsi = _psi(z[:nd], CAUCHY_C * fit.scale, model.opts.robust)
+    _, dpsi = _psi(z[:nd], fit.cauchy_c)
     jd = jac[:nd]
     spread = line_of_sight_spread(model.last_ranges) if model.opts.eiv else None
     h = _bread(jd.T @ (dpsi[:, None] * jd), dpsi, jac, nd, spread)
@@ -847,14 +858,29 @@ def _evaluate_at(model: _Model | PairModel, x: FloatArray) -> _Point:
     return _Point(x, *model.evaluate(x))
 
 
+def _tuning_for(z: FloatArray, k: float) -> float:
+    """The Cauchy constant (units of k) of TUNING_GRID with the least asymptotic variance on these residuals,
+    E[ψ²]/E[ψ']² (independent readings): Gaussian tails ask for the largest (nearly least squares, 3 %
+    less RMS error on optical-grade data than the default's 95 % efficiency), outliers and heavy tails for the
+    default (docs/decisions.md)."""
+    u = z / k
+
+    def variance(c: float) -> float:
+        a = 1.0 + (u / c) ** 2
+        return float(np.mean((u / a) ** 2) / max(float(np.mean((1.0 - (u / c) ** 2) / (a * a))), 1e-12) ** 2)
+
+    return min(TUNING_GRID, key=variance) if len(u) else CAUCHY_C
+
+
 # Prior rows (beyond nd) are Gaussian, never robust: a prior that the data contradict must still pull.
-def _irls_cost(z: FloatArray, k: float, nd: int, robust: bool) -> float:
+# c is the Cauchy constant in units of z (None: least squares).
+def _irls_cost(z: FloatArray, c: float | None, nd: int) -> float:
     tail = 0.5 * float(z[nd:] @ z[nd:])
-    return (_cauchy_cost(z[:nd], CAUCHY_C * k) if robust else 0.5 * float(z[:nd] @ z[:nd])) + tail
+    return (0.5 * float(z[:nd] @ z[:nd]) if c is None else _cauchy_cost(z[:nd], c)) + tail
 
 
-def _irls_weights(z: FloatArray, k: float, nd: int, robust: bool) -> FloatArray:
-    w = 1.0 / (1.0 + (z / (CAUCHY_C * k)) ** 2) if robust else np.ones_like(z)
+def _irls_weights(z: FloatArray, c: float | None, nd: int) -> FloatArray:
+    w = np.ones_like(z) if c is None else 1.0 / (1.0 + (z / c) ** 2)
     w[nd:] = 1.0
     return w
 
@@ -868,10 +894,10 @@ class _Step(NamedTuple):
 
 
 def _damped_step(
-    model: _Model | PairModel, pt: _Point, cost: float, k: float, lam: float, nd: int, robust: bool
+    model: _Model | PairModel, pt: _Point, cost: float, c: float | None, lam: float, nd: int
 ) -> _Step:
     """One Levenberg–Marquardt step: the damping raised until the cost does not rise (at most 10 tries)."""
-    w = _irls_weights(pt.z, k, nd, robust)
+    w = _irls_weights(pt.z, c, nd)
     h = pt.jac.T @ (w[:, None] * pt.jac)
     g = pt.jac.T @ (w * pt.z)
     for _ in range(10):
@@ -881,7 +907,7 @@ def _damped_step(
             lam *= 10
             continue
         trial = _evaluate_at(model, pt.x + step)
-        cn = _irls_cost(trial.z, k, nd, robust)
+        cn = _irls_cost(trial.z, c, nd)
         if cn <= cost:
             tau_at = model.n_params - 1
             small = np.linalg.norm(step[:6]) < 1e-6 and (not model.fit_tau or abs(step[tau_at]) < 1e-8)
@@ -890,13 +916,11 @@ def _damped_step(
     return _Step(pt, cost, lam, False, False)
 
 
-def _eiv_refine(
-    model: _Model | PairModel, pt: _Point, k: float, nd: int, robust: bool, eiv_steps: int
-) -> _Point:
+def _eiv_refine(model: _Model | PairModel, pt: _Point, c: float | None, nd: int, eiv_steps: int) -> _Point:
     """Solve the bias-corrected estimating equations: a few plain Gauss–Newton steps from the robust
     optimum (the correction is small, so no line search is needed)."""
     for _ in range(eiv_steps):
-        w = _irls_weights(pt.z, k, nd, robust)
+        w = _irls_weights(pt.z, c, nd)
         h = pt.jac.T @ (w[:, None] * pt.jac)
         g = pt.jac.T @ (w * pt.z)
         corr = np.zeros_like(g)
@@ -913,39 +937,46 @@ def _irls(
     max_iter: int,
     scale: float | None = None,
     eiv_steps: int = 3,
+    tuning: float = CAUCHY_C,
 ) -> Fit:
-    """Damped Gauss–Newton on the Cauchy (or squared) cost; the robust scale is re-estimated as it goes."""
+    """Damped Gauss–Newton on the Cauchy (constant `tuning` robust sd) or squared cost; the robust scale is
+    re-estimated as it goes."""
     pt = _evaluate_at(model, np.asarray(x0, dtype=float).copy())
     nd = getattr(model, "n_data", len(pt.z))
     k = _robust_scale(pt.z[:nd]) if (robust and scale is None) else (scale or 1.0)
+    t = tuning if robust else None
+
+    def c_of(k: float) -> float | None:
+        return None if t is None else t * k
+
     lam = 1e-3
     converged = False
     it = 0
-    cost = _irls_cost(pt.z, k, nd, robust)
+    cost = _irls_cost(pt.z, c_of(k), nd)
     for it in range(1, max_iter + 1):  # noqa: B007 (iterations are reported)
-        st = _damped_step(model, pt, cost, k, lam, nd, robust)
+        st = _damped_step(model, pt, cost, c_of(k), lam, nd)
         pt, cost, lam = st.point, st.cost, st.lam
         if robust and scale is None:
             k_new = _robust_scale(pt.z[:nd])
             if abs(k_new - k) > 1e-3 * k:
                 k = k_new
-                cost = _irls_cost(pt.z, k, nd, robust)
+                cost = _irls_cost(pt.z, c_of(k), nd)
                 continue
         if st.small or not st.improved:
             # No descent possible at any damping means a stationary point: converged either way.
             converged = True
             break
     if model.opts.eiv:
-        pt = _eiv_refine(model, pt, k, nd, robust, eiv_steps)
-    w = _irls_weights(pt.z, k, nd, robust)
+        pt = _eiv_refine(model, pt, c_of(k), nd, eiv_steps)
+    w = _irls_weights(pt.z, c_of(k), nd)
     # What the covariance needs, as it is now: the model's last ranges move on with its next evaluation.
     ranges, t_s = (model.last_ranges if model.opts.eiv else None), model.pairs.t_s
 
     def cov_of() -> FloatArray:
         spread = None if ranges is None else line_of_sight_spread(ranges)
-        return _covariance(pt.z, pt.jac, k, nd, robust, t_s, spread)
+        return _covariance(pt.z, pt.jac, c_of(k), nd, t_s, spread)
 
-    return Fit(pt.x, pt.z[:nd], pt.resid, w[:nd], k, cost, it, converged, pt.u, pt.r, cov_of)
+    return Fit(pt.x, pt.z[:nd], pt.resid, w[:nd], k, t, cost, it, converged, pt.u, pt.r, cov_of)
 
 
 def _summarise_seed(
@@ -1042,19 +1073,24 @@ def localize(
 def _final(model: _Model, x0: FloatArray, opts: SolveOptions) -> Fit:
     """The last solve from a good start, with the noise components learned from its residuals.
 
-    The configured noise is only the prior (quality.learn_noise): fit, learn, fit again, NOISE_ROUNDS times.
+    The configured noise is only the prior (quality.learn_noise): fit, learn, fit again, NOISE_ROUNDS times;
+    then the loss's constant from the residuals' tails (_tuning_for), and fit again with it.
     """
     fit = _irls(model, x0, opts.robust, opts.max_iter)
     for _ in range(NOISE_ROUNDS):
         model.learn_noise(fit.x, fit.scale if opts.robust else None)
         fit = _irls(model, fit.x, opts.robust, opts.max_iter)
+    # With the gross errors gone and the noise learned, the residuals' own tails choose the loss.
+    tuning = _tuning_for(fit.z, fit.scale) if opts.robust else CAUCHY_C
+    if tuning != CAUCHY_C:
+        fit = _irls(model, fit.x, opts.robust, opts.max_iter, tuning=tuning)
     if not opts.eiv:
         return fit
     # The EIV correction rests on learned noise components that are themselves uncertain (σ_r above
     # all): count it as known to within EIV_REL_SD of its own size, along the direction it moved the seed.
     learned = model.opts
     model.opts = replace(learned, eiv=False)
-    plain = _irls(model, fit.x, opts.robust, 8, scale=fit.scale)
+    plain = _irls(model, fit.x, opts.robust, 8, scale=fit.scale, tuning=tuning)
     model.opts = learned
     shift = fit.x - plain.x
     learned_fit = fit
@@ -1297,8 +1333,7 @@ def _profile_score(f: Fit, n_ref: int, k: float, opts: SolveOptions) -> float:
     the pairs differ slightly, and in the units of τ's prior penalty."""
     if not opts.robust:
         return float(0.5 * np.mean(f.z**2) * n_ref)
-    c = CAUCHY_C * k
-    return float(0.5 * c * c * np.mean(np.log1p((f.z / c) ** 2)) * n_ref)
+    return _cauchy_cost(f.z, CAUCHY_C * k) / len(f.z) * n_ref
 
 
 def _tau_penalty(tau: float, opts: SolveOptions) -> float:

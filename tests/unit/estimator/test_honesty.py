@@ -31,8 +31,8 @@ def test_the_covariance_counts_errors_that_readings_share() -> None:
     for _ in range(300):
         e = np.repeat(rng.normal(size=n // group), group) + 0.1 * rng.normal(size=n)
         estimates.append(np.linalg.lstsq(jac, e, rcond=None)[0])
-        reported.append(solve._covariance(e, jac, 1.0, n, False, t_s))
-        naive.append(solve._covariance(e, jac, 1.0, n, False, None))
+        reported.append(solve._covariance(e, jac, None, n, t_s))
+        naive.append(solve._covariance(e, jac, None, n, None))
     actual = np.cov(np.array(estimates).T)
     ratio = np.trace(np.mean(reported, axis=0)) / np.trace(actual)
     assert 0.75 < ratio < 1.35
@@ -50,15 +50,15 @@ def test_the_covariance_never_narrows_below_the_model() -> None:
     lowest = []
     for _ in range(30):
         e = rng.normal(size=n)
-        reported = solve._covariance(e, jac, 1.0, n, False, t_s)
-        model = solve._covariance(e, jac, 1.0, n, False, None)
+        reported = solve._covariance(e, jac, None, n, t_s)
+        model = solve._covariance(e, jac, None, n, None)
         lowest.append(np.linalg.eigvals(np.linalg.solve(model, reported)).real.min())
     assert min(lowest) > 1.0 - 1e-9
     # 15 readings, seen from nearly one direction, share one error
     jac = np.repeat(rng.normal(size=(n // 15, 3)), 15, axis=0) + 0.05 * rng.normal(size=(n, 3))
     shared = np.repeat(rng.normal(size=n // 15), 15) + 0.3 * rng.normal(size=n)
-    reported = solve._covariance(shared, jac, 1.0, n, False, t_s)
-    model = solve._covariance(shared, jac, 1.0, n, False, None)
+    reported = solve._covariance(shared, jac, None, n, t_s)
+    model = solve._covariance(shared, jac, None, n, None)
     assert np.trace(reported) > 5.0 * np.trace(model)
 
 
@@ -86,7 +86,7 @@ def test_the_covariance_counts_a_slow_drift_that_the_fit_absorbs() -> None:
         e = drift + 0.5 * rng.normal(size=n)
         x = np.linalg.lstsq(jac, e, rcond=None)[0]
         estimates.append(x)
-        reported.append(solve._covariance(e - jac @ x, jac, 1.0, n, False, t_s))
+        reported.append(solve._covariance(e - jac @ x, jac, None, n, t_s))
     actual = np.cov(np.array(estimates).T)
     assert np.trace(np.mean(reported, axis=0)) > 0.85 * np.trace(actual)
 
@@ -483,3 +483,21 @@ def test_the_solve_reports_the_poses_its_gate_left_out() -> None:
     clean = _run("optical", 8, 20.0)
     opts = solve.SolveOptions(spec=clean.configured)
     assert solve.localize(clean.pose_track(), clean.distance_track(), clean.tip_mm, opts).n_gated_poses < 5
+
+
+def test_the_loss_follows_the_residuals_tails() -> None:
+    """The final fit's Cauchy constant is the one of least asymptotic variance on its residuals: Gaussian
+    tails are fitted nearly by least squares, heavy tails and gross errors keep a robust loss."""
+    rng = np.random.default_rng(3)
+    gauss = rng.normal(size=3000)
+    assert solve._tuning_for(gauss, 1.0) == max(solve.TUNING_GRID)
+    assert solve._tuning_for(2.0 * gauss, 2.0) == max(solve.TUNING_GRID)  # in units of the robust scale
+    assert solve._tuning_for(rng.standard_t(2.5, size=3000), 1.0) == solve.CAUCHY_C
+    gross = np.where(rng.random(3000) < 0.05, rng.normal(scale=20.0, size=3000), gauss)
+    assert solve._tuning_for(gross, 1.0) <= 3.0  # a 20-sd error still weighs 2 % of a clean reading
+    for family, expected in (("optical", max(solve.TUNING_GRID)), ("student-t", solve.CAUCHY_C)):
+        run = _run(family, 2, 20.0)
+        opts = solve.SolveOptions(spec=run.configured)
+        sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_mm, opts)
+        assert sol.cauchy_c == expected, family
+        assert sol.as_dict()["cauchy_c"] == expected
