@@ -97,7 +97,12 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sigma-d", type=float, default=None, help="prior of the distance noise σ in mm (default 0.5)"
     )
-    p.add_argument("--no-robust", action="store_true", help="plain least squares instead of the Cauchy loss")
+    p.add_argument(
+        "--no-robust",
+        action="store_true",
+        help="plain least squares instead of the Cauchy loss (whose constant the residuals' tails choose, "
+        "reported as cauchy_c)",
+    )
 
 
 def add_parsers(sub: Any) -> None:
