@@ -88,7 +88,8 @@ def join_coordinates(words: list[str]) -> list[str]:
 def _build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     """The whole command line; with `verb`, only that verb's module is imported for its options (the
     others are listed by name and help): `seedloc run` would otherwise carry the page server's aiohttp and
-    the camera calibration's OpenCV for its whole life (28 MB of its RSS, docs/benchmarks.md)."""
+    the camera calibration's OpenCV for its whole life (28 MB of its RSS, docs/benchmarks.md). A verb that
+    is none of VERBS (`solve`, `monitor`, a typo, `--help`) imports none of them; None imports them all."""
     p = argparse.ArgumentParser(
         prog="seedloc",
         description="Live 3-D localisation of a magnetic seed from a tracked distance probe.",
@@ -147,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         from seedloc.service.ui.server import main as ui_main
 
         return ui_main(words[1:])
-    parser = _build_parser(words[0] if words[:1] and words[0] in VERBS else None)
+    # `seedloc solve` imported every verb's module for its parser, 1.1 s of its 2.1 s start-up.
+    parser = _build_parser(words[0] if words else "")
     args = parser.parse_args(join_coordinates(words))
     func: Callable[[argparse.Namespace], int] = args.func
     try:

@@ -209,7 +209,8 @@ def test_invalid_rows_may_leave_the_pose_blank(tmp_path):
 
 def test_a_verb_imports_only_its_own_module() -> None:
     """`seedloc run` lives for months: it must not carry the page server (aiohttp) or the camera
-    calibration (OpenCV) that other verbs need, while `seedloc --help` still lists every verb."""
+    calibration (OpenCV) that other verbs need, while `seedloc --help` still lists every verb; and
+    `seedloc solve` starts without any of them."""
     import subprocess
     import sys
 
@@ -229,3 +230,14 @@ def test_a_verb_imports_only_its_own_module() -> None:
     assert everything.stdout.strip() == "['aiohttp', 'cv2']", everything.stdout
     listed = subprocess.run([*PY, "--help"], capture_output=True, text=True, check=True)
     assert all(verb in listed.stdout for verb in ("run", "demo", "ui", "camera-calibrate", "replay"))
+    # A verb outside VERBS (`solve`) imports none of their modules: it used to import them all.
+    solve_help = (
+        "import contextlib, io, sys; from seedloc.service import cli\n"
+        "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+        "    cli.main(['solve', '--help'])\n"
+        "print(sorted(m for m in ('cv2', 'aiohttp', 'seedloc.service.navigation') if m in sys.modules))"
+    )
+    only_solve = subprocess.run(
+        [sys.executable, "-c", solve_help], capture_output=True, text=True, check=True
+    )
+    assert only_solve.stdout.strip() == "[]", only_solve.stdout
