@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         from seedloc.service.ui.server import main as ui_main
 
         return ui_main(words[1:])
-    # `seedloc solve` imported every verb's module for its parser, 1.1 s of its 2.1 s start-up.
+    # `seedloc solve` imported every verb's module for its parser, 0.9 s of its 2.1 s start-up.
     parser = _build_parser(words[0] if words else "")
     args = parser.parse_args(join_coordinates(words))
     func: Callable[[argparse.Namespace], int] = args.func
