@@ -22,7 +22,8 @@
   kept poses and on the generator's own (every gross pose out); the poses gated, of them clean, and the
   gross poses kept; what quality.stream_outliers finds (of it gross) and its time per call.
   --no-stream-outliers: the solve without that pre-filter (solve._without_stream_outliers), as before it.
-  --tuning C: the final fit's Cauchy constant held at C (2.385: as before it was chosen by solve._tuning_for).
+  --tuning C[,C...]: the final fit's Cauchy constants to choose from (solve.TUNING_GRID); 2.385 alone: as
+  before they were chosen by solve._tuning_for.
 - batch: the batch (τ solved, or with --tau-fixed held at the truth; the tip's covariance where the family
   has one, as the benchmark) alone: RMS, coverage, mean Mahalanobis², the learned noise's medians, the
   error along each covariance's axes (weak to strong, mean squared in sd: 1 where that axis is sized
@@ -197,7 +198,7 @@ def _patch(a: argparse.Namespace) -> None:
     if a.no_stream_outliers:
         solve._without_stream_outliers = lambda poses, tip_mm: poses.valid_only()
     if a.tuning is not None:
-        solve.TUNING_GRID = (a.tuning,)
+        solve.TUNING_GRID = tuple(float(c) for c in a.tuning.split(","))
     for option, (module, name, _) in _CONSTANTS.items():
         value = getattr(a, option[2:].replace("-", "_"))
         if value is not None:
@@ -223,10 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--tuning",
-        type=float,
         default=None,
-        help=f"any probe: the final fit's Cauchy constant fixed at this (robust sd; {solve.CAUCHY_C}: as before "
-        "it was chosen from the residuals)",
+        help=f"any probe: the final fit's Cauchy constants to choose from, robust sd, comma-separated "
+        f"({solve.CAUCHY_C} alone: as before they were chosen from the residuals)",
     )
     for option, (module, name, text) in _CONSTANTS.items():
         ap.add_argument(

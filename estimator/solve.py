@@ -139,8 +139,8 @@ class Fit:
         return self.cov_of()
 
     @property
-    def cauchy_c(self) -> float | None:
-        """The Cauchy constant in units of z (None: least squares)."""
+    def c_z(self) -> float | None:
+        """The Cauchy constant in units of z, tuning × scale (None: least squares)."""
         return None if self.tuning is None else self.tuning * self.scale
 
 
@@ -732,7 +732,7 @@ def tip_sensitivity(model: _Model | PairModel, fit: Fit) -> FloatArray:
     """
     z, jac, _, _, _ = model.evaluate(fit.x)
     nd = model.n_data
-    _, dpsi = _psi(z[:nd], fit.cauchy_c)
+    _, dpsi = _psi(z[:nd], fit.c_z)
     jd = jac[:nd]
     spread = line_of_sight_spread(model.last_ranges) if model.opts.eiv else None
     h = _bread(jd.T @ (dpsi[:, None] * jd), dpsi, jac, nd, spread)
