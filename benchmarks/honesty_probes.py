@@ -7,6 +7,7 @@
         [--no-noise-learning]
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
         [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2] [--in-line-chi2 0] [--tuning 2.385]
+    .venv/bin/python -m benchmarks.honesty_probes plain --family student-t --runs 300 --plain-c 1.5,4
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
@@ -32,6 +33,10 @@
   width) for the run, for any probe; --witness-weight patches solve.WITNESS_WEIGHT (above 1: no pose is
   cleared by its witnesses, the pose gate as it was before them); --in-line-chi2 patches
   solve.IN_LINE_CHI2 (0: no pose is cleared by the pose stream, the gate as it was before that).
+- plain: the reference itself. seedloc's batch (as the benchmark runs it) and the plain solver as the
+  benchmark runs it, without its per-pose gate, and with the gate at each Cauchy constant of --plain-c
+  (robust sd): RMS of each, and each one's squared error less seedloc's, paired by run, with its standard
+  error (positive: seedloc the more accurate). Where the plain solver's edge comes from.
 """
 
 from __future__ import annotations
@@ -205,13 +210,29 @@ def _patch(a: argparse.Namespace) -> None:
             setattr(module, name, value)
 
 
+def _plain(args: tuple[str, int, list[float]]) -> list[float]:
+    family, index, constants = args
+    run = _run(family, index)
+    poses, dists, tip = run.pose_track(), run.distance_track(), run.tip_in_use_mm
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tip_cov_mm2=_tip_cov(run))
+    seeds = [solve.localize(poses, dists, tip, opts).seed_mm, plain_solve(poses, dists, tip)["seed_mm"]]
+    seeds.append(plain_solve(poses, dists, tip, gate=False)["seed_mm"])
+    seeds += [plain_solve(poses, dists, tip, c_sd=c)["seed_mm"] for c in constants]
+    return [float(np.sum((x - run.seed_mm) ** 2)) for x in seeds]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=("prefix", "tip", "eiv", "batch", "gate"))
+    ap.add_argument("probe", choices=("prefix", "tip", "eiv", "batch", "gate", "plain"))
     ap.add_argument("--family", default="drift", help="honesty family (prefix, eiv; default drift)")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--spans", default="15,30,60", help="prefix: seconds, comma-separated")
+    ap.add_argument(
+        "--plain-c",
+        default="",
+        help="plain: the plain solver's Cauchy constants to try, robust sd, comma-separated",
+    )
     ap.add_argument(
         "--tau-fixed",
         action="store_true",
@@ -266,6 +287,21 @@ def main(argv: list[str] | None = None) -> int:
                 f"poses gated {r[:, 4].mean():.1f}, of them clean {r[:, 5].mean():.1f}, gross kept "
                 f"{r[:, 6].mean():.1f}, gross in all {r[:, 7].mean():.1f}; stream_outliers finds "
                 f"{r[:, 8].mean():.1f}, of them gross {r[:, 9].mean():.1f}, median {np.median(r[:, 10]):.0f} ms"
+            )
+        elif a.probe == "plain":
+            constants = [float(c) for c in a.plain_c.split(",") if c]
+            r = np.array(pool.map(_plain, [(a.family, i, constants) for i in range(a.runs)]))
+            names = ["plain", "plain without its gate", *(f"plain at c {c:g}" for c in constants)]
+            parts = []
+            for name, col in zip(names, r[:, 1:].T, strict=True):
+                d2 = col - r[:, 0]
+                parts.append(
+                    f"{name} {np.sqrt(col.mean()):.4f} (less seedloc's, paired {d2.mean():.1e} ± "
+                    f"{d2.std(ddof=1) / np.sqrt(len(d2)):.1e} mm²)"
+                )
+            print(
+                f"{a.family}, {a.runs} runs: RMS seedloc {np.sqrt(r[:, 0].mean()):.4f} mm; "
+                + "; ".join(parts)
             )
         elif a.probe == "tip":
             m2 = np.array(pool.map(_tip, range(a.runs)))

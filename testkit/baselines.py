@@ -23,6 +23,8 @@ from testkit.acquisition import BoolArray, FloatArray, Paired, Run, brackets, ma
 # --------------------------------------------------------------------------------------------------------------
 # Plain robust range solver (the "no worse than simple" reference)
 
+CAUCHY_SD = 2.385  # the Cauchy constant in robust sd: 95 % efficiency at the Gaussian
+
 
 def _fit_seed(pr: Paired, s0: FloatArray, c: float) -> tuple[FloatArray, float, FloatArray]:
     def f(s: FloatArray) -> FloatArray:
@@ -89,14 +91,14 @@ def _best_tau(
 
 
 def _refit(
-    pair: Pairer, tau: float, kp: BoolArray, s: FloatArray
+    pair: Pairer, tau: float, kp: BoolArray, s: FloatArray, c_sd: float = CAUCHY_SD
 ) -> tuple[Paired, FloatArray, FloatArray, float]:
-    """Two Cauchy fits at τ on the poses kept, each with the scale of the residuals at the fit before:
-    (pairs, seed, residuals, σ̂)."""
+    """Two Cauchy fits (constant c_sd·σ̂) at τ on the poses kept, each with the scale of the residuals at
+    the fit before: (pairs, seed, residuals, σ̂)."""
     for _ in range(2):
         pr = pair(tau, kp)
         sig = mad_sigma(np.linalg.norm(s - pr.tips, axis=1) - pr.d)
-        s, _, r = _fit_seed(pr, s, 2.385 * sig)
+        s, _, r = _fit_seed(pr, s, c_sd * sig)
     return pr, s, r, sig
 
 
@@ -109,7 +111,11 @@ def _initial_seed(poses: PoseTrack, pr: Paired, tip: FloatArray) -> FloatArray:
 
 
 def _gate_poses(
-    pair: Pairer, n_poses: int, tau: float, fit: tuple[Paired, FloatArray, FloatArray, float]
+    pair: Pairer,
+    n_poses: int,
+    tau: float,
+    fit: tuple[Paired, FloatArray, FloatArray, float],
+    c_sd: float = CAUCHY_SD,
 ) -> tuple[BoolArray, tuple[Paired, FloatArray, FloatArray, float]]:
     """Per-pose gate: a pose whose readings sit far off the fit is a gross pose error. Every reading counts
     for both poses it is interpolated between (at 60 Hz some poses are nobody's nearest), so a clean
@@ -127,16 +133,19 @@ def _gate_poses(
         if not new_bad.any():
             break
         bad |= new_bad
-        pr, s, r, sig = _refit(pair, tau, ~bad, s)
+        pr, s, r, sig = _refit(pair, tau, ~bad, s, c_sd)
     return bad, (pr, s, r, sig)
 
 
-def plain_solve(poses: PoseTrack, dists: DistanceTrack, tip: FloatArray) -> dict[str, Any]:
-    """Cauchy range fit (scale 2.385·σ̂, σ̂ from the MAD), τ profiled over ±0.2 s at 5 ms and refined,
-    poses whose readings' median |residual| exceeds 3·σ̂ dropped, then fitted again.
+def plain_solve(
+    poses: PoseTrack, dists: DistanceTrack, tip: FloatArray, c_sd: float = CAUCHY_SD, gate: bool = True
+) -> dict[str, Any]:
+    """Cauchy range fit (scale c_sd·σ̂, σ̂ from the MAD), τ profiled over ±0.2 s at 5 ms and refined,
+    poses whose readings' median |residual| exceeds 3·σ̂ dropped (unless not `gate`), then fitted again.
 
     The coarse profile scores τ by the median |residual|; τ is then refined near its estimate, on the poses
-    kept, by the Cauchy cost."""
+    kept, by the Cauchy cost. The benchmark's reference is the default; c_sd and gate are for probing it
+    (benchmarks/honesty_probes.py plain)."""
     keep = np.ones(len(poses), dtype=bool)
 
     def pair(tau: float, kp: BoolArray) -> Paired:
@@ -146,14 +155,15 @@ def plain_solve(poses: PoseTrack, dists: DistanceTrack, tip: FloatArray) -> dict
     if len(pr.d) < 20:
         raise ValueError("too few pairs for the plain solver")
     s, _, r = _fit_seed(pr, _initial_seed(poses, pr, tip), 5.0)
-    c0 = 2.385 * mad_sigma(r)
+    c0 = c_sd * mad_sigma(r)
     tau, s = _best_tau(pair, s, c0, keep, np.arange(-0.2, 0.2 + 1e-9, 0.005))
-    bad, (pr, s, r, sig) = _gate_poses(pair, len(poses), tau, _refit(pair, tau, keep, s))
+    fit = _refit(pair, tau, keep, s, c_sd)
+    bad, (pr, s, r, sig) = _gate_poses(pair, len(poses), tau, fit, c_sd) if gate else (~keep, fit)
     # τ again on the poses kept, near where it was, by the Cauchy cost: with the gross errors gone it is the
     # sharper criterion.
     tau_grid = tau + np.arange(-0.01, 0.01 + 1e-9, 0.0025)
-    tau, s = _best_tau(pair, s, 2.385 * sig, ~bad, tau_grid, mean=True)
-    pr, s, r, sig = _refit(pair, tau, ~bad, s)
+    tau, s = _best_tau(pair, s, c_sd * sig, ~bad, tau_grid, mean=True)
+    pr, s, r, sig = _refit(pair, tau, ~bad, s, c_sd)
     # Its own covariance, white and from the robust scale over the inliers: what a plain solver would publish.
     inl = np.abs(r) < 3.0 * sig
     J = unit(s - pr.tips[inl])

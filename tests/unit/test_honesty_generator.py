@@ -105,3 +105,8 @@ def test_plain_solver_finds_seed_and_tau_and_gates_outliers() -> None:
     # Gross pose errors of 10 mm and more are gated, except a few that weigh on no reading at the fitted τ.
     big = run.pose_outlier & (np.linalg.norm(run.pose_p_mm - run.pose_p_true_mm, axis=1) > 10.0)
     assert np.mean(res["gated_poses"][big]) > 0.75
+    # Without its gate (the probes' ablation) nothing is gated, and the gross poses then cost accuracy.
+    ungated = plain_solve(run.pose_track(), run.distance_track(), run.tip_mm, gate=False)
+    assert ungated["n_gated_poses"] == 0
+    err = np.linalg.norm(res["seed_mm"] - run.seed_mm)
+    assert np.linalg.norm(ungated["seed_mm"] - run.seed_mm) > err
