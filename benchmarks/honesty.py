@@ -2,6 +2,7 @@
 
     .venv/bin/python -m benchmarks.honesty --runs 50 --families all --jobs 2 --out results.json
     .venv/bin/python -m benchmarks.honesty --runs 3 --families camera --live-seconds 0      # a smoke run
+    .venv/bin/python -m benchmarks.honesty --tabulate results.json    # the tables again, from a run's JSON
 
 The acquisitions come from testkit/acquisition.py, a trajectory and noise model written from the physics of a
 hand-held distance probe over a tracked marker and independent of `drivers/scene.py`: a seed 1–1.5 m from the
@@ -196,6 +197,10 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         live_n = sum(r.get("live_n", 0) for r in rs)
         live_in = sum(r.get("live_inside", 0) for r in rs)
         live_runs = _finite([r.get("live_coverage") for r in rs])
+        # Paired by run: seedloc's squared error less the plain solver's, and its standard error. The two RMS
+        # differ by less than the runs' scatter when this is within a few se of 0.
+        both = [r for r in ok if r.get("plain_err_mm") is not None]
+        d2 = np.array([r["err_mm"] ** 2 - r["plain_err_mm"] ** 2 for r in both])
         rms = float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
         bound = float(np.sqrt(np.mean(np.square(bounds)))) if bounds else float("nan")
         out[fam] = {
@@ -209,6 +214,8 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "plain_rms_mm": float(np.sqrt(np.mean(np.square(plain)))) if plain else float("nan"),
             "bound_mm": bound,
             "rms_over_bound": rms / bound if bounds else float("nan"),
+            "paired_d2_mm2": float(np.mean(d2)) if len(d2) else float("nan"),
+            "paired_d2_se_mm2": float(np.std(d2, ddof=1) / np.sqrt(len(d2))) if len(d2) > 1 else float("nan"),
             "tau_err_ms_median": float(np.median(tau)) if tau else float("nan"),
             "tau_err_ms_max": float(np.max(tau)) if tau else float("nan"),
             "solve_s_median": float(np.median([r["solve_s"] for r in ok])) if ok else float("nan"),
@@ -242,15 +249,16 @@ def table(summary: dict[str, dict[str, Any]]) -> str:
 
     lines = [
         (
-            "| family | runs | failed | batch cov | live cov | RMS mm | plain RMS mm | bound mm | RMS/bound "
-            "| med \\|τ err\\| ms | max \\|τ err\\| ms | med solve s |"
+            "| family | runs | failed | batch cov | live cov | RMS mm | plain RMS mm | err² − plain's, paired mm² "
+            "| bound mm | RMS/bound | med \\|τ err\\| ms | max \\|τ err\\| ms | med solve s |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for fam, s in summary.items():
         lines.append(
             f"| {fam} | {s['runs']} | {s['failed']} | {f(s['batch_coverage'], '.2f')} | "
             f"{f(s['live_coverage'], '.2f')} | {f(s['rms_mm'], '.4f')} | {f(s['plain_rms_mm'], '.4f')} | "
+            f"{f(s['paired_d2_mm2'], '+.1e')} ± {f(s['paired_d2_se_mm2'], '.1e')} | "
             f"{f(s['bound_mm'], '.3f')} | {f(s['rms_over_bound'], '.2f')} | {f(s['tau_err_ms_median'], '.1f')} | "
             f"{f(s['tau_err_ms_max'], '.1f')} | {f(s['solve_s_median'], '.2f')} |"
         )
@@ -297,6 +305,13 @@ def _arguments(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per acquisition")
     ap.add_argument("--live-seconds", type=float, default=30.0, help="live replay span; 0 skips live")
     ap.add_argument("--out", type=Path, default=None, help="write per-run results and the summary as JSON")
+    ap.add_argument(
+        "--tabulate",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="run nothing: print the tables of an --out file again (its runs summarised as now)",
+    )
     a = ap.parse_args(argv)
     names = list(FAMILIES) if a.families == "all" else [n.strip() for n in a.families.split(",") if n.strip()]
     unknown = [n for n in names if n not in FAMILIES]
@@ -331,8 +346,32 @@ def _run_all(tasks: list[tuple[str, int, float, float]], jobs: int) -> list[dict
     return results
 
 
+def tabulate(path: Path) -> int:
+    """The tables of a saved run (--out), with its machine and command; 1 if the file is no such run."""
+    try:
+        doc = json.loads(path.read_text())
+        results, m, args = doc["runs"], doc["machine"], doc["args"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(
+            f"{path}: not a results file of benchmarks.honesty --out ({type(exc).__name__}: {exc})",
+            file=sys.stderr,
+        )
+        return 1
+    print(
+        f"from {path}: machine {m['platform']}, nproc {m['nproc']}, load average at the start {m['loadavg']}"
+    )
+    print(f"estimator: {m['estimator']}; --runs {args['runs']} --families {args['families']}")
+    print(f"wall time {doc['wall_s']:.0f} s\n")
+    summary = summarise(results)
+    print(table(summary) + "\n")
+    print(generator_table(results, summary))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     a, names = _arguments(argv)
+    if a.tabulate is not None:
+        return tabulate(a.tabulate)
     m = machine()
     print(f"machine: {m['platform']}, Python {m['python']}, nproc {m['nproc']}, load average {m['loadavg']}")
     print(f"estimator: {m['estimator']}")
@@ -358,9 +397,16 @@ def main(argv: list[str] | None = None) -> int:
         for err in s["errors"]:
             print(f"{fam}: failed run: {err}")
     if a.out is not None:
-        doc = {"machine": m, "args": vars(a) | {"out": str(a.out)}, "wall_s": wall, "summary": summary}
-        a.out.write_text(json.dumps({**doc, "runs": results}, indent=1, default=_json_default))
+        save(a.out, m, vars(a) | {"out": str(a.out), "tabulate": None}, wall, results)
     return 0
+
+
+def save(
+    path: Path, m: dict[str, Any], args: dict[str, Any], wall_s: float, results: list[dict[str, Any]]
+) -> None:
+    """The --out file: the machine, the command's arguments, the wall time, the summary and every run."""
+    doc = {"machine": m, "args": args, "wall_s": wall_s, "summary": summarise(results), "runs": results}
+    path.write_text(json.dumps(doc, indent=1, default=_json_default))
 
 
 def _json_default(o: object) -> object:
