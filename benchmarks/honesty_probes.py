@@ -7,7 +7,7 @@
         [--no-noise-learning]
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
         [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2] [--in-line-chi2 0] [--tuning 2.385]
-    .venv/bin/python -m benchmarks.honesty_probes plain --family student-t --runs 300 --plain-c 1.5,4
+    .venv/bin/python -m benchmarks.honesty_probes plain --family student-t --runs 150 --plain-c 1.5,4
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
