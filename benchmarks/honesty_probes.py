@@ -1,6 +1,8 @@
 """Follow-up probes of the honesty benchmark's families (docs/benchmarks.md, issue 12), on its own seeds:
 
     .venv/bin/python -m benchmarks.honesty_probes prefix --family drift --runs 50 --spans 15,30,60
+    .venv/bin/python -m benchmarks.honesty_probes live --family drift --runs 150
+    .venv/bin/python -m benchmarks.honesty_probes driftless --runs 150 --spans 10,15,30
     .venv/bin/python -m benchmarks.honesty_probes tip --runs 50
     .venv/bin/python -m benchmarks.honesty_probes gate --family outliers --runs 150 [--no-stream-outliers]
     .venv/bin/python -m benchmarks.honesty_probes eiv --family blank-rows --runs 50 [--tau-fixed] [--linear]
@@ -11,6 +13,15 @@
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis². What the live filter adopts at those times.
+- driftless: the drift family's batch on each acquisition's first N seconds (--spans), with its drift and
+  without it (taken out of the same distances): coverage of each, how far the drift moves the seed against
+  how much it widens the covariance, by terciles of the drift's mean over the span. A drift whose mean over
+  the span is large and whose change over it is small is, to first order, a seed shift along the mean line
+  of sight: no residual shows it.
+- live: the live filter replayed as the benchmark replays it: coverage of the published 95 % ellipsoid per
+  5-s bin after the benchmark's settling time, every update and the anchored ones alone (the anchor's
+  seed and covariance, with the readings that came while it was solved), and the share of runs covered
+  in under half their updates (a few runs wholly out, or every run a little).
 - tip: the tip-error family solved WITHOUT the tip's covariance (the estimator before it was counted).
 - eiv: the batch with and without the EIV correction, against the plain solver; the correction's shift s
   against the error e of the fit without it (mean cosine, 2·E[e·s], E|s|²); τ's error and the poses gated,
@@ -49,9 +60,11 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.honesty import _mahalanobis2, _run_seed, _tip_cov, machine
+from benchmarks.honesty import LIVE_SETTLE_S, _mahalanobis2, _run_seed, _tip_cov, machine
 from seedloc.estimator import quality, solve, sync
+from seedloc.estimator.live import LiveConfig
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
+from seedloc.service.livetrace import replay_live
 from testkit.acquisition import Run, generate
 from testkit.baselines import plain_solve
 
@@ -77,6 +90,67 @@ def _prefix(args: tuple[str, int, list[float]]) -> list[float]:
         )
         out.append(_mahalanobis2(sol.seed_mm - run.seed_mm, sol.covariance_mm2))
     return out
+
+
+def _driftless(args: tuple[str, int, list[float]]) -> list[float]:
+    """Per span: Mahalanobis² with the generator's drift and without it (the same run, the drift taken out of
+    the distances), the drift's own shift of the seed |δ|², the trace it added to the covariance, and the
+    drift's mean and sd over the span."""
+    family, index, spans = args
+    run = _run(family, index)
+    poses, dists = run.pose_track(), run.distance_track()
+    t0 = float(min(poses.t_s[0], dists.t_s[0]))
+    out: list[float] = []
+    for span in spans:
+        pm, dm = poses.t_s <= t0 + span, dists.t_s <= t0 + span
+        p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
+        sols = [
+            solve.localize(
+                p,
+                DistanceTrack(dists.t_s[dm], d[dm]),
+                run.tip_in_use_mm,
+                solve.SolveOptions(spec=run.configured, time_offset_s=None),
+            )
+            for d in (dists.d_mm, dists.d_mm - run.drift_mm)
+        ]
+        m2 = [_mahalanobis2(s.seed_mm - run.seed_mm, s.covariance_mm2) for s in sols]
+        shift = sols[0].seed_mm - sols[1].seed_mm
+        added = float(np.trace(sols[0].covariance_mm2 - sols[1].covariance_mm2))
+        drift = run.drift_mm[dm][np.isfinite(dists.d_mm[dm])]
+        out += [*m2, float(shift @ shift), added, float(np.mean(drift)), float(np.std(drift))]
+    return out
+
+
+def _live(args: tuple[str, int, float]) -> list[float]:
+    """Per 5-s bin after LIVE_SETTLE_S: updates inside the 95 % ellipsoid, updates, their summed
+    Mahalanobis²; then the same for the anchored updates alone (the anchor's own seed and covariance)."""
+    family, index, seconds = args
+    run = _run(family, index)
+    poses, dists = run.pose_track(), run.distance_track()
+    t0 = float(min(poses.t_s[0], dists.t_s[0]))
+    pm, dm = poses.t_s <= t0 + seconds, dists.t_s <= t0 + seconds
+    t = run.tip_in_use_mm
+    cfg = LiveConfig(
+        tip_mm=(float(t[0]), float(t[1]), float(t[2])),
+        spec=run.configured,
+        time_offset_s=run.configured_tau_s,
+        tip_cov_mm2=_tip_cov(run),
+    )
+    ests = replay_live(
+        PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm]),
+        DistanceTrack(dists.t_s[dm], dists.d_mm[dm]),
+        cfg,
+    )
+    bins = np.arange(LIVE_SETTLE_S, seconds + 1e-9, 5.0)
+    out = np.zeros((2, len(bins) - 1, 3))
+    for e in ests:
+        k = int(np.searchsorted(bins, e.t_s - t0, side="right")) - 1
+        if not 0 <= k < len(bins) - 1:
+            continue
+        m2 = _mahalanobis2(np.asarray(e.position_mm) - run.seed_mm, np.asarray(e.covariance_mm2))
+        for row in (0, 1) if e.anchored else (0,):
+            out[row, k] += (m2 <= CHI2_3_95, 1, m2)
+    return list(out.ravel())
 
 
 def _tip(index: int) -> float:
@@ -223,11 +297,20 @@ def _plain(args: tuple[str, int, list[float]]) -> list[float]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=("prefix", "tip", "eiv", "batch", "gate", "plain"))
+    ap.add_argument("probe", choices=("prefix", "driftless", "live", "tip", "eiv", "batch", "gate", "plain"))
     ap.add_argument("--family", default="drift", help="honesty family (prefix, eiv; default drift)")
     ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument(
+        "--first",
+        type=int,
+        default=0,
+        help="the first run's index: --first 150 --runs 150 are runs the 150-run table has not seen",
+    )
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--spans", default="15,30,60", help="prefix: seconds, comma-separated")
+    ap.add_argument("--spans", default="15,30,60", help="prefix, driftless: seconds, comma-separated")
+    ap.add_argument(
+        "--live-seconds", type=float, default=30.0, help="live: the replay's span, as the benchmark"
+    )
     ap.add_argument(
         "--plain-c",
         default="",
@@ -258,17 +341,52 @@ def main(argv: list[str] | None = None) -> int:
     m = machine()
     print(f"machine: {m['platform']}, nproc {m['nproc']}, load average {m['loadavg']}; {m['estimator']}")
     print("command: python -m benchmarks.honesty_probes " + " ".join(sys.argv[1:] if argv is None else argv))
+    runs = range(a.first, a.first + a.runs)
     with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
         if a.probe == "prefix":
             spans = [float(s) for s in a.spans.split(",")]
-            m2 = np.array(pool.map(_prefix, [(a.family, i, spans) for i in range(a.runs)]))
+            m2 = np.array(pool.map(_prefix, [(a.family, i, spans) for i in runs]))
             for k, span in enumerate(spans):
                 print(
                     f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2[:, k] <= CHI2_3_95):.2f}, "
                     f"mean Mahalanobis² {m2[:, k].mean():.2f}"
                 )
+        elif a.probe == "driftless":
+            spans = [float(s) for s in a.spans.split(",")]
+            r = np.array(pool.map(_driftless, [(a.family, i, spans) for i in runs]))
+            for k, span in enumerate(spans):
+                m2, m2_0, shift2, added, mean, sd = r[:, 6 * k : 6 * k + 6].T
+                by_mean = np.array_split(np.argsort(np.abs(mean)), 3)
+                terciles = "; ".join(
+                    f"|mean| {np.abs(mean[i]).mean():.2f} mm (sd over the span {sd[i].mean():.2f}): coverage "
+                    f"{np.mean(m2[i] <= CHI2_3_95):.2f}, E|δ|² {shift2[i].mean():.1e}, added {added[i].mean():.1e}"
+                    for i in by_mean
+                )
+                print(
+                    f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2 <= CHI2_3_95):.2f} "
+                    f"(Mahalanobis² {m2.mean():.2f}), without the drift {np.mean(m2_0 <= CHI2_3_95):.2f} "
+                    f"({m2_0.mean():.2f}); the drift moves the seed by E|δ|² {shift2.mean():.1e} mm², the "
+                    f"covariance's trace grows by {added.mean():.1e}; by the drift's mean over the span, "
+                    f"terciles: {terciles}"
+                )
+        elif a.probe == "live":
+            r = np.array(pool.map(_live, [(a.family, i, a.live_seconds) for i in runs]))
+            r = r.reshape(a.runs, 2, -1, 3)
+            for row, what in enumerate(("every update", "anchored updates")):
+                tot = r[:, row].sum(axis=0)
+                per_run = r[:, row, :, 0].sum(axis=1) / np.maximum(r[:, row, :, 1].sum(axis=1), 1)
+                bins = ", ".join(
+                    f"{LIVE_SETTLE_S + 5 * k:g}–{LIVE_SETTLE_S + 5 * (k + 1):g} s {b[0] / b[1]:.2f} "
+                    f"(Mahalanobis² {b[2] / b[1]:.2f})"
+                    for k, b in enumerate(tot)
+                    if b[1]
+                )
+                print(
+                    f"{a.family}, {a.runs} runs, {what}: coverage {tot[:, 0].sum() / tot[:, 1].sum():.2f}; "
+                    f"by time {bins}; runs covered in under half their updates {np.mean(per_run < 0.5):.2f}"
+                )
         elif a.probe == "batch":
-            r = np.array(pool.map(_batch, [(a.family, i, a.tau_fixed) for i in range(a.runs)]))
+            r = np.array(pool.map(_batch, [(a.family, i, a.tau_fixed) for i in runs]))
             print(
                 f"{a.family}, {a.runs} runs: RMS {np.sqrt(r[:, 0].mean()):.4f} mm, coverage "
                 f"{np.mean(r[:, 1] <= CHI2_3_95):.2f}, mean Mahalanobis² {r[:, 1].mean():.2f}; learned noise "
@@ -279,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.max(r[:, 11]):g}"
             )
         elif a.probe == "gate":
-            r = np.array(pool.map(_gate, [(a.family, i, False) for i in range(a.runs)]))
+            r = np.array(pool.map(_gate, [(a.family, i, False) for i in runs]))
             rms = np.sqrt(r[:, :4].mean(axis=0))
             print(
                 f"{a.family}, {a.runs} runs: RMS {rms[0]:.4f} mm, on the plain solver's kept poses "
@@ -290,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         elif a.probe == "plain":
             constants = [float(c) for c in a.plain_c.split(",") if c]
-            r = np.array(pool.map(_plain, [(a.family, i, constants) for i in range(a.runs)]))
+            r = np.array(pool.map(_plain, [(a.family, i, constants) for i in runs]))
             names = ["plain", "plain without its gate", *(f"plain at c {c:g}" for c in constants)]
             parts = []
             for name, col in zip(names, r[:, 1:].T, strict=True):
@@ -304,13 +422,13 @@ def main(argv: list[str] | None = None) -> int:
                 + "; ".join(parts)
             )
         elif a.probe == "tip":
-            m2 = np.array(pool.map(_tip, range(a.runs)))
+            m2 = np.array(pool.map(_tip, runs))
             print(
                 f"tip-error without the tip covariance, {a.runs} runs: coverage {np.mean(m2 <= CHI2_3_95):.2f}, "
                 f"mean Mahalanobis² {m2.mean():.1f}"
             )
         else:
-            r = np.array(pool.map(_eiv, [(a.family, i, a.tau_fixed) for i in range(a.runs)]))
+            r = np.array(pool.map(_eiv, [(a.family, i, a.tau_fixed) for i in runs]))
             e, s, p = r[:, :3], r[:, 3:6], r[:, 6:9]
             tau_err_ms = 1e3 * r[:, 9:11]
             # Paired by run: seedloc's squared error less the plain solver's, with its standard error.
