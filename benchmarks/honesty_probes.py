@@ -1,7 +1,7 @@
 """Follow-up probes of the honesty benchmark's families (docs/benchmarks.md, issue 12), on its own seeds:
 
     .venv/bin/python -m benchmarks.honesty_probes prefix --family drift --runs 50 --spans 15,30,60
-    .venv/bin/python -m benchmarks.honesty_probes live --family drift --runs 150
+    .venv/bin/python -m benchmarks.honesty_probes live --family drift --runs 150 [--range-offset-sd 0.2]
     .venv/bin/python -m benchmarks.honesty_probes driftless --runs 150 --spans 10,15,30
     .venv/bin/python -m benchmarks.honesty_probes tip --runs 50
     .venv/bin/python -m benchmarks.honesty_probes gate --family outliers --runs 150 [--no-stream-outliers]
@@ -12,7 +12,8 @@
     .venv/bin/python -m benchmarks.honesty_probes plain --family student-t --runs 150 --plain-c 1.5,4
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
-  Mahalanobis². What the live filter adopts at those times.
+  Mahalanobis², median r95. What the live filter adopts at those times. With --range-offset-sd (here and
+  in live) the run carries that budget for an offset of its ranges (solve.with_range_offset).
 - driftless: the drift family's batch on each acquisition's first N seconds (--spans), with its drift and
   without it (taken out of the same distances): coverage of each, how far the drift moves the seed against
   how much it widens the covariance, by terciles of the drift's mean over the span. A drift whose mean over
@@ -75,9 +76,10 @@ def _run(family: str, index: int) -> Run:
     return generate(family, np.random.default_rng(_run_seed(family, index)), 60.0)
 
 
-def _prefix(args: tuple[str, int, list[float]]) -> list[float]:
-    family, index, spans = args
+def _prefix(args: tuple[str, int, list[float], float]) -> list[float]:
+    family, index, spans, offset_sd = args
     run = _run(family, index)
+    tip_cov = solve.with_range_offset(_tip_cov(run), run.tip_in_use_mm, offset_sd)
     poses, dists = run.pose_track(), run.distance_track()
     t0 = float(min(poses.t_s[0], dists.t_s[0]))
     out = []
@@ -85,10 +87,9 @@ def _prefix(args: tuple[str, int, list[float]]) -> list[float]:
         pm, dm = poses.t_s <= t0 + span, dists.t_s <= t0 + span
         p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
         d = DistanceTrack(dists.t_s[dm], dists.d_mm[dm])
-        sol = solve.localize(
-            p, d, run.tip_in_use_mm, solve.SolveOptions(spec=run.configured, time_offset_s=None)
-        )
-        out.append(_mahalanobis2(sol.seed_mm - run.seed_mm, sol.covariance_mm2))
+        opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tip_cov_mm2=tip_cov)
+        sol = solve.localize(p, d, run.tip_in_use_mm, opts)
+        out += [_mahalanobis2(sol.seed_mm - run.seed_mm, sol.covariance_mm2), sol.r95_mm]
     return out
 
 
@@ -121,10 +122,10 @@ def _driftless(args: tuple[str, int, list[float]]) -> list[float]:
     return out
 
 
-def _live(args: tuple[str, int, float]) -> list[float]:
+def _live(args: tuple[str, int, float, float]) -> list[float]:
     """Per 5-s bin after LIVE_SETTLE_S: updates inside the 95 % ellipsoid, updates, their summed
     Mahalanobis²; then the same for the anchored updates alone (the anchor's own seed and covariance)."""
-    family, index, seconds = args
+    family, index, seconds, offset_sd = args
     run = _run(family, index)
     poses, dists = run.pose_track(), run.distance_track()
     t0 = float(min(poses.t_s[0], dists.t_s[0]))
@@ -134,7 +135,7 @@ def _live(args: tuple[str, int, float]) -> list[float]:
         tip_mm=(float(t[0]), float(t[1]), float(t[2])),
         spec=run.configured,
         time_offset_s=run.configured_tau_s,
-        tip_cov_mm2=_tip_cov(run),
+        tip_cov_mm2=solve.with_range_offset(_tip_cov(run), t, offset_sd),
     )
     ests = replay_live(
         PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm]),
@@ -321,6 +322,13 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="eiv, batch: τ fixed at the run's true value instead of solved",
     )
+    ap.add_argument(
+        "--range-offset-sd",
+        type=float,
+        default=0.0,
+        help="prefix, live: a range-offset budget in mm configured with the run (seedloc solve "
+        "--range-offset-sd), as a user who measured the probe's drift on the bench would",
+    )
     ap.add_argument("--linear", action="store_true", help="eiv: linear tip interpolation only")
     ap.add_argument("--no-noise-learning", action="store_true", help="eiv: the configured noise only")
     ap.add_argument(
@@ -345,11 +353,12 @@ def main(argv: list[str] | None = None) -> int:
     with multiprocessing.get_context("fork").Pool(a.jobs) as pool:
         if a.probe == "prefix":
             spans = [float(s) for s in a.spans.split(",")]
-            m2 = np.array(pool.map(_prefix, [(a.family, i, spans) for i in runs]))
+            r = np.array(pool.map(_prefix, [(a.family, i, spans, a.range_offset_sd) for i in runs]))
             for k, span in enumerate(spans):
+                m2, r95 = r[:, 2 * k], r[:, 2 * k + 1]
                 print(
-                    f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2[:, k] <= CHI2_3_95):.2f}, "
-                    f"mean Mahalanobis² {m2[:, k].mean():.2f}"
+                    f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2 <= CHI2_3_95):.2f}, "
+                    f"mean Mahalanobis² {m2.mean():.2f}, median r95 {np.median(r95):.3f} mm"
                 )
         elif a.probe == "driftless":
             spans = [float(s) for s in a.spans.split(",")]
@@ -370,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"terciles: {terciles}"
                 )
         elif a.probe == "live":
-            r = np.array(pool.map(_live, [(a.family, i, a.live_seconds) for i in runs]))
+            r = np.array(pool.map(_live, [(a.family, i, a.live_seconds, a.range_offset_sd) for i in runs]))
             r = r.reshape(a.runs, 2, -1, 3)
             for row, what in enumerate(("every update", "anchored updates")):
                 tot = r[:, row].sum(axis=0)

@@ -107,6 +107,27 @@ def tip_cov_rows(c: object) -> tuple[tuple[float, float, float], ...]:
     return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
 
 
+def with_range_offset(
+    tip_cov_mm2: object | None, tip_mm: object, sd_mm: float
+) -> tuple[tuple[float, float, float], ...] | None:
+    """The tip's covariance (None: an exact tip) with a range-offset budget of sd_mm along the tip's axis.
+
+    An offset of every range that stays nearly constant over the data (a probe's bias left after its
+    calibration, a slow drift of its readings) is, to first order, a seed shift along the mean line of
+    sight: the fit takes it up and no residual shows it (docs/benchmarks.md, drift). So does a tip error
+    along the probe axis, which is how the budget is carried: the seed's covariance then counts it as it
+    counts the tip's uncertainty. Only a bench measurement can say how large it is.
+    """
+    if not (np.isfinite(sd_mm) and sd_mm >= 0):
+        raise ValueError(f"the range offset's sd must be a finite number of mm >= 0, got {sd_mm!r}")
+    if sd_mm == 0:
+        return None if tip_cov_mm2 is None else tip_cov_rows(tip_cov_mm2)
+    tip = np.asarray(tip_mm, dtype=float)
+    axis = tip / max(float(np.linalg.norm(tip)), 1e-9)
+    base = np.zeros((3, 3)) if tip_cov_mm2 is None else check_tip_covariance(tip_cov_mm2)
+    return tip_cov_rows(base + sd_mm**2 * np.outer(axis, axis))
+
+
 def _whitener(cov: FloatArray, floor_mm: float = 1e-4) -> FloatArray:
     """W with Wᵀ W = cov⁻¹: a prior's rows. A direction the covariance calls exact is held to floor_mm."""
     w, v = np.linalg.eigh(0.5 * (cov + cov.T))

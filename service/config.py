@@ -58,6 +58,9 @@ class EstimatorSettings:
     mode: str = "localize"
     stop_r95_mm: float = 1.0
     frame: str = "tracker"
+    # A budget (sd) for an offset of the distances that stays nearly constant over a session: the probe's
+    # bias after its calibration, a slow drift, from a bench test (solve.with_range_offset).
+    range_offset_sd_mm: float = 0.0
 
     def noise_spec(self) -> NoiseSpec:
         """The configured noise: the tracker grade's pose noise, with this distance σ."""
@@ -338,6 +341,7 @@ def _estimator(where: str, table: Any) -> EstimatorSettings:
         mode=e.choice("mode", "localize", _MODES),
         stop_r95_mm=e.number("stop_r95_mm", 1.0, 0.01, 50.0),
         frame=e.get("frame", str, "tracker"),
+        range_offset_sd_mm=e.number("range_offset_sd_mm", 0.0, 0.0, 5.0),
     )
     e.finish()
     return est

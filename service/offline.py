@@ -118,6 +118,16 @@ def add_parsers(sub: Any) -> None:
     tip.add_argument("--tip", type=Path, help="tip JSON written by `seedloc calibrate-tip`")
     tip.add_argument("--tip-mm", help="tip in the marker frame as x,y,z (mm)")
     s.add_argument(
+        "--range-offset-sd",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="a budget (sd, mm) for an offset of the distance readings that stays nearly constant over the "
+        "acquisition: the probe's bias left after its calibration, a slow drift, as measured on the bench. "
+        "The data cannot show such an offset (the fit takes it as a seed shift), so only this counts it in "
+        "the covariance; default 0 (none)",
+    )
+    s.add_argument(
         "--baseline", action="store_true", help="also report the published baseline solver's answer"
     )
     s.add_argument("--live", action="store_true", help="also run the live filter over the acquisition")
@@ -155,7 +165,7 @@ def _options(
     args: argparse.Namespace,
     tau: float | None,
     tau_prior_s: float = 0.0,
-    tip_cov_mm2: np.ndarray | None = None,
+    tip_cov_mm2: object | None = None,
 ) -> solve.SolveOptions:
     return solve.SolveOptions(
         spec=_spec(args),
@@ -182,11 +192,16 @@ def cmd_solve(args: argparse.Namespace) -> int:
         tip = _parse_vec3(args.tip_mm, "--tip-mm")
     tau = _time_offset(args.time_offset)
     try:
-        sol = solve.localize(poses, dists, tip, _options(args, tau, tip_tau or 0.0, tip_cov))
+        cov_rows = solve.with_range_offset(tip_cov, tip, args.range_offset_sd)
+    except ValueError as exc:
+        raise UserError(f"--range-offset-sd: {exc}") from None
+    try:
+        sol = solve.localize(poses, dists, tip, _options(args, tau, tip_tau or 0.0, cov_rows))
     except solve.SolveError as exc:
         raise UserError(str(exc)) from None
     out: dict[str, Any] = sol.as_dict()
     out["frame"] = "tracker"
+    out["range_offset_sd_mm"] = args.range_offset_sd
     if args.baseline:
         try:
             b = solve.baseline_localize(poses, dists, tip)
@@ -196,7 +211,9 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if args.live:
         from seedloc.service.livetrace import run_live
 
-        out["live"] = run_live(poses, dists, tip, _options(args, sol.time_offset_s, 0.0, tip_cov), args.trace)
+        out["live"] = run_live(
+            poses, dists, tip, _options(args, sol.time_offset_s, 0.0, cov_rows), args.trace
+        )
     print(json.dumps(out, indent=2))
     return 0
 

@@ -452,7 +452,7 @@ class Pipeline:
                     tip_mm=self.calibration.tip_mm,
                     spec=self.spec,
                     time_offset_s=self.calibration.time_offset_s,
-                    tip_cov_mm2=self.calibration.tip_cov_mm2,
+                    tip_cov_mm2=self._tip_cov(),
                     tracking=state is State.TRACKING,
                     stop_rule=quality.StopRule(r95_mm=self.cfg.estimator.stop_r95_mm),
                 ),
@@ -460,6 +460,12 @@ class Pipeline:
                 self._adopt_at(),
             )
         self.message = MESSAGES[state]
+
+    def _tip_cov(self) -> tuple[tuple[float, float, float], ...] | None:
+        """The tip's covariance with the configured range-offset budget along its axis."""
+        assert self.calibration is not None
+        cal, sd = self.calibration, self.cfg.estimator.range_offset_sd_mm
+        return solve.with_range_offset(cal.tip_cov_mm2, cal.tip_mm, sd)
 
     def _adopt_at(self) -> frozenset[int] | None:
         """The recorded adoptions as a new filter counts its estimates: its first gets seq + 1."""
@@ -508,9 +514,7 @@ class Pipeline:
     def _calibrate_time(self, host_ns: int) -> tuple[dict[str, Any], list[Output]]:
         assert self.calibration is not None
         poses, dists = self._tracks()
-        opts = solve.SolveOptions(
-            spec=self.spec, time_offset_s=None, tip_cov_mm2=self.calibration.tip_cov_mm2
-        )
+        opts = solve.SolveOptions(spec=self.spec, time_offset_s=None, tip_cov_mm2=self._tip_cov())
         try:
             sol = solve.localize(poses, dists, np.asarray(self.calibration.tip_mm), opts)
         except (solve.SolveError, ValueError) as exc:

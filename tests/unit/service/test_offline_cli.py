@@ -6,6 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from seedloc.estimator.sync import DistanceTrack
+from seedloc.service import interchange
 from seedloc.service.calibration_detail import load_detail
 from seedloc.service.cli import main
 
@@ -93,6 +95,41 @@ def test_the_tip_file_s_covariance_is_counted_and_checked(s1, tmp_path, capsys):
     tip_file.write_text(json.dumps(cal))
     assert main(_solve(s1, "--tip", str(tip_file), "--time-offset", "0")) == 2
     assert "tip_covariance_mm2: tip covariance must be a 3×3 matrix" in capsys.readouterr().err
+
+
+def test_a_range_offset_the_data_cannot_show_is_counted_by_its_budget(s1, tmp_path, capsys):
+    """A constant 0.4-mm offset of every distance moves the seed out of its ellipsoid. With
+    --range-offset-sd 0.4 (the budget a bench test would give) the offset is carried along the tip's axis,
+    where the readings of a tilting probe tell it from a seed shift (reference/estimation.md: a fitted tip
+    absorbs a range bias): the seed comes back, inside its ellipsoid. A budget that is no sd is refused,
+    naming the option."""
+    dists = interchange.read_distances(s1 / "distances.csv")
+    (tmp_path / "poses.csv").write_bytes((s1 / "poses.csv").read_bytes())
+    interchange.write_distances(tmp_path / "distances.csv", DistanceTrack(dists.t_s, dists.d_mm + 0.4))
+    truth = np.asarray(json.loads((s1 / "truth.json").read_text())["seed_mm"])
+
+    def m2(out: dict) -> float:
+        err = np.subtract(out["seed_mm"], truth)
+        return float(err @ np.linalg.solve(out["covariance_mm2"], err))
+
+    capsys.readouterr()
+    assert main(_solve(tmp_path, "--tip-mm", "5,-8,150", "--time-offset", "0")) == 0
+    without = json.loads(capsys.readouterr().out)
+    assert (
+        main(_solve(tmp_path, "--tip-mm", "5,-8,150", "--time-offset", "0", "--range-offset-sd", "0.4")) == 0
+    )
+    budget = json.loads(capsys.readouterr().out)
+    assert without["range_offset_sd_mm"] == 0.0 and budget["range_offset_sd_mm"] == 0.4
+    assert m2(without) > 20.0  # confidently wrong
+    assert m2(budget) < 7.81  # inside the 95 % ellipsoid
+    assert np.linalg.norm(np.subtract(budget["seed_mm"], truth)) < 0.3 * np.linalg.norm(
+        np.subtract(without["seed_mm"], truth)
+    )
+    assert main(_solve(s1, "--tip-mm", "5,-8,150", "--range-offset-sd", "-1")) == 2
+    assert (
+        "--range-offset-sd: the range offset's sd must be a finite number of mm >= 0"
+        in capsys.readouterr().err
+    )
 
 
 def _write(path: Path, text: str) -> Path:

@@ -14,7 +14,7 @@ from jsonschema import Draft202012Validator
 
 from seedloc.drivers.scene import Scene, scenario
 from seedloc.estimator.geometry import quat_to_matrix_one
-from seedloc.service.config import parse_config
+from seedloc.service.config import ConfigError, parse_config
 from seedloc.service.pipeline import Calibration, Command, CommandError, Pipeline, parse_command
 
 SCHEMA_BY_KEY = {
@@ -205,6 +205,21 @@ def test_the_calibrated_tip_s_covariance_goes_to_the_live_filter() -> None:
     p = Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
     assert p.live is not None and p.live.cfg.tip_cov_mm2 == cov
     assert pipeline((5.0, -8.0, 150.0)).live.cfg.tip_cov_mm2 is None  # a configured tip: taken as exact
+
+
+def test_the_configured_range_offset_budget_goes_along_the_tip_axis() -> None:
+    """estimator.range_offset_sd_mm adds its variance along the tip's axis, on top of the tip's own
+    covariance, for the live filter and the time calibration alike; out of range it is refused."""
+    tip = (0.0, 0.0, 150.0)
+    cfg = parse_config(
+        {"node": {"name": "t"}, "recording": {"enabled": False}, "estimator": {"range_offset_sd_mm": 0.3}}
+    )
+    cal = Calibration(tip, 0.0, "test", {"tip_covariance_mm2": (0.01 * np.eye(3)).tolist()})
+    p = Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
+    assert p.live is not None
+    np.testing.assert_allclose(p.live.cfg.tip_cov_mm2, np.diag([0.01, 0.01, 0.01 + 0.09]))
+    with pytest.raises(ConfigError, match=r"estimator.range_offset_sd_mm = -0.1 is out of range"):
+        parse_config({"node": {"name": "t"}, "estimator": {"range_offset_sd_mm": -0.1}})
 
 
 def test_the_published_tip_is_the_tip_the_estimate_uses() -> None:

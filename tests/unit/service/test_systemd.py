@@ -590,6 +590,7 @@ def test_example_config_has_exactly_the_loader_keys() -> None:
             "time_offset_s": 0.0,
             "mode": "localize",
             "stop_r95_mm": 1.0,
+            "range_offset_sd_mm": 0.0,
         },
         "latency": {"tracker_s": 0.0, "probe_s": 0.0, "camera_s": 0.0},
         "recording": {"enabled": True, "dir": "", "rotate_s": 3600},
