@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from seedloc.estimator.sync import DistanceTrack
+from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service import interchange
 from seedloc.service.calibration_detail import load_detail
 from seedloc.service.cli import main
@@ -103,9 +103,12 @@ def test_a_range_offset_the_data_cannot_show_is_counted_by_its_budget(s1, tmp_pa
     where the readings of a tilting probe tell it from a seed shift (reference/estimation.md: a fitted tip
     absorbs a range bias): the seed comes back, inside its ellipsoid. A budget that is no sd is refused,
     naming the option."""
-    dists = interchange.read_distances(s1 / "distances.csv")
-    (tmp_path / "poses.csv").write_bytes((s1 / "poses.csv").read_bytes())
-    interchange.write_distances(tmp_path / "distances.csv", DistanceTrack(dists.t_s, dists.d_mm + 0.4))
+    poses, dists = interchange.read_poses(s1 / "poses.csv"), interchange.read_distances(s1 / "distances.csv")
+    p, d = poses.t_s < poses.t_s[0] + 30.0, dists.t_s < poses.t_s[0] + 30.0  # enough, and quicker
+    interchange.write_poses(
+        tmp_path / "poses.csv", PoseTrack(poses.t_s[p], poses.q_wxyz[p], poses.p_mm[p], poses.valid[p])
+    )
+    interchange.write_distances(tmp_path / "distances.csv", DistanceTrack(dists.t_s[d], dists.d_mm[d] + 0.4))
     truth = np.asarray(json.loads((s1 / "truth.json").read_text())["seed_mm"])
 
     def m2(out: dict) -> float:
