@@ -12,7 +12,7 @@
     .venv/bin/python -m benchmarks.honesty_probes plain --family student-t --runs 150 --plain-c 1.5,4
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
-  Mahalanobis², median r95. What the live filter adopts at those times. With --range-offset-sd (here and
+  Mahalanobis², median r95, RMS error. What the live filter adopts at those times. With --range-offset-sd (here and
   in live) the run carries that budget for an offset of its ranges (solve.with_range_offset).
 - driftless: the drift family's batch on each acquisition's first N seconds (--spans), with its drift and
   without it (taken out of the same distances): coverage of each, how far the drift moves the seed against
@@ -89,7 +89,8 @@ def _prefix(args: tuple[str, int, list[float], float]) -> list[float]:
         d = DistanceTrack(dists.t_s[dm], dists.d_mm[dm])
         opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tip_cov_mm2=tip_cov)
         sol = solve.localize(p, d, run.tip_in_use_mm, opts)
-        out += [_mahalanobis2(sol.seed_mm - run.seed_mm, sol.covariance_mm2), sol.r95_mm]
+        e = sol.seed_mm - run.seed_mm
+        out += [_mahalanobis2(e, sol.covariance_mm2), sol.r95_mm, float(e @ e)]
     return out
 
 
@@ -355,10 +356,11 @@ def main(argv: list[str] | None = None) -> int:
             spans = [float(s) for s in a.spans.split(",")]
             r = np.array(pool.map(_prefix, [(a.family, i, spans, a.range_offset_sd) for i in runs]))
             for k, span in enumerate(spans):
-                m2, r95 = r[:, 2 * k], r[:, 2 * k + 1]
+                m2, r95, e2 = r[:, 3 * k], r[:, 3 * k + 1], r[:, 3 * k + 2]
                 print(
                     f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2 <= CHI2_3_95):.2f}, "
-                    f"mean Mahalanobis² {m2.mean():.2f}, median r95 {np.median(r95):.3f} mm"
+                    f"mean Mahalanobis² {m2.mean():.2f}, median r95 {np.median(r95):.3f} mm, RMS "
+                    f"{np.sqrt(e2.mean()):.4f} mm"
                 )
         elif a.probe == "driftless":
             spans = [float(s) for s in a.spans.split(",")]
