@@ -48,7 +48,9 @@
 - plain: the reference itself. seedloc's batch (as the benchmark runs it) and the plain solver as the
   benchmark runs it, without its per-pose gate, and with the gate at each Cauchy constant of --plain-c
   (robust sd): RMS of each, and each one's squared error less seedloc's, paired by run, with its standard
-  error (positive: seedloc the more accurate). Where the plain solver's edge comes from.
+  error (positive: seedloc the more accurate). Where the plain solver's edge comes from. Last, seedloc
+  with the tip interpolated on the line between its two poses instead of the cubic through four
+  (sync.CUBIC_MAX_SPAN 0), paired the same way.
 """
 
 from __future__ import annotations
@@ -294,6 +296,11 @@ def _plain(args: tuple[str, int, list[float]]) -> list[float]:
     seeds = [solve.localize(poses, dists, tip, opts).seed_mm, plain_solve(poses, dists, tip)["seed_mm"]]
     seeds.append(plain_solve(poses, dists, tip, gate=False)["seed_mm"])
     seeds += [plain_solve(poses, dists, tip, c_sd=c)["seed_mm"] for c in constants]
+    cubic, sync.CUBIC_MAX_SPAN = sync.CUBIC_MAX_SPAN, 0.0  # seedloc with the line, for this solve only
+    try:
+        seeds.append(solve.localize(poses, dists, tip, opts).seed_mm)
+    finally:
+        sync.CUBIC_MAX_SPAN = cubic
     return [float(np.sum((x - run.seed_mm) ** 2)) for x in seeds]
 
 
@@ -420,7 +427,12 @@ def main(argv: list[str] | None = None) -> int:
         elif a.probe == "plain":
             constants = [float(c) for c in a.plain_c.split(",") if c]
             r = np.array(pool.map(_plain, [(a.family, i, constants) for i in runs]))
-            names = ["plain", "plain without its gate", *(f"plain at c {c:g}" for c in constants)]
+            names = [
+                "plain",
+                "plain without its gate",
+                *(f"plain at c {c:g}" for c in constants),
+                "seedloc with linear tip interpolation",
+            ]
             parts = []
             for name, col in zip(names, r[:, 1:].T, strict=True):
                 d2 = col - r[:, 0]
