@@ -596,6 +596,7 @@ class Pipeline:
             "message": self.message,
             "calibration": None if self.calibration is None else self.calibration.as_dict(),
             "tip_in_use_mm": None if tip is None else tip.tolist(),
+            "range_offset_sd_mm": self.cfg.estimator.range_offset_sd_mm,
             "buffered": {"poses": len(self._poses), "distances": len(self._dists)},
             "samples": {
                 "poses": self.n_poses,

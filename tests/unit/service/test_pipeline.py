@@ -218,6 +218,7 @@ def test_the_configured_range_offset_budget_goes_along_the_tip_axis() -> None:
     p = Pipeline(cfg, cal, wall_offset_s=1.7e9, state_dir=None)
     assert p.live is not None
     np.testing.assert_allclose(p.live.cfg.tip_cov_mm2, np.diag([0.01, 0.01, 0.01 + 0.09]))
+    assert p.status()["range_offset_sd_mm"] == 0.3  # the cart shows the budget in use
     with pytest.raises(ConfigError, match=r"estimator.range_offset_sd_mm = -0.1 is out of range"):
         parse_config({"node": {"name": "t"}, "estimator": {"range_offset_sd_mm": -0.1}})
 
