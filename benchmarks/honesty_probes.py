@@ -12,8 +12,8 @@
     .venv/bin/python -m benchmarks.honesty_probes plain --family student-t --runs 150 --plain-c 1.5,4
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
-  Mahalanobis², median r95, RMS error. What the live filter adopts at those times. With --range-offset-sd (here and
-  in live) the run carries that budget for an offset of its ranges (solve.with_range_offset).
+  Mahalanobis², median r95, RMS error. What the live filter adopts at those times. With --range-offset-sd
+  (here and in live) the run carries that budget for an offset of its ranges (solve.with_range_offset).
 - driftless: the drift family's batch on each acquisition's first N seconds (--spans), with its drift and
   without it (taken out of the same distances): coverage of each, how far the drift moves the seed against
   how much it widens the covariance, by terciles of the drift's mean over the span. A drift whose mean over
