@@ -113,10 +113,11 @@ def with_range_offset(
     """The tip's covariance (None: an exact tip) with a range-offset budget of sd_mm along the tip's axis.
 
     An offset of every range that stays nearly constant over the data (a probe's bias left after its
-    calibration, a slow drift of its readings) is, to first order, a seed shift along the mean line of
-    sight: the fit takes it up and no residual shows it (docs/benchmarks.md, drift). So does a tip error
-    along the probe axis, which is how the budget is carried: the seed's covariance then counts it as it
-    counts the tip's uncertainty. Only a bench measurement can say how large it is.
+    calibration, a slow drift of its readings) is, with the tip fixed, to first order a seed shift along
+    the mean line of sight: the fit takes it up and no residual shows it (docs/benchmarks.md, drift). A tip
+    error along the probe axis changes every range by about as much, which is how the budget is carried:
+    the seed's covariance then counts it as it counts the tip's uncertainty, and the readings of a tilting
+    probe tell part of it from a seed shift. Only a bench measurement can say how large it is.
     """
     if not (np.isfinite(sd_mm) and sd_mm >= 0):
         raise ValueError(f"the range offset's sd must be a finite number of mm >= 0, got {sd_mm!r}")

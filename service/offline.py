@@ -124,8 +124,8 @@ def add_parsers(sub: Any) -> None:
         metavar="MM",
         help="a budget (sd, mm) for an offset of the distance readings that stays nearly constant over the "
         "acquisition: the probe's bias left after its calibration, a slow drift, as measured on the bench. "
-        "The data cannot show such an offset (the fit takes it as a seed shift), so only this counts it in "
-        "the covariance; default 0 (none)",
+        "With the tip fixed the data cannot show such an offset (the fit takes it as a seed shift); this "
+        "carries it as the tip's uncertainty along its axis, so the covariance counts it; default 0 (none)",
     )
     s.add_argument(
         "--baseline", action="store_true", help="also report the published baseline solver's answer"
