@@ -126,19 +126,31 @@ def _tip_cov(run: Run) -> tuple[tuple[float, float, float], ...] | None:
     return None if run.tip_cov_mm2 is None else solve.tip_cov_rows(run.tip_cov_mm2)
 
 
-def _evaluate_live(run: Run, poses: PoseTrack, dists: DistanceTrack, seconds: float) -> dict[str, Any]:
+def first_seconds(
+    poses: PoseTrack, dists: DistanceTrack, seconds: float
+) -> tuple[PoseTrack, DistanceTrack, float]:
+    """Both streams up to `seconds` after the earlier of their first stamps, and that stamp."""
     t_start = float(min(poses.t_s[0], dists.t_s[0]))
     pm = poses.t_s <= t_start + seconds
     dm = dists.t_s <= t_start + seconds
     p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
-    d = DistanceTrack(dists.t_s[dm], dists.d_mm[dm])
+    return p, DistanceTrack(dists.t_s[dm], dists.d_mm[dm]), t_start
+
+
+def live_config(run: Run, tip_cov_mm2: tuple[tuple[float, float, float], ...] | None) -> LiveConfig:
+    """The live filter as the user configures it for the run: the tip in use, the configured noise and τ."""
     t = run.tip_in_use_mm
-    cfg = LiveConfig(
+    return LiveConfig(
         tip_mm=(float(t[0]), float(t[1]), float(t[2])),
         spec=run.configured,
         time_offset_s=run.configured_tau_s,
-        tip_cov_mm2=_tip_cov(run),
+        tip_cov_mm2=tip_cov_mm2,
     )
+
+
+def _evaluate_live(run: Run, poses: PoseTrack, dists: DistanceTrack, seconds: float) -> dict[str, Any]:
+    p, d, t_start = first_seconds(poses, dists, seconds)
+    cfg = live_config(run, _tip_cov(run))
     t0 = time.perf_counter()
     ests = replay_live(p, d, cfg)
     dt = time.perf_counter() - t0

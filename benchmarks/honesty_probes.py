@@ -63,9 +63,16 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.honesty import LIVE_SETTLE_S, _mahalanobis2, _run_seed, _tip_cov, machine
+from benchmarks.honesty import (
+    LIVE_SETTLE_S,
+    _mahalanobis2,
+    _run_seed,
+    _tip_cov,
+    first_seconds,
+    live_config,
+    machine,
+)
 from seedloc.estimator import quality, solve, sync
-from seedloc.estimator.live import LiveConfig
 from seedloc.estimator.sync import DistanceTrack, PoseTrack
 from seedloc.service.livetrace import replay_live
 from testkit.acquisition import Run, generate
@@ -82,13 +89,9 @@ def _prefix(args: tuple[str, int, list[float], float]) -> list[float]:
     family, index, spans, offset_sd = args
     run = _run(family, index)
     tip_cov = solve.with_range_offset(_tip_cov(run), run.tip_in_use_mm, offset_sd)
-    poses, dists = run.pose_track(), run.distance_track()
-    t0 = float(min(poses.t_s[0], dists.t_s[0]))
     out = []
     for span in spans:
-        pm, dm = poses.t_s <= t0 + span, dists.t_s <= t0 + span
-        p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
-        d = DistanceTrack(dists.t_s[dm], dists.d_mm[dm])
+        p, d, _ = first_seconds(run.pose_track(), run.distance_track(), span)
         opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tip_cov_mm2=tip_cov)
         sol = solve.localize(p, d, run.tip_in_use_mm, opts)
         e = sol.seed_mm - run.seed_mm
@@ -103,24 +106,17 @@ def _driftless(args: tuple[str, int, list[float]]) -> list[float]:
     family, index, spans = args
     run = _run(family, index)
     poses, dists = run.pose_track(), run.distance_track()
-    t0 = float(min(poses.t_s[0], dists.t_s[0]))
+    driftless = DistanceTrack(dists.t_s, dists.d_mm - run.drift_mm)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
     out: list[float] = []
     for span in spans:
-        pm, dm = poses.t_s <= t0 + span, dists.t_s <= t0 + span
-        p = PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm])
-        sols = [
-            solve.localize(
-                p,
-                DistanceTrack(dists.t_s[dm], d[dm]),
-                run.tip_in_use_mm,
-                solve.SolveOptions(spec=run.configured, time_offset_s=None),
-            )
-            for d in (dists.d_mm, dists.d_mm - run.drift_mm)
-        ]
+        p, d, _ = first_seconds(poses, dists, span)
+        d0 = first_seconds(poses, driftless, span)[1]
+        sols = [solve.localize(p, x, run.tip_in_use_mm, opts) for x in (d, d0)]
         m2 = [_mahalanobis2(s.seed_mm - run.seed_mm, s.covariance_mm2) for s in sols]
         shift = sols[0].seed_mm - sols[1].seed_mm
         added = float(np.trace(sols[0].covariance_mm2 - sols[1].covariance_mm2))
-        drift = run.drift_mm[dm][np.isfinite(dists.d_mm[dm])]
+        drift = run.drift_mm[: len(d)][np.isfinite(d.d_mm)]
         out += [*m2, float(shift @ shift), added, float(np.mean(drift)), float(np.std(drift))]
     return out
 
@@ -130,21 +126,9 @@ def _live(args: tuple[str, int, float, float]) -> list[float]:
     Mahalanobis²; then the same for the anchored updates alone (the anchor's own seed and covariance)."""
     family, index, seconds, offset_sd = args
     run = _run(family, index)
-    poses, dists = run.pose_track(), run.distance_track()
-    t0 = float(min(poses.t_s[0], dists.t_s[0]))
-    pm, dm = poses.t_s <= t0 + seconds, dists.t_s <= t0 + seconds
-    t = run.tip_in_use_mm
-    cfg = LiveConfig(
-        tip_mm=(float(t[0]), float(t[1]), float(t[2])),
-        spec=run.configured,
-        time_offset_s=run.configured_tau_s,
-        tip_cov_mm2=solve.with_range_offset(_tip_cov(run), t, offset_sd),
-    )
-    ests = replay_live(
-        PoseTrack(poses.t_s[pm], poses.q_wxyz[pm], poses.p_mm[pm], poses.valid[pm]),
-        DistanceTrack(dists.t_s[dm], dists.d_mm[dm]),
-        cfg,
-    )
+    p, d, t0 = first_seconds(run.pose_track(), run.distance_track(), seconds)
+    tip_cov = solve.with_range_offset(_tip_cov(run), run.tip_in_use_mm, offset_sd)
+    ests = replay_live(p, d, live_config(run, tip_cov))
     bins = np.arange(LIVE_SETTLE_S, seconds + 1e-9, 5.0)
     out = np.zeros((2, len(bins) - 1, 3))
     for e in ests:
@@ -307,7 +291,7 @@ def _plain(args: tuple[str, int, list[float]]) -> list[float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("probe", choices=("prefix", "driftless", "live", "tip", "eiv", "batch", "gate", "plain"))
-    ap.add_argument("--family", default="drift", help="honesty family (prefix, eiv; default drift)")
+    ap.add_argument("--family", default="drift", help="honesty family (every probe but tip; default drift)")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument(
         "--first",
