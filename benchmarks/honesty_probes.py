@@ -10,7 +10,6 @@
     .venv/bin/python -m benchmarks.honesty_probes batch --family drift --runs 50 [--noise-prior-sd 3]
         [--rotation-prior-weight 0.33] [--tau-fixed] [--witness-weight 2] [--in-line-chi2 0] [--tuning 2.385]
     .venv/bin/python -m benchmarks.honesty_probes plain --family student-t --runs 150 --plain-c 1.5,4
-    .venv/bin/python -m benchmarks.honesty_probes curvature --family shared-pose --runs 150
 
 - prefix: the batch (τ solved) on each acquisition's first N seconds: coverage of its 95 % ellipsoid, mean
   Mahalanobis², median r95, RMS error. What the live filter adopts at those times. With --range-offset-sd
@@ -50,12 +49,8 @@
   benchmark runs it, without its per-pose gate, and with the gate at each Cauchy constant of --plain-c
   (robust sd): RMS of each, and each one's squared error less seedloc's, paired by run, with its standard
   error (positive: seedloc the more accurate). Where the plain solver's edge comes from. Last, seedloc
-  with the tip interpolated on the line between its two poses (sync.CUBIC_MAX_SPAN 0) and on the cubic
-  through four wherever they allow (sync.CUBIC_MIN_CURVATURE_RATIO 0), whatever PoseTrack.for_tip would
-  choose, paired the same way.
-- curvature: the tip's curvature ratio PoseTrack.for_tip decides by (second differences over two pose
-  intervals against one: 1 for pose noise alone, 16 for motion alone), its range over the runs, and how
-  often the cubic is chosen.
+  with the tip interpolated on the line between its two poses instead of the cubic through four
+  (sync.CUBIC_MAX_SPAN 0), paired the same way.
 """
 
 from __future__ import annotations
@@ -285,30 +280,17 @@ def _plain(args: tuple[str, int, list[float]]) -> list[float]:
     seeds = [solve.localize(poses, dists, tip, opts).seed_mm, plain_solve(poses, dists, tip)["seed_mm"]]
     seeds.append(plain_solve(poses, dists, tip, gate=False)["seed_mm"])
     seeds += [plain_solve(poses, dists, tip, c_sd=c)["seed_mm"] for c in constants]
-    # seedloc with the line, then with the cubic (wherever four poses allow), for these solves only
-    for module, name, value in ((sync, "CUBIC_MAX_SPAN", 0.0), (sync, "CUBIC_MIN_CURVATURE_RATIO", 0.0)):
-        kept = getattr(module, name)
-        setattr(module, name, value)
-        try:
-            seeds.append(solve.localize(poses, dists, tip, opts).seed_mm)
-        finally:
-            setattr(module, name, kept)
+    cubic, sync.CUBIC_MAX_SPAN = sync.CUBIC_MAX_SPAN, 0.0  # seedloc with the line, for this solve only
+    try:
+        seeds.append(solve.localize(poses, dists, tip, opts).seed_mm)
+    finally:
+        sync.CUBIC_MAX_SPAN = cubic
     return [float(np.sum((x - run.seed_mm) ** 2)) for x in seeds]
-
-
-def _curvature(args: tuple[str, int]) -> list[float]:
-    """The ratio PoseTrack.for_tip decides by, on the poses localize decides on, and what it chose."""
-    run = _run(*args)
-    poses = solve._without_stream_outliers(run.pose_track().valid_only(), run.tip_in_use_mm)
-    ratio = poses.curvature_ratio(run.tip_in_use_mm)
-    return [np.nan if ratio is None else ratio, float(poses.for_tip(run.tip_in_use_mm).cubic)]
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument(
-        "probe", choices=("prefix", "driftless", "live", "tip", "eiv", "batch", "gate", "plain", "curvature")
-    )
+    ap.add_argument("probe", choices=("prefix", "driftless", "live", "tip", "eiv", "batch", "gate", "plain"))
     ap.add_argument("--family", default="drift", help="honesty family (every probe but tip; default drift)")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument(
@@ -434,7 +416,6 @@ def main(argv: list[str] | None = None) -> int:
                 "plain without its gate",
                 *(f"plain at c {c:g}" for c in constants),
                 "seedloc with linear tip interpolation",
-                "seedloc with the cubic",
             ]
             parts = []
             for name, col in zip(names, r[:, 1:].T, strict=True):
@@ -446,14 +427,6 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"{a.family}, {a.runs} runs: RMS seedloc {np.sqrt(r[:, 0].mean()):.4f} mm; "
                 + "; ".join(parts)
-            )
-        elif a.probe == "curvature":
-            r = np.array(pool.map(_curvature, [(a.family, i) for i in runs]))
-            q = np.nanpercentile(r[:, 0], [0, 50, 100])
-            print(
-                f"{a.family}, {a.runs} runs: tip curvature ratio min {q[0]:.2f}, median {q[1]:.2f}, max "
-                f"{q[2]:.2f} (the cubic from {sync.CUBIC_MIN_CURVATURE_RATIO:g}); the cubic chosen in "
-                f"{r[:, 1].mean():.0%} of runs"
             )
         elif a.probe == "tip":
             m2 = np.array(pool.map(_tip, runs))

@@ -224,7 +224,6 @@ class FitReport:
     n_rejected: int
     pairing: PairingStats
     iterations: int
-    tip_interpolation: str  # "cubic" or "linear" between poses (PoseTrack.for_tip)
     diagnostics: Diagnostics | None = field(default=None, repr=False, compare=False)
 
     def fit_dict(self) -> dict[str, object]:
@@ -234,7 +233,6 @@ class FitReport:
             "residual_rms_mm": self.residual_rms_mm,
             "robust_scale": self.robust_scale,
             "cauchy_c": self.cauchy_c,
-            "tip_interpolation": self.tip_interpolation,
             "n_used": self.n_used,
             "n_rejected": self.n_rejected,
             "n_distances": self.pairing.n_distances,
@@ -262,7 +260,6 @@ def _fit_report(
         "n_rejected": int((~inl).sum()),
         "pairing": model.stats,
         "iterations": fit.iterations,
-        "tip_interpolation": "cubic" if model.poses.cubic else "linear",
         "diagnostics": _diagnostics(model, fit, inl, profile),
     }
 
@@ -1065,7 +1062,7 @@ def localize(
     opts = opts or SolveOptions()
     tip = np.asarray(tip_mm, dtype=float)
     n_valid = int(np.count_nonzero(poses.valid))
-    poses = _without_stream_outliers(poses.valid_only(), tip).for_tip(tip)
+    poses = _without_stream_outliers(poses.valid_only(), tip)
     tau_fixed = opts.time_offset_s
     tau_start = 0.0 if tau_fixed is None else tau_fixed
     base = _Model(poses, distances, tau_start, opts, fit_tip=False, fit_tau=False, tip_mm=tip)

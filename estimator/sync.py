@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from typing import Any, TypeVar
 
 import numpy as np
@@ -25,13 +25,6 @@ IntArray = NDArray[np.int64]
 
 DEFAULT_MAX_GAP_S = 0.1
 CUBIC_MAX_SPAN = 3.5  # the four poses of a cubic span at most this many times the bracket's interval
-# PoseTrack.for_tip: the cubic is used where the tip's second differences over two pose intervals are at least
-# this many times those over one (1: pose noise only; 16: motion only). Set between the honesty families
-# where the line won or tied (0.9–1.3 over 25 runs each) and those where the cubic won (1.55–4.4;
-# docs/decisions.md).
-CUBIC_MIN_CURVATURE_RATIO = 1.4
-CURVATURE_CUT = 25.0  # curvature_ratio: a triple past this many times the median square holds a gross error
-CUBIC_MIN_TRIPLES = 20  # fewer evenly spaced triples than this tell nothing: the track keeps its choice
 RATE_HALF_WINDOW_S = 0.15  # PoseTrack.rates: the tip's velocity is the slope over the poses within ± this
 
 
@@ -55,7 +48,6 @@ class PoseTrack:
     valid: BoolArray
     cov_p_mm2: FloatArray | None = None
     cov_r_rad2: FloatArray | None = None
-    cubic: bool = True  # tip_weights may use the cubic (for_tip decides per acquisition)
 
     def __post_init__(self) -> None:
         n = len(self.t_s)
@@ -131,45 +123,6 @@ class PoseTrack:
         valid[poses] = False
         return _take_rows(self, valid)
 
-    def for_tip(self, tip_in_marker_mm: FloatArray) -> PoseTrack:
-        """The track with the tip interpolation its own motion calls for (`cubic`).
-
-        The line between two poses puts the tip inside the path's turns, by Δt²·a/8 at the middle, a bias
-        that does not average out; the cubic removes it but passes more pose noise (Σ weights² 0.78
-        against 0.67). Which costs more shows in the tip's second differences: over one pose interval
-        they hold 6 σ² of noise and Δt⁴a² of motion, over two the same noise and 16 times the motion, so
-        their ratio tells the motion's share without knowing σ. At 60-Hz optical poses it is 1.1–1.2 and
-        the line is as accurate or more; at camera grade 0.9–1.2 and the line is the more accurate; with
-        60-Hz poses three times quieter it is 1.6–1.9, and at 15 Hz 3–4, and the cubic is
-        (docs/decisions.md). Triples holding a gross pose error (past CURVATURE_CUT times the median)
-        are left out: a few of them would swamp both means.
-        """
-        ratio = self.curvature_ratio(tip_in_marker_mm)
-        cubic = self.cubic if ratio is None else ratio >= CUBIC_MIN_CURVATURE_RATIO
-        if cubic == self.cubic:
-            return self
-        out = replace(self, cubic=cubic)
-        object.__setattr__(out, "_R_cache", self.R)
-        return out
-
-    def curvature_ratio(self, tip_in_marker_mm: FloatArray) -> float | None:
-        """Mean square of the valid tips' second differences over two pose intervals, over that over one
-        (evenly spaced triples only: a gap would read as motion); None with too few triples to tell."""
-        ok = self.valid
-        x = self.R[ok] @ np.asarray(tip_in_marker_mm, dtype=float) + self.p_mm[ok]
-        t = self.t_s[ok]
-        ms = []
-        for lag in (1, 2):
-            a, b, c = x[: -2 * lag], x[lag:-lag], x[2 * lag :]
-            before, after = t[lag:-lag] - t[: -2 * lag], t[2 * lag :] - t[lag:-lag]
-            even = np.abs(after - before) <= 0.125 * (after + before)
-            if np.count_nonzero(even) < CUBIC_MIN_TRIPLES:
-                return None
-            d2 = (a - 2.0 * b + c)[even]
-            sq = np.sum(d2 * d2, axis=1)
-            ms.append(float(np.mean(sq[sq <= CURVATURE_CUT * np.median(sq)])))
-        return ms[1] / max(ms[0], 1e-300)
-
     def since(self, k: int) -> PoseTrack:
         """The poses from index k on, rotations kept: work on a recent window then costs the window."""
         out = _take_rows(self, slice(k, None))
@@ -242,8 +195,8 @@ class PoseTrack:
         """Weights (M, 4) on the poses idx (M, 4) = i0 − 1 … i0 + 2 that interpolate the tip at (i0, w).
 
         A cubic through the four poses around the query (Lagrange, at their real times) where all four are
-        valid and evenly enough spaced and the track's motion calls for it (`cubic`, for_tip); linear
-        between the brackets elsewhere (the ends of the track, next to a missing pose). At 15 Hz a hand's turns put the linearly interpolated tip 0.07 mm RMS off in
+        valid and evenly enough spaced; linear between the brackets elsewhere (the ends of the track, next
+        to a missing pose). At 15 Hz a hand's turns put the linearly interpolated tip 0.07 mm RMS off in
         range and 0.014 mm short on average, a bias that does not average out; the cubic halves the
         first and removes the second. Its noise gain Σ weights² is 0.78 on average against the line's 0.67:
         each reading sees a little more pose noise, but a pose's error still spreads over the same readings.
@@ -252,7 +205,7 @@ class PoseTrack:
         idx = np.clip(np.asarray(i0)[:, None] + np.arange(-1, 3)[None, :], 0, max(n - 1, 0))
         c = np.zeros((len(i0), 4))
         c[:, 1], c[:, 2] = 1.0 - w, w
-        if n < 4 or not self.cubic:
+        if n < 4:
             return c, idx
         t = self.t_s[idx]
         inner = t[:, 2] - t[:, 1]
@@ -360,16 +313,16 @@ class Pairs:
 
 _Rows = TypeVar("_Rows", PoseTrack, Pairs)
 _ROW_FIELDS: dict[type[Any], tuple[str, ...]] = {
-    c: tuple(f.name for f in fields(c) if f.name != "cubic") for c in (PoseTrack, Pairs)
+    c: tuple(f.name for f in fields(c)) for c in (PoseTrack, Pairs)
 }
 
 
 def _take_rows(rows: _Rows, index: BoolArray | IntArray | slice) -> _Rows:
     """`rows` with every per-row array indexed alike; an absent per-pose covariance (None) stays absent."""
-    taken: dict[str, Any] = {
-        n: None if (c := getattr(rows, n)) is None else c[index] for n in _ROW_FIELDS[type(rows)]
-    }
-    return replace(rows, **taken)
+    taken: list[Any] = [
+        None if (c := getattr(rows, n)) is None else c[index] for n in _ROW_FIELDS[type(rows)]
+    ]
+    return type(rows)(*taken)
 
 
 @dataclass(frozen=True)

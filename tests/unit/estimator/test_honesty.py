@@ -501,14 +501,3 @@ def test_the_loss_follows_the_residuals_tails() -> None:
         sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_mm, opts)
         assert sol.cauchy_c == expected, family
         assert sol.as_dict()["cauchy_c"] == expected
-
-
-def test_the_solve_interpolates_the_tip_as_the_poses_motion_calls_for() -> None:
-    """60-Hz optical poses: pose noise outweighs the path's turns and the tip rides the line; 15-Hz poses:
-    the turns would bias the line and the cubic is used. The solution says which."""
-    for family, expected in (("optical", "linear"), ("shared-pose", "cubic")):
-        run = _run(family, 2, 20.0)
-        opts = solve.SolveOptions(spec=run.configured)
-        sol = solve.localize(run.pose_track(), run.distance_track(), run.tip_mm, opts)
-        assert sol.tip_interpolation == expected, family
-        assert sol.as_dict()["tip_interpolation"] == expected

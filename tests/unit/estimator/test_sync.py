@@ -119,29 +119,3 @@ def test_a_gated_out_pose_spoils_no_neighbours_velocity() -> None:
     _, pdot = gated.rates()
     near = np.r_[94:100, 101:107]
     assert np.max(np.linalg.norm(pdot[near] - v_true[near], axis=1)) < 0.03 * 80.0
-
-
-def _tip_error_rms(track: PoseTrack) -> float:
-    """RMS distance of the interpolated tip from the true path, at readings between the poses."""
-    tq = np.arange(0.2, 3.8, 1 / 45) + 0.003
-    i0, w, _ = track.brackets(tq, 1.0)
-    _, b, _ = track.blend(i0, w)  # no rotation: b is the tip
-    true = 40.0 * np.c_[np.cos(2 * tq), np.sin(2 * tq), np.zeros_like(tq)]
-    return float(np.sqrt(np.mean(np.sum((b - true) ** 2, axis=1))))
-
-
-def test_the_tip_is_interpolated_the_way_its_own_motion_calls_for() -> None:
-    """for_tip picks the cubic where the path's turns would bias the line (15 Hz, little noise) and the
-    line where pose noise dominates (60 Hz, 0.15 mm): in both, the one with the smaller tip error."""
-    tip = np.zeros(3)
-    for rate_hz, noise_mm, cubic in ((15.0, 0.05, True), (60.0, 0.15, False)):
-        track, _ = _circle_track(rate_hz, noise_mm, seed=3)
-        chosen = track.for_tip(tip)
-        assert chosen.cubic is cubic, (rate_hz, noise_mm)
-        forced = [PoseTrack(track.t_s, track.q_wxyz, track.p_mm, track.valid, cubic=c) for c in (True, False)]
-        err = {f.cubic: _tip_error_rms(f) for f in forced}
-        assert err[cubic] < err[not cubic], err
-        assert chosen.without(np.array([5])).cubic is cubic  # the choice survives gating a pose
-    line = _circle_track(60.0, 0.15, seed=3)[0].for_tip(tip)
-    c, _ = line.tip_weights(np.array([10]), np.array([0.5]))
-    assert np.allclose(c, [[0.0, 0.5, 0.5, 0.0]])  # the line between the brackets, all four poses there
