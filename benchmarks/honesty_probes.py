@@ -89,10 +89,11 @@ def _prefix(args: tuple[str, int, list[float], float]) -> list[float]:
     family, index, spans, offset_sd = args
     run = _run(family, index)
     tip_cov = solve.with_range_offset(_tip_cov(run), run.tip_in_use_mm, offset_sd)
+    opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tip_cov_mm2=tip_cov)
+    poses, dists = run.pose_track(), run.distance_track()
     out = []
     for span in spans:
-        p, d, _ = first_seconds(run.pose_track(), run.distance_track(), span)
-        opts = solve.SolveOptions(spec=run.configured, time_offset_s=None, tip_cov_mm2=tip_cov)
+        p, d, _ = first_seconds(poses, dists, span)
         sol = solve.localize(p, d, run.tip_in_use_mm, opts)
         e = sol.seed_mm - run.seed_mm
         out += [_mahalanobis2(e, sol.covariance_mm2), sol.r95_mm, float(e @ e)]
@@ -106,17 +107,17 @@ def _driftless(args: tuple[str, int, list[float]]) -> list[float]:
     family, index, spans = args
     run = _run(family, index)
     poses, dists = run.pose_track(), run.distance_track()
-    driftless = DistanceTrack(dists.t_s, dists.d_mm - run.drift_mm)
     opts = solve.SolveOptions(spec=run.configured, time_offset_s=None)
     out: list[float] = []
     for span in spans:
         p, d, _ = first_seconds(poses, dists, span)
-        d0 = first_seconds(poses, driftless, span)[1]
+        drift_mm = run.drift_mm[: len(d)]  # the span's readings are the first len(d) (times in order)
+        d0 = DistanceTrack(d.t_s, d.d_mm - drift_mm)
         sols = [solve.localize(p, x, run.tip_in_use_mm, opts) for x in (d, d0)]
         m2 = [_mahalanobis2(s.seed_mm - run.seed_mm, s.covariance_mm2) for s in sols]
         shift = sols[0].seed_mm - sols[1].seed_mm
         added = float(np.trace(sols[0].covariance_mm2 - sols[1].covariance_mm2))
-        drift = run.drift_mm[: len(d)][np.isfinite(d.d_mm)]
+        drift = drift_mm[np.isfinite(d.d_mm)]
         out += [*m2, float(shift @ shift), added, float(np.mean(drift)), float(np.std(drift))]
     return out
 
