@@ -430,7 +430,7 @@ class LiveFilter:
         y = d - h
         gated = False
         if self._solved is not None:
-            s_batch = float(u @ self._solved.cov_mm2 @ u) + var * max(self._solved.scale, 1.0) ** 2
+            s_batch = float(u @ self._solved.cov_mm2 @ u) + var * self._solved.scale**2
             gated = y * y > (self.cfg.gate_k**2) * s_batch
         if gated:
             self._n_gated += 1
@@ -622,7 +622,7 @@ class LiveFilter:
             smooth_n=1,
         )
         y = pairs.d_mm - rm.pred
-        s_batch = np.einsum("ni,ij,nj->n", rm.u, self._solved.cov_mm2, rm.u) + rm.var * max(self._solved.scale, 1.0) ** 2
+        s_batch = np.einsum("ni,ij,nj->n", rm.u, self._solved.cov_mm2, rm.u) + rm.var * self._solved.scale**2
         ok = y * y <= self.cfg.gate_k**2 * s_batch
         u, w = rm.u[ok], 1.0 / rm.var[ok]
         info = np.linalg.inv(p_mm2) + (u * w[:, None]).T @ u

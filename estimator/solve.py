@@ -862,7 +862,7 @@ def _cauchy_cost(z: FloatArray, c: float) -> float:
 
 def _robust_scale(z: FloatArray) -> float:
     mad = float(np.median(np.abs(z - np.median(z))))
-    return max(1e-3, MAD_TO_SIGMA * mad)
+    return max(1.0, MAD_TO_SIGMA * mad)
 
 
 class _Point(NamedTuple):
