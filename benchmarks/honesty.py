@@ -3,6 +3,7 @@
     .venv/bin/python -m benchmarks.honesty --runs 50 --families all --jobs 2 --out results.json
     .venv/bin/python -m benchmarks.honesty --runs 3 --families camera --live-seconds 0      # a smoke run
     .venv/bin/python -m benchmarks.honesty --tabulate results.json    # the tables again, from a run's JSON
+    .venv/bin/python -m benchmarks.honesty --compare before.json after.json   # two estimators, run by run
 
 The acquisitions come from testkit/acquisition.py, a trajectory and noise model written from the physics of a
 hand-held distance probe over a tracked marker and independent of `drivers/scene.py`: a seed 1–1.5 m from the
@@ -324,6 +325,14 @@ def _arguments(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
         metavar="JSON",
         help="run nothing: print the tables of an --out file again (its runs summarised as now)",
     )
+    ap.add_argument(
+        "--compare",
+        type=Path,
+        nargs=2,
+        default=None,
+        metavar=("BEFORE", "AFTER"),
+        help="run nothing: two --out files of the same seeds (two estimators), paired run by run",
+    )
     a = ap.parse_args(argv)
     names = list(FAMILIES) if a.families == "all" else [n.strip() for n in a.families.split(",") if n.strip()]
     unknown = [n for n in names if n not in FAMILIES]
@@ -358,17 +367,30 @@ def _run_all(tasks: list[tuple[str, int, float, float]], jobs: int) -> list[dict
     return results
 
 
-def tabulate(path: Path) -> int:
-    """The tables of a saved run (--out), with its machine and command; 1 if the file is no such run."""
+def _load(path: Path) -> dict[str, Any] | None:
+    """A saved run (--out), or None after saying on stderr why the file is none."""
     try:
         doc = json.loads(path.read_text())
-        results, m, args = doc["runs"], doc["machine"], doc["args"]
+        if not isinstance(doc, dict):
+            raise TypeError("not a JSON object")
+        for key in ("runs", "machine", "args"):  # what every saved run has
+            if key not in doc:
+                raise KeyError(key)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         print(
             f"{path}: not a results file of benchmarks.honesty --out ({type(exc).__name__}: {exc})",
             file=sys.stderr,
         )
+        return None
+    return dict(doc)
+
+
+def tabulate(path: Path) -> int:
+    """The tables of a saved run (--out), with its machine and command; 1 if the file is no such run."""
+    doc = _load(path)
+    if doc is None:
         return 1
+    results, m, args = doc["runs"], doc["machine"], doc["args"]
     print(
         f"from {path}: machine {m['platform']}, nproc {m['nproc']}, load average at the start {m['loadavg']}"
     )
@@ -380,10 +402,84 @@ def tabulate(path: Path) -> int:
     return 0
 
 
+def compare(before: dict[str, Any], after: dict[str, Any]) -> list[dict[str, Any]]:
+    """Two saved runs of the same seeds (two estimators), paired run by run, per family they share: RMS of
+    each, the squared error after less before with its standard error (negative: after is the more accurate),
+    batch coverage of each and the runs that went inside or outside, live coverage of each. Two tables'
+    RMS differ by chance far more than the same runs' paired errors do."""
+    runs_b = {(r["family"], r["index"]): r for r in before["runs"] if "err_mm" in r}
+    runs_a = {(r["family"], r["index"]): r for r in after["runs"] if "err_mm" in r}
+    summ_b, summ_a = summarise(before["runs"]), summarise(after["runs"])
+    out = []
+    for fam in dict.fromkeys(f for f, _ in runs_a):
+        keys = sorted(k for k in runs_a if k[0] == fam and k in runs_b)
+        if not keys:
+            continue
+        b = [runs_b[k] for k in keys]
+        a = [runs_a[k] for k in keys]
+        d2 = np.array([y["err_mm"] ** 2 - x["err_mm"] ** 2 for x, y in zip(b, a, strict=True)])
+        moved = [(bool(x["covered"]), bool(y["covered"])) for x, y in zip(b, a, strict=True)]
+        out.append(
+            {
+                "family": fam,
+                "paired": len(keys),
+                "rms_before_mm": float(np.sqrt(np.mean([x["err_mm"] ** 2 for x in b]))),
+                "rms_after_mm": float(np.sqrt(np.mean([y["err_mm"] ** 2 for y in a]))),
+                "d2_mm2": float(np.mean(d2)),
+                "d2_se_mm2": float(np.std(d2, ddof=1) / np.sqrt(len(d2))) if len(d2) > 1 else float("nan"),
+                "coverage_before": float(np.mean([x for x, _ in moved])),
+                "coverage_after": float(np.mean([y for _, y in moved])),
+                "went_inside": sum(1 for x, y in moved if y and not x),
+                "went_outside": sum(1 for x, y in moved if x and not y),
+                "live_before": summ_b.get(fam, {}).get("live_coverage", float("nan")),
+                "live_after": summ_a[fam]["live_coverage"],
+            }
+        )
+    return out
+
+
+def compare_table(rows: list[dict[str, Any]]) -> str:
+    def f(x: float, fmt: str) -> str:
+        return "–" if x is None or not np.isfinite(x) else format(x, fmt)
+
+    lines = [
+        (
+            "| family | runs paired | RMS mm before → after | err² after − before, paired mm² "
+            "| batch cov before → after | went inside / outside | live cov before → after |"
+        ),
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['family']} | {r['paired']} | {f(r['rms_before_mm'], '.4f')} → {f(r['rms_after_mm'], '.4f')} | "
+            f"{f(r['d2_mm2'], '+.1e')} ± {f(r['d2_se_mm2'], '.1e')} | {f(r['coverage_before'], '.2f')} → "
+            f"{f(r['coverage_after'], '.2f')} | {r['went_inside']} / {r['went_outside']} | "
+            f"{f(r['live_before'], '.2f')} → {f(r['live_after'], '.2f')} |"
+        )
+    return "\n".join(lines)
+
+
+def _compare_files(before_path: Path, after_path: Path) -> int:
+    docs = [_load(before_path), _load(after_path)]
+    if docs[0] is None or docs[1] is None:
+        return 1
+    before, after = docs[0], docs[1]
+    for name, path, doc in (("before", before_path, before), ("after", after_path, after)):
+        print(f"{name}: {path}: estimator {doc['machine']['estimator']}, --runs {doc['args']['runs']}")
+    rows = compare(before, after)
+    if not rows:
+        print("the two files share no run (family and index) to pair", file=sys.stderr)
+        return 1
+    print("\n" + compare_table(rows))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     a, names = _arguments(argv)
     if a.tabulate is not None:
         return tabulate(a.tabulate)
+    if a.compare is not None:
+        return _compare_files(*a.compare)
     m = machine()
     print(f"machine: {m['platform']}, Python {m['python']}, nproc {m['nproc']}, load average {m['loadavg']}")
     print(f"estimator: {m['estimator']}")
@@ -409,15 +505,20 @@ def main(argv: list[str] | None = None) -> int:
         for err in s["errors"]:
             print(f"{fam}: failed run: {err}")
     if a.out is not None:
-        save(a.out, m, vars(a) | {"out": str(a.out), "tabulate": None}, wall, results)
+        save(a.out, m, vars(a) | {"out": str(a.out), "tabulate": None}, wall, results, summary)
     return 0
 
 
 def save(
-    path: Path, m: dict[str, Any], args: dict[str, Any], wall_s: float, results: list[dict[str, Any]]
+    path: Path,
+    m: dict[str, Any],
+    args: dict[str, Any],
+    wall_s: float,
+    results: list[dict[str, Any]],
+    summary: dict[str, dict[str, Any]],
 ) -> None:
     """The --out file: the machine, the command's arguments, the wall time, the summary and every run."""
-    doc = {"machine": m, "args": args, "wall_s": wall_s, "summary": summarise(results), "runs": results}
+    doc = {"machine": m, "args": args, "wall_s": wall_s, "summary": summary, "runs": results}
     path.write_text(json.dumps(doc, indent=1, default=_json_default))
 
 

@@ -165,14 +165,14 @@ def _options(
     args: argparse.Namespace,
     tau: float | None,
     tau_prior_s: float = 0.0,
-    tip_cov_mm2: object | None = None,
+    tip_cov_mm2: tuple[tuple[float, float, float], ...] | None = None,  # checked (solve.tip_cov_rows)
 ) -> solve.SolveOptions:
     return solve.SolveOptions(
         spec=_spec(args),
         robust=not args.no_robust,
         time_offset_s=tau,
         tau_prior_s=tau_prior_s,
-        tip_cov_mm2=None if tip_cov_mm2 is None else solve.tip_cov_rows(tip_cov_mm2),
+        tip_cov_mm2=tip_cov_mm2,
     )
 
 

@@ -32,7 +32,8 @@ def test_tabulate_prints_a_saved_runs_tables_again(
     results: list[dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path = tmp_path / "results.json"
-    honesty.save(path, honesty.machine(), {"runs": 3, "families": "optical"}, 12.0, results)
+    summary = honesty.summarise(results)
+    honesty.save(path, honesty.machine(), {"runs": 3, "families": "optical"}, 12.0, results, summary)
     assert honesty.main(["--tabulate", str(path)]) == 0
     out = capsys.readouterr().out
     assert honesty.table(honesty.summarise(results)) in out
@@ -47,3 +48,33 @@ def test_tabulate_names_a_file_that_is_no_saved_run(
     assert honesty.main(["--tabulate", str(path)]) == 1
     err = capsys.readouterr().err
     assert str(path) in err and "not a results file" in err and "machine" in err
+
+
+def test_compare_pairs_two_saved_runs_by_family_and_index(
+    results: list[dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before, after = tmp_path / "before.json", tmp_path / "after.json"
+    honesty.save(before, honesty.machine(), {"runs": 3, "families": "optical"}, 12.0, results, {})
+    # The second estimator: run 0 twice as far off and now outside, run 2 not run at all.
+    changed = [dict(results[0], err_mm=2.0 * float(results[0]["err_mm"]), covered=False), results[1]]  # type: ignore[arg-type]
+    honesty.save(after, honesty.machine(), {"runs": 3, "families": "optical"}, 12.0, changed, {})
+    assert honesty.main(["--compare", str(before), str(after)]) == 0
+    (row,) = honesty.compare(
+        {"runs": results, "machine": {}, "args": {}}, {"runs": changed, "machine": {}, "args": {}}
+    )
+    e0 = float(results[0]["err_mm"])  # type: ignore[arg-type]
+    assert row["paired"] == 2
+    assert row["d2_mm2"] == pytest.approx((4.0 * e0**2 - e0**2) / 2)
+    assert row["went_outside"] == int(bool(results[0]["covered"])) and row["went_inside"] == 0
+    out = capsys.readouterr().out
+    assert "| optical | 2 |" in out and str(before) in out and str(after) in out
+
+
+def test_compare_names_a_file_that_is_no_saved_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good, bad = tmp_path / "good.json", tmp_path / "bad.json"
+    honesty.save(good, honesty.machine(), {"runs": 0}, 0.0, [], {})
+    bad.write_text("[1, 2]")
+    assert honesty.main(["--compare", str(good), str(bad)]) == 1
+    assert str(bad) in capsys.readouterr().err
