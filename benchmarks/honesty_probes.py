@@ -364,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"|mean| {np.abs(mean[i]).mean():.2f} mm (sd over the span {sd[i].mean():.2f}): coverage "
                     f"{np.mean(m2[i] <= CHI2_3_95):.2f}, E|δ|² {shift2[i].mean():.1e}, added {added[i].mean():.1e}"
                     for i in by_mean
+                    if len(i)  # fewer than three runs leave a tercile empty
                 )
                 print(
                     f"{a.family}, first {span:g} s, {a.runs} runs: coverage {np.mean(m2 <= CHI2_3_95):.2f} "
