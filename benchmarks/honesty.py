@@ -256,10 +256,13 @@ def machine() -> dict[str, Any]:
     }
 
 
-def table(summary: dict[str, dict[str, Any]]) -> str:
-    def f(x: float, fmt: str) -> str:
-        return "–" if x is None or not np.isfinite(x) else format(x, fmt)
+def _fmt(x: float | None, fmt: str) -> str:
+    """A table cell: the number in `fmt`, or a dash where there is none."""
+    return "–" if x is None or not np.isfinite(x) else format(x, fmt)
 
+
+def table(summary: dict[str, dict[str, Any]]) -> str:
+    f = _fmt  # short: the rows below use it a dozen times
     lines = [
         (
             "| family | runs | failed | batch cov | live cov | RMS mm | plain RMS mm | err² − plain's, paired mm² "
@@ -439,9 +442,7 @@ def compare(before: dict[str, Any], after: dict[str, Any]) -> list[dict[str, Any
 
 
 def compare_table(rows: list[dict[str, Any]]) -> str:
-    def f(x: float, fmt: str) -> str:
-        return "–" if x is None or not np.isfinite(x) else format(x, fmt)
-
+    f = _fmt  # short: the rows below use it a dozen times
     lines = [
         (
             "| family | runs paired | RMS mm before → after | err² after − before, paired mm² "
