@@ -408,7 +408,8 @@ def tabulate(path: Path) -> int:
 def compare(before: dict[str, Any], after: dict[str, Any]) -> list[dict[str, Any]]:
     """Two saved runs of the same seeds (two estimators), paired run by run, per family they share: RMS of
     each, the squared error after less before with its standard error (negative: after is the more accurate),
-    batch coverage of each and the runs that went inside or outside, live coverage of each. Two tables'
+    batch coverage of each and the runs that went inside or outside, live coverage of each, and the median
+    robust scale of the final fits (what the loss's constant is counted in). Two tables'
     RMS differ by chance far more than the same runs' paired errors do."""
     runs_b = {(r["family"], r["index"]): r for r in before["runs"] if "err_mm" in r}
     runs_a = {(r["family"], r["index"]): r for r in after["runs"] if "err_mm" in r}
@@ -436,6 +437,9 @@ def compare(before: dict[str, Any], after: dict[str, Any]) -> list[dict[str, Any
                 "went_outside": sum(1 for x, y in moved if x and not y),
                 "live_before": summ_b.get(fam, {}).get("live_coverage", float("nan")),
                 "live_after": summ_a[fam]["live_coverage"],
+                # the final fit's robust scale (its residuals' MAD in learned sd), median over the runs
+                "scale_before": float(np.median([x.get("robust_scale", np.nan) for x in b])),
+                "scale_after": float(np.median([y.get("robust_scale", np.nan) for y in a])),
             }
         )
     return out
@@ -446,16 +450,18 @@ def compare_table(rows: list[dict[str, Any]]) -> str:
     lines = [
         (
             "| family | runs paired | RMS mm before → after | err² after − before, paired mm² "
-            "| batch cov before → after | went inside / outside | live cov before → after |"
+            "| batch cov before → after | went inside / outside | live cov before → after "
+            "| robust scale before → after |"
         ),
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['family']} | {r['paired']} | {f(r['rms_before_mm'], '.4f')} → {f(r['rms_after_mm'], '.4f')} | "
             f"{f(r['d2_mm2'], '+.1e')} ± {f(r['d2_se_mm2'], '.1e')} | {f(r['coverage_before'], '.2f')} → "
             f"{f(r['coverage_after'], '.2f')} | {r['went_inside']} / {r['went_outside']} | "
-            f"{f(r['live_before'], '.2f')} → {f(r['live_after'], '.2f')} |"
+            f"{f(r['live_before'], '.2f')} → {f(r['live_after'], '.2f')} | "
+            f"{f(r['scale_before'], '.2f')} → {f(r['scale_after'], '.2f')} |"
         )
     return "\n".join(lines)
 

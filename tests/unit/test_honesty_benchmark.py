@@ -1,5 +1,5 @@
 """The honesty benchmark's own bookkeeping (benchmarks/honesty.py): the paired comparison with the plain solver
-and the tables re-printed from a saved run."""
+the tables re-printed from a saved run, and two saved runs paired."""
 
 from __future__ import annotations
 
@@ -64,6 +64,7 @@ def test_compare_pairs_two_saved_runs_by_family_and_index(
     )
     e0 = float(results[0]["err_mm"])  # type: ignore[arg-type]
     assert row["paired"] == 2
+    assert row["scale_before"] == pytest.approx(np.median([r["robust_scale"] for r in results[:2]]))
     assert row["d2_mm2"] == pytest.approx((4.0 * e0**2 - e0**2) / 2)
     assert row["went_outside"] == int(bool(results[0]["covered"])) and row["went_inside"] == 0
     out = capsys.readouterr().out
