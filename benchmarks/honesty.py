@@ -385,7 +385,7 @@ def _load(path: Path) -> dict[str, Any] | None:
             file=sys.stderr,
         )
         return None
-    return dict(doc)
+    return doc
 
 
 def tabulate(path: Path) -> int:
@@ -413,7 +413,11 @@ def compare(before: dict[str, Any], after: dict[str, Any]) -> list[dict[str, Any
     RMS differ by chance far more than the same runs' paired errors do."""
     runs_b = {(r["family"], r["index"]): r for r in before["runs"] if "err_mm" in r}
     runs_a = {(r["family"], r["index"]): r for r in after["runs"] if "err_mm" in r}
-    summ_b, summ_a = summarise(before["runs"]), summarise(after["runs"])
+
+    def live(rs: list[dict[str, Any]]) -> float:  # pooled over the paired runs' updates, as summarise does
+        n = sum(r.get("live_n", 0) for r in rs)
+        return sum(r.get("live_inside", 0) for r in rs) / n if n else float("nan")
+
     out = []
     for fam in dict.fromkeys(f for f, _ in runs_a):
         keys = sorted(k for k in runs_a if k[0] == fam and k in runs_b)
@@ -435,8 +439,8 @@ def compare(before: dict[str, Any], after: dict[str, Any]) -> list[dict[str, Any
                 "coverage_after": float(np.mean([y for _, y in moved])),
                 "went_inside": sum(1 for x, y in moved if y and not x),
                 "went_outside": sum(1 for x, y in moved if x and not y),
-                "live_before": summ_b.get(fam, {}).get("live_coverage", float("nan")),
-                "live_after": summ_a[fam]["live_coverage"],
+                "live_before": live(b),
+                "live_after": live(a),
                 # the final fit's robust scale (its residuals' MAD in learned sd), median over the runs
                 "scale_before": float(np.median([x.get("robust_scale", np.nan) for x in b])),
                 "scale_after": float(np.median([y.get("robust_scale", np.nan) for y in a])),
@@ -467,10 +471,9 @@ def compare_table(rows: list[dict[str, Any]]) -> str:
 
 
 def _compare_files(before_path: Path, after_path: Path) -> int:
-    docs = [_load(before_path), _load(after_path)]
-    if docs[0] is None or docs[1] is None:
+    before, after = _load(before_path), _load(after_path)
+    if before is None or after is None:
         return 1
-    before, after = docs[0], docs[1]
     for name, path, doc in (("before", before_path, before), ("after", after_path, after)):
         print(f"{name}: {path}: estimator {doc['machine']['estimator']}, --runs {doc['args']['runs']}")
     rows = compare(before, after)
