@@ -833,7 +833,7 @@ def _slow_meat(
     if lags < 2:
         return zero
     all_lags, fit_lags = np.arange(1, g), np.arange(1, lags + 1)
-    best: tuple[float, float, float, float] | None = None
+    best: tuple[float, float, float] | None = None
     for phi in SLOW_PHI_GRID:
         vbar = (g + 2.0 * float(np.sum((g - all_lags) * phi**all_lags))) / (g * g)
         basis = phi**fit_lags - vbar
@@ -846,17 +846,14 @@ def _slow_meat(
             continue
         sse = float(np.sum((acov[1:] - c_s * basis) ** 2))
         if best is None or sse < best[0]:
-            best = (sse, c_s, float(phi), vbar)
+            best = (sse, c_s, float(phi))
     if best is None:
         return zero
-    _, c_s, phi, vbar = best
+    _, c_s, phi = best
     by_lag = c_s * phi ** np.arange(g)  # one power per lag, looked up: a g×g of powers cost 2 ms a call
     by_lag[0] = 0.0
     kernel = by_lag[np.abs(np.arange(g)[:, None] - np.arange(g)[None, :])]
-    # Trial: the component's level over the data as large as a stationary process allows (its whole
-    # variance c_s, not the fitted kernel's c_s·v̄), carried by every block together.
-    total = sens.sum(axis=0)
-    return np.asarray(sens.T @ kernel @ sens + c_s * (1.0 - vbar) * np.outer(total, total))
+    return np.asarray(sens.T @ kernel @ sens)
 
 
 def _cauchy_cost(z: FloatArray, c: float) -> float:
