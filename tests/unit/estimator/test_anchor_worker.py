@@ -3,7 +3,7 @@ it is solved, never waited for; a replay given those points reproduces every est
 
 import dataclasses
 import threading
-from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor, wait
 
 import numpy as np
 
@@ -76,15 +76,24 @@ def test_anchors_solved_on_a_worker_thread_replay_the_same_given_where_they_were
         threads.add(threading.current_thread().name)
         return anchor.solve_anchor(inp)
 
+    submitted: list[Future] = []
+
     class Noting(ThreadPoolExecutor):
         def submit(self, fn, /, *args, **kwargs):  # type: ignore[no-untyped-def]
-            return super().submit(solve_noting_thread, *args, **kwargs)
+            f = super().submit(solve_noting_thread, *args, **kwargs)
+            submitted.append(f)
+            return f
+
+    def at_the_pace_of_samples(_: LiveFilter) -> None:
+        # The samples come as fast as the loop can feed them, and a busy box would leave the worker with
+        # no anchor solved before the replay ends (2 adopted of 3 wanted, once in make test). Between two
+        # samples the feeder, not the filter, lets the worker catch up, as real-time samples do.
+        wait(submitted)
 
     with Noting(max_workers=1, thread_name_prefix="test-anchor") as worker:
-        threaded = replay_live(*acquisition(scene), cfg, worker)
+        threaded = _run(LiveFilter(cfg, worker), scene, at_the_pace_of_samples)
     assert threads and all(t.startswith("test-anchor") for t in threads)
     adopted = frozenset(i for i, e in enumerate(threaded) if e.anchored)
-    # Fed faster than real time, the worker falls behind: how many it adopted depends on the box.
     assert len(adopted) >= 3
     replayed = feed(LiveFilter(cfg, None, adopted), *acquisition(scene))
     assert [e.as_dict() for e in replayed] == [e.as_dict() for e in threaded]
