@@ -1,4 +1,4 @@
-"""The honesty benchmark's own bookkeeping (benchmarks/honesty.py): the paired comparison with the plain solver
+"""The honesty benchmark's own bookkeeping (benchmarks/honesty.py): the paired comparison with the plain solver,
 the tables re-printed from a saved run, and two saved runs paired."""
 
 from __future__ import annotations
